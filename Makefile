@@ -1,0 +1,27 @@
+# Two commands: `make run` (the app on the bundled demo drive) and `make test` (ruff + every test).
+# Both create and fill .venv themselves; they need only python3 and make.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/annotator sessions/demo
+
+test: $(STAMP)
+	$(BIN)/ruff check geoloc annotator tests benchmarks
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python -m benchmarks.locate
+
+clean:
+	rm -rf $(VENV) .pytest_cache

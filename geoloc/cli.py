@@ -1,0 +1,191 @@
+"""The `geoloc` command line.
+
+    geoloc locate   --rig RIG --track TRACK --clicks CLICKS [--mode precise|paper] [--latency-ms L] [--fuse] --out OUT
+    geoloc evaluate --estimates OUT.csv --truth TRUTH.csv [--out ERRORS.csv]
+    geoloc rig      RIG
+
+plus the commands registered by `geoloc.cli_recording` and `geoloc.cli_nvdb`. Bad input exits with status 2 and
+one line on stderr naming the file, the row or key, and what is wrong; never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from geoloc.errors import InputError
+
+# decimals written per column: lat/lon 1e-9 deg (0.1 mm), UTM to the millimetre
+_ROUND = {"lat": 9, "lon": 9, "e_utm33": 3, "n_utm33": 3, "distance_m": 3, "bearing_deg": 4, "sigma_m": 3,
+          "range_m": 3, "speed_mps": 3, "sigma_major_m": 3, "sigma_minor_m": 3, "ellipse_azimuth_deg": 2,
+          "error_m": 3, "mean_range_m": 3, "chi2": 3, "u": 3, "v": 3}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit status 2."""
+
+    def error(self, message: str):  # noqa: D401
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _rounded(df: pd.DataFrame) -> pd.DataFrame:
+    out = df.copy()
+    for c, d in _ROUND.items():
+        if c in out.columns and pd.api.types.is_float_dtype(out[c]):
+            out[c] = out[c].round(d)
+    return out
+
+
+def _print_table(df: pd.DataFrame, max_rows: int = 60) -> None:
+    with pd.option_context("display.max_rows", max_rows, "display.width", 200, "display.max_columns", 30):
+        print(_rounded(df).to_string(index=False, na_rep=""))
+
+
+def cmd_locate(args) -> int:
+    from geoloc.io import read_csv_checked, write_csv_atomic
+    from geoloc.locate import ESTIMATE_COLUMNS, FUSED_COLUMNS, Noise, fuse, locate
+    from geoloc.rig import load_rig
+    from geoloc.track import load_track
+
+    rig = load_rig(args.rig)
+    track = load_track(args.track)
+    clicks = read_csv_checked(
+        args.clicks, required=["object_id", "camera", "t_us", "u", "v"], numeric=["t_us", "u", "v"],
+        integer=["t_us"],
+    )
+    noise = Noise(pixel_px=args.pixel_sigma_px, latency_ms=args.latency_sigma_ms)
+    est = locate(rig, track, clicks, mode=args.mode, latency_ms=args.latency_ms, noise=noise,
+                 source=str(args.clicks))
+    for note in getattr(track, "notes", []):
+        print(f"note: {note}", file=sys.stderr)
+    if args.fuse:
+        table = fuse(est)
+        cols = FUSED_COLUMNS + (["n_outliers", "chi2", "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg",
+                                 "cov_ee", "cov_en", "cov_nn", "mean_range_m"] if args.extended else [])
+    else:
+        table = est
+        cols = ESTIMATE_COLUMNS + ([c for c in est.columns if c not in ESTIMATE_COLUMNS] if args.extended else [])
+    table = table[cols]
+    if args.out:
+        write_csv_atomic(_rounded(table), args.out)
+    if not args.quiet:
+        _print_table(table[[c for c in cols if c not in ("cov_ee", "cov_en", "cov_nn")]])
+    n_ok = int((table["status"] == "ok").sum())
+    print(f"{n_ok} of {len(table)} {'objects' if args.fuse else 'clicks'} located ({args.mode} mode)"
+          + (f"; wrote {args.out}" if args.out else ""), file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from geoloc.evaluate import evaluate
+    from geoloc.io import read_csv_checked, write_csv_atomic
+
+    est = read_csv_checked(args.estimates, required=["object_id"],
+                           optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "distance_m", "range_m"])
+    truth = read_csv_checked(args.truth, required=["object_id"],
+                             optional_numeric=["lat", "lon", "e_utm33", "n_utm33"])
+    rows, summary, by_bin = evaluate(est, truth, est_source=str(args.estimates), truth_source=str(args.truth))
+    if summary["no_truth"]:
+        print(f"note: {summary['no_truth']} estimate(s) have no truth object", file=sys.stderr)
+    cols = [c for c in ("object_id", "camera", "t_us", "range_m", "distance_m", "error_m") if c in rows.columns]
+    _print_table(rows[cols])
+    print()
+    print("summary: " + ", ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}"
+                                  for k, v in summary.items()))
+    if len(by_bin):
+        print()
+        _print_table(by_bin)
+    if args.out:
+        write_csv_atomic(_rounded(rows), args.out)
+    return 0
+
+
+def cmd_rig(args) -> int:
+    from geoloc.rig import load_rig
+
+    rig = load_rig(args.rig)
+    rows = []
+    for name, cam in rig.cameras.items():
+        d = cam.model.describe()
+        rows.append({
+            "camera": name, "model": d.get("model"), "width": cam.model.width, "height": cam.model.height,
+            "hfov_deg": round(cam.model.hfov_deg, 2), "vfov_deg": round(cam.model.vfov_deg, 2),
+            "x_m": round(float(cam.t_rig_m[0]), 3), "y_m": round(float(cam.t_rig_m[1]), 3),
+            "z_m": round(float(cam.t_rig_m[2]), 3),
+            "roll_deg": round(float(cam.rpy_deg[0]), 2), "pitch_deg": round(float(cam.rpy_deg[1]), 2),
+            "yaw_deg": round(float(cam.rpy_deg[2]), 2),
+        })
+    _print_table(pd.DataFrame(rows))
+    lever = np.asarray(rig.gnss_lever_arm_rig_m, float)
+    gnss = ", ".join(rig.gnss) if rig.gnss else "none (track = rig origin)"
+    print(f"\nGNSS: {gnss}; lever arm (rig frame) = ({lever[0]:.3f}, {lever[1]:.3f}, {lever[2]:.3f}) m")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="geoloc", description="Geo-locate road objects from car-camera clicks.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    q = sub.add_parser("locate", help="clicks -> positions (one row per click, or per object with --fuse)")
+    q.add_argument("--rig", required=True, help="DriveWorks rig.json")
+    q.add_argument("--track", required=True, help="GNSS track CSV (t_us, lat, lon, heading_deg, ...)")
+    q.add_argument("--clicks", required=True, help="CSV: object_id, camera, t_us, u, v")
+    q.add_argument("--mode", choices=["precise", "paper"], default="precise")
+    q.add_argument("--latency-ms", type=float, default=0.0, help="GNSS latency added to frame times")
+    q.add_argument("--fuse", action="store_true", help="one fused row per object")
+    q.add_argument("--out", help="output CSV (written atomically)")
+    q.add_argument("--extended", action="store_true", help="also write covariance and diagnostic columns")
+    q.add_argument("--pixel-sigma-px", type=float, default=1.0, help="click noise, 1 sigma (default 1 px)")
+    q.add_argument("--latency-sigma-ms", type=float, default=20.0, help="timing uncertainty, 1 sigma")
+    q.add_argument("--quiet", action="store_true", help="do not print the table")
+    q.set_defaults(func=cmd_locate)
+
+    q = sub.add_parser("evaluate", help="estimates vs truth: errors in metres and a summary")
+    q.add_argument("--estimates", required=True)
+    q.add_argument("--truth", required=True, help="CSV with object_id and lat, lon or e_utm33, n_utm33")
+    q.add_argument("--out", help="per-row errors CSV")
+    q.set_defaults(func=cmd_evaluate)
+
+    q = sub.add_parser("rig", help="list a rig's cameras with model, size and fields of view")
+    q.add_argument("rig")
+    q.set_defaults(func=cmd_rig)
+
+    for mod in _command_modules():
+        mod.add_commands(sub)
+    return p
+
+
+def _command_modules():
+    import importlib
+
+    mods = []
+    for name in ("geoloc.cli_recording", "geoloc.cli_nvdb", "geoloc.cli_sim"):
+        try:
+            mods.append(importlib.import_module(name))
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+    return mods
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"geoloc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        print(f"geoloc {args.command}: error: {exc.filename or ''}: {exc.strerror}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

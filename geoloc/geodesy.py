@@ -1,0 +1,289 @@
+"""Sphere, WGS84 ellipsoid, local tangent plane and UTM33: the geodesy the locate pipeline needs.
+
+Modelled on `pyproj.Geod`: small, vectorised functions with the unit in every argument name. Every function
+accepts numpy arrays (or scalars) that broadcast against each other and returns arrays; there are no Python
+loops over points and no global mutable state (the pyproj `Geod` and `Transformer` objects are built once and
+cached; pyproj >= 3.1 makes them thread-safe). Latitudes and longitudes are degrees, azimuths/headings degrees
+clockwise from true north, distances metres. Argument order is always latitude before longitude (unlike
+pyproj, which takes longitude first).
+
+Three ways to step from a point by a distance and a heading:
+
+* `inverse_haversine` - exactly the paper's two equations (Shami et al., "Geolocation Estimation") on a sphere
+  of radius R. At 63.43 N it misses the WGS84 answer by 0.246 % of the distance going north and 0.381 % going
+  east (19 mm at 5 m, 191 mm at 50 m east), because the ellipsoid's meridian radius M = 6,386,672 m and
+  prime-vertical radius N = 6,395,284 m there are both larger than R = 6,371,009 m. Kept to reproduce the paper.
+* `destination` - the WGS84 geodesic (`pyproj.Geod(ellps="WGS84").fwd`, GeographicLib, nanometre-exact),
+  with a fast path: for |distance| <= `LOCAL_STEP_MAX_M` (250 m) at |lat| <= `LOCAL_STEP_MAX_LAT_DEG` (80 deg)
+  it uses `destination_local`, whose miss against the geodesic is below 10 um there (0.1 um at 100 m, 58-71 N).
+* `destination_local` / `latlon_from_enu` - a second-order step in the local tangent plane, using M and N at
+  the start latitude plus the curvature terms (meridian convergence) of the geodesic's Taylor expansion.
+  Dropping the second-order terms (plain dlat = north/M, dlon = east/(N cos lat)) would err 0.65 mm at 50 m
+  and 2.6 mm at 100 m at 58-71 N; with them the error is ~1e-7 m at 100 m. About 20x faster than Geod.fwd.
+
+The local tangent-plane coordinates (`enu_from_latlon`, `latlon_from_enu`) are the east/north components of the
+geodesic from the origin: east = s sin(azimuth), north = s cos(azimuth) (azimuthal-equidistant-like). Within
+100 m they coincide with the ECEF-rotated ENU plane to < 1e-7 m horizontally (the plane's "up" of a point on
+the ellipsoid, -s^2/2R = -0.8 mm at 100 m, is not modelled). `enu_from_latlon` inverts `latlon_from_enu` by a
+fixed-point iteration, so the two are exact inverses (< 1e-9 m, i.e. float64 rounding of the degrees). Not
+meant for |lat| > 89 deg or offsets beyond a few km.
+
+Datums: the vehicle's GNSS (RTK via Kartverket's CPOS) delivers ETRS89, which today differs from WGS84 (ITRF)
+by about 0.9 m in Norway (plate motion since 1989). We treat every latitude/longitude in this project as ETRS89,
+and EPSG:4326 -> EPSG:25833 is PROJ's null "ETRS89 to WGS 84 (1)" step plus the UTM projection, i.e. the pure
+projection of the coordinates as given. The sphere/ellipsoid formulas above use the WGS84 ellipsoid, which
+differs from ETRS89's GRS80 by 0.1 mm in the semi-minor axis (negligible).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pyproj
+
+__all__ = [
+    "EARTH_RADIUS_M",
+    "WGS84_A_M",
+    "WGS84_F",
+    "LOCAL_STEP_MAX_M",
+    "LOCAL_STEP_MAX_LAT_DEG",
+    "inverse_haversine",
+    "haversine_distance_m",
+    "radii_m",
+    "destination",
+    "destination_local",
+    "geodesic_inverse",
+    "geodesic_distance_m",
+    "enu_from_latlon",
+    "latlon_from_enu",
+    "utm33_from_latlon",
+    "latlon_from_utm33",
+    "epsg5973_from_latlon",
+    "latlon_from_epsg5973",
+]
+
+EARTH_RADIUS_M = 6371008.8  # IUGG mean radius R1 (also the `haversine` package's default, 6371.0088 km)
+WGS84_A_M = 6378137.0
+WGS84_F = 1.0 / 298.257223563
+_E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
+
+LOCAL_STEP_MAX_M = 250.0  # `destination` uses destination_local up to this |distance| ...
+LOCAL_STEP_MAX_LAT_DEG = 80.0  # ... at start latitudes up to this |lat|; pyproj.Geod beyond
+
+
+# --------------------------------------------------------------------------------------------------- helpers
+
+
+@functools.lru_cache(maxsize=1)
+def _geod() -> pyproj.Geod:
+    return pyproj.Geod(ellps="WGS84")
+
+
+@functools.lru_cache(maxsize=None)
+def _transformer(src: str, dst: str) -> pyproj.Transformer:
+    return pyproj.Transformer.from_crs(src, dst, always_xy=True)
+
+
+def _f64(*arrays):
+    """Broadcast the inputs against each other as float64 arrays."""
+    return np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+
+
+def _wrap_lon(lon_deg: np.ndarray) -> np.ndarray:
+    """Longitudes back into [-180, 180], touching only those outside (so in-range values keep every bit)."""
+    lon_deg = np.asarray(lon_deg, dtype=np.float64)
+    if np.any(np.abs(lon_deg) > 180.0):
+        lon_deg = np.where(lon_deg > 180.0, lon_deg - 360.0, np.where(lon_deg < -180.0, lon_deg + 360.0, lon_deg))
+    return lon_deg
+
+
+# ------------------------------------------------------------------------------------- the paper: a sphere
+
+
+def inverse_haversine(lat_deg, lon_deg, distance_m, heading_deg, radius_m=EARTH_RADIUS_M):
+    """The paper's inverse haversine on a sphere of radius `radius_m`, returns (lat_deg, lon_deg).
+
+    phi2 = asin(sin phi1 cos(d/R) + cos phi1 sin(d/R) cos theta)
+    lambda2 = lambda1 + atan2(sin theta sin(d/R) cos phi1, cos(d/R) - sin phi1 sin phi2)
+
+    Exactly those two equations, nothing else: the longitude is not wrapped into [-180, 180]. Off from the
+    WGS84 answer by ~0.25-0.38 % of the distance in Norway (see the module docstring); use `destination` for
+    accurate work.
+    """
+    phi1 = np.radians(lat_deg)
+    lam1 = np.radians(lon_deg)
+    theta = np.radians(heading_deg)
+    delta = np.asarray(distance_m, dtype=np.float64) / radius_m
+    sin_phi1, cos_phi1 = np.sin(phi1), np.cos(phi1)
+    sin_d, cos_d = np.sin(delta), np.cos(delta)
+    phi2 = np.arcsin(sin_phi1 * cos_d + cos_phi1 * sin_d * np.cos(theta))
+    lam2 = lam1 + np.arctan2(np.sin(theta) * sin_d * cos_phi1, cos_d - sin_phi1 * np.sin(phi2))
+    return np.degrees(phi2), np.degrees(lam2)
+
+
+def haversine_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m=EARTH_RADIUS_M):
+    """Great-circle distance on a sphere of radius `radius_m` (the haversine formula), metres."""
+    phi1, phi2 = np.radians(lat1_deg), np.radians(lat2_deg)
+    dphi = phi2 - phi1
+    dlam = np.radians(np.asarray(lon2_deg, dtype=np.float64) - lon1_deg)
+    h = np.sin(dphi / 2.0) ** 2 + np.cos(phi1) * np.cos(phi2) * np.sin(dlam / 2.0) ** 2
+    return 2.0 * radius_m * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
+
+
+# ------------------------------------------------------------------------------------------ WGS84 ellipsoid
+
+
+def radii_m(lat_deg):
+    """WGS84 radii of curvature at `lat_deg`: (M meridian, N prime vertical), metres."""
+    s = np.sin(np.radians(lat_deg))
+    w2 = 1.0 - _E2 * s * s
+    n = WGS84_A_M / np.sqrt(w2)
+    m = n * (1.0 - _E2) / w2
+    return m, n
+
+
+def _local_terms(lat0_deg):
+    """Per-origin coefficients of the second-order geodesic step (see `destination_local`).
+
+    dphi = n/M - kee e^2 - knn n^2,   dlam = e (1/(N cos phi) + ken n)   (radians)
+    """
+    phi = np.radians(lat0_deg)
+    s, c = np.sin(phi), np.cos(phi)
+    w2 = 1.0 - _E2 * s * s
+    n_rad = WGS84_A_M / np.sqrt(w2)
+    m_rad = n_rad * (1.0 - _E2) / w2
+    t = s / c
+    inv_m = 1.0 / m_rad
+    inv_nc = 1.0 / (n_rad * c)
+    g = _E2 * s * c / w2  # M'/M / 3 = N'/N
+    kee = 0.5 * t * inv_m / n_rad  # meridian convergence: going east on a geodesic loses latitude
+    knn = 1.5 * g * inv_m * inv_m  # M'/(2 M^3): M grows with latitude
+    # d/ds of sin(a)/(N cos phi) along the geodesic: azimuth change (tan phi / N) and d(1/(N cos phi))/dphi
+    ken = 0.5 * (t * inv_nc / n_rad + (s - g * c) * inv_nc * inv_m / c)
+    return inv_m, inv_nc, kee, knn, ken
+
+
+def destination_local(lat_deg, lon_deg, east_m, north_m):
+    """Step (east_m, north_m) in the local tangent plane at (lat_deg, lon_deg), returns (lat_deg, lon_deg).
+
+    The geodesic of length s = hypot(east, north) and azimuth atan2(east, north), expanded to second order in
+    s/R: dlat = north/M - east^2 tan(phi)/(2MN) - north^2 M'/(2M^3), dlon = east/(N cos phi) +
+    east*north*(tan(phi)/(N^2 cos phi) + (N sin phi - N' cos phi)/(M N^2 cos^2 phi))/2, with M, N = `radii_m`
+    at the start latitude. Miss against pyproj.Geod.fwd: ~1e-7 m at 100 m (58-71 N), ~1e-6 m at 250 m,
+    growing as s^3 / cos^2(lat). Longitudes are returned in [-180, 180].
+    """
+    lat, lon, e, n = _f64(lat_deg, lon_deg, east_m, north_m)
+    inv_m, inv_nc, kee, knn, ken = _local_terms(lat)
+    dphi = n * inv_m - kee * e * e - knn * n * n
+    dlam = e * (inv_nc + ken * n)
+    return lat + np.degrees(dphi), _wrap_lon(lon + np.degrees(dlam))
+
+
+def latlon_from_enu(lat0_deg, lon0_deg, east_m, north_m):
+    """Local tangent-plane (east_m, north_m) at origin (lat0, lon0) -> (lat_deg, lon_deg).
+
+    The same map as `destination_local`; `enu_from_latlon` is its exact inverse.
+    """
+    return destination_local(lat0_deg, lon0_deg, east_m, north_m)
+
+
+def enu_from_latlon(lat0_deg, lon0_deg, lat_deg, lon_deg):
+    """(lat_deg, lon_deg) -> (east_m, north_m) in the local tangent plane at origin (lat0, lon0).
+
+    Inverts `latlon_from_enu` by fixed-point iteration (each step gains a factor ~s/R, i.e. ~1e-5 at 100 m), so
+    latlon_from_enu(enu_from_latlon(p)) == p to float64 rounding (< 1e-9 m). Accurate to ~1e-7 m against the
+    WGS84 geodesic within 100 m (see `destination_local`). Longitude differences are wrapped across +-180.
+    """
+    lat0, lon0, lat, lon = _f64(lat0_deg, lon0_deg, lat_deg, lon_deg)
+    inv_m, inv_nc, kee, knn, ken = _local_terms(lat0)
+    dphi = np.radians(lat - lat0)
+    dlam = np.radians(_wrap_lon(lon - lon0))
+    m_rad = 1.0 / inv_m
+    n = dphi * m_rad
+    e = dlam / inv_nc
+    for _ in range(12):
+        n_new = (dphi + kee * e * e + knn * n * n) * m_rad
+        e_new = dlam / (inv_nc + ken * n_new)
+        change = np.max(np.abs(n_new - n) + np.abs(e_new - e), initial=0.0)
+        n, e = n_new, e_new
+        if not change > 1e-12:  # also stops on NaN input
+            break
+    return e, n
+
+
+def destination(lat_deg, lon_deg, azimuth_deg, distance_m):
+    """WGS84 geodesic from (lat_deg, lon_deg) along `azimuth_deg` for `distance_m`, returns (lat_deg, lon_deg).
+
+    Points with |distance_m| <= LOCAL_STEP_MAX_M (250 m) and |lat| <= LOCAL_STEP_MAX_LAT_DEG (80 deg) take the
+    fast `destination_local` step (miss < 10 um there, ~0.1 um at 100 m); all others go through
+    pyproj.Geod(ellps="WGS84").fwd (GeographicLib, exact to ~10 nm at any distance). Negative distances step
+    backwards. Longitudes are returned in [-180, 180].
+    """
+    lat, lon, az, dist = _f64(lat_deg, lon_deg, azimuth_deg, distance_m)
+    local = (np.abs(dist) <= LOCAL_STEP_MAX_M) & (np.abs(lat) <= LOCAL_STEP_MAX_LAT_DEG)
+    if local.all():
+        a = np.radians(az)
+        return destination_local(lat, lon, dist * np.sin(a), dist * np.cos(a))
+    lat2 = np.full(lat.shape, np.nan)
+    lon2 = np.full(lat.shape, np.nan)
+    if local.any():
+        a = np.radians(az[local])
+        d = dist[local]
+        lat2[local], lon2[local] = destination_local(lat[local], lon[local], d * np.sin(a), d * np.cos(a))
+    far = ~local & np.isfinite(lat) & np.isfinite(lon) & np.isfinite(az) & np.isfinite(dist)
+    if far.any():
+        lon2[far], lat2[far], _ = _geod().fwd(lon[far], lat[far], az[far], dist[far])
+    return lat2, lon2
+
+
+def geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
+    """WGS84 inverse problem (pyproj.Geod.inv): (azimuth_deg at 1 towards 2, back_azimuth_deg at 2 towards 1,
+    distance_m). Azimuths in (-180, 180]."""
+    lat1, lon1, lat2, lon2 = _f64(lat1_deg, lon1_deg, lat2_deg, lon2_deg)
+    shape = lat1.shape
+    az, baz, dist = _geod().inv(lon1.ravel(), lat1.ravel(), lon2.ravel(), lat2.ravel())
+    return (np.reshape(az, shape), np.reshape(baz, shape), np.reshape(dist, shape))
+
+
+def geodesic_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
+    """WGS84 geodesic distance between two points, metres (the paper's error measure, via pyproj.Geod)."""
+    return geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg)[2]
+
+
+# ------------------------------------------------------------------------------------------------ projections
+
+
+def _transform(src: str, dst: str, x, y):
+    x, y = _f64(x, y)
+    shape = x.shape
+    xx, yy = _transformer(src, dst).transform(x.ravel(), y.ravel())
+    return np.reshape(xx, shape), np.reshape(yy, shape)
+
+
+def utm33_from_latlon(lat_deg, lon_deg):
+    """EPSG:4326 (taken as ETRS89, see the module docstring) -> EPSG:25833: (e_utm33, n_utm33) in metres."""
+    return _transform("EPSG:4326", "EPSG:25833", lon_deg, lat_deg)
+
+
+def latlon_from_utm33(e_utm33, n_utm33):
+    """EPSG:25833 (ETRS89 / UTM zone 33N; CPOS truth) -> (lat_deg, lon_deg) in EPSG:4326 (= ETRS89 here)."""
+    lon, lat = _transform("EPSG:25833", "EPSG:4326", e_utm33, n_utm33)
+    return lat, lon
+
+
+def epsg5973_from_latlon(lat_deg, lon_deg, height_m):
+    """(lat_deg, lon_deg, height_m) -> EPSG:5973 (NVDB: ETRS89 / UTM 33N + NN2000 height): (e, n, height_m).
+
+    Horizontally EPSG:5973 is EPSG:25833. The height is passed through unchanged: no geoid model is applied,
+    so it is NN2000 only if the input height already is (ellipsoidal and NN2000 heights differ by the geoid
+    undulation, ~40 m in Norway).
+    """
+    e, n = utm33_from_latlon(lat_deg, lon_deg)
+    return e, n, np.broadcast_to(np.asarray(height_m, dtype=np.float64), e.shape).copy()
+
+
+def latlon_from_epsg5973(e_utm33, n_utm33, height_m):
+    """EPSG:5973 (e, n, NN2000 height) -> (lat_deg, lon_deg, height_m); the height is passed through unchanged."""
+    lat, lon = latlon_from_utm33(e_utm33, n_utm33)
+    return lat, lon, np.broadcast_to(np.asarray(height_m, dtype=np.float64), lat.shape).copy()

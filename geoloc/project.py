@@ -1,0 +1,67 @@
+"""World points -> pixels: where a geographic point appears in a camera's frame at a pose.
+
+Used for overlays (CPOS truth, NVDB signs and estimates drawn into the frame), by the simulator, and to decide
+which NVDB signs were ever in view during a drive. The inverse of `geoloc.locate`'s precise mode: the point's ENU
+offset from the GNSS antenna is turned into the level frame (heading), moved by the lever arm to the rig origin,
+tilted into the rig frame (pitch/roll), then projected with the camera's extrinsics and model.
+Heights are given above the local ground (`z_ground_m`, 0 for a sign's base).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geoloc import geodesy
+from geoloc import status as st
+from geoloc.ground import on_car_mask, rig_to_pixel
+from geoloc.world import enu_to_level, level_to_rig, rig_to_level
+
+
+def pose_points_to_rig(rig, pose, lat_deg, lon_deg, z_ground_m=0.0) -> np.ndarray:
+    """Points (lat, lon, height above ground) -> rig-frame coordinates (N,3) at `pose` (one pose or one per point)."""
+    east, north = geodesy.enu_from_latlon(pose.lat_deg, pose.lon_deg, lat_deg, lon_deg)
+    lever = np.asarray(rig.gnss_lever_arm_rig_m, dtype=np.float64)
+    lx, ly, _ = rig_to_level(lever[0], lever[1], lever[2], pose.pitch_deg, pose.roll_deg)
+    fx, fy = enu_to_level(east, north, pose.heading_deg)
+    z = np.broadcast_to(np.asarray(z_ground_m, dtype=np.float64), np.shape(fx))
+    x, y, zr = level_to_rig(fx + lx, fy + ly, z, pose.pitch_deg, pose.roll_deg)
+    return np.stack(np.broadcast_arrays(x, y, zr), axis=-1).reshape(-1, 3)
+
+
+def world_to_pixel(rig, camera: str, track, t_us, lat_deg, lon_deg, z_ground_m=0.0, latency_ms=0.0):
+    """Pixels of world points in `camera` at time(s) `t_us` (scalar: one frame, or one time per point).
+
+    Returns `(uv_px (N,2), status (N,), range_m (N,))`, range = horizontal distance from the camera. Status is
+    NO_POSE outside the track, the camera model's status otherwise (OUTSIDE_IMAGE still carries a finite pixel).
+    """
+    cam = rig.camera(camera)
+    lat_deg = np.atleast_1d(np.asarray(lat_deg, dtype=np.float64))
+    lon_deg = np.atleast_1d(np.asarray(lon_deg, dtype=np.float64))
+    pose = track.pose_at(np.atleast_1d(np.asarray(t_us, dtype=np.int64)), latency_ms)
+    p_rig = pose_points_to_rig(rig, pose, lat_deg, lon_deg, z_ground_m)
+    uv, status = rig_to_pixel(cam, p_rig)
+    pose_status = np.broadcast_to(pose.status, status.shape)
+    status = np.where(pose_status != st.OK, pose_status, status).astype(np.uint8)
+    range_m = np.hypot(p_rig[:, 0] - cam.t_rig_m[0], p_rig[:, 1] - cam.t_rig_m[1])
+    return uv, status, range_m
+
+
+def seen_by_cameras(
+    rig, track, e_utm33, n_utm33, cameras=None, max_range_m: float = 30.0, step_s: float = 0.2
+) -> np.ndarray:
+    """True for each point (EPSG:25833) that some camera saw, inside its image, off the car mask and within
+    `max_range_m`, at some time along the track sampled every `step_s` seconds."""
+    lat, lon = geodesy.latlon_from_utm33(np.asarray(e_utm33, float), np.asarray(n_utm33, float))
+    seen = np.zeros(len(lat), dtype=bool)
+    if len(lat) == 0:
+        return seen
+    names = list(rig.cameras) if cameras is None else list(cameras)
+    times = np.arange(track.t_us[0], track.t_us[-1] + 1, int(step_s * 1e6), dtype=np.int64)
+    for t in times:
+        for name in names:
+            uv, status, rng = world_to_pixel(rig, name, track, t, lat, lon)
+            ok = (status == st.OK) & (rng <= max_range_m)
+            if ok.any():
+                ok[ok] = ~on_car_mask(rig.camera(name), uv[ok])
+                seen |= ok
+    return seen

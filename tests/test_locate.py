@@ -1,0 +1,200 @@
+"""Synthetic exactness of `precise` mode, the known bias of `paper` mode, uncertainty and fusion.
+
+Ground truth is built independently of geoloc.world/project: explicit rotation matrices for the vehicle attitude,
+the rig extrinsics and the camera model's own `project`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import LAT0, LON0, synthetic_track
+
+from geoloc import geodesy
+from geoloc.locate import Noise, fuse, locate, locate_arrays
+
+
+def rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def enu_from_rig_matrix(heading_deg, pitch_deg=0.0, roll_deg=0.0):
+    """Matrix taking rig (FLU) vectors to ENU: first the attitude (level = Ry(pitch) Rx(roll) rig), then heading."""
+    psi = np.radians(heading_deg)
+    # level forward (1,0,0) -> (sin psi, cos psi, 0); level left (0,1,0) -> (-cos psi, sin psi, 0)
+    h = np.array([[np.sin(psi), -np.cos(psi), 0], [np.cos(psi), np.sin(psi), 0], [0, 0, 1]])
+    return h @ rot_y(np.radians(pitch_deg)) @ rot_x(np.radians(roll_deg))
+
+
+def pixels_of_ground_points(rig, cam_name, lat_ant, lon_ant, heading_deg, lat, lon, pitch_deg=0.0, roll_deg=0.0):
+    """Independent forward model: ground points -> pixels for an antenna position and attitude."""
+    cam = rig.camera(cam_name)
+    lever = np.asarray(rig.gnss_lever_arm_rig_m, float)
+    e, n = geodesy.enu_from_latlon(lat_ant, lon_ant, lat, lon)
+    M = enu_from_rig_matrix(heading_deg, pitch_deg, roll_deg)
+    # rig origin in ENU relative to the antenna: -M @ lever; ground: the plane through the rig origin
+    origin = -M @ lever
+    p_enu = np.stack([e, n, np.full_like(e, origin[2])], axis=1)
+    p_rig = (p_enu - origin) @ M  # M is orthonormal: M.T @ v
+    v_cam = (p_rig - cam.t_rig_m) @ cam.R_cam2rig
+    ray = v_cam / np.linalg.norm(v_cam, axis=1, keepdims=True)
+    uv, status = cam.model.project(ray)
+    return uv, status
+
+
+def ground_targets(lat_ant, lon_ant, heading_deg, n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    fwd = rng.uniform(6, 25, n)
+    left = rng.uniform(-8, 8, n)
+    e, nn = (fwd * np.sin(np.radians(heading_deg)) - left * np.cos(np.radians(heading_deg)),
+             fwd * np.cos(np.radians(heading_deg)) + left * np.sin(np.radians(heading_deg)))
+    return geodesy.latlon_from_enu(lat_ant, lon_ant, e, nn)
+
+
+@pytest.mark.parametrize("cam_name", ["C3_tricam120", "C1_front60Single", "C2_tricam60"])
+def test_precise_recovers_ground_points_to_1mm(rig8, cam_name):
+    track = synthetic_track(speed_mps=12.0, heading0_deg=37.0)
+    t_frame = np.int64(7_123_456)  # between two fixes
+    pose = track.pose_at(np.array([t_frame]))
+    lat_a, lon_a, hdg = pose.lat_deg[0], pose.lon_deg[0], pose.heading_deg[0]
+    lat, lon = ground_targets(lat_a, lon_a, hdg)
+    uv, status = pixels_of_ground_points(rig8, cam_name, lat_a, lon_a, hdg, lat, lon)
+    keep = (status == 0) & (uv[:, 1] < 1000)
+    assert keep.sum() >= 10
+    loc = locate_arrays(rig8, track, cam_name, np.full(keep.sum(), t_frame), uv[keep])
+    ok = loc.status == 0
+    assert ok.sum() >= 10
+    err = geodesy.geodesic_distance_m(loc.lat[ok], loc.lon[ok], lat[keep][ok], lon[keep][ok])
+    assert err.max() < 1e-3
+
+
+def test_precise_applies_pitch_and_roll(rig8):
+    from geoloc.track import Track
+
+    t = np.arange(0, 5_000_001, 200_000, dtype=np.int64)
+    lat = np.full(t.size, LAT0)
+    lon = np.full(t.size, LON0)
+    track = Track.from_arrays(t, lat, lon, heading_deg=np.full(t.size, 80.0), pitch_deg=np.full(t.size, 1.5),
+                              roll_deg=np.full(t.size, -2.0), speed_mps=np.zeros(t.size))
+    tl, tn = ground_targets(LAT0, LON0, 80.0, seed=3)
+    uv, status = pixels_of_ground_points(rig8, "C3_tricam120", LAT0, LON0, 80.0, tl, tn, 1.5, -2.0)
+    keep = status == 0
+    loc = locate_arrays(rig8, track, "C3_tricam120", np.full(keep.sum(), 2_500_000), uv[keep])
+    ok = loc.status == 0
+    err = geodesy.geodesic_distance_m(loc.lat[ok], loc.lon[ok], tl[keep][ok], tn[keep][ok])
+    assert ok.sum() > 10 and err.max() < 1e-3
+
+
+def test_paper_mode_shows_its_known_bias(rig8):
+    track = synthetic_track(speed_mps=0.0, heading0_deg=0.0)
+    lat, lon = ground_targets(LAT0, LON0, 0.0, n=80, seed=5)
+    uv, status = pixels_of_ground_points(rig8, "C3_tricam120", LAT0, LON0, 0.0, lat, lon)
+    keep = (status == 0) & (uv[:, 1] < 1000)
+    t = np.full(keep.sum(), 5_000_000)
+    precise = locate_arrays(rig8, track, "C3_tricam120", t, uv[keep])
+    paper = locate_arrays(rig8, track, "C3_tricam120", t, uv[keep], mode="paper")
+    e_precise = geodesy.geodesic_distance_m(precise.lat, precise.lon, lat[keep], lon[keep])
+    e_paper = geodesy.geodesic_distance_m(paper.lat, paper.lon, lat[keep], lon[keep])
+    assert np.nanmax(e_precise) < 1e-3
+    # the paper's slant distance alone overshoots by sqrt(D^2 + h^2) - D and its linear Eq. 1 heading is wrong off
+    # axis on a 120 deg f-theta lens: errors of decimetres to metres
+    assert np.nanmedian(e_paper) > 0.1
+    assert np.nanmax(e_paper) > 1.0
+    # on the optical axis row/column the heading is nearly right; the error is then mostly the slant distance
+    # and the missing lever arm, which a rig with the GNSS at the rig origin does not have
+    assert np.all(np.isfinite(e_paper))
+
+
+def test_paper_mode_uses_nearest_fix_and_spherical_earth(rig8):
+    """Paper mode must equal its closed form: nearest fix + Eq. 1 + slant distance + inverse haversine."""
+    track = synthetic_track(speed_mps=15.0, heading0_deg=200.0)
+    cam = rig8.camera("C3_tricam120")
+    uv = np.array([[960.0, 800.0], [300.0, 760.0], [1500.0, 900.0]])
+    t = np.array([1_090_000, 1_110_000, 3_333_333])
+    loc = locate_arrays(rig8, track, "C3_tricam120", t, uv, mode="paper")
+    idx = np.rint(t / 200_000).astype(int)
+    from geoloc.ground import ground_point
+
+    p, _ = ground_point(cam, uv)
+    d = np.linalg.norm(p - cam.t_rig_m, axis=1)
+    hdg = cam.model.hfov_deg / 1920 * (uv[:, 0] - 960) - cam.yaw_deg + track.heading_deg[idx]
+    lat, lon = geodesy.inverse_haversine(track.lat_deg[idx], track.lon_deg[idx], d, hdg, 6371008.8)
+    np.testing.assert_allclose(loc.lat, lat, atol=1e-12)
+    np.testing.assert_allclose(loc.lon, lon, atol=1e-12)
+
+
+def test_statuses(rig8):
+    track = synthetic_track()
+    uv = np.array([[960.0, 100.0], [-5.0, 800.0], [960.0, 1200.0], [960.0, 800.0]])
+    t = np.array([1_000_000, 1_000_000, 1_000_000, 99_000_000])
+    loc = locate_arrays(rig8, track, "C3_tricam120", t, uv)
+    from geoloc.status import names
+
+    assert list(names(loc.status)) == ["above_horizon", "outside_image", "car_mask", "no_pose"]
+    assert np.isnan(loc.lat).all()
+
+
+def test_uncertainty_grows_with_distance_and_matches_monte_carlo(rig8):
+    track = synthetic_track(speed_mps=0.0, heading0_deg=0.0)
+    near = locate_arrays(rig8, track, "C3_tricam120", [5_000_000], [[960.0, 900.0]])
+    far = locate_arrays(rig8, track, "C3_tricam120", [5_000_000], [[960.0, 720.0]])
+    assert far.range_m[0] > near.range_m[0]
+    assert far.sigma_m[0] > 2 * near.sigma_m[0]
+    # Monte Carlo with pixel noise only: the propagated covariance must match the sample covariance
+    noise = Noise(pixel_px=1.0, cam_pitch_deg=0.0, cam_yaw_deg=0.0, gnss_m=0.0, latency_ms=0.0)
+    rng = np.random.default_rng(0)
+    uv0 = np.array([700.0, 760.0])
+    samples = uv0 + rng.normal(0, 1.0, (20000, 2))
+    mc = locate_arrays(rig8, track, "C3_tricam120", np.full(20000, 5_000_000), samples, noise=noise)
+    one = locate_arrays(rig8, track, "C3_tricam120", [5_000_000], [uv0], noise=noise)
+    sample_var = np.var(mc.east_m) + np.var(mc.north_m)
+    assert one.sigma_m[0] ** 2 == pytest.approx(sample_var, rel=0.1)
+
+
+def test_latency_shifts_the_estimate_by_speed_times_latency(rig8):
+    track = synthetic_track(speed_mps=10.0, heading0_deg=90.0)
+    a = locate_arrays(rig8, track, "C3_tricam120", [5_000_000], [[960.0, 800.0]])
+    b = locate_arrays(rig8, track, "C3_tricam120", [5_000_000], [[960.0, 800.0]], latency_ms=100.0)
+    moved = geodesy.geodesic_distance_m(a.lat, a.lon, b.lat, b.lon)[0]
+    assert moved == pytest.approx(1.0, abs=1e-3)
+
+
+def test_fusion_averages_and_flags_outliers(rig8):
+    rng = np.random.default_rng(4)
+    n = 30
+    e = rng.normal(0, 0.1, n)
+    nn = rng.normal(0, 0.1, n)
+    e[3] = 5.0  # an outlier
+    lat, lon = geodesy.latlon_from_enu(LAT0, LON0, e, nn)
+    est = pd.DataFrame({"object_id": ["a"] * n + ["b"], "lat": np.r_[lat, LAT0], "lon": np.r_[lon, LON0],
+                        "cov_ee": 0.01, "cov_en": 0.0, "cov_nn": 0.01, "status": "ok"})
+    f = fuse(est).set_index("object_id")
+    assert f.loc["a", "n_obs"] == n - 1
+    assert f.loc["a", "n_outliers"] == 1
+    fe, fn = geodesy.enu_from_latlon(LAT0, LON0, f.loc["a", "lat"], f.loc["a", "lon"])
+    assert abs(fe - np.delete(e, 3).mean()) < 1e-6 and abs(fn - np.delete(nn, 3).mean()) < 1e-6
+    assert f.loc["a", "sigma_m"] == pytest.approx(np.sqrt(2 * 0.01 / (n - 1)), rel=1e-6)
+    assert f.loc["a", "status"] == "ok"
+    assert f.loc["b", "n_obs"] == 1
+
+
+def test_locate_dataframe_columns_and_unknown_camera(rig8):
+    from geoloc.errors import InputError
+
+    track = synthetic_track()
+    clicks = pd.DataFrame({"object_id": ["s1", "s1"], "camera": ["C3_tricam120", "C1_front60Single"],
+                           "t_us": [1_000_000, 1_200_000], "u": [960.0, 900.0], "v": [800.0, 800.0]})
+    out = locate(rig8, track, clicks)
+    assert list(out.columns[:13]) == ["object_id", "camera", "t_us", "u", "v", "lat", "lon", "e_utm33",
+                                      "n_utm33", "distance_m", "bearing_deg", "sigma_m", "status"]
+    assert (out["status"] == "ok").all()
+    clicks.loc[1, "camera"] = "C9_nope"
+    with pytest.raises(InputError, match="row 3.*C9_nope"):
+        locate(rig8, track, clicks)
