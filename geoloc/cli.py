@@ -3,6 +3,7 @@
     geoloc locate   --rig RIG --track TRACK --clicks CLICKS [--mode precise|paper] [--latency-ms L] [--fuse] --out OUT
     geoloc evaluate --estimates OUT.csv --truth TRUTH.csv [--out ERRORS.csv]
     geoloc rig      RIG
+    geoloc estimate-latency --rig RIG --track TRACK --clicks CLICKS
 
 plus the commands registered by `geoloc.cli_recording` and `geoloc.cli_nvdb`. Bad input exits with status 2 and
 one line on stderr naming the file, the row or key, and what is wrong; never a traceback.
@@ -104,6 +105,28 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_estimate_latency(args) -> int:
+    from geoloc.io import read_csv_checked
+    from geoloc.latency import estimate_latency
+    from geoloc.rig import load_rig
+    from geoloc.track import load_track
+
+    rig = load_rig(args.rig)
+    track = load_track(args.track)
+    clicks = read_csv_checked(
+        args.clicks, required=["object_id", "camera", "t_us", "u", "v"], numeric=["t_us", "u", "v"],
+        integer=["t_us"],
+    )
+    est = estimate_latency(rig, track, clicks, min_ms=args.min_ms, max_ms=args.max_ms)
+    print(est.message)
+    if not est.observable:
+        print("latency_ms=unobservable")
+        return 1
+    print(f"sigma_ms={est.sigma_ms:.1f}")
+    print(f"latency_ms={est.latency_ms:.1f}")
+    return 0
+
+
 def cmd_rig(args) -> int:
     from geoloc.rig import load_rig
 
@@ -149,6 +172,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--truth", required=True, help="CSV with object_id and lat, lon or e_utm33, n_utm33")
     q.add_argument("--out", help="per-row errors CSV")
     q.set_defaults(func=cmd_evaluate)
+
+    q = sub.add_parser("estimate-latency", help="the GNSS latency that makes repeated observations agree best",
+                       description="Prints the estimate with its uncertainty; the last line is latency_ms=VALUE, "
+                       "or latency_ms=unobservable (exit status 1) when the drive cannot tell.")
+    q.add_argument("--rig", required=True)
+    q.add_argument("--track", required=True)
+    q.add_argument("--clicks", required=True)
+    q.add_argument("--min-ms", type=float, default=-500.0)
+    q.add_argument("--max-ms", type=float, default=1000.0)
+    q.set_defaults(func=cmd_estimate_latency)
 
     q = sub.add_parser("rig", help="list a rig's cameras with model, size and fields of view")
     q.add_argument("rig")

@@ -9,53 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import LAT0, LON0, synthetic_track
+from conftest import LAT0, LON0, ground_targets, pixels_of_ground_points, synthetic_track
 
 from geoloc import geodesy
 from geoloc.locate import Noise, fuse, locate, locate_arrays
-
-
-def rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def enu_from_rig_matrix(heading_deg, pitch_deg=0.0, roll_deg=0.0):
-    """Matrix taking rig (FLU) vectors to ENU: first the attitude (level = Ry(pitch) Rx(roll) rig), then heading."""
-    psi = np.radians(heading_deg)
-    # level forward (1,0,0) -> (sin psi, cos psi, 0); level left (0,1,0) -> (-cos psi, sin psi, 0)
-    h = np.array([[np.sin(psi), -np.cos(psi), 0], [np.cos(psi), np.sin(psi), 0], [0, 0, 1]])
-    return h @ rot_y(np.radians(pitch_deg)) @ rot_x(np.radians(roll_deg))
-
-
-def pixels_of_ground_points(rig, cam_name, lat_ant, lon_ant, heading_deg, lat, lon, pitch_deg=0.0, roll_deg=0.0):
-    """Independent forward model: ground points -> pixels for an antenna position and attitude."""
-    cam = rig.camera(cam_name)
-    lever = np.asarray(rig.gnss_lever_arm_rig_m, float)
-    e, n = geodesy.enu_from_latlon(lat_ant, lon_ant, lat, lon)
-    M = enu_from_rig_matrix(heading_deg, pitch_deg, roll_deg)
-    # rig origin in ENU relative to the antenna: -M @ lever; ground: the plane through the rig origin
-    origin = -M @ lever
-    p_enu = np.stack([e, n, np.full_like(e, origin[2])], axis=1)
-    p_rig = (p_enu - origin) @ M  # M is orthonormal: M.T @ v
-    v_cam = (p_rig - cam.t_rig_m) @ cam.R_cam2rig
-    ray = v_cam / np.linalg.norm(v_cam, axis=1, keepdims=True)
-    uv, status = cam.model.project(ray)
-    return uv, status
-
-
-def ground_targets(lat_ant, lon_ant, heading_deg, n=50, seed=0):
-    rng = np.random.default_rng(seed)
-    fwd = rng.uniform(6, 25, n)
-    left = rng.uniform(-8, 8, n)
-    e, nn = (fwd * np.sin(np.radians(heading_deg)) - left * np.cos(np.radians(heading_deg)),
-             fwd * np.cos(np.radians(heading_deg)) + left * np.sin(np.radians(heading_deg)))
-    return geodesy.latlon_from_enu(lat_ant, lon_ant, e, nn)
 
 
 @pytest.mark.parametrize("cam_name", ["C3_tricam120", "C1_front60Single", "C2_tricam60"])

@@ -1,0 +1,118 @@
+"""Estimate a constant GNSS latency from the data: static objects must stay put.
+
+An object clicked in several frames is located once per click. With the right latency the estimates of one static
+object agree; with a wrong one they smear along the vehicle's path wherever the vehicle accelerates or turns between
+the clicks. We find the latency that minimises the spread: the sum over objects of the squared horizontal deviations
+of each `ok` estimate from its object's mean (precise mode). A coarse grid finds the basin, a bounded scalar search
+refines it, and the 1-sigma uncertainty comes from treating the deviations as a one-parameter least-squares problem
+(sigma^2 = s^2 / (J^T J), J = d(deviations)/d(latency)).
+
+On a straight drive at constant speed a latency moves every estimate by the same vector, so the spread does not
+depend on it: the latency is unobservable and we say so (`observable=False`) instead of guessing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import minimize_scalar
+
+from geoloc.errors import InputError
+from geoloc.geodesy import enu_from_latlon
+from geoloc.locate import Noise, locate_arrays
+
+#: above this 1-sigma uncertainty the latency counts as unobservable
+UNOBSERVABLE_SIGMA_MS = 25.0
+
+
+@dataclass(frozen=True)
+class LatencyEstimate:
+    latency_ms: float
+    sigma_ms: float
+    observable: bool
+    n_objects: int
+    n_obs: int
+    rms_spread_m: float  # RMS deviation from the per-object means at the estimate
+    rms_spread_zero_m: float  # the same with zero latency
+    message: str
+
+
+def _deviations(rig, track, cams, t_us, uv, codes, n_obj, latency_ms):
+    loc = locate_arrays(rig, track, cams, t_us, uv, latency_ms=latency_ms, noise=Noise(latency_ms=0.0))
+    ok = loc.status == 0
+    # offsets are from each click's own antenna position: move them into one shared tangent plane
+    lat0 = np.nanmean(loc.lat) if ok.any() else 0.0
+    lon0 = np.nanmean(loc.lon) if ok.any() else 0.0
+    e, n = enu_from_latlon(lat0, lon0, np.where(ok, loc.lat, lat0), np.where(ok, loc.lon, lon0))
+    w = ok.astype(float)
+    cnt = np.bincount(codes, weights=w, minlength=n_obj)
+    me = np.bincount(codes, weights=e * w, minlength=n_obj) / np.maximum(cnt, 1)
+    mn = np.bincount(codes, weights=n * w, minlength=n_obj) / np.maximum(cnt, 1)
+    de = (e - me[codes]) * w
+    dn = (n - mn[codes]) * w
+    return np.concatenate([de, dn]), ok
+
+
+def estimate_latency(
+    rig,
+    track,
+    clicks: pd.DataFrame,
+    min_ms: float = -500.0,
+    max_ms: float = 1000.0,
+    step_ms: float = 10.0,
+) -> LatencyEstimate:
+    """Latency (ms, added to frame times) that makes repeated observations of each object agree best."""
+    for c in ("object_id", "camera", "t_us", "u", "v"):
+        if c not in clicks.columns:
+            raise InputError(f"missing column {c!r}", "clicks")
+    if max_ms <= min_ms:
+        raise InputError("the search range is empty", where="--min-ms/--max-ms")
+    counts = clicks["object_id"].value_counts()
+    multi = clicks[clicks["object_id"].isin(counts.index[counts >= 2])]
+    codes, uniq = pd.factorize(multi["object_id"])
+    n_obj = len(uniq)
+    if n_obj == 0:
+        return LatencyEstimate(np.nan, np.nan, False, 0, 0, np.nan, np.nan,
+                               "no object has two or more clicks: latency cannot be estimated")
+    cams = multi["camera"].astype(str).to_numpy()
+    t_us = multi["t_us"].to_numpy(np.int64)
+    uv = multi[["u", "v"]].to_numpy(float)
+
+    def cost(lat_ms):
+        r, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, lat_ms)
+        return float(np.sum(r**2))
+
+    grid = np.arange(min_ms, max_ms + step_ms / 2, step_ms)
+    costs = np.array([cost(x) for x in grid])
+    i = int(np.argmin(costs))
+    lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+    best = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 0.05}).x if hi > lo \
+        else grid[i]
+    r0, ok = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best)
+    h = 1.0
+    r1, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best + h)
+    r_1, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best - h)
+    J = (r1 - r_1) / (2 * h)  # metres per ms
+    n_ok = int(ok.sum())
+    used = np.bincount(codes, weights=ok.astype(float), minlength=n_obj)
+    dof = 2 * n_ok - 2 * int((used > 0).sum()) - 1
+    s2 = float(np.sum(r0**2)) / max(dof, 1)
+    jtj = float(J @ J)
+    sigma = float(np.sqrt(s2 / jtj)) if jtj > 0 else np.inf
+    rms = float(np.sqrt(np.sum(r0**2) / max(n_ok, 1)))
+    r_zero, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, 0.0)
+    rms0 = float(np.sqrt(np.sum(r_zero**2) / max(n_ok, 1)))
+    at_edge = best <= min_ms + step_ms or best >= max_ms - step_ms
+    observable = bool(np.isfinite(sigma) and sigma <= UNOBSERVABLE_SIGMA_MS and not at_edge and dof > 0)
+    if observable:
+        msg = (f"latency {best:.1f} +- {sigma:.1f} ms from {n_obj} objects, {n_ok} observations; "
+               f"RMS spread {rms0:.3f} m at 0 ms -> {rms:.3f} m")
+    elif at_edge and np.isfinite(sigma) and sigma <= UNOBSERVABLE_SIGMA_MS:
+        msg = f"the best latency lies at the edge of the search range [{min_ms:g}, {max_ms:g}] ms: widen it"
+    else:
+        msg = ("latency is unobservable on this drive: the spread of repeated observations hardly depends on it "
+               f"(1-sigma {sigma:.0f} ms). That happens on a straight drive at constant speed, where a latency "
+               "moves every estimate by the same vector; it needs acceleration or turns while objects are seen")
+    return LatencyEstimate(float(best), sigma, observable, n_obj, n_ok, rms, rms0, msg)
