@@ -13,8 +13,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
+SHARED_RIG := ../shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json
+
 run: $(STAMP)
-	$(BIN)/annotator sessions/demo
+	$(BIN)/geoloc locate --rig $(SHARED_RIG) --track examples/small/track.csv --clicks examples/small/clicks.csv --fuse --out examples/small/fused.csv
+	$(BIN)/geoloc evaluate --estimates examples/small/fused.csv --truth examples/small/truth.csv
 
 test: $(STAMP)
 	$(BIN)/ruff check geoloc annotator tests benchmarks
