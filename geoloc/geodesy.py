@@ -12,27 +12,30 @@ Three ways to step from a point by a distance and a heading:
 * `inverse_haversine` - exactly the paper's two equations (Shami et al., "Geolocation Estimation") on a sphere
   of radius R. At 63.43 N it misses the WGS84 answer by 0.246 % of the distance going north and 0.381 % going
   east (19 mm at 5 m, 191 mm at 50 m east), because the ellipsoid's meridian radius M = 6,386,672 m and
-  prime-vertical radius N = 6,395,284 m there are both larger than R = 6,371,009 m. Kept to reproduce the paper.
+  prime-vertical radius N = 6,395,284 m there are both larger than R = 6,371,009 m. Kept to reproduce the
+  paper.
 * `destination` - the WGS84 geodesic (`pyproj.Geod(ellps="WGS84").fwd`, GeographicLib, nanometre-exact),
   with a fast path: for |distance| <= `LOCAL_STEP_MAX_M` (250 m) at |lat| <= `LOCAL_STEP_MAX_LAT_DEG` (80 deg)
-  it uses `destination_local`, whose miss against the geodesic is below 10 um there (0.1 um at 100 m, 58-71 N).
+  it uses `destination_local`, whose miss against the geodesic is below 10 um there (0.1 um at 100 m at
+  58-71 N).
 * `destination_local` / `latlon_from_enu` - a second-order step in the local tangent plane, using M and N at
   the start latitude plus the curvature terms (meridian convergence) of the geodesic's Taylor expansion.
   Dropping the second-order terms (plain dlat = north/M, dlon = east/(N cos lat)) would err 0.65 mm at 50 m
-  and 2.6 mm at 100 m at 58-71 N; with them the error is ~1e-7 m at 100 m. About 20x faster than Geod.fwd.
+  and 2.6 mm at 100 m at 58-71 N; with them the error is ~1e-7 m at 100 m. About 5x faster than Geod.fwd.
 
-The local tangent-plane coordinates (`enu_from_latlon`, `latlon_from_enu`) are the east/north components of the
-geodesic from the origin: east = s sin(azimuth), north = s cos(azimuth) (azimuthal-equidistant-like). Within
-100 m they coincide with the ECEF-rotated ENU plane to < 1e-7 m horizontally (the plane's "up" of a point on
-the ellipsoid, -s^2/2R = -0.8 mm at 100 m, is not modelled). `enu_from_latlon` inverts `latlon_from_enu` by a
-fixed-point iteration, so the two are exact inverses (< 1e-9 m, i.e. float64 rounding of the degrees). Not
-meant for |lat| > 89 deg or offsets beyond a few km.
+The local tangent-plane coordinates (`enu_from_latlon`, `latlon_from_enu`) are the east/north components of
+the geodesic from the origin: east = s sin(azimuth), north = s cos(azimuth) (azimuthal-equidistant-like).
+Within 100 m they coincide with the ECEF-rotated ENU plane to < 1e-7 m horizontally (the plane's "up" of a
+point on the ellipsoid, -s^2/2R = -0.8 mm at 100 m, is not modelled). `enu_from_latlon` inverts
+`latlon_from_enu` by a fixed-point iteration, so the two are exact inverses to float64 rounding of the degrees
+(< 1e-9 m for |lon| < 64 deg, Norway included; up to 3e-9 m near +-180 where a longitude's last bit is 3 nm).
+Not meant for |lat| > 89 deg or offsets beyond a few km.
 
 Datums: the vehicle's GNSS (RTK via Kartverket's CPOS) delivers ETRS89, which today differs from WGS84 (ITRF)
-by about 0.9 m in Norway (plate motion since 1989). We treat every latitude/longitude in this project as ETRS89,
-and EPSG:4326 -> EPSG:25833 is PROJ's null "ETRS89 to WGS 84 (1)" step plus the UTM projection, i.e. the pure
-projection of the coordinates as given. The sphere/ellipsoid formulas above use the WGS84 ellipsoid, which
-differs from ETRS89's GRS80 by 0.1 mm in the semi-minor axis (negligible).
+by about 0.9 m in Norway (plate motion since 1989). We treat every latitude/longitude in this project as
+ETRS89, and EPSG:4326 -> EPSG:25833 is PROJ's null "ETRS89 to WGS 84 (1)" step plus the UTM projection, i.e.
+the pure projection of the coordinates as given. The sphere/ellipsoid formulas above use the WGS84 ellipsoid,
+which differs from ETRS89's GRS80 by 0.1 mm in the semi-minor axis (negligible).
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ EARTH_RADIUS_M = 6371008.8  # IUGG mean radius R1 (also the `haversine` package'
 WGS84_A_M = 6378137.0
 WGS84_F = 1.0 / 298.257223563
 _E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
+_DEG_PER_RAD = 180.0 / np.pi
 
 LOCAL_STEP_MAX_M = 250.0  # `destination` uses destination_local up to this |distance| ...
 LOCAL_STEP_MAX_LAT_DEG = 80.0  # ... at start latitudes up to this |lat|; pyproj.Geod beyond
@@ -80,7 +84,7 @@ def _geod() -> pyproj.Geod:
     return pyproj.Geod(ellps="WGS84")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _transformer(src: str, dst: str) -> pyproj.Transformer:
     return pyproj.Transformer.from_crs(src, dst, always_xy=True)
 
@@ -90,12 +94,19 @@ def _f64(*arrays):
     return np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
 
 
+def _out(a):
+    """Arrays as they are, 0-d results as numpy scalars (like numpy's own ufuncs)."""
+    return np.asarray(a)[()]
+
+
 def _wrap_lon(lon_deg: np.ndarray) -> np.ndarray:
     """Longitudes back into [-180, 180], touching only those outside (so in-range values keep every bit)."""
     lon_deg = np.asarray(lon_deg, dtype=np.float64)
     if np.any(np.abs(lon_deg) > 180.0):
-        lon_deg = np.where(lon_deg > 180.0, lon_deg - 360.0, np.where(lon_deg < -180.0, lon_deg + 360.0, lon_deg))
-    return lon_deg
+        lon_deg = np.where(
+            lon_deg > 180.0, lon_deg - 360.0, np.where(lon_deg < -180.0, lon_deg + 360.0, lon_deg)
+        )
+    return _out(lon_deg)
 
 
 # ------------------------------------------------------------------------------------- the paper: a sphere
@@ -174,10 +185,15 @@ def destination_local(lat_deg, lon_deg, east_m, north_m):
     growing as s^3 / cos^2(lat). Longitudes are returned in [-180, 180].
     """
     lat, lon, e, n = _f64(lat_deg, lon_deg, east_m, north_m)
-    inv_m, inv_nc, kee, knn, ken = _local_terms(lat)
-    dphi = n * inv_m - kee * e * e - knn * n * n
+    return _local_step(lat, lon, e, n, _local_terms(lat))
+
+
+def _local_step(lat, lon, e, n, terms):
+    """destination_local with the per-origin `terms` (from `_local_terms(lat)`) precomputed, e.g. per fix."""
+    inv_m, inv_nc, kee, knn, ken = terms
+    dphi = n * (inv_m - knn * n) - kee * (e * e)
     dlam = e * (inv_nc + ken * n)
-    return lat + np.degrees(dphi), _wrap_lon(lon + np.degrees(dlam))
+    return lat + dphi * _DEG_PER_RAD, _wrap_lon(lon + dlam * _DEG_PER_RAD)
 
 
 def latlon_from_enu(lat0_deg, lon0_deg, east_m, north_m):
@@ -191,9 +207,9 @@ def latlon_from_enu(lat0_deg, lon0_deg, east_m, north_m):
 def enu_from_latlon(lat0_deg, lon0_deg, lat_deg, lon_deg):
     """(lat_deg, lon_deg) -> (east_m, north_m) in the local tangent plane at origin (lat0, lon0).
 
-    Inverts `latlon_from_enu` by fixed-point iteration (each step gains a factor ~s/R, i.e. ~1e-5 at 100 m), so
-    latlon_from_enu(enu_from_latlon(p)) == p to float64 rounding (< 1e-9 m). Accurate to ~1e-7 m against the
-    WGS84 geodesic within 100 m (see `destination_local`). Longitude differences are wrapped across +-180.
+    Inverts `latlon_from_enu` by fixed-point iteration (each step gains a factor ~s/R, i.e. ~1e-5 at 100 m),
+    so latlon_from_enu(enu_from_latlon(p)) == p to float64 rounding (< 1e-9 m in Norway). Accurate to ~1e-7 m
+    against the WGS84 geodesic within 100 m (see `destination_local`). Longitude differences wrap across 180.
     """
     lat0, lon0, lat, lon = _f64(lat0_deg, lon0_deg, lat_deg, lon_deg)
     inv_m, inv_nc, kee, knn, ken = _local_terms(lat0)
@@ -205,15 +221,15 @@ def enu_from_latlon(lat0_deg, lon0_deg, lat_deg, lon_deg):
     for _ in range(12):
         n_new = (dphi + kee * e * e + knn * n * n) * m_rad
         e_new = dlam / (inv_nc + ken * n_new)
-        change = np.max(np.abs(n_new - n) + np.abs(e_new - e), initial=0.0)
+        change = np.fmax.reduce(np.abs(n_new - n) + np.abs(e_new - e), axis=None, initial=0.0)  # ignores NaN
         n, e = n_new, e_new
-        if not change > 1e-12:  # also stops on NaN input
+        if change <= 1e-12:
             break
     return e, n
 
 
 def destination(lat_deg, lon_deg, azimuth_deg, distance_m):
-    """WGS84 geodesic from (lat_deg, lon_deg) along `azimuth_deg` for `distance_m`, returns (lat_deg, lon_deg).
+    """WGS84 geodesic from (lat_deg, lon_deg) along `azimuth_deg` for `distance_m` -> (lat_deg, lon_deg).
 
     Points with |distance_m| <= LOCAL_STEP_MAX_M (250 m) and |lat| <= LOCAL_STEP_MAX_LAT_DEG (80 deg) take the
     fast `destination_local` step (miss < 10 um there, ~0.1 um at 100 m); all others go through
@@ -234,7 +250,7 @@ def destination(lat_deg, lon_deg, azimuth_deg, distance_m):
     far = ~local & np.isfinite(lat) & np.isfinite(lon) & np.isfinite(az) & np.isfinite(dist)
     if far.any():
         lon2[far], lat2[far], _ = _geod().fwd(lon[far], lat[far], az[far], dist[far])
-    return lat2, lon2
+    return _out(lat2), _out(lon2)
 
 
 def geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
@@ -243,7 +259,7 @@ def geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
     lat1, lon1, lat2, lon2 = _f64(lat1_deg, lon1_deg, lat2_deg, lon2_deg)
     shape = lat1.shape
     az, baz, dist = _geod().inv(lon1.ravel(), lat1.ravel(), lon2.ravel(), lat2.ravel())
-    return (np.reshape(az, shape), np.reshape(baz, shape), np.reshape(dist, shape))
+    return _out(np.reshape(az, shape)), _out(np.reshape(baz, shape)), _out(np.reshape(dist, shape))
 
 
 def geodesic_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
@@ -258,7 +274,7 @@ def _transform(src: str, dst: str, x, y):
     x, y = _f64(x, y)
     shape = x.shape
     xx, yy = _transformer(src, dst).transform(x.ravel(), y.ravel())
-    return np.reshape(xx, shape), np.reshape(yy, shape)
+    return _out(np.reshape(xx, shape)), _out(np.reshape(yy, shape))
 
 
 def utm33_from_latlon(lat_deg, lon_deg):
@@ -280,10 +296,10 @@ def epsg5973_from_latlon(lat_deg, lon_deg, height_m):
     undulation, ~40 m in Norway).
     """
     e, n = utm33_from_latlon(lat_deg, lon_deg)
-    return e, n, np.broadcast_to(np.asarray(height_m, dtype=np.float64), e.shape).copy()
+    return e, n, _out(np.broadcast_to(np.asarray(height_m, dtype=np.float64), np.shape(e)).copy())
 
 
 def latlon_from_epsg5973(e_utm33, n_utm33, height_m):
-    """EPSG:5973 (e, n, NN2000 height) -> (lat_deg, lon_deg, height_m); the height is passed through unchanged."""
+    """EPSG:5973 (e, n, NN2000 height) -> (lat_deg, lon_deg, height_m); the height is passed through."""
     lat, lon = latlon_from_utm33(e_utm33, n_utm33)
-    return lat, lon, np.broadcast_to(np.asarray(height_m, dtype=np.float64), lat.shape).copy()
+    return lat, lon, _out(np.broadcast_to(np.asarray(height_m, dtype=np.float64), np.shape(lat)).copy())

@@ -39,8 +39,8 @@ from scipy.stats import chi2 as chi2_dist
 from geoloc import geodesy
 from geoloc import status as st
 from geoloc.errors import InputError
-from geoloc.ground import DEFAULT_MAX_RANGE_M, ground_point, intersect_ground
-from geoloc.world import level_to_enu, rig_to_level
+from geoloc.ground import DEFAULT_MAX_RANGE_M, on_car_mask
+from geoloc.world import rig_to_level
 
 MODES = ("precise", "paper")
 PAPER_EARTH_RADIUS_M = 6371008.8
@@ -99,120 +99,147 @@ def ellipse_axes(cov_ee, cov_en, cov_nn):
     return major, minor, azimuth
 
 
-def _empty(n: int) -> dict[str, np.ndarray]:
-    keys = ["lat", "lon", "east_m", "north_m", "distance_m", "range_m", "bearing_deg", "cov_ee", "cov_en",
-            "cov_nn", "speed_mps"]
-    out = {k: np.full(n, np.nan) for k in keys}
-    out["status"] = np.full(n, st.OK, dtype=np.uint8)
-    return out
+_FIELDS = ["lat", "lon", "east_m", "north_m", "distance_m", "range_m", "bearing_deg", "cov_ee", "cov_en", "cov_nn",
+           "speed_mps"]
 
 
-def _perturbed_ground(cam, p_ok, origin, d_level, pitch_deg, roll_deg, dpitch_rad, max_range_m):
-    """Ground points when the camera ray is tilted by `dpitch_rad` about the rig's y axis (camera pitch error)."""
-    # rotate d about the level frame's y axis (small angle): d' = d + a (y x d); y x d = (d_z, 0, -d_x)
-    d2 = d_level.copy()
-    d2[:, 0] += dpitch_rad * d_level[:, 2]
-    d2[:, 2] -= dpitch_rad * d_level[:, 0]
-    p2, _ = intersect_ground(origin, d2, max_range_m)
-    return p2
+def _level_rays(cam, ray_cam, pitch_deg, roll_deg, has_attitude: bool):
+    """Camera rays, the camera centre and the camera's x axis in the level frame (attitude applied if any)."""
+    R = cam.R_cam2rig
+    d = ray_cam @ R.T
+    c = np.asarray(cam.t_rig_m, dtype=np.float64)
+    if not has_attitude:
+        return d, c[None, :], R[:, 0][None, :], R
+    dx, dy, dz = rig_to_level(d[:, 0], d[:, 1], d[:, 2], pitch_deg, roll_deg)
+    cx, cy, cz = rig_to_level(c[0], c[1], c[2], pitch_deg, roll_deg)
+    ax, ay, az = rig_to_level(R[0, 0], R[1, 0], R[2, 0], pitch_deg, roll_deg)
+    stack = np.column_stack
+    return stack([dx, dy, dz]), stack(np.broadcast_arrays(cx, cy, cz)), stack(np.broadcast_arrays(ax, ay, az)), None
 
 
-def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m):
-    n = len(uv)
-    pitch, roll, heading = pose.pitch_deg, pose.roll_deg, pose.heading_deg
-    p, status = ground_point(cam, uv, pitch, roll, max_range_m)
+def _ground_hit(d, c, max_range_m):
+    """Ray parameter s (P = c + s d on z = 0) and a horizon flag, for rays d from centres c (level frame)."""
+    dz = d[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = -c[:, 2] / dz
+        horiz = s * np.hypot(d[:, 0], d[:, 1])
+    above = ~(dz < 0) | ~(horiz <= max_range_m)
+    return s, horiz, above
+
+
+def _dp(s, d, w):
+    """Ground-point change (x, y) for a change w (N,3) of the ray direction d: s (w_xy - d_xy w_z / d_z)."""
+    k = w[:, 2] / d[:, 2]
+    return s * (w[:, 0] - d[:, 0] * k), s * (w[:, 1] - d[:, 1] * k)
+
+
+def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool):
+    ray_cam, status = cam.model.unproject(uv)
+    d, c, axis_x, R = _level_rays(cam, ray_cam, pose.pitch_deg, pose.roll_deg, has_attitude)
+    s, range_m, above = _ground_hit(d, c, max_range_m)
+    status = np.where(status == st.OK, np.where(above, st.ABOVE_HORIZON, st.OK), status)
+    status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
     status = np.where(pose.status != st.OK, pose.status, status).astype(np.uint8)
-    lx, ly, _ = rig_to_level(lever_rig[0], lever_rig[1], lever_rig[2], pitch, roll)
-    cx, cy, cz = rig_to_level(cam.t_rig_m[0], cam.t_rig_m[1], cam.t_rig_m[2], pitch, roll)
-    ox = p[:, 0] - lx
-    oy = p[:, 1] - ly
-    east, north = level_to_enu(ox, oy, heading)
+    px = c[:, 0] + s * d[:, 0]
+    py = c[:, 1] + s * d[:, 1]
+    if has_attitude:
+        lx, ly, _ = rig_to_level(lever_rig[0], lever_rig[1], lever_rig[2], pose.pitch_deg, pose.roll_deg)
+    else:
+        lx, ly = lever_rig[0], lever_rig[1]
+    ox, oy = px - lx, py - ly
+    hr = np.radians(pose.heading_deg)
+    sh, ch = np.sin(hr), np.cos(hr)
+    east = ox * sh - oy * ch
+    north = ox * ch + oy * sh
     lat, lon = geodesy.destination_local(pose.lat_deg, pose.lon_deg, east, north)
-    out = _empty(n)
-    out.update(lat=lat, lon=lon, east_m=east, north_m=north, status=status, speed_mps=pose.speed_mps)
-    out["distance_m"] = np.hypot(east, north)
-    out["range_m"] = np.hypot(p[:, 0] - cx, p[:, 1] - cy)
-    out["bearing_deg"] = np.degrees(np.arctan2(east, north)) % 360.0
 
-    # --- first-order uncertainty, all Jacobians as ENU offsets per unit error ---
-    h = 0.5  # px step for the pixel Jacobian
-    pu, _ = ground_point(cam, uv + [h, 0.0], pitch, roll, max_range_m, check_car_mask=False)
-    pv, _ = ground_point(cam, uv + [0.0, h], pitch, roll, max_range_m, check_car_mask=False)
-    ju_e, ju_n = level_to_enu((pu[:, 0] - p[:, 0]) / h, (pu[:, 1] - p[:, 1]) / h, heading)
-    jv_e, jv_n = level_to_enu((pv[:, 0] - p[:, 0]) / h, (pv[:, 1] - p[:, 1]) / h, heading)
+    # --- first-order uncertainty; Jacobians in the level frame (x forward, y left), then turned to ENU ---
+    ju, jv = cam.model.unproject_jacobian(uv)
+    if R is not None:
+        ju, jv = ju @ R.T, jv @ R.T
+    else:
+        ju = np.column_stack(rig_to_level(*(ju @ cam.R_cam2rig.T).T, pose.pitch_deg, pose.roll_deg))
+        jv = np.column_stack(rig_to_level(*(jv @ cam.R_cam2rig.T).T, pose.pitch_deg, pose.roll_deg))
+    ux, uy = _dp(s, d, ju)
+    vx, vy = _dp(s, d, jv)
+    # camera pitch: the ray turns about the camera's x axis, w = a x d
+    w = np.cross(np.broadcast_to(axis_x, d.shape), d)
+    qx, qy = _dp(s, d, w)
+    # camera yaw: the ground point turns about the vertical through the camera, dP = z x (P - c)
+    yx, yy = -(py - c[:, 1]), px - c[:, 0]
     s_px2 = noise.pixel_px**2
-    cee = s_px2 * (ju_e**2 + jv_e**2)
-    cen = s_px2 * (ju_e * ju_n + jv_e * jv_n)
-    cnn = s_px2 * (ju_n**2 + jv_n**2)
-    # camera pitch: re-intersect a tilted ray
-    a = np.radians(1e-3)
-    origin = np.stack(np.broadcast_arrays(cx, cy, cz), axis=-1).reshape(-1, 3)
-    d_level = p - origin
-    p2 = _perturbed_ground(cam, p, origin, d_level, pitch, roll, a, max_range_m)
-    jp_e, jp_n = level_to_enu((p2[:, 0] - p[:, 0]) / a, (p2[:, 1] - p[:, 1]) / a, heading)
     s_p2 = np.radians(noise.cam_pitch_deg) ** 2
-    cee += s_p2 * jp_e**2
-    cen += s_p2 * jp_e * jp_n
-    cnn += s_p2 * jp_n**2
-    # camera yaw: the ground point turns about the vertical through the camera: d/dyaw = z x (p - c)
-    gx, gy = level_to_enu(p[:, 0] - cx, p[:, 1] - cy, heading)
-    jy_e, jy_n = -gy, gx
     s_y2 = np.radians(noise.cam_yaw_deg) ** 2
-    cee += s_y2 * jy_e**2
-    cen += s_y2 * jy_e * jy_n
-    cnn += s_y2 * jy_n**2
+    lxx = s_px2 * (ux * ux + vx * vx) + s_p2 * qx * qx + s_y2 * yx * yx
+    lxy = s_px2 * (ux * uy + vx * vy) + s_p2 * qx * qy + s_y2 * yx * yy
+    lyy = s_px2 * (uy * uy + vy * vy) + s_p2 * qy * qy + s_y2 * yy * yy
+    # level (x, y) -> (e, n) = [[sh, -ch], [ch, sh]] (x, y)
+    cee = sh * sh * lxx - 2 * sh * ch * lxy + ch * ch * lyy
+    cen = sh * ch * (lxx - lyy) + (sh * sh - ch * ch) * lxy
+    cnn = ch * ch * lxx + 2 * sh * ch * lxy + sh * sh * lyy
     # timing: d(position)/dt = vehicle velocity + yaw rate x offset (heading is clockwise: d(e,n)/dpsi = (n,-e))
-    w = np.radians(pose.yaw_rate_dps)
-    jt_e = pose.velocity_en_mps[:, 0] + w * north
-    jt_n = pose.velocity_en_mps[:, 1] - w * east
+    wr = np.radians(pose.yaw_rate_dps)
+    jt_e = pose.velocity_en_mps[:, 0] + wr * north
+    jt_n = pose.velocity_en_mps[:, 1] - wr * east
     s_t2 = (noise.latency_ms / 1000.0) ** 2
-    cee += s_t2 * jt_e**2
-    cen += s_t2 * jt_e * jt_n
-    cnn += s_t2 * jt_n**2
     g2 = (pose.sigma_m if noise.gnss_m is None else noise.gnss_m) ** 2
-    out["cov_ee"] = cee + g2
-    out["cov_en"] = cen
-    out["cov_nn"] = cnn + g2
-    return out
+    return {
+        "lat": lat, "lon": lon, "east_m": east, "north_m": north,
+        "distance_m": np.hypot(east, north), "range_m": range_m,
+        "bearing_deg": np.degrees(np.arctan2(east, north)) % 360.0,
+        "cov_ee": cee + s_t2 * jt_e * jt_e + g2,
+        "cov_en": cen + s_t2 * jt_e * jt_n,
+        "cov_nn": cnn + s_t2 * jt_n * jt_n + g2,
+        "speed_mps": pose.speed_mps, "status": status,
+    }
 
 
-def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m):
-    n = len(uv)
+def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     idx, pstatus = track.nearest_fix(t_q_us)
-    safe = np.clip(idx, 0, len(track) - 1)
-    p, status = ground_point(cam, uv, 0.0, 0.0, max_range_m)
+    ray_cam, status = cam.model.unproject(uv)
+    R = cam.R_cam2rig
+    d = ray_cam @ R.T
+    c = np.asarray(cam.t_rig_m, dtype=np.float64)
+    s, range_m, above = _ground_hit(d, c[None, :], max_range_m)
+    status = np.where(status == st.OK, np.where(above, st.ABOVE_HORIZON, st.OK), status)
+    status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
     status = np.where(pstatus != st.OK, pstatus, status).astype(np.uint8)
-    t = cam.t_rig_m
-    distance = np.sqrt((p[:, 0] - t[0]) ** 2 + (p[:, 1] - t[1]) ** 2 + t[2] ** 2)
+    distance = s  # |s d| with a unit ray: the camera -> ground-point (slant) distance
     w = cam.model.width
-    psi_camera = -cam.yaw_deg
-    heading = cam.model.hfov_deg / w * (uv[:, 0] - w / 2) + psi_camera + track.heading_deg[safe]
-    lat0, lon0 = track.lat_deg[safe], track.lon_deg[safe]
-    lat, lon = geodesy.inverse_haversine(lat0, lon0, distance, heading, PAPER_EARTH_RADIUS_M)
-    bad = status != st.OK
-    lat[bad] = np.nan
-    lon[bad] = np.nan
-    out = _empty(n)
-    east, north = geodesy.enu_from_latlon(lat0, lon0, lat, lon)
-    out.update(lat=lat, lon=lon, east_m=east, north_m=north, status=status, distance_m=distance)
-    out["range_m"] = np.hypot(p[:, 0] - t[0], p[:, 1] - t[1])
-    out["bearing_deg"] = heading % 360.0
-    speed = track.speed_mps[safe]
-    out["speed_mps"] = speed
-    # closed-form uncertainty: radial from depression-angle error, tangential from bearing error
-    d_h = out["range_m"]
+    heading = (cam.model.hfov_deg / w) * (uv[:, 0] - w / 2) + (-cam.yaw_deg) + track.heading_deg[idx]
+    sin_phi1, cos_phi1 = trig[0][idx], trig[1][idx]
+    th = np.radians(heading)
+    sin_t, cos_t = np.sin(th), np.cos(th)
+    delta = distance / PAPER_EARTH_RADIUS_M
+    # sin/cos of the tiny angle d/R by their series: equal to np.sin/np.cos to float64 rounding for d < 10 km
+    d2 = delta * delta
+    sin_d = delta * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0))
+    cos_d = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0)
+    sin_phi2 = sin_phi1 * cos_d + cos_phi1 * sin_d * cos_t
+    phi2 = np.arcsin(sin_phi2)
+    dlam = np.arctan2(sin_t * sin_d * cos_phi1, cos_d - sin_phi1 * sin_phi2)
+    lat = np.degrees(phi2)
+    lon = track.lon_deg[idx] + np.degrees(dlam)
+    # closed-form uncertainty: radial from the depression-angle error, tangential from the bearing error
     f_px = w / np.radians(cam.model.hfov_deg)
-    s_beta = np.hypot(noise.pixel_px / f_px, np.radians(noise.cam_pitch_deg))
-    s_rad = d_h**2 / t[2] * s_beta
-    s_tan = d_h * np.hypot(noise.pixel_px / f_px, np.radians(noise.cam_yaw_deg))
-    gnss = track.sigma_m[safe] if noise.gnss_m is None else noise.gnss_m
-    extra = gnss**2 + (speed * noise.latency_ms / 1000.0) ** 2
-    b = np.radians(heading)
-    sb, cb = np.sin(b), np.cos(b)
-    out["cov_ee"] = s_rad**2 * sb**2 + s_tan**2 * cb**2 + extra
-    out["cov_nn"] = s_rad**2 * cb**2 + s_tan**2 * sb**2 + extra
-    out["cov_en"] = (s_rad**2 - s_tan**2) * sb * cb
-    return out
+    s_beta2 = (noise.pixel_px / f_px) ** 2 + np.radians(noise.cam_pitch_deg) ** 2
+    s_psi2 = (noise.pixel_px / f_px) ** 2 + np.radians(noise.cam_yaw_deg) ** 2
+    r2 = range_m * range_m
+    v_rad = r2 * r2 / (c[2] * c[2]) * s_beta2
+    v_tan = r2 * s_psi2
+    speed = track.speed_mps[idx]
+    gnss = track.sigma_m[idx] if noise.gnss_m is None else noise.gnss_m
+    extra = gnss * gnss + (speed * (noise.latency_ms / 1000.0)) ** 2
+    ss, cc, sc = sin_t * sin_t, cos_t * cos_t, sin_t * cos_t
+    return {
+        "lat": lat, "lon": lon,
+        "east_m": distance * sin_t, "north_m": distance * cos_t,  # spherical offsets from the fix
+        "distance_m": distance, "range_m": range_m, "bearing_deg": heading % 360.0,
+        "cov_ee": v_rad * ss + v_tan * cc + extra,
+        "cov_en": (v_rad - v_tan) * sc,
+        "cov_nn": v_rad * cc + v_tan * ss + extra,
+        "speed_mps": speed, "status": status,
+    }
 
 
 def locate_arrays(
@@ -234,25 +261,40 @@ def locate_arrays(
     n = len(t_us)
     if len(uv_px) != n:
         raise InputError(f"{len(uv_px)} pixels for {n} times", where="uv_px")
-    cams = np.broadcast_to(np.asarray(camera, dtype=object), (n,))
-    result = _empty(n)
-    t_q = t_us + np.int64(round(latency_ms * 1000.0))
+    if isinstance(camera, str):
+        groups = [(camera, None)]
+    else:
+        cams = np.asarray(camera).astype(str).reshape(-1)
+        if len(cams) != n:
+            raise InputError(f"{len(cams)} camera names for {n} clicks", where="camera")
+        names, inv = np.unique(cams, return_inverse=True)
+        groups = [(name, np.flatnonzero(inv == k)) for k, name in enumerate(names)]
+        if len(groups) == 1:
+            groups = [(groups[0][0], None)]
+    result = {k: np.empty(n) for k in _FIELDS}
+    result["status"] = np.empty(n, dtype=np.uint8)
     lever = np.asarray(rig.gnss_lever_arm_rig_m, dtype=np.float64)
-    for name in pd.unique(cams):
+    has_attitude = bool({"pitch_deg", "roll_deg"} & set(getattr(track, "columns", ("pitch_deg", "roll_deg"))))
+    trig = None
+    if mode == "paper":
+        phi = np.radians(track.lat_deg)
+        trig = (np.sin(phi), np.cos(phi))
+    t_q = t_us + np.int64(round(latency_ms * 1000.0))
+    for name, sel in groups:
         cam = rig.camera(name)
-        sel = np.flatnonzero(cams == name)
-        for start in range(0, len(sel), _CHUNK):
-            part = sel[start : start + _CHUNK]
+        count = n if sel is None else len(sel)
+        for start in range(0, count, _CHUNK):
+            part = slice(start, min(start + _CHUNK, count)) if sel is None else sel[start : start + _CHUNK]
             if mode == "precise":
                 pose = track.pose_at(t_us[part], latency_ms)
-                block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m)
+                block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude)
             else:
-                block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m)
+                block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
             for k, arr in block.items():
                 result[k][part] = arr
     bad = result["status"] != st.OK
-    for k in result:
-        if k != "status":
+    if bad.any():
+        for k in _FIELDS:
             result[k][bad] = np.nan
     return Located(**result)
 
