@@ -271,8 +271,9 @@ class CameraModel:
     JACOBIAN_GRID_PX = 4
 
     @cached_property
-    def _jacobian_grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """d(ray_cam)/du and d(ray_cam)/dv by central differences at the centres of a 4 px grid (NaN where invalid)."""
+    def _jacobian_grid(self) -> tuple[np.ndarray, int]:
+        """d(ray_cam)/du and d(ray_cam)/dv by central differences at the centres of a 4 px grid, as one
+        (cells, 6) table (NaN where invalid), and the number of grid columns."""
         step = self.JACOBIAN_GRID_PX
         us = -0.5 + step / 2 + step * np.arange(int(np.ceil(self.width / step)))
         vs = -0.5 + step / 2 + step * np.arange(int(np.ceil(self.height / step)))
@@ -281,22 +282,23 @@ class CameraModel:
         h = 0.25
         du = (self.unproject(uv + [h, 0])[0] - self.unproject(uv - [h, 0])[0]) / (2 * h)
         dv = (self.unproject(uv + [0, h])[0] - self.unproject(uv - [0, h])[0]) / (2 * h)
-        shape = (len(vs), len(us), 3)
-        return du.reshape(shape), dv.reshape(shape)
+        table = np.ascontiguousarray(np.concatenate([du, dv], axis=1))
+        table.setflags(write=False)
+        return table, len(us)
 
-    def unproject_jacobian(self, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(d ray_cam / du, d ray_cam / dv), each (N,3), for error propagation.
+    def unproject_jacobian(self, uv_px: np.ndarray) -> np.ndarray:
+        """(N,6): d ray_cam / du (columns 0-2) and d ray_cam / dv (3-5), for error propagation.
 
-        Looked up in a grid computed once per model (every 4 px, central differences of `unproject`): within about
-        1 % of the exact derivative, at the cost of a gather instead of two more unprojections per click.
+        Looked up in a table computed once per model (every 4 px, central differences of `unproject`): within about
+        1 % of the exact derivative, at the cost of one gather instead of two more unprojections per click.
         """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
-        du, dv = self._jacobian_grid
-        step = self.JACOBIAN_GRID_PX
-        good = np.isfinite(uv).all(axis=1)
-        i = np.clip(((np.where(good, uv[:, 1], 0) + 0.5) // step).astype(np.intp), 0, du.shape[0] - 1)
-        j = np.clip(((np.where(good, uv[:, 0], 0) + 0.5) // step).astype(np.intp), 0, du.shape[1] - 1)
-        return du[i, j], dv[i, j]
+        table, n_cols = self._jacobian_grid
+        n_rows = len(table) // n_cols
+        inv = 1.0 / self.JACOBIAN_GRID_PX
+        j = np.clip((uv[:, 0] + 0.5) * inv, 0, n_cols - 1).astype(np.intp)  # NaN -> clipped, harmless
+        i = np.clip((uv[:, 1] + 0.5) * inv, 0, n_rows - 1).astype(np.intp)
+        return table[i * n_cols + j]
 
     def _edge_angle_deg(self, uv_a: tuple[float, float], uv_b: tuple[float, float]) -> float:
         """Angle between the rays of two edge pixels on opposite sides of the principal point.

@@ -154,7 +154,7 @@ def radii_m(lat_deg):
     return m, n
 
 
-def _local_terms(lat0_deg):
+def local_step_terms(lat0_deg):
     """Per-origin coefficients of the second-order geodesic step (see `destination_local`).
 
     dphi = n/M - kee e^2 - knn n^2,   dlam = e (1/(N cos phi) + ken n)   (radians)
@@ -175,7 +175,7 @@ def _local_terms(lat0_deg):
     return inv_m, inv_nc, kee, knn, ken
 
 
-def destination_local(lat_deg, lon_deg, east_m, north_m):
+def destination_local(lat_deg, lon_deg, east_m, north_m, terms=None):
     """Step (east_m, north_m) in the local tangent plane at (lat_deg, lon_deg), returns (lat_deg, lon_deg).
 
     The geodesic of length s = hypot(east, north) and azimuth atan2(east, north), expanded to second order in
@@ -183,13 +183,17 @@ def destination_local(lat_deg, lon_deg, east_m, north_m):
     east*north*(tan(phi)/(N^2 cos phi) + (N sin phi - N' cos phi)/(M N^2 cos^2 phi))/2, with M, N = `radii_m`
     at the start latitude. Miss against pyproj.Geod.fwd: ~1e-7 m at 100 m (58-71 N), ~1e-6 m at 250 m,
     growing as s^3 / cos^2(lat). Longitudes are returned in [-180, 180].
+
+    `terms` may carry `local_step_terms(lat0)` precomputed for a nearby latitude (e.g. the GNSS fix before an
+    interpolated pose): with fixes 3 m apart the step then changes by < 0.05 mm at 25 m (mostly in longitude,
+    relative error tan(lat) * dlat).
     """
     lat, lon, e, n = _f64(lat_deg, lon_deg, east_m, north_m)
-    return _local_step(lat, lon, e, n, _local_terms(lat))
+    return _local_step(lat, lon, e, n, local_step_terms(lat) if terms is None else terms)
 
 
 def _local_step(lat, lon, e, n, terms):
-    """destination_local with the per-origin `terms` (from `_local_terms(lat)`) precomputed, e.g. per fix."""
+    """destination_local with the per-origin `terms` (from `local_step_terms(lat)`) precomputed, e.g. per fix."""
     inv_m, inv_nc, kee, knn, ken = terms
     dphi = n * (inv_m - knn * n) - kee * (e * e)
     dlam = e * (inv_nc + ken * n)
@@ -212,7 +216,7 @@ def enu_from_latlon(lat0_deg, lon0_deg, lat_deg, lon_deg):
     against the WGS84 geodesic within 100 m (see `destination_local`). Longitude differences wrap across 180.
     """
     lat0, lon0, lat, lon = _f64(lat0_deg, lon0_deg, lat_deg, lon_deg)
-    inv_m, inv_nc, kee, knn, ken = _local_terms(lat0)
+    inv_m, inv_nc, kee, knn, ken = local_step_terms(lat0)
     dphi = np.radians(lat - lat0)
     dlam = np.radians(_wrap_lon(lon - lon0))
     m_rad = 1.0 / inv_m

@@ -31,10 +31,10 @@ def on_car_mask(cam, uv_px: np.ndarray) -> np.ndarray:
     if mask is None:
         return np.zeros(len(uv_px), dtype=bool)
     h, w = mask.shape
-    finite = np.isfinite(uv_px).all(axis=1)
-    col = np.clip(np.rint(np.where(finite, uv_px[:, 0], 0)), 0, w - 1).astype(np.intp)
-    row = np.clip(np.rint(np.where(finite, uv_px[:, 1], 0)), 0, h - 1).astype(np.intp)
-    return finite & mask[row, col]
+    with np.errstate(invalid="ignore"):
+        col = np.clip(uv_px[:, 0] + 0.5, 0, w - 1).astype(np.intp)  # floor(u + 0.5) = nearest pixel
+        row = np.clip(uv_px[:, 1] + 0.5, 0, h - 1).astype(np.intp)
+    return mask.ravel()[row * w + col] & np.isfinite(uv_px).all(axis=1)
 
 
 def intersect_ground(

@@ -73,9 +73,7 @@ class Located:
     lon: np.ndarray
     east_m: np.ndarray
     north_m: np.ndarray
-    distance_m: np.ndarray  # precise: horizontal from the GNSS antenna; paper: slant from the camera
     range_m: np.ndarray  # horizontal distance from the camera, the same in both modes (for binning)
-    bearing_deg: np.ndarray
     cov_ee: np.ndarray
     cov_en: np.ndarray
     cov_nn: np.ndarray
@@ -85,6 +83,17 @@ class Located:
     @property
     def sigma_m(self) -> np.ndarray:
         return np.sqrt(self.cov_ee + self.cov_nn)
+
+    @property
+    def distance_m(self) -> np.ndarray:
+        """precise: horizontal distance from the GNSS antenna; paper: the slant distance from the camera (its
+        east/north are the spherical offsets d sin(theta), d cos(theta))."""
+        return np.hypot(self.east_m, self.north_m)
+
+    @property
+    def bearing_deg(self) -> np.ndarray:
+        """Azimuth of the offset from the vehicle position used (paper: exactly its Eq. 1 heading)."""
+        return np.degrees(np.arctan2(self.east_m, self.north_m)) % 360.0
 
 
 def ellipse_axes(cov_ee, cov_en, cov_nn):
@@ -99,8 +108,7 @@ def ellipse_axes(cov_ee, cov_en, cov_nn):
     return major, minor, azimuth
 
 
-_FIELDS = ["lat", "lon", "east_m", "north_m", "distance_m", "range_m", "bearing_deg", "cov_ee", "cov_en", "cov_nn",
-           "speed_mps"]
+_FIELDS = ["lat", "lon", "east_m", "north_m", "range_m", "cov_ee", "cov_en", "cov_nn", "speed_mps"]
 
 
 def _level_rays(cam, ray_cam, pitch_deg, roll_deg, has_attitude: bool):
@@ -127,19 +135,21 @@ def _ground_hit(d, c, max_range_m):
     return s, horiz, above
 
 
-def _dp(s, d, w):
+def _dp(s_over_dz, s, d, w):
     """Ground-point change (x, y) for a change w (N,3) of the ray direction d: s (w_xy - d_xy w_z / d_z)."""
-    k = w[:, 2] / d[:, 2]
-    return s * (w[:, 0] - d[:, 0] * k), s * (w[:, 1] - d[:, 1] * k)
+    k = w[:, 2] * s_over_dz
+    return s * w[:, 0] - d[:, 0] * k, s * w[:, 1] - d[:, 1] * k
 
 
-def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool):
+def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool, step_terms):
     ray_cam, status = cam.model.unproject(uv)
     d, c, axis_x, R = _level_rays(cam, ray_cam, pose.pitch_deg, pose.roll_deg, has_attitude)
     s, range_m, above = _ground_hit(d, c, max_range_m)
-    status = np.where(status == st.OK, np.where(above, st.ABOVE_HORIZON, st.OK), status)
+    status[above & (status == st.OK)] = st.ABOVE_HORIZON
     status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
-    status = np.where(pose.status != st.OK, pose.status, status).astype(np.uint8)
+    bad_pose = pose.status != st.OK
+    if bad_pose.any():
+        status[bad_pose] = pose.status[bad_pose]
     px = c[:, 0] + s * d[:, 0]
     py = c[:, 1] + s * d[:, 1]
     if has_attitude:
@@ -151,22 +161,30 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     sh, ch = np.sin(hr), np.cos(hr)
     east = ox * sh - oy * ch
     north = ox * ch + oy * sh
-    lat, lon = geodesy.destination_local(pose.lat_deg, pose.lon_deg, east, north)
+    terms = None if pose.segment is None else [t[pose.segment] for t in step_terms]
+    lat, lon = geodesy.destination_local(pose.lat_deg, pose.lon_deg, east, north, terms=terms)
 
     # --- first-order uncertainty; Jacobians in the level frame (x forward, y left), then turned to ENU ---
-    ju, jv = cam.model.unproject_jacobian(uv)
+    jac = cam.model.unproject_jacobian(uv).reshape(-1, 3)
     if R is not None:
-        ju, jv = ju @ R.T, jv @ R.T
+        jac = (jac @ R.T).reshape(-1, 6)
     else:
-        ju = np.column_stack(rig_to_level(*(ju @ cam.R_cam2rig.T).T, pose.pitch_deg, pose.roll_deg))
-        jv = np.column_stack(rig_to_level(*(jv @ cam.R_cam2rig.T).T, pose.pitch_deg, pose.roll_deg))
-    ux, uy = _dp(s, d, ju)
-    vx, vy = _dp(s, d, jv)
+        jr = jac @ cam.R_cam2rig.T
+        pitch2 = np.repeat(pose.pitch_deg, 2)
+        roll2 = np.repeat(pose.roll_deg, 2)
+        jac = np.column_stack(rig_to_level(jr[:, 0], jr[:, 1], jr[:, 2], pitch2, roll2)).reshape(-1, 6)
+    s_over_dz = s / d[:, 2]
+    ux, uy = _dp(s_over_dz, s, d, jac[:, :3])
+    vx, vy = _dp(s_over_dz, s, d, jac[:, 3:])
     # camera pitch: the ray turns about the camera's x axis, w = a x d
-    w = np.cross(np.broadcast_to(axis_x, d.shape), d)
-    qx, qy = _dp(s, d, w)
+    a = axis_x
+    w = np.empty_like(d)
+    w[:, 0] = a[:, 1] * d[:, 2] - a[:, 2] * d[:, 1]
+    w[:, 1] = a[:, 2] * d[:, 0] - a[:, 0] * d[:, 2]
+    w[:, 2] = a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]
+    qx, qy = _dp(s_over_dz, s, d, w)
     # camera yaw: the ground point turns about the vertical through the camera, dP = z x (P - c)
-    yx, yy = -(py - c[:, 1]), px - c[:, 0]
+    yx, yy = c[:, 1] - py, px - c[:, 0]
     s_px2 = noise.pixel_px**2
     s_p2 = np.radians(noise.cam_pitch_deg) ** 2
     s_y2 = np.radians(noise.cam_yaw_deg) ** 2
@@ -174,23 +192,22 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     lxy = s_px2 * (ux * uy + vx * vy) + s_p2 * qx * qy + s_y2 * yx * yy
     lyy = s_px2 * (uy * uy + vy * vy) + s_p2 * qy * qy + s_y2 * yy * yy
     # level (x, y) -> (e, n) = [[sh, -ch], [ch, sh]] (x, y)
-    cee = sh * sh * lxx - 2 * sh * ch * lxy + ch * ch * lyy
-    cen = sh * ch * (lxx - lyy) + (sh * sh - ch * ch) * lxy
-    cnn = ch * ch * lxx + 2 * sh * ch * lxy + sh * sh * lyy
+    ss, cc, sc = sh * sh, ch * ch, sh * ch
+    cee = ss * lxx - 2 * sc * lxy + cc * lyy
+    cen = sc * (lxx - lyy) + (ss - cc) * lxy
+    cnn = cc * lxx + 2 * sc * lxy + ss * lyy
     # timing: d(position)/dt = vehicle velocity + yaw rate x offset (heading is clockwise: d(e,n)/dpsi = (n,-e))
     wr = np.radians(pose.yaw_rate_dps)
     jt_e = pose.velocity_en_mps[:, 0] + wr * north
     jt_n = pose.velocity_en_mps[:, 1] - wr * east
     s_t2 = (noise.latency_ms / 1000.0) ** 2
     g2 = (pose.sigma_m if noise.gnss_m is None else noise.gnss_m) ** 2
+    cee += s_t2 * jt_e * jt_e + g2
+    cen += s_t2 * jt_e * jt_n
+    cnn += s_t2 * jt_n * jt_n + g2
     return {
-        "lat": lat, "lon": lon, "east_m": east, "north_m": north,
-        "distance_m": np.hypot(east, north), "range_m": range_m,
-        "bearing_deg": np.degrees(np.arctan2(east, north)) % 360.0,
-        "cov_ee": cee + s_t2 * jt_e * jt_e + g2,
-        "cov_en": cen + s_t2 * jt_e * jt_n,
-        "cov_nn": cnn + s_t2 * jt_n * jt_n + g2,
-        "speed_mps": pose.speed_mps, "status": status,
+        "lat": lat, "lon": lon, "east_m": east, "north_m": north, "range_m": range_m,
+        "cov_ee": cee, "cov_en": cen, "cov_nn": cnn, "speed_mps": pose.speed_mps, "status": status,
     }
 
 
@@ -234,7 +251,7 @@ def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     return {
         "lat": lat, "lon": lon,
         "east_m": distance * sin_t, "north_m": distance * cos_t,  # spherical offsets from the fix
-        "distance_m": distance, "range_m": range_m, "bearing_deg": heading % 360.0,
+        "range_m": range_m,
         "cov_ee": v_rad * ss + v_tan * cc + extra,
         "cov_en": (v_rad - v_tan) * sc,
         "cov_nn": v_rad * cc + v_tan * ss + extra,
@@ -276,6 +293,7 @@ def locate_arrays(
     lever = np.asarray(rig.gnss_lever_arm_rig_m, dtype=np.float64)
     has_attitude = bool({"pitch_deg", "roll_deg"} & set(getattr(track, "columns", ("pitch_deg", "roll_deg"))))
     trig = None
+    step_terms = getattr(track, "step_terms", None)
     if mode == "paper":
         phi = np.radians(track.lat_deg)
         trig = (np.sin(phi), np.cos(phi))
@@ -287,7 +305,8 @@ def locate_arrays(
             part = slice(start, min(start + _CHUNK, count)) if sel is None else sel[start : start + _CHUNK]
             if mode == "precise":
                 pose = track.pose_at(t_us[part], latency_ms)
-                block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude)
+                block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude,
+                                       step_terms)
             else:
                 block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
             for k, arr in block.items():

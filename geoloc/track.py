@@ -126,6 +126,8 @@ class Pose:
     velocity_en_mps: np.ndarray
     yaw_rate_dps: np.ndarray
     status: np.ndarray
+    #: index of the earlier bracketing fix of each query (for per-fix precomputed terms, see Track.step_terms)
+    segment: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.status)
@@ -385,7 +387,7 @@ class Track:
         self._seg_vel = np.stack([e, nn], axis=1) / (seg_dt_us[:, None] * 1e-6)
         self._seg_speed = np.hypot(e, nn) / (seg_dt_us * 1e-6)
         self._seg_yaw_rate = self._seg_dh / (seg_dt_us * 1e-6)
-        self._seg_terms = geodesy._local_terms(self.lat_deg[:-1])  # the local step's per-origin coefficients
+        self._seg_terms = geodesy.local_step_terms(self.lat_deg[:-1])  # the local step's per-origin coefficients
         self._seg_slope = {
             c: np.diff(getattr(self, c)) for c in ("height_m", "speed_mps", "pitch_deg", "roll_deg", "sigma_m")
         }
@@ -526,6 +528,11 @@ class Track:
             ok |= back
         return idx, frac, ok
 
+    @property
+    def step_terms(self):
+        """`geodesy.local_step_terms` of each segment's first fix: index them with `Pose.segment`."""
+        return self._seg_terms
+
     def pose_at(self, t_us, latency_ms=0.0) -> Pose:
         """Interpolated pose at `t_us + latency_ms*1000` (a fix stamped late by L is where the car was L
         earlier).
@@ -542,8 +549,8 @@ class Track:
         t_abs = np.ascontiguousarray(t_abs.ravel())
         idx, f, ok = self._segment(rel)
         terms = [c[idx] for c in self._seg_terms]
-        lat, lon = geodesy._local_step(
-            self.lat_deg[idx], self.lon_deg[idx], f * self._seg_e[idx], f * self._seg_n[idx], terms
+        lat, lon = geodesy.destination_local(
+            self.lat_deg[idx], self.lon_deg[idx], f * self._seg_e[idx], f * self._seg_n[idx], terms=terms
         )
         slope = self._seg_slope
 
@@ -579,6 +586,7 @@ class Track:
             velocity_en_mps=vel,
             yaw_rate_dps=yaw_rate,
             status=status,
+            segment=idx,
         )
 
     def nearest_fix(self, t_us, latency_ms=0.0):
