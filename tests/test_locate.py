@@ -155,3 +155,45 @@ def test_locate_dataframe_columns_and_unknown_camera(rig8):
     clicks.loc[1, "camera"] = "C9_nope"
     with pytest.raises(InputError, match="row 3.*C9_nope"):
         locate(rig8, track, clicks)
+
+
+def test_precise_uses_the_gnss_lever_arm(tmp_path):
+    """With the antenna 0.8 m ahead of and 0.3 m right of the rig origin, precise mode still recovers ground
+    points to 1 mm; ignoring the lever arm (the paper) would be off by its length."""
+    import json
+
+    from conftest import RIG_8CAM
+
+    from geoloc.rig import rig_from_dict
+
+    d = json.loads(RIG_8CAM.read_text())
+    for sensor in d["rig"]["sensors"]:
+        if sensor["protocol"].startswith("gps"):
+            sensor["nominalSensor2Rig_FLU"]["t"] = [0.8, -0.3, 1.6]
+    rig = rig_from_dict(d, "lever.json")
+    assert np.allclose(rig.gnss_lever_arm_rig_m, [0.8, -0.3, 1.6])
+    track = synthetic_track(speed_mps=5.0, heading0_deg=123.0)
+    t = np.int64(4_100_000)
+    pose = track.pose_at(np.array([t]))
+    lat, lon = ground_targets(pose.lat_deg[0], pose.lon_deg[0], pose.heading_deg[0], seed=9)
+    uv, status = pixels_of_ground_points(rig, "C3_tricam120", pose.lat_deg[0], pose.lon_deg[0],
+                                         pose.heading_deg[0], lat, lon)
+    keep = status == 0
+    loc = locate_arrays(rig, track, "C3_tricam120", np.full(keep.sum(), t), uv[keep])
+    ok = loc.status == 0
+    err = geodesy.geodesic_distance_m(loc.lat[ok], loc.lon[ok], lat[keep][ok], lon[keep][ok])
+    assert ok.sum() > 10 and err.max() < 1e-3
+    rig0 = rig_from_dict(json.loads(RIG_8CAM.read_text()), "nolever.json")
+    loc0 = locate_arrays(rig0, track, "C3_tricam120", np.full(keep.sum(), t), uv[keep])
+    err0 = geodesy.geodesic_distance_m(loc0.lat[ok], loc0.lon[ok], lat[keep][ok], lon[keep][ok])
+    np.testing.assert_allclose(err0, np.hypot(0.8, 0.3), atol=1e-3)
+
+
+def test_benchmark_inputs_run_in_both_modes(rig8):
+    """The benchmark's synthetic inputs work (the benchmark itself is not a test: no timing here)."""
+    from benchmarks.locate import make_inputs
+
+    track, t_us, uv = make_inputs(2000)
+    for mode in ("precise", "paper"):
+        loc = locate_arrays(rig8, track, "C3_tricam120", t_us, uv, mode=mode)
+        assert (loc.status == 0).mean() > 0.8
