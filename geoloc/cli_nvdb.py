@@ -1,0 +1,361 @@
+"""`geoloc nvdb fetch` and `geoloc report`: NVDB sign data in, correction reports out.
+
+    geoloc nvdb fetch (--recording R | --bbox minE,minN,maxE,maxN) [--types 95,96] [--base-url URL] [--refresh]
+                      [--out DIR] [--margin M] [--contact EMAIL] [--x-client NAME]
+    geoloc report (--estimates FUSED.csv | --session S) --nvdb DIR --out DIR [--include-unreviewed] [--skriv]
+                  [--session-name N] [--analyst A] [--recording R] [--capture-date YYYY-MM-DD]
+
+`add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
+for bad input and failed fetches; `geoloc.cli.main` turns that into one line and exit status 2.
+
+Hook for the annotator's sessions: `run_report(estimates_df, nvdb_dir, out_dir, ...)` does everything after the
+estimates are loaded. `--session S` reads them with `SESSION_LOADER(S)` when set, else
+`geoloc.session.session_estimates(S)` (fused rows with `kind, sign_code, review_status, analyst, reviewed_by`;
+only `kind == "sign"` rows are matched); the session's recording (session.json) is then the default
+`--recording`, and its `nvdb/` folder the default `--nvdb`.
+"""
+
+from __future__ import annotations
+
+import getpass
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geoloc.errors import InputError
+
+DEFAULT_MARGIN_M = 50.0
+SESSION_LOADER: Callable[[Path], pd.DataFrame] | None = None
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def parse_types(text: str) -> list[int]:
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if not part.isdigit():
+            raise InputError(f"object type {part!r} is not a number (e.g. 95,96)", "--types")
+        out.append(int(part))
+    if not out:
+        raise InputError("no object types given (e.g. 95,96)", "--types")
+    return out
+
+
+def _recording_dir(path) -> Path:
+    root = Path(path)
+    if not root.is_dir():
+        raise InputError("not a folder (a recording is a folder with rig.json, track.csv and cameras/)", str(root))
+    if not (root / "track.csv").is_file():
+        raise InputError("no track.csv: the NVDB area comes from the recording's GNSS track", str(root))
+    return root
+
+
+def cmd_nvdb_fetch(args) -> int:
+    from geoloc import nvdb
+
+    types = parse_types(args.types)
+    if args.recording:
+        from geoloc.track import load_track
+
+        root = _recording_dir(args.recording)
+        if args.margin < 0:
+            raise InputError(f"margin must not be negative, not {args.margin}", "--margin")
+        bbox = load_track(root / "track.csv").bbox_utm33(args.margin)
+        out = Path(args.out) if args.out else root / "nvdb"
+    else:
+        bbox = nvdb.parse_bbox(args.bbox)
+        if not args.out:
+            raise InputError("--out DIR is needed with --bbox (with --recording it defaults to R/nvdb)", "--out")
+        out = Path(args.out)
+    client = nvdb.NvdbClient(
+        args.base_url,
+        x_client=args.x_client,
+        contact=args.contact,
+        timeout_s=args.timeout,
+        max_retries=args.retries,
+        notify=_progress,
+    )
+    _progress(
+        f"nvdb: kartutsnitt {nvdb.format_bbox(bbox)} (EPSG:25833), types {','.join(map(str, types))}, "
+        f"from {client.base_url}"
+    )
+    info = nvdb.fetch_to_cache(
+        client, out, types=types, bbox=bbox, refresh=args.refresh, antall=args.page_size, progress=_progress
+    )
+    counts = ", ".join(f"{n} of type {t}" for t, n in info["n_objects"].items())
+    if info["reused"]:
+        _progress(f"nvdb: {counts} from the cache in {out} (no request sent)")
+    else:
+        _progress(
+            f"nvdb: {counts}; wrote {info['n_pages']} pages, signs.csv and query.json to {out} "
+            f"({info['requests']} requests, {info['seconds']:.1f} s)"
+        )
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------- report
+
+
+def load_estimates(path) -> pd.DataFrame:
+    """Read a fused-estimates CSV (`geoloc locate --fuse` output, optional review columns) for the report."""
+    from geoloc import geodesy
+    from geoloc.io import read_csv_checked
+
+    df = read_csv_checked(
+        path, required=["object_id"], optional_numeric=["e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs"]
+    )
+    src = str(path)
+    has_utm = "e_utm33" in df.columns and "n_utm33" in df.columns
+    has_ll = "lat" in df.columns and "lon" in df.columns
+    if not has_utm and not has_ll:
+        raise InputError("needs e_utm33, n_utm33 (EPSG:25833) or lat, lon columns", src)
+    if not has_utm:
+        df["e_utm33"], df["n_utm33"] = geodesy.utm33_from_latlon(df["lat"].to_numpy(float), df["lon"].to_numpy(float))
+    for c in ("sigma_m", "n_obs"):
+        if c not in df.columns:
+            df[c] = np.nan
+    dup = df["object_id"].duplicated()
+    if dup.any():
+        i = int(np.flatnonzero(dup.to_numpy())[0])
+        raise InputError(
+            f"object_id {df['object_id'].iloc[i]!r} appears twice (expected one fused row per object)",
+            src,
+            f"row {i + 2}",
+        )
+    return df
+
+
+def _session_loader() -> Callable[[Path], pd.DataFrame] | None:
+    if SESSION_LOADER is not None:
+        return SESSION_LOADER
+    try:
+        from geoloc import session  # the annotator's session store
+    except ImportError:
+        return None
+    return getattr(session, "session_estimates", None)
+
+
+def _session_recording(session_dir) -> Path | None:
+    try:
+        from geoloc.session import read_config, recording_path
+    except ImportError:
+        return None
+    cfg = read_config(session_dir)
+    return None if not cfg or not cfg.get("recording") else recording_path(session_dir, cfg)
+
+
+def seen_mask_for(recording, signs: pd.DataFrame, max_range_m: float = 30.0) -> np.ndarray:
+    """Which NVDB rows a camera of `recording` had in view during its drive (geoloc.project.seen_by_cameras)."""
+    from geoloc.project import seen_by_cameras
+    from geoloc.recording import open_recording
+
+    rec = open_recording(recording, cache="off")
+    try:
+        return seen_by_cameras(
+            rec.rig,
+            rec.track,
+            signs["e_utm33"].to_numpy(float),
+            signs["n_utm33"].to_numpy(float),
+            cameras=list(rec.cameras),
+            max_range_m=max_range_m,
+        )
+    finally:
+        rec.close()
+
+
+def run_report(
+    estimates: pd.DataFrame,
+    nvdb_dir,
+    out_dir,
+    session_name: str,
+    analyst: str,
+    include_unreviewed: bool = False,
+    skriv: bool = False,
+    recording=None,
+    capture_date: str | None = None,
+    radius_m: float = 10.0,
+    threshold_m: float = 1.0,
+    max_range_m: float = 30.0,
+    progress: Callable[[str], None] | None = _progress,
+) -> dict:
+    """Everything `geoloc report` does once the estimates are in a DataFrame (the hook for session stores)."""
+    from geoloc.nvdb import load_cache
+    from geoloc.report import write_report
+
+    if "kind" in estimates.columns:
+        kinds = estimates["kind"].astype(str).str.strip().str.lower()
+        n_other = int((kinds != "sign").sum())
+        estimates = estimates[kinds == "sign"]
+        if n_other and progress:
+            progress(f"report: {n_other} objects that are not signs (e.g. control markers) left out of matching")
+    signs, query = load_cache(nvdb_dir)
+    seen = None
+    if recording is not None:
+        seen = seen_mask_for(recording, signs, max_range_m)
+        if progress:
+            progress(f"report: {int(seen.sum())} of {len(signs)} NVDB objects were in a camera's view")
+    summary = write_report(
+        estimates,
+        signs,
+        out_dir,
+        session_name,
+        analyst,
+        include_unreviewed=include_unreviewed,
+        seen_mask=seen,
+        skriv=skriv,
+        capture_date=capture_date,
+        radius_m=radius_m,
+        threshold_m=threshold_m,
+        read_time=(query or {}).get("fetched_at"),
+    )
+    if progress:
+        lo = summary["left_out"]
+        progress(
+            f"report: {summary['matched']} matched, {summary['to_correct']} to correct, "
+            f"{summary['corrections_written']} features in nvdb_corrections.geojson "
+            f"({lo['not_confirmed']} left out as not confirmed, {lo['version_unknown']} for unknown version), "
+            f"{summary['missing_in_nvdb']} missing in NVDB, {summary['not_seen']} not seen"
+            + ("" if summary["view_checked"] else " (camera view not checked: give --recording)")
+            + f"; wrote {out_dir}"
+        )
+    return summary
+
+
+def cmd_report(args) -> int:
+    recording = args.recording
+    if args.session:
+        loader = _session_loader()
+        if loader is None:
+            raise InputError(
+                "reading annotator sessions is not available; export the fused estimates with "
+                "`geoloc locate --fuse --out FUSED.csv` and use --estimates FUSED.csv",
+                "--session",
+            )
+        if not Path(args.session).exists():
+            raise InputError("no such session folder", str(args.session))
+        estimates = loader(Path(args.session))
+        default_name = Path(args.session).resolve().name
+        if recording is None and Path(args.session).is_dir():
+            recording = _session_recording(Path(args.session))
+    else:
+        estimates = load_estimates(args.estimates)
+        default_name = Path(args.estimates).resolve().parent.name or Path(args.estimates).stem
+    nvdb_dir = args.nvdb
+    if nvdb_dir is None:
+        if not recording:
+            raise InputError("--nvdb DIR is needed (the folder `geoloc nvdb fetch` wrote)", "--nvdb")
+        nvdb_dir = Path(recording) / "nvdb"
+    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or _user()
+    run_report(
+        estimates,
+        nvdb_dir,
+        args.out,
+        args.session_name or default_name,
+        analyst,
+        include_unreviewed=args.include_unreviewed,
+        skriv=args.skriv,
+        recording=recording,
+        capture_date=args.capture_date,
+        radius_m=args.radius,
+        threshold_m=args.threshold,
+    )
+    return 0
+
+
+def _user() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "unknown"
+
+
+def add_commands(subparsers) -> None:
+    from geoloc.nvdb import DEFAULT_BASE_URL, DEFAULT_X_CLIENT
+
+    q = subparsers.add_parser("nvdb", help="NVDB road-database sign data (fetch and cache)")
+    sub = q.add_subparsers(dest="nvdb_command", required=True)
+    f = sub.add_parser(
+        "fetch",
+        help="fetch NVDB signs (95 Skiltpunkt, 96 Skiltplate) for an area into a cache",
+        description="Writes the raw API pages, signs.csv and query.json into DIR; a failed fetch "
+        "writes nothing and keeps the previous cache. An existing cache for the same query is "
+        "reused offline unless --refresh.",
+    )
+    area = f.add_mutually_exclusive_group(required=True)
+    area.add_argument(
+        "--recording",
+        metavar="R",
+        help="recording folder: the area is its track's bounding box (UTM33) plus --margin; default DIR is R/nvdb",
+    )
+    area.add_argument("--bbox", metavar="minE,minN,maxE,maxN", help="area in EPSG:25833 metres")
+    f.add_argument("--types", default="95,96", help="object types, comma separated (default 95,96)")
+    f.add_argument(
+        "--base-url",
+        default=os.environ.get("GEOLOC_NVDB_BASE_URL", DEFAULT_BASE_URL),
+        help=f"NVDB API Les base URL (default $GEOLOC_NVDB_BASE_URL or {DEFAULT_BASE_URL})",
+    )
+    f.add_argument("--refresh", action="store_true", help="fetch again even if a complete cache exists")
+    f.add_argument("--out", metavar="DIR", help="cache folder (default R/nvdb with --recording)")
+    f.add_argument(
+        "--margin",
+        type=float,
+        default=DEFAULT_MARGIN_M,
+        help=f"metres added around the track (default {DEFAULT_MARGIN_M:g})",
+    )
+    f.add_argument(
+        "--contact",
+        default=os.environ.get("GEOLOC_NVDB_CONTACT"),
+        help="X-Kontaktperson e-mail (default $GEOLOC_NVDB_CONTACT)",
+    )
+    f.add_argument("--x-client", default=DEFAULT_X_CLIENT, help=f"X-Client header (default {DEFAULT_X_CLIENT!r})")
+    f.add_argument("--timeout", type=float, default=30.0, help="seconds per request (default 30)")
+    f.add_argument("--retries", type=int, default=5, help="retries after 429/5xx/timeouts (default 5)")
+    f.add_argument("--page-size", type=int, default=None, help="objects per page (antall; server default)")
+    f.set_defaults(func=cmd_nvdb_fetch)
+
+    r = subparsers.add_parser(
+        "report",
+        help="match fused estimates with NVDB and write correction reports",
+        description="Writes nvdb_corrections.geojson (Datafangst), nvdb_review.csv, "
+        "missing_in_nvdb.geojson, not_seen.csv and README.txt into --out. Only estimates "
+        "with review_status 'confirmed' become corrections unless --include-unreviewed.",
+    )
+    src = r.add_mutually_exclusive_group(required=True)
+    src.add_argument(
+        "--estimates",
+        metavar="FUSED.csv",
+        help="`geoloc locate --fuse` output, optionally with sign_code, review_status, analyst, reviewed_by",
+    )
+    src.add_argument(
+        "--session", metavar="S", help="an annotator session folder (its recording is the default --recording)"
+    )
+    r.add_argument("--nvdb", metavar="DIR", help="the `geoloc nvdb fetch` folder (default R/nvdb with --recording)")
+    r.add_argument("--out", metavar="DIR", required=True, help="report folder")
+    r.add_argument(
+        "--recording",
+        metavar="R",
+        help="the drive's recording: used to tell which NVDB signs a "
+        "camera had in view (otherwise every unmatched NVDB sign is listed as not seen)",
+    )
+    r.add_argument("--include-unreviewed", action="store_true", help="also correct signs not confirmed in review")
+    r.add_argument("--skriv", action="store_true", help="also write an UNVALIDATED NVDB API Skriv endringssett")
+    r.add_argument("--session-name", metavar="N", help="session name for the comments (default: the folder name)")
+    r.add_argument("--analyst", metavar="A", help="analyst for the comments (default $GEOLOC_ANALYST or the user)")
+    r.add_argument("--capture-date", metavar="YYYY-MM-DD", help="date of the drive (default today)")
+    r.add_argument("--radius", type=float, default=10.0, help="match radius in metres (default 10)")
+    r.add_argument(
+        "--threshold",
+        type=float,
+        default=1.0,
+        help="offset in metres above which a sign is corrected, at least 3 sigma (default 1)",
+    )
+    r.set_defaults(func=cmd_report)
