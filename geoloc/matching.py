@@ -206,6 +206,7 @@ def match_estimates(
     threshold_m: float = 1.0,
     seen_mask=None,
     code_penalty_m: float | None = None,
+    extended_radius_m: float | None = 20.0,
 ) -> pd.DataFrame:
     """One row per matched pair, unmatched estimate and unmatched NVDB sign point (see the module docstring).
 
@@ -214,6 +215,9 @@ def match_estimates(
     `nvdb_points`: the parsed NVDB table (points and/or plates) or the output of `sign_points`.
     `seen_mask`: booleans aligned with the rows of `nvdb_points` (a Series is aligned by index).
     `code_penalty_m` defaults to `radius_m`, so an agreeing code wins over any distance within the radius.
+    `extended_radius_m`: a second pass pairs what is still unmatched when the sign codes agree and the distance is
+    within this larger radius (`extended` True on such rows; None switches it off). NVDB positions off by 10-20 m
+    exist, and without this they would show up as one missing and one unseen sign instead of one correction.
     """
     if radius_m <= 0:
         raise InputError(f"radius must be positive, not {radius_m}", "match radius")
@@ -243,52 +247,31 @@ def match_estimates(
     ok_est = np.isfinite(me) & np.isfinite(mn)
     ok_pt = np.isfinite(pe) & np.isfinite(pn)
 
-    # Candidate pairs within the radius, and their costs.
-    ei, pj, cost, agree = [], [], [], []
-    if ok_est.any() and ok_pt.any():
-        pidx = np.flatnonzero(ok_pt)
-        tree = cKDTree(np.column_stack([pe[pidx], pn[pidx]]))
-        eidx = np.flatnonzero(ok_est)
-        lists = tree.query_ball_point(np.column_stack([me[eidx], mn[eidx]]), r=radius_m)
-        for i, cand in zip(eidx, lists, strict=True):
-            for c in cand:
-                j = pidx[c]
-                d = float(np.hypot(me[i] - pe[j], mn[i] - pn[j]))
-                a = codes_agree(est_codes[i], pt_codes[j])
-                ei.append(i)
-                pj.append(j)
-                cost.append(d + (penalty if a is False else 0.0))
-                agree.append(a)
+    # Pass 1: any codes, within the radius. Pass 2: what is left, with AGREEING codes, within the extended radius
+    # (a sign registered 10-20 m off is still the same sign when its code says so).
     pair_of_est = np.full(len(est), -1)
     agree_of_est: dict[int, bool | None] = {}
-    if ei:
-        ei_a, pj_a, cost_a = np.asarray(ei), np.asarray(pj), np.asarray(cost)
-        ne, npt = len(est), len(pts)
-        graph = coo_matrix((np.ones(len(ei_a)), (ei_a, ne + pj_a)), shape=(ne + npt, ne + npt))
-        _, label = connected_components(graph, directed=False)
-        comp = label[ei_a]
-        big = 1e6 + 10.0 * cost_a.sum()
-        for c in np.unique(comp):
-            sel = np.flatnonzero(comp == c)
-            rows = np.unique(ei_a[sel])
-            cols = np.unique(pj_a[sel])
-            m = np.full((len(rows), len(cols)), big)
-            m[np.searchsorted(rows, ei_a[sel]), np.searchsorted(cols, pj_a[sel])] = cost_a[sel]
-            r, k = linear_sum_assignment(m)
-            for rr, kk in zip(r, k, strict=True):
-                if m[rr, kk] < big:
-                    pair_of_est[rows[rr]] = cols[kk]
-        lookup = {(i, j): a for i, j, a in zip(ei, pj, agree, strict=True)}
-        for i in np.flatnonzero(pair_of_est >= 0):
-            agree_of_est[int(i)] = lookup[(int(i), int(pair_of_est[i]))]
+    extended = np.zeros(len(est), dtype=bool)
+    used = np.zeros(len(pts), dtype=bool)
+    passes = [(radius_m, False)]
+    if extended_radius_m is not None and extended_radius_m > radius_m:
+        passes.append((float(extended_radius_m), True))
+    for k, (r_m, need_agree) in enumerate(passes):
+        eidx = np.flatnonzero(ok_est & (pair_of_est < 0))
+        pidx = np.flatnonzero(ok_pt & ~used)
+        ei, pj, cost, agree = _candidates(me, mn, pe, pn, eidx, pidx, r_m, est_codes, pt_codes, penalty, need_agree)
+        for i, j, a in _assign(ei, pj, cost, agree, len(est), len(pts)):
+            pair_of_est[i] = j
+            agree_of_est[i] = a
+            used[j] = True
+            extended[i] = k > 0
 
     # Rows.
     matched_e = np.flatnonzero(pair_of_est >= 0)
     matched_p = pair_of_est[matched_e]
     off, brg = offset_and_bearing(pe[matched_p], pn[matched_p], me[matched_e], mn[matched_e])
     limit = np.maximum(threshold_m, 3.0 * np.nan_to_num(sigma, nan=0.0))
-    used_pt = np.zeros(len(pts), dtype=bool)
-    used_pt[matched_p] = True
+    used_pt = used
 
     extra = [
         c
@@ -336,6 +319,7 @@ def match_estimates(
             "bearing_deg": brg[k],
             "exceeds": bool(off[k] > limit[i]),
             "code_match": agree_of_est.get(int(i)),
+            "extended": bool(extended[i]),
         }
         records.append(r)
     for i in np.flatnonzero(pair_of_est < 0):
@@ -353,6 +337,7 @@ def match_estimates(
         "sign_code",
         "nvdb_codes",
         "code_match",
+        "extended",
         "egengeometri",
         "nvdb_e",
         "nvdb_n",
@@ -374,7 +359,7 @@ def match_estimates(
     res["nvdb_id"] = pd.array([None if pd.isna(v) else int(v) for v in res["nvdb_id"]], dtype="Int64")
     res["type_id"] = pd.array([None if pd.isna(v) else int(v) for v in res["type_id"]], dtype="Int64")
     res["versjon"] = pd.array([None if pd.isna(v) else int(v) for v in res["versjon"]], dtype="Int64")
-    for c in ("code_match", "egengeometri", "exceeds", "seen"):
+    for c in ("code_match", "extended", "egengeometri", "exceeds", "seen"):
         res[c] = pd.array([None if v is None or pd.isna(v) else bool(v) for v in res[c]], dtype="boolean")
     for c in (
         "nvdb_e",
@@ -388,3 +373,50 @@ def match_estimates(
     ):
         res[c] = res[c].astype(float)
     return res
+
+
+def _candidates(me, mn, pe, pn, eidx, pidx, radius_m, est_codes, pt_codes, penalty, need_agree):
+    """Candidate (estimate, point) pairs within `radius_m`, their costs and code agreement."""
+    ei, pj, cost, agree = [], [], [], []
+    if len(eidx) == 0 or len(pidx) == 0:
+        return ei, pj, cost, agree
+    tree = cKDTree(np.column_stack([pe[pidx], pn[pidx]]))
+    lists = tree.query_ball_point(np.column_stack([me[eidx], mn[eidx]]), r=radius_m)
+    for i, cand in zip(eidx, lists, strict=True):
+        for c in cand:
+            j = pidx[c]
+            a = codes_agree(est_codes[i], pt_codes[j])
+            if need_agree and a is not True:
+                continue
+            d = float(np.hypot(me[i] - pe[j], mn[i] - pn[j]))
+            ei.append(int(i))
+            pj.append(int(j))
+            cost.append(d + (penalty if a is False else 0.0))
+            agree.append(a)
+    return ei, pj, cost, agree
+
+
+def _assign(ei, pj, cost, agree, ne, npt):
+    """One-to-one pairs (i, j, agree): per connected group of candidates, as many pairs as possible, then the
+    least total cost (Hungarian)."""
+    if not ei:
+        return []
+    ei_a, pj_a, cost_a = np.asarray(ei), np.asarray(pj), np.asarray(cost)
+    graph = coo_matrix((np.ones(len(ei_a)), (ei_a, ne + pj_a)), shape=(ne + npt, ne + npt))
+    _, label = connected_components(graph, directed=False)
+    comp = label[ei_a]
+    big = 1e6 + 10.0 * cost_a.sum()
+    lookup = {(i, j): a for i, j, a in zip(ei, pj, agree, strict=True)}
+    out = []
+    for c in np.unique(comp):
+        sel = np.flatnonzero(comp == c)
+        rows = np.unique(ei_a[sel])
+        cols = np.unique(pj_a[sel])
+        m = np.full((len(rows), len(cols)), big)
+        m[np.searchsorted(rows, ei_a[sel]), np.searchsorted(cols, pj_a[sel])] = cost_a[sel]
+        r, k = linear_sum_assignment(m)
+        for rr, kk in zip(r, k, strict=True):
+            if m[rr, kk] < big:
+                i, j = int(rows[rr]), int(cols[kk])
+                out.append((i, j, lookup[(i, j)]))
+    return out

@@ -284,6 +284,8 @@ def write_report(
                 why.append(f"offset {_fmt(row['offset_m'])} m > {_fmt(row['limit_m'])} m")
             if centre:
                 why.append("NVDB position from the road network (egengeometri false)")
+            if _is(row.get("extended"), True):
+                why.append(f"matched beyond {radius_m:g} m by its sign code")
             reason = "; ".join(why)
             if row["review_status"] != "confirmed" and not include_unreviewed:
                 statuses.append("left_out_not_confirmed")

@@ -100,10 +100,23 @@ def test_radius():
     t = nvdb_table([(1, 0, 0, "202", True)])
     res = matching.match_estimates(est([("a", 9.5, 0, 0.2, "202")]), t, radius_m=10)
     assert by_object(res) == {"a": 1}
-    res = matching.match_estimates(est([("a", 10.5, 0, 0.2, "202")]), t, radius_m=10)
+    res = matching.match_estimates(est([("a", 10.5, 0, 0.2, "202")]), t, radius_m=10, extended_radius_m=None)
     assert set(res["outcome"]) == {"missing_in_nvdb", "not_seen"}
     res = matching.match_estimates(est([("a", 10.5, 0, 0.2, "202")]), t, radius_m=11)
     assert by_object(res) == {"a": 1}
+    assert not res["extended"].iloc[0]
+
+
+def test_extended_pass_needs_agreeing_codes():
+    t = nvdb_table([(1, 0, 0, "202", True)])
+    res = matching.match_estimates(est([("a", 14.0, 0, 0.2, "202")]), t)  # beyond 10 m, same code
+    assert by_object(res) == {"a": 1} and bool(res["extended"].iloc[0])
+    res = matching.match_estimates(est([("a", 14.0, 0, 0.2, "362.50")]), t)  # different code: no
+    assert set(res["outcome"]) == {"missing_in_nvdb", "not_seen"}
+    res = matching.match_estimates(est([("a", 14.0, 0, 0.2, "")]), t)  # unknown code: no
+    assert set(res["outcome"]) == {"missing_in_nvdb", "not_seen"}
+    res = matching.match_estimates(est([("a", 21.0, 0, 0.2, "202")]), t)  # beyond the extended radius
+    assert set(res["outcome"]) == {"missing_in_nvdb", "not_seen"}
 
 
 def test_one_to_one_and_globally_optimal():

@@ -452,9 +452,14 @@ def test_a_sign_displaced_beyond_the_radius_gets_a_hint(tmp_path):
             "review_status": ["confirmed"],
         }
     )
+    # the same code 14 m away: paired by the extended (code-agreeing) pass and corrected
     s = report.write_report(est, signs, tmp_path, "s", "a")
-    assert s["missing_in_nvdb"] == 1 and s["not_seen"] == 1
+    assert s["corrected_signs"] == 1
     rv = pd.read_csv(tmp_path / report.REVIEW).set_index("object_id")
-    assert "unmatched NVDB sign 1 with the same code is 14.0 m away" in rv.loc["a", "note"]
-    s = report.write_report(est, signs, tmp_path, "s", "a", radius_m=15.0)
+    assert "matched beyond 10 m by its sign code" in rv.loc["a", "note"]
+    # a different code: nothing pairs them; the review row points at the unmatched sign 14 m away
+    est2 = est.assign(sign_code=["362.50"])
+    s = report.write_report(est2, signs, tmp_path, "s", "a")
+    assert s["missing_in_nvdb"] == 1 and s["not_seen"] == 1
+    s = report.write_report(est2, signs, tmp_path, "s", "a", radius_m=15.0)
     assert s["corrected_signs"] == 1
