@@ -196,7 +196,7 @@ def _command_modules():
     import importlib
 
     mods = []
-    for name in ("geoloc.cli_recording", "geoloc.cli_nvdb", "geoloc.cli_sim"):
+    for name in ("geoloc.cli_recording", "geoloc.cli_sim", "geoloc.cli_nvdb", "geoloc.cli_export"):
         try:
             mods.append(importlib.import_module(name))
         except ModuleNotFoundError as exc:
