@@ -20,7 +20,7 @@ run: $(STAMP)
 	$(BIN)/geoloc evaluate --estimates examples/small/fused.csv --truth examples/small/truth.csv
 
 test: $(STAMP)
-	$(BIN)/ruff check geoloc annotator tests benchmarks
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
