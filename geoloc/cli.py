@@ -46,9 +46,9 @@ def _print_table(df: pd.DataFrame, max_rows: int = 60) -> None:
         print(_rounded(df).to_string(index=False, na_rep=""))
 
 
-def cmd_locate(args) -> int:
-    from geoloc.io import read_csv_checked, write_csv_atomic
-    from geoloc.locate import ESTIMATE_COLUMNS, FUSED_COLUMNS, Noise, fuse, locate
+def _load_rig_track_clicks(args):
+    """The --rig, --track and --clicks files of `locate` and `estimate-latency`, checked."""
+    from geoloc.io import read_csv_checked
     from geoloc.rig import load_rig
     from geoloc.track import load_track
 
@@ -58,6 +58,14 @@ def cmd_locate(args) -> int:
         args.clicks, required=["object_id", "camera", "t_us", "u", "v"], numeric=["t_us", "u", "v"],
         integer=["t_us"],
     )
+    return rig, track, clicks
+
+
+def cmd_locate(args) -> int:
+    from geoloc.io import write_csv_atomic
+    from geoloc.locate import ESTIMATE_COLUMNS, FUSED_COLUMNS, Noise, fuse, locate
+
+    rig, track, clicks = _load_rig_track_clicks(args)
     noise = Noise(pixel_px=args.pixel_sigma_px, latency_ms=args.latency_sigma_ms)
     est = locate(rig, track, clicks, mode=args.mode, latency_ms=args.latency_ms, noise=noise,
                  source=str(args.clicks))
@@ -106,17 +114,9 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_estimate_latency(args) -> int:
-    from geoloc.io import read_csv_checked
     from geoloc.latency import estimate_latency
-    from geoloc.rig import load_rig
-    from geoloc.track import load_track
 
-    rig = load_rig(args.rig)
-    track = load_track(args.track)
-    clicks = read_csv_checked(
-        args.clicks, required=["object_id", "camera", "t_us", "u", "v"], numeric=["t_us", "u", "v"],
-        integer=["t_us"],
-    )
+    rig, track, clicks = _load_rig_track_clicks(args)
     est = estimate_latency(rig, track, clicks, min_ms=args.min_ms, max_ms=args.max_ms)
     print(est.message)
     if not est.observable:
