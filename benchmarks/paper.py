@@ -36,7 +36,7 @@ import pandas as pd
 from geoloc import simulate as sim
 from geoloc.evaluate import evaluate
 from geoloc.latency import estimate_latency
-from geoloc.locate import fuse, locate, locate_arrays
+from geoloc.locate import fuse, locate
 from geoloc.rig import load_rig
 from geoloc.track import load_track
 
@@ -100,18 +100,13 @@ def run_scenario(name: str, seed: int, knobs: sim.Knobs, work: Path, quick: bool
     _, _, _, v = sc.pose_enu((clicks["t_us"].to_numpy(np.int64) - sim.T0_US) * 1e-6)
     speed_kmh = np.abs(v) * 3.6
 
-    # latency from the clicks within LATENCY_RANGE_M (by their own estimated range, no truth used): far
-    # observations carry the calibration's range error (D^2/h per radian of pitch), which would leak into it
+    # latency from the data alone (no truth): estimate_latency uses the clicks within LATENCY_RANGE_M of the
+    # camera, where the calibration's range error (D^2/h per radian of pitch) does not leak into it; on a parked
+    # car it reports the latency as unobservable and we use 0
     t1 = time.perf_counter()
-    pre = locate_arrays(rig, track, clicks["camera"].to_numpy(), clicks["t_us"].to_numpy(np.int64),
-                        clicks[["u", "v"]].to_numpy(float))
-    near = clicks[(pre.range_m <= LATENCY_RANGE_M)]
-    lat_est = estimate_latency(rig, track, near, step_ms=20.0 if quick else 10.0)
+    lat_est = estimate_latency(rig, track, clicks, step_ms=20.0 if quick else 10.0, max_range_m=LATENCY_RANGE_M)
     t_lat = time.perf_counter() - t1
-    # a parked car: latency has no effect on the positions, so any "estimate" is an artefact (estimate_latency
-    # can find a spurious minimum where shifted look-ups leave the track and clicks drop out): use 0
-    moved = bool(np.nanmax(np.asarray(track.speed_mps, float)) > 1.0) if track.speed_mps is not None else True
-    latency_used = lat_est.latency_ms if (lat_est.observable and moved) else 0.0
+    latency_used = lat_est.latency_ms if lat_est.observable else 0.0
 
     t2 = time.perf_counter()
     est = {
@@ -346,8 +341,6 @@ def main(argv=None) -> int:
     for name, res in results.items():
         le = res["latency"]
         lat_txt = f"{le.latency_ms:.1f} +- {le.sigma_ms:.1f}" if le.observable else "unobservable"
-        if le.observable and res["latency_used"] == 0.0:
-            lat_txt += " (vehicle parked: ignored)"
         sp = _stats(res["rows"]["paper"]["error_m"])
         sq = _stats(res["rows"]["precise"]["error_m"])
         sf = _stats(fused_errors(res)["error_m"])

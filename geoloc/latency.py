@@ -39,17 +39,19 @@ class LatencyEstimate:
     message: str
 
 
-def _deviations(rig, track, cams, t_us, uv, codes, n_obj, latency_ms):
+def _deviations(rig, track, cams, t_us, uv, codes, n_obj, latency_ms, weight):
+    """Weighted deviations of each click's estimate from its object's mean (stacked east, north), and the ok mask."""
     loc = locate_arrays(rig, track, cams, t_us, uv, latency_ms=latency_ms, noise=Noise(latency_ms=0.0))
     ok = loc.status == 0
     # offsets are from each click's own antenna position: move them into one shared tangent plane
     lat0 = np.nanmean(loc.lat) if ok.any() else 0.0
     lon0 = np.nanmean(loc.lon) if ok.any() else 0.0
     e, n = enu_from_latlon(lat0, lon0, np.where(ok, loc.lat, lat0), np.where(ok, loc.lon, lon0))
-    w = ok.astype(float)
-    cnt = np.bincount(codes, weights=w, minlength=n_obj)
-    me = np.bincount(codes, weights=e * w, minlength=n_obj) / np.maximum(cnt, 1)
-    mn = np.bincount(codes, weights=n * w, minlength=n_obj) / np.maximum(cnt, 1)
+    w = ok * weight
+    w2 = w * w
+    cnt = np.bincount(codes, weights=w2, minlength=n_obj)
+    me = np.bincount(codes, weights=e * w2, minlength=n_obj) / np.where(cnt > 0, cnt, 1)
+    mn = np.bincount(codes, weights=n * w2, minlength=n_obj) / np.where(cnt > 0, cnt, 1)
     de = (e - me[codes]) * w
     dn = (n - mn[codes]) * w
     return np.concatenate([de, dn]), ok
@@ -62,26 +64,46 @@ def estimate_latency(
     min_ms: float = -500.0,
     max_ms: float = 1000.0,
     step_ms: float = 10.0,
+    max_range_m: float = 15.0,
 ) -> LatencyEstimate:
-    """Latency (ms, added to frame times) that makes repeated observations of each object agree best."""
+    """Latency (ms, added to frame times) that makes repeated observations of each object agree best.
+
+    Only clicks that have a pose for every latency in [min_ms, max_ms] take part (otherwise clicks dropping out
+    at the ends of the track would change the spread by themselves), and only those within `max_range_m` of the
+    camera at zero latency. Each deviation is weighted by 1/sigma of its click (the noise model without timing),
+    so far clicks, whose calibration errors grow with the square of the distance, do not masquerade as latency.
+    """
     for c in ("object_id", "camera", "t_us", "u", "v"):
         if c not in clicks.columns:
             raise InputError(f"missing column {c!r}", "clicks")
     if max_ms <= min_ms:
         raise InputError("the search range is empty", where="--min-ms/--max-ms")
-    counts = clicks["object_id"].value_counts()
-    multi = clicks[clicks["object_id"].isin(counts.index[counts >= 2])]
+    t_all = clicks["t_us"].to_numpy(np.int64)
+    lo_ok = track.pose_at(t_all, min_ms).status == 0
+    hi_ok = track.pose_at(t_all, max_ms).status == 0
+    base = locate_arrays(rig, track, clicks["camera"].astype(str).to_numpy(), t_all,
+                         clicks[["u", "v"]].to_numpy(float), noise=Noise(latency_ms=0.0))
+    usable = lo_ok & hi_ok & (base.status == 0) & (base.range_m <= max_range_m)
+    use = clicks[usable]
+    counts = use["object_id"].value_counts()
+    keep = use["object_id"].isin(counts.index[counts >= 2]).to_numpy()
+    multi = use[keep]
     codes, uniq = pd.factorize(multi["object_id"])
     n_obj = len(uniq)
     if n_obj == 0:
         return LatencyEstimate(np.nan, np.nan, False, 0, 0, np.nan, np.nan,
-                               "no object has two or more clicks: latency cannot be estimated")
+                               f"no object has two or more clicks within {max_range_m:g} m that have a pose for "
+                               f"every latency in [{min_ms:g}, {max_ms:g}] ms: latency cannot be estimated")
     cams = multi["camera"].astype(str).to_numpy()
     t_us = multi["t_us"].to_numpy(np.int64)
     uv = multi[["u", "v"]].to_numpy(float)
+    weight = 1.0 / np.maximum(base.sigma_m[usable][keep], 1e-3)
+
+    def dev(lat_ms):
+        return _deviations(rig, track, cams, t_us, uv, codes, n_obj, lat_ms, weight)
 
     def cost(lat_ms):
-        r, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, lat_ms)
+        r, _ = dev(lat_ms)
         return float(np.sum(r**2))
 
     grid = np.arange(min_ms, max_ms + step_ms / 2, step_ms)
@@ -90,10 +112,10 @@ def estimate_latency(
     lo, hi = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
     best = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 0.05}).x if hi > lo \
         else grid[i]
-    r0, ok = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best)
+    r0, ok = dev(best)
     h = 1.0
-    r1, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best + h)
-    r_1, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best - h)
+    r1, _ = dev(best + h)
+    r_1, _ = dev(best - h)
     J = (r1 - r_1) / (2 * h)  # metres per ms
     n_ok = int(ok.sum())
     used = np.bincount(codes, weights=ok.astype(float), minlength=n_obj)
@@ -101,8 +123,10 @@ def estimate_latency(
     s2 = float(np.sum(r0**2)) / max(dof, 1)
     jtj = float(J @ J)
     sigma = float(np.sqrt(s2 / jtj)) if jtj > 0 else np.inf
-    rms = float(np.sqrt(np.sum(r0**2) / max(n_ok, 1)))
-    r_zero, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, 0.0)
+    # unweighted RMS spreads in metres, for people
+    r_m, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, best, np.ones(len(t_us)))
+    r_zero, _ = _deviations(rig, track, cams, t_us, uv, codes, n_obj, 0.0, np.ones(len(t_us)))
+    rms = float(np.sqrt(np.sum(r_m**2) / max(n_ok, 1)))
     rms0 = float(np.sqrt(np.sum(r_zero**2) / max(n_ok, 1)))
     at_edge = best <= min_ms + step_ms or best >= max_ms - step_ms
     observable = bool(np.isfinite(sigma) and sigma <= UNOBSERVABLE_SIGMA_MS and not at_edge and dof > 0)

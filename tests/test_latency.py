@@ -79,3 +79,10 @@ def test_cli_prints_latency_last(rig8, tmp_path, capsys):
     assert code == 0
     assert out[-1].startswith("latency_ms=")
     assert abs(float(out[-1].split("=")[1]) - 100.0) < 10.0
+
+
+def test_parked_car_is_unobservable_not_an_artefact(rig8):
+    """Shifted look-ups past the track's ends must not make clicks drop out and fake a minimum."""
+    track, clicks = drive_with_latency(rig8, 0.0, speed_mps=0.0, noise_px=0.3)
+    est = estimate_latency(rig8, track, clicks)
+    assert not est.observable
