@@ -8,7 +8,7 @@ import sys
 
 import pandas as pd
 import pytest
-from conftest import RIG_8CAM, ROOT, synthetic_track
+from synth import RIG_8CAM, ROOT, synthetic_track
 
 from geoloc.cli import main
 from geoloc.track import write_track

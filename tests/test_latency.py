@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from conftest import pixels_of_ground_points, synthetic_track
+from synth import pixels_of_ground_points, synthetic_track
 
 from geoloc import geodesy
 from geoloc.latency import estimate_latency
@@ -65,7 +65,7 @@ def test_straight_constant_speed_is_unobservable(rig8):
 
 
 def test_cli_prints_latency_last(rig8, tmp_path, capsys):
-    from conftest import RIG_8CAM
+    from synth import RIG_8CAM
 
     from geoloc.cli import main
     from geoloc.track import write_track

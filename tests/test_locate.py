@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import LAT0, LON0, ground_targets, pixels_of_ground_points, synthetic_track
+from synth import LAT0, LON0, ground_targets, pixels_of_ground_points, synthetic_track
 
 from geoloc import geodesy
 from geoloc.locate import Noise, fuse, locate, locate_arrays
@@ -162,7 +162,7 @@ def test_precise_uses_the_gnss_lever_arm(tmp_path):
     points to 1 mm; ignoring the lever arm (the paper) would be off by its length."""
     import json
 
-    from conftest import RIG_8CAM
+    from synth import RIG_8CAM
 
     from geoloc.rig import rig_from_dict
 

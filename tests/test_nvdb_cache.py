@@ -187,7 +187,7 @@ def test_cli_nvdb_fetch_bbox_and_errors(tmp_path, capsys):
 
 
 def test_cli_nvdb_fetch_recording_bbox_from_track(tmp_path, capsys):
-    from conftest import synthetic_track
+    from synth import synthetic_track
 
     from geoloc.cli import main
     from geoloc.track import write_track

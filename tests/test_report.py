@@ -307,7 +307,7 @@ def test_cli_report(tmp_path, capsys):
 
 def test_simulated_drive_end_to_end(tmp_path, rig8):
     """A drive past signs beside the road: fetch from the fake NVDB, cache, match with the camera view, report."""
-    from conftest import synthetic_track
+    from synth import synthetic_track
 
     from geoloc.project import seen_by_cameras
 

@@ -1,0 +1,116 @@
+"""`geoloc export-estimates` and `geoloc backup`: a session's estimates as GeoJSON + CSV, and a consistent backup.
+
+    geoloc export-estimates (--estimates FUSED.csv | --session S) --out DIR [--name STEM] [--truth TRUTH.csv]
+    geoloc backup --session S --out FILE.zip|DIR
+
+`add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
+for bad input; `geoloc.cli.main` turns that into one line and exit status 2.
+
+`export-estimates` writes `DIR/STEM.geojson` (RFC 7946, WGS84) and `DIR/STEM.csv` (WGS84 and UTM33 columns); with
+`--truth` it adds `error_m` (geodesic metres to the CPOS truth object of the same id) and writes
+`DIR/STEM_error_vs_distance.png` when the estimates carry a distance (`mean_range_m`, `range_m` or `distance_m`).
+`--session S` reads the fused estimates of an annotator session (`geoloc.session.session_estimates`).
+`backup` copies `S/session.sqlite` with SQLite's backup API (safe while the annotator is running) together with
+`session.json` and a `manifest.json` into a zip (FILE ending in .zip) or a new folder.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geoloc.errors import InputError
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _load_estimates(args) -> tuple[pd.DataFrame, str]:
+    if bool(args.estimates) == bool(args.session):
+        raise InputError("give exactly one of --estimates FUSED.csv or --session S", "export-estimates")
+    if args.estimates:
+        from geoloc.io import read_csv_checked
+
+        src = str(args.estimates)
+        df = read_csv_checked(src, required=["object_id"],
+                              optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "error_m",
+                                                "mean_range_m", "range_m", "distance_m"])
+        return df, src
+    from geoloc.session import session_estimates
+
+    return session_estimates(Path(args.session)), str(args.session)
+
+
+def _add_errors(df: pd.DataFrame, truth_path: str, src: str) -> pd.DataFrame:
+    from geoloc import geodesy
+    from geoloc.evaluate import latlon_of
+    from geoloc.export import positions
+    from geoloc.io import read_csv_checked
+
+    truth = read_csv_checked(truth_path, required=["object_id"], optional_numeric=["lat", "lon", "e_utm33", "n_utm33"])
+    tlat, tlon = latlon_of(truth, truth_path)
+    t = dict(zip(truth["object_id"].astype(str), zip(tlat, tlon, strict=True), strict=True))
+    lat, lon, _, _ = positions(df, src)
+    pairs = [t.get(str(o), (np.nan, np.nan)) for o in df["object_id"]]
+    la2 = np.array([p[0] for p in pairs], float)
+    lo2 = np.array([p[1] for p in pairs], float)
+    ok = np.isfinite(lat) & np.isfinite(lon) & np.isfinite(la2) & np.isfinite(lo2)
+    err = np.full(len(df), np.nan)
+    if ok.any():
+        err[ok] = geodesy.geodesic_distance_m(lat[ok], lon[ok], la2[ok], lo2[ok])
+    return df.assign(error_m=err)
+
+
+def cmd_export_estimates(args) -> int:
+    from geoloc.export import export_estimates
+    from geoloc.io import atomic_write_bytes
+
+    df, src = _load_estimates(args)
+    if args.truth:
+        df = _add_errors(df, args.truth, src)
+    stem = args.name
+    if not stem or "/" in stem or "\\" in stem or stem.startswith("."):
+        raise InputError(f"not a plain file name stem: {stem!r}", "--name")
+    paths = export_estimates(df, args.out, stem, source=src)
+    if args.truth:
+        from geoloc.plots import error_plots
+
+        pngs = error_plots(fused=df)
+        for key, png in pngs.items():
+            if key == "error_vs_distance.png":
+                paths.append(atomic_write_bytes(Path(args.out) / f"{stem}_{key}", png))
+    from geoloc.export import positions
+
+    lat, lon, _, _ = positions(df, src)
+    n_geo = int((np.isfinite(lat) & np.isfinite(lon)).sum())
+    _progress(f"{len(df)} objects ({n_geo} with a position): wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def cmd_backup(args) -> int:
+    from geoloc.export import backup_session
+
+    out, manifest = backup_session(Path(args.session), Path(args.out))
+    files = ", ".join(f"{f['name']} ({f['size']} bytes)" for f in manifest["files"])
+    tables = ", ".join(f"{k}={v}" for k, v in manifest["tables"].items())
+    _progress(f"backup of {args.session}: {out} [{files}]; schema {manifest['schema_version']}; rows: {tables}")
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    q = subparsers.add_parser("export-estimates", help="a session's estimates as GeoJSON (WGS84) and CSV (WGS84+UTM33)")
+    q.add_argument("--estimates", help="fused estimates CSV (geoloc locate --fuse)")
+    q.add_argument("--session", help="an annotator session folder (instead of --estimates)")
+    q.add_argument("--out", required=True, help="output folder")
+    q.add_argument("--name", default="estimates", help="file name stem (default: estimates)")
+    q.add_argument("--truth", help="CPOS truth CSV: adds error_m and an error-vs-distance PNG")
+    q.set_defaults(func=cmd_export_estimates)
+
+    q = subparsers.add_parser("backup", help="consistent copy of a session (SQLite backup API) with a manifest")
+    q.add_argument("--session", required=True, help="session folder (or its session.sqlite)")
+    q.add_argument("--out", required=True, help="FILE.zip, or a new folder")
+    q.set_defaults(func=cmd_backup)
