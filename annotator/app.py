@@ -1,0 +1,238 @@
+"""`annotator [SESSION_DIR] [--recording DIR] [--host 127.0.0.1] [--port 8080] [--analyst NAME]`
+
+Opens (or creates) a session folder, checks the recording, takes the session's lock, and serves the annotator
+with viser. On first use of a session called `demo` without a recording, the simulator writes the `demo` drive
+into SESSION_DIR/recording/ (about a minute). Exit status 2 with one line on stderr for a missing or broken
+recording, a session that another annotator has open, or bad arguments.
+
+Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annotator.workspace`, storage in
+`geoloc.session`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from annotator.state import Clients
+from annotator.workspace import Workspace
+from geoloc.errors import InputError
+from geoloc.session import Session, SessionLock, read_config, recording_path, sqlite_path, write_config
+
+DEFAULT_SESSION = "sessions/demo"
+BROADCAST_DEBOUNCE_S = 0.15
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _initial_latency(meta: dict) -> tuple[float, str]:
+    """The GNSS latency a new session starts with: the recording's declared `gnss_latency_ms` (the car's
+    calibrated latency), else for a simulated drive the simulator's latency, else 0."""
+    if isinstance(meta.get("gnss_latency_ms"), (int, float)):
+        return float(meta["gnss_latency_ms"]), "from recording.json"
+    truth = meta.get("truth") or {}
+    if meta.get("simulated") and isinstance(truth.get("gnss_latency_ms"), (int, float)):
+        return float(truth["gnss_latency_ms"]), "the simulated car's GNSS latency (recording.json)"
+    return 0.0, "default"
+
+
+def simulate_demo(dest: Path, say=print) -> None:
+    from geoloc.simulate import simulate
+
+    say(f"annotator: no recording in {dest} yet: simulating the demo drive there (takes about a minute) ...")
+    t0 = time.perf_counter()
+    s = simulate("demo", dest, seed=0, progress=lambda m: say(f"annotator:   {m}"))
+    say(f"annotator: demo recording written ({sum(s.n_frames.values())} frames, {time.perf_counter() - t0:.0f} s)")
+
+
+@dataclass
+class App:
+    """A running annotator: the workspace, the viser server and the connected clients."""
+
+    ws: Workspace
+    server: object
+    lock: SessionLock | None
+    clients: Clients = field(default_factory=Clients)
+    ask_name: bool = True
+
+    def __post_init__(self):
+        self._dirty = threading.Event()
+        self._stop = threading.Event()
+        self.ws.listeners.append(lambda change, text: self._dirty.set())
+        self._thread = threading.Thread(target=self._broadcast, name="annotator-broadcast", daemon=True)
+        self._thread.start()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        shown = "127.0.0.1" if host in ("0.0.0.0", "") else host
+        if ":" in shown:
+            shown = f"[{shown}]"
+        return f"http://{shown}:{self.server.get_port()}"
+
+    def _connect(self, client) -> None:
+        from annotator.client import ClientSession
+
+        cs = ClientSession(self.ws, client, ask_name=self.ask_name)
+        self.clients.add(client.client_id, cs)
+        cs.start()
+
+    def _disconnect(self, client) -> None:
+        cs = self.clients.remove(client.client_id)
+        if cs is not None:
+            cs.close()
+
+    def _broadcast(self) -> None:
+        """Everyone's lists follow everyone's changes (well within 2 s)."""
+        while not self._stop.is_set():
+            if not self._dirty.wait(0.5):
+                continue
+            time.sleep(BROADCAST_DEBOUNCE_S)
+            self._dirty.clear()
+            v = self.ws.version
+            for cs in self.clients.all():
+                if cs.state.seen_version < v:
+                    try:
+                        cs.refresh()
+                    except Exception as exc:  # one broken tab must not stop the others' updates
+                        print(f"annotator: refreshing client {cs.state.client_id} failed: {exc!r}")
+
+    def stop(self) -> None:
+        """Stop serving: no new callbacks, wait for those in flight (their changes are committed), close."""
+        self._stop.set()
+        sessions = self.clients.all()
+        for cs in sessions:
+            cs.close()
+        for cs in sessions:
+            cs.wait_idle(5.0)
+        self.server.stop()
+        self.ws.session.close()
+        if self.lock is not None:
+            self.lock.release()
+
+
+def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo: bool = True,
+                   default_analyst: str = "") -> tuple[Workspace, SessionLock]:
+    """Resolve and open the recording, lock the session, open the store. Raises InputError (SessionBusy)."""
+    from geoloc.recording import open_recording
+
+    session_dir = Path(session_dir)
+    cfg = read_config(session_dir)
+    if cfg is not None:
+        stored = recording_path(session_dir, cfg)
+        if recording is not None and Path(recording).resolve() != stored.resolve():
+            raise InputError(f"this session belongs to the recording {stored}; start a new session folder for "
+                             f"{recording}", str(session_dir / "session.json"))
+        rec_dir = stored
+    else:
+        rec_dir = Path(recording) if recording is not None else session_dir / "recording"
+        if recording is None and not rec_dir.exists():
+            if simulate_missing_demo and session_dir.name == "demo":
+                simulate_demo(rec_dir, say)
+            else:
+                raise InputError("no recording: pass --recording DIR (a recording folder, see "
+                                 "docs/recording-format.md)", str(session_dir))
+    rec = open_recording(rec_dir)
+    lock = SessionLock(session_dir).acquire()
+    try:
+        if lock.took_over:
+            h = lock.took_over
+            say(f"annotator: note: took over a stale lock (PID {h.get('pid')} on {h.get('host')} is gone)")
+        if cfg is None:
+            latency, why = _initial_latency(rec.meta)
+            cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency})
+            say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
+        session = Session(sqlite_path(session_dir))
+        t0 = time.perf_counter()
+        ws = Workspace(session_dir, rec, session, dict(cfg["settings"]), default_analyst=default_analyst)
+        ws.stats.add("open_workspace", time.perf_counter() - t0)
+    except BaseException:
+        lock.release()
+        raise
+    return ws, lock
+
+
+def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080, analyst: str = "",
+          say=print, ask_name: bool = True, simulate_missing_demo: bool = True) -> App:
+    """Open everything and start serving; returns the running App (call .stop())."""
+    import viser
+
+    ws, lock = open_workspace(session_dir, recording, say, simulate_missing_demo, analyst)
+    try:
+        server = viser.ViserServer(host=host, port=port, label="geoloc annotator", verbose=False)
+    except OSError as exc:
+        lock.release()
+        ws.session.close()
+        raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc})", where="--host/--port") from None
+    from annotator.frame_view import VIEW_DISTANCE, FrameGeometry, fit_fov
+
+    cam = ws.rig.camera(next(iter(ws.cameras))).model
+    server.initial_camera.up = (0.0, -1.0, 0.0)
+    server.initial_camera.position = (0.0, 0.0, -VIEW_DISTANCE)
+    server.initial_camera.look_at = (0.0, 0.0, 0.0)
+    server.initial_camera.fov = fit_fov(FrameGeometry(cam.width, cam.height), 16 / 9)
+    app = App(ws, server, lock, ask_name=ask_name)
+    lock.set_url(app.url)
+    return app
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="annotator",
+        description="Click the base of traffic signs and control markers in recorded frames and see their "
+                    "positions at once. Serves a web app (no authentication: keep it on localhost or behind an "
+                    "authenticating reverse proxy).")
+    p.add_argument("session", nargs="?", default=DEFAULT_SESSION,
+                   help=f"session folder (created if missing; default {DEFAULT_SESSION})")
+    p.add_argument("--recording", help="recording folder (only when creating the session)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
+    p.add_argument("--analyst", default="", help="analyst name for every browser (otherwise each one is asked)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if not is_loopback(args.host):
+        print(f"annotator: WARNING: listening on {args.host}, not localhost. The app has NO authentication: "
+              "anyone who can reach this address can read and change the session. Put it behind an "
+              "authenticating reverse proxy.", file=sys.stderr)
+    try:
+        app = start(args.session, args.recording, args.host, args.port, args.analyst.strip())
+    except InputError as exc:
+        print(f"annotator: error: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    c = app.ws.session.counts()
+    print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
+          f"recording {app.ws.recording.path}")
+    print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+        print("annotator: stopped; every change is saved.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

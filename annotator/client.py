@@ -1,0 +1,434 @@
+"""One browser tab: its frame view, its panel, its frame pump and player, and what its analyst does.
+
+Every action that writes goes: status "Saving…" -> `Workspace` (which commits through `geoloc.session`) -> status
+"All changes saved" (or "NOT SAVED" with the reason), so the status line never claims more than is on disk.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import viser
+
+from annotator import jpeg, overlays
+from annotator.frame_view import FrameGeometry, FrameView
+from annotator.panel import Panel
+from annotator.player import FramePump, Player
+from annotator.state import ClientState
+from annotator.workspace import Workspace
+from geoloc.errors import InputError
+
+LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
+
+
+class ClientSession:
+    def __init__(self, ws: Workspace, client: viser.ClientHandle, ask_name: bool = True):
+        self.ws = ws
+        self.client = client
+        first_cam = next(iter(ws.cameras))
+        self.state = ClientState(client.client_id, camera=first_cam)
+        self._ask_name = ask_name
+        self.started = threading.Event()  # set when start() is done (the first frame queued, the name asked)
+        self._closed = False
+        self._lock = threading.RLock()
+        self._pending: dict[str, str] = {}  # typed text not yet saved (saved 0.8 s after the last key)
+        self._pending_target: int | None = None
+        self._pending_timer: threading.Timer | None = None
+        self._busy = 0  # callbacks in flight (App.stop waits for them before closing the store)
+        self._idle = threading.Condition()
+        model = ws.rig.camera(first_cam).model
+        self.geom = FrameGeometry(model.width, model.height)
+        data, _ = self._frame_bytes(first_cam, 0, full=True)
+        self.view = FrameView(client, self.geom, data, self.on_pixel)
+        self.panel = Panel(self)
+        self.pump = FramePump(self._render, name=f"frames-{client.client_id}")
+        self.player = Player(ws.cameras[first_cam].t_us, self._play_frame, self._play_end)
+        client.camera.on_update(lambda cam: self.view.maybe_refit())
+
+    # -- start-up ----------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.view.fit()
+        self.panel.set_status("saved")
+        self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
+        self.refresh()
+        self.pump.request(0, full=True)
+        name = self.ws.default_analyst
+        if not name and self._ask_name:
+            try:
+                name = (self.client.local_storage.get_item(LOCAL_STORAGE_KEY, timeout=3.0) or "").strip()
+            except (RuntimeError, TimeoutError, AttributeError):
+                name = ""
+        if name:
+            self.set_analyst(name, remember=False)
+        else:
+            self.panel.set_analyst("")
+            if self._ask_name:
+                self.ask_name()
+        self.started.set()
+
+    def ask_name(self) -> None:
+        gui = self.client.gui
+        with gui.add_modal("Who is annotating?") as modal:
+            gui.add_markdown("Your name is stored with every click and change you make in this session "
+                             "(remembered in this browser).")
+            box = gui.add_text("Your name", self.state.analyst)
+            ok = gui.add_button("Start annotating")
+
+            @ok.on_click
+            def _(event) -> None:
+                name = box.value.strip()
+                if not name:
+                    return
+                self.set_analyst(name)
+                modal.close()
+
+    def set_analyst(self, name: str, remember: bool = True) -> None:
+        name = name.strip()[:80]
+        self.state.analyst = name
+        self.panel.set_analyst(name)
+        if remember:
+            try:
+                self.client.local_storage.set_item(LOCAL_STORAGE_KEY, name)
+            except AttributeError:
+                pass
+        self.panel.set_message(f"Welcome, {name}. Click the base of a sign or marker (where it meets the ground).",
+                               "info")
+
+    def close(self) -> None:
+        self.flush_text()  # typed text is saved, not lost
+        self._closed = True
+        self.player.stop()
+        self.pump.stop()
+
+    def _enter(self) -> bool:
+        with self._idle:
+            if self._closed:
+                return False
+            self._busy += 1
+            return True
+
+    def _leave(self) -> None:
+        with self._idle:
+            self._busy -= 1
+            self._idle.notify_all()
+
+    def wait_idle(self, timeout: float = 5.0) -> bool:
+        """Wait until no callback of this tab is running (and the frame pump is idle)."""
+        end = time.monotonic() + timeout
+        with self._idle:
+            while self._busy:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._idle.wait(left)
+        return self.pump.wait_idle(max(end - time.monotonic(), 0.0), include_settle=False)
+
+    # -- frames -------------------------------------------------------------------------------------------
+    def _frame_bytes(self, camera: str, frame: int, full: bool) -> tuple[bytes, bool]:
+        data = self.ws.frame_jpeg(camera, frame)
+        if data is None:
+            return jpeg.placeholder_jpeg(f"Frame {frame} of {camera}\ncannot be read"), False
+        if not full:
+            small = jpeg.reduced_jpeg(data)
+            if small is None:  # undecodable after all
+                return jpeg.placeholder_jpeg(f"Frame {frame} of {camera}\ncannot be decoded"), False
+            return small, True
+        return data, True
+
+    def _render(self, frame: int, full: bool) -> None:
+        if self._closed:
+            return
+        t0 = time.perf_counter()
+        st = self.state
+        with st.lock:
+            cam = st.camera
+            frame = max(0, min(int(frame), self.ws.cameras[cam].n_frames - 1))
+            st.frame = frame
+        data, readable = self._frame_bytes(cam, frame, full)
+        if readable and full and frame in self.ws.cameras[cam].unreadable:
+            readable = False
+        st.frame_readable = readable
+        self.view.show(data)
+        self.redraw_overlays()
+        info = self.ws.frame_info(cam, frame)
+        info["readable"] = readable
+        self.panel.set_frame(info, self.ws.cameras[cam].n_frames)
+        if not readable:
+            why = self.ws.frame_problem(cam, frame)
+            self.panel.set_message(f"Frame {frame} cannot be read ({why}); the app works on, step to another "
+                                   "frame.", "error")
+        self.ws.stats.add("frame_full" if full else "frame_reduced", time.perf_counter() - t0)
+
+    def redraw_overlays(self) -> None:
+        t0 = time.perf_counter()
+        layers = overlays.compute(self.ws, self.state) if self.state.frame_readable else []
+        self.view.draw(layers)
+        self.ws.stats.add("overlays", time.perf_counter() - t0)
+
+    def goto(self, frame: int, full: bool = True, from_slider: bool = False) -> None:
+        """Show `frame`: reduced size first when the slider is being dragged (the full frame follows when it
+        stops), full size otherwise."""
+        self.pump.request(frame, full=full and not from_slider)
+
+    def step(self, frames: int = 0, seconds: float = 0.0) -> None:
+        st = self.state
+        if seconds:
+            target = self.ws.step_frames(st.camera, st.frame, seconds)
+        else:
+            target = st.frame + frames
+        target = max(0, min(target, self.ws.cameras[st.camera].n_frames - 1))
+        self.pump.request(target, full=True)
+
+    def step_button(self, label: str) -> None:
+        {"−1 s": lambda: self.step(seconds=-1.0), "−1": lambda: self.step(-1), "+1": lambda: self.step(1),
+         "+1 s": lambda: self.step(seconds=1.0)}.get(label, lambda: None)()
+
+    def next_frame(self):
+        self.step(1)
+
+    def prev_frame(self):
+        self.step(-1)
+
+    def next_second(self):
+        self.step(seconds=1.0)
+
+    def prev_second(self):
+        self.step(seconds=-1.0)
+
+    def set_camera(self, name: str) -> None:
+        if name not in self.ws.cameras or name == self.state.camera:
+            return
+        was_playing = self.player.playing
+        self.player.stop()
+        st = self.state
+        with st.lock:
+            t = self.ws.frame_t_us(st.camera, st.frame)
+            st.camera = name
+            st.frame = self.ws.frame_at_time(name, t)
+        model = self.ws.rig.camera(name).model
+        self.geom = FrameGeometry(model.width, model.height)
+        self.view.set_geometry(self.geom)
+        self.player = Player(self.ws.cameras[name].t_us, self._play_frame, self._play_end)
+        if self.panel.camera.value != name:
+            self.panel.camera.value = name
+        self.pump.request(st.frame, full=True)
+        if was_playing:
+            self.player.start(st.frame)
+
+    def fit(self) -> None:
+        self.view.fit()
+
+    # -- playback -----------------------------------------------------------------------------------------
+    def toggle_play(self) -> None:
+        if self.player.playing:
+            self.player.stop()
+            self.state.playing = False
+            self.panel.set_playing(False)
+            self.pump.request(self.state.frame, full=True)
+        else:
+            self.state.playing = True
+            self.panel.set_playing(True)
+            self.player.start(self.state.frame)
+
+    def _play_frame(self, i: int) -> None:
+        self.pump.request(i, full=False)
+
+    def _play_end(self) -> None:
+        self.state.playing = False
+        self.panel.set_playing(False)
+
+    # -- writing -------------------------------------------------------------------------------------------
+    def _write(self, fn, ok_kind: str = "ok"):
+        """Run a writing action with the status line telling the truth; InputErrors become messages."""
+        if not self._enter():
+            return None
+        try:
+            return self._write_inner(fn, ok_kind)
+        finally:
+            self._leave()
+
+    def _write_inner(self, fn, ok_kind: str):
+        self.panel.set_status("saving")
+        try:
+            out = fn()
+        except InputError as exc:
+            self.panel.set_status("saved")
+            self.panel.set_message(exc.problem if exc.problem else str(exc), "refused")
+            return None
+        except Exception as exc:  # sqlite errors, disk full, ...: say so loudly
+            self.panel.set_status("error", f"{type(exc).__name__}: {exc}")
+            self.panel.set_message(f"The last change was NOT saved: {exc}", "error")
+            raise
+        self.panel.set_status("saved")
+        if isinstance(out, str) and out:
+            self.panel.set_message(out, ok_kind)
+        return out
+
+    def on_pixel(self, u: float, v: float, t0: float | None = None) -> None:
+        """A click on the frame at DriveWorks pixel (u, v)."""
+        if not self._enter():
+            return
+        try:
+            self._on_pixel(u, v, t0)
+        finally:
+            self._leave()
+
+    def _on_pixel(self, u: float, v: float, t0: float | None) -> None:
+        t0 = time.perf_counter() if t0 is None else t0
+        if self._pending:
+            self.flush_text()
+        res = None
+
+        def fn():
+            nonlocal res
+            res = self.ws.click(self.state, u, v)
+            return None
+
+        self.panel.set_status("saving")
+        try:
+            fn()
+        except InputError as exc:
+            self.panel.set_status("saved")
+            self.panel.set_message(exc.problem, "refused")
+            return
+        except Exception as exc:
+            self.panel.set_status("error", f"{type(exc).__name__}: {exc}")
+            self.panel.set_message(f"The click was NOT saved: {exc}", "error")
+            raise
+        if not res.ok:
+            self.panel.set_status("saved")
+            self.panel.set_message(res.message, "refused")
+            try:
+                self.client.add_notification("Click not stored", res.message, auto_close_seconds=4.0,
+                                             color="red")
+            except (AttributeError, TypeError):
+                pass
+            self.ws.stats.add("click_refused", time.perf_counter() - t0)
+            return
+        with self.client.atomic():
+            self.redraw_overlays()
+            self.panel.set_status("saved")
+            self.panel.set_message(res.message, "ok")
+            self.panel.refresh_objects()
+        self.state.seen_version = self.ws.version
+        self.ws.stats.add("click", time.perf_counter() - t0)
+
+    def edit(self, **fields) -> None:
+        self.flush_text()
+        out = self._write(lambda: self.ws.edit_object(self.state, **fields))
+        if out is not None:
+            self.refresh()
+
+    TYPING_SETTLE_S = 0.8
+
+    def edit_text(self, field: str, value: str) -> None:
+        """Typing in a text field: saved once the analyst stops typing (one audit entry, not one per key)."""
+        with self._lock:
+            if self._pending and self._pending_target != self.state.selected:
+                self._flush_locked()
+            self._pending[field] = value
+            self._pending_target = self.state.selected
+            if self._pending_timer is not None:
+                self._pending_timer.cancel()
+            self._pending_timer = threading.Timer(self.TYPING_SETTLE_S, self.flush_text)
+            self._pending_timer.daemon = True
+            self._pending_timer.start()
+        if self.state.selected is not None:
+            self.panel.set_status("typing")
+
+    def flush_text(self) -> None:
+        with self._lock:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        if self._pending_timer is not None:
+            self._pending_timer.cancel()
+            self._pending_timer = None
+        pending, target = self._pending, self._pending_target
+        self._pending = {}
+        if not pending:
+            return
+        out = self._write(lambda: self.ws.edit_object(self.state, target, **pending))
+        if out is not None:
+            self.refresh()
+
+    def new_object(self) -> None:
+        self.flush_text()
+        self.state.selected = None
+        self.state.selected_obs = None
+        self.panel.set_message("The next click starts a new object (set its kind and sign code first if you like).")
+        self.refresh()
+
+    def select(self, object_id: int | None, jump: bool = False) -> None:
+        self.flush_text()
+        st = self.state
+        if object_id is not None and (object_id not in self.ws.session.objects
+                                      or self.ws.session.objects[object_id].deleted):
+            object_id = None
+        st.selected = object_id
+        st.selected_obs = None
+        self.refresh()
+        if jump and object_id is not None:
+            self.jump_best()
+        else:
+            self.redraw_overlays()
+
+    def jump_best(self) -> None:
+        if self.state.selected is None:
+            self.panel.set_message("Select an object first.", "refused")
+            return
+        best = self.ws.best_frame(self.state.selected)
+        if best is None:
+            self.panel.set_message(f"#{self.state.selected} has no usable observation yet.", "info")
+            self.redraw_overlays()
+            return
+        cam, frame = best
+        if cam != self.state.camera:
+            self.set_camera(cam)
+        self.pump.request(frame, full=True)
+        self.panel.set_message(f"#{self.state.selected}: its most precise observation is frame {frame} of {cam}.")
+
+    def choose_observation(self, obs_id: int | None) -> None:
+        self.state.selected_obs = obs_id
+
+    def delete_observation(self) -> None:
+        self.flush_text()
+        if self._write(lambda: self.ws.delete_observation(self.state)) is not None:
+            self.refresh()
+
+    def delete_object(self) -> None:
+        self.flush_text()
+        if self._write(lambda: self.ws.delete_object(self.state)) is not None:
+            self.refresh()
+
+    def undo(self, redo: bool = False) -> None:
+        self.flush_text()
+        if self._write(lambda: self.ws.undo(self.state, redo=redo)) is not None:
+            self.refresh()
+
+    def redo(self) -> None:
+        self.undo(redo=True)
+
+    def set_overlay(self, key: str, on: bool) -> None:
+        self.state.overlays[key] = bool(on)
+        self.redraw_overlays()
+
+    def apply_settings(self, mode: str, latency_ms: float) -> None:
+        if not self.state.analyst:
+            self.panel.set_message("Enter your name first.", "refused")
+            return
+        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms)) is not None:
+            self.refresh()
+
+    # -- refresh ------------------------------------------------------------------------------------------
+    def refresh(self) -> None:
+        """Lists, fields, status and overlays from the shared state (after anyone's change)."""
+        if self._closed:
+            return
+        with self.client.atomic():
+            self.state.seen_version = self.ws.version
+            self.panel.refresh_objects()
+            self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
+            self.panel.set_status("saved")
+            self.redraw_overlays()

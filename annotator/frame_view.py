@@ -1,0 +1,228 @@
+"""The frame in the 3D canvas: one image node per client, click -> exact pixel, fitting the view, overlays.
+
+The frame is a textured plane `/frame` at the origin, `render_width x render_height` scene units (the image size
+in pixels / `SCALE`), its local +x = image right and +y = image down. The camera looks at it from -z with
+up = -y, so the image appears upright and fills the canvas (`fit_view`); wheel zoom and pan work, and a no-op
+left-drag handler on the node stops dragging from orbiting the view away.
+
+Pixels: a click's ray is intersected with the plane (local z = 0), giving continuous image coordinates in which
+the top-left pixel spans [0, 1); the DriveWorks pixel (centres at integers, top-left corner at (-0.5, -0.5)) is
+that minus 0.5. Overlays are children of the image node, in the same local coordinates, slightly in front.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+
+from annotator import jpeg
+from annotator.overlays import Layer
+
+SCALE = 1000.0  # image pixels per scene unit
+OVERLAY_Z = -0.002  # overlays float just in front of the frame (the camera is on the -z side)
+VIEW_DISTANCE = 2.0
+NODE = "/frame"
+# label side -> (x offset sign, y offset sign, label anchor); image y grows downwards
+LABEL_SIDES = {"upper-right": (1, -1, "bottom-left"), "lower-right": (1, 1, "top-left"),
+               "upper-left": (-1, -1, "bottom-right"), "lower-left": (-1, 1, "top-right"),
+               "centre": (0, 0, "center-center")}
+
+
+class FrameGeometry:
+    """Pixel <-> node-local coordinates for a W x H image."""
+
+    def __init__(self, width: int, height: int):
+        self.width = int(width)
+        self.height = int(height)
+        self.rw = self.width / SCALE
+        self.rh = self.height / SCALE
+
+    def local(self, uv_px) -> np.ndarray:
+        """DriveWorks pixels (N,2) -> node-local points (N,3) on the overlay plane."""
+        uv = np.asarray(uv_px, dtype=float).reshape(-1, 2)
+        x = (uv[:, 0] + 0.5) / self.width * self.rw - self.rw / 2
+        y = (uv[:, 1] + 0.5) / self.height * self.rh - self.rh / 2
+        return np.stack([x, y, np.full(len(uv), OVERLAY_Z)], axis=1)
+
+    def px_to_scene(self, px: float) -> float:
+        return px * self.rw / self.width
+
+
+def pixel_from_ray(ray_origin, ray_direction, wxyz, position, geom: FrameGeometry) -> tuple[float, float] | None:
+    """DriveWorks pixel (u, v) where a world ray meets the image plane of a node at pose (wxyz, position); None
+    when the ray is parallel to or points away from the plane. Not clipped to the image."""
+    R = vtf.SO3(np.asarray(wxyz, dtype=float)).as_matrix()
+    o = R.T @ (np.asarray(ray_origin, dtype=float) - np.asarray(position, dtype=float))
+    d = R.T @ np.asarray(ray_direction, dtype=float)
+    if abs(d[2]) < 1e-12:
+        return None
+    s = -o[2] / d[2]
+    if s <= 0:
+        return None
+    x, y = o[0] + s * d[0], o[1] + s * d[1]
+    u_cont = (x / geom.rw + 0.5) * geom.width  # top-left pixel spans [0, 1)
+    v_cont = (y / geom.rh + 0.5) * geom.height
+    return float(u_cont - 0.5), float(v_cont - 0.5)
+
+
+def fit_fov(geom: FrameGeometry, aspect: float, distance: float = VIEW_DISTANCE) -> float:
+    """Vertical field of view that shows the whole frame in a canvas of `aspect` (width / height)."""
+    half = max(geom.rh / 2, geom.rw / 2 / max(aspect, 1e-3))
+    return 2 * math.atan(half * 1.01 / distance)
+
+
+def fit_view(client: viser.ClientHandle, geom: FrameGeometry) -> None:
+    aspect = client.camera.aspect if client.camera.aspect else 16 / 9
+    with client.atomic():
+        client.camera.up_direction = (0.0, -1.0, 0.0)
+        client.camera.position = (0.0, 0.0, -VIEW_DISTANCE)
+        client.camera.look_at = (0.0, 0.0, 0.0)
+        client.camera.fov = fit_fov(geom, aspect)
+
+
+class FrameView:
+    """One client's frame node and overlays. `on_pixel(u, v)` is called for clicks on the frame."""
+
+    def __init__(self, client: viser.ClientHandle, geom: FrameGeometry, first_jpeg: bytes, on_pixel):
+        self.client = client
+        self.scene = client.scene
+        self.geom = geom
+        self.on_pixel = on_pixel
+        self.lock = threading.RLock()
+        self.mode = ""
+        self._nodes: dict = {}  # overlay node name -> handle
+        self._kinds: dict[str, str] = {}
+        self.fitted_aspect = 0.0
+        self.image = jpeg.add_jpeg_image(self.scene, NODE, first_jpeg, geom.rw, geom.rh, cast_shadow=False,
+                                         receive_shadow=False)
+        self.image.on_click(self.handle_click)
+        self.image.on_drag("left")(self._no_orbit)
+
+    @staticmethod
+    def _no_orbit(event) -> None:
+        """Dragging on the frame does nothing (so it never orbits the view away from the frame)."""
+
+    def handle_click(self, event) -> None:
+        t0 = time.perf_counter()
+        px = pixel_from_ray(event.ray_origin, event.ray_direction, self.image.wxyz, self.image.position, self.geom)
+        if px is None:
+            return
+        self.on_pixel(px[0], px[1], t0)
+
+    def set_geometry(self, geom: FrameGeometry) -> None:
+        if (geom.width, geom.height) != (self.geom.width, self.geom.height):
+            self.geom = geom
+            self.image.render_width = geom.rw
+            self.image.render_height = geom.rh
+
+    def show(self, data: bytes) -> None:
+        with self.lock:
+            self.mode = jpeg.set_jpeg(self.image, data)
+
+    def maybe_refit(self) -> bool:
+        """Fit the view when the canvas aspect changed (the panel docks after connect)."""
+        aspect = self.client.camera.aspect
+        if aspect and abs(aspect - self.fitted_aspect) / aspect > 0.01:
+            self.fitted_aspect = aspect
+            fit_view(self.client, self.geom)
+            return True
+        return False
+
+    def fit(self) -> None:
+        self.fitted_aspect = self.client.camera.aspect or 0.0
+        fit_view(self.client, self.geom)
+
+    # -- overlays --------------------------------------------------------------------------------------
+    def clear_overlays(self) -> None:
+        with self.lock:
+            for h in self._nodes.values():
+                try:
+                    h.remove()
+                except (RuntimeError, KeyError):
+                    pass
+            self._nodes = {}
+
+    def _wanted(self, layers: list[Layer]) -> dict[str, tuple]:
+        """node name -> (kind, data) for the layers, in node-local coordinates."""
+        g = self.geom
+        out: dict[str, tuple] = {}
+        for L in layers:
+            base = f"{NODE}/ov_{L.name}"
+            color = np.array(L.color, dtype=np.uint8)
+            pts = np.asarray(L.points, float).reshape(-1, 2)
+            if len(pts) and L.marker == "dot":
+                out[f"{base}/pts"] = ("points", g.local(pts).astype(np.float32), color, g.px_to_scene(L.size_px))
+            elif len(pts) and L.marker in ("cross", "ring"):
+                out[f"{base}/marks"] = ("lines", self._marker_segments(pts, L).astype(np.float32), color)
+            segs = np.asarray(L.segments, float).reshape(-1, 2, 2)
+            if len(segs):
+                out[f"{base}/lines"] = ("lines", g.local(segs.reshape(-1, 2)).reshape(-1, 2, 3).astype(np.float32),
+                                        color)
+            sx, sy, anchor = LABEL_SIDES.get(L.label_side, LABEL_SIDES["upper-right"])
+            for i, text in enumerate(L.labels[: len(pts)]):
+                if text:
+                    pos = g.local(pts[i] + np.array([sx * L.size_px * 0.6, sy * L.size_px * 0.6]))[0]
+                    out[f"{base}/label{i}"] = ("label", text, pos, anchor)
+        return out
+
+    def draw(self, layers: list[Layer]) -> int:
+        """Make the overlays show `layers`, touching only what changed (updates are far cheaper for the
+        browser than new nodes). Returns the number of overlay nodes."""
+        wanted = self._wanted(layers)
+        with self.lock, self.client.atomic():
+            for name in [n for n in self._nodes if n not in wanted or self._kinds.get(n) != wanted[n][0]]:
+                try:
+                    self._nodes.pop(name).remove()
+                except (RuntimeError, KeyError):
+                    pass
+            for name, (kind, *data) in wanted.items():
+                h = self._nodes.get(name)
+                if kind == "points":
+                    pts, color, size = data
+                    if h is None:
+                        h = self.scene.add_point_cloud(name, pts, color, point_size=size, point_shape="circle",
+                                                       point_shading="flat", precision="float32")
+                    else:
+                        if h.points.shape != pts.shape or not np.array_equal(h.points, pts):
+                            h.colors = color
+                            h.points = pts
+                elif kind == "lines":
+                    segs, color = data
+                    colors = np.broadcast_to(color, segs.shape).copy()
+                    if h is None:
+                        h = self.scene.add_line_segments(name, segs, colors, thickness=2.0, thickness_units="screen")
+                    elif h.points.shape != segs.shape or not np.array_equal(h.points, segs):
+                        h.points = segs
+                        h.colors = colors
+                else:
+                    text, pos, anchor = data
+                    if h is None:
+                        h = self.scene.add_label(name, text, position=pos, anchor=anchor, font_screen_scale=0.9)
+                    else:
+                        if h.text != text:
+                            h.text = text
+                        if not np.allclose(h.position, pos):
+                            h.position = pos
+                self._nodes[name] = h
+                self._kinds[name] = kind
+            for name in list(self._kinds):
+                if name not in self._nodes:
+                    del self._kinds[name]
+        return len(self._nodes)
+
+    def _marker_segments(self, pts: np.ndarray, L: Layer) -> np.ndarray:
+        g = self.geom
+        r = L.size_px / 2
+        if L.marker == "cross":
+            offs = [((-r, 0), (r, 0)), ((0, -r), (0, r))]
+        else:  # ring: 16-gon
+            a = np.linspace(0, 2 * np.pi, 17)
+            offs = [((r * np.cos(a[i]), r * np.sin(a[i])), (r * np.cos(a[i + 1]), r * np.sin(a[i + 1])))
+                    for i in range(16)]
+        segs = np.array([[p + np.array(s0), p + np.array(s1)] for p in pts for s0, s1 in offs])
+        return g.local(segs.reshape(-1, 2)).reshape(-1, 2, 3)

@@ -1,0 +1,213 @@
+"""What to draw on top of a frame, in image pixels: computed through `geoloc.project.world_to_pixel`.
+
+Each layer is a set of pixel points (with optional labels) and pixel line segments, in the DriveWorks
+convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (CPOS truth,
+NVDB signs, fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above
+the local ground) and projected through the camera model at the frame's pose, so a misplaced NVDB sign visibly
+stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are drawn.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from annotator.state import ClientState
+from annotator.text import plain
+from geoloc import geodesy
+from geoloc import status as st
+from geoloc.locate import ellipse_axes
+from geoloc.project import world_to_pixel
+
+NEAR_M = 30.0
+RINGS_M = (5.0, 10.0, 15.0)
+ELLIPSE_K = 2.4477  # 95 % of a 2-D normal
+COLORS = {
+    "obs_here": (255, 220, 0),  # this frame's clicks of the selected object
+    "obs_other": (255, 170, 60),  # the selected object's clicks in other frames, projected
+    "fused_sel": (255, 60, 200),
+    "estimates": (200, 90, 255),
+    "truth": (40, 230, 90),
+    "nvdb": (40, 170, 255),
+    "ellipse": (255, 60, 200),
+    "rings": (230, 230, 230),
+}
+LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: distance, ±1σ)"),
+          ("obs_other", "●", "its clicks in other frames, projected here"),
+          ("fused_sel", "○", "the selected object's fused position"), ("ellipse", "◯", "its 95 % uncertainty ellipse"),
+          ("estimates", "●", "other objects' fused positions"), ("truth", "+", "CPOS truth"),
+          ("nvdb", "●", "NVDB sign point"), ("rings", "—", "ground distance 5 / 10 / 15 m")]
+
+
+def legend_markdown() -> str:
+    """The legend, each symbol in its overlay colour (our own static HTML: nothing from users in it)."""
+    lines = []
+    for key, sym, text in LEGEND:
+        r, g, b = COLORS[key]
+        lines.append(f'<span style="color:#{r:02x}{g:02x}{b:02x};font-weight:bold">{sym}</span> {text}')
+    return "  \n".join(lines)
+
+
+@dataclass
+class Layer:
+    name: str
+    color: tuple[int, int, int]
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    labels: list[str] = field(default_factory=list)
+    segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    marker: str = "dot"  # dot | cross | ring
+    size_px: float = 10.0
+    label_side: str = "upper-right"  # where labels go, so labels of different layers at one spot do not collide
+
+
+class _Batch:
+    """All ground points of one frame's overlays, projected with ONE `world_to_pixel` call."""
+
+    def __init__(self, ws, camera, t_us):
+        self.ws, self.camera, self.t_us = ws, camera, t_us
+        self._lat: list[np.ndarray] = []
+        self._lon: list[np.ndarray] = []
+        self._n = 0
+        self.uv = self.status = self.rng = None
+
+    def add(self, lat, lon) -> slice:
+        lat = np.atleast_1d(np.asarray(lat, float))
+        lon = np.atleast_1d(np.asarray(lon, float))
+        sl = slice(self._n, self._n + lat.size)
+        self._lat.append(lat)
+        self._lon.append(lon)
+        self._n += lat.size
+        return sl
+
+    def add_offsets(self, lat0, lon0, east, north) -> slice:
+        lat, lon = geodesy.destination_local(np.broadcast_to(lat0, np.shape(east)),
+                                             np.broadcast_to(lon0, np.shape(east)), east, north)
+        return self.add(lat, lon)
+
+    def run(self) -> None:
+        if self._n == 0:
+            self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
+            return
+        lat, lon = np.concatenate(self._lat), np.concatenate(self._lon)
+        self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.camera, self.ws.track, self.t_us, lat, lon,
+                                                        0.0, self.ws.latency_ms)
+
+    def points(self, sl: slice, near=NEAR_M):
+        """(uv, ok): ok = in the image, finite, within `near` metres of the camera."""
+        uv = self.uv[sl]
+        ok = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1) & (self.rng[sl] <= near)
+        return uv, ok
+
+    def closed_polyline(self, sl: slice) -> np.ndarray:
+        """Segments between consecutive (closed) points that are both in the image."""
+        uv = self.uv[sl]
+        good = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1)
+        a = np.arange(len(uv))
+        b = (a + 1) % len(uv)
+        keep = good[a] & good[b]
+        return np.stack([uv[a[keep]], uv[b[keep]]], axis=1)
+
+
+def ellipse_offsets(cov, k=ELLIPSE_K, n=48) -> tuple[np.ndarray, np.ndarray]:
+    """East/north offsets (m) of the k-sigma ellipse of a 2x2 ENU covariance (cov_ee, cov_en, cov_nn)."""
+    major, minor, az = ellipse_axes(*[np.float64(c) for c in cov])
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    a, b = np.radians(az), np.radians(az + 90.0)
+    east = k * (major * np.cos(th) * np.sin(a) + minor * np.sin(th) * np.sin(b))
+    north = k * (major * np.cos(th) * np.cos(a) + minor * np.sin(th) * np.cos(b))
+    return east, north
+
+
+def compute(ws, state: ClientState) -> list[Layer]:
+    """All enabled layers for `state`'s current camera and frame."""
+    cam, frame = state.camera, state.frame
+    t_us = ws.frame_t_us(cam, frame)
+    on = state.overlays
+    sel = state.selected if state.selected in ws.session.objects and not ws.session.objects[state.selected].deleted \
+        else None
+    B = _Batch(ws, cam, t_us)
+    pose = ws.track.pose_at(np.array([t_us]), ws.latency_ms)
+    have_pose = pose.status[0] == st.OK
+
+    # -- phase 1: every ground point to project -------------------------------------------------------
+    rings = []
+    if on.get("rings") and have_pose:
+        th = np.radians(np.arange(0, 360, 3.0))
+        rings = [(r, B.add_offsets(pose.lat_deg[0], pose.lon_deg[0], r * np.sin(th), r * np.cos(th)))
+                 for r in RINGS_M]
+    truth_sl = B.add(ws.truth["lat"], ws.truth["lon"]) if on.get("truth") and ws.truth is not None else None
+    nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
+    others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
+    others_sl = B.add([f.lat for f in others], [f.lon for f in others]) if others else None
+    other_ell = []
+    if others and on.get("ellipse") and sel is None and have_pose:
+        e, n = geodesy.enu_from_latlon(pose.lat_deg[0], pose.lon_deg[0], np.array([f.lat for f in others]),
+                                       np.array([f.lon for f in others]))
+        for f, d in zip(others, np.hypot(e, n), strict=True):
+            if d <= NEAR_M + 5:
+                other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_offsets(f.cov)))
+    f_sel = ws.fused.get(sel) if sel is not None else None
+    here, other_obs = [], []
+    other_sl = fused_sl = ell_sl = None
+    if sel is not None and on.get("observations"):
+        obs = ws.session.observations_of(sel)
+        here = [o for o in obs if o.camera == cam and o.frame == frame]
+        other_obs = [o for o in obs if not (o.camera == cam and o.frame == frame) and o.status == "ok"]
+        if other_obs:
+            other_sl = B.add([o.lat for o in other_obs], [o.lon for o in other_obs])
+        if f_sel is not None:
+            fused_sl = B.add(f_sel.lat, f_sel.lon)
+    if sel is not None and on.get("ellipse") and f_sel is not None:
+        ell_sl = B.add_offsets(f_sel.lat, f_sel.lon, *ellipse_offsets(f_sel.cov))
+    B.run()
+
+    # -- phase 2: layers --------------------------------------------------------------------------------
+    layers: list[Layer] = []
+    if rings:
+        width = ws.rig.camera(cam).model.width
+        segs, pts, labels = [], [], []
+        for r, sl in rings:
+            sg = B.closed_polyline(sl)
+            if len(sg):
+                segs.append(sg)
+                pts.append(sg[np.argmin(np.abs(sg[:, 0, 0] - width / 2)), 0])  # label where it crosses the middle
+                labels.append(f"{r:g} m")
+        layers.append(Layer("rings", COLORS["rings"], np.array(pts).reshape(-1, 2), labels,
+                            np.concatenate(segs) if segs else np.zeros((0, 2, 2)), marker="none",
+                            label_side="centre"))
+    if truth_sl is not None:
+        uv, ok = B.points(truth_sl)
+        ids = ws.truth["object_id"].to_numpy()
+        layers.append(Layer("truth", COLORS["truth"], uv[ok], [f"truth {plain(i, 20)}" for i in ids[ok]],
+                            marker="cross", size_px=14, label_side="upper-left"))
+    if nvdb_sl is not None:
+        uv, ok = B.points(nvdb_sl)
+        labels = [f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
+                  for c, g in zip(ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok], strict=True)]
+        layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
+                            label_side="lower-left"))
+    if others_sl is not None:
+        uv, ok = B.points(others_sl)
+        labels = [f"#{f.object_id} {plain(ws.session.objects[f.object_id].sign_code, 12)}".strip()
+                  for f, good in zip(others, ok, strict=True) if good]
+        layers.append(Layer("estimates", COLORS["estimates"], uv[ok], labels, marker="dot", size_px=9))
+        if other_ell:
+            segs = [B.closed_polyline(sl) for sl in other_ell]
+            layers.append(Layer("ellipses", COLORS["ellipse"], segments=np.concatenate(segs), marker="none"))
+    if here:
+        layers.append(Layer(
+            "obs_here", COLORS["obs_here"], np.array([[o.u, o.v] for o in here]),
+            [f"{o.distance_m:.1f} m, ±{o.sigma_m:.2f} m" if o.status == "ok" else "?" for o in here],
+            marker="cross", size_px=16))
+    if other_sl is not None:
+        uv, ok = B.points(other_sl, near=200.0)
+        layers.append(Layer("obs_other", COLORS["obs_other"], uv[ok], [], marker="dot", size_px=5))
+    if fused_sl is not None:
+        uv, ok = B.points(fused_sl, near=200.0)
+        layers.append(Layer("fused_sel", COLORS["fused_sel"], uv[ok],
+                            [f"#{sel} fused ±{f_sel.sigma_m:.2f} m ({f_sel.n_obs} obs)"] if ok.any() else [],
+                            marker="ring", size_px=20, label_side="lower-right"))
+    if ell_sl is not None:
+        layers.append(Layer("ellipse", COLORS["ellipse"], segments=B.closed_polyline(ell_sl), marker="none"))
+    return layers

@@ -1,0 +1,270 @@
+"""The control panel of one client: every GUI control, wired to `annotator.client.ClientSession`.
+
+All text from people or files is escaped with `annotator.text.md` before it reaches markdown. Callbacks ignore
+events without a client: viser fires `on_update` with `client=None` when the server itself sets a value.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from annotator import overlays as ov
+from annotator.state import OVERLAYS
+from annotator.text import NO_CODE, OTHER_CODE, code_from_option, code_options, fmt_m, md, option_for_code, plain
+from geoloc.session import KINDS, MODES
+
+NEW_OBJECT = "(new object: the next click starts one)"
+NO_OBS = "(no observation)"
+MAX_LIST = 30
+STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
+KEYS = [  # (label, hotkey, modifier, description, method)
+    ("Next frame", "arrowright", None, "→", "next_frame"),
+    ("Previous frame", "arrowleft", None, "←", "prev_frame"),
+    ("Forward 1 s", "arrowright", "shift", "Shift + →", "next_second"),
+    ("Back 1 s", "arrowleft", "shift", "Shift + ←", "prev_second"),
+    ("Play / pause", "space", None, "Space", "toggle_play"),
+    ("New object", "N", None, "N", "new_object"),
+    ("Delete observation", "delete", None, "Delete", "delete_observation"),
+    ("Undo my last change", "Z", "cmd/ctrl", "Ctrl/Cmd + Z", "undo"),
+    ("Redo", "Y", "cmd/ctrl", "Ctrl/Cmd + Y", "redo"),
+    ("Fit frame to view", "F", None, "F", "fit"),
+]
+
+
+def _id_from_option(text: str) -> int | None:
+    m = re.match(r"#(\d+)\b", text or "")
+    return int(m.group(1)) if m else None
+
+
+class Panel:
+    def __init__(self, cs):
+        self.cs = cs
+        gui = cs.client.gui
+        ws = cs.ws
+        self.gui = gui
+        gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
+        try:
+            gui.main_panel.dock_right()
+        except AttributeError:  # older viser: the panel floats
+            pass
+        gui.set_panel_label("geoloc annotator")
+
+        self.status = gui.add_markdown("**Starting…**")
+        self.who = gui.add_markdown("Analyst: *(not set)*")
+        self.msg = gui.add_markdown(md(f"Recording: {ws.recording.name}"))
+
+        with gui.add_folder("Navigate"):
+            cams = list(ws.cameras)
+            self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera)
+            n = ws.cameras[cs.state.camera].n_frames
+            self.slider = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0)
+            self.steps = gui.add_button_group("Step", STEP_BUTTONS)
+            self.play = gui.add_button("Play", icon=None)
+            self.frame_info = gui.add_markdown("")
+            self.fit = gui.add_button("Fit frame to view")
+
+        with gui.add_folder("Selected object"):
+            self.select = gui.add_dropdown("Selected", [NEW_OBJECT], initial_value=NEW_OBJECT)
+            self.editing = gui.add_markdown("")
+            self.kind = gui.add_dropdown("Kind", list(KINDS), initial_value="sign")
+            self.code = gui.add_dropdown("Sign code", code_options(), initial_value=NO_CODE)
+            self.code_text = gui.add_text("Code (free text)", "")
+            self.note = gui.add_text("Note", "")
+            self.new = gui.add_button("New object (N)")
+            self.jump = gui.add_button("Jump to best frame")
+            self.del_object = gui.add_button("Delete object", color="red")
+
+        with gui.add_folder("Observations and undo"):
+            self.obs = gui.add_dropdown("Observation", [NO_OBS], initial_value=NO_OBS)
+            self.del_obs = gui.add_button("Delete observation (Del)")
+            self.undo_redo = gui.add_button_group("My changes", ("Undo (Ctrl+Z)", "Redo (Ctrl+Y)"))
+
+        with gui.add_folder("All objects"):
+            self.table = gui.add_markdown("")
+
+        with gui.add_folder("Overlays", expand_by_default=False):
+            self.toggles = {}
+            for key, label in OVERLAYS.items():
+                self.toggles[key] = gui.add_checkbox(label, cs.state.overlays[key])
+            gui.add_markdown(ov.legend_markdown())
+
+        with gui.add_folder("Settings", expand_by_default=False):
+            self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.mode)
+            self.latency = gui.add_number("GNSS latency (ms)", float(ws.latency_ms), step=1.0)
+            self.apply = gui.add_button("Apply and recompute estimates")
+            gui.add_markdown("Changing these recomputes every estimate from the stored pixels (the pixels are "
+                             "never changed). Shared by all analysts of this session.")
+
+        with gui.add_folder("Keyboard", expand_by_default=False):
+            gui.add_markdown("\n".join(f"- **{md(k[3])}**: {md(k[0])}" for k in KEYS)
+                             + "\n- **Wheel**: zoom · **right-drag**: pan")
+            self.change_name = gui.add_button("Change analyst name")
+
+        problems = ws.recording.problems + ws.messages
+        if problems:
+            with gui.add_folder("Recording problems", expand_by_default=False):
+                gui.add_markdown("\n".join(f"- {md(p, 300)}" for p in problems[:30]))
+
+        self._wire()
+        self._commands()
+
+    # -- wiring -------------------------------------------------------------------------------------------
+    def _wire(self) -> None:
+        cs = self.cs
+
+        def from_client(fn):
+            def cb(event):
+                if event.client is None:
+                    return None
+                return fn(event)
+            return cb
+
+        self.camera.on_update(from_client(lambda e: cs.set_camera(self.camera.value)))
+        self.slider.on_update(from_client(lambda e: cs.goto(int(self.slider.value), full=False, from_slider=True)))
+        self.steps.on_click(from_client(lambda e: cs.step_button(self.steps.value)))
+        self.play.on_click(from_client(lambda e: cs.toggle_play()))
+        self.fit.on_click(from_client(lambda e: cs.fit()))
+        self.select.on_update(from_client(lambda e: cs.select(_id_from_option(self.select.value), jump=True)))
+        self.kind.on_update(from_client(lambda e: cs.edit(kind=self.kind.value)))
+        self.code.on_update(from_client(self._code_chosen))
+        self.code_text.on_update(from_client(lambda e: cs.edit_text("sign_code", self.code_text.value.strip())))
+        self.note.on_update(from_client(lambda e: cs.edit_text("note", self.note.value)))
+        self.new.on_click(from_client(lambda e: cs.new_object()))
+        self.jump.on_click(from_client(lambda e: cs.jump_best()))
+        self.del_object.on_click(from_client(lambda e: cs.delete_object()))
+        self.obs.on_update(from_client(lambda e: cs.choose_observation(_id_from_option(self.obs.value))))
+        self.del_obs.on_click(from_client(lambda e: cs.delete_observation()))
+        self.undo_redo.on_click(from_client(lambda e: cs.undo(redo=self.undo_redo.value.startswith("Redo"))))
+        for key, box in self.toggles.items():
+            box.on_update(from_client(lambda e, key=key, box=box: cs.set_overlay(key, box.value)))
+        self.apply.on_click(from_client(lambda e: cs.apply_settings(self.mode.value, self.latency.value)))
+        self.change_name.on_click(from_client(lambda e: cs.ask_name()))
+
+    def _code_chosen(self, event) -> None:
+        code = code_from_option(self.code.value)
+        if code is None:  # "other": the free-text field holds the code
+            return
+        self.code_text.value = code
+        self.cs.edit(sign_code=code)
+
+    def _commands(self) -> None:
+        self.commands = []
+        for label, key, mod, _desc, method in KEYS:
+            try:
+                h = self.gui.add_command(label, hotkey=key, modifier=mod)
+            except (ValueError, TypeError, AttributeError):
+                continue
+            h.on_trigger(lambda e, method=method: getattr(self.cs, method)())
+            self.commands.append(h)
+
+    # -- updates ------------------------------------------------------------------------------------------
+    def set_status(self, state: str, detail: str = "") -> None:
+        if state == "saving":
+            text = "**… Saving**"
+        elif state == "typing":
+            text = "**✎ Not saved yet**: your typing is saved when you stop (under a second)"
+        elif state == "error":
+            text = f"**✖ NOT SAVED**: {md(detail, 300)}"
+        else:
+            c = self.cs.ws.session.counts()
+            when = self.cs.ws.session.last_saved[11:19] or "—"
+            text = (f"**✔ All changes saved** (last {when} UTC) · {c['objects']} objects, "
+                    f"{c['observations']} observations")
+        self.status.content = text
+
+    def set_message(self, text: str, kind: str = "info") -> None:
+        icon = {"ok": "✔", "refused": "✖", "error": "✖"}.get(kind, "•")
+        self.msg.content = f"**{icon}** {md(text, 400)}"
+
+    def set_analyst(self, name: str) -> None:
+        self.who.content = f"Analyst: **{md(name, 80)}**" if name else "Analyst: *(not set: clicks are refused)*"
+
+    def set_frame(self, info: dict, n_frames: int) -> None:
+        if self.slider.max != max(n_frames - 1, 1):
+            self.slider.max = max(n_frames - 1, 1)
+        if int(self.slider.value) != info["frame"]:
+            self.slider.value = info["frame"]
+        kmh = info["speed_mps"] * 3.6
+        speed = f"{kmh:.1f} km/h" if np.isfinite(kmh) else "no GNSS"
+        bad = "" if info["readable"] else " · ✖ **unreadable frame**"
+        self.frame_info.content = (f"Frame **{info['frame']}** / {n_frames - 1} · t = **{info['t_rel_s']:.3f} s** "
+                                   f"({info['t_us']} µs) · speed **{speed}**{bad}")
+
+    def set_playing(self, playing: bool) -> None:
+        self.play.label = "Pause" if playing else "Play"
+
+    def refresh_objects(self) -> None:
+        """Object list, selection dropdown, the selected object's fields and its observations."""
+        cs = self.cs
+        ws = cs.ws
+        rows = ws.object_rows()
+        sel = cs.state.selected
+        opts = [NEW_OBJECT] + [f"#{r['id']} {r['kind']} {plain(r['code'], 12)}".rstrip() for r in rows]
+        if list(self.select.options) != opts:
+            self.select.options = opts
+        want = next((o for o in opts if _id_from_option(o) == sel), NEW_OBJECT)
+        if self.select.value != want:
+            self.select.value = want
+        has_truth = ws.truth is not None
+        head = "| | # | kind | code | obs | σ m |" + (" err m |" if has_truth else "") + " by |"
+        sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"
+        lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
+                 + ")", "", head, sep]
+        for r in rows[:MAX_LIST]:
+            mark = "▶" if r["id"] == sel else ""
+            err = f" {fmt_m(r['error_m'])} |" if has_truth else ""
+            lines.append(f"| {mark} | {r['id']} | {r['kind']} | {md(r['code'], 20)} | {r['n_obs']} | "
+                         f"{fmt_m(r['sigma_m'])} |{err} {md(r['by'], 24)} |")
+        if len(rows) > MAX_LIST:
+            lines.append(f"\n… and {len(rows) - MAX_LIST} more (pick them in *Selected*).")
+        if not rows:
+            lines = ["No objects yet: click the base of a sign or marker in the frame."]
+        self.table.content = "\n".join(lines)
+        self._refresh_selected()
+
+    def _refresh_selected(self) -> None:
+        cs = self.cs
+        ws = cs.ws
+        sel = cs.state.selected
+        obj = ws.session.objects.get(sel) if sel is not None else None
+        if obj is None or obj.deleted:
+            kind, code, note = cs.state.new_kind, cs.state.new_code, cs.state.new_note
+            self.editing.content = "*Nothing selected: the next click starts a **new object** with these values.*"
+            obs_opts = [NO_OBS]
+        else:
+            kind, code, note = obj.kind, obj.sign_code, obj.note
+            f = ws.fused.get(obj.id)
+            fused = (f"fused ±{f.sigma_m:.2f} m from {f.n_obs} obs" + (f", {f.error_m:.2f} m from truth "
+                     f"{md(f.truth_id)}" if np.isfinite(f.error_m) else "")) if f else "no usable observation"
+            where = (f"  \nPosition: lat **{f.lat:.7f}**, lon **{f.lon:.7f}** · UTM33 E **{f.e_utm33:.2f}** "
+                     f"N **{f.n_utm33:.2f}**") if f else ""
+            self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
+                                    f"Note: {md(obj.note) or '—'}{where}")
+            obs = sorted(ws.session.observations_of(obj.id), key=lambda o: -o.id)
+            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
+                        f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
+        if self.kind.value != kind:
+            self.kind.value = kind
+        opt = option_for_code(code)
+        if self.code.value != opt:
+            self.code.value = opt
+        if self.code_text.value != code:
+            self.code_text.value = code
+        if self.note.value != note:
+            self.note.value = note
+        if list(self.obs.options) != obs_opts:
+            self.obs.options = obs_opts
+        want = next((o for o in obs_opts if _id_from_option(o) == cs.state.selected_obs), obs_opts[0])
+        if self.obs.value != want:
+            self.obs.value = want
+
+    def set_modes(self, mode: str, latency: float) -> None:
+        if self.mode.value != mode:
+            self.mode.value = mode
+        if float(self.latency.value) != float(latency):
+            self.latency.value = float(latency)
+
+
+__all__ = ["Panel", "NEW_OBJECT", "NO_OBS", "OTHER_CODE", "KEYS"]

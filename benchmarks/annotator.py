@@ -1,0 +1,337 @@
+"""The annotator against its targets (issue 4), with a real server, a real websocket client and headless Chromium.
+
+    python -m benchmarks.annotator [--recording DIR] [--clicks 200] [--frames 200] [--no-browser]
+
+- click handling, server side (pixel -> estimate -> fusion -> commit -> overlay and panel update queued):
+  p95 < 20 ms. Measured inside the server for clicks sent by a websocket client (annotator.testing.WsClient,
+  viser's own wire protocol), one at a time, each waiting for its "Saved" message (also reported: the round trip
+  seen by the client).
+- frame change, server side (stored JPEG bytes -> image node, overlays, frame info): p95 < 33 ms for 1920x1208
+  frames; while the slider is dragged reduced-size frames ("latest wins"), then the full frame when it stops.
+- a session with 10,000 observations opens in < 2 s (store + fusion + warm-up, then the first tab's panel).
+- headless Chromium (software rendering): page load to first frame < 3 s; click to label visible < 500 ms.
+
+The recording is the `demo` drive: --recording, else sessions/demo/recording, else simulated once into
+benchmarks/out/demo-recording. Figures are printed as a table for the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pct(a, q) -> float:
+    a = np.asarray(a, float)
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def ms(x) -> str:
+    return f"{x * 1000:.1f} ms"
+
+
+def find_recording(arg) -> Path:
+    if arg:
+        return Path(arg)
+    for p in (ROOT / "sessions/demo/recording", ROOT / "benchmarks/out/demo-recording"):
+        if (p / "rig.json").is_file():
+            return p
+    from geoloc.simulate import simulate
+
+    out = ROOT / "benchmarks/out/demo-recording"
+    print(f"simulating the demo drive into {out} (once; about a minute) ...")
+    simulate("demo", out, seed=0)
+    return out
+
+
+def bench_clicks_and_frames(rec: Path, n_clicks: int, n_frames: int) -> dict:
+    from annotator.app import start
+    from annotator.testing import WsClient
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-"))
+    app = start(tmp / "session", rec, port=0, analyst="bench", say=lambda m: None)
+    out = {}
+    try:
+        c = WsClient(app.url)
+        c.ready()
+        c.wait_for(lambda: c.markdown("All changes saved"), 20)
+        cs = app.clients.all()[0]
+        stats = app.ws.stats
+        clicks = pd.read_csv(rec / "clicks_truth.csv")
+        clicks = clicks[clicks["distance_m"] < 30].sample(n=min(n_clicks, len(clicks)), random_state=0)
+        clicks = clicks.sort_values("frame")
+        rtt = []
+        for k, r in enumerate(clicks.itertuples()):
+            if cs.state.frame != int(r.frame):
+                c.set("Frame", int(r.frame))
+                c.wait_for(lambda r=r: c.markdown(f"Frame **{int(r.frame)}**"), 10)
+                cs.pump.wait_idle(10)
+            if k % 20 == 0:  # a new object now and then, as an analyst would
+                c.command("New object")
+                c.wait_for(lambda: cs.state.selected is None, 5)
+            t0 = time.perf_counter()
+            c.click(float(r.u) + np.sin(k), float(r.v) + np.cos(k))
+            c.wait_for(lambda k=k: c.markdown(f"{k + 1} observations") and c.markdown("All changes saved"), 10)
+            rtt.append(time.perf_counter() - t0)
+        srv = stats.values("click")
+        out["click_server_p50"], out["click_server_p95"] = pct(srv, 50), pct(srv, 95)
+        out["click_server_max"] = float(srv.max())
+        out["click_store_p95"] = pct(stats.values("click_store"), 95)
+        out["click_rtt_p50"], out["click_rtt_p95"] = pct(rtt, 50), pct(rtt, 95)
+        out["n_clicks"] = len(srv)
+
+        # frame changes: step through frames one by one and by seeking (the first look at each frame included)
+        stats.clear()
+        n_src = app.ws.cameras[cs.state.camera].n_frames
+        c.set("Frame", 0)
+        cs.pump.wait_idle(10)
+        rng = np.random.default_rng(0)
+        targets = list(range(1, min(n_frames // 2, n_src - 1) + 1)) + list(rng.integers(0, n_src, n_frames // 2))
+        rtt = []
+        for f in targets:
+            t0 = time.perf_counter()
+            if f == cs.state.frame + 1:
+                c.command("Next frame")
+            else:
+                c.set("Frame", int(f))
+            c.wait_for(lambda f=f: c.markdown(f"Frame **{int(f)}**"), 10)
+            cs.pump.wait_idle(10)
+            rtt.append(time.perf_counter() - t0)
+        full = stats.values("frame_full")
+        out["frame_full_p50"], out["frame_full_p95"] = pct(full, 50), pct(full, 95)
+        out["frame_reduced_p95"] = pct(stats.values("frame_reduced"), 95)
+        out["frame_rtt_p95"] = pct(rtt, 95)
+        out["n_frames"] = len(full)
+
+        # scrubbing: 60 slider positions at 20 per second (as the browser sends them while dragging)
+        stats.clear()
+        t_send = time.perf_counter()
+        for k in range(60):
+            c.set("Frame", int((k * 7) % n_src))
+            time.sleep(0.05)
+        last = int((59 * 7) % n_src)
+        c.wait_for(lambda: cs.state.frame == last and len(stats.values("frame_full")) >= 1, 10)
+        cs.pump.wait_idle(10)
+        out["scrub_reduced_sent"] = len(stats.values("frame_reduced"))
+        out["scrub_reduced_p95"] = pct(stats.values("frame_reduced"), 95)
+        out["scrub_full_after_stop"] = time.perf_counter() - t_send - 60 * 0.05
+        c.close()
+    finally:
+        app.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def make_big_session(rec: Path, session_dir: Path, n_obs: int = 10_000, per_object: int = 20) -> None:
+    """A session with `n_obs` real observations (clicks_truth pixels with 1 px noise), 20 per object."""
+    from geoloc.recording import open_recording
+    from geoloc.session import Session, locate_observations, sqlite_path, write_config
+
+    r = open_recording(rec)
+    clicks = r.clicks_truth
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(clicks), n_obs)
+    df = clicks.iloc[idx].reset_index(drop=True)
+    df = df.assign(u=df["u"] + rng.normal(0, 1, n_obs), v=df["v"] + rng.normal(0, 1, n_obs))
+    est = locate_observations(r.rig, r.track, df, "precise", 100.0)
+    write_config(session_dir, rec, {"mode": "precise", "latency_ms": 100.0})
+    s = Session(sqlite_path(session_dir))
+    oid = None
+    for i in range(n_obs):
+        if i % per_object == 0:
+            oid = None
+        e = {k: est[k][i] for k in est}
+        ch = s.add_observation(f"analyst{i % 3}", oid, str(df["camera"][i]), int(df["frame"][i]),
+                               int(df["t_us"][i]), float(df["u"][i]), float(df["v"][i]), e,
+                               {"kind": "sign", "sign_code": "142"})
+        oid = ch.object_id
+    s.close()
+    r.close()
+
+
+def bench_big_session(rec: Path, n_obs: int) -> dict:
+    from annotator.app import start
+    from annotator.testing import WsClient
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-big-"))
+    out = {}
+    try:
+        t0 = time.perf_counter()
+        make_big_session(rec, tmp / "session", n_obs)
+        out["big_build_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        app = start(tmp / "session", None, port=0, analyst="bench", say=lambda m: None)
+        out["big_open_s"] = time.perf_counter() - t0
+        try:
+            t1 = time.perf_counter()
+            c = WsClient(app.url)
+            c.ready()
+            c.wait_for(lambda: c.markdown(f"{n_obs} observations"), 20)
+            out["big_first_tab_s"] = time.perf_counter() - t1
+            out["big_n_objects"] = app.ws.session.counts()["objects"]
+            c.close()
+        finally:
+            app.stop()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    from annotator.app import start
+
+    args = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-web-"))
+    app = start(tmp / "session", rec, port=0, analyst="bench", say=lambda m: None)
+    out = {}
+    try:
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+            loads = []
+            for _ in range(3):
+                ctx = b.new_context(viewport={"width": 1600, "height": 900})
+                page = ctx.new_page()
+                t0 = time.perf_counter()
+                page.goto(app.url)
+                page.add_style_tag(content=".mantine-Notifications-root{display:none !important}")
+                # first frame = the canvas centre shows the frame (not the empty white scene)
+                while time.perf_counter() - t0 < 20:
+                    canv = page.locator("canvas").all()
+                    box = max((c.bounding_box() or {"width": 0, "height": 0} for c in canv),
+                              key=lambda bb: bb["width"] * bb["height"]) if canv else None
+                    if box and box["width"] > 100:
+                        clip = {"x": box["x"] + box["width"] / 2 - 40, "y": box["y"] + box["height"] / 2 - 40,
+                                "width": 80, "height": 80}
+                        import cv2
+
+                        img = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_COLOR)
+                        if img is not None and img.mean() < 235:
+                            break
+                    time.sleep(0.02)
+                loads.append(time.perf_counter() - t0)
+                last_page = page
+                if _ < 2:
+                    ctx.close()
+            out["page_to_first_frame_s"] = float(np.median(loads))
+            out["page_to_first_frame_max_s"] = float(np.max(loads))
+
+            page = last_page
+            cs = app.clients.all()[-1]
+            clicks = pd.read_csv(rec / "clicks_truth.csv")
+            clicks = clicks[(clicks["distance_m"] < 25) & (clicks["distance_m"] > 6)].sample(n_clicks, random_state=1)
+            dom, canvas = [], []
+            import cv2
+
+            for k, r in enumerate(clicks.sort_values("frame").itertuples()):
+                box = page.locator("xpath=//label[normalize-space()='Frame']/ancestor::div"
+                                   "[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]").first
+                box.fill(str(int(r.frame)))
+                box.press("Enter")
+                page.get_by_text(f"Frame {int(r.frame)} /").first.wait_for()
+                cs.pump.wait_idle(10)
+                time.sleep(1.0)
+                cam = cs.client.camera
+                g = cs.view.geom
+                pt = g.local([[r.u, r.v]])[0]
+                d = -float(cam.position[2])
+                t = np.tan(cam.fov / 2)
+                cb = max((c.bounding_box() for c in page.locator("canvas").all()),
+                         key=lambda bb: bb["width"] * bb["height"])
+                x = cb["x"] + (1 + pt[0] / (d * t * cb["width"] / cb["height"])) / 2 * cb["width"]
+                y = cb["y"] + (1 + pt[1] / (d * t)) / 2 * cb["height"]
+                clip = {"x": x, "y": max(y - 60, 0), "width": 200, "height": 60}  # where the label appears
+                before = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_GRAYSCALE)
+                want = f"{k + 1} observations"
+                page.evaluate("""(want) => { window.__seen = null; const ob = new MutationObserver(() => {
+                    if (window.__seen === null && document.body.innerText.includes(want)) {
+                      window.__seen = performance.now(); ob.disconnect(); } });
+                    ob.observe(document.body, {subtree: true, childList: true, characterData: true}); }""", want)
+                page.mouse.move(x, y)
+                tp = page.evaluate("performance.now()")
+                t0 = time.perf_counter()
+                page.mouse.click(x, y)
+                t_canvas = None
+                while time.perf_counter() - t0 < 5:
+                    now = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_GRAYSCALE)
+                    if np.abs(now.astype(int) - before.astype(int)).max() > 60:
+                        t_canvas = time.perf_counter() - t0
+                        break
+                page.wait_for_function("window.__seen !== null", timeout=10000)
+                dom.append((page.evaluate("window.__seen") - tp) / 1000)
+                if t_canvas is not None:
+                    canvas.append(t_canvas)
+            out["click_to_label_dom_p50"], out["click_to_label_dom_max"] = pct(dom, 50), float(np.max(dom))
+            out["click_to_label_canvas_p50"] = pct(canvas, 50)
+            out["click_to_label_canvas_max"] = float(np.max(canvas)) if canvas else float("nan")
+            out["n_browser_clicks"] = len(dom)
+            b.close()
+    finally:
+        app.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.annotator", description=__doc__.splitlines()[0])
+    ap.add_argument("--recording")
+    ap.add_argument("--clicks", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--observations", type=int, default=10_000)
+    ap.add_argument("--no-browser", action="store_true")
+    a = ap.parse_args(argv)
+    rec = find_recording(a.recording)
+    print(f"recording: {rec}")
+    r = bench_clicks_and_frames(rec, a.clicks, a.frames)
+    r.update(bench_big_session(rec, a.observations))
+    if not a.no_browser:
+        r.update(bench_browser(rec))
+    rows = [
+        ("click, server side (p50 / p95 / max)",
+         f"{ms(r['click_server_p50'])} / {ms(r['click_server_p95'])} / {ms(r['click_server_max'])}",
+         "p95 < 20 ms", r["click_server_p95"] < 0.020),
+        ("  of which locate + commit + fuse (p95)", ms(r["click_store_p95"]), "", None),
+        ("click round trip, websocket client (p50 / p95)", f"{ms(r['click_rtt_p50'])} / {ms(r['click_rtt_p95'])}",
+         "", None),
+        ("frame change 1920x1208, server side (p50 / p95)",
+         f"{ms(r['frame_full_p50'])} / {ms(r['frame_full_p95'])}", "p95 < 33 ms", r["frame_full_p95"] < 0.033),
+        ("frame change round trip, websocket client (p95)", ms(r["frame_rtt_p95"]), "", None),
+        ("scrub: 60 slider moves in 3 s -> reduced frames sent (p95 each)",
+         f"{r['scrub_reduced_sent']} ({ms(r['scrub_reduced_p95'])})", "latest wins", None),
+        ("scrub: full frame after the slider stops", ms(r["scrub_full_after_stop"]), "", None),
+        (f"session with {a.observations} observations ({r['big_n_objects']} objects): open",
+         f"{r['big_open_s']:.2f} s", "< 2 s", r["big_open_s"] < 2.0),
+        ("  then first tab ready (panel, lists, frame)", f"{r['big_first_tab_s']:.2f} s", "", None),
+    ]
+    if not a.no_browser:
+        rows += [
+            ("Chromium: page load to first frame (median / max of 3)",
+             f"{r['page_to_first_frame_s']:.2f} s / {r['page_to_first_frame_max_s']:.2f} s", "< 3 s",
+             r["page_to_first_frame_max_s"] < 3.0),
+            (f"Chromium: click to label in the panel (median / max of {r['n_browser_clicks']})",
+             f"{ms(r['click_to_label_dom_p50'])} / {ms(r['click_to_label_dom_max'])}", "< 500 ms",
+             r["click_to_label_dom_max"] < 0.5),
+            ("Chromium: click to label drawn in the canvas (median / max, screenshot polling)",
+             f"{ms(r['click_to_label_canvas_p50'])} / {ms(r['click_to_label_canvas_max'])}", "< 500 ms",
+             r["click_to_label_canvas_max"] < 0.5),
+        ]
+    print()
+    print("| measure | result | target | met |")
+    print("|---|---|---|---|")
+    for name, val, target, ok in rows:
+        print(f"| {name} | {val} | {target} | {'' if ok is None else ('yes' if ok else 'NO')} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,940 @@
+"""The annotation session store: analysts' objects and clicks on one recording, in SQLite, never lost.
+
+A session is a folder:
+
+    session.json     where the recording lives and the settings (mode, latency_ms); written atomically
+    session.sqlite   the store (SQLite, WAL mode, synchronous=FULL), read by `geoloc report --session`
+    session.lock     held by the one server that has the session open (PID + host inside)
+
+Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date):
+
+- `objects`: id, kind (sign | marker), sign_code, note, created, created_by, deleted, and the review columns
+  review_status (draft | needs_review | confirmed | rejected), review_reason, reviewed_by, reviewed_at.
+- `observations`: id, object_id, camera, frame, t_us, u, v (the stored pixel, DriveWorks convention), analyst,
+  created, deleted, and the estimate derived from the pixel (status, lat, lon, distance_m, range_m, cov_ee,
+  cov_en, cov_nn). A trigger refuses any change of a stored pixel; estimates are recomputed from the pixels
+  (`Session.recompute`) when the calibration, the track or the settings change.
+- `audit`: append-only (triggers refuse UPDATE and DELETE): who, when, what, entity, old and new values as JSON.
+  Rows of one user action share an `action_id`; undo and redo are new rows (`undo_of` / `redo_of` name the
+  action they revert or repeat), so history is never rewritten.
+- `meta`: key/value (created, estimates_key, ...).
+
+Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
+"saved" only after that. Deleting is a flag (`deleted = 1`), so every delete can be undone.
+
+Concurrency: one process writes (the annotator server; a second one is refused by `SessionLock`); inside it all
+writes are serialised by a lock, and readers (the CLI) may read at any time thanks to WAL.
+`Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL.
+
+Pure data: stdlib sqlite3 plus numpy/pandas for the estimate tables; no UI.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import hashlib
+import json
+import os
+import socket
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geoloc.errors import InputError
+from geoloc.io import atomic_write_text
+
+SCHEMA_VERSION = 2
+SESSION_FORMAT = "geoloc-annotator-session"
+KINDS = ("sign", "marker")
+REVIEW_STATUSES = ("draft", "needs_review", "confirmed", "rejected")
+MODES = ("precise", "paper")
+DEFAULT_SETTINGS = {"mode": "precise", "latency_ms": 0.0}
+OBJECT_FIELDS = ("kind", "sign_code", "note")  # what analysts edit
+ESTIMATE_FIELDS = ("status", "lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn")
+LOCK_HEARTBEAT_S = 10.0
+LOCK_STALE_S = 60.0
+
+# version -> statements bringing a file from version-1 to version. Never edit a released step: add one.
+MIGRATIONS: dict[int, list[str]] = {
+    1: [
+        """CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
+        """CREATE TABLE objects (
+            id INTEGER PRIMARY KEY,
+            kind TEXT NOT NULL CHECK (kind IN ('sign', 'marker')),
+            sign_code TEXT NOT NULL DEFAULT '',
+            note TEXT NOT NULL DEFAULT '',
+            created TEXT NOT NULL,
+            created_by TEXT NOT NULL,
+            deleted INTEGER NOT NULL DEFAULT 0 CHECK (deleted IN (0, 1)))""",
+        """CREATE TABLE observations (
+            id INTEGER PRIMARY KEY,
+            object_id INTEGER NOT NULL REFERENCES objects(id),
+            camera TEXT NOT NULL,
+            frame INTEGER NOT NULL,
+            t_us INTEGER NOT NULL,
+            u REAL NOT NULL,
+            v REAL NOT NULL,
+            analyst TEXT NOT NULL,
+            created TEXT NOT NULL,
+            deleted INTEGER NOT NULL DEFAULT 0 CHECK (deleted IN (0, 1)),
+            status TEXT,
+            lat REAL, lon REAL, distance_m REAL, range_m REAL, cov_ee REAL, cov_en REAL, cov_nn REAL)""",
+        """CREATE INDEX observations_object ON observations(object_id)""",
+        """CREATE TABLE audit (
+            id INTEGER PRIMARY KEY AUTOINCREMENT,
+            action_id INTEGER NOT NULL,
+            at TEXT NOT NULL,
+            analyst TEXT NOT NULL,
+            what TEXT NOT NULL,
+            entity TEXT NOT NULL,
+            entity_id INTEGER,
+            old TEXT,
+            new TEXT,
+            undo_of INTEGER,
+            redo_of INTEGER)""",
+        """CREATE INDEX audit_analyst ON audit(analyst, action_id)""",
+        """CREATE TRIGGER audit_append_only_update BEFORE UPDATE ON audit
+            BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END""",
+        """CREATE TRIGGER audit_append_only_delete BEFORE DELETE ON audit
+            BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END""",
+        """CREATE TRIGGER observations_pixels_fixed
+            BEFORE UPDATE OF object_id, camera, frame, t_us, u, v, analyst, created ON observations
+            WHEN NEW.object_id IS NOT OLD.object_id OR NEW.camera IS NOT OLD.camera OR NEW.frame IS NOT OLD.frame
+              OR NEW.t_us IS NOT OLD.t_us OR NEW.u IS NOT OLD.u OR NEW.v IS NOT OLD.v
+              OR NEW.analyst IS NOT OLD.analyst OR NEW.created IS NOT OLD.created
+            BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
+        """CREATE TRIGGER observations_no_delete BEFORE DELETE ON observations
+            BEGIN SELECT RAISE(ABORT, 'observations are deleted by flag, never removed'); END""",
+    ],
+    2: [  # the review workflow (Annotator 2/2) and the NVDB report
+        """ALTER TABLE objects ADD COLUMN review_status TEXT NOT NULL DEFAULT 'draft'
+            CHECK (review_status IN ('draft', 'needs_review', 'confirmed', 'rejected'))""",
+        """ALTER TABLE objects ADD COLUMN review_reason TEXT NOT NULL DEFAULT ''""",
+        """ALTER TABLE objects ADD COLUMN reviewed_by TEXT NOT NULL DEFAULT ''""",
+        """ALTER TABLE objects ADD COLUMN reviewed_at TEXT NOT NULL DEFAULT ''""",
+    ],
+}
+
+
+def now_iso() -> str:
+    """UTC time, ISO 8601 with milliseconds."""
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+def _json(d) -> str | None:
+    return None if d is None else json.dumps(d, ensure_ascii=False, sort_keys=True, allow_nan=True)
+
+
+# ------------------------------------------------------------------------------------------- session.json
+
+
+def sqlite_path(session_dir) -> Path:
+    return Path(session_dir) / "session.sqlite"
+
+
+def read_config(session_dir) -> dict | None:
+    """session.json as a dict (settings completed with defaults), or None when the folder has none."""
+    p = Path(session_dir) / "session.json"
+    if not p.is_file():
+        return None
+    try:
+        cfg = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        raise InputError(f"not readable JSON ({exc})", str(p)) from None
+    if not isinstance(cfg, dict) or cfg.get("format") != SESSION_FORMAT:
+        raise InputError(f"not a session file (no \"format\": \"{SESSION_FORMAT}\")", str(p))
+    settings = dict(DEFAULT_SETTINGS)
+    settings.update(cfg.get("settings") or {})
+    if settings["mode"] not in MODES:
+        raise InputError(f"unknown mode {settings['mode']!r} (use {' or '.join(MODES)})", str(p), "settings.mode")
+    try:
+        settings["latency_ms"] = float(settings["latency_ms"])
+    except (TypeError, ValueError):
+        raise InputError("latency_ms is not a number", str(p), "settings.latency_ms") from None
+    cfg["settings"] = settings
+    return cfg
+
+
+def write_config(session_dir, recording, settings: dict | None = None) -> dict:
+    """Write session.json: the recording's path (relative to the session folder when inside it) and settings."""
+    session_dir = Path(session_dir)
+    session_dir.mkdir(parents=True, exist_ok=True)
+    rec = Path(recording)
+    try:
+        rec_s = str(rec.resolve().relative_to(session_dir.resolve()))
+    except ValueError:
+        rec_s = str(rec.resolve())
+    s = dict(DEFAULT_SETTINGS)
+    s.update(settings or {})
+    cfg = {"format": SESSION_FORMAT, "version": 1, "recording": rec_s, "settings": s}
+    atomic_write_text(session_dir / "session.json", json.dumps(cfg, indent=2) + "\n")
+    return cfg
+
+
+def recording_path(session_dir, cfg: dict) -> Path:
+    p = Path(cfg["recording"])
+    return p if p.is_absolute() else Path(session_dir) / p
+
+
+# ----------------------------------------------------------------------------------------------- the lock
+
+
+class SessionBusy(InputError):
+    """Another live server holds the session."""
+
+
+class SessionLock:
+    """One server per session: `session.lock` holds an exclusive `flock` and says who holds it.
+
+    The kernel drops an flock when its process dies (kill -9 included), so a lock left by a dead process on this
+    host is taken over at once. The file also carries PID, host and a heartbeat (its mtime, touched every
+    `LOCK_HEARTBEAT_S`): on a network file system where flock may not reach other hosts, a lock from another host
+    that beat in the last `LOCK_STALE_S` seconds is refused too, and an older one is taken over as stale.
+    """
+
+    def __init__(self, session_dir, url: str = ""):
+        self.path = Path(session_dir) / "session.lock"
+        self.url = url
+        self._fd: int | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.took_over: dict | None = None
+
+    def _holder(self) -> dict:
+        try:
+            return json.loads(self.path.read_text(encoding="utf-8") or "{}")
+        except (OSError, ValueError):
+            return {}
+
+    def acquire(self) -> SessionLock:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            h = self._holder()
+            raise SessionBusy(
+                f"this session is already open in another annotator (PID {h.get('pid', '?')} on host "
+                f"{h.get('host', '?')}{', ' + h['url'] if h.get('url') else ''}, since {h.get('started', '?')}); "
+                "use that one, or stop it first", str(self.path.parent)) from None
+        h = self._holder()
+        here = socket.gethostname()
+        if h.get("host") and h.get("host") != here:
+            try:
+                age = time.time() - os.fstat(fd).st_mtime
+            except OSError:
+                age = LOCK_STALE_S + 1
+            if age < LOCK_STALE_S:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+                os.close(fd)
+                raise SessionBusy(
+                    f"this session is open on another host ({h.get('host')}, PID {h.get('pid', '?')}, lock "
+                    f"refreshed {age:.0f} s ago); stop it there first", str(self.path.parent))
+        if h.get("pid"):
+            self.took_over = h  # a stale lock: its process is gone (or its host stopped beating)
+        self._fd = fd
+        self._write()
+        self._thread = threading.Thread(target=self._beat, name="session-lock-heartbeat", daemon=True)
+        self._thread.start()
+        return self
+
+    def _write(self) -> None:
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "url": self.url, "started": now_iso()}
+        data = (json.dumps(info) + "\n").encode()
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, data, 0)
+        os.fsync(self._fd)
+
+    def set_url(self, url: str) -> None:
+        self.url = url
+        if self._fd is not None:
+            self._write()
+
+    def _beat(self) -> None:
+        while not self._stop.wait(LOCK_HEARTBEAT_S):
+            try:
+                os.utime(self.path)
+            except OSError:
+                pass
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._fd is not None:
+            try:
+                os.ftruncate(self._fd, 0)
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+# ------------------------------------------------------------------------------------------ rows in memory
+
+
+@dataclass
+class ObjectRow:
+    id: int
+    kind: str
+    sign_code: str
+    note: str
+    created: str
+    created_by: str
+    deleted: int = 0
+    review_status: str = "draft"
+    review_reason: str = ""
+    reviewed_by: str = ""
+    reviewed_at: str = ""
+
+    def public(self) -> dict:
+        return {k: getattr(self, k) for k in OBJECT_FIELDS}
+
+
+@dataclass
+class ObservationRow:
+    id: int
+    object_id: int
+    camera: str
+    frame: int
+    t_us: int
+    u: float
+    v: float
+    analyst: str
+    created: str
+    deleted: int = 0
+    status: str | None = None
+    lat: float = float("nan")
+    lon: float = float("nan")
+    distance_m: float = float("nan")
+    range_m: float = float("nan")
+    cov_ee: float = float("nan")
+    cov_en: float = float("nan")
+    cov_nn: float = float("nan")
+
+    @property
+    def sigma_m(self) -> float:
+        return float(np.sqrt(self.cov_ee + self.cov_nn))
+
+    def record(self) -> dict:
+        return {k: getattr(self, k) for k in ("object_id", "camera", "frame", "t_us", "u", "v", "analyst",
+                                              "created")}
+
+
+_OBJ_COLS = [f.name for f in ObjectRow.__dataclass_fields__.values()]
+_OBS_COLS = [f.name for f in ObservationRow.__dataclass_fields__.values()]
+
+
+@dataclass
+class Change:
+    """What a write did: the action id, the audit rows written, and the objects whose estimate changed."""
+
+    action_id: int
+    audit_ids: list[int] = field(default_factory=list)
+    objects: set[int] = field(default_factory=set)
+    observation_id: int | None = None
+    object_id: int | None = None
+    message: str = ""
+
+
+class UndoError(InputError):
+    """Nothing to undo/redo, or the change was overtaken by someone else's."""
+
+
+# ----------------------------------------------------------------------------------------------- the store
+
+
+class Session:
+    """An open session store. All writes are serialised and committed before they return."""
+
+    def __init__(self, db_path, readonly: bool = False):
+        self.path = Path(db_path)
+        self.readonly = readonly
+        self._lock = threading.RLock()
+        self.version = 0  # bumped on every change (for UIs that poll)
+        self.last_saved: str = ""
+        self._counts: tuple[int, dict] | None = None
+        self._last_action: int | None = None
+        if readonly:
+            if not self.path.is_file():
+                raise InputError("no session store here", str(self.path))
+            self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._db.row_factory = sqlite3.Row
+        try:
+            if not readonly:
+                self._db.execute("PRAGMA journal_mode=WAL")
+                self._db.execute("PRAGMA synchronous=FULL")
+                self._db.execute("PRAGMA foreign_keys=ON")
+            self._migrate()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise InputError(f"not a readable session store ({exc})", str(self.path)) from None
+        self._load()
+
+    # -- schema ---------------------------------------------------------------------------------------
+    def _migrate(self) -> None:
+        have = self._db.execute("PRAGMA user_version").fetchone()[0]
+        if have > SCHEMA_VERSION:
+            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
+                             f"{SCHEMA_VERSION}); update geoloc", str(self.path))
+        if have == SCHEMA_VERSION:
+            return
+        if self.readonly:
+            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
+                             "upgrade it", str(self.path))
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for v in range(have + 1, SCHEMA_VERSION + 1):
+                    for stmt in MIGRATIONS[v]:
+                        self._db.execute(stmt)
+                    self._db.execute(f"PRAGMA user_version = {v}")
+                if have == 0:
+                    self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
+                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    @property
+    def schema_version(self) -> int:
+        return int(self._db.execute("PRAGMA user_version").fetchone()[0])
+
+    def _load(self) -> None:
+        self._counts = None
+        self._last_action = None
+        self.objects: dict[int, ObjectRow] = {}
+        self.observations: dict[int, ObservationRow] = {}
+        cur = self._db.execute(f"SELECT {', '.join(_OBJ_COLS)} FROM objects")
+        for r in cur:
+            self.objects[r[0]] = ObjectRow(*r)
+        cur = self._db.execute(f"SELECT {', '.join(_OBS_COLS)} FROM observations")
+        nan = float("nan")
+        for r in cur:
+            vals = [nan if (x is None and i >= 11) else x for i, x in enumerate(r)]
+            self.observations[r[0]] = ObservationRow(*vals)
+        self._by_object: dict[int, list[int]] = {}
+        for o in self.observations.values():
+            self._by_object.setdefault(o.object_id, []).append(o.id)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- meta -------------------------------------------------------------------------------------------
+    def meta(self, key: str, default: str | None = None) -> str | None:
+        r = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if r is None else r[0]
+
+    # -- transactions -----------------------------------------------------------------------------------
+    def _begin(self) -> None:
+        if self.readonly:
+            raise InputError("the session is open read-only", str(self.path))
+        self._db.execute("BEGIN IMMEDIATE")
+
+    def _next_action(self) -> int:
+        if self._last_action is None:  # one scan per open; we are the only writer (SessionLock)
+            self._last_action = int(self._db.execute("SELECT COALESCE(MAX(action_id), 0) FROM audit").fetchone()[0])
+        return self._last_action + 1
+
+    def _audit(self, ch: Change, at: str, analyst: str, what: str, entity: str, entity_id, old, new,
+               undo_of=None, redo_of=None) -> None:
+        cur = self._db.execute(
+            "INSERT INTO audit (action_id, at, analyst, what, entity, entity_id, old, new, undo_of, redo_of) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (ch.action_id, at, analyst, what, entity, entity_id, _json(old), _json(new), undo_of, redo_of))
+        ch.audit_ids.append(int(cur.lastrowid))
+
+    def _commit(self) -> None:
+        self._db.execute("COMMIT")
+        self.version += 1
+        self.last_saved = now_iso()
+
+    def _run(self, fn: Callable[[Change, str], None]) -> Change:
+        """Run `fn(change, now)` inside one IMMEDIATE transaction; roll back and reload the mirror on error."""
+        with self._lock:
+            self._begin()
+            try:
+                ch = Change(self._next_action())
+                fn(ch, now_iso())
+                self._commit()
+                self._last_action = ch.action_id
+                return ch
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                self._load()
+                raise
+
+    @staticmethod
+    def _analyst(analyst: str) -> str:
+        a = (analyst or "").strip()
+        if not a:
+            raise InputError("an analyst name is needed for every change", where="analyst")
+        return a[:80]
+
+    @staticmethod
+    def _check_object_fields(fields: dict) -> dict:
+        out = {}
+        for k, v in fields.items():
+            if k not in OBJECT_FIELDS:
+                raise InputError(f"unknown object field {k!r}", where=k)
+            v = "" if v is None else str(v)
+            if k == "kind" and v not in KINDS:
+                raise InputError(f"kind must be one of {', '.join(KINDS)}, not {v!r}", where="kind")
+            out[k] = v[:2000] if k == "note" else v[:40]
+        return out
+
+    # -- objects ------------------------------------------------------------------------------------------
+    def _insert_object(self, ch: Change, at: str, analyst: str, kind: str, sign_code: str, note: str) -> int:
+        f = self._check_object_fields({"kind": kind, "sign_code": sign_code, "note": note})
+        cur = self._db.execute(
+            "INSERT INTO objects (kind, sign_code, note, created, created_by) VALUES (?, ?, ?, ?, ?)",
+            (f["kind"], f["sign_code"], f["note"], at, analyst))
+        oid = int(cur.lastrowid)
+        row = ObjectRow(oid, f["kind"], f["sign_code"], f["note"], at, analyst)
+        self._audit(ch, at, analyst, "object.create", "object", oid, None,
+                    {**row.public(), "created": at, "created_by": analyst})
+        self.objects[oid] = row
+        self._by_object.setdefault(oid, [])
+        ch.objects.add(oid)
+        ch.object_id = oid
+        return oid
+
+    def create_object(self, analyst: str, kind: str = "sign", sign_code: str = "", note: str = "") -> Change:
+        analyst = self._analyst(analyst)
+        return self._run(lambda ch, at: self._insert_object(ch, at, analyst, kind, sign_code, note))
+
+    def _live_object(self, object_id: int) -> ObjectRow:
+        obj = self.objects.get(int(object_id))
+        if obj is None or obj.deleted:
+            raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
+        return obj
+
+    def update_object(self, analyst: str, object_id: int, **fields) -> Change:
+        """Edit kind / sign_code / note. A no-op edit writes nothing (and returns a Change without audit rows)."""
+        analyst = self._analyst(analyst)
+        fields = self._check_object_fields(fields)
+        with self._lock:
+            obj = self._live_object(object_id)
+            old = {k: getattr(obj, k) for k in fields if getattr(obj, k) != fields[k]}
+            if not old:
+                return Change(0)
+            new = {k: fields[k] for k in old}
+
+            def fn(ch, at):
+                self._set_object(obj, new)
+                self._audit(ch, at, analyst, "object.update", "object", obj.id, old, new)
+                ch.objects.add(obj.id)
+
+            return self._run(fn)
+
+    def _set_object(self, obj: ObjectRow, values: dict) -> None:
+        cols = ", ".join(f"{k} = ?" for k in values)
+        self._db.execute(f"UPDATE objects SET {cols} WHERE id = ?", (*values.values(), obj.id))
+        for k, v in values.items():
+            setattr(obj, k, v)
+
+    def delete_object(self, analyst: str, object_id: int) -> Change:
+        """Flag an object (and so its observations) deleted."""
+        analyst = self._analyst(analyst)
+        with self._lock:
+            obj = self._live_object(object_id)
+
+            def fn(ch, at):
+                self._set_object(obj, {"deleted": 1})
+                self._audit(ch, at, analyst, "object.delete", "object", obj.id, {"deleted": 0}, {"deleted": 1})
+                ch.objects.add(obj.id)
+
+            return self._run(fn)
+
+    def set_review(self, analyst: str, object_id: int, status: str, reason: str = "") -> Change:
+        """Review status of an object (draft / needs_review / confirmed / rejected with a reason)."""
+        analyst = self._analyst(analyst)
+        if status not in REVIEW_STATUSES:
+            raise InputError(f"review status must be one of {', '.join(REVIEW_STATUSES)}", where="review_status")
+        if status == "rejected" and not reason.strip():
+            raise InputError("a rejection needs a reason", where="review_reason")
+        with self._lock:
+            obj = self._live_object(object_id)
+
+            def fn(ch, at):
+                keys = ("review_status", "review_reason", "reviewed_by", "reviewed_at")
+                old = {k: getattr(obj, k) for k in keys}
+                new = {"review_status": status, "review_reason": reason[:2000], "reviewed_by": analyst,
+                       "reviewed_at": at}
+                self._set_object(obj, new)
+                self._audit(ch, at, analyst, "object.review", "object", obj.id, old, new)
+                ch.objects.add(obj.id)
+
+            return self._run(fn)
+
+    # -- observations ---------------------------------------------------------------------------------------
+    def add_observation(self, analyst: str, object_id: int | None, camera: str, frame: int, t_us: int,
+                        u: float, v: float, estimate: dict, new_object: dict | None = None) -> Change:
+        """Store one click (and, when `object_id` is None, the new object it starts, from `new_object`'s kind /
+        sign_code / note) as one action. `estimate` holds ESTIMATE_FIELDS for the pixel."""
+        analyst = self._analyst(analyst)
+        if not (np.isfinite(u) and np.isfinite(v)):
+            raise InputError("the pixel is not finite", where="u, v")
+        est = {k: estimate.get(k) for k in ESTIMATE_FIELDS}
+        est = {k: (None if isinstance(x, float) and not np.isfinite(x) else x) for k, x in est.items()}
+        for k in ESTIMATE_FIELDS[1:]:
+            if est[k] is not None:
+                est[k] = float(est[k])
+
+        def fn(ch, at):
+            oid = object_id
+            if oid is None:
+                no = new_object or {}
+                oid = self._insert_object(ch, at, analyst, no.get("kind", "sign"), no.get("sign_code", ""),
+                                          no.get("note", ""))
+            else:
+                self._live_object(oid)
+            cur = self._db.execute(
+                "INSERT INTO observations (object_id, camera, frame, t_us, u, v, analyst, created, status, lat, "
+                "lon, distance_m, range_m, cov_ee, cov_en, cov_nn) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, "
+                "?, ?, ?)",
+                (int(oid), str(camera), int(frame), int(t_us), float(u), float(v), analyst, at,
+                 *[est[k] for k in ESTIMATE_FIELDS]))
+            obs_id = int(cur.lastrowid)
+            nan = float("nan")
+            row = ObservationRow(obs_id, int(oid), str(camera), int(frame), int(t_us), float(u), float(v),
+                                 analyst, at, 0, *[nan if x is None else x for x in est.values()])
+            self._audit(ch, at, analyst, "observation.create", "observation", obs_id, None,
+                        {**row.record(), **{k: est[k] for k in ("status", "lat", "lon")}})
+            self.observations[obs_id] = row
+            self._by_object.setdefault(int(oid), []).append(obs_id)
+            ch.objects.add(int(oid))
+            ch.observation_id = obs_id
+            ch.object_id = int(oid)
+
+        return self._run(fn)
+
+    def delete_observation(self, analyst: str, observation_id: int) -> Change:
+        analyst = self._analyst(analyst)
+        with self._lock:
+            obs = self.observations.get(int(observation_id))
+            if obs is None or obs.deleted:
+                raise InputError(f"observation {observation_id} does not exist (or was deleted)")
+
+            def fn(ch, at):
+                self._set_obs(obs, {"deleted": 1})
+                self._audit(ch, at, analyst, "observation.delete", "observation", obs.id, {"deleted": 0},
+                            {"deleted": 1})
+                ch.objects.add(obs.object_id)
+                ch.observation_id = obs.id
+
+            return self._run(fn)
+
+    def _set_obs(self, obs: ObservationRow, values: dict) -> None:
+        cols = ", ".join(f"{k} = ?" for k in values)
+        self._db.execute(f"UPDATE observations SET {cols} WHERE id = ?", (*values.values(), obs.id))
+        for k, v in values.items():
+            setattr(obs, k, v)
+
+    # -- undo / redo ---------------------------------------------------------------------------------------
+    UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete")
+
+    def _stacks(self, analyst: str) -> tuple[list[int], list[int]]:
+        """(done, undone) action ids of `analyst`, from the audit log: undo pops done onto undone, redo the
+        reverse, a new action clears undone."""
+        rows = self._db.execute(
+            "SELECT action_id, MAX(undo_of), MAX(redo_of), MIN(what) FROM audit WHERE analyst = ? "
+            "GROUP BY action_id ORDER BY action_id", (analyst,)).fetchall()
+        done: list[int] = []
+        undone: list[int] = []
+        for aid, undo_of, redo_of, what in rows:
+            if undo_of is not None:
+                if done and done[-1] == undo_of:
+                    done.pop()
+                undone.append(undo_of)
+            elif redo_of is not None:
+                if undone and undone[-1] == redo_of:
+                    undone.pop()
+                done.append(redo_of)
+            elif what.split(":")[-1] in self.UNDOABLE:
+                done.append(aid)
+                undone.clear()
+        return done, undone
+
+    def can_undo(self, analyst: str) -> tuple[bool, bool]:
+        done, undone = self._stacks(analyst)
+        return bool(done), bool(undone)
+
+    def _action_rows(self, action_id: int):
+        return self._db.execute(
+            "SELECT what, entity, entity_id, old, new FROM audit WHERE action_id = ? ORDER BY id",
+            (action_id,)).fetchall()
+
+    def _entity(self, entity: str, eid: int):
+        return (self.objects if entity == "object" else self.observations).get(int(eid))
+
+    def _replay(self, analyst: str, action_id: int, forward: bool) -> Change:
+        """Revert (forward=False) or repeat (forward=True) action `action_id` as a new action.
+
+        A row whose entity already has the target values is skipped; one changed since by someone else is a
+        conflict (UndoError). Undoing the creation of an object that other observations now use keeps the object
+        (only this action's own observation goes), so nobody else's work disappears."""
+        rows = self._action_rows(action_id)
+        created_obs = {int(eid) for what, entity, eid, _o, _n in rows if what.endswith("observation.create")}
+        plan, kept = [], []
+        for what, entity, eid, old, new in (rows if forward else reversed(rows)):
+            old = json.loads(old) if old else None
+            new = json.loads(new) if new else None
+            row = self._entity(entity, eid)
+            if row is None:
+                raise UndoError(f"{entity} {eid} no longer exists")
+            if what.endswith(".create"):
+                want_before, values = ({"deleted": 1}, {"deleted": 0}) if forward else ({"deleted": 0},
+                                                                                        {"deleted": 1})
+            else:
+                want_before, values = (old, new) if forward else (new, old)
+            if all(getattr(row, k) == v for k, v in values.items()):
+                continue  # already so
+            if not forward and what.endswith("object.create"):
+                others = [o for o in self.observations_of(row.id) if o.id not in created_obs]
+                if others:
+                    kept.append(f"#{row.id} stays: it has {len(others)} other observation(s)")
+                    continue
+            changed = [k for k, v in want_before.items() if getattr(row, k) != v]
+            if changed:
+                who = self._db.execute(
+                    "SELECT analyst FROM audit WHERE entity = ? AND entity_id = ? ORDER BY id DESC LIMIT 1",
+                    (entity, eid)).fetchone()
+                label = f"#{eid}" if entity == "object" else f"observation {eid}"
+                raise UndoError(f"cannot {'redo' if forward else 'undo'}: {label} was changed since"
+                                f"{' by ' + who[0] if who else ''}")
+            plan.append((what, entity, row, want_before, values))
+        if not plan:
+            raise UndoError(f"nothing left to {'redo' if forward else 'undo'} in that change")
+
+        def fn(ch, at):
+            for what, entity, row, before, values in plan:
+                (self._set_object if entity == "object" else self._set_obs)(row, values)
+                tag = "redo" if forward else "undo"
+                self._audit(ch, at, analyst, f"{tag}:{what}", entity, row.id, before, values,
+                            undo_of=None if forward else action_id, redo_of=action_id if forward else None)
+                ch.objects.add(row.id if entity == "object" else row.object_id)
+            ch.message = "; ".join([", ".join(sorted({w for w, *_ in plan}))] + kept)
+
+        return self._run(fn)
+
+    def undo(self, analyst: str) -> Change:
+        """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change."""
+        analyst = self._analyst(analyst)
+        with self._lock:
+            done, _ = self._stacks(analyst)
+            if not done:
+                raise UndoError("nothing of yours to undo")
+            return self._replay(analyst, done[-1], forward=False)
+
+    def redo(self, analyst: str) -> Change:
+        analyst = self._analyst(analyst)
+        with self._lock:
+            _, undone = self._stacks(analyst)
+            if not undone:
+                raise UndoError("nothing of yours to redo")
+            return self._replay(analyst, undone[-1], forward=True)
+
+    # -- estimates -------------------------------------------------------------------------------------------
+    def recompute(self, analyst: str, locate_fn: Callable[[pd.DataFrame], dict], key: str,
+                  reason: str = "") -> Change | None:
+        """Recompute every observation's estimate from its stored pixel with `locate_fn(df)` (df columns id,
+        camera, frame, t_us, u, v -> dict of ESTIMATE_FIELDS arrays) and remember `key` (what the estimates were
+        computed with). Pixels are never touched. Returns None when `key` is already current."""
+        with self._lock:
+            old_key = self.meta("estimates_key")
+            if old_key == key:
+                return None
+            obs = list(self.observations.values())
+            df = pd.DataFrame({
+                "id": [o.id for o in obs], "camera": [o.camera for o in obs],
+                "frame": np.array([o.frame for o in obs], dtype=np.int64),
+                "t_us": np.array([o.t_us for o in obs], dtype=np.int64),
+                "u": np.array([o.u for o in obs], dtype=float), "v": np.array([o.v for o in obs], dtype=float)})
+            est = locate_fn(df) if len(df) else {k: [] for k in ESTIMATE_FIELDS}
+
+            def clean(x):
+                if isinstance(x, (float, np.floating)):
+                    return None if not np.isfinite(x) else float(x)
+                return x
+
+            rows = [tuple(clean(est[k][i]) for k in ESTIMATE_FIELDS) + (o.id,) for i, o in enumerate(obs)]
+
+            def fn(ch, at):
+                self._db.executemany(
+                    f"UPDATE observations SET {', '.join(f'{k} = ?' for k in ESTIMATE_FIELDS)} WHERE id = ?", rows)
+                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('estimates_key', ?)", (key,))
+                self._audit(ch, at, analyst or "system", "estimates.recompute", "session", None,
+                            {"key": old_key}, {"key": key, "reason": reason, "n_observations": len(rows)})
+                nan = float("nan")
+                for r, o in zip(rows, obs, strict=True):
+                    for k, x in zip(ESTIMATE_FIELDS, r[:-1], strict=True):
+                        setattr(o, k, nan if x is None else x)
+                ch.objects.update(o.object_id for o in obs)
+
+            return self._run(fn)
+
+    def log_settings(self, analyst: str, old: dict, new: dict) -> Change:
+        """Record a settings change (session.json) in the audit log."""
+        analyst = self._analyst(analyst)
+        return self._run(lambda ch, at: self._audit(ch, at, analyst, "settings.update", "session", None, old,
+                                                    new))
+
+    # -- queries ----------------------------------------------------------------------------------------------
+    def live_objects(self) -> list[ObjectRow]:
+        return [o for o in self.objects.values() if not o.deleted]
+
+    def observations_of(self, object_id: int, include_deleted: bool = False) -> list[ObservationRow]:
+        out = [self.observations[i] for i in self._by_object.get(int(object_id), [])]
+        return out if include_deleted else [o for o in out if not o.deleted]
+
+    def live_observations(self) -> list[ObservationRow]:
+        return [o for o in self.observations.values()
+                if not o.deleted and not self.objects[o.object_id].deleted]
+
+    def observations_frame(self, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
+        """Live observations (of `object_ids`, default all) as a `locate()`-style estimates DataFrame."""
+        if object_ids is None:
+            obs = self.live_observations()
+        else:
+            obs = [o for oid in object_ids if oid in self.objects and not self.objects[oid].deleted
+                   for o in self.observations_of(oid)]
+        cols = {
+            "observation_id": [o.id for o in obs], "object_id": [o.object_id for o in obs],
+            "camera": [o.camera for o in obs], "frame": [o.frame for o in obs], "t_us": [o.t_us for o in obs],
+            "u": [o.u for o in obs], "v": [o.v for o in obs], "analyst": [o.analyst for o in obs],
+            "status": [o.status or "" for o in obs],
+        }
+        for k in ESTIMATE_FIELDS[1:]:
+            cols[k] = np.array([getattr(o, k) for o in obs], dtype=float)
+        df = pd.DataFrame(cols)
+        df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
+        return df
+
+    def audit_log(self) -> pd.DataFrame:
+        return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
+
+    def counts(self) -> dict:
+        """Live objects, live observations and audit rows (cached until the next change)."""
+        with self._lock:
+            if self._counts is None or self._counts[0] != self.version:
+                c = {"objects": len(self.live_objects()), "observations": len(self.live_observations()),
+                     "audit": int(self._db.execute("SELECT COUNT(*) FROM audit").fetchone()[0])}
+                self._counts = (self.version, c)
+            return dict(self._counts[1])
+
+
+# ------------------------------------------------------------------------------------------------ opening
+
+
+def open_session(session, readonly: bool = False) -> Session:
+    """A Session from a session folder, a session.sqlite path, or a Session (returned as is)."""
+    if isinstance(session, Session):
+        return session
+    p = Path(session)
+    if p.is_dir() or p.suffix != ".sqlite":
+        p = sqlite_path(p)
+    return Session(p, readonly=readonly)
+
+
+def estimates_key(rig_path, track_path, mode: str, latency_ms: float) -> str:
+    """What observation estimates depend on besides their pixels: the calibration, the track and the settings."""
+    h = hashlib.sha256()
+    for p in (rig_path, track_path):
+        try:
+            h.update(Path(p).read_bytes())
+        except OSError:
+            h.update(b"-")
+    h.update(f"{mode}|{float(latency_ms):.6f}|v1".encode())
+    return h.hexdigest()[:32]
+
+
+def locate_observations(rig, track, df: pd.DataFrame, mode: str, latency_ms: float) -> dict:
+    """ESTIMATE_FIELDS arrays for stored clicks (columns camera, t_us, u, v), through `geoloc.locate`."""
+    from geoloc import status as st
+    from geoloc.locate import locate_arrays
+
+    n = len(df)
+    out = {k: np.full(n, np.nan) for k in ESTIMATE_FIELDS[1:]}
+    status = np.full(n, "unknown_camera", dtype=object)
+    cams = df["camera"].astype(str).to_numpy()
+    known = np.isin(cams, list(rig.cameras))
+    if known.any():
+        loc = locate_arrays(rig, track, cams[known], df["t_us"].to_numpy(np.int64)[known],
+                            df[["u", "v"]].to_numpy(float)[known], mode, latency_ms)
+        status[known] = st.names(loc.status)
+        for k in out:
+            out[k][known] = getattr(loc, k)
+    out["status"] = status
+    return out
+
+
+def fuse_objects(session: Session, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
+    """`geoloc.locate.fuse` of the live `ok` observations, per object (objects without any get no row)."""
+    from geoloc.locate import fuse
+
+    obs = session.observations_frame(object_ids)
+    obs = obs[obs["status"] == "ok"]
+    if obs.empty:
+        return pd.DataFrame(columns=["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status",
+                                     "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en",
+                                     "cov_nn", "mean_range_m"])
+    return fuse(obs.reset_index(drop=True))
+
+
+ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
+                           "review_status", "analyst", "reviewed_by"]
+
+
+def session_estimates(session) -> pd.DataFrame:
+    """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
+    reviewed_at, fuse_status). `session` is a Session, a session folder or a session.sqlite path (opened
+    read-only). Objects without a usable observation keep NaN positions and n_obs 0."""
+    own = not isinstance(session, Session)
+    s = open_session(session, readonly=True) if own else session
+    try:
+        objs = s.live_objects()
+        fused = fuse_objects(s).set_index("object_id") if objs else pd.DataFrame()
+        rows = []
+        for o in sorted(objs, key=lambda o: o.id):
+            f = fused.loc[o.id] if o.id in fused.index else None
+
+            def g(k, f=f):
+                return float(f[k]) if f is not None and pd.notna(f[k]) else float("nan")
+
+            rows.append({
+                "object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "e_utm33": g("e_utm33"),
+                "n_utm33": g("n_utm33"), "lat": g("lat"), "lon": g("lon"), "sigma_m": g("sigma_m"),
+                "n_obs": int(f["n_obs"]) if f is not None else 0, "review_status": o.review_status,
+                "analyst": o.created_by, "reviewed_by": o.reviewed_by, "note": o.note,
+                "review_reason": o.review_reason, "reviewed_at": o.reviewed_at,
+                "fuse_status": str(f["status"]) if f is not None else "no_observations",
+            })
+        cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status"]
+        return pd.DataFrame(rows, columns=cols)
+    finally:
+        if own:
+            s.close()

@@ -1,0 +1,137 @@
+"""Nothing is ever lost: kill -9 the server mid-session; two clients clicking at once (real websocket clients)."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from annotator.app import start
+from annotator.testing import WsClient, make_recording
+
+pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return make_recording(tmp_path_factory.mktemp("rec") / "recording", n_frames=12)
+
+
+def serve(session, recording=None):
+    """Start `annotator` as a real process; returns (process, url)."""
+    args = [sys.executable, "-m", "annotator.app", str(session), "--port", "0", "--analyst", "tester"]
+    if recording is not None:
+        args += ["--recording", str(recording)]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        line = p.stdout.readline()
+        m = re.search(r"open (http://\S+) in a browser", line)
+        if m:
+            return p, m.group(1)
+        if p.poll() is not None:
+            raise RuntimeError(f"annotator exited: {p.stderr.read()}")
+    p.kill()
+    raise TimeoutError("annotator did not print its URL")
+
+
+def count(db, sql):
+    c = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return c.execute(sql).fetchone()[0]
+    finally:
+        c.close()
+
+
+def test_kill_9_after_n_clicks_loses_nothing(tmp_path, recording):
+    n = 25
+    session = tmp_path / "session"
+    p, url = serve(session, recording)
+    try:
+        c = WsClient(url)
+        c.ready()
+        c.set("Frame", 4)
+        c.wait_for(lambda: c.markdown("Frame **4**"), 10)
+        for i in range(n):
+            c.click(700.0 + 20 * i, 760.0 + 3 * i)
+            # the UI says "saved" only after the commit: wait for it, then the next click
+            c.wait_for(lambda i=i: c.markdown(f"{i + 1} observations") and c.markdown("All changes saved"), 10)
+        c.close()
+    finally:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    db = session / "session.sqlite"
+    assert count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0") == n
+    assert count(db, "SELECT COUNT(*) FROM audit WHERE what = 'observation.create'") == n
+    # the stale lock of the killed process does not block a restart, and the app shows all N
+    p, url = serve(session)
+    try:
+        c = WsClient(url)
+        c.ready()
+        c.wait_for(lambda: c.markdown(f"{n} observations"), 10)
+        c.close()
+    finally:
+        p.terminate()
+        p.wait(20)
+    assert count(db, "PRAGMA integrity_check") == "ok"
+
+
+def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
+    app = start(tmp_path / "session", recording, port=0, say=lambda m: None)
+    try:
+        clients = [WsClient(app.url), WsClient(app.url)]
+        for c in clients:
+            c.ready()
+        deadline = time.monotonic() + 20
+        while (len(app.clients) < 2 or not all(cs.started.is_set() for cs in app.clients.all())) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sessions = app.clients.all()
+        objs = []
+        for k, cs in enumerate(sessions):
+            cs.set_analyst(f"analyst{k}", remember=False)
+            cs.pump.request(3)
+            cs.pump.wait_idle(5)
+            ch = app.ws.session.create_object(f"analyst{k}", "marker")
+            cs.state.selected = ch.object_id
+            objs.append(ch.object_id)
+        audit0 = app.ws.session.counts()["audit"]
+
+        def burst(c, k):
+            for i in range(200):
+                # one object each, clicked again and again with a pixel of jitter, like a real analyst
+                c.click(800.0 + 300 * k + (i % 5) * 0.5, 760.0 + ((i // 5) % 5) * 0.5)
+
+        threads = [threading.Thread(target=burst, args=(c, k)) for k, c in enumerate(clients)]
+        t0 = time.perf_counter()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        end = time.monotonic() + 60
+        while app.ws.session.counts()["observations"] < 400 and time.monotonic() < end:
+            time.sleep(0.05)
+        elapsed = time.perf_counter() - t0
+        s = app.ws.session
+        assert s.counts()["observations"] == 400, s.counts()
+        assert s.counts()["audit"] - audit0 == 400
+        for k, oid in enumerate(objs):
+            obs = s.observations_of(oid)
+            assert len(obs) == 200 and {o.analyst for o in obs} == {f"analyst{k}"}
+        assert app.ws.fused[objs[0]].n_obs + app.ws.fused[objs[1]].n_obs <= 400
+        print(f"400 concurrent clicks stored in {elapsed:.1f} s")
+        for c in clients:
+            c.close()
+    finally:
+        app.stop()
+    db = tmp_path / "session" / "session.sqlite"
+    assert count(db, "SELECT COUNT(*) FROM observations") == 400
+    assert count(db, "SELECT COUNT(*) FROM audit WHERE what = 'observation.create'") == 400
+    assert count(db, "PRAGMA integrity_check") == "ok"

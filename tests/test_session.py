@@ -1,0 +1,299 @@
+"""geoloc.session: the SQLite session store (schema, migrations, audit log, undo/redo, recompute, lock, report)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from geoloc.errors import InputError
+from geoloc.session import (
+    ESTIMATE_REPORT_COLUMNS,
+    MIGRATIONS,
+    SCHEMA_VERSION,
+    Session,
+    SessionBusy,
+    SessionLock,
+    UndoError,
+    open_session,
+    read_config,
+    recording_path,
+    session_estimates,
+    write_config,
+)
+
+
+def est(lat=63.43, lon=10.39, sigma=0.1):
+    return {"status": "ok", "lat": lat, "lon": lon, "distance_m": 10.0, "range_m": 10.5,
+            "cov_ee": sigma**2 / 2, "cov_en": 0.0, "cov_nn": sigma**2 / 2}
+
+
+@pytest.fixture
+def store(tmp_path):
+    s = Session(tmp_path / "session.sqlite")
+    yield s
+    s.close()
+
+
+def raw(path):
+    return sqlite3.connect(path)
+
+
+def test_new_store_is_wal_with_current_schema(store):
+    c = raw(store.path)
+    assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    cols = {r[1] for r in c.execute("PRAGMA table_info(objects)")}
+    assert {"review_status", "review_reason", "reviewed_by", "reviewed_at"} <= cols
+    assert store.meta("created")
+
+
+def test_click_is_committed_with_audit_before_returning(store):
+    ch = store.add_observation("kari", None, "C3", 12, 1_000, 100.25, 800.5, est(), {"kind": "sign",
+                                                                                     "sign_code": "302"})
+    # a second connection (another process would see the same) sees it at once
+    c = raw(store.path)
+    assert c.execute("SELECT u, v, analyst, frame FROM observations").fetchall() == [(100.25, 800.5, "kari", 12)]
+    assert c.execute("SELECT kind, sign_code, created_by FROM objects").fetchall() == [("sign", "302", "kari")]
+    audit = c.execute("SELECT action_id, analyst, what, entity, old, new FROM audit ORDER BY id").fetchall()
+    assert [a[2] for a in audit] == ["object.create", "observation.create"]
+    assert len({a[0] for a in audit}) == 1  # one action: undone together
+    new = json.loads(audit[1][5])
+    assert new["u"] == 100.25 and new["analyst"] == "kari" and audit[1][4] is None
+    assert ch.object_id == 1 and ch.observation_id == 1 and ch.objects == {1}
+
+
+def test_history_cannot_be_rewritten(store):
+    store.add_observation("kari", None, "C3", 1, 1, 10.0, 20.0, est())
+    c = raw(store.path)
+    for sql in ("UPDATE audit SET analyst = 'x'", "DELETE FROM audit", "UPDATE observations SET u = 11",
+                "DELETE FROM observations"):
+        with pytest.raises(sqlite3.DatabaseError):
+            c.execute(sql)
+    # estimates (derived from the pixels) may be rewritten
+    c.execute("UPDATE observations SET lat = 1.0")
+    c.commit()
+
+
+def test_undo_redo_own_actions_only_and_never_deletes_history(store):
+    a = store.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())
+    store.add_observation("bo", None, "C3", 2, 2, 30.0, 40.0, est())
+    store.add_observation("ana", a.object_id, "C3", 3, 3, 11.0, 21.0, est())
+    n_audit = store.counts()["audit"]
+    assert store.counts()["observations"] == 3
+    store.undo("ana")  # ana's second click goes, bo's stays
+    assert store.counts()["observations"] == 2
+    assert [o.analyst for o in store.live_observations()] == ["ana", "bo"]
+    store.undo("ana")  # ana's first click and its object
+    assert [o.analyst for o in store.live_observations()] == ["bo"]
+    with pytest.raises(UndoError):
+        store.undo("ana")
+    store.redo("ana")
+    assert sorted(o.analyst for o in store.live_observations()) == ["ana", "bo"]
+    store.redo("ana")
+    assert store.counts()["observations"] == 3
+    with pytest.raises(UndoError):
+        store.redo("ana")
+    assert store.counts()["audit"] == n_audit + 6  # every undo/redo is a new row; nothing was removed
+    log = store.audit_log()
+    assert log["what"].str.startswith("undo:").sum() == 3 and log["what"].str.startswith("redo:").sum() == 3
+    # a new action clears the redo stack
+    store.undo("ana")
+    store.add_observation("ana", a.object_id, "C3", 4, 4, 12.0, 22.0, est())
+    with pytest.raises(UndoError, match="nothing of yours to redo"):
+        store.redo("ana")
+
+
+def test_undo_refuses_when_someone_else_changed_it_since(store):
+    ch = store.create_object("ana", "sign", "302")
+    store.update_object("ana", ch.object_id, sign_code="362")
+    store.update_object("bo", ch.object_id, sign_code="516")
+    with pytest.raises(UndoError, match="changed since by bo"):
+        store.undo("ana")
+    assert store.objects[ch.object_id].sign_code == "516"
+
+
+def test_edits_deletes_and_review(store):
+    ch = store.add_observation("kari", None, "C3", 1, 1, 10.0, 20.0, est(), {"kind": "marker"})
+    oid = ch.object_id
+    assert store.update_object("kari", oid, kind="marker").audit_ids == []  # no-op writes nothing
+    store.update_object("kari", oid, kind="sign", note="<script>alert(1)</script>")
+    assert store.objects[oid].note == "<script>alert(1)</script>"  # stored as typed; escaped on display
+    with pytest.raises(InputError, match="kind must be one of"):
+        store.update_object("kari", oid, kind="tree")
+    with pytest.raises(InputError, match="analyst"):
+        store.update_object("", oid, note="x")
+    store.delete_observation("kari", ch.observation_id)
+    assert store.counts()["observations"] == 0
+    store.undo("kari")
+    assert store.counts()["observations"] == 1
+    store.set_review("rita", oid, "needs_review")
+    with pytest.raises(InputError, match="reason"):
+        store.set_review("rita", oid, "rejected")
+    store.set_review("rita", oid, "rejected", "pole is a lamp post")
+    o = store.objects[oid]
+    assert (o.review_status, o.review_reason, o.reviewed_by) == ("rejected", "pole is a lamp post", "rita")
+    store.delete_object("kari", oid)
+    assert store.counts()["objects"] == 0 and store.live_observations() == []
+
+
+def test_mirror_matches_the_file_after_reopen(tmp_path):
+    s = Session(tmp_path / "s.sqlite")
+    for i in range(20):
+        s.add_observation("a", 1 if i else None, "C3", i, i, float(i), 2.0 * i, est())
+    s.delete_observation("a", 5)
+    s.close()
+    s2 = Session(tmp_path / "s.sqlite")
+    assert s2.counts() == {"objects": 1, "observations": 19, "audit": 22}
+    assert s2.observations[7].u == 6.0 and s2.observations[5].deleted == 1
+    s2.close()
+
+
+def test_migration_from_version_1_keeps_data(tmp_path):
+    p = tmp_path / "old.sqlite"
+    c = sqlite3.connect(p)
+    for stmt in MIGRATIONS[1]:
+        c.execute(stmt)
+    c.execute("PRAGMA user_version = 1")
+    c.execute("INSERT INTO objects (kind, sign_code, note, created, created_by) VALUES ('sign', '302', '', 't', 'a')")
+    c.commit()
+    c.close()
+    s = Session(p)
+    assert s.schema_version == SCHEMA_VERSION
+    assert s.objects[1].review_status == "draft" and s.objects[1].sign_code == "302"
+    s.close()
+
+
+def test_newer_schema_is_refused(tmp_path):
+    p = tmp_path / "new.sqlite"
+    c = sqlite3.connect(p)
+    c.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+    c.commit()
+    c.close()
+    with pytest.raises(InputError, match="newer program"):
+        Session(p)
+
+
+def test_not_a_database(tmp_path):
+    p = tmp_path / "session.sqlite"
+    p.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(InputError, match="not a readable session store"):
+        Session(p)
+
+
+def test_recompute_changes_estimates_never_pixels(store):
+    for i in range(5):
+        store.add_observation("a", None if i == 0 else 1, "C3", i, 1000 + i, 10.0 + i, 20.0, est())
+
+    def fn(df):
+        assert list(df.columns[:6]) == ["id", "camera", "frame", "t_us", "u", "v"]
+        n = len(df)
+        return {"status": np.array(["ok"] * n, dtype=object), "lat": np.full(n, 60.0), "lon": df["u"].to_numpy(),
+                "distance_m": np.ones(n), "range_m": np.ones(n), "cov_ee": np.full(n, 0.01),
+                "cov_en": np.zeros(n), "cov_nn": np.full(n, 0.01)}
+
+    ch = store.recompute("lead", fn, key="k1", reason="latency 100 ms")
+    assert ch is not None
+    assert store.recompute("lead", fn, key="k1") is None  # already current
+    c = raw(store.path)
+    assert c.execute("SELECT u, lat, lon FROM observations ORDER BY id").fetchall()[:2] == [(10.0, 60.0, 10.0),
+                                                                                        (11.0, 60.0, 11.0)]
+    last = c.execute("SELECT what, new FROM audit ORDER BY id DESC LIMIT 1").fetchone()
+    assert last[0] == "estimates.recompute" and json.loads(last[1])["n_observations"] == 5
+
+
+def test_session_estimates_for_the_report(tmp_path):
+    s = Session(tmp_path / "session.sqlite")
+    s.add_observation("ana", None, "C3", 1, 1, 1.0, 1.0, est(63.43, 10.39), {"kind": "sign", "sign_code": "302"})
+    s.add_observation("bo", 1, "C3", 2, 2, 1.0, 1.0, est(63.43 + 1e-7, 10.39))
+    s.create_object("ana", "marker")  # no observations yet
+    s.set_review("rita", 1, "confirmed")
+    s.close()
+    df = session_estimates(tmp_path)  # a folder works (opened read-only)
+    assert list(df.columns[: len(ESTIMATE_REPORT_COLUMNS)]) == ESTIMATE_REPORT_COLUMNS
+    r = df.set_index("object_id")
+    assert r.loc[1, "n_obs"] == 2 and abs(r.loc[1, "lat"] - (63.43 + 5e-8)) < 1e-8
+    assert r.loc[1, "review_status"] == "confirmed" and r.loc[1, "reviewed_by"] == "rita"
+    assert r.loc[1, "analyst"] == "ana" and r.loc[1, "sign_code"] == "302"
+    assert np.isfinite(r.loc[1, "e_utm33"]) and r.loc[1, "sigma_m"] < 0.1
+    assert r.loc[2, "n_obs"] == 0 and np.isnan(r.loc[2, "lat"])
+    ro = open_session(tmp_path / "session.sqlite", readonly=True)
+    with pytest.raises(InputError, match="read-only"):
+        ro.create_object("x")
+    ro.close()
+
+
+def test_config_roundtrip_and_errors(tmp_path):
+    rec = tmp_path / "sess" / "recording"
+    rec.mkdir(parents=True)
+    write_config(tmp_path / "sess", rec, {"latency_ms": 100})
+    cfg = read_config(tmp_path / "sess")
+    assert cfg["recording"] == "recording" and cfg["settings"] == {"mode": "precise", "latency_ms": 100.0}
+    assert recording_path(tmp_path / "sess", cfg) == tmp_path / "sess" / "recording"
+    assert read_config(tmp_path / "nothing") is None
+    (tmp_path / "sess" / "session.json").write_text('{"format": "geoloc-annotator-session", '
+                                                    '"settings": {"mode": "fast"}}')
+    with pytest.raises(InputError, match="unknown mode"):
+        read_config(tmp_path / "sess")
+    (tmp_path / "sess" / "session.json").write_text("{")
+    with pytest.raises(InputError, match="not readable JSON"):
+        read_config(tmp_path / "sess")
+
+
+def test_lock_refuses_a_second_holder_and_takes_over_a_dead_one(tmp_path):
+    lock = SessionLock(tmp_path, url="http://127.0.0.1:9").acquire()
+    with pytest.raises(SessionBusy, match=f"PID {os.getpid()}"):
+        SessionLock(tmp_path).acquire()
+    lock.release()
+    SessionLock(tmp_path).acquire().release()
+    # a process holding the lock is killed -9: the kernel drops its flock, the next server takes over
+    code = (f"import sys, time; sys.path.insert(0, {os.getcwd()!r}); from geoloc.session import SessionLock; "
+            f"SessionLock({str(tmp_path)!r}).acquire(); print('locked', flush=True); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "locked"
+        with pytest.raises(SessionBusy, match=f"PID {p.pid}"):
+            SessionLock(tmp_path).acquire()
+    finally:
+        p.kill()
+        p.wait()
+    lk = SessionLock(tmp_path).acquire()
+    assert lk.took_over and lk.took_over["pid"] == p.pid
+    lk.release()
+
+
+def test_lock_from_another_host(tmp_path):
+    (tmp_path / "session.lock").write_text(json.dumps({"pid": 1, "host": "elsewhere", "started": "t"}))
+    with pytest.raises(SessionBusy, match="another host"):
+        SessionLock(tmp_path).acquire()
+    old = time.time() - 3600
+    os.utime(tmp_path / "session.lock", (old, old))
+    lk = SessionLock(tmp_path).acquire()
+    assert lk.took_over["host"] == "elsewhere"
+    lk.release()
+
+
+def test_observations_frame_columns(store):
+    store.add_observation("a", None, "C3", 1, 1, 1.0, 2.0, est(sigma=0.2))
+    df = store.observations_frame()
+    assert isinstance(df, pd.DataFrame)
+    assert {"object_id", "lat", "lon", "cov_ee", "status", "sigma_m"} <= set(df.columns)
+    assert abs(df["sigma_m"].iloc[0] - 0.2) < 1e-12
+
+
+def test_undoing_an_object_others_use_keeps_it(store):
+    a = store.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())
+    store.add_observation("bo", a.object_id, "C3", 2, 2, 11.0, 21.0, est())
+    ch = store.undo("ana")
+    assert "stays" in ch.message
+    assert [o.analyst for o in store.live_observations()] == ["bo"]
+    assert not store.objects[a.object_id].deleted
+    store.redo("ana")
+    assert sorted(o.analyst for o in store.live_observations()) == ["ana", "bo"]
