@@ -5,8 +5,8 @@
     geoloc rig      RIG
     geoloc estimate-latency --rig RIG --track TRACK --clicks CLICKS
 
-plus the commands registered by `geoloc.cli_recording` and `geoloc.cli_nvdb`. Bad input exits with status 2 and
-one line on stderr naming the file, the row or key, and what is wrong; never a traceback.
+plus the commands registered by `geoloc.cli_recording`, `cli_sim`, `cli_nvdb` and `cli_export`. Bad input exits
+with status 2 and one line on stderr naming the file, the row or key, and what is wrong; never a traceback.
 """
 
 from __future__ import annotations
@@ -187,22 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("rig")
     q.set_defaults(func=cmd_rig)
 
-    for mod in _command_modules():
+    from geoloc import cli_export, cli_nvdb, cli_recording, cli_sim
+
+    for mod in (cli_recording, cli_sim, cli_nvdb, cli_export):
         mod.add_commands(sub)
     return p
-
-
-def _command_modules():
-    import importlib
-
-    mods = []
-    for name in ("geoloc.cli_recording", "geoloc.cli_sim", "geoloc.cli_nvdb", "geoloc.cli_export"):
-        try:
-            mods.append(importlib.import_module(name))
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-    return mods
 
 
 def main(argv: Sequence[str] | None = None) -> int:
