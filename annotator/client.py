@@ -30,6 +30,7 @@ class ClientSession:
         self.state = ClientState(client.client_id, camera=first_cam)
         self._ask_name = ask_name
         self.started = threading.Event()  # set when start() is done (the first frame queued, the name asked)
+        self._navigated = False  # the analyst moved before start() was done: keep that frame
         self._closed = False
         self._lock = threading.RLock()
         self._pending: dict[str, str] = {}  # typed text not yet saved (saved 0.8 s after the last key)
@@ -40,7 +41,9 @@ class ClientSession:
         model = ws.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)
-        self.view = FrameView(client, self.geom, data, self.on_pixel)
+        self.view = FrameView(client, self.geom, data, self.on_pixel)  # the frame goes out before the panel
+        self.view.fit()
+        client.flush()
         self.panel = Panel(self)
         self.pump = FramePump(self._render, name=f"frames-{client.client_id}")
         self.player = Player(ws.cameras[first_cam].t_us, self._play_frame, self._play_end)
@@ -52,7 +55,8 @@ class ClientSession:
         self.panel.set_status("saved")
         self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
         self.refresh()
-        self.pump.request(0, full=True)
+        if not self._navigated:  # frame info and overlays (the same JPEG bytes are not sent twice)
+            self.pump.request(0, full=True)
         name = self.ws.default_analyst
         if not name and self._ask_name:
             try:
@@ -169,6 +173,7 @@ class ClientSession:
     def goto(self, frame: int, full: bool = True, from_slider: bool = False) -> None:
         """Show `frame`: reduced size first when the slider is being dragged (the full frame follows when it
         stops), full size otherwise."""
+        self._navigated = True
         self.pump.request(frame, full=full and not from_slider)
 
     def step(self, frames: int = 0, seconds: float = 0.0) -> None:
@@ -178,6 +183,7 @@ class ClientSession:
         else:
             target = st.frame + frames
         target = max(0, min(target, self.ws.cameras[st.camera].n_frames - 1))
+        self._navigated = True
         self.pump.request(target, full=True)
 
     def step_button(self, label: str) -> None:

@@ -2,8 +2,9 @@
 
 The frame is a textured plane `/frame` at the origin, `render_width x render_height` scene units (the image size
 in pixels / `SCALE`), its local +x = image right and +y = image down. The camera looks at it from -z with
-up = -y, so the image appears upright and fills the canvas (`fit_view`); wheel zoom and pan work, and a no-op
-left-drag handler on the node stops dragging from orbiting the view away.
+up = -y, so the image appears upright and fills the canvas (`fit_view`); wheel zoom and right-drag pan work,
+Shift+click centres and zooms in 2x, and no-op left-drag handlers on the frame and on a dark surround stop
+dragging from orbiting the view away (a view turned by viser's arrow keys snaps back).
 
 Pixels: a click's ray is intersected with the plane (local z = 0), giving continuous image coordinates in which
 the top-left pixel spans [0, 1); the DriveWorks pixel (centres at integers, top-left corner at (-0.5, -0.5)) is
@@ -27,6 +28,8 @@ SCALE = 1000.0  # image pixels per scene unit
 OVERLAY_Z = -0.002  # overlays float just in front of the frame (the camera is on the -z side)
 VIEW_DISTANCE = 2.0
 NODE = "/frame"
+BACKDROP = "/backdrop"
+BACKDROP_SIZE = 100.0  # scene units around the frame
 # label side -> (x offset sign, y offset sign, label anchor); image y grows downwards
 LABEL_SIDES = {"upper-right": (1, -1, "bottom-left"), "lower-right": (1, 1, "top-left"),
                "upper-left": (-1, -1, "bottom-right"), "lower-left": (-1, 1, "top-right"),
@@ -98,43 +101,96 @@ class FrameView:
         self._nodes: dict = {}  # overlay node name -> handle
         self._kinds: dict[str, str] = {}
         self.fitted_aspect = 0.0
+        self._moved_at = 0.0
         self.image = jpeg.add_jpeg_image(self.scene, NODE, first_jpeg, geom.rw, geom.rh, cast_shadow=False,
                                          receive_shadow=False)
         self.image.on_click(self.handle_click)
+        self.image.on_click(modifier="shift")(self.handle_zoom)
         self.image.on_drag("left")(self._no_orbit)
+        self.backdrop: list = []
+        self._make_backdrop()
+
+    def _make_backdrop(self) -> None:
+        """A dark surround far larger than the frame (four strips, so nothing is drawn twice behind the frame):
+        a drag beside the frame does not orbit the view away either, and a click there says "outside the image"."""
+        for b in self.backdrop:
+            b.remove()
+        self.backdrop = []
+        g, big = self.geom, BACKDROP_SIZE
+        strips = {"top": ((0.0, -(big + g.rh) / 2), (big * 2, big)),
+                  "bottom": ((0.0, (big + g.rh) / 2), (big * 2, big)),
+                  "left": ((-(big + g.rw) / 2, 0.0), (big, g.rh)),
+                  "right": (((big + g.rw) / 2, 0.0), (big, g.rh))}
+        dark = np.full((2, 2, 3), 38, np.uint8)
+        for side, ((x, y), (w, h)) in strips.items():
+            b = self.scene.add_image(f"{BACKDROP}_{side}", dark, w, h, format="png", position=(x, y, 0.0),
+                                     cast_shadow=False, receive_shadow=False)
+            b.on_click(self.handle_click)
+            b.on_click(modifier="shift")(self.handle_zoom)
+            b.on_drag("left")(self._no_orbit)
+            self.backdrop.append(b)
 
     @staticmethod
     def _no_orbit(event) -> None:
         """Dragging on the frame does nothing (so it never orbits the view away from the frame)."""
 
     def handle_click(self, event) -> None:
+        """A click on the frame (or beside it, on the backdrop): the pixel where the ray meets the frame's plane."""
         t0 = time.perf_counter()
         px = pixel_from_ray(event.ray_origin, event.ray_direction, self.image.wxyz, self.image.position, self.geom)
         if px is None:
             return
         self.on_pixel(px[0], px[1], t0)
 
+    def handle_zoom(self, event) -> None:
+        """Shift+click: centre the view on that point and zoom in 2x (F fits the whole frame again)."""
+        o = np.asarray(event.ray_origin, float)
+        d = np.asarray(event.ray_direction, float)
+        if abs(d[2]) < 1e-12:
+            return
+        p = o + (-o[2] / d[2]) * d  # on the frame's plane z = 0
+        cam = self.client.camera
+        dist = max(abs(float(cam.position[2])) / 2, 0.02)
+        self._moved_at = time.monotonic()
+        with self.client.atomic():
+            cam.position = (float(p[0]), float(p[1]), -dist)
+            cam.look_at = (float(p[0]), float(p[1]), 0.0)
+
     def set_geometry(self, geom: FrameGeometry) -> None:
         if (geom.width, geom.height) != (self.geom.width, self.geom.height):
             self.geom = geom
             self.image.render_width = geom.rw
             self.image.render_height = geom.rh
+            self._make_backdrop()
 
     def show(self, data: bytes) -> None:
         with self.lock:
             self.mode = jpeg.set_jpeg(self.image, data)
 
     def maybe_refit(self) -> bool:
-        """Fit the view when the canvas aspect changed (the panel docks after connect)."""
-        aspect = self.client.camera.aspect
+        """Fit the view when the canvas aspect changed (the panel docks after connect), or when the view was
+        turned away from the frame (viser's arrow keys rotate the camera): then the whole frame is shown again."""
+        cam = self.client.camera
+        aspect = cam.aspect
         if aspect and abs(aspect - self.fitted_aspect) / aspect > 0.01:
-            self.fitted_aspect = aspect
-            fit_view(self.client, self.geom)
+            self.fit()
+            return True
+        if time.monotonic() - self._moved_at < 1.0:
+            return False  # our own move is still arriving (position and look-at come in separate messages)
+        try:
+            d = np.asarray(cam.look_at, float) - np.asarray(cam.position, float)
+            up = np.asarray(cam.up_direction, float)
+        except (AssertionError, AttributeError):
+            return False
+        n = np.linalg.norm(d)
+        if n > 0 and (d[2] / n < 0.9998 or up[1] > -0.9998):  # more than ~1 degree off the frame's axis
+            self.fit()
             return True
         return False
 
     def fit(self) -> None:
         self.fitted_aspect = self.client.camera.aspect or 0.0
+        self._moved_at = time.monotonic()
         fit_view(self.client, self.geom)
 
     # -- overlays --------------------------------------------------------------------------------------

@@ -19,12 +19,14 @@ NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
 MAX_LIST = 30
 STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
+# Not the arrow keys or W/A/S/D/Q/E: viser moves its 3D camera with those (and the view snaps back to the frame).
 KEYS = [  # (label, hotkey, modifier, description, method)
-    ("Next frame", "arrowright", None, "→", "next_frame"),
-    ("Previous frame", "arrowleft", None, "←", "prev_frame"),
-    ("Forward 1 s", "arrowright", "shift", "Shift + →", "next_second"),
-    ("Back 1 s", "arrowleft", "shift", "Shift + ←", "prev_second"),
-    ("Play / pause", "space", None, "Space", "toggle_play"),
+    ("Next frame", "L", None, "L", "next_frame"),
+    ("Previous frame", "J", None, "J", "prev_frame"),
+    ("Forward 1 s", "L", "shift", "Shift + L", "next_second"),
+    ("Back 1 s", "J", "shift", "Shift + J", "prev_second"),
+    ("Play / pause", "K", None, "K or Space", "toggle_play"),
+    ("Play / pause (space)", "space", None, "", "toggle_play"),
     ("New object", "N", None, "N", "new_object"),
     ("Delete observation", "delete", None, "Delete", "delete_observation"),
     ("Undo my last change", "Z", "cmd/ctrl", "Ctrl/Cmd + Z", "undo"),
@@ -58,6 +60,9 @@ class Panel:
         with gui.add_folder("Navigate"):
             cams = list(ws.cameras)
             self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera)
+            missing = [n for n in ws.rig.cameras if n not in ws.cameras]
+            if missing:
+                gui.add_markdown("*" + md(f"No frames here for rig camera(s) {', '.join(missing)}") + "*")
             n = ws.cameras[cs.state.camera].n_frames
             self.slider = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0)
             self.steps = gui.add_button_group("Step", STEP_BUTTONS)
@@ -98,8 +103,9 @@ class Panel:
                              "never changed). Shared by all analysts of this session.")
 
         with gui.add_folder("Keyboard", expand_by_default=False):
-            gui.add_markdown("\n".join(f"- **{md(k[3])}**: {md(k[0])}" for k in KEYS)
-                             + "\n- **Wheel**: zoom · **right-drag**: pan")
+            gui.add_markdown("\n".join(f"- **{md(k[3])}**: {md(k[0])}" for k in KEYS if k[3])
+                             + "\n- **Shift + click**: centre and zoom in 2x · **wheel**: zoom · **right-drag**: pan"
+                             + "\n- **Ctrl/Cmd + K**: all commands")
             self.change_name = gui.add_button("Change analyst name")
 
         problems = ws.recording.problems + ws.messages

@@ -258,8 +258,9 @@ class WsClient:
             return [m["props"]["text"] for m in self.scene.values() if m.get("type") == "LabelMessage"]
 
     def ready(self, timeout: float = 20.0) -> None:
-        """Wait for the frame node and the panel."""
-        self.wait_for(lambda: "/frame" in self.scene and any(g["label"] == "Frame" for g in self.gui.values()),
+        """Wait for the frame node, the panel and the first frame's info line."""
+        self.wait_for(lambda: "/frame" in self.scene and any(g["label"] == "Frame" for g in self.gui.values())
+                      and any(g["markdown"] and g["markdown"].startswith("Frame **") for g in self.gui.values()),
                       timeout)
 
     # -- acting -------------------------------------------------------------------------------------------

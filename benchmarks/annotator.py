@@ -98,13 +98,15 @@ def bench_clicks_and_frames(rec: Path, n_clicks: int, n_frames: int) -> dict:
         rtt = []
         for f in targets:
             t0 = time.perf_counter()
-            if f == cs.state.frame + 1:
-                c.command("Next frame")
+            step = f == cs.state.frame + 1
+            if step:
+                c.command("Next frame")  # the hotkey: full frame at once
             else:
-                c.set("Frame", int(f))
+                c.set("Frame", int(f))  # a slider jump: reduced frame at once, the full one 0.25 s later
             c.wait_for(lambda f=f: c.markdown(f"Frame **{int(f)}**"), 10)
+            if step:
+                rtt.append(time.perf_counter() - t0)
             cs.pump.wait_idle(10)
-            rtt.append(time.perf_counter() - t0)
         full = stats.values("frame_full")
         out["frame_full_p50"], out["frame_full_p95"] = pct(full, 50), pct(full, 95)
         out["frame_reduced_p95"] = pct(stats.values("frame_reduced"), 95)
@@ -185,6 +187,44 @@ def bench_big_session(rec: Path, n_obs: int) -> dict:
     return out
 
 
+class Screencast:
+    """Chromium's own screencast (CDP Page.startScreencast): every composited frame with its timestamp, so what
+    the page shows is timed without slowing it down (a screenshot costs a forced render of its own)."""
+
+    def __init__(self, context, page, width: int):
+        self.cdp = context.new_cdp_session(page)
+        self.frames: list[tuple[float, str]] = []
+        self.scale = 800 / width
+        self.cdp.on("Page.screencastFrame", self._on)
+        self.cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 60, "maxWidth": 800, "maxHeight": 800})
+
+    def _on(self, ev) -> None:
+        self.frames.append((ev["metadata"]["timestamp"], ev["data"]))
+        self.cdp.send("Page.screencastFrameAck", {"sessionId": ev["sessionId"]})
+
+    def image(self, k: int):
+        import base64
+
+        import cv2
+
+        return cv2.imdecode(np.frombuffer(base64.b64decode(self.frames[k][1]), np.uint8), cv2.IMREAD_COLOR)
+
+    def first(self, page, since_k: int, pred, timeout_s: float = 10.0) -> tuple[float | None, int]:
+        """(timestamp, index) of the first frame from index `since_k` on for which `pred(image)` holds."""
+        end = time.time() + timeout_s
+        k = since_k
+        while time.time() < end:
+            page.wait_for_timeout(30)
+            while k < len(self.frames):
+                if pred(self.image(k)):
+                    return self.frames[k][0], k
+                k += 1
+        return None, k
+
+    def stop(self) -> None:
+        self.cdp.send("Page.stopScreencast")
+
+
 def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
     from playwright.sync_api import sync_playwright
 
@@ -192,6 +232,7 @@ def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
 
     args = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
             "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    vw, vh = 1600, 900
     tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-web-"))
     app = start(tmp / "session", rec, port=0, analyst="bench", say=lambda m: None)
     out = {}
@@ -199,40 +240,30 @@ def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
             loads = []
-            for _ in range(3):
-                ctx = b.new_context(viewport={"width": 1600, "height": 900})
+            for i in range(3):
+                ctx = b.new_context(viewport={"width": vw, "height": vh})
                 page = ctx.new_page()
-                t0 = time.perf_counter()
+                cast = Screencast(ctx, page, vw)
+                t0 = time.time()
                 page.goto(app.url)
-                page.add_style_tag(content=".mantine-Notifications-root{display:none !important}")
-                # first frame = the canvas centre shows the frame (not the empty white scene)
-                while time.perf_counter() - t0 < 20:
-                    canv = page.locator("canvas").all()
-                    box = max((c.bounding_box() or {"width": 0, "height": 0} for c in canv),
-                              key=lambda bb: bb["width"] * bb["height"]) if canv else None
-                    if box and box["width"] > 100:
-                        clip = {"x": box["x"] + box["width"] / 2 - 40, "y": box["y"] + box["height"] / 2 - 40,
-                                "width": 80, "height": 80}
-                        import cv2
 
-                        img = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_COLOR)
-                        if img is not None and img.mean() < 235:
-                            break
-                    time.sleep(0.02)
-                loads.append(time.perf_counter() - t0)
-                last_page = page
-                if _ < 2:
+                def shows_frame(img):  # the middle of the canvas (left 3/4 of the page) is no longer empty white
+                    h, w = img.shape[:2]
+                    return img[int(h * 0.4):int(h * 0.6), int(w * 0.3):int(w * 0.45)].mean() < 235
+
+                ts, _ = cast.first(page, 0, shows_frame, 20)
+                loads.append(ts - t0 if ts else float("nan"))
+                if i < 2:
+                    cast.stop()
                     ctx.close()
             out["page_to_first_frame_s"] = float(np.median(loads))
             out["page_to_first_frame_max_s"] = float(np.max(loads))
 
-            page = last_page
+            page.add_style_tag(content=".mantine-Notifications-root{display:none !important}")
             cs = app.clients.all()[-1]
             clicks = pd.read_csv(rec / "clicks_truth.csv")
             clicks = clicks[(clicks["distance_m"] < 25) & (clicks["distance_m"] > 6)].sample(n_clicks, random_state=1)
             dom, canvas = [], []
-            import cv2
-
             for k, r in enumerate(clicks.sort_values("frame").itertuples()):
                 box = page.locator("xpath=//label[normalize-space()='Frame']/ancestor::div"
                                    "[.//input[not(@type='hidden')]][1]//input[not(@type='hidden')]").first
@@ -242,39 +273,43 @@ def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
                 cs.pump.wait_idle(10)
                 time.sleep(1.0)
                 cam = cs.client.camera
-                g = cs.view.geom
-                pt = g.local([[r.u, r.v]])[0]
+                pt = cs.view.geom.local([[r.u, r.v]])[0]
                 d = -float(cam.position[2])
                 t = np.tan(cam.fov / 2)
                 cb = max((c.bounding_box() for c in page.locator("canvas").all()),
                          key=lambda bb: bb["width"] * bb["height"])
                 x = cb["x"] + (1 + pt[0] / (d * t * cb["width"] / cb["height"])) / 2 * cb["width"]
                 y = cb["y"] + (1 + pt[1] / (d * t)) / 2 * cb["height"]
-                clip = {"x": x, "y": max(y - 60, 0), "width": 200, "height": 60}  # where the label appears
-                before = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_GRAYSCALE)
+                # the new label appears up and to the right of the click
+                s = cast.scale
+                x0, x1, y0, y1 = int(x * s), int((x + 160) * s), int(max(y - 40, 0) * s), int(y * s)
+                page.wait_for_timeout(300)
+                before = cast.image(len(cast.frames) - 1)[y0:y1, x0:x1].astype(int) if cast.frames else None
                 want = f"{k + 1} observations"
                 page.evaluate("""(want) => { window.__seen = null; const ob = new MutationObserver(() => {
                     if (window.__seen === null && document.body.innerText.includes(want)) {
                       window.__seen = performance.now(); ob.disconnect(); } });
                     ob.observe(document.body, {subtree: true, childList: true, characterData: true}); }""", want)
                 page.mouse.move(x, y)
+                k0 = len(cast.frames)
                 tp = page.evaluate("performance.now()")
-                t0 = time.perf_counter()
+                t_click = time.time()
                 page.mouse.click(x, y)
-                t_canvas = None
-                while time.perf_counter() - t0 < 5:
-                    now = cv2.imdecode(np.frombuffer(page.screenshot(clip=clip), np.uint8), cv2.IMREAD_GRAYSCALE)
-                    if np.abs(now.astype(int) - before.astype(int)).max() > 60:
-                        t_canvas = time.perf_counter() - t0
-                        break
+                def changed(img, before=before, box=(y0, y1, x0, x1)):
+                    return before is not None and np.abs(
+                        img[box[0]:box[1], box[2]:box[3]].astype(int) - before).max() > 80
+
+                ts, _ = cast.first(page, k0, changed, 5)
+                if ts is not None:
+                    canvas.append(ts - t_click)
                 page.wait_for_function("window.__seen !== null", timeout=10000)
                 dom.append((page.evaluate("window.__seen") - tp) / 1000)
-                if t_canvas is not None:
-                    canvas.append(t_canvas)
             out["click_to_label_dom_p50"], out["click_to_label_dom_max"] = pct(dom, 50), float(np.max(dom))
             out["click_to_label_canvas_p50"] = pct(canvas, 50)
             out["click_to_label_canvas_max"] = float(np.max(canvas)) if canvas else float("nan")
             out["n_browser_clicks"] = len(dom)
+            out["n_canvas_timed"] = len(canvas)
+            cast.stop()
             b.close()
     finally:
         app.stop()
@@ -305,7 +340,7 @@ def main(argv=None) -> int:
          "", None),
         ("frame change 1920x1208, server side (p50 / p95)",
          f"{ms(r['frame_full_p50'])} / {ms(r['frame_full_p95'])}", "p95 < 33 ms", r["frame_full_p95"] < 0.033),
-        ("frame change round trip, websocket client (p95)", ms(r["frame_rtt_p95"]), "", None),
+        ("next-frame hotkey round trip, websocket client (p95)", ms(r["frame_rtt_p95"]), "", None),
         ("scrub: 60 slider moves in 3 s -> reduced frames sent (p95 each)",
          f"{r['scrub_reduced_sent']} ({ms(r['scrub_reduced_p95'])})", "latest wins", None),
         ("scrub: full frame after the slider stops", ms(r["scrub_full_after_stop"]), "", None),
@@ -321,7 +356,7 @@ def main(argv=None) -> int:
             (f"Chromium: click to label in the panel (median / max of {r['n_browser_clicks']})",
              f"{ms(r['click_to_label_dom_p50'])} / {ms(r['click_to_label_dom_max'])}", "< 500 ms",
              r["click_to_label_dom_max"] < 0.5),
-            ("Chromium: click to label drawn in the canvas (median / max, screenshot polling)",
+            (f"Chromium: click to label drawn in the canvas (median / max of {r['n_canvas_timed']}, screencast)",
              f"{ms(r['click_to_label_canvas_p50'])} / {ms(r['click_to_label_canvas_max'])}", "< 500 ms",
              r["click_to_label_canvas_max"] < 0.5),
         ]

@@ -65,3 +65,27 @@ def seen_by_cameras(
                 ok[ok] = ~on_car_mask(rig.camera(name), uv[ok])
                 seen |= ok
     return seen
+
+
+def camera_view(rig, camera: str, track, t_us: int, latency_ms: float = 0.0) -> dict | None:
+    """Where a camera is and looks at frame time `t_us`, for the map: `lat, lon` of the camera centre, the
+    vehicle's `heading_deg`, the optical axis' ground `azimuth_deg` (clockwise from north), `hfov_deg` and the
+    GNSS antenna's `gnss_lat, gnss_lon`, `speed_mps`. None when there is no pose at that time."""
+    from geoloc.world import level_to_enu
+
+    cam = rig.camera(camera)
+    pose = track.pose_at(np.atleast_1d(np.asarray(t_us, dtype=np.int64)), latency_ms)
+    if pose.status[0] != st.OK:
+        return None
+    lever = np.asarray(rig.gnss_lever_arm_rig_m, dtype=np.float64)
+    c = np.asarray(cam.t_rig_m, dtype=np.float64)
+    p, r = pose.pitch_deg[0], pose.roll_deg[0]
+    cx, cy, _ = rig_to_level(c[0], c[1], c[2], p, r)
+    lx, ly, _ = rig_to_level(lever[0], lever[1], lever[2], p, r)
+    de, dn = level_to_enu(cx - lx, cy - ly, pose.heading_deg[0])
+    lat, lon = geodesy.latlon_from_enu(pose.lat_deg[0], pose.lon_deg[0], de, dn)
+    heading = float(pose.heading_deg[0])
+    return {"lat": float(np.asarray(lat).ravel()[0]), "lon": float(np.asarray(lon).ravel()[0]),
+            "heading_deg": heading, "azimuth_deg": float((heading - cam.yaw_deg) % 360.0),
+            "hfov_deg": float(cam.model.hfov_deg), "gnss_lat": float(pose.lat_deg[0]),
+            "gnss_lon": float(pose.lon_deg[0]), "speed_mps": float(pose.speed_mps[0])}

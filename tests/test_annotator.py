@@ -417,3 +417,59 @@ def test_second_server_on_the_same_session_is_refused(tmp_path, recording):
     # once stopped, the session opens again
     app = start(tmp_path / "session", None, port=0, say=lambda m: None)
     app.stop()
+
+
+def test_player_runs_at_real_time():
+    from annotator.player import Player
+
+    t_us = np.arange(0, 2_000_000, 100_000)  # 10 fps
+    seen, ended = [], []
+    p = Player(t_us, seen.append, lambda: ended.append(True))
+    t0 = time.monotonic()
+    p.start(0)
+    time.sleep(0.55)
+    p.stop()
+    n = len(seen)
+    assert 3 <= n <= 7 and seen == sorted(seen)  # about 5 frames in 0.5 s at 10 fps
+    time.sleep(0.2)
+    assert len(seen) == n and not ended  # stopped
+    p.start(15)
+    end = time.monotonic() + 3
+    while not ended and time.monotonic() < end:
+        time.sleep(0.02)
+    assert ended and seen[-1] == 19 and time.monotonic() - t0 > 0.9
+
+
+def test_estimates_follow_a_calibration_change(recording, tmp_path):
+    import json
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    app = start(tmp_path / "session", rec, port=0, say=lambda m: None, analyst="kari")
+    try:
+        client = WsClient(app.url)
+        client.ready()
+        cs = wait_session(app)
+        frame, u, v = base_pixel(rec, "S1")
+        goto(cs, frame)
+        cs.view.handle_click(click_event(cs, u, v))
+        before = app.ws.session.live_observations()[0]
+        lat0, lon0 = before.lat, before.lon
+        client.close()
+    finally:
+        app.stop()
+    rig = json.loads((rec / "rig.json").read_text())
+    for sensor in rig["rig"]["sensors"]:
+        if sensor["name"] == "C3_tricam120":
+            sensor["nominalSensor2Rig_FLU"]["roll-pitch-yaw"][1] += 0.5  # re-calibrated: pitched down 0.5 deg more
+    (rec / "rig.json").write_text(json.dumps(rig))
+    app = start(tmp_path / "session", None, port=0, say=lambda m: None)
+    try:
+        o = app.ws.session.live_observations()[0]
+        assert (o.u, o.v) == (before.u, before.v)
+        assert (o.lat, o.lon) != (lat0, lon0)
+        log = app.ws.session.audit_log()
+        assert (log["what"] == "estimates.recompute").sum() == 2  # first open, then after the change
+    finally:
+        app.stop()

@@ -98,8 +98,28 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
     row2 = _pick(e2e, demo_recording, "S01", near_m=14.0)
     bo.goto_frame(int(row2["frame"]))
     bo.wait_fitted()
+    # Shift+click zooms in 2x around the point (twice: 4x), stores nothing; the click maths stay exact
+    z0 = float(bo.cs.client.camera.position[2])
+    for k in (1, 2):
+        x, y = bo.screen_xy(float(row2["u"]), float(row2["v"]))
+        bo.page.keyboard.down("Shift")
+        bo.page.mouse.click(x, y)
+        bo.page.keyboard.up("Shift")
+        end = time.monotonic() + 5
+        while abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) > 1e-3 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) < 1e-3
+    time.sleep(1.0)
+    assert len(app.ws.session.live_observations()) == 1
     bo.click_pixel(float(row2["u"]), float(row2["v"]))
     bo.text("#1 now 2 obs")
+    mine = [o for o in app.ws.session.live_observations() if o.analyst == "bo"][0]
+    assert abs(mine.u - row2["u"]) < 0.5 and abs(mine.v - row2["v"]) < 0.5  # zoomed 4x: sub-pixel clicks
+    bo.page.keyboard.press("F")  # fit the whole frame again
+    end = time.monotonic() + 5
+    while abs(float(bo.cs.client.camera.position[2]) - z0) > 1e-3 and time.monotonic() < end:
+        time.sleep(0.05)
+    assert abs(float(bo.cs.client.camera.position[2]) - z0) < 1e-3
     assert sorted(o.analyst for o in app.ws.session.live_observations()) == ["ana", "bo"]
     assert ana.cs.state.frame == int(row["frame"])
     # undo is per analyst: ana's undo removes ana's click only
