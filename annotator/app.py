@@ -40,12 +40,9 @@ def is_loopback(host: str) -> bool:
 
 def _initial_latency(meta: dict) -> tuple[float, str]:
     """The GNSS latency a new session starts with: the recording's declared `gnss_latency_ms` (the car's
-    calibrated latency), else for a simulated drive the simulator's latency, else 0."""
+    calibrated latency; the simulator writes one estimated from its own clicks, never its truth), else 0."""
     if isinstance(meta.get("gnss_latency_ms"), (int, float)):
         return float(meta["gnss_latency_ms"]), "from recording.json"
-    truth = meta.get("truth") or {}
-    if meta.get("simulated") and isinstance(truth.get("gnss_latency_ms"), (int, float)):
-        return float(truth["gnss_latency_ms"]), "the simulated car's GNSS latency (recording.json)"
     return 0.0, "default"
 
 

@@ -425,6 +425,9 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     fe, fn, cov, chi_i, s = solve(use)
     counts = np.bincount(codes, minlength=m)
     outlier = (chi_i > chi2_threshold) & (counts[codes] > 2)
+    # an object whose every observation looks like an outlier keeps them all (its chi-square test then fails)
+    kept = np.bincount(codes[~outlier], minlength=m) if m else np.zeros(0, dtype=np.intp)
+    outlier &= kept[codes] > 0
     if outlier.any():
         use = ~outlier
         fe, fn, cov, chi_i, s = solve(use)

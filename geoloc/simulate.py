@@ -1074,8 +1074,16 @@ def simulate(
             table, labels = nvdb_set(sc, seed)
             bb = track.bbox_utm33(margin_m=60.0)
             nvdb_meta = write_nvdb(tmp / "nvdb", table, labels, bb)
+        # the car's GNSS latency as a lab would calibrate it: estimated from a clicked drive (here this drive's own
+        # clicks with click noise), never copied from the truth; None where the drive cannot tell (a parked car)
+        from geoloc.latency import estimate_latency
+
+        cal = estimate_latency(rig, track, add_click_noise(clicks, knobs.click_sigma_px, seed=seed + 1))
         meta = {
             "name": f"simulated {scenario} (seed {seed})",
+            "gnss_latency_ms": round(cal.latency_ms, 1) if cal.observable else None,
+            "gnss_latency_note": "estimated with geoloc.latency from this drive's clicks (1 px noise): "
+                                 + cal.message,
             "description": sc.description,
             "simulated": True,
             "simulator": "geoloc.simulate",

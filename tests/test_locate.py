@@ -197,3 +197,16 @@ def test_benchmark_inputs_run_in_both_modes(rig8):
     for mode in ("precise", "paper"):
         loc = locate_arrays(rig8, track, "C3_tricam120", t_us, uv, mode=mode)
         assert (loc.status == 0).mean() > 0.8
+
+
+def test_fusion_never_drops_every_observation_of_an_object():
+    # three observations far apart: each is an "outlier" against their mean; the object must keep them
+    e = np.array([0.0, 3.0, -3.0])
+    n = np.array([3.0, -2.0, -2.0])
+    lat, lon = geodesy.latlon_from_enu(LAT0, LON0, e, n)
+    est = pd.DataFrame({"object_id": "a", "lat": lat, "lon": lon, "cov_ee": 0.01, "cov_en": 0.0, "cov_nn": 0.01,
+                        "status": "ok"})
+    f = fuse(est).set_index("object_id")
+    assert f.loc["a", "n_obs"] == 3 and f.loc["a", "n_outliers"] == 0
+    assert f.loc["a", "status"] == "inconsistent"
+    assert np.isfinite(f.loc["a", "lat"])
