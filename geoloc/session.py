@@ -17,6 +17,8 @@ Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` 
 - `audit`: append-only (triggers refuse UPDATE and DELETE): who, when, what, entity, old and new values as JSON.
   Rows of one user action share an `action_id`; undo and redo are new rows (`undo_of` / `redo_of` name the
   action they revert or repeat), so history is never rewritten.
+- `comments`: append-only (triggers refuse UPDATE and DELETE): id, object_id, at, author, kind (`comment`, or the
+  review action it came with: `reject`, `send_back`, ...), text. The thread of an object is its comments by time.
 - `meta`: key/value (created, estimates_key, ...).
 
 Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
@@ -50,7 +52,7 @@ import pandas as pd
 from geoloc.errors import InputError
 from geoloc.io import atomic_write_text
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 SESSION_FORMAT = "geoloc-annotator-session"
 KINDS = ("sign", "marker")
 REVIEW_STATUSES = ("draft", "needs_review", "confirmed", "rejected")
@@ -119,6 +121,20 @@ MIGRATIONS: dict[int, list[str]] = {
         """ALTER TABLE objects ADD COLUMN review_reason TEXT NOT NULL DEFAULT ''""",
         """ALTER TABLE objects ADD COLUMN reviewed_by TEXT NOT NULL DEFAULT ''""",
         """ALTER TABLE objects ADD COLUMN reviewed_at TEXT NOT NULL DEFAULT ''""",
+    ],
+    3: [  # comments on objects (review threads), append-only like the audit log
+        """CREATE TABLE comments (
+            id INTEGER PRIMARY KEY,
+            object_id INTEGER NOT NULL REFERENCES objects(id),
+            at TEXT NOT NULL,
+            author TEXT NOT NULL,
+            kind TEXT NOT NULL DEFAULT 'comment',
+            text TEXT NOT NULL)""",
+        """CREATE INDEX comments_object ON comments(object_id, at)""",
+        """CREATE TRIGGER comments_append_only_update BEFORE UPDATE ON comments
+            BEGIN SELECT RAISE(ABORT, 'comments are never altered'); END""",
+        """CREATE TRIGGER comments_append_only_delete BEFORE DELETE ON comments
+            BEGIN SELECT RAISE(ABORT, 'comments are never deleted'); END""",
     ],
 }
 
@@ -333,6 +349,16 @@ class ObservationRow:
                                               "created")}
 
 
+@dataclass
+class CommentRow:
+    id: int
+    object_id: int
+    at: str
+    author: str
+    kind: str
+    text: str
+
+
 _OBJ_COLS = [f.name for f in ObjectRow.__dataclass_fields__.values()]
 _OBS_COLS = [f.name for f in ObservationRow.__dataclass_fields__.values()]
 
@@ -432,6 +458,9 @@ class Session:
         self._by_object: dict[int, list[int]] = {}
         for o in self.observations.values():
             self._by_object.setdefault(o.object_id, []).append(o.id)
+        self.comments: dict[int, list[CommentRow]] = {}
+        for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments ORDER BY at, id"):
+            self.comments.setdefault(int(r[1]), []).append(CommentRow(*r))
 
     def close(self) -> None:
         with self._lock:
@@ -589,6 +618,64 @@ class Session:
                 ch.objects.add(obj.id)
 
             return self._run(fn)
+
+    def review(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> Change:
+        """One review action (`geoloc.review.ACTIONS`: submit, confirm, reject, send_back, reopen) checked by
+        `geoloc.review.transition`: the new status, who and when, and its comment (the reason of a rejection, what
+        to fix when sending back) in one transaction, all in the audit log (`object.review`, `comment.create`)."""
+        from geoloc.review import transition
+
+        analyst = self._analyst(analyst)
+        with self._lock:
+            obj = self._live_object(object_id)
+            tr = transition(obj.review_status, action, reason, comment)
+
+            def fn(ch, at):
+                keys = ("review_status", "review_reason", "reviewed_by", "reviewed_at")
+                old = {k: getattr(obj, k) for k in keys}
+                new = {"review_status": tr.new_status, "review_reason": tr.reason, "reviewed_by": analyst,
+                       "reviewed_at": at}
+                self._set_object(obj, new)
+                self._audit(ch, at, analyst, "object.review", "object", obj.id, old, {**new, "action": action})
+                if tr.comment:
+                    self._insert_comment(ch, at, analyst, obj.id, tr.comment, kind=action)
+                ch.objects.add(obj.id)
+                ch.object_id = obj.id
+                ch.message = f"{action}: #{obj.id} {tr.old_status} -> {tr.new_status}"
+
+            return self._run(fn)
+
+    # -- comments -------------------------------------------------------------------------------------------
+    def _insert_comment(self, ch: Change, at: str, analyst: str, object_id: int, text: str,
+                        kind: str = "comment") -> int:
+        text = (text or "").strip()
+        if not text:
+            raise InputError("the comment is empty", where="comment")
+        text = text[:2000]
+        cur = self._db.execute("INSERT INTO comments (object_id, at, author, kind, text) VALUES (?, ?, ?, ?, ?)",
+                               (int(object_id), at, analyst, kind, text))
+        cid = int(cur.lastrowid)
+        self._audit(ch, at, analyst, "comment.create", "comment", cid, None,
+                    {"object_id": int(object_id), "kind": kind, "text": text})
+        # the mirror changes only after COMMIT succeeded (a rollback reloads it from the file)
+        self.comments.setdefault(int(object_id), []).append(CommentRow(cid, int(object_id), at, analyst, kind, text))
+        return cid
+
+    def add_comment(self, analyst: str, object_id: int, text: str) -> Change:
+        """A comment on an object, by `analyst`, now (append-only; in the audit log as `comment.create`)."""
+        analyst = self._analyst(analyst)
+        with self._lock:
+            obj = self._live_object(object_id)
+
+            def fn(ch, at):
+                self._insert_comment(ch, at, analyst, obj.id, text)
+                ch.object_id = obj.id
+
+            return self._run(fn)
+
+    def comments_of(self, object_id: int) -> list[CommentRow]:
+        """The object's comment thread, oldest first."""
+        return list(self.comments.get(int(object_id), []))
 
     # -- observations ---------------------------------------------------------------------------------------
     def add_observation(self, analyst: str, object_id: int | None, camera: str, frame: int, t_us: int,
@@ -796,6 +883,11 @@ class Session:
                 ch.objects.update(o.object_id for o in obs)
 
             return self._run(fn)
+
+    def log_event(self, analyst: str, what: str, detail: dict | None = None) -> Change:
+        """Record something that changes nothing in the store (an export, ...) in the audit log."""
+        analyst = self._analyst(analyst)
+        return self._run(lambda ch, at: self._audit(ch, at, analyst, what, "session", None, None, detail or {}))
 
     def log_settings(self, analyst: str, old: dict, new: dict) -> Change:
         """Record a settings change (session.json) in the audit log."""
