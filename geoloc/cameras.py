@@ -282,8 +282,8 @@ class CameraModel:
         h = 0.25
         du = (self.unproject(uv + [h, 0])[0] - self.unproject(uv - [h, 0])[0]) / (2 * h)
         dv = (self.unproject(uv + [0, h])[0] - self.unproject(uv - [0, h])[0]) / (2 * h)
-        table = np.ascontiguousarray(np.concatenate([du, dv], axis=1))
-        table.setflags(write=False)
+        table = np.ascontiguousarray(np.concatenate([du, dv], axis=1), dtype=np.float32)  # 7 digits: plenty for
+        table.setflags(write=False)  # error propagation, and half the memory traffic of the gather
         return table, len(us)
 
     def unproject_jacobian(self, uv_px: np.ndarray) -> np.ndarray:
@@ -296,8 +296,8 @@ class CameraModel:
         table, n_cols = self._jacobian_grid
         n_rows = len(table) // n_cols
         inv = 1.0 / self.JACOBIAN_GRID_PX
-        j = np.clip((uv[:, 0] + 0.5) * inv, 0, n_cols - 1).astype(np.intp)  # NaN -> clipped, harmless
-        i = np.clip((uv[:, 1] + 0.5) * inv, 0, n_rows - 1).astype(np.intp)
+        j = np.fmin(np.fmax((uv[:, 0] + 0.5) * inv, 0.0), n_cols - 1).astype(np.intp)  # fmax: NaN -> 0
+        i = np.fmin(np.fmax((uv[:, 1] + 0.5) * inv, 0.0), n_rows - 1).astype(np.intp)
         return table[i * n_cols + j]
 
     def _edge_angle_deg(self, uv_a: tuple[float, float], uv_b: tuple[float, float]) -> float:
@@ -398,6 +398,7 @@ class FThetaCamera(CameraModel):
         self.A_inv = np.array([[1.0, -self.d], [-self.e, self.c]]) / det
         self.A.setflags(write=False)
         self.A_inv.setflags(write=False)
+        self._a_is_identity = bool(np.array_equal(self.A_inv, np.eye(2)))
 
         corners = (_image_corners_px(self.width, self.height) - [self.cx_px, self.cy_px]) @ self.A_inv.T
         self.r_max_px = float(np.max(np.hypot(corners[:, 0], corners[:, 1])))
@@ -487,7 +488,9 @@ class FThetaCamera(CameraModel):
     def unproject(self, uv_px):
         uv, lead = _flatten(uv_px, 2, "uv_px")
         inside = self.in_image(uv)
-        dxy = (uv - [self.cx_px, self.cy_px]) @ self.A_inv.T
+        dxy = uv - [self.cx_px, self.cy_px]
+        if not self._a_is_identity:
+            dxy = dxy @ self.A_inv.T
         r = np.hypot(dxy[:, 0], dxy[:, 1])
         valid = inside & (r <= self.r_max_px * (1 + 1e-12))
         r_use = np.where(valid, r, 0.0)

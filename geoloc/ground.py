@@ -31,10 +31,10 @@ def on_car_mask(cam, uv_px: np.ndarray) -> np.ndarray:
     if mask is None:
         return np.zeros(len(uv_px), dtype=bool)
     h, w = mask.shape
-    with np.errstate(invalid="ignore"):
-        col = np.clip(uv_px[:, 0] + 0.5, 0, w - 1).astype(np.intp)  # floor(u + 0.5) = nearest pixel
-        row = np.clip(uv_px[:, 1] + 0.5, 0, h - 1).astype(np.intp)
-    return mask.ravel()[row * w + col] & np.isfinite(uv_px).all(axis=1)
+    # floor(u + 0.5) = the nearest pixel; fmax/fmin map NaN to the bound, and NaN pixels are then masked out
+    col = np.fmin(np.fmax(uv_px[:, 0] + 0.5, 0.0), w - 1).astype(np.intp)
+    row = np.fmin(np.fmax(uv_px[:, 1] + 0.5, 0.0), h - 1).astype(np.intp)
+    return mask.ravel()[row * w + col] & np.isfinite(uv_px[:, 0]) & np.isfinite(uv_px[:, 1])
 
 
 def intersect_ground(

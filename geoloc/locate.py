@@ -111,49 +111,52 @@ def ellipse_axes(cov_ee, cov_en, cov_nn):
 _FIELDS = ["lat", "lon", "east_m", "north_m", "range_m", "cov_ee", "cov_en", "cov_nn", "speed_mps"]
 
 
-def _level_rays(cam, ray_cam, pitch_deg, roll_deg, has_attitude: bool):
-    """Camera rays, the camera centre and the camera's x axis in the level frame (attitude applied if any)."""
-    R = cam.R_cam2rig
-    d = ray_cam @ R.T
-    c = np.asarray(cam.t_rig_m, dtype=np.float64)
-    if not has_attitude:
-        return d, c[None, :], R[:, 0][None, :], R
-    dx, dy, dz = rig_to_level(d[:, 0], d[:, 1], d[:, 2], pitch_deg, roll_deg)
-    cx, cy, cz = rig_to_level(c[0], c[1], c[2], pitch_deg, roll_deg)
-    ax, ay, az = rig_to_level(R[0, 0], R[1, 0], R[2, 0], pitch_deg, roll_deg)
-    stack = np.column_stack
-    return stack([dx, dy, dz]), stack(np.broadcast_arrays(cx, cy, cz)), stack(np.broadcast_arrays(ax, ay, az)), None
+def _rot(R, x, y, z):
+    """R @ (x, y, z) on component arrays (contiguous arrays beat (N,3) @ (3,3) for this)."""
+    return (R[0, 0] * x + R[0, 1] * y + R[0, 2] * z,
+            R[1, 0] * x + R[1, 1] * y + R[1, 2] * z,
+            R[2, 0] * x + R[2, 1] * y + R[2, 2] * z)
+
+
+def _to_level(cam, x, y, z, pitch_deg, roll_deg, has_attitude: bool):
+    """Camera-frame vector components -> level frame (rig extrinsics, then the vehicle attitude if any)."""
+    v = _rot(cam.R_cam2rig, x, y, z)
+    return rig_to_level(*v, pitch_deg, roll_deg) if has_attitude else v
 
 
 def _ground_hit(d, c, max_range_m):
-    """Ray parameter s (P = c + s d on z = 0) and a horizon flag, for rays d from centres c (level frame)."""
-    dz = d[:, 2]
+    """Ray parameter s (P = c + s d on z = 0) and a horizon flag, for level-frame rays d = (dx, dy, dz) from
+    centres c = (cx, cy, cz)."""
+    dx, dy, dz = d
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = -c[:, 2] / dz
-        horiz = s * np.hypot(d[:, 0], d[:, 1])
+        s = -c[2] / dz
+        horiz = s * np.hypot(dx, dy)
     above = ~(dz < 0) | ~(horiz <= max_range_m)
     return s, horiz, above
 
 
 def _dp(s_over_dz, s, d, w):
-    """Ground-point change (x, y) for a change w (N,3) of the ray direction d: s (w_xy - d_xy w_z / d_z)."""
-    k = w[:, 2] * s_over_dz
-    return s * w[:, 0] - d[:, 0] * k, s * w[:, 1] - d[:, 1] * k
+    """Ground-point change (x, y) for a change w of the ray direction d: s (w_xy - d_xy w_z / d_z)."""
+    k = w[2] * s_over_dz
+    return s * w[0] - d[0] * k, s * w[1] - d[1] * k
 
 
 def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool, step_terms):
     ray_cam, status = cam.model.unproject(uv)
-    d, c, axis_x, R = _level_rays(cam, ray_cam, pose.pitch_deg, pose.roll_deg, has_attitude)
+    pitch, roll = pose.pitch_deg, pose.roll_deg
+    d = _to_level(cam, *np.ascontiguousarray(ray_cam.T), pitch, roll, has_attitude)
+    t = np.asarray(cam.t_rig_m, dtype=np.float64)
+    c = rig_to_level(t[0], t[1], t[2], pitch, roll) if has_attitude else tuple(t)
     s, range_m, above = _ground_hit(d, c, max_range_m)
     status[above & (status == st.OK)] = st.ABOVE_HORIZON
     status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
     bad_pose = pose.status != st.OK
     if bad_pose.any():
         status[bad_pose] = pose.status[bad_pose]
-    px = c[:, 0] + s * d[:, 0]
-    py = c[:, 1] + s * d[:, 1]
+    px = c[0] + s * d[0]
+    py = c[1] + s * d[1]
     if has_attitude:
-        lx, ly, _ = rig_to_level(lever_rig[0], lever_rig[1], lever_rig[2], pose.pitch_deg, pose.roll_deg)
+        lx, ly, _ = rig_to_level(lever_rig[0], lever_rig[1], lever_rig[2], pitch, roll)
     else:
         lx, ly = lever_rig[0], lever_rig[1]
     ox, oy = px - lx, py - ly
@@ -165,26 +168,17 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     lat, lon = geodesy.destination_local(pose.lat_deg, pose.lon_deg, east, north, terms=terms)
 
     # --- first-order uncertainty; Jacobians in the level frame (x forward, y left), then turned to ENU ---
-    jac = cam.model.unproject_jacobian(uv).reshape(-1, 3)
-    if R is not None:
-        jac = (jac @ R.T).reshape(-1, 6)
-    else:
-        jr = jac @ cam.R_cam2rig.T
-        pitch2 = np.repeat(pose.pitch_deg, 2)
-        roll2 = np.repeat(pose.roll_deg, 2)
-        jac = np.column_stack(rig_to_level(jr[:, 0], jr[:, 1], jr[:, 2], pitch2, roll2)).reshape(-1, 6)
-    s_over_dz = s / d[:, 2]
-    ux, uy = _dp(s_over_dz, s, d, jac[:, :3])
-    vx, vy = _dp(s_over_dz, s, d, jac[:, 3:])
-    # camera pitch: the ray turns about the camera's x axis, w = a x d
-    a = axis_x
-    w = np.empty_like(d)
-    w[:, 0] = a[:, 1] * d[:, 2] - a[:, 2] * d[:, 1]
-    w[:, 1] = a[:, 2] * d[:, 0] - a[:, 0] * d[:, 2]
-    w[:, 2] = a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]
+    jac = np.ascontiguousarray(cam.model.unproject_jacobian(uv).T)  # (6, N): d ray/du, d ray/dv
+    s_over_dz = s / d[2]
+    ux, uy = _dp(s_over_dz, s, d, _to_level(cam, jac[0], jac[1], jac[2], pitch, roll, has_attitude))
+    vx, vy = _dp(s_over_dz, s, d, _to_level(cam, jac[3], jac[4], jac[5], pitch, roll, has_attitude))
+    # camera pitch: the ray turns about the camera's x axis a, w = a x d
+    R = cam.R_cam2rig
+    a = rig_to_level(R[0, 0], R[1, 0], R[2, 0], pitch, roll) if has_attitude else R[:, 0]
+    w = (a[1] * d[2] - a[2] * d[1], a[2] * d[0] - a[0] * d[2], a[0] * d[1] - a[1] * d[0])
     qx, qy = _dp(s_over_dz, s, d, w)
     # camera yaw: the ground point turns about the vertical through the camera, dP = z x (P - c)
-    yx, yy = c[:, 1] - py, px - c[:, 0]
+    yx, yy = c[1] - py, px - c[0]
     s_px2 = noise.pixel_px**2
     s_p2 = np.radians(noise.cam_pitch_deg) ** 2
     s_y2 = np.radians(noise.cam_yaw_deg) ** 2
@@ -214,10 +208,9 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
 def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     idx, pstatus = track.nearest_fix(t_q_us)
     ray_cam, status = cam.model.unproject(uv)
-    R = cam.R_cam2rig
-    d = ray_cam @ R.T
+    d = _rot(cam.R_cam2rig, *np.ascontiguousarray(ray_cam.T))
     c = np.asarray(cam.t_rig_m, dtype=np.float64)
-    s, range_m, above = _ground_hit(d, c[None, :], max_range_m)
+    s, range_m, above = _ground_hit(d, c, max_range_m)
     status = np.where(status == st.OK, np.where(above, st.ABOVE_HORIZON, st.OK), status)
     status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
     status = np.where(pstatus != st.OK, pstatus, status).astype(np.uint8)
@@ -303,12 +296,13 @@ def locate_arrays(
         count = n if sel is None else len(sel)
         for start in range(0, count, _CHUNK):
             part = slice(start, min(start + _CHUNK, count)) if sel is None else sel[start : start + _CHUNK]
-            if mode == "precise":
-                pose = track.pose_at(t_us[part], latency_ms)
-                block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude,
-                                       step_terms)
-            else:
-                block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
+            with np.errstate(invalid="ignore", divide="ignore"):  # NaN + a status is the documented answer
+                if mode == "precise":
+                    pose = track.pose_at(t_us[part], latency_ms)
+                    block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude,
+                                           step_terms)
+                else:
+                    block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
             for k, arr in block.items():
                 result[k][part] = arr
     bad = result["status"] != st.OK

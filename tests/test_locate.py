@@ -210,3 +210,12 @@ def test_fusion_never_drops_every_observation_of_an_object():
     assert f.loc["a", "n_obs"] == 3 and f.loc["a", "n_outliers"] == 0
     assert f.loc["a", "status"] == "inconsistent"
     assert np.isfinite(f.loc["a", "lat"])
+
+
+def test_nan_and_far_off_pixels_get_a_status_not_a_crash(rig8):
+    track = synthetic_track()
+    uv = np.array([[np.nan, 800.0], [960.0, np.nan], [1e12, -1e12], [np.inf, 5.0]])
+    for mode in ("precise", "paper"):
+        loc = locate_arrays(rig8, track, "C3_tricam120", np.full(4, 1_000_000), uv, mode=mode)
+        assert (loc.status == 1).all()  # outside_image
+        assert np.isnan(loc.lat).all()
