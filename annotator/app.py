@@ -1,9 +1,13 @@
-"""`annotator [SESSION_DIR] [--recording DIR] [--host 127.0.0.1] [--port 8080] [--analyst NAME]`
+"""`annotator [SESSION_DIR] [--recording DIR] [--host 127.0.0.1] [--port 8080] [--analyst NAME] [--map-port P]
+[--tiles URL --tiles-attribution TEXT]`
 
 Opens (or creates) a session folder, checks the recording, takes the session's lock, and serves the annotator
 with viser. On first use of a session called `demo` without a recording, the simulator writes the `demo` drive
 into SESSION_DIR/recording/ (about a minute). Exit status 2 with one line on stderr for a missing or broken
 recording, a session that another annotator has open, or bad arguments.
+
+Beside viser, on the same host, the live map server (`annotator.map_features`: map, review, analysis and
+exports in each tab's side panel).
 
 Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annotator.workspace`, storage in
 `geoloc.session`.
@@ -64,6 +68,7 @@ class App:
     lock: SessionLock | None
     clients: Clients = field(default_factory=Clients)
     ask_name: bool = True
+    features: object = None  # annotator.map_features.MapFeatures: map server, review, analysis, exports
 
     def __post_init__(self):
         self._dirty = threading.Event()
@@ -88,6 +93,11 @@ class App:
         cs = ClientSession(self.ws, client, ask_name=self.ask_name)
         self.clients.add(client.client_id, cs)
         cs.start()
+        if self.features is not None:
+            try:
+                self.features.attach(cs)
+            except Exception as exc:  # the frame and the controls work without the side panel
+                print(f"annotator: the map panel of client {client.client_id} failed: {exc!r}")
 
     def _disconnect(self, client) -> None:
         cs = self.clients.remove(client.client_id)
@@ -118,6 +128,8 @@ class App:
         for cs in sessions:
             cs.wait_idle(5.0)
         self.server.stop()
+        if self.features is not None:
+            self.features.stop()
         self.ws.session.close()
         if self.lock is not None:
             self.lock.release()
@@ -165,8 +177,10 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
 
 
 def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080, analyst: str = "",
-          say=print, ask_name: bool = True, simulate_missing_demo: bool = True) -> App:
-    """Open everything and start serving; returns the running App (call .stop())."""
+          say=print, ask_name: bool = True, simulate_missing_demo: bool = True, with_map: bool = True,
+          map_port: int | None = None, tiles_url: str | None = None, tiles_attribution: str | None = None) -> App:
+    """Open everything and start serving (the app, and beside it the live map server on the same host, its own
+    port); returns the running App (call .stop())."""
     import viser
 
     ws, lock = open_workspace(session_dir, recording, say, simulate_missing_demo, analyst)
@@ -184,6 +198,14 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
     server.initial_camera.look_at = (0.0, 0.0, 0.0)
     server.initial_camera.fov = fit_fov(FrameGeometry(cam.width, cam.height), 16 / 9)
     app = App(ws, server, lock, ask_name=ask_name)
+    if with_map:
+        from annotator.map_features import MapFeatures
+
+        try:
+            app.features = MapFeatures(app, host, map_port, tiles_url, tiles_attribution).start()
+        except InputError:
+            app.stop()
+            raise
     lock.set_url(app.url)
     return app
 
@@ -200,6 +222,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
     p.add_argument("--analyst", default="", help="analyst name for every browser (otherwise each one is asked)")
+    p.add_argument("--map-port", type=int, default=None,
+                   help="port of the live map server on the same host (default: the app's port + 1, else any free)")
+    p.add_argument("--tiles", default=None, metavar="URL",
+                   help="background map tiles, a {z}/{x}/{y} URL template (e.g. the Norwegian mapping authority's "
+                        "topographic cache); without it the map has a plain background and works offline")
+    p.add_argument("--tiles-attribution", default=None, metavar="TEXT",
+                   help="attribution shown for --tiles (e.g. '© Kartverket')")
     return p
 
 
@@ -210,7 +239,8 @@ def main(argv=None) -> int:
               "anyone who can reach this address can read and change the session. Put it behind an "
               "authenticating reverse proxy.", file=sys.stderr)
     try:
-        app = start(args.session, args.recording, args.host, args.port, args.analyst.strip())
+        app = start(args.session, args.recording, args.host, args.port, args.analyst.strip(), map_port=args.map_port,
+                    tiles_url=args.tiles, tiles_attribution=args.tiles_attribution)
     except InputError as exc:
         print(f"annotator: error: {exc}", file=sys.stderr)
         return 2
@@ -219,6 +249,8 @@ def main(argv=None) -> int:
     c = app.ws.session.counts()
     print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
           f"recording {app.ws.recording.path}")
+    if app.features is not None:
+        print(f"annotator: live map at {app.features.url} (also in the app's Map tab)")
     print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)
     try:
         while not stop.wait(0.5):

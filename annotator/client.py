@@ -319,6 +319,9 @@ class ClientSession:
             self.panel.refresh_objects()
         self.state.seen_version = self.ws.version
         self.ws.stats.add("click", time.perf_counter() - t0)
+        side = getattr(self, "side", None)  # the Review tab (after the click is shown: not on its latency path)
+        if side is not None:
+            side.refresh()
 
     def edit(self, **fields) -> None:
         self.flush_text()
@@ -438,3 +441,6 @@ class ClientSession:
             self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
             self.panel.set_status("saved")
             self.redraw_overlays()
+            side = getattr(self, "side", None)  # Map / Review / Analysis / Export (annotator.side_panel)
+            if side is not None:
+                side.refresh()

@@ -218,6 +218,12 @@ class Panel:
         sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
                  + ")", "", head, sep]
+        side = getattr(cs, "side", None)  # the Review tab's filter (annotator.review_panel)
+        if side is not None and side.review.filter.active:
+            every = len(rows)
+            rows = side.filter_rows(rows)
+            lines[0] = (f"**{len(rows)} of {every} objects** (filter: {md(side.review.filter.describe(), 200)}; "
+                        "change it in Review → Filter)")
         for r in rows[:MAX_LIST]:
             mark = "▶" if r["id"] == sel else ""
             err = f" {fmt_m(r['error_m'])} |" if has_truth else ""
@@ -226,7 +232,8 @@ class Panel:
         if len(rows) > MAX_LIST:
             lines.append(f"\n… and {len(rows) - MAX_LIST} more (pick them in *Selected*).")
         if not rows:
-            lines = ["No objects yet: click the base of a sign or marker in the frame."]
+            lines = ["No objects yet: click the base of a sign or marker in the frame."] if not lines[0].startswith(
+                "**0 of") else [lines[0]]
         self.table.content = "\n".join(lines)
         self._refresh_selected()
 

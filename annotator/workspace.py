@@ -281,8 +281,23 @@ class Workspace:
 
     def _after(self, change: Change, text: str) -> None:
         if change.objects:
+            self._reopen_changed(change)
             self.refresh_fused(change.objects)
         self._notify(change, text)
+
+    def _reopen_changed(self, change: Change, analyst: str | None = None) -> None:
+        """A confirmed object whose observations or fields changed goes back to "needs review" (a review action of
+        its own, with a comment saying why): what the reviewer confirmed is no longer what is stored."""
+        for oid in sorted(change.objects):
+            o = self.session.objects.get(oid)
+            if o is None or o.deleted or o.review_status != "confirmed":
+                continue
+            who = analyst
+            if who is None and change.audit_ids:
+                who = self.session.audit_analyst(change.audit_ids[0])
+            with self.lock:
+                self.session.review(who or "system", oid, "reopen",
+                                    comment=f"changed by {who or 'system'} after it was confirmed: review it again")
 
     # -- frames ----------------------------------------------------------------------------------------------
     def frame_jpeg(self, camera: str, frame: int) -> bytes | None:
@@ -362,6 +377,8 @@ class Workspace:
         with self.lock:
             change = self.session.add_observation(state.analyst, target, state.camera, state.frame, t_us, u, v,
                                                   est, new_obj)
+            if new_obj is None:
+                self._reopen_changed(change, state.analyst)
             self.refresh_fused(change.objects)
         with state.lock:
             state.selected = change.object_id
@@ -445,6 +462,28 @@ class Workspace:
             state.selected_obs = None
         self._after(ch, f"{state.analyst} {'redid' if redo else 'undid'} a change")
         return f"Saved: {'redone' if redo else 'undone'} ({ch.message.replace('undo:', '').replace('redo:', '')})."
+
+    # -- review ------------------------------------------------------------------------------------------------
+    def review(self, state: ClientState, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
+        """A review action (`geoloc.review`: submit, confirm, reject, send_back, reopen) on an object, saved."""
+        from geoloc.review import ACTION_LABELS, STATUS_LABELS
+
+        if not state.analyst:
+            raise InputError("enter your name first")
+        with self.lock:
+            ch = self.session.review(state.analyst, object_id, action, reason=reason, comment=comment)
+            self.refresh_fused(ch.objects)
+        self._notify(ch, f"{state.analyst}: {action} #{object_id}")
+        o = self.session.objects[int(object_id)]
+        return f"Saved: #{object_id} {ACTION_LABELS[action]} → {STATUS_LABELS[o.review_status]}."
+
+    def comment(self, state: ClientState, object_id: int, text: str) -> str:
+        if not state.analyst:
+            raise InputError("enter your name first")
+        with self.lock:
+            ch = self.session.add_comment(state.analyst, object_id, text)
+        self._notify(ch, f"{state.analyst} commented on #{object_id}")
+        return f"Saved: comment on #{object_id}."
 
     # -- queries ------------------------------------------------------------------------------------------------
     def best_frame(self, object_id: int) -> tuple[str, int] | None:

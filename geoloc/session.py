@@ -926,6 +926,10 @@ class Session:
         df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
         return df
 
+    def audit_analyst(self, audit_id: int) -> str | None:
+        r = self._db.execute("SELECT analyst FROM audit WHERE id = ?", (int(audit_id),)).fetchone()
+        return None if r is None else str(r[0])
+
     def audit_log(self) -> pd.DataFrame:
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
 
