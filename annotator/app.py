@@ -250,7 +250,7 @@ def main(argv=None) -> int:
     print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
           f"recording {app.ws.recording.path}")
     if app.features is not None:
-        print(f"annotator: live map at {app.features.url} (also in the app's Map tab)")
+        print(f"annotator: live map at {app.features.url} (also in the side panel of every browser tab)")
     print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)
     try:
         while not stop.wait(0.5):

@@ -280,30 +280,34 @@ def match_estimates(
     ]
     rename = {"lat": "measured_lat", "lon": "measured_lon", "status": "fuse_status"}
     records = []
+    # column arrays once (per-row DataFrame access costs ~20 us a cell: 2,000 estimates would take a second)
+    est_cols = {c: est[c].to_numpy() for c in ["object_id", *extra] + (["n_obs"] if "n_obs" in est.columns else [])}
+    pt_cols = {c: pts[c].to_numpy() for c in ("nvdb_id", "type_id", "versjon", "sist_modifisert", "sign_codes",
+                                              "plate_ids", "egengeometri") if c in pts.columns}
 
     def est_part(i):
         d = {
-            "object_id": est["object_id"].iloc[i],
+            "object_id": est_cols["object_id"][i],
             "sign_code": ";".join(sorted(est_codes[i])),
             "measured_e": me[i],
             "measured_n": mn[i],
             "sigma_m": sigma[i],
-            "n_obs": est["n_obs"].iloc[i] if "n_obs" in est.columns else np.nan,
+            "n_obs": est_cols["n_obs"][i] if "n_obs" in est_cols else np.nan,
             "limit_m": limit[i],
         }
         for c in extra:
-            d[rename.get(c, c)] = est[c].iloc[i]
+            d[rename.get(c, c)] = est_cols[c][i]
         return d
 
     def pt_part(j):
         return {
-            "nvdb_id": int(pts["nvdb_id"].iloc[j]),
-            "type_id": int(pts["type_id"].iloc[j]),
-            "versjon": pts["versjon"].iloc[j],
-            "sist_modifisert": pts["sist_modifisert"].iloc[j] if "sist_modifisert" in pts.columns else "",
-            "nvdb_codes": pts["sign_codes"].iloc[j],
-            "plate_ids": pts["plate_ids"].iloc[j],
-            "egengeometri": pts["egengeometri"].iloc[j],
+            "nvdb_id": int(pt_cols["nvdb_id"][j]),
+            "type_id": int(pt_cols["type_id"][j]),
+            "versjon": pt_cols["versjon"][j],
+            "sist_modifisert": pt_cols["sist_modifisert"][j] if "sist_modifisert" in pt_cols else "",
+            "nvdb_codes": pt_cols["sign_codes"][j],
+            "plate_ids": pt_cols["plate_ids"][j],
+            "egengeometri": pt_cols["egengeometri"][j],
             "nvdb_e": pe[j],
             "nvdb_n": pn[j],
             "seen": None if seen is None else bool(seen[j]),

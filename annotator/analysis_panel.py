@@ -1,0 +1,159 @@
+"""The Analysis tab of one browser tab: error plots against CPOS truth, the spread of repeated observations, and
+the GNSS latency estimated from the clicks with a button to apply it to the session.
+
+Thin: the numbers and images come from `geoloc.analysis` (which uses `geoloc.plots` and `geoloc.latency`); the
+latency is applied through `ClientSession.apply_settings`, which stores it in the session (session.json and the
+audit log) and recomputes every estimate from the stored pixels (the pixels never change). Plots are computed
+on demand ("Refresh"), not on every click.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from annotator.text import md
+from geoloc.analysis import analysis_pngs, error_summary, error_tables, session_latency, spread_table
+
+PLOTS = {"error vs distance": "error_vs_distance.png", "error vs speed": "error_vs_speed.png",
+         "spread of repeated observations": "spread.png"}
+
+
+def png_to_rgb(png: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def fused_frame(ws) -> pd.DataFrame:
+    with ws.lock:
+        fused = list(ws.fused.values())
+    return pd.DataFrame({"object_id": [f.object_id for f in fused], "error_m": [f.error_m for f in fused],
+                         "truth_id": [f.truth_id for f in fused]}, columns=["object_id", "error_m", "truth_id"])
+
+
+def session_pngs(ws) -> dict[str, bytes]:
+    """The analysis PNGs of the session as it is now (also what the report zip carries)."""
+    with ws.lock:
+        obs = ws.session.observations_frame()
+    return analysis_pngs(obs, fused_frame(ws), ws.truth, ws.track, ws.latency_ms)
+
+
+class AnalysisPanel:
+    """Built inside the caller's current GUI container (a tab of the side panel)."""
+
+    def __init__(self, cs):
+        self.cs = cs
+        self.ws = cs.ws
+        gui = cs.client.gui
+        self.gui = gui
+        self.pngs: dict[str, bytes] = {}
+        self.latency = None
+        self._busy = threading.Lock()
+        has_truth = self.ws.truth is not None
+        opts = list(PLOTS) if has_truth else ["spread of repeated observations"]
+        self.summary = gui.add_markdown("*Press Refresh to compute the plots from the session as it is now.*")
+        self.which = gui.add_dropdown("Plot", opts, initial_value=opts[0])
+        self.refresh_btn = gui.add_button("Refresh plots")
+        self.image = gui.add_image(np.full((60, 100, 3), 255, np.uint8), label=None, format="png")
+        gui.add_markdown("**GNSS latency** (from the spread of repeated observations: the latency at which each "
+                         "object's clicks agree best)")
+        self.lat_md = gui.add_markdown(f"Session latency now: **{self.ws.latency_ms:g} ms**.")
+        self.estimate_btn = gui.add_button("Estimate latency from the clicks")
+        self.apply_btn = gui.add_button("Apply the estimated latency to the session", disabled=True)
+
+        def from_client(fn):
+            def cb(event):
+                if event.client is None:
+                    return None
+                return fn()
+            return cb
+
+        self.refresh_btn.on_click(from_client(self.refresh_plots))
+        self.which.on_update(from_client(self.show))
+        self.estimate_btn.on_click(from_client(self.estimate))
+        self.apply_btn.on_click(from_client(self.apply))
+
+    # -- plots ------------------------------------------------------------------------------------------------
+    def refresh_plots(self) -> None:
+        ws = self.ws
+        t0 = time.perf_counter()
+        with ws.lock:
+            obs = ws.session.observations_frame()
+        fused = fused_frame(ws)
+        self.pngs = analysis_pngs(obs, fused, ws.truth, ws.track, ws.latency_ms)
+        lines = []
+        if ws.truth is not None:
+            per_obs, per_obj = error_tables(obs, fused, ws.truth, ws.track, ws.latency_ms)
+            for label, err in (("per observation", per_obs["error_m"]), ("fused objects", per_obj["error_m"])):
+                s = error_summary(err)
+                lines.append(f"- Error {label}: n = **{s['n']}**" + (
+                    f", median **{s['median']:.2f} m**, p95 **{s['p95']:.2f} m**, max {s['max']:.2f} m"
+                    if s["n"] else " (no object matched to CPOS truth yet)"))
+        sp = spread_table(obs)
+        if len(sp):
+            worst = sp.sort_values("rms_m").iloc[-1]
+            lines.append(f"- Spread of repeated observations: {len(sp)} objects observed 2+ times, median RMS "
+                         f"**{float(np.median(sp['rms_m'])):.2f} m**, widest #{md(worst['object_id'])} "
+                         f"{float(worst['rms_m']):.2f} m")
+        else:
+            lines.append("- Spread: no object observed twice yet.")
+        lines.append(f"*Computed in {(time.perf_counter() - t0) * 1000:.0f} ms at latency {ws.latency_ms:g} ms "
+                     f"({ws.mode} mode).*")
+        self.summary.content = "\n".join(lines)
+        self.show()
+
+    def show(self) -> None:
+        key = PLOTS.get(self.which.value)
+        png = self.pngs.get(key)
+        if png is None:
+            if self.pngs:
+                self.summary.content += f"\n\n*No data for “{md(self.which.value)}” yet.*"
+            return
+        self.image.image = png_to_rgb(png)
+
+    # -- latency ----------------------------------------------------------------------------------------------
+    def estimate(self) -> None:
+        if not self._busy.acquire(blocking=False):
+            return
+        self.lat_md.content = "Estimating the latency from the stored clicks…"
+        self.apply_btn.disabled = True
+
+        def run():
+            try:
+                ws = self.ws
+                with ws.lock:
+                    obs = ws.session.observations_frame()
+                t0 = time.perf_counter()
+                est = session_latency(ws.rig, ws.track, obs)
+                self.latency = est
+                dt = time.perf_counter() - t0
+                if est.observable:
+                    self.lat_md.content = (f"Estimated: **{est.latency_ms:.0f} ± {est.sigma_ms:.0f} ms** from "
+                                           f"{est.n_objects} objects, {est.n_obs} observations (RMS spread "
+                                           f"{est.rms_spread_zero_m:.3f} m at 0 ms → {est.rms_spread_m:.3f} m); "
+                                           f"session now {ws.latency_ms:g} ms. ({dt:.1f} s)")
+                    self.apply_btn.disabled = False
+                else:
+                    self.lat_md.content = f"Not applied: {md(est.message, 500)}. Session now {ws.latency_ms:g} ms."
+            except Exception as exc:  # a failed estimate must not break the tab
+                self.lat_md.content = f"Latency estimate failed: {md(str(exc), 300)}"
+            finally:
+                self._busy.release()
+
+        threading.Thread(target=run, name="latency-estimate", daemon=True).start()
+
+    def apply(self) -> None:
+        est = self.latency
+        if est is None or not est.observable:
+            self.cs.panel.set_message("Estimate the latency first (it must be observable).", "refused")
+            return
+        value = round(float(est.latency_ms), 1)
+        self.cs.apply_settings(self.ws.mode, value)
+        if abs(self.ws.latency_ms - value) < 1e-9:
+            self.lat_md.content = (f"Applied: the session's latency is now **{value:g} ms**; every estimate was "
+                                   "recomputed from the stored pixels. Refresh the plots to see the effect.")
+            self.apply_btn.disabled = True

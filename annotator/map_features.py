@@ -1,0 +1,79 @@
+"""The map, review, analysis and export features of a running app, in one place for `annotator.app` to wire.
+
+    features = MapFeatures(app, host, port=None, tiles_url=None, tiles_attribution=None).start()
+    features.attach(client_session)   # per browser tab: the side panel (Map / Review / Analysis / Export)
+    features.stop()
+
+It owns the map side server (`annotator.map_server.MapServer`, same host as viser, its own port: by default the
+app's port + 1, else any free one), its data provider over the session (`annotator.map_data.SessionMapData`) and
+the downloads (`annotator.exports.Exports`).
+"""
+
+from __future__ import annotations
+
+from annotator.exports import Exports
+from annotator.map_data import SessionMapData
+from annotator.map_server import MapServer
+from geoloc.errors import InputError
+
+POLL_MS = 250  # how often each map page asks whether anything changed (a cheap counter): a click shows within ~0.5 s
+
+
+class MapFeatures:
+    def __init__(self, app, host: str, port: int | None = None, tiles_url: str | None = None,
+                 tiles_attribution: str | None = None):
+        self.app = app
+        self.host = host
+        self.port = port
+        self.data = SessionMapData(app.ws, app.clients)
+        try:
+            self._make = lambda p: MapServer(self.data, host=host, port=p, tiles_url=tiles_url,
+                                             tiles_attribution=tiles_attribution, poll_ms=POLL_MS,
+                                             title=f"geoloc map: {app.ws.session_dir.name}")
+            self._make(0)  # checks the tile URL template now, with a clear message
+        except ValueError as exc:
+            raise InputError(str(exc), where="--tiles") from None
+        self.server: MapServer | None = None
+        self.exports = Exports(app.ws, self.data, app.clients)
+
+    def start(self) -> MapFeatures:
+        tries = [self.port] if self.port else []
+        if not self.port:
+            try:
+                tries.append(int(self.app.server.get_port()) + 1)
+            except (AttributeError, TypeError, ValueError):
+                pass
+            tries.append(0)
+        last = None
+        for p in tries:
+            srv = self._make(p)
+            try:
+                srv.start()
+            except OSError as exc:
+                last = exc
+                continue
+            self.server = srv
+            break
+        if self.server is None:
+            raise InputError(f"cannot start the map server on {self.host}:{self.port} "
+                             f"({getattr(last, 'strerror', None) or last})", where="--map-port")
+        self.exports.register(self.server)
+        return self
+
+    @property
+    def url(self) -> str:
+        return self.server.map_url() if self.server is not None else ""
+
+    def attach(self, cs):
+        """Give a browser tab its side panel (and so its map, review, analysis and export tabs)."""
+        from annotator.side_panel import SidePanel
+
+        side = SidePanel(cs, self.server, self.data)
+        cs.side = side
+        side.refresh()
+        return side
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+            self.server = None

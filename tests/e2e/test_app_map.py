@@ -1,0 +1,240 @@
+"""End to end in headless Chromium: the live map inside the app (issue 6) on the demo drive. The map in the side
+panel shows the track, the truth and the NVDB signs; a new click in the frame reaches the map within 1 s without
+moving the map's view; clicking an estimate on the map selects it in the app; reviewer mode confirms with the
+keyboard; the NVDB correction report and the estimates download from the Export tab and parse. Screenshots of the
+app with the map and of reviewer mode for the user guide."""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import time
+import zipfile
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
+
+
+def _pick(e2e, recording, object_id, near_m=10.0):
+    c = e2e.clicks_truth(recording, object_id)
+    return c.iloc[int(np.argmin(np.abs(c["distance_m"].to_numpy() - near_m)))]
+
+
+def map_frame(tab, timeout_s=20.0):
+    """The Playwright Frame of the live map in the tab's side panel, once its first data is drawn."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for f in tab.page.frames:
+            if "/map?client=" in f.url:
+                try:
+                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
+                        return f
+                except Exception:  # still loading
+                    pass
+        time.sleep(0.1)
+    raise TimeoutError("the map never showed in the app")
+
+
+def props_js(layer: str) -> str:
+    """JS: the properties of the features drawn in `layer`."""
+    return f"Object.values(geolocLiveMap.items.{layer}).map(i => JSON.parse(i.json).properties)"
+
+
+def map_view(fr):
+    return fr.evaluate("() => [geolocLiveMap.map.getZoom(), geolocLiveMap.map.getCenter().lat, "
+                       "geolocLiveMap.map.getCenter().lng]")
+
+
+def estimate_screen_xy(tab, fr, object_id):
+    """Where an estimate's dot is on the page (the iframe's offset plus the point inside the map)."""
+    x, y = fr.evaluate(f"""() => {{ const it = Object.values(geolocLiveMap.items.estimates).find(
+        i => JSON.parse(i.json).properties.object_id === {int(object_id)});
+        const dot = it.layer.getLayers().find(l => l.options.className === "geoloc-estimate");
+        const p = geolocLiveMap.map.latLngToContainerPoint(dot.getLatLng());
+        const r = geolocLiveMap.map.getContainer().getBoundingClientRect(); return [r.left + p.x, r.top + p.y]; }}""")
+    box = tab.page.locator("iframe.geoloc-map-frame").bounding_box()
+    return box["x"] + x, box["y"] + y
+
+
+def annotate(cs, recording, e2e, object_id, distances=(9.0, 14.0)):
+    """Clicks of a truth object's base pixel through the tab's session (fast set-up; the browser clicks are tested
+    separately)."""
+    cs.new_object()
+    for d in distances:
+        r = _pick(e2e, recording, object_id, d)
+        cs.pump.request(int(r["frame"]), full=True)
+        assert cs.pump.wait_idle(10)
+        cs.on_pixel(float(r["u"]), float(r["v"]))
+    return cs.state.selected
+
+
+def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory, app, demo_recording, e2e,
+                                                                     tmp_path):
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    tab.wait_fitted()
+    fr = map_frame(tab)
+    truth = pd.read_csv(demo_recording / "truth.csv")
+    n_truth = fr.evaluate("() => geolocLiveMap.count('truth')")
+    assert n_truth == len(truth)
+    assert fr.evaluate("() => geolocLiveMap.count('nvdb')") > 0
+    assert fr.evaluate("() => geolocLiveMap.count('estimates')") == 0
+    assert fr.locator(".leaflet-geoloc-track-pane path").count() >= 1
+    # the map is offline: everything comes from the map server (no CDN, no tiles without --tiles)
+    assert "leaflet" in fr.evaluate("() => [...document.scripts].map(s => s.src).join(' ')")
+
+    row = _pick(e2e, demo_recording, "S02")
+    tab.goto_frame(int(row["frame"]))
+    # the vehicle on the map follows the tab's frame
+    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {int(row['frame'])})", timeout=5000)
+    t = truth[truth["object_id"] == "S02"].iloc[0]
+    from geoloc import geodesy
+
+    lat, lon = geodesy.latlon_from_utm33(float(t["e_utm33"]), float(t["n_utm33"]))
+    fr.evaluate(f"() => geolocLiveMap.map.setView([{float(lat)}, {float(lon)}], 19.5, {{animate: false}})")
+    tab.page.wait_for_timeout(500)
+    before = map_view(fr)
+    fr.evaluate("""() => { window.__seenAt = null; const t = setInterval(() => {
+        if (geolocLiveMap.count('estimates') >= 1) { window.__seenAt = Date.now(); clearInterval(t); } }, 5); }""")
+    time.sleep(1.0)  # let the frame reach the screen
+    x, y = tab.screen_xy(float(row["u"]), float(row["v"]))
+    tab.page.mouse.move(x, y)
+    t0 = tab.page.evaluate("() => Date.now()")
+    tab.page.mouse.click(x, y)
+    fr.wait_for_function("() => window.__seenAt !== null", timeout=5000, polling=20)
+    elapsed = (fr.evaluate("() => window.__seenAt") - t0) / 1000.0
+    import datetime as _dt
+    saved = _dt.datetime.fromisoformat(app.ws.session.last_saved).timestamp() * 1000 - t0
+    print(f"\nclick in the frame -> estimate on the map: {elapsed * 1000:.0f} ms (committed after {saved:.0f} ms)")
+    assert elapsed < 1.0, f"the click took {elapsed:.2f} s to reach the map"
+    assert map_view(fr) == before  # zoom and centre untouched
+    tab.text("Saved: new object #1")
+    est = fr.evaluate(f"() => {props_js('estimates')}")
+    assert any(p["object_id"] == 1 and p["selected"] for p in est)
+
+    # a second observation from further away, then the screenshot of the app with its map
+    row2 = _pick(e2e, demo_recording, "S02", near_m=16.0)
+    tab.goto_frame(int(row2["frame"]))
+    tab.wait_fitted()
+    tab.click_pixel(float(row2["u"]), float(row2["v"]))
+    tab.text("#1 now 2 obs")
+    fr.wait_for_function(f"() => {props_js('estimates')}.some(p => p.n_obs === 2)", timeout=5000)
+    for k in ("S01", "S03"):
+        annotate(tab.cs, demo_recording, e2e, k)
+    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=5000)
+    tab.cs.select(1, jump=True)
+    best = app.ws.best_frame(1)
+    end = time.monotonic() + 10
+    while (tab.cs.state.camera, tab.cs.state.frame) != best and time.monotonic() < end:
+        time.sleep(0.05)
+    tab.cs.pump.wait_idle(10)
+    veh = fr.evaluate(f"() => {props_js('vehicle')}.length")
+    assert veh == 2
+    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {best[1]})", timeout=5000)
+    v = fr.evaluate("() => { const it = Object.values(geolocLiveMap.items.vehicle).find(i => i.layer.getLatLng); "
+                    "const ll = it.layer.getLatLng(); return [ll.lat, ll.lng]; }")
+    # the view: the vehicle and the three objects
+    pts = [[v[0], v[1]]] + [[f.lat, f.lon] for f in app.ws.fused.values()]
+    fr.evaluate(f"() => geolocLiveMap.map.fitBounds({json.dumps(pts)}, {{padding: [18, 18], animate: false}})")
+    tab.page.wait_for_timeout(2500)  # software rendering draws a few frames per second
+    shot = tmp_path / "app_map.png"
+    tab.page.screenshot(path=str(shot))
+    e2e.copy_screenshot(shot, "app_map.png")
+
+
+def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, app, demo_recording, e2e, tmp_path):
+    tab = tab_factory("ola", viewport=(1680, 1050))
+    tab.text("All changes saved")
+    tab.wait_fitted()
+    cs = tab.cs
+    ids = [annotate(cs, demo_recording, e2e, k) for k in ("S01", "S02", "S03")]
+    cs.select(None)
+    fr = map_frame(tab)
+    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=5000)
+
+    # click estimate #2 on the map: the app selects it and jumps to its best frame
+    f2 = app.ws.fused[ids[1]]
+    fr.evaluate(f"() => geolocLiveMap.map.setView([{f2.lat}, {f2.lon}], 20, {{animate: false}})")
+    tab.page.wait_for_timeout(400)
+    x, y = estimate_screen_xy(tab, fr, ids[1])
+    tab.page.mouse.click(x, y)
+    tab.text(f"Editing #{ids[1]}")
+    end = time.monotonic() + 5
+    while (cs.state.camera, cs.state.frame) != app.ws.best_frame(ids[1]) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.best_frame(ids[1])
+
+    # reviewer mode: V shows the next object needing review, C confirms it and moves on
+    app.ws.review(cs.state, ids[2], "submit")  # S03 was sent for review: it comes first
+    tab.page.get_by_role("tab", name="Review").click()
+    tab.page.get_by_role("button", name=re.compile("^Start reviewer mode")).click()
+    tab.text(f"Reviewing #{ids[2]}")
+    f3 = app.ws.fused[ids[2]]
+    fr.wait_for_function(f"() => geolocLiveMap.map.getZoom() === 19 && "
+                         f"Math.abs(geolocLiveMap.map.getCenter().lat - {f3.lat}) < 1e-7", timeout=3000)
+    assert all(cs.state.overlays.values())
+    tab.page.evaluate("() => document.activeElement && document.activeElement.blur()")  # keys go to the app
+    tab.page.keyboard.press("c")
+    end = time.monotonic() + 5
+    while app.ws.session.objects[ids[2]].review_status != "confirmed" and time.monotonic() < end:
+        time.sleep(0.05)
+    o = app.ws.session.objects[ids[2]]
+    assert o.review_status == "confirmed" and o.reviewed_by == "ola"
+    tab.text(f"#{ids[2]} confirm → confirmed")
+    tab.text(f"Reviewing #{ids[0]}")  # the next one, a draft, along the drive from S03: back to the start
+    audit = app.ws.session.audit_log()
+    row = audit[audit["what"] == "object.review"].iloc[-1]
+    assert row["analyst"] == "ola" and json.loads(row["new"])["review_status"] == "confirmed"
+    # the map colours it as confirmed
+    fr.wait_for_function(f"() => {props_js('estimates')}.some(p => p.object_id === {ids[2]} && "
+                         "p.review_status === 'confirmed')", timeout=3000)
+    # a colleague's remark on the object under review shows in its thread
+    from annotator.state import ClientState
+
+    app.ws.comment(ClientState(99, cs.state.camera, analyst="kari"), ids[0], "Base partly hidden by grass here")
+    cs.refresh()
+    tab.text("Base partly hidden by grass here")
+    tab.page.locator("iframe.geoloc-map-frame").scroll_into_view_if_needed()
+    tab.page.wait_for_timeout(2000)  # software rendering draws a few frames per second
+    shot = tmp_path / "reviewer.png"
+    tab.page.screenshot(path=str(shot))
+    e2e.copy_screenshot(shot, "reviewer.png")
+
+
+def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app, demo_recording, e2e):
+    tab = tab_factory("per")
+    tab.text("All changes saved")
+    cs = tab.cs
+    ids = {k: annotate(cs, demo_recording, e2e, k) for k in ("S01", "S02", "S03")}
+    for oid in ids.values():
+        app.ws.review(cs.state, oid, "confirm")
+    tab.page.get_by_role("tab", name="Export").click()
+    link = tab.page.get_by_role("link", name="NVDB correction report (zip)")
+    with tab.page.expect_download(timeout=30000) as dl:
+        link.click()
+    d = dl.value
+    assert d.suggested_filename.startswith("nvdb_report_") and d.suggested_filename.endswith(".zip")
+    with open(d.path(), "rb") as fh:
+        data = fh.read()
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        names = {n.split("/", 1)[1]: n for n in z.namelist()}
+        assert {"nvdb_corrections.geojson", "nvdb_review.csv", "missing_in_nvdb.geojson", "not_seen.csv",
+                "README.txt", "error_vs_distance.png"} <= set(names)
+        corr = json.loads(z.read(names["nvdb_corrections.geojson"]))
+        review = pd.read_csv(io.BytesIO(z.read(names["nvdb_review.csv"])))
+    assert corr["type"] == "FeatureCollection" and corr["crs"]["properties"]["name"].endswith("25833")
+    assert len(review) >= 3 and (review["analyst"] == "per").any()
+    for f in corr["features"]:
+        assert f["properties"]["operation"] == "CORRECT" and "per" in f["properties"]["comment"]
+    with tab.page.expect_download(timeout=30000) as dl:
+        tab.page.get_by_role("link", name="Estimates, GeoJSON (WGS84)").click()
+    fc = json.loads(open(dl.value.path(), "rb").read())
+    assert fc["type"] == "FeatureCollection" and "crs" not in fc and len(fc["features"]) == 3
+    assert all(f["properties"]["review_status"] == "confirmed" for f in fc["features"])
+    assert all(f["properties"]["error_m"] < 0.5 for f in fc["features"])
+    audit = app.ws.session.audit_log()
+    assert {"export.report", "export.estimates"} <= set(audit["what"])
