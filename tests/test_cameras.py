@@ -517,3 +517,17 @@ def test_pinhole_distortion_turning_back_is_refused():
                 "height": "1208",
             }
         )
+
+
+def test_unproject_jacobian_table_matches_finite_differences():
+    """The cached 8 px Jacobian table used for error propagation is within 1 % of the exact derivative."""
+    rng = np.random.default_rng(1)
+    for sensor in _rig_sensors(RIGS["8cam"]):
+        m = _rig_camera("8cam", sensor["name"])
+        uv = np.column_stack([rng.uniform(2, m.width - 3, 2000), rng.uniform(2, m.height - 3, 2000)])
+        h = 0.25
+        du = (m.unproject(uv + [h, 0])[0] - m.unproject(uv - [h, 0])[0]) / (2 * h)
+        dv = (m.unproject(uv + [0, h])[0] - m.unproject(uv - [0, h])[0]) / (2 * h)
+        exact = np.concatenate([du, dv], axis=1)
+        rel = np.linalg.norm(m.unproject_jacobian(uv) - exact, axis=1) / np.linalg.norm(exact, axis=1)
+        assert rel.max() < 0.01, sensor["name"]
