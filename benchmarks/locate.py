@@ -1,6 +1,6 @@
 """Throughput of `geoloc.locate` in both modes against pyproj.Geod.fwd and a plain numpy haversine, same run.
 
-    python -m benchmarks.locate [--n 1000000] [--repeat 3]
+    python -m benchmarks.locate [--n 1000000] [--repeat 7]
 
 End to end means from pixels and frame times to lat/lon: camera model, extrinsics, pose interpolation, lever arm,
 ground intersection, uncertainty propagation and the WGS84 step (precise), or nearest fix, Eq. 1 heading, slant
@@ -52,7 +52,7 @@ def make_inputs(n: int, seed: int = 1):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=7)
     args = ap.parse_args(argv)
     rig = load_rig(RIG)
     track, t_us, uv = make_inputs(args.n)
