@@ -253,6 +253,17 @@ class WsClient:
                     return g["markdown"]
         return None
 
+    def saw_markdown(self, contains: str) -> bool:
+        """True if any markdown ever sent (not only the current one) contained `contains`: for transient messages
+        such as a refusal, which a later status line may replace before a test looks."""
+        with self.cv:
+            for _, msg in self.log:
+                p = msg.get("props") or msg.get("updates") or {}
+                text = p.get("_markdown") if isinstance(p, dict) else None
+                if isinstance(text, str) and contains in text:
+                    return True
+        return False
+
     def labels(self) -> list[str]:
         with self.cv:
             return [m["props"]["text"] for m in self.scene.values() if m.get("type") == "LabelMessage"]

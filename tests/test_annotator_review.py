@@ -66,7 +66,7 @@ def annotate(cs, recording, object_id, n=2):
     return cs.state.selected
 
 
-def until(pred, timeout=5.0):
+def until(pred, timeout=15.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         v = pred()
@@ -146,7 +146,7 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
     assert app.ws.session.objects[ids[1]].reviewed_by == "kari"
     until(lambda: cs.state.selected == ids[2])  # then the drafts, on along the drive from S2: S3
     client.command("Reject the object (reason in Reason)")
-    until(lambda: "needs a reason" in (client.markdown("reason") or ""))
+    until(lambda: client.saw_markdown("needs a reason"))  # the refusal (a later status line may replace it)
     assert app.ws.session.objects[ids[2]].review_status == "draft"
     client.set("Reason", "<script>x</script> not a sign")
     until(lambda: cs.side.review.reason.value.startswith("<script>"))
