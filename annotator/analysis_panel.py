@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from annotator.events import from_client
 from annotator.text import md
 from geoloc.analysis import analysis_pngs, error_summary, error_tables, session_latency, spread_table
 
@@ -64,13 +65,6 @@ class AnalysisPanel:
         self.lat_md = gui.add_markdown(f"Session latency now: **{self.ws.latency_ms:g} ms**.")
         self.estimate_btn = gui.add_button("Estimate latency from the clicks")
         self.apply_btn = gui.add_button("Apply the estimated latency to the session", disabled=True)
-
-        def from_client(fn):
-            def cb(event):
-                if event.client is None:
-                    return None
-                return fn()
-            return cb
 
         self.refresh_btn.on_click(from_client(self.refresh_plots))
         self.which.on_update(from_client(self.show))

@@ -11,6 +11,7 @@ import re
 import numpy as np
 
 from annotator import overlays as ov
+from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
 from annotator.text import NO_CODE, OTHER_CODE, code_from_option, code_options, fmt_m, md, option_for_code, plain
 from geoloc.session import KINDS, MODES
@@ -121,11 +122,7 @@ class Panel:
         cs = self.cs
 
         def from_client(fn):
-            def cb(event):
-                if event.client is None:
-                    return None
-                return fn(event)
-            return cb
+            return _from_client(fn, pass_event=True)
 
         self.camera.on_update(from_client(lambda e: cs.set_camera(self.camera.value)))
         self.slider.on_update(from_client(lambda e: cs.goto(int(self.slider.value), full=False, from_slider=True)))

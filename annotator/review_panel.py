@@ -18,6 +18,7 @@ import re
 
 import numpy as np
 
+from annotator.events import from_client
 from annotator.state import OVERLAYS
 from annotator.text import fmt_m, md, plain
 from geoloc.errors import InputError
@@ -104,12 +105,6 @@ class ReviewPanel:
 
     # -- wiring ---------------------------------------------------------------------------------------------
     def _wire(self) -> None:
-        def from_client(fn):
-            def cb(event):
-                if event.client is None:
-                    return None
-                return fn()
-            return cb
 
         self.mode.on_click(from_client(self.start_reviewing))
         self.stop.on_click(from_client(self.stop_reviewing))
