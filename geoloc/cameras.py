@@ -205,6 +205,14 @@ def _positive_int(value: float, name: str, ctx: ErrorContext) -> int:
     return int(value)
 
 
+def _unprojected(ray: np.ndarray, inside: np.ndarray, valid: np.ndarray, lead: tuple[int, ...]):
+    """The common end of every `unproject`: status OUTSIDE_IMAGE / OUTSIDE_FIELD / OK, NaN rays where not OK,
+    and the caller's leading shape restored."""
+    status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
+    ray[status != OK] = np.nan
+    return ray.reshape(*lead, 3), status.reshape(lead)
+
+
 def _ray_angle_rad(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(angle from +z, |(x, y)|, usable) for rays (N, 3); usable = finite and non-zero."""
     rho = np.hypot(xyz[:, 0], xyz[:, 1])
@@ -500,9 +508,7 @@ class FThetaCamera(CameraModel):
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(r_use > 0, np.sin(theta) / r_use, 0.0)
         ray = np.column_stack([s * dxy[:, 0], s * dxy[:, 1], np.cos(theta)])
-        status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
-        ray[status != OK] = np.nan
-        return ray.reshape(*lead, 3), status.reshape(lead)
+        return _unprojected(ray, inside, valid, lead)
 
     def project(self, ray_cam):
         xyz, lead = _flatten(ray_cam, 3, "ray_cam")
@@ -626,9 +632,7 @@ class OcamCamera(CameraModel):
         z = npoly.polyval(rho, self.pol)
         ray = np.column_stack([xy[:, 1], xy[:, 0], -z])  # OCam (x down, y right, z back) -> RDF
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
-        ray[status != OK] = np.nan
-        return ray.reshape(*lead, 3), status.reshape(lead)
+        return _unprojected(ray, inside, valid, lead)
 
     def project(self, ray_cam, exact: bool = True):
         """Rays -> pixels. `exact=True` (default): the exact inverse of `unproject`; False: raw invpol."""
@@ -809,9 +813,7 @@ class PinholeCamera(CameraModel):
             s = np.where(rd_use > 0, ru / rd_use, 1.0)
         ray = np.column_stack([xyd * s[:, None], np.ones(len(uv))])
         ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-        status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
-        ray[status != OK] = np.nan
-        return ray.reshape(*lead, 3), status.reshape(lead)
+        return _unprojected(ray, inside, valid, lead)
 
     def project(self, ray_cam):
         xyz, lead = _flatten(ray_cam, 3, "ray_cam")
