@@ -1,16 +1,21 @@
 # Two commands: `make run` (the app on the bundled demo drive) and `make test` (ruff + every test).
-# Both create and fill .venv themselves; they need only python3 and make.
+# Both create and fill .venv themselves, from requirements.lock (exact versions with hashes); they need only python3
+# and make. `make lock` re-resolves every dependency to its newest version and rewrites the lock (then `make test`).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LOCK := requirements.lock
 
-.PHONY: run example test bench clean
+.PHONY: run example test bench lock screenshots load-test test-oldest clean
 
-$(STAMP): pyproject.toml
+# pip installs exactly the locked files (--require-hashes), then this project itself without touching them
+# (--no-deps, and --no-build-isolation so the build uses the locked setuptools instead of fetching one)
+$(STAMP): $(LOCK) pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check
 	touch $(STAMP)
 
 SHARED_RIG := ../shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json
@@ -27,6 +32,21 @@ example: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
+
+# re-resolve every dependency (pyproject.toml's ranges, the test and dev extras, the build's setuptools) to the
+# newest release and rewrite the lock with hashes; the venv is then rebuilt from it by the next make
+lock: $(STAMP)
+	$(BIN)/pip-compile -q --upgrade --generate-hashes --allow-unsafe --strip-extras --all-build-deps \
+	    --extra test --extra dev --no-emit-find-links --no-emit-index-url -o $(LOCK) pyproject.toml
+	rm -f $(STAMP)
+
+# the full suite three times while two busy processes load both cores (tests/load.py starts and stops them)
+load-test: $(STAMP)
+	$(BIN)/python tests/load.py --runs 3 -- $(BIN)/python -m pytest -q
+
+# the screenshots in docs/screenshots/ and the README (browser tests write only under temporary folders)
+screenshots: $(STAMP)
+	$(BIN)/python -m benchmarks.screenshots --out docs/screenshots
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.locate

@@ -283,6 +283,9 @@ def build_map_page(client_id: str | None = None, *, static_prefix: str = "/stati
                    zoomSnap=0.25, zoomDelta=0.5)
     m.default_js = []
     m.default_css = []
+    # folium >= 1.0 inlines a glyphicons stylesheet whose fonts come from a CDN; it serves Awesome Markers only,
+    # which this page does not use, so it is left out (older folium has no such attribute: setting it is harmless)
+    m.glyphicons_css = ""
     root = m.get_root()
     root.title = html.escape(title)
     head = root.header
