@@ -27,7 +27,16 @@ from pathlib import Path
 from annotator.state import Clients
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
-from geoloc.session import Session, SessionLock, read_config, recording_path, sqlite_path, write_config
+from geoloc.session import (
+    Session,
+    SessionLock,
+    StoreError,
+    read_config,
+    recording_path,
+    sqlite_path,
+    store_problem,
+    write_config,
+)
 
 DEFAULT_SESSION = "sessions/demo"
 BROADCAST_DEBOUNCE_S = 0.15
@@ -243,6 +252,9 @@ def main(argv=None) -> int:
                     tiles_url=args.tiles, tiles_attribution=args.tiles_attribution)
     except InputError as exc:
         print(f"annotator: error: {exc}", file=sys.stderr)
+        return 2
+    except (StoreError, OSError) as exc:  # a full disk or read-only folder at start-up: one line, no traceback
+        print(f"annotator: error: {args.session}: cannot start: {store_problem(exc)}", file=sys.stderr)
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

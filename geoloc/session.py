@@ -34,6 +34,7 @@ Pure data: stdlib sqlite3 plus numpy/pandas for the estimate tables; no UI.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import fcntl
 import hashlib
 import json
@@ -139,6 +140,62 @@ MIGRATIONS: dict[int, list[str]] = {
 }
 
 
+class StoreError(Exception):
+    """A write the session store (or session folder) could not make: nothing of it was saved, and the in-memory
+    mirror was reloaded from the file. `kind` is "full" (SQLITE_FULL, ENOSPC, EDQUOT), "readonly" (SQLITE_READONLY,
+    EROFS, EACCES, EPERM) or "io" (anything else); str() is the line to show: "disk full: not saved", "read-only:
+    not saved", or "not saved: <the error>". Not an `InputError`: nothing the analyst typed was wrong, and the
+    same write works again once the disk has room (or the folder is writable) again."""
+
+    def __init__(self, kind: str, detail: str):
+        self.kind = kind
+        self.detail = detail
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        if self.kind == "full":
+            return "disk full: not saved (free space where the session is stored; saving resumes by itself)"
+        if self.kind == "readonly":
+            return "read-only: not saved (the session folder cannot be written)"
+        return f"not saved: {self.detail}"
+
+
+_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+_READONLY_ERRNOS = {errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+def store_error(exc: BaseException) -> StoreError:
+    """The `StoreError` for an sqlite3 or OS error of a write (the real cause, not a failed rollback's)."""
+    if isinstance(exc, StoreError):
+        return exc
+    if isinstance(exc, sqlite3.Error):
+        code = (getattr(exc, "sqlite_errorcode", None) or 0) & 0xFF
+        text = str(exc)
+        if code == sqlite3.SQLITE_FULL or "disk is full" in text:
+            return StoreError("full", text)
+        if code == sqlite3.SQLITE_READONLY or "readonly database" in text:
+            return StoreError("readonly", text)
+        return StoreError("io", f"{type(exc).__name__}: {text}")
+    if isinstance(exc, OSError):
+        text = f"{exc.strerror or exc}" + (f" ({exc.filename})" if exc.filename else "")
+        if exc.errno in _FULL_ERRNOS:
+            return StoreError("full", text)
+        if exc.errno in _READONLY_ERRNOS:
+            return StoreError("readonly", text)
+        return StoreError("io", text)
+    return StoreError("io", f"{type(exc).__name__}: {exc}")
+
+
+def store_problem(exc: BaseException) -> str:
+    """What stops a session folder from being written, for a one-line start-up error."""
+    se = store_error(exc)
+    if se.kind == "full":
+        return f"the disk is full ({se.detail})"
+    if se.kind == "readonly":
+        return f"the session folder is read-only ({se.detail})"
+    return se.detail
+
+
 def now_iso() -> str:
     """UTC time, ISO 8601 with milliseconds."""
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
@@ -181,7 +238,6 @@ def read_config(session_dir) -> dict | None:
 def write_config(session_dir, recording, settings: dict | None = None) -> dict:
     """Write session.json: the recording's path (relative to the session folder when inside it) and settings."""
     session_dir = Path(session_dir)
-    session_dir.mkdir(parents=True, exist_ok=True)
     rec = Path(recording)
     try:
         rec_s = str(rec.resolve().relative_to(session_dir.resolve()))
@@ -190,7 +246,11 @@ def write_config(session_dir, recording, settings: dict | None = None) -> dict:
     s = dict(DEFAULT_SETTINGS)
     s.update(settings or {})
     cfg = {"format": SESSION_FORMAT, "version": 1, "recording": rec_s, "settings": s}
-    atomic_write_text(session_dir / "session.json", json.dumps(cfg, indent=2) + "\n")
+    try:
+        session_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(session_dir / "session.json", json.dumps(cfg, indent=2) + "\n")
+    except OSError as exc:
+        raise store_error(exc) from None
     return cfg
 
 
@@ -230,8 +290,11 @@ class SessionLock:
             return {}
 
     def acquire(self) -> SessionLock:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise InputError(f"cannot take the session lock: {store_problem(exc)}", str(self.path.parent)) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -257,7 +320,13 @@ class SessionLock:
         if h.get("pid"):
             self.took_over = h  # a stale lock: its process is gone (or its host stopped beating)
         self._fd = fd
-        self._write()
+        try:
+            self._write()
+        except OSError as exc:
+            self._fd = None
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            raise InputError(f"cannot take the session lock: {store_problem(exc)}", str(self.path.parent)) from None
         self._thread = threading.Thread(target=self._beat, name="session-lock-heartbeat", daemon=True)
         self._thread.start()
         return self
@@ -272,7 +341,10 @@ class SessionLock:
     def set_url(self, url: str) -> None:
         self.url = url
         if self._fd is not None:
-            self._write()
+            try:
+                self._write()
+            except OSError:  # the holder's URL is advice for the next one; the flock is what counts
+                pass
 
     def _beat(self) -> None:
         while not self._stop.wait(LOCK_HEARTBEAT_S):
@@ -393,13 +465,18 @@ class Session:
         self.last_saved: str = ""
         self._counts: tuple[int, dict] | None = None
         self._last_action: int | None = None
+        self.write_problem: StoreError | None = None  # the last write failed (until one succeeds again)
+        self._stale = False  # the mirror could not be reloaded after a failed write
         if readonly:
             if not self.path.is_file():
                 raise InputError("no session store here", str(self.path))
             self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
         else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+            except (OSError, sqlite3.Error) as exc:
+                raise self._open_error(exc) from None
         self._db.row_factory = sqlite3.Row
         try:
             if not readonly:
@@ -407,10 +484,18 @@ class Session:
                 self._db.execute("PRAGMA synchronous=FULL")
                 self._db.execute("PRAGMA foreign_keys=ON")
             self._migrate()
-        except sqlite3.DatabaseError as exc:
+            self._load()
+        except (sqlite3.Error, OSError) as exc:
             self._db.close()
-            raise InputError(f"not a readable session store ({exc})", str(self.path)) from None
-        self._load()
+            raise self._open_error(exc) from None
+
+    def _open_error(self, exc: BaseException) -> InputError:
+        """Opening for writing failed: say why in one line (disk full, read-only folder, not a store)."""
+        if not self.readonly and store_error(exc).kind in ("full", "readonly"):
+            return InputError(f"cannot open the session store for writing: {store_problem(exc)}", str(self.path))
+        if not self.readonly and "unable to open database file" in str(exc):
+            return InputError(f"cannot open the session store for writing ({exc})", str(self.path))
+        return InputError(f"not a readable session store ({exc})", str(self.path))
 
     # -- schema ---------------------------------------------------------------------------------------
     def _migrate(self) -> None:
@@ -502,19 +587,46 @@ class Session:
         self.last_saved = now_iso()
 
     def _run(self, fn: Callable[[Change, str], None]) -> Change:
-        """Run `fn(change, now)` inside one IMMEDIATE transaction; roll back and reload the mirror on error."""
+        """Run `fn(change, now)` inside one IMMEDIATE transaction. On any error: roll back (SQLite may have done so
+        itself, e.g. on SQLITE_FULL), reload the mirror from the file, and raise; a failed write of the store
+        (disk full, read-only, I/O) raises `StoreError` naming the real cause, and `write_problem` holds it until
+        a write succeeds again."""
         with self._lock:
-            self._begin()
             try:
+                if self._stale:
+                    self._recover()
+                    if self._stale:
+                        raise StoreError("io", "the session store could not be re-read after a failed write")
+                self._begin()
                 ch = Change(self._next_action())
                 fn(ch, now_iso())
                 self._commit()
-                self._last_action = ch.action_id
-                return ch
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                self._load()
+            except BaseException as exc:
+                self._recover()
+                if isinstance(exc, StoreError):
+                    self.write_problem = exc
+                    raise
+                if isinstance(exc, (sqlite3.Error, OSError)):
+                    self.write_problem = store_error(exc)
+                    raise self.write_problem from exc
                 raise
+            self._last_action = ch.action_id
+            self.write_problem = None
+            return ch
+
+    def _recover(self) -> None:
+        """After a failed write: end the transaction if SQLite has not, and make the mirror what the file holds."""
+        try:
+            if self._db.in_transaction:
+                self._db.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass  # the file is still what was last committed; reloading below reads that
+        try:
+            self._load()
+            self._stale = False
+        except (sqlite3.Error, OSError):
+            self._stale = True  # reloaded before the next write
+        self.version += 1  # the mirror changed back: UIs that poll redraw
 
     @staticmethod
     def _analyst(analyst: str) -> str:
