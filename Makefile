@@ -40,9 +40,9 @@ lock: $(STAMP)
 	    --extra test --extra dev --no-emit-find-links --no-emit-index-url -o $(LOCK) pyproject.toml
 	rm -f $(STAMP)
 
-# the full suite three times while two busy processes load both cores (tests/load.py starts and stops them)
+# the full suite three times while two busy processes load both cores (tests/cpu_load.py starts and stops them)
 load-test: $(STAMP)
-	$(BIN)/python tests/load.py --runs 3 -- $(BIN)/python -m pytest -q
+	$(BIN)/python tests/cpu_load.py --runs 3 -- $(BIN)/python -m pytest -q
 
 # the screenshots in docs/screenshots/ and the README (browser tests write only under temporary folders)
 screenshots: $(STAMP)

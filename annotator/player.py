@@ -78,8 +78,10 @@ class FramePump:
 class Player:
     """Real-time playback: `on_frame(i)` for the frame due at each tick; `on_end()` when the last is reached."""
 
-    def __init__(self, t_us, on_frame: Callable[[int], None], on_end: Callable[[], None], fps_cap: float = 30.0):
+    def __init__(self, t_us, on_frame: Callable[[int], None], on_end: Callable[[], None], fps_cap: float = 30.0,
+                 clock: Callable[[], float] = time.monotonic):
         self.t_us = t_us
+        self.clock = clock  # seconds; tests pass their own to check the timing without depending on the machine
         self.on_frame = on_frame
         self.on_end = on_end
         self.fps_cap = fps_cap
@@ -93,25 +95,24 @@ class Player:
     def start(self, frame: int) -> None:
         self.stop()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(int(frame), self._stop), daemon=True,
-                                        name="player")
+        self._thread = threading.Thread(target=self._run, args=(int(frame), self._stop, self.clock()),
+                                        daemon=True, name="player")
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
 
-    def _run(self, start: int, stop: threading.Event) -> None:
+    def _run(self, start: int, stop: threading.Event, t0_wall: float) -> None:
         import numpy as np
 
         t = self.t_us
         n = len(t)
         if start >= n - 1:
             start = 0
-        t0_wall = time.monotonic()
         t0 = int(t[start])
         last = start
         while not stop.wait(1.0 / self.fps_cap):
-            due = t0 + int((time.monotonic() - t0_wall) * 1e6)
+            due = t0 + int((self.clock() - t0_wall) * 1e6)
             i = int(np.searchsorted(t, due, side="right") - 1)
             i = min(max(i, start), n - 1)
             if i != last:

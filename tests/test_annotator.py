@@ -17,6 +17,7 @@ import viser
 import viser.transforms as vtf
 from viser._gui_handles import GuiEvent
 from viser._scene_handles import SceneNodePointerEvent
+from waiting import wait_until
 
 from annotator import jpeg
 from annotator import overlays as ov
@@ -47,16 +48,14 @@ def running(recording, tmp_path):
     app.stop()
 
 
-def wait_session(app, n=1, timeout=20.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+def wait_session(app, n=1, timeout=30.0):
+    def started():
         sessions = app.clients.all()
-        if len(sessions) >= n and all(s.started.is_set() for s in sessions):
-            s = sessions[-1]
-            assert s.pump.wait_idle(10)
-            return s
-        time.sleep(0.05)
-    raise TimeoutError("no client session")
+        return sessions if len(sessions) >= n and all(s.started.is_set() for s in sessions) else None
+
+    s = wait_until(started, f"{n} started client session(s)", timeout)[-1]
+    assert s.pump.wait_idle(30)
+    return s
 
 
 def click_event(cs, u, v):
@@ -228,8 +227,8 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     fire(cs, p.note, "<script>alert(1)</scr")  # typing: saved once the analyst stops
     fire(cs, p.note, "<script>alert(1)</script>")
     assert obj.note == "" and "Not saved yet" in p.status.content
-    time.sleep(cs.TYPING_SETTLE_S + 0.5)
-    assert obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content
+    wait_until(lambda: obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content,
+               f"the note saved once typing settled ({cs.TYPING_SETTLE_S} s)")
     assert (app.ws.session.audit_log()["what"] == "object.update").sum() == 2  # code + note, not per key
     # every text reaching HTML is escaped
     for h in (p.editing, p.table, p.msg):
@@ -296,7 +295,7 @@ def test_frame_pump_latest_wins():
     seen = []
 
     def render(frame, full):
-        time.sleep(0.02)
+        time.sleep(0.02)  # the behaviour under test: a render that takes time (not a wait for anything)
         seen.append((frame, full))
 
     pump = FramePump(render, settle_s=0.1)
@@ -420,24 +419,31 @@ def test_second_server_on_the_same_session_is_refused(tmp_path, recording):
 
 
 def test_player_runs_at_real_time():
+    """The frame shown is the one due at the player's clock (the test's own, so a busy machine changes nothing)."""
     from annotator.player import Player
 
     t_us = np.arange(0, 2_000_000, 100_000)  # 10 fps
     seen, ended = [], []
-    p = Player(t_us, seen.append, lambda: ended.append(True))
-    t0 = time.monotonic()
+    now = [100.0]
+    p = Player(t_us, seen.append, lambda: ended.append(True), clock=lambda: now[0])
     p.start(0)
-    time.sleep(0.55)
+    now[0] = 100.25
+    wait_until(lambda: seen == [2], "frame 2 at 0.25 s")  # 10 fps: frame 2 is due from 0.2 s to 0.3 s
+    now[0] = 100.55
+    wait_until(lambda: seen == [2, 5], "frame 5 at 0.55 s")
+    assert p.playing
     p.stop()
-    n = len(seen)
-    assert 3 <= n <= 7 and seen == sorted(seen)  # about 5 frames in 0.5 s at 10 fps
-    time.sleep(0.2)
-    assert len(seen) == n and not ended  # stopped
-    p.start(15)
-    end = time.monotonic() + 3
-    while not ended and time.monotonic() < end:
-        time.sleep(0.02)
-    assert ended and seen[-1] == 19 and time.monotonic() - t0 > 0.9
+    p._thread.join(30)
+    assert not p.playing
+    now[0] = 101.5
+    assert seen == [2, 5] and not ended  # stopped: a later time shows nothing more
+    p.start(15)  # from frame 15 at 101.5 s
+    now[0] = 101.65
+    wait_until(lambda: seen[-1] == 16, "frame 16 at 0.15 s after the restart")
+    assert not ended
+    now[0] = 102.0
+    wait_until(lambda: ended, "the end of the drive")
+    assert seen == [2, 5, 16, 19] and ended == [True] and not p.playing
 
 
 def test_estimates_follow_a_calibration_change(recording, tmp_path):

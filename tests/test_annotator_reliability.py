@@ -12,6 +12,7 @@ import threading
 import time
 
 import pytest
+from waiting import wait_until
 
 from annotator.app import start
 from annotator.testing import WsClient, make_recording
@@ -58,11 +59,11 @@ def test_kill_9_after_n_clicks_loses_nothing(tmp_path, recording):
         c = WsClient(url)
         c.ready()
         c.set("Frame", 4)
-        c.wait_for(lambda: c.markdown("Frame **4**"), 10)
+        c.wait_for(lambda: c.markdown("Frame **4**"), 30)
         for i in range(n):
             c.click(700.0 + 20 * i, 760.0 + 3 * i)
             # the UI says "saved" only after the commit: wait for it, then the next click
-            c.wait_for(lambda i=i: c.markdown(f"{i + 1} observations") and c.markdown("All changes saved"), 10)
+            c.wait_for(lambda i=i: c.markdown(f"{i + 1} observations") and c.markdown("All changes saved"), 30)
         c.close()
     finally:
         os.kill(p.pid, signal.SIGKILL)
@@ -75,7 +76,7 @@ def test_kill_9_after_n_clicks_loses_nothing(tmp_path, recording):
     try:
         c = WsClient(url)
         c.ready()
-        c.wait_for(lambda: c.markdown(f"{n} observations"), 10)
+        c.wait_for(lambda: c.markdown(f"{n} observations"), 30)
         c.close()
     finally:
         p.terminate()
@@ -89,16 +90,14 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
         clients = [WsClient(app.url), WsClient(app.url)]
         for c in clients:
             c.ready()
-        deadline = time.monotonic() + 20
-        while (len(app.clients) < 2 or not all(cs.started.is_set() for cs in app.clients.all())) \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: len(app.clients) >= 2 and all(cs.started.is_set() for cs in app.clients.all()),
+                   "both client sessions started")
         sessions = app.clients.all()
         objs = []
         for k, cs in enumerate(sessions):
             cs.set_analyst(f"analyst{k}", remember=False)
             cs.pump.request(3)
-            cs.pump.wait_idle(5)
+            assert cs.pump.wait_idle(30)
             ch = app.ws.session.create_object(f"analyst{k}", "marker")
             cs.state.selected = ch.object_id
             objs.append(ch.object_id)
@@ -115,9 +114,7 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
             t.start()
         for t in threads:
             t.join()
-        end = time.monotonic() + 60
-        while app.ws.session.counts()["observations"] < 400 and time.monotonic() < end:
-            time.sleep(0.05)
+        wait_until(lambda: app.ws.session.counts()["observations"] >= 400, "the 400 clicks stored", timeout_s=120)
         elapsed = time.perf_counter() - t0
         s = app.ws.session
         assert s.counts()["observations"] == 400, s.counts()

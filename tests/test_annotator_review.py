@@ -6,14 +6,15 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
 import urllib.request
 
 import pandas as pd
 import pytest
+from waiting import wait_until
 
 from annotator.app import start
 from annotator.testing import WsClient, make_recording
+from annotator.text import md as escaped
 from geoloc.errors import InputError
 from geoloc.session import SCHEMA_VERSION, Session
 
@@ -25,16 +26,15 @@ def recording(tmp_path_factory):
     return make_recording(tmp_path_factory.mktemp("rec") / "recording", n_frames=30)
 
 
-def wait_session(app, n=1, timeout=20.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
+def wait_session(app, n=1, timeout=30.0):
+    def started():
         sessions = app.clients.all()
-        if len(sessions) >= n and all(s.started.is_set() and getattr(s, "side", None) for s in sessions):
-            s = sessions[-1]
-            assert s.pump.wait_idle(10)
-            return s
-        time.sleep(0.05)
-    raise TimeoutError("no client session")
+        ok = len(sessions) >= n and all(s.started.is_set() and getattr(s, "side", None) for s in sessions)
+        return sessions if ok else None
+
+    s = wait_until(started, f"{n} started client session(s) with their side panel", timeout)[-1]
+    assert s.pump.wait_idle(30)
+    return s
 
 
 @pytest.fixture
@@ -66,14 +66,8 @@ def annotate(cs, recording, object_id, n=2):
     return cs.state.selected
 
 
-def until(pred, timeout=15.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise TimeoutError("condition not met")
+def until(pred, timeout=30.0, what="the condition"):
+    return wait_until(pred, what, timeout)
 
 
 def test_store_comments_reviews_and_migration(tmp_path):
@@ -145,6 +139,10 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
     until(lambda: app.ws.session.objects[ids[1]].review_status == "confirmed")
     assert app.ws.session.objects[ids[1]].reviewed_by == "kari"
     until(lambda: cs.state.selected == ids[2])  # then the drafts, on along the drive from S2: S3
+    # the selection changes first, the "Reviewing #3" line comes last: a key pressed before it runs alongside the
+    # confirm's tail, whose later message update replaces the refusal before viser sends it (viser keeps only the
+    # newest pending update of an element). A reviewer presses the next key once the app shows the next object.
+    until(lambda: client.markdown(escaped(f"Reviewing #{ids[2]} (")), what=f"the 'Reviewing #{ids[2]}' line")
     client.command("Reject the object (reason in Reason)")
     until(lambda: client.saw_markdown("needs a reason"))  # the refusal (a later status line may replace it)
     assert app.ws.session.objects[ids[2]].review_status == "draft"
@@ -153,6 +151,7 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
     client.command("Reject the object (reason in Reason)")
     until(lambda: app.ws.session.objects[ids[2]].review_status == "rejected")
     until(lambda: cs.state.selected == ids[0])  # the end of the drive: back to its start, S1
+    until(lambda: client.markdown(escaped(f"Reviewing #{ids[0]} (")), what=f"the 'Reviewing #{ids[0]}' line")
     client.set("Comment", "the base is behind the kerb: click where the pole meets the road")
     until(lambda: cs.side.review.comment.value.startswith("the base"))
     client.command("Send the object back (what to fix in Comment)")

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from waiting import wait_until
 
 from geoloc import export, geodesy
 from geoloc.errors import InputError
@@ -177,9 +178,7 @@ def test_backup_is_consistent_under_concurrent_writes(tmp_path):
     t.start()
     try:
         seen = []
-        deadline = time.time() + 20
-        while written[0] < 200 and time.time() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: written[0] >= 200 or errors, "the writer's first 200 rows")
         for k in range(6):
             out = tmp_path / f"backup{k}.zip"
             path, manifest = export.backup_session(session, out)
@@ -193,7 +192,8 @@ def test_backup_is_consistent_under_concurrent_writes(tmp_path):
             assert n % 20 == 0  # whole transactions only
             assert manifest["tables"]["observations"] == n
             seen.append(n)
-            time.sleep(0.05)
+            # the next copy must see more rows: let the writer commit at least one more transaction first
+            wait_until(lambda n=n: written[0] > n or errors, f"the writer to commit past {n} rows")
     finally:
         stop.set()
         t.join(10)
