@@ -16,7 +16,6 @@ Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annota
 from __future__ import annotations
 
 import argparse
-import ipaddress
 import signal
 import sys
 import threading
@@ -24,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from annotator.origins import AllowedOrigins, is_loopback, start_viser
 from annotator.state import Clients
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
@@ -40,15 +40,6 @@ from geoloc.session import (
 
 DEFAULT_SESSION = "sessions/demo"
 BROADCAST_DEBOUNCE_S = 0.15
-
-
-def is_loopback(host: str) -> bool:
-    if host in ("localhost", "localhost.localdomain"):
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _initial_latency(meta: dict) -> tuple[float, str]:
@@ -187,14 +178,18 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
 
 def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080, analyst: str = "",
           say=print, ask_name: bool = True, simulate_missing_demo: bool = True, with_map: bool = True,
-          map_port: int | None = None, tiles_url: str | None = None, tiles_attribution: str | None = None) -> App:
+          map_port: int | None = None, tiles_url: str | None = None, tiles_attribution: str | None = None,
+          allow_origins: tuple[str, ...] = ()) -> App:
     """Open everything and start serving (the app, and beside it the live map server on the same host, its own
-    port); returns the running App (call .stop())."""
-    import viser
-
+    port); returns the running App (call .stop()). Both refuse foreign `Host` and `Origin` headers
+    (`annotator.origins`); `allow_origins` adds origins such as a reverse proxy's `https://annotate.example.org`."""
+    try:
+        policy = AllowedOrigins(host, allow_origins)
+    except ValueError as exc:
+        raise InputError(str(exc), where="--allow-origin") from None
     ws, lock = open_workspace(session_dir, recording, say, simulate_missing_demo, analyst)
     try:
-        server = viser.ViserServer(host=host, port=port, label="geoloc annotator", verbose=False)
+        server = start_viser(policy, host=host, port=port, label="geoloc annotator", verbose=False)
     except OSError as exc:
         lock.release()
         ws.session.close()
@@ -211,7 +206,8 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
         from annotator.map_features import MapFeatures
 
         try:
-            app.features = MapFeatures(app, host, map_port, tiles_url, tiles_attribution).start()
+            app.features = MapFeatures(app, host, map_port, tiles_url, tiles_attribution,
+                                       allowed_hosts=policy.hosts).start()
         except InputError:
             app.stop()
             raise
@@ -238,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "topographic cache); without it the map has a plain background and works offline")
     p.add_argument("--tiles-attribution", default=None, metavar="TEXT",
                    help="attribution shown for --tiles (e.g. '© Kartverket')")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a further origin (scheme://host[:port]) whose pages may use the app, e.g. the address of "
+                        "an authenticating reverse proxy; repeatable. Pages from any other origin are refused")
     return p
 
 
@@ -249,7 +248,8 @@ def main(argv=None) -> int:
               "authenticating reverse proxy.", file=sys.stderr)
     try:
         app = start(args.session, args.recording, args.host, args.port, args.analyst.strip(), map_port=args.map_port,
-                    tiles_url=args.tiles, tiles_attribution=args.tiles_attribution)
+                    tiles_url=args.tiles, tiles_attribution=args.tiles_attribution,
+                    allow_origins=tuple(args.allow_origin))
     except InputError as exc:
         print(f"annotator: error: {exc}", file=sys.stderr)
         return 2

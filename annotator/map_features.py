@@ -21,7 +21,7 @@ POLL_MS = 250  # how often each map page asks whether anything changed (a cheap 
 
 class MapFeatures:
     def __init__(self, app, host: str, port: int | None = None, tiles_url: str | None = None,
-                 tiles_attribution: str | None = None):
+                 tiles_attribution: str | None = None, allowed_hosts=None):
         self.app = app
         self.host = host
         self.port = port
@@ -29,6 +29,7 @@ class MapFeatures:
         try:
             self._make = lambda p: MapServer(self.data, host=host, port=p, tiles_url=tiles_url,
                                              tiles_attribution=tiles_attribution, poll_ms=POLL_MS,
+                                             allowed_hosts=allowed_hosts,
                                              title=f"geoloc map: {app.ws.session_dir.name}")
             self._make(0)  # checks the tile URL template now, with a clear message
         except ValueError as exc:
