@@ -44,9 +44,17 @@ lock: $(STAMP)
 load-test: $(STAMP)
 	$(BIN)/python tests/cpu_load.py --runs 3 -- $(BIN)/python -m pytest -q
 
-# the screenshots in docs/screenshots/ and the README (browser tests write only under temporary folders)
+# the screenshots in docs/screenshots/ and the README: the browser tests marked `screenshot` (tests/e2e/conftest.py),
+# which write only under temporary folders and copy their picture into $GEOLOC_SCREENSHOT_DIR when it is set
 screenshots: $(STAMP)
-	$(BIN)/python -m benchmarks.screenshots --out docs/screenshots
+	GEOLOC_SCREENSHOT_DIR=$(CURDIR)/docs/screenshots $(BIN)/python -m pytest -q -m screenshot tests/e2e
+
+# the suite against the oldest versions pyproject.toml's ranges admit (requirements-oldest.txt), in .venv-oldest
+test-oldest:
+	test -x .venv-oldest/bin/python || $(PY) -m venv .venv-oldest
+	.venv-oldest/bin/python -m pip install -q -r requirements-oldest.txt
+	.venv-oldest/bin/python -m pip install -q --no-deps -e .
+	.venv-oldest/bin/python -m pytest -q -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.locate
@@ -57,4 +65,4 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.map
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .venv-oldest .pytest_cache
