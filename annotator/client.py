@@ -18,6 +18,7 @@ from annotator.player import FramePump, Player
 from annotator.state import ClientState
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
+from geoloc.session import StoreError
 
 LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
 
@@ -254,13 +255,34 @@ class ClientSession:
         finally:
             self._leave()
 
+    def _settled(self) -> None:
+        """The status line after an action: all saved, or, while the store refuses writes, why not."""
+        problem = self.ws.write_problem
+        if problem is not None:
+            self.panel.set_status("error", str(problem))
+        else:
+            self.panel.set_status("saved")
+
+    def _not_saved(self, exc: StoreError, what: str = "The last change") -> None:
+        """The store refused the write (disk full, read-only): it reloaded, so show what is on disk and why."""
+        self.panel.set_status("error", str(exc))
+        self.panel.set_message(f"{what} was NOT saved: {exc}", "error")
+        try:
+            self.client.add_notification("NOT SAVED", str(exc), auto_close_seconds=6.0, color="red")
+        except (AttributeError, TypeError):
+            pass
+        self.refresh()
+
     def _write_inner(self, fn, ok_kind: str):
         self.panel.set_status("saving")
         try:
             out = fn()
         except InputError as exc:
-            self.panel.set_status("saved")
+            self._settled()
             self.panel.set_message(exc.problem if exc.problem else str(exc), "refused")
+            return None
+        except StoreError as exc:
+            self._not_saved(exc)
             return None
         except Exception as exc:  # sqlite errors, disk full, ...: say so loudly
             self.panel.set_status("error", f"{type(exc).__name__}: {exc}")
@@ -295,15 +317,18 @@ class ClientSession:
         try:
             fn()
         except InputError as exc:
-            self.panel.set_status("saved")
+            self._settled()
             self.panel.set_message(exc.problem, "refused")
+            return
+        except StoreError as exc:
+            self._not_saved(exc, "The click")
             return
         except Exception as exc:
             self.panel.set_status("error", f"{type(exc).__name__}: {exc}")
             self.panel.set_message(f"The click was NOT saved: {exc}", "error")
             raise
         if not res.ok:
-            self.panel.set_status("saved")
+            self._settled()
             self.panel.set_message(res.message, "refused")
             try:
                 self.client.add_notification("Click not stored", res.message, auto_close_seconds=4.0,
@@ -439,7 +464,7 @@ class ClientSession:
             self.state.seen_version = self.ws.version
             self.panel.refresh_objects()
             self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
-            self.panel.set_status("saved")
+            self._settled()
             self.redraw_overlays()
             side = getattr(self, "side", None)  # Map / Review / Analysis / Export (annotator.side_panel)
             if side is not None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import defaultdict, deque
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from geoloc.session import (
     MODES,
     Change,
     Session,
+    StoreError,
     UndoError,
     estimates_key,
     fuse_objects,
@@ -204,16 +206,24 @@ class Workspace:
         latency_ms = float(latency_ms)
         if not np.isfinite(latency_ms) or abs(latency_ms) > 2000:
             raise InputError("latency must be a number of milliseconds between -2000 and 2000")
-        with self.lock:
+        with self.writing():
             old = dict(self.settings)
             new = {"mode": mode, "latency_ms": latency_ms}
             if old == new:
                 return "Settings unchanged."
             write_config(self.session_dir, self.recording.path, new)
             self.settings = new
-            self.session.log_settings(analyst, old, new)
-            t0 = time.perf_counter()
-            self.ensure_estimates(analyst, reason=f"settings changed by {analyst}")
+            try:
+                self.session.log_settings(analyst, old, new)
+                t0 = time.perf_counter()
+                self.ensure_estimates(analyst, reason=f"settings changed by {analyst}")
+            except StoreError:  # back to what the estimates in the store were computed with
+                self.settings = old
+                try:
+                    write_config(self.session_dir, self.recording.path, old)
+                except StoreError:
+                    pass
+                raise
             self.refresh_fused()
             dt = time.perf_counter() - t0
         msg = (f"Settings saved ({mode}, latency {latency_ms:g} ms); {len(self.session.observations)} estimates "
@@ -270,6 +280,29 @@ class Workspace:
                 tids[k] = str(t["object_id"].iloc[j[k]])
         return errs, tids
 
+    # -- failed writes -----------------------------------------------------------------------------------------
+    @contextmanager
+    def writing(self):
+        """Hold the write lock around a change; when the store refuses it (disk full, read-only, I/O), the
+        session has already reloaded its mirror from the file: rebuild the fused estimates from it and tell
+        everyone, so no view shows what is not on disk, then raise the `StoreError` for the caller to show."""
+        try:
+            with self.lock:
+                yield
+        except StoreError as exc:
+            self.resync(exc)
+            raise
+
+    def resync(self, problem: StoreError | None = None) -> None:
+        with self.lock:
+            self.refresh_fused()
+        self._notify(None, f"NOT SAVED: {problem}" if problem else "reloaded from the store")
+
+    @property
+    def write_problem(self) -> StoreError | None:
+        """The last write's failure, until a write succeeds again (the status line keeps saying so)."""
+        return getattr(self.session, "write_problem", None)
+
     # -- notifications ----------------------------------------------------------------------------------------
     def _notify(self, change: Change | None, text: str) -> None:
         self.version += 1
@@ -281,8 +314,9 @@ class Workspace:
 
     def _after(self, change: Change, text: str) -> None:
         if change.objects:
-            self._reopen_changed(change)
-            self.refresh_fused(change.objects)
+            with self.writing():
+                self._reopen_changed(change)
+                self.refresh_fused(change.objects)
         self._notify(change, text)
 
     def _reopen_changed(self, change: Change, analyst: str | None = None) -> None:
@@ -374,7 +408,7 @@ class Workspace:
                 target = None
             if target is None:
                 new_obj = {"kind": state.new_kind, "sign_code": state.new_code, "note": state.new_note}
-        with self.lock:
+        with self.writing():
             change = self.session.add_observation(state.analyst, target, state.camera, state.frame, t_us, u, v,
                                                   est, new_obj)
             if new_obj is None:
@@ -410,7 +444,7 @@ class Workspace:
                 return "The next click starts a new object with these values."
         if not state.analyst:
             raise InputError("enter your name first")
-        with self.lock:
+        with self.writing():
             ch = self.session.update_object(state.analyst, target, **fields)
         if not ch.audit_ids:
             return ""
@@ -426,7 +460,7 @@ class Workspace:
             if not obs:
                 raise InputError("no observation selected to delete")
             oid = obs[-1].id
-        with self.lock:
+        with self.writing():
             ch = self.session.delete_observation(state.analyst, oid)
         with state.lock:
             state.selected_obs = None
@@ -439,7 +473,7 @@ class Workspace:
         if state.selected is None:
             raise InputError("no object selected")
         oid = state.selected
-        with self.lock:
+        with self.writing():
             ch = self.session.delete_object(state.analyst, oid)
         with state.lock:
             state.selected = None
@@ -450,7 +484,7 @@ class Workspace:
     def undo(self, state: ClientState, redo: bool = False) -> str:
         if not state.analyst:
             raise InputError("enter your name first")
-        with self.lock:
+        with self.writing():
             try:
                 ch = self.session.redo(state.analyst) if redo else self.session.undo(state.analyst)
             except UndoError as exc:
@@ -470,7 +504,7 @@ class Workspace:
 
         if not state.analyst:
             raise InputError("enter your name first")
-        with self.lock:
+        with self.writing():
             ch = self.session.review(state.analyst, object_id, action, reason=reason, comment=comment)
             self.refresh_fused(ch.objects)
         self._notify(ch, f"{state.analyst}: {action} #{object_id}")
@@ -480,7 +514,7 @@ class Workspace:
     def comment(self, state: ClientState, object_id: int, text: str) -> str:
         if not state.analyst:
             raise InputError("enter your name first")
-        with self.lock:
+        with self.writing():
             ch = self.session.add_comment(state.analyst, object_id, text)
         self._notify(ch, f"{state.analyst} commented on #{object_id}")
         return f"Saved: comment on #{object_id}."

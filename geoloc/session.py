@@ -494,6 +494,9 @@ class Session:
         if not self.readonly and store_error(exc).kind in ("full", "readonly"):
             return InputError(f"cannot open the session store for writing: {store_problem(exc)}", str(self.path))
         if not self.readonly and "unable to open database file" in str(exc):
+            if self.path.parent.is_dir() and not os.access(self.path.parent, os.W_OK):
+                return InputError("cannot open the session store for writing: the session folder is read-only",
+                                  str(self.path))
             return InputError(f"cannot open the session store for writing ({exc})", str(self.path))
         return InputError(f"not a readable session store ({exc})", str(self.path))
 

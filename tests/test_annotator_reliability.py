@@ -12,6 +12,7 @@ import threading
 import time
 
 import pytest
+from smallfs import read_only, small_fs
 from waiting import wait_until
 
 from annotator.app import start
@@ -132,3 +133,64 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
     assert count(db, "SELECT COUNT(*) FROM observations") == 400
     assert count(db, "SELECT COUNT(*) FROM audit WHERE what = 'observation.create'") == 400
     assert count(db, "PRAGMA integrity_check") == "ok"
+
+
+def test_disk_full_mid_session_shows_the_cause_keeps_the_view_in_step_and_resumes(tmp_path, recording):
+    """Issue 16.3: on a real full disk each click says "disk full: not saved", what the app holds stays what the
+    store holds (no phantom observations), and once there is room again clicks are saved without a restart."""
+    with small_fs(tmp_path / "disk", "2m") as disk:
+        session = disk.path / "session"
+        db = session / "session.sqlite"
+        app = start(session, recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
+        try:
+            c = WsClient(app.url)
+            c.ready()
+            c.set("Frame", 4)
+            c.wait_for(lambda: c.markdown("Frame **4**"), 30)
+            c.click(700.0, 760.0)
+            c.wait_for(lambda: c.markdown("1 observations") and c.markdown("All changes saved"), 30)
+            disk.fill()
+            refused = 0
+            for i in range(200):  # the WAL may still take a few: click until the disk says no, three times
+                v0 = app.ws.session.version  # bumped by every commit and by every reload after a failed write
+                c.click(720.0 + i, 770.0)
+                wait_until(lambda v0=v0: app.ws.session.version > v0, "the click saved or refused")
+                if app.ws.session.write_problem is None:
+                    continue
+                refused += 1
+                c.wait_for(lambda: c.markdown("NOT SAVED") and c.markdown("disk full: not saved"), 30)
+                assert "cannot rollback" not in c.markdown("NOT SAVED")
+                stored = count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0")
+                assert app.ws.session.counts()["observations"] == stored  # the live view = the store
+                assert sum(f.n_obs for f in app.ws.fused.values()) <= stored
+                if refused == 3:
+                    break
+            assert refused == 3, "the full disk never refused a click"
+            stored = count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0")
+            disk.free()
+            c.click(900.0, 780.0)
+            c.wait_for(lambda: c.markdown(f"{stored + 1} observations") and c.markdown("All changes saved"), 30)
+            assert count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0") == stored + 1
+            c.close()
+        finally:
+            app.stop()
+
+
+def _start_fails(session, recording):
+    p = subprocess.run([sys.executable, "-m", "annotator.app", str(session), "--port", "0", "--analyst", "t",
+                        "--recording", str(recording)], capture_output=True, text=True, timeout=120)
+    return p.returncode, p.stderr
+
+
+def test_start_on_a_read_only_or_full_session_folder_is_one_line_exit_2(tmp_path, recording):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    with read_only(ro):
+        rc, err = _start_fails(ro, recording)
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "read-only" in err
+    with small_fs(tmp_path / "disk", "256k") as disk:
+        disk.fill()
+        rc, err = _start_fails(disk.path, recording)
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "disk is full" in err

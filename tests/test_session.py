@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
+from smallfs import read_only, small_fs
 
 from geoloc.errors import InputError
 from geoloc.session import (
@@ -21,6 +22,7 @@ from geoloc.session import (
     Session,
     SessionBusy,
     SessionLock,
+    StoreError,
     UndoError,
     open_session,
     read_config,
@@ -297,3 +299,91 @@ def test_undoing_an_object_others_use_keeps_it(store):
     assert not store.objects[a.object_id].deleted
     store.redo("ana")
     assert sorted(o.analyst for o in store.live_observations()) == ["ana", "bo"]
+
+
+# -- a full disk, a read-only folder (real file systems: tests/smallfs.py) -----------------------------------
+
+
+def _mirror(s):
+    objs = {i: (o.kind, o.sign_code, o.note, o.deleted) for i, o in s.objects.items()}
+    obs = {i: (o.object_id, o.u, o.v, o.deleted) for i, o in s.observations.items()}
+    return objs, obs
+
+
+def _on_disk(db):
+    r = Session(db, readonly=True)
+    try:
+        return _mirror(r)
+    finally:
+        r.close()
+
+
+def test_disk_full_mid_session_mirror_stays_what_is_stored_and_saving_resumes(tmp_path):
+    with small_fs(tmp_path / "disk", "1m") as disk:
+        db = disk.path / "session.sqlite"
+        s = Session(db)
+        try:
+            oid = s.create_object("ann", "sign", note="before").object_id
+            for i in range(5):
+                s.add_observation("ann", oid, "cam", i, 1000 + i, 10.0 + i, 20.0, est())
+            disk.fill()
+            failures = []
+            for i in range(400):  # the WAL may still have room for a few: go on until the disk says no
+                try:
+                    s.add_observation("ann", None, "cam", i, 2000 + i, 30.0, 40.0 + i, est(),
+                                      {"kind": "sign", "note": "n" * 1500})
+                except StoreError as exc:
+                    failures.append(exc)
+                    if len(failures) == 3:
+                        break
+            assert len(failures) == 3, "the full disk never refused a write"
+            for exc in failures:  # the real cause, not "cannot rollback - no transaction is active"
+                assert exc.kind == "full" and str(exc).startswith("disk full: not saved"), str(exc)
+            assert s.write_problem is failures[-1]
+            assert _mirror(s) == _on_disk(db)  # nothing shown that is not stored
+            with pytest.raises(StoreError, match="disk full"):  # every other kind of write is refused clearly
+                s.update_object("ann", oid, note="while full")
+            assert s.objects[oid].note == "before" and _mirror(s) == _on_disk(db)
+            disk.free()  # room again: the next write just works
+            ch = s.add_observation("ann", oid, "cam", 9, 9000, 50.0, 60.0, est())
+            assert s.write_problem is None
+            assert ch.observation_id in _on_disk(db)[1] and _mirror(s) == _on_disk(db)
+        finally:
+            s.close()
+
+
+def test_read_only_store_refuses_writes_saying_so_and_keeps_its_mirror(tmp_path):
+    """A store that turns read-only under a running app (a file system cannot be remounted read-only while
+    files are open for writing, so SQLite's own switch, PRAGMA query_only, gives the same SQLITE_READONLY)."""
+    db = tmp_path / "session.sqlite"
+    s = Session(db)
+    try:
+        oid = s.create_object("ann", "sign").object_id
+        s.add_observation("ann", oid, "cam", 1, 1000, 10.0, 20.0, est())
+        s._db.execute("PRAGMA query_only = ON")
+        for _ in range(2):
+            with pytest.raises(StoreError) as ei:
+                s.add_observation("ann", None, "cam", 2, 2000, 30.0, 40.0, est(), {"kind": "marker"})
+            assert ei.value.kind == "readonly" and str(ei.value).startswith("read-only: not saved"), ei.value
+        assert _mirror(s) == _on_disk(db) and len(s.objects) == 1
+        s._db.execute("PRAGMA query_only = OFF")
+        s.add_observation("ann", oid, "cam", 3, 3000, 30.0, 40.0, est())  # writable again: saving resumes
+        assert s.write_problem is None and len(s.observations) == 2 and _mirror(s) == _on_disk(db)
+    finally:
+        s.close()
+
+
+def test_opening_a_session_on_a_read_only_or_full_folder_is_one_clear_input_error(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    with read_only(ro):
+        with pytest.raises(InputError, match="read-only"):
+            Session(ro / "session.sqlite")
+        with pytest.raises(InputError, match="cannot take the session lock: the session folder is read-only"):
+            SessionLock(ro).acquire()
+    with small_fs(tmp_path / "disk", "256k") as disk:
+        disk.fill()
+        with pytest.raises(InputError, match="disk is full"):
+            Session(disk.path / "session.sqlite")
+        with pytest.raises(InputError, match="cannot take the session lock: the disk is full"):
+            SessionLock(disk.path).acquire()
