@@ -5,7 +5,7 @@ openable full-size in its own tab) lives here, on its own port on the same host 
 `ThreadingHTTPServer` in a daemon thread; no framework.
 
     server = MapServer(provider, host="127.0.0.1", port=0, tiles_url=None, tiles_attribution=None).start()
-    server.map_url(client_id="3")            # -> "http://127.0.0.1:PORT/map?client=3", the iframe's src
+    server.map_url(client_id="3")            # -> "http://127.0.0.1:PORT/map?client=<token of 3>", the iframe's src
     server.register_download("estimates", lambda: ("estimates.geojson", data, "application/geo+json"))
     server.set_focus("3", lat, lon, zoom=20)  # reviewer mode: that client's map jumps there once
     server.stop()
@@ -50,9 +50,20 @@ targets, is 404; paths are compared exactly, never decoded or joined onto a fold
 `InputError` it raises becomes a 409 with its message as text, anything else a 500. Registered downloads are listed
 in the page's "Exports" box (label, else name).
 
+Clients: the `?client=` of every URL this server hands out (`map_url`, `download_url`) is an unguessable token
+(`client_token(client_id)`, `secrets.token_urlsafe`) that the server maps back to the app's client id before
+calling the provider; a plain client id or unknown token is refused (403), and so is a download without one (every
+export is attributed to, and audited for, the tab whose link was clicked).
+
+Load and abuse: a threading server with a listen backlog of `REQUEST_QUEUE_SIZE`; the request line, headers and
+body must arrive within `request_timeout_s` (default `REQUEST_TIMEOUT_S`; a slow client is dropped; a download
+being produced is not cut); a non-numeric or repeated Content-Length, Transfer-Encoding, a short body and JSON
+that is not JSON or nested too deeply are 400 with a message.
+
 Security: binds only the given host (the app's; 127.0.0.1 by default). On a loopback host, requests whose `Host`
 header is not a loopback name are refused (403: DNS rebinding); pass `allowed_hosts` for a reverse proxy. POST
-needs `Content-Type: application/json` and a same-origin `Origin` (if sent), so other sites cannot post selections.
+needs `Content-Type: application/json` and, if an Origin is sent, this server's own (`Origin: null` is refused),
+so other sites cannot post selections.
 Pages carry a Content-Security-Policy allowing only this origin (plus the tile server's origin for images).
 """
 
@@ -64,6 +75,7 @@ import json
 import logging
 import math
 import re
+import secrets
 import socket
 import threading
 import time
@@ -82,6 +94,8 @@ log = logging.getLogger(__name__)
 
 DOWNLOAD_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 MAX_POST_BYTES = 4096
+REQUEST_QUEUE_SIZE = 128  # the listen backlog: a burst of page loads and polls must not be dropped
+REQUEST_TIMEOUT_S = 10.0  # a request's line, headers and body must all arrive within this (slowloris)
 CACHE_CLIENTS = 64
 HISTORY_PER_LAYER = 16  # recent contents per layer a page may still have (for deltas)
 LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1", "[::1]"}
@@ -218,13 +232,45 @@ class _Layer:
 class _HTTPServer(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = REQUEST_QUEUE_SIZE
 
     def __init__(self, addr, handler, map_server: MapServer, family=socket.AF_INET):
         self.address_family = family
         self.map_server = map_server
         self.open_sockets: set = set()
         self.sockets_lock = threading.Lock()
+        self.deadlines: dict = {}  # socket -> monotonic time by which its request must have arrived
+        self._reaper_stop = threading.Event()
         super().__init__(addr, handler)
+        self._reaper = threading.Thread(target=self._reap, name="geoloc-map-server-reaper", daemon=True)
+        self._reaper.start()
+
+    def set_deadline(self, sock, seconds: float | None) -> None:
+        with self.sockets_lock:
+            if seconds is None:
+                self.deadlines.pop(sock, None)
+            else:
+                self.deadlines[sock] = time.monotonic() + seconds
+
+    def _reap(self) -> None:
+        """Drop connections whose request did not arrive in time (a per-read timeout alone lets a client that
+        sends one byte every few seconds hold a thread for ever)."""
+        step = max(0.02, min(0.5, self.map_server.request_timeout_s / 5))
+        while not self._reaper_stop.wait(step):
+            now = time.monotonic()
+            with self.sockets_lock:
+                late = [s for s, t in self.deadlines.items() if t <= now]
+                for s in late:
+                    del self.deadlines[s]
+            for s in late:
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def server_close(self):
+        self._reaper_stop.set()
+        super().server_close()
 
     def process_request(self, request, client_address):
         with self.sockets_lock:
@@ -234,6 +280,7 @@ class _HTTPServer(ThreadingHTTPServer):
     def shutdown_request(self, request):
         with self.sockets_lock:
             self.open_sockets.discard(request)
+            self.deadlines.pop(request, None)
         super().shutdown_request(request)
 
     def handle_error(self, request, client_address):
@@ -262,7 +309,7 @@ class MapServer:
     def __init__(self, data_provider: MapDataProvider, host: str = "127.0.0.1", port: int = 0,
                  tiles_url: str | None = None, tiles_attribution: str | None = None, *, static_root=None,
                  allowed_hosts: Iterable[str] | None = None, poll_ms: int = map_page.POLL_MS,
-                 title: str = "geoloc map"):
+                 title: str = "geoloc map", request_timeout_s: float = REQUEST_TIMEOUT_S):
         for m in ("layers", "version", "on_map_select"):
             if not callable(getattr(data_provider, m, None)):
                 raise TypeError(f"data_provider lacks {m}()")
@@ -273,6 +320,9 @@ class MapServer:
         self.tiles_attribution = tiles_attribution
         self.poll_ms = int(poll_ms)
         self.title = title
+        self.request_timeout_s = float(request_timeout_s)
+        self._tokens: dict[str, str] = {}  # unguessable token in the page URL -> the app's client id
+        self._token_of: dict[str, str] = {}
         self._static_root = static_root
         self.assets: dict = {}
         if allowed_hosts is not None:
@@ -350,12 +400,37 @@ class MapServer:
             h = f"[{h}]"
         return f"http://{h}:{self.port}"
 
+    def client_token(self, client_id) -> str:
+        """The unguessable token that stands for `client_id` in this server's URLs (made on first use). Only
+        its token identifies a tab: another tab's small integer id is refused, so nobody can select in, or
+        export as, someone else's tab."""
+        cid = _check_client(str(client_id))
+        with self._lock:
+            tok = self._token_of.get(cid)
+            if tok is None:
+                tok = secrets.token_urlsafe(18)
+                self._token_of[cid] = tok
+                self._tokens[tok] = cid
+            return tok
+
+    def forget_client(self, client_id) -> None:
+        """The tab is gone: its token no longer works."""
+        with self._lock:
+            tok = self._token_of.pop(str(client_id), None)
+            if tok is not None:
+                self._tokens.pop(tok, None)
+
+    def client_of(self, token: str) -> str | None:
+        """The client id a token stands for (None: not a token of this server)."""
+        with self._lock:
+            return self._tokens.get(token)
+
     def map_url(self, client_id=None, host: str | None = None) -> str:
-        q = "" if client_id is None else "?" + urllib.parse.urlencode({"client": _check_client(str(client_id))})
+        q = "" if client_id is None else "?" + urllib.parse.urlencode({"client": self.client_token(client_id)})
         return f"{self.base_url(host)}/map{q}"
 
     def download_url(self, name: str, client_id=None, host: str | None = None) -> str:
-        q = "" if client_id is None else "?" + urllib.parse.urlencode({"client": _check_client(str(client_id))})
+        q = "" if client_id is None else "?" + urllib.parse.urlencode({"client": self.client_token(client_id)})
         return f"{self.base_url(host)}/download/{name}{q}"
 
     # -- what the app calls ---------------------------------------------------------------------------------
@@ -448,6 +523,10 @@ class _BadRequest(Exception):
     pass
 
 
+class _Forbidden(Exception):
+    pass
+
+
 class _Handler(BaseHTTPRequestHandler):
     server_version = "geoloc-map"
     sys_version = ""
@@ -508,12 +587,37 @@ class _Handler(BaseHTTPRequestHandler):
         return path, {k: v[-1] for k, v in params.items()}
 
     def _client(self, params) -> str | None:
-        c = params.get("client")
-        if c is None or c == "":
+        """The app's client id for the `?client=` token (None without one); a token this server did not give
+        out (e.g. another tab's plain client id) is refused."""
+        return self._resolve(params.get("client"))
+
+    def _resolve(self, token) -> str | None:
+        if token is None or token == "":
             return None
-        if not map_page.CLIENT_ID_RE.match(c):
+        if not isinstance(token, str) or not map_page.CLIENT_ID_RE.match(token):
             raise _BadRequest("bad client id")
-        return c
+        cid = self.ms.client_of(token)
+        if cid is None:
+            raise _Forbidden("unknown client token: open the map from the app's side panel")
+        return cid
+
+    # -- a deadline for each request (slowloris) ----------------------------------------------------------
+    def setup(self):
+        super().setup()
+        self.connection.settimeout(self.ms.request_timeout_s)
+
+    def handle_one_request(self):
+        # the request line, the headers and (for POST) the body must arrive within request_timeout_s; the
+        # idle wait for the next request on a kept-alive connection counts too
+        self.server.set_deadline(self.connection, self.ms.request_timeout_s)
+        try:
+            super().handle_one_request()
+        finally:
+            self.server.set_deadline(self.connection, None)
+
+    def _arrived(self) -> None:
+        """The whole request is in: what follows (producing a download) may take as long as it needs."""
+        self.server.set_deadline(self.connection, None)
 
     def _guard(self, fn) -> None:
         try:
@@ -522,7 +626,10 @@ class _Handler(BaseHTTPRequestHandler):
                 return
             fn()
         except _BadRequest as exc:
+            self.close_connection = True  # what follows on this connection cannot be trusted either
             self._text(400, str(exc))
+        except _Forbidden as exc:
+            self._text(403, str(exc))
         except (BrokenPipeError, ConnectionResetError):
             pass
         except Exception:  # a bug must not kill the server thread; say so and log it
@@ -540,6 +647,7 @@ class _Handler(BaseHTTPRequestHandler):
         self._guard(self._get)
 
     def _get(self):
+        self._arrived()
         r = self._route()
         if r is None:
             return self._not_found()
@@ -584,7 +692,7 @@ class _Handler(BaseHTTPRequestHandler):
         client = self._client(params)
         _, _, fcs = self.ms._layers(client)
         page = map_page.build_map_page(
-            client, tiles_url=self.ms.tiles_url, tiles_attribution=self.ms.tiles_attribution,
+            params.get("client") or None, tiles_url=self.ms.tiles_url, tiles_attribution=self.ms.tiles_attribution,
             bounds=map_page.layer_bounds(fcs), downloads=self.ms.downloads(), poll_ms=self.ms.poll_ms,
             title=self.ms.title)
         self._send(200, page.encode("utf-8"), "text/html; charset=utf-8",
@@ -619,6 +727,8 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _download(self, d: _Download, params):
         client = self._client(params)
+        if client is None:  # every export is attributed to the tab whose link was clicked (and audited)
+            raise _Forbidden("downloads need the link of an app tab (open them from the app's Export tab)")
         t0 = time.perf_counter()
         try:
             filename, data, ctype = d.producer(client) if d.pass_client else d.producer()
@@ -636,35 +746,57 @@ class _Handler(BaseHTTPRequestHandler):
     def do_POST(self):  # noqa: N802
         self._guard(self._post)
 
+    def _length(self) -> int:
+        if self.headers.get("Transfer-Encoding"):
+            self.close_connection = True
+            raise _BadRequest("send a Content-Length (no Transfer-Encoding)")
+        raw = self.headers.get_all("Content-Length") or []
+        if not raw:
+            return 0
+        if len(set(raw)) != 1 or not raw[0].strip().isdigit() or not raw[0].strip().isascii():
+            self.close_connection = True
+            raise _BadRequest("bad Content-Length")
+        return int(raw[0].strip())
+
+    def _origin_ok(self) -> bool:
+        """POST only from this server's own pages: the Origin (sent by every browser on a POST) must be
+        http://<the Host asked for>; `null` (sandboxed frames, file: pages, some redirects) and others are not."""
+        origin = self.headers.get("Origin")
+        if origin is None:
+            return True  # not a browser (curl, a test): no other site's page can post without an Origin
+        u = urllib.parse.urlsplit(origin.strip())
+        return (u.scheme in ("http", "https") and bool(u.netloc) and u.path in ("", "/")
+                and u.netloc.lower() == (self.headers.get("Host") or "").strip().lower())
+
     def _post(self):
         r = self._route()
-        length = int(self.headers.get("Content-Length") or 0)
+        length = self._length()
         if r is None or r[0] != "/api/select":
             self._drain(length)
             return self._not_found()
-        if length > MAX_POST_BYTES or length < 0:
+        if length > MAX_POST_BYTES:
             self.close_connection = True
             return self._text(413, "too large")
         body = self.rfile.read(length)
+        if len(body) != length:
+            self.close_connection = True
+            raise _BadRequest("the body is shorter than its Content-Length")
+        self._arrived()
         ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
         if ctype != "application/json":
             return self._text(415, "send application/json")
-        origin = self.headers.get("Origin")
-        if origin and origin != "null":
-            if urllib.parse.urlsplit(origin).netloc.lower() != (self.headers.get("Host") or "").lower():
-                return self._text(403, "cross-origin request refused")
+        if not self._origin_ok():
+            return self._text(403, "cross-origin request refused")
         try:
             msg = json.loads(body or b"{}")
-        except (ValueError, UnicodeDecodeError):
-            raise _BadRequest("body is not JSON") from None
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            raise _BadRequest("body is not JSON (or nested too deeply)") from None
         if not isinstance(msg, dict):
             raise _BadRequest("body must be a JSON object")
         oid = msg.get("object_id")
         if isinstance(oid, bool) or not (isinstance(oid, int) or (isinstance(oid, str) and 0 < len(oid) <= 64)):
             raise _BadRequest("object_id must be an integer or a short string")
-        client = msg.get("client")
-        if client is not None and (not isinstance(client, str) or not map_page.CLIENT_ID_RE.match(client)):
-            raise _BadRequest("bad client id")
+        client = self._resolve(msg.get("client"))
         self.ms.provider.on_map_select(client, oid)
         self._json({"ok": True})
 

@@ -61,6 +61,11 @@ def get(srv, path, **kw):
     return request(srv, "GET", path, **kw)
 
 
+def tok(srv, client_id) -> str:
+    """The `?client=` token the app's side panel puts in this tab's URLs."""
+    return srv.client_token(client_id)
+
+
 def post_json(srv, obj, headers=None):
     h = {"Content-Type": "application/json"}
     h.update(headers or {})
@@ -128,8 +133,9 @@ def test_everything_else_is_404(server, path):
 
 
 def test_the_listed_routes_exist(server):
-    for path in ["/map", "/map?client=3", "/api/version", "/api/version?client=3", "/api/layers.geojson",
-                 "/api/layers.geojson?client=3&known=", "/download/estimates.csv"]:
+    t = tok(server, 3)
+    for path in ["/map", f"/map?client={t}", "/api/version", f"/api/version?client={t}", "/api/layers.geojson",
+                 f"/api/layers.geojson?client={t}&known=", f"/download/estimates.csv?client={t}"]:
         status, _, _ = get(server, path)
         assert status == 200, path
     for key in server.assets:
@@ -137,7 +143,7 @@ def test_the_listed_routes_exist(server):
         assert status == 200, key
         assert body == (static_dir() / key).read_bytes()
         assert headers["X-Content-Type-Options"] == "nosniff"
-    status, _, _ = post_json(server, {"client": "3", "object_id": 1})
+    status, _, _ = post_json(server, {"client": t, "object_id": 1})
     assert status == 200
     assert get(server, "/api/select")[0] == 405
     assert request(server, "POST", "/map", b"{}", {"Content-Type": "application/json"})[0] == 404
@@ -217,7 +223,7 @@ def test_stop_is_clean_and_start_is_idempotent(data):
 
 
 def layers_of(server, client=None, known=""):
-    q = "?" + "&".join(p for p in [f"client={client}" if client else "", f"known={known}"] if p)
+    q = "?" + "&".join(p for p in [f"client={tok(server, client)}" if client else "", f"known={known}"] if p)
     status, headers, body = get(server, "/api/layers.geojson" + q)
     assert status == 200
     assert headers["Content-Type"] == "application/json"
@@ -280,13 +286,14 @@ def test_per_client_layers_and_focus(server, data):
     a = layers_of(server, client="7")["layers"]["vehicle"]["data"]
     b = layers_of(server, client="8")["layers"]["vehicle"]["data"]
     assert a != b
-    assert json.loads(get(server, "/api/version?client=7")[2])["focus"] is None
+    v7, v8 = f"/api/version?client={tok(server, 7)}", f"/api/version?client={tok(server, 8)}"
+    assert json.loads(get(server, v7)[2])["focus"] is None
     server.set_focus("7", 63.421, 10.412, zoom=20)
-    f7 = json.loads(get(server, "/api/version?client=7")[2])["focus"]
+    f7 = json.loads(get(server, v7)[2])["focus"]
     assert f7["lat"] == 63.421 and f7["lon"] == 10.412 and f7["zoom"] == 20
-    assert json.loads(get(server, "/api/version?client=8")[2])["focus"] is None
+    assert json.loads(get(server, v8)[2])["focus"] is None
     server.set_focus("7", 63.422, 10.413)
-    assert json.loads(get(server, "/api/version?client=7")[2])["focus"]["seq"] > f7["seq"]
+    assert json.loads(get(server, v7)[2])["focus"]["seq"] > f7["seq"]
     with pytest.raises(ValueError):
         server.set_focus("7", math.nan, 10.0)
 
@@ -300,19 +307,20 @@ def test_bad_client_ids_are_refused(server):
 
 
 def test_select_calls_the_provider(server, data):
-    assert post_json(server, {"client": "3", "object_id": 5})[0] == 200
+    t3 = tok(server, 3)
+    assert post_json(server, {"client": t3, "object_id": 5})[0] == 200
     assert post_json(server, {"client": None, "object_id": "S01"})[0] == 200
     assert data.selections == [("3", 5), (None, "S01")]
     same_origin = {"Origin": f"http://127.0.0.1:{server.port}"}
-    assert post_json(server, {"client": "3", "object_id": 6}, same_origin)[0] == 200
+    assert post_json(server, {"client": t3, "object_id": 6}, same_origin)[0] == 200
     # refused: other sites, other content types, bad bodies, big bodies
-    assert post_json(server, {"client": "3", "object_id": 7}, {"Origin": "http://evil.example"})[0] == 403
+    assert post_json(server, {"client": t3, "object_id": 7}, {"Origin": "http://evil.example"})[0] == 403
     assert request(server, "POST", "/api/select", b"client=3&object_id=8",
                    {"Content-Type": "application/x-www-form-urlencoded"})[0] == 415
     assert request(server, "POST", "/api/select", b"{nope", {"Content-Type": "application/json"})[0] == 400
-    assert post_json(server, {"client": "3"})[0] == 400
-    assert post_json(server, {"client": "3", "object_id": True})[0] == 400
-    assert post_json(server, {"client": "3", "object_id": [1]})[0] == 400
+    assert post_json(server, {"client": t3})[0] == 400
+    assert post_json(server, {"client": t3, "object_id": True})[0] == 400
+    assert post_json(server, {"client": t3, "object_id": [1]})[0] == 400
     assert post_json(server, {"client": "<x>", "object_id": 1})[0] == 400
     assert post_json(server, [1, 2])[0] == 400
     big = json.dumps({"client": "3", "object_id": 1, "pad": "x" * 5000}).encode()
@@ -327,7 +335,7 @@ def test_provider_errors_do_not_kill_the_server(data):
 
     srv = MapServer(Broken(data.layers(None))).start()
     try:
-        assert post_json(srv, {"client": "1", "object_id": 1})[0] == 500
+        assert post_json(srv, {"client": tok(srv, 1), "object_id": 1})[0] == 500
         assert get(srv, "/api/version")[0] == 200
     finally:
         srv.stop()
@@ -352,26 +360,27 @@ def test_downloads(server):
         return "backup.zip", b"PK\x05\x06" + b"\0" * 18, "application/zip"
 
     server.register_download("backup", per_client, pass_client=True)
-    status, headers, body = get(server, "/download/report")
+    t4 = tok(server, 4)
+    status, headers, body = get(server, f"/download/report?client={t4}")
     assert status == 200 and body == payload
     assert headers["Content-Type"] == "text/csv; charset=utf-8"
     cd = headers["Content-Disposition"]
     assert cd.startswith("attachment; filename=\"rapport ___ _x_.csv\"")
     assert "filename*=UTF-8''rapport%20%C3%A6%C3%B8%C3%A5%20%22x%22.csv" in cd
-    status, headers, body = get(server, "/download/backup?client=4")
+    status, headers, body = get(server, f"/download/backup?client={t4}")
     assert status == 200 and body.startswith(b"PK") and seen == ["4"]
-    assert server.download_url("backup", 4) == f"http://127.0.0.1:{server.port}/download/backup?client=4"
+    assert server.download_url("backup", 4) == f"http://127.0.0.1:{server.port}/download/backup?client={t4}"
 
     def refuses():
         raise InputError("no estimates yet", "session")
 
     server.register_download("empty", refuses)
-    status, _, body = get(server, "/download/empty")
+    status, _, body = get(server, f"/download/empty?client={t4}")
     assert status == 409 and b"no estimates yet" in body
     server.register_download("buggy", lambda: 1 / 0)
-    assert get(server, "/download/buggy")[0] == 500
+    assert get(server, f"/download/buggy?client={t4}")[0] == 500
     server.unregister_download("buggy")
-    assert get(server, "/download/buggy")[0] == 404
+    assert get(server, f"/download/buggy?client={t4}")[0] == 404
     with pytest.raises(ValueError):
         server.register_download("../x", lambda: None)
     # the page lists them (as data, for textContent)
@@ -390,7 +399,7 @@ URL_RE = re.compile(rb"https?://[^\s\"'<>)]*", re.I)
 
 
 def test_page_and_our_scripts_have_no_remote_url(server):
-    status, headers, page = get(server, "/map?client=1")
+    status, headers, page = get(server, f"/map?client={tok(server, 1)}")
     assert status == 200 and headers["Content-Type"].startswith("text/html")
     assert URL_RE.findall(page) == []
     assert b"cdn" not in page.lower() and b"//code.jquery" not in page
@@ -430,9 +439,9 @@ def test_text_from_data_never_reaches_the_html(server, data):
     fused = pd.DataFrame({"object_id": [1], "kind": ["sign"], "sign_code": [evil], "note": [evil],
                           "lat": [63.42], "lon": [10.41], "sigma_m": [0.2], "n_obs": [3], "review_status": ["draft"]})
     data.set_layer("estimates", map_page.estimates_layer(fused))
-    page = get(server, "/map?client=1")[2]
+    page = get(server, f"/map?client={tok(server, 1)}")[2]
     assert b"__xss" not in page and b"<script>window" not in page
-    status, headers, body = get(server, "/api/layers.geojson?client=1")
+    status, headers, body = get(server, f"/api/layers.geojson?client={tok(server, 1)}")
     assert headers["Content-Type"] == "application/json" and headers["X-Content-Type-Options"] == "nosniff"
     props = json.loads(body)["layers"]["estimates"]["data"]["features"][0]["properties"]
     assert props["sign_code"] == evil  # data stays data; the page shows it with textContent
