@@ -89,6 +89,7 @@ __all__ = [
     "load_ocam_calib",
 ]
 
+MAX_IMAGE_SIDE_PX = 16384  # image width and height accepted at rig load (per-pixel tables stay bounded)
 _NEWTON_MAX_ITER = 40  # bracketed Newton: ~5-8 iterations in practice; bisection fallback keeps it safe
 _NEWTON_RTOL = 1e-12
 _EDGE_TOL_PX = 1e-9  # rounding slack for rays through the image edge in project()
@@ -202,6 +203,8 @@ def _image_corners_px(width: int, height: int) -> np.ndarray:
 def _positive_int(value: float, name: str, ctx: ErrorContext) -> int:
     if not (np.isfinite(value) and value == int(value) and value > 0):
         raise ctx.error(name, f"{value!r} is not a positive whole number of pixels")
+    if value > MAX_IMAGE_SIDE_PX:
+        raise ctx.error(name, f"{int(value)} px is larger than the {MAX_IMAGE_SIDE_PX} px a side geoloc accepts")
     return int(value)
 
 

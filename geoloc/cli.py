@@ -33,6 +33,25 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def _number(low: float, high: float):
+    """argparse type: a finite number in [low, high] (NaN, inf and absurd values are a usage error)."""
+
+    def parse(text: str) -> float:
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (low <= x <= high):  # also False for NaN
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number in [{low:g}, {high:g}]")
+        return x
+
+    return parse
+
+
+_LATENCY_MS = _number(-60_000.0, 60_000.0)  # a GNSS latency beyond a minute is a typo
+_SIGMA = _number(0.0, 1e6)
+
+
 def _rounded(df: pd.DataFrame) -> pd.DataFrame:
     out = df.copy()
     for c, d in _ROUND.items():
@@ -56,15 +75,17 @@ def _load_rig_track_clicks(args):
     track = load_track(args.track)
     clicks = read_csv_checked(
         args.clicks, required=["object_id", "camera", "t_us", "u", "v"], numeric=["t_us", "u", "v"],
-        integer=["t_us"],
+        integer=["t_us"], nonempty=["object_id", "camera"],
     )
     return rig, track, clicks
 
 
 def cmd_locate(args) -> int:
-    from geoloc.io import write_csv_atomic
+    from geoloc.io import check_output_file, write_csv_atomic
     from geoloc.locate import ESTIMATE_COLUMNS, FUSED_COLUMNS, Noise, fuse, locate
 
+    if args.out:
+        check_output_file(args.out, [args.rig, args.track, args.clicks])
     rig, track, clicks = _load_rig_track_clicks(args)
     noise = Noise(pixel_px=args.pixel_sigma_px, latency_ms=args.latency_sigma_ms)
     est = locate(rig, track, clicks, mode=args.mode, latency_ms=args.latency_ms, noise=noise,
@@ -91,8 +112,10 @@ def cmd_locate(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from geoloc.evaluate import evaluate
-    from geoloc.io import read_csv_checked, write_csv_atomic
+    from geoloc.io import check_output_file, read_csv_checked, write_csv_atomic
 
+    if args.out:
+        check_output_file(args.out, [args.estimates, args.truth])
     est = read_csv_checked(args.estimates, required=["object_id"],
                            optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "distance_m", "range_m"])
     truth = read_csv_checked(args.truth, required=["object_id"],
@@ -158,12 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--track", required=True, help="GNSS track CSV (t_us, lat, lon, heading_deg, ...)")
     q.add_argument("--clicks", required=True, help="CSV: object_id, camera, t_us, u, v")
     q.add_argument("--mode", choices=["precise", "paper"], default="precise")
-    q.add_argument("--latency-ms", type=float, default=0.0, help="GNSS latency added to frame times")
+    q.add_argument("--latency-ms", type=_LATENCY_MS, default=0.0, help="GNSS latency added to frame times")
     q.add_argument("--fuse", action="store_true", help="one fused row per object")
     q.add_argument("--out", help="output CSV (written atomically)")
     q.add_argument("--extended", action="store_true", help="also write covariance and diagnostic columns")
-    q.add_argument("--pixel-sigma-px", type=float, default=1.0, help="click noise, 1 sigma (default 1 px)")
-    q.add_argument("--latency-sigma-ms", type=float, default=20.0, help="timing uncertainty, 1 sigma")
+    q.add_argument("--pixel-sigma-px", type=_SIGMA, default=1.0, help="click noise, 1 sigma (default 1 px)")
+    q.add_argument("--latency-sigma-ms", type=_SIGMA, default=20.0, help="timing uncertainty, 1 sigma")
     q.add_argument("--quiet", action="store_true", help="do not print the table")
     q.set_defaults(func=cmd_locate)
 
@@ -179,8 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rig", required=True)
     q.add_argument("--track", required=True)
     q.add_argument("--clicks", required=True)
-    q.add_argument("--min-ms", type=float, default=-500.0)
-    q.add_argument("--max-ms", type=float, default=1000.0)
+    q.add_argument("--min-ms", type=_LATENCY_MS, default=-500.0)
+    q.add_argument("--max-ms", type=_LATENCY_MS, default=1000.0)
     q.set_defaults(func=cmd_estimate_latency)
 
     q = sub.add_parser("rig", help="list a rig's cameras with model, size and fields of view")
@@ -202,8 +225,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"geoloc {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as exc:
-        print(f"geoloc {args.command}: error: {exc.filename or ''}: {exc.strerror}", file=sys.stderr)
+    except OSError as exc:  # a file that cannot be read or written (missing, no permission, disk full, ...)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"geoloc {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

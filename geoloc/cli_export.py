@@ -9,7 +9,7 @@ for bad input; `geoloc.cli.main` turns that into one line and exit status 2.
 `export-estimates` writes `DIR/STEM.geojson` (RFC 7946, WGS84) and `DIR/STEM.csv` (WGS84 and UTM33 columns); with
 `--truth` it adds `error_m` (geodesic metres to the CPOS truth object of the same id) and writes
 `DIR/STEM_error_vs_distance.png` when the estimates carry a distance (`mean_range_m`, `range_m` or `distance_m`).
-`--session S` reads the fused estimates of an annotator session (`geoloc.session.session_estimates`).
+`--session S` reads the fused estimates of an annotator session (`geoloc.workflow.session_estimates`).
 `backup` copies `S/session.sqlite` with SQLite's backup API (safe while the annotator is running) together with
 `session.json` and a `manifest.json` into a zip (FILE ending in .zip) or a new folder.
 """
@@ -40,7 +40,7 @@ def _load_estimates(args) -> tuple[pd.DataFrame, str]:
                               optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "error_m",
                                                 "mean_range_m", "range_m", "distance_m"])
         return df, src
-    from geoloc.session import session_estimates
+    from geoloc.workflow import session_estimates
 
     return session_estimates(Path(args.session)), str(args.session)
 
@@ -67,14 +67,18 @@ def _add_errors(df: pd.DataFrame, truth_path: str, src: str) -> pd.DataFrame:
 
 def cmd_export_estimates(args) -> int:
     from geoloc.export import export_estimates
-    from geoloc.io import atomic_write_bytes
+    from geoloc.io import atomic_write_bytes, check_output_dir, check_output_file
 
-    df, src = _load_estimates(args)
-    if args.truth:
-        df = _add_errors(df, args.truth, src)
     stem = args.name
     if not stem or "/" in stem or "\\" in stem or stem.startswith("."):
         raise InputError(f"not a plain file name stem: {stem!r}", "--name")
+    inputs = [args.estimates, args.session, args.truth]
+    check_output_dir(args.out, inputs)
+    for name in (f"{stem}.geojson", f"{stem}.csv", f"{stem}_error_vs_distance.png"):
+        check_output_file(Path(args.out) / name, inputs)
+    df, src = _load_estimates(args)
+    if args.truth:
+        df = _add_errors(df, args.truth, src)
     paths = export_estimates(df, args.out, stem, source=src)
     if args.truth:
         from geoloc.plots import error_plots
@@ -92,8 +96,15 @@ def cmd_export_estimates(args) -> int:
 
 
 def cmd_backup(args) -> int:
-    from geoloc.export import backup_session
+    from geoloc.export import SESSION_CONFIG, SESSION_DB, backup_session
+    from geoloc.io import check_output_dir, check_output_file
 
+    s = Path(args.session)
+    inputs = [s, s / SESSION_DB, s / SESSION_CONFIG] if s.is_dir() else [s]
+    if Path(args.out).suffix.lower() == ".zip":
+        check_output_file(args.out, inputs)
+    else:
+        check_output_dir(args.out, inputs, replaces=True)
     out, manifest = backup_session(Path(args.session), Path(args.out))
     files = ", ".join(f"{f['name']} ({f['size']} bytes)" for f in manifest["files"])
     tables = ", ".join(f"{k}={v}" for k, v in manifest["tables"].items())

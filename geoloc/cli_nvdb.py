@@ -76,6 +76,9 @@ def cmd_nvdb_fetch(args) -> int:
         if not args.out:
             raise InputError("--out DIR is needed with --bbox (with --recording it defaults to R/nvdb)", "--out")
         out = Path(args.out)
+    from geoloc.io import check_output_dir
+
+    check_output_dir(out, [args.recording, Path(args.recording) / "track.csv" if args.recording else None])
     client = nvdb.NvdbClient(
         args.base_url,
         x_client=args.x_client,
@@ -231,7 +234,15 @@ def run_report(
 
 
 def cmd_report(args) -> int:
+    from geoloc import report
+    from geoloc.io import check_output_dir, check_output_file
+
     recording = args.recording
+    inputs = [args.estimates, args.session, args.nvdb, args.recording]
+    check_output_dir(args.out, inputs)
+    for name in (report.CORRECTIONS, report.REVIEW, report.MISSING, report.NOT_SEEN, report.ENDRINGSSETT,
+                 report.README):
+        check_output_file(Path(args.out) / name, inputs)
     if args.session:
         loader = _session_loader()
         if loader is None:

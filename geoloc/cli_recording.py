@@ -23,7 +23,9 @@ def _progress(msg: str) -> None:
 
 def cmd_import_drive(args) -> int:
     from geoloc.importer import import_drive
+    from geoloc.io import check_output_dir
 
+    check_output_dir(args.out, [args.trip_dir, args.gnss], replaces=True)
     t = time.perf_counter()
     rep = import_drive(args.trip_dir, args.out, gnss=args.gnss, copy=args.copy, build_cache=not args.no_cache,
                        force=args.force, heading_deg=args.heading_deg, progress=_progress)

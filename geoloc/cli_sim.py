@@ -15,8 +15,10 @@ def _knob_flag(name: str) -> str:
 
 
 def cmd_simulate(args) -> int:
+    from geoloc.io import check_output_dir
     from geoloc.simulate import Knobs, simulate
 
+    check_output_dir(args.out, [args.rig], replaces=True)
     values = {f.name: getattr(args, f.name) for f in fields(Knobs)}
     if args.no_errors:
         base = Knobs.zero().to_dict()

@@ -39,7 +39,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_bytes
+from geoloc.io import atomic_write_bytes, csv_safe, csv_text
 
 BACKUP_FORMAT = "geoloc-session-backup"
 BACKUP_FORMAT_VERSION = 1
@@ -55,7 +55,6 @@ ALWAYS = ["object_id", "lat", "lon", "e_utm33", "n_utm33"]
 DECIMALS = {"lat": 9, "lon": 9, "e_utm33": 3, "n_utm33": 3, "sigma_m": 3, "error_m": 3, "nvdb_offset_m": 3,
             "distance_m": 3, "range_m": 3, "mean_range_m": 3, "sigma_major_m": 3, "sigma_minor_m": 3,
             "ellipse_azimuth_deg": 2, "chi2": 3, "bearing_deg": 2, "offset_m": 3}
-_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 
 
 # ----------------------------------------------------------------------------------------------- positions
@@ -172,16 +171,6 @@ def estimates_geojson(df: pd.DataFrame, source: str = "estimates") -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
-def _neutralise_formula(value):
-    if isinstance(value, str) and value.startswith(_FORMULA_START):
-        try:
-            float(value)
-            return value
-        except ValueError:
-            return "'" + value
-    return value
-
-
 def estimates_table(df: pd.DataFrame, source: str = "estimates") -> pd.DataFrame:
     """The CSV's table: every row, WGS84 and UTM33 columns filled, columns in `CSV_FIRST` order, rounded."""
     if "object_id" not in df.columns:
@@ -194,15 +183,12 @@ def estimates_table(df: pd.DataFrame, source: str = "estimates") -> pd.DataFrame
     for c, d in DECIMALS.items():
         if c in out.columns and pd.api.types.is_float_dtype(out[c]):
             out[c] = out[c].round(d)
-    for c in out.columns:
-        if out[c].dtype == object or pd.api.types.is_string_dtype(out[c]):
-            out[c] = out[c].map(_neutralise_formula)
-    return out
+    return csv_safe(out)  # formula-like text guarded, +-inf empty: the rule of every CSV we write
 
 
 def estimates_csv(df: pd.DataFrame, source: str = "estimates") -> bytes:
     """CSV bytes (UTF-8, header row, `\\n` line ends) of `estimates_table(df)`; empty cells for missing values."""
-    return estimates_table(df, source).to_csv(index=False, lineterminator="\n", na_rep="").encode("utf-8")
+    return csv_text(estimates_table(df, source)).encode("utf-8")
 
 
 def write_estimates_geojson(df: pd.DataFrame, path, source: str = "estimates") -> Path:

@@ -4,11 +4,25 @@ Every file the project writes goes through `atomic_write_bytes`: the data is wri
 same folder, flushed to disk, then renamed over the target, so a crash never leaves half a file.
 `read_csv_checked` reads a CSV and raises `InputError` naming the file, the row and the column for missing
 columns, unparsable numbers and NaN.
+
+The output rules live here too, so every command applies the same ones:
+
+* `atomic_write_bytes` replaces only a regular file: an existing symlink, FIFO, socket, device or folder at the
+  target is refused (`InputError`), and so is a path that runs through a file ("out.csv/x.csv").
+* `check_output_file(out, inputs)` (a command calls it before any work) also refuses an output that is one of the
+  command's inputs: the same file after resolving `..` and links (the same path, or the same st_dev/st_ino, which
+  catches hard links). `check_output_dir(out, inputs, replaces=...)` does the same for a folder output: it must be a
+  folder (or not exist yet), not an input, and, when the command replaces the whole folder, not contain an input.
+* `csv_text(df)` is the one way the project turns a table into CSV: text cells a spreadsheet would run as a formula
+  (`= + - @`, tab or CR at the start, and not a number) get a leading `'`; NaN and +-inf are written as empty
+  cells (the row's `status` says why there is no value).
 """
 
 from __future__ import annotations
 
+import math
 import os
+import stat
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -18,10 +32,112 @@ import pandas as pd
 
 from geoloc.errors import InputError
 
+# cells starting with one of these are run as a formula by spreadsheets (CSV injection)
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+_GUARDED = tuple("'" + c for c in FORMULA_START)
+# the largest |t_us| accepted (2**53 us, about 285 years): every such integer is exact as a float
+MAX_ABS_T_US = 2**53
+
+_KIND = {stat.S_IFLNK: "a symbolic link", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFSOCK: "a socket",
+         stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device", stat.S_IFDIR: "a folder"}
+
+
+def _kind(mode: int) -> str:
+    return _KIND.get(stat.S_IFMT(mode), "not a regular file")
+
+
+def _lstat(path: Path) -> os.stat_result | None:
+    try:
+        return os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except NotADirectoryError:
+        raise InputError("a part of this path is a file, not a folder", str(path)) from None
+
+
+def _check_parents(path: Path) -> None:
+    """Refuse a path whose nearest existing ancestor is not a folder ("file.csv/out.csv")."""
+    for parent in Path(os.path.abspath(path)).parents:
+        st = _lstat(parent)
+        if st is not None:
+            if not stat.S_ISDIR(os.stat(parent).st_mode):
+                raise InputError(f"cannot write here: {parent} is a file, not a folder", str(path))
+            return
+
+
+def check_replaceable(path: str | os.PathLike) -> Path:
+    """`path` may be written by an atomic rename: it does not exist or is a regular file, under folders."""
+    path = Path(path)
+    _check_parents(path)
+    st = _lstat(path)
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise InputError(f"is {_kind(st.st_mode)}; refusing to replace anything but a regular file", str(path))
+    return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    """The same file or folder: equal after resolving `..` and links, or the same st_dev/st_ino (hard links)."""
+    try:
+        if a.resolve() == b.resolve():
+            return True
+    except (OSError, RuntimeError):
+        pass
+    try:
+        return os.path.samestat(os.stat(a), os.stat(b))
+    except (OSError, ValueError):
+        return False
+
+
+def _inputs(inputs) -> list[Path]:
+    return [Path(p) for p in inputs if p is not None and str(p) != ""]
+
+
+def check_output_file(path: str | os.PathLike, inputs: Iterable = (), what: str = "--out") -> Path:
+    """Refuse an output file that is one of `inputs` (same file) or that is not a regular file (see module doc)."""
+    path = Path(path)
+    for inp in _inputs(inputs):
+        if _same(path, inp):
+            raise InputError(f"is the input {inp}; refusing to overwrite an input", f"{what} {path}")
+    try:
+        return check_replaceable(path)
+    except InputError as exc:
+        raise InputError(exc.problem, f"{what} {path}") from None
+
+
+def check_output_dir(path: str | os.PathLike, inputs: Iterable = (), what: str = "--out",
+                     replaces: bool = False) -> Path:
+    """Refuse an output folder that is not a folder, is one of `inputs`, or (when the command replaces the whole
+    folder, `replaces=True`) is a symbolic link or contains one of `inputs`."""
+    path = Path(path)
+    where = f"{what} {path}"
+    try:
+        _check_parents(path)
+        st = _lstat(path)
+    except InputError as exc:
+        raise InputError(exc.problem, where) from None
+    if st is not None:
+        if stat.S_ISLNK(st.st_mode) and replaces:
+            raise InputError("is a symbolic link; refusing to replace it (give the folder itself)", where)
+        if not path.is_dir():
+            raise InputError(f"is {_kind(os.stat(path).st_mode if path.exists() else st.st_mode)}, not a folder",
+                             where)
+    out = Path(os.path.abspath(path)).resolve()
+    for inp in _inputs(inputs):
+        if _same(path, inp):
+            raise InputError(f"is the input {inp}; refusing to overwrite an input", where)
+        if replaces:
+            try:
+                r = Path(os.path.abspath(inp)).resolve()
+            except (OSError, RuntimeError):
+                continue
+            if out in r.parents:
+                raise InputError(f"contains the input {inp}; the folder is replaced, refusing", where)
+    return path
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write `data` to `path` via a temporary file and an atomic rename."""
-    path = Path(path)
+    """Write `data` to `path` via a temporary file and an atomic rename (only over a regular file)."""
+    path = check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -43,9 +159,53 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def csv_safe_cell(value):
+    """A text cell a spreadsheet would run as a formula gets a leading `'` (numbers such as "-1.5" stay);
+    +-inf becomes None (an empty cell)."""
+    if isinstance(value, str) and value.startswith(FORMULA_START):
+        try:
+            float(value)
+            return value
+        except ValueError:
+            return "'" + value
+    if isinstance(value, float) and math.isinf(value):
+        return None
+    return value
+
+
+def csv_safe(df: pd.DataFrame) -> pd.DataFrame:
+    """A copy with formula-like text cells guarded and +-inf replaced by NaN (written as empty cells)."""
+    out = df.copy()
+    for c in out.columns:
+        col = out[c]
+        if pd.api.types.is_float_dtype(col):
+            vals = col.to_numpy(dtype=float)
+            if np.isinf(vals).any():
+                out[c] = np.where(np.isinf(vals), np.nan, vals)
+        elif col.dtype == object or pd.api.types.is_string_dtype(col):
+            risky = col.map(lambda v: (isinstance(v, str) and v.startswith(FORMULA_START))
+                            or (isinstance(v, float) and math.isinf(v))).to_numpy(dtype=bool)
+            if risky.any():
+                out[c] = col.where(~risky, col[risky].map(csv_safe_cell))
+    return out
+
+
+def csv_unguard(col: pd.Series) -> pd.Series:
+    """Undo `csv_safe_cell` on text read back: "'=x" -> "=x" (so our own outputs read back as written)."""
+    guarded = col.map(lambda v: isinstance(v, str) and v.startswith(_GUARDED)).to_numpy(dtype=bool)
+    if not guarded.any():
+        return col
+    return col.where(~guarded, col[guarded].str.slice(1))
+
+
+def csv_text(df: pd.DataFrame, float_format: str | None = None) -> str:
+    """The one way the project writes a table as CSV: `csv_safe(df)`, no index, `\n` line ends, empty NaN."""
+    return csv_safe(df).to_csv(index=False, float_format=float_format, lineterminator="\n", na_rep="")
+
+
 def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, float_format: str | None = None) -> Path:
-    """Write a DataFrame as CSV (no index), atomically."""
-    return atomic_write_text(path, df.to_csv(index=False, float_format=float_format, lineterminator="\n"))
+    """Write a DataFrame as CSV (`csv_text`), atomically."""
+    return atomic_write_text(path, csv_text(df, float_format=float_format))
 
 
 def read_csv_checked(
@@ -54,12 +214,15 @@ def read_csv_checked(
     numeric: Iterable[str] = (),
     optional_numeric: Iterable[str] = (),
     integer: Iterable[str] = (),
+    nonempty: Iterable[str] = (),
 ) -> pd.DataFrame:
     """Read a CSV and check it.
 
     `required` columns must exist; `numeric` (a subset of required) must parse as finite numbers in every row;
     `optional_numeric` columns, where present, must parse as numbers (empty cells become NaN and are allowed);
-    `integer` columns must hold whole numbers. Rows are numbered as in a spreadsheet: the header is row 1, the first
+    `integer` columns must hold whole numbers within +-`MAX_ABS_T_US` (2**53: exact as floats); `nonempty` text
+    columns must not be empty or blank. Text cells guarded by `csv_safe_cell` ("'=x") read back as written ("=x").
+    Rows are numbered as in a spreadsheet: the header is row 1, the first
     data row is row 2. Column names are stripped of surrounding white space.
     """
     path = Path(path)
@@ -77,7 +240,19 @@ def read_csv_checked(
     if missing:
         have = ", ".join(df.columns)
         raise InputError(f"missing column(s) {', '.join(map(repr, missing))} (columns are: {have})", src)
+    for c in nonempty:
+        if c in df.columns:
+            blank = (df[c].str.strip() == "").to_numpy()
+            if blank.any():
+                i = int(np.flatnonzero(blank)[0])
+                raise InputError(f"column {c!r} is empty", src, f"row {i + 2}")
+    number_cols = set(numeric) | set(optional_numeric)
+    for c in df.columns:
+        if c not in number_cols:
+            df[c] = csv_unguard(df[c])
+    raw_text = {}
     for c in list(numeric) + [c for c in optional_numeric if c in df.columns]:
+        raw_text[c] = df[c]
         allow_empty = c not in numeric
         raw = df[c].str.strip()
         vals = pd.to_numeric(raw.replace("", np.nan), errors="coerce")
@@ -91,9 +266,16 @@ def read_csv_checked(
         if c not in df.columns:
             continue
         vals = df[c].to_numpy(dtype=float)
+        shown = raw_text.get(c, df[c].astype(str))
         frac = np.flatnonzero(vals != np.round(vals))
         if frac.size:
             i = int(frac[0])
-            raise InputError(f"column {c!r} has {vals[i]!r}, not a whole number", src, f"row {i + 2}")
+            raise InputError(f"column {c!r} has {shown.iloc[i].strip()!r}, not a whole number", src,
+                             f"row {i + 2}")
+        big = np.flatnonzero(np.abs(vals) > MAX_ABS_T_US)
+        if big.size:
+            i = int(big[0])
+            raise InputError(f"column {c!r} has {shown.iloc[i].strip()!r}, beyond +-2**53 (the largest whole "
+                             "number kept exactly)", src, f"row {i + 2}")
         df[c] = vals.astype(np.int64)
     return df

@@ -305,6 +305,9 @@ def locate_arrays(
                     block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
             for k, arr in block.items():
                 result[k][part] = arr
+    with np.errstate(invalid="ignore"):  # a ground point past a pole or at infinity has no position
+        off = ~(np.isfinite(result["lat"]) & np.isfinite(result["lon"]) & (np.abs(result["lat"]) <= 90.0))
+    result["status"][(result["status"] == st.OK) & off] = st.NO_POSITION
     bad = result["status"] != st.OK
     if bad.any():
         for k in _FIELDS:
@@ -343,7 +346,14 @@ def locate(
         rig, track, cams, clicks["t_us"].to_numpy(np.int64),
         clicks[["u", "v"]].to_numpy(np.float64), mode, latency_ms, noise, max_range_m,
     )
-    e, n = geodesy.utm33_from_latlon(loc.lat, loc.lon)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        e, n = geodesy.utm33_from_latlon(loc.lat, loc.lon)
+    no_utm = (loc.status == st.OK) & ~(np.isfinite(e) & np.isfinite(n))
+    if no_utm.any():  # valid lat/lon that UTM33 cannot hold (at a pole): no position, said by the status
+        loc.status[no_utm] = st.NO_POSITION
+        for k in _FIELDS:
+            getattr(loc, k)[no_utm] = np.nan
+        e[no_utm] = n[no_utm] = np.nan
     major, minor, az = ellipse_axes(loc.cov_ee, loc.cov_en, loc.cov_nn)
     out = pd.DataFrame(
         {
@@ -427,13 +437,17 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
         fe, fn, cov, chi_i, s = solve(use)
     n_obs = np.bincount(codes[use], minlength=m)
     chi2 = s(chi_i)
-    flat, flon = geodesy.destination_local(lat0, lon0, fe, fn)
-    fe33, fn33 = geodesy.utm33_from_latlon(flat, flon)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        flat, flon = geodesy.destination_local(lat0, lon0, fe, fn)
+        fe33, fn33 = geodesy.utm33_from_latlon(flat, flon)
+        nowhere = ~(np.isfinite(flat) & np.isfinite(flon) & (np.abs(flat) <= 90.0) & np.isfinite(fe33)
+                    & np.isfinite(fn33))
+    flat, flon, fe33, fn33 = (np.where(nowhere, np.nan, a) for a in (flat, flon, fe33, fn33))
     major, minor, az = ellipse_axes(*cov)
     dof = 2 * np.maximum(n_obs - 1, 0)
     with np.errstate(invalid="ignore"):
         limit = np.where(dof > 0, chi2_dist.ppf(0.999, np.maximum(dof, 1)), np.inf)
-    stat = np.where(chi2 > limit, "inconsistent", "ok")
+    stat = np.where(nowhere, "no_position", np.where(chi2 > limit, "inconsistent", "ok"))
     if "range_m" in ok.columns:
         rng = ok["range_m"].to_numpy(float)
         mean_range = s(np.nan_to_num(rng)) / np.maximum(n_obs, 1)

@@ -37,7 +37,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text
+from geoloc.io import atomic_write_text, csv_text
 from geoloc.matching import codes_agree, match_estimates, normalize_codes, offset_and_bearing, sign_points
 from geoloc.nvdb import PROP_GEOM, TYPE_SKILTPLATE, TYPE_SKILTPUNKT, split_ids
 
@@ -461,9 +461,9 @@ def write_report(
     }
 
     atomic_write_text(out_dir / CORRECTIONS, _json_text(_feature_collection(features, "EPSG:25833")))
-    atomic_write_text(out_dir / REVIEW, rv.to_csv(index=False, lineterminator="\n"))
+    atomic_write_text(out_dir / REVIEW, csv_text(rv))
     atomic_write_text(out_dir / MISSING, _json_text(_feature_collection(miss_features, None)))
-    atomic_write_text(out_dir / NOT_SEEN, ns.to_csv(index=False, lineterminator="\n"))
+    atomic_write_text(out_dir / NOT_SEEN, csv_text(ns))
     stale = out_dir / ENDRINGSSETT
     if skriv:
         es = {

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from geoloc.cameras import CameraModel, camera_from_properties
+from geoloc.cameras import MAX_IMAGE_SIDE_PX, CameraModel, camera_from_properties
 from geoloc.errors import InputError
 
 __all__ = ["GnssSensor", "Rig", "RigCamera", "S_RDF_TO_FLU", "load_rig", "rig_from_dict", "rotation_rpy_deg"]
@@ -242,6 +242,8 @@ def load_rig(path) -> Rig:
         raise InputError(
             f"not valid JSON: {err.msg} at line {err.lineno} column {err.colno}", source
         ) from None
+    except RecursionError:
+        raise InputError("JSON nested too deeply to read (a rig.json is a few levels deep)", source) from None
     return rig_from_dict(d, source)
 
 
@@ -384,6 +386,9 @@ def _car_mask(value, source: str, where: str) -> np.ndarray:
     ):
         raise InputError(f"expected [width, height] in pixels, got {res!r}", source, f"{where}.resolution")
     width, height = res
+    if max(width, height) > MAX_IMAGE_SIDE_PX:
+        raise InputError(f"{width}x{height} is larger than the {MAX_IMAGE_SIDE_PX} px a side geoloc accepts", source,
+                         f"{where}.resolution")
     data_where = f"{where}.{_CAR_MASK_DATA_KEY}"
     try:
         raw = base64.b64decode(value[_CAR_MASK_DATA_KEY], validate=True)

@@ -15,9 +15,11 @@ ABOVE_HORIZON = 3  # ray at or above the horizon: no ground intersection
 NO_POSE = 4  # frame time outside the track or inside a gap longer than the allowed one
 CAR_MASK = 5  # pixel on the car bonnet (the rig's car-mask)
 BEHIND_CAMERA = 6  # a world point behind the camera (projection only)
+NO_POSITION = 7  # the ground point has no valid coordinates: past a pole (|lat| > 90) or not finite in UTM33
 
 NAMES = np.array(
-    ["ok", "outside_image", "outside_field", "above_horizon", "no_pose", "car_mask", "behind_camera"]
+    ["ok", "outside_image", "outside_field", "above_horizon", "no_pose", "car_mask", "behind_camera",
+     "no_position"]
 )
 
 

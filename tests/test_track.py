@@ -91,12 +91,12 @@ GOOD_ROWS = [f"{T0 + i * 200_000},{LAT0 + i * 1e-5:.9f},{LON0:.9f},0.0" for i in
         ),
         (
             "t_us,lat,lon,heading_deg",
-            GOOD_ROWS[:2] + ["9999999999999999,95.0,10,0"],
+            GOOD_ROWS[:2] + ["8999999999999999,95.0,10,0"],
             ["row 4", "'lat'", "outside"],
         ),
         (
             "t_us,lat,lon,heading_deg",
-            GOOD_ROWS + ["9999999999999999,63,-180.5,0"],
+            GOOD_ROWS + ["8999999999999999,63,-180.5,0"],
             ["row 7", "'lon'", "outside"],
         ),
         (
