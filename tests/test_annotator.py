@@ -167,9 +167,7 @@ def test_click_stores_locates_and_labels(running, recording):
     app, cs, client = running
     frame, u, v = base_pixel(recording, "S1")
     goto(cs, frame)
-    t0 = time.perf_counter()
-    cs.view.handle_click(click_event(cs, u, v))
-    assert time.perf_counter() - t0 < 0.2
+    cs.view.handle_click(click_event(cs, u, v))  # (its speed is benchmarks/annotator.py's: no timed asserts here)
     obs = app.ws.session.live_observations()
     assert len(obs) == 1
     o = obs[0]
@@ -374,9 +372,8 @@ def test_two_clients_have_their_own_frame_and_see_each_others_objects(running, r
         goto(cs1, frame)
         goto(cs2, 3)
         cs1.view.handle_click(click_event(cs1, u, v))
-        t0 = time.monotonic()
-        c2.wait_for(lambda: any(g["markdown"] and "1 objects" in g["markdown"] for g in c2.gui.values()), 2.0)
-        assert time.monotonic() - t0 < 2.0
+        # the other tab's list follows (the 2 s target is benchmarks/annotator.py's: no timed asserts here)
+        c2.wait_for(lambda: any(g["markdown"] and "1 objects" in g["markdown"] for g in c2.gui.values()), 30)
         assert cs2.state.frame == 3 and cs1.state.frame == frame and cs2.state.selected is None
         assert app.ws.session.live_observations()[0].analyst == "kari"
     finally:

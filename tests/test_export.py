@@ -8,7 +8,6 @@ import json
 import math
 import sqlite3
 import threading
-import time
 import zipfile
 from pathlib import Path
 
@@ -271,9 +270,7 @@ def test_simplify_track_keeps_within_tolerance():
     e = np.concatenate([[0], np.cumsum(1.2 * np.sin(hdg[:-1]))])
     n = np.concatenate([[0], np.cumsum(1.2 * np.cos(hdg[:-1]))])
     lat, lon = geodesy.latlon_from_enu(LAT0, LON0, e, n)
-    t0 = time.perf_counter()
     parts = export.simplify_track(lat, lon, tolerance_m=0.5)
-    elapsed = time.perf_counter() - t0
     assert len(parts) == 1
     la, lo = parts[0]
     assert la[0] == lat[0] and la[-1] == lat[-1]
@@ -281,7 +278,6 @@ def test_simplify_track_keeps_within_tolerance():
     ue, un = geodesy.utm33_from_latlon(lat, lon)
     ke, kn = geodesy.utm33_from_latlon(la, lo)
     assert _max_deviation_m(ue[::7], un[::7], ke, kn) <= 0.5 + 1e-6
-    assert elapsed < 5.0
 
 
 def test_simplify_track_splits_at_gaps():

@@ -82,6 +82,7 @@
     this.focusSeq = null;
     this.fitted = !cfg.fitOnData;
     this.updates = 0;
+    this.polls = 0;    // completed polls (version checked, new data and focus applied): tests wait on it
     this.lastApplyMs = null;
     this.failures = 0;
     this.labels = [];  // permanent offset tooltips, shown from labelMinZoom on
@@ -150,6 +151,7 @@
       })
       .then(function () {
         self.failures = 0;
+        self.polls += 1;
         self._setStatus("live" + (self.lastApplyMs !== null ? " \u00b7 update " + self.lastApplyMs.toFixed(0) + " ms" : ""));
       })
       .catch(function (e) {

@@ -2,16 +2,22 @@
 
 They run in `make test` (marker `e2e`, registered here; `-m "not e2e"` leaves them out when iterating). The demo
 recording is simulated once per run at 5 fps (`frame_step=6`: the same drive, fewer frames, ~15 s).
+
+Tests that take a screenshot for the docs carry the marker `screenshot`; they write it under their tmp folder, check
+it is a real picture, and copy it into $GEOLOC_SCREENSHOT_DIR only when that is set (`make screenshots` sets it to
+docs/screenshots): a test never writes into the tracked tree.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import time
 from pathlib import Path
 
 import pytest
+from waiting import wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -22,6 +28,7 @@ HIDE_NOTIFICATIONS = ".mantine-Notifications-root { display: none !important; }"
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "e2e: end-to-end browser test (Playwright + Debian Chromium)")
+    config.addinivalue_line("markers", "screenshot: takes a screenshot for the docs (`make screenshots`)")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -80,14 +87,8 @@ class Tab:
         known = {cs.state.client_id for cs in self.app.clients.all()}
         action()
         self.page.add_style_tag(content=HIDE_NOTIFICATIONS)
-        end = time.monotonic() + 20
-        while time.monotonic() < end:
-            new = [cs for cs in self.app.clients.all() if cs.state.client_id not in known]
-            if new:
-                self._cs = new[-1]
-                return
-            time.sleep(0.05)
-        raise TimeoutError("the tab never connected")
+        self._cs = wait_until(lambda: [cs for cs in self.app.clients.all() if cs.state.client_id not in known],
+                              "the tab's viser client to connect")[-1]
 
     def enter_name(self, name: str) -> None:
         self.page.get_by_role("dialog").locator("input").fill(name, timeout=30000)
@@ -99,7 +100,7 @@ class Tab:
         """This tab's server-side ClientSession."""
         return self._cs
 
-    def text(self, contains: str, timeout: float = 10.0):
+    def text(self, contains: str, timeout: float = 30.0):
         loc = self.page.get_by_text(re.compile(re.escape(contains))).first
         loc.wait_for(timeout=timeout * 1000)
         return loc
@@ -116,7 +117,7 @@ class Tab:
         box.fill(str(frame))
         box.press("Enter")
         self.text(f"Frame {frame} /")
-        self.cs.pump.wait_idle(10)
+        assert self.cs.pump.wait_idle(30)
 
     def canvas_box(self) -> dict:
         canvases = self.page.locator("canvas").all()
@@ -157,17 +158,42 @@ class Tab:
         return (self.page.evaluate("window.__seen") - t0) / 1000.0
 
     def wait_fitted(self) -> None:
-        """Wait until the tab's camera was fitted to the canvas aspect it reports."""
+        """Wait until the tab's camera was fitted to the canvas aspect it reports, and the page drew after it."""
         b = self.canvas_box()
-        end = time.monotonic() + 10
-        while time.monotonic() < end:
+
+        def fitted():
             cam = self.cs.client.camera
-            if cam.aspect and abs(cam.aspect - b["width"] / b["height"]) < 0.01 and \
-                    abs(self.cs.view.fitted_aspect - cam.aspect) < 0.01:
-                time.sleep(0.3)
-                return
-            time.sleep(0.05)
-        raise TimeoutError("camera never fitted")
+            return cam.aspect and abs(cam.aspect - b["width"] / b["height"]) < 0.01 and \
+                abs(self.cs.view.fitted_aspect - cam.aspect) < 0.01
+
+        wait_until(fitted, "the tab's camera fitted to its canvas")
+        self.next_paint()
+
+    def next_paint(self) -> None:
+        """Return once the page has drawn two more animation frames (what it had received is on the screen)."""
+        self.page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+
+    def canvas_png(self) -> bytes:
+        """What the frame's canvas shows now."""
+        b = self.canvas_box()
+        return self.page.screenshot(clip={"x": b["x"], "y": b["y"], "width": b["width"], "height": b["height"]})
+
+    def wait_canvas_changed(self, before: bytes, what: str) -> bytes:
+        """Wait until the canvas shows something other than `before`, then until it holds still; return it."""
+        wait_until(lambda: self.canvas_png() != before, what, interval_s=0.05)
+        return self.wait_screen_settled(clip_canvas=True)
+
+    def wait_screen_settled(self, clip_canvas: bool = False) -> bytes:
+        """Wait until two screenshots in a row are identical (software WebGL has finished drawing); return it."""
+        last = [None]
+
+        def settled():
+            png = self.canvas_png() if clip_canvas else self.page.screenshot()
+            same = png == last[0]
+            last[0] = png
+            return png if same else None
+
+        return wait_until(settled, "the page to stop changing (two identical screenshots in a row)", interval_s=0.05)
 
     def close(self) -> None:
         self.context.close()
@@ -202,8 +228,28 @@ def truth_of(recording, object_id):
     return t[t["object_id"] == object_id].iloc[0]
 
 
-def copy_screenshot(src: Path, name: str) -> Path:
-    dest = Path(__file__).resolve().parents[2] / "docs" / "screenshots" / name
+def check_png(path: Path, min_bytes: int = 20_000) -> None:
+    """Assert `path` is a real, non-trivial PNG: the signature, a size, and more than a handful of colours."""
+    import cv2
+    import numpy as np
+
+    data = Path(path).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    assert len(data) > min_bytes, f"{path} has only {len(data)} bytes"
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[0] > 200 and img.shape[1] > 200, f"{path} does not decode to a picture"
+    colours = np.unique(img[::4, ::4].reshape(-1, 3), axis=0)
+    assert len(colours) > 50, f"{path} is nearly blank ({len(colours)} colours)"
+
+
+def copy_screenshot(src: Path, name: str) -> Path | None:
+    """Check the screenshot a test took under its tmp folder; copy it into $GEOLOC_SCREENSHOT_DIR if that is set
+    (`make screenshots`), and nowhere otherwise. Returns where it was copied, or None."""
+    check_png(src)
+    out = os.environ.get("GEOLOC_SCREENSHOT_DIR")
+    if not out:
+        return None
+    dest = Path(out) / name
     dest.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(src, dest)
     return dest

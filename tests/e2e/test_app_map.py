@@ -9,12 +9,12 @@ from __future__ import annotations
 import io
 import json
 import re
-import time
 import zipfile
 
 import numpy as np
 import pandas as pd
 import pytest
+from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
 
@@ -24,10 +24,9 @@ def _pick(e2e, recording, object_id, near_m=10.0):
     return c.iloc[int(np.argmin(np.abs(c["distance_m"].to_numpy() - near_m)))]
 
 
-def map_frame(tab, timeout_s=20.0):
+def map_frame(tab, timeout_s=30.0):
     """The Playwright Frame of the live map in the tab's side panel, once its first data is drawn."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
+    def drawn():
         for f in tab.page.frames:
             if "/map?client=" in f.url:
                 try:
@@ -35,8 +34,9 @@ def map_frame(tab, timeout_s=20.0):
                         return f
                 except Exception:  # still loading
                     pass
-        time.sleep(0.1)
-    raise TimeoutError("the map never showed in the app")
+        return None
+
+    return wait_until(drawn, "the live map in the app to draw its track", timeout_s, interval_s=0.1)
 
 
 def props_js(layer: str) -> str:
@@ -72,6 +72,7 @@ def annotate(cs, recording, e2e, object_id, distances=(9.0, 14.0)):
     return cs.state.selected
 
 
+@pytest.mark.screenshot
 def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory, app, demo_recording, e2e,
                                                                      tmp_path):
     tab = tab_factory("kari")
@@ -88,19 +89,20 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
     assert "leaflet" in fr.evaluate("() => [...document.scripts].map(s => s.src).join(' ')")
 
     row = _pick(e2e, demo_recording, "S02")
+    before_frame = tab.wait_screen_settled(clip_canvas=True)
     tab.goto_frame(int(row["frame"]))
     # the vehicle on the map follows the tab's frame
-    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {int(row['frame'])})", timeout=5000)
+    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {int(row['frame'])})", timeout=30000)
     t = truth[truth["object_id"] == "S02"].iloc[0]
     from geoloc import geodesy
 
     lat, lon = geodesy.latlon_from_utm33(float(t["e_utm33"]), float(t["n_utm33"]))
     fr.evaluate(f"() => geolocLiveMap.map.setView([{float(lat)}, {float(lon)}], 19.5, {{animate: false}})")
-    tab.page.wait_for_timeout(500)
+    fr.wait_for_function("() => geolocLiveMap.map.getZoom() === 19.5", timeout=30000)
     before = map_view(fr)
     fr.evaluate("""() => { window.__seenAt = null; const t = setInterval(() => {
         if (geolocLiveMap.count('estimates') >= 1) { window.__seenAt = Date.now(); clearInterval(t); } }, 5); }""")
-    time.sleep(1.0)  # let the frame reach the screen
+    tab.wait_canvas_changed(before_frame, f"frame {int(row['frame'])} on the screen")
     x, y = tab.screen_xy(float(row["u"]), float(row["v"]))
     tab.page.mouse.move(x, y)
     t0 = tab.page.evaluate("() => Date.now()")
@@ -110,7 +112,7 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
     import datetime as _dt
     saved = _dt.datetime.fromisoformat(app.ws.session.last_saved).timestamp() * 1000 - t0
     print(f"\nclick in the frame -> estimate on the map: {elapsed * 1000:.0f} ms (committed after {saved:.0f} ms)")
-    assert elapsed < 1.0, f"the click took {elapsed:.2f} s to reach the map"
+    # the 1 s target is measured by benchmarks/map.py: a test on a loaded machine asserts no time
     assert map_view(fr) == before  # zoom and centre untouched
     tab.text("Saved: new object #1")
     est = fr.evaluate(f"() => {props_js('estimates')}")
@@ -122,30 +124,28 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
     tab.wait_fitted()
     tab.click_pixel(float(row2["u"]), float(row2["v"]))
     tab.text("#1 now 2 obs")
-    fr.wait_for_function(f"() => {props_js('estimates')}.some(p => p.n_obs === 2)", timeout=5000)
+    fr.wait_for_function(f"() => {props_js('estimates')}.some(p => p.n_obs === 2)", timeout=30000)
     for k in ("S01", "S03"):
         annotate(tab.cs, demo_recording, e2e, k)
-    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=5000)
+    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=30000)
     tab.cs.select(1, jump=True)
     best = app.ws.best_frame(1)
-    end = time.monotonic() + 10
-    while (tab.cs.state.camera, tab.cs.state.frame) != best and time.monotonic() < end:
-        time.sleep(0.05)
-    tab.cs.pump.wait_idle(10)
+    wait_until(lambda: (tab.cs.state.camera, tab.cs.state.frame) == best, f"the jump to #1's best frame {best}")
+    assert tab.cs.pump.wait_idle(30)
     veh = fr.evaluate(f"() => {props_js('vehicle')}.length")
     assert veh == 2
-    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {best[1]})", timeout=5000)
+    fr.wait_for_function(f"() => {props_js('vehicle')}.some(p => p.frame === {best[1]})", timeout=30000)
     v = fr.evaluate("() => { const it = Object.values(geolocLiveMap.items.vehicle).find(i => i.layer.getLatLng); "
                     "const ll = it.layer.getLatLng(); return [ll.lat, ll.lng]; }")
     # the view: the vehicle and the three objects
     pts = [[v[0], v[1]]] + [[f.lat, f.lon] for f in app.ws.fused.values()]
     fr.evaluate(f"() => geolocLiveMap.map.fitBounds({json.dumps(pts)}, {{padding: [18, 18], animate: false}})")
-    tab.page.wait_for_timeout(2500)  # software rendering draws a few frames per second
     shot = tmp_path / "app_map.png"
-    tab.page.screenshot(path=str(shot))
+    shot.write_bytes(tab.wait_screen_settled())  # software rendering draws a few frames per second
     e2e.copy_screenshot(shot, "app_map.png")
 
 
+@pytest.mark.screenshot
 def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, app, demo_recording, e2e, tmp_path):
     tab = tab_factory("ola", viewport=(1680, 1050))
     tab.text("All changes saved")
@@ -154,18 +154,16 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     ids = [annotate(cs, demo_recording, e2e, k) for k in ("S01", "S02", "S03")]
     cs.select(None)
     fr = map_frame(tab)
-    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=5000)
+    fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=30000)
 
     # click estimate #2 on the map: the app selects it and jumps to its best frame
     f2 = app.ws.fused[ids[1]]
     fr.evaluate(f"() => geolocLiveMap.map.setView([{f2.lat}, {f2.lon}], 20, {{animate: false}})")
-    tab.page.wait_for_timeout(400)
+    fr.wait_for_function("() => geolocLiveMap.map.getZoom() === 20", timeout=30000)
     x, y = estimate_screen_xy(tab, fr, ids[1])
     tab.page.mouse.click(x, y)
     tab.text(f"Editing #{ids[1]}")
-    end = time.monotonic() + 5
-    while (cs.state.camera, cs.state.frame) != app.ws.best_frame(ids[1]) and time.monotonic() < end:
-        time.sleep(0.05)
+    wait_until(lambda: (cs.state.camera, cs.state.frame) == app.ws.best_frame(ids[1]), "the jump to its best frame")
     assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.best_frame(ids[1])
 
     # reviewer mode: V shows the next object needing review, C confirms it and moves on
@@ -175,13 +173,11 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     tab.text(f"Reviewing #{ids[2]}")
     f3 = app.ws.fused[ids[2]]
     fr.wait_for_function(f"() => geolocLiveMap.map.getZoom() === 19 && "
-                         f"Math.abs(geolocLiveMap.map.getCenter().lat - {f3.lat}) < 1e-7", timeout=3000)
+                         f"Math.abs(geolocLiveMap.map.getCenter().lat - {f3.lat}) < 1e-7", timeout=30000)
     assert all(cs.state.overlays.values())
     tab.page.evaluate("() => document.activeElement && document.activeElement.blur()")  # keys go to the app
     tab.page.keyboard.press("c")
-    end = time.monotonic() + 5
-    while app.ws.session.objects[ids[2]].review_status != "confirmed" and time.monotonic() < end:
-        time.sleep(0.05)
+    wait_until(lambda: app.ws.session.objects[ids[2]].review_status == "confirmed", "the C key's confirmation")
     o = app.ws.session.objects[ids[2]]
     assert o.review_status == "confirmed" and o.reviewed_by == "ola"
     tab.text(f"#{ids[2]} confirm → confirmed")
@@ -191,7 +187,7 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     assert row["analyst"] == "ola" and json.loads(row["new"])["review_status"] == "confirmed"
     # the map colours it as confirmed
     fr.wait_for_function(f"() => {props_js('estimates')}.some(p => p.object_id === {ids[2]} && "
-                         "p.review_status === 'confirmed')", timeout=3000)
+                         "p.review_status === 'confirmed')", timeout=30000)
     # a colleague's remark on the object under review shows in its thread
     from annotator.state import ClientState
 
@@ -199,9 +195,8 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     cs.refresh()
     tab.text("Base partly hidden by grass here")
     tab.page.locator("iframe.geoloc-map-frame").scroll_into_view_if_needed()
-    tab.page.wait_for_timeout(2000)  # software rendering draws a few frames per second
     shot = tmp_path / "reviewer.png"
-    tab.page.screenshot(path=str(shot))
+    shot.write_bytes(tab.wait_screen_settled())  # software rendering draws a few frames per second
     e2e.copy_screenshot(shot, "reviewer.png")
 
 

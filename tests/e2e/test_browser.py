@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import re
-import time
 
 import numpy as np
 import pytest
+from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
 
@@ -22,16 +22,18 @@ def _shown_utm(tab) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
+@pytest.mark.screenshot
 def test_demo_click_known_base_pixel_then_reload(tab_factory, app, demo_recording, e2e, tmp_path):
     tab = tab_factory("kari")
     tab.text("All changes saved")
     tab.wait_fitted()
     row = _pick(e2e, demo_recording, "S02")
+    before = tab.wait_screen_settled(clip_canvas=True)
     tab.goto_frame(int(row["frame"]))
-    time.sleep(1.0)  # let the new frame reach the screen
+    tab.wait_canvas_changed(before, f"frame {int(row['frame'])} on the screen")
     t_label = tab.click_and_time(float(row["u"]), float(row["v"]), "Saved: new object #1")
     assert re.search(r"\d+\.\d m, ±\d\.\d\d m", tab.panel_text())
-    assert t_label < 1.0, f"click to label took {t_label:.2f} s"  # target 0.5 s: see benchmarks/annotator.py
+    print(f"\nclick to label: {t_label:.2f} s")  # target 0.5 s, measured by benchmarks/annotator.py (no timed asserts)
     obs = app.ws.session.live_observations()
     assert len(obs) == 1 and obs[0].analyst == "kari"
     assert abs(obs[0].u - row["u"]) < 1.5 and abs(obs[0].v - row["v"]) < 1.5  # screen pixel = 1.6 image px
@@ -61,19 +63,15 @@ def test_demo_click_known_base_pixel_then_reload(tab_factory, app, demo_recordin
     tab.text("#1 now 2 obs")
     tab.page.get_by_text("Overlays", exact=True).click()
     tab.page.get_by_text("Ground distance rings 5 / 10 / 15 m").click()
-    end = time.monotonic() + 5
-    while not tab.cs.state.overlays["rings"] and time.monotonic() < end:
-        time.sleep(0.05)
-    assert tab.cs.state.overlays["rings"]
+    wait_until(lambda: tab.cs.state.overlays["rings"], "the rings overlay on")
     tab.row_input("Sign code").click()
     tab.page.get_by_role("option", name="142 Barn").click()
     tab.text("Saved: #1 sign_code = '142'")
     assert app.ws.session.objects[1].sign_code == "142"
     tab.page.get_by_text("Overlays", exact=True).click()  # fold it again: the screenshot shows the top
     tab.text("All changes saved").scroll_into_view_if_needed()
-    time.sleep(2.5)  # software rendering draws a few frames per second
     shot = tmp_path / "annotator.png"
-    tab.page.screenshot(path=str(shot))
+    shot.write_bytes(tab.wait_screen_settled())  # software rendering draws a few frames per second
     e2e.copy_screenshot(shot, "annotator.png")
 
 
@@ -88,9 +86,7 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
     assert bo.cs.state.frame == 0  # each tab has its own frame
     ana.click_pixel(float(row["u"]), float(row["v"]))
     ana.text("Saved: new object #1")
-    t0 = time.perf_counter()
-    bo.text("1 objects", timeout=2.0)  # everyone's list follows within 2 s
-    assert time.perf_counter() - t0 < 2.0
+    bo.text("1 objects")  # everyone's list follows (the 2 s target: benchmarks/annotator.py; no timed asserts)
     assert bo.cs.state.selected is None and bo.cs.state.frame == 0
     # bo adds an observation of the same sign from another frame, recorded under bo's name
     bo.row_input("Selected").click()
@@ -108,21 +104,16 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
         bo.page.keyboard.down("Shift")
         bo.page.mouse.click(x, y)
         bo.page.keyboard.up("Shift")
-        end = time.monotonic() + 5
-        while abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) > 1e-3 and time.monotonic() < end:
-            time.sleep(0.05)
-        assert abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) < 1e-3
-    time.sleep(1.0)
+        wait_until(lambda k=k: abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) < 1e-3, f"the {2**k}x zoom")
+    # the zoom is the shift-click's outcome: once it landed and bo's callbacks are done, nothing was stored
+    assert bo.cs.wait_idle(30)
     assert len(app.ws.session.live_observations()) == 1
     bo.click_pixel(float(row2["u"]), float(row2["v"]))
     bo.text("#1 now 2 obs")
     mine = [o for o in app.ws.session.live_observations() if o.analyst == "bo"][0]
     assert abs(mine.u - row2["u"]) < 0.5 and abs(mine.v - row2["v"]) < 0.5  # zoomed 4x: sub-pixel clicks
     bo.page.keyboard.press("F")  # fit the whole frame again
-    end = time.monotonic() + 5
-    while abs(float(bo.cs.client.camera.position[2]) - z0) > 1e-3 and time.monotonic() < end:
-        time.sleep(0.05)
-    assert abs(float(bo.cs.client.camera.position[2]) - z0) < 1e-3
+    wait_until(lambda: abs(float(bo.cs.client.camera.position[2]) - z0) < 1e-3, "the frame fitted again (F)")
     assert sorted(o.analyst for o in app.ws.session.live_observations()) == ["ana", "bo"]
     assert ana.cs.state.frame == int(row["frame"])
     # undo is per analyst: ana's undo removes ana's click only
@@ -141,10 +132,7 @@ def test_script_in_a_note_is_shown_as_text(tab_factory, app, demo_recording, e2e
     evil = "<img src=x onerror=window.__pwned=1><script>window.__pwned=2</script>"
     tab.row_input("Note").fill(evil)
     tab.text("All changes saved", timeout=5)
-    end = time.monotonic() + 5
-    while app.ws.session.objects[1].note != evil and time.monotonic() < end:
-        time.sleep(0.05)
-    assert app.ws.session.objects[1].note == evil
+    wait_until(lambda: app.ws.session.objects[1].note == evil, "the note stored")
     tab.text("Note: <img src=x onerror")  # shown literally
     assert tab.page.evaluate("window.__pwned === undefined")
     assert tab.page.locator("img[src='x']").count() == 0

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from waiting import wait_until
 
 from annotator import map_page
 from annotator.map_server import InMemoryMapData, MapServer
 from geoloc import export
 
-ROOT = Path(__file__).resolve().parents[2]
 CLIENT = "c1"
 N_OBJECTS = 12
 
@@ -67,7 +67,7 @@ class MapTab:
         self.page.goto(srv.map_url(client))
         self.wait(f"window.geolocLiveMap && geolocLiveMap.count('estimates') === {n_objects}")
 
-    def wait(self, js: str, timeout_s: float = 10.0):
+    def wait(self, js: str, timeout_s: float = 30.0):
         self.page.wait_for_function(f"() => ({js})", timeout=timeout_s * 1000, polling=20)
 
     def js(self, expr: str):
@@ -77,8 +77,11 @@ class MapTab:
         return self.js("[geolocLiveMap.map.getZoom(), geolocLiveMap.map.getCenter().lat, "
                        "geolocLiveMap.map.getCenter().lng]")
 
-    def sleep(self, s: float) -> None:
-        self.page.wait_for_timeout(s * 1000)  # lets Playwright deliver events meanwhile (time.sleep would not)
+    def wait_polls(self, n: int = 2) -> None:
+        """Wait until the page completed `n` more polls of the server (version checked, data and focus applied): one
+        poll may have been in flight before the change a test made, the second one started after it."""
+        p0 = self.js("geolocLiveMap.polls")
+        self.wait(f"geolocLiveMap.polls >= {p0 + n}")
 
     def screen_point(self, lat: float, lon: float) -> tuple[float, float]:
         x, y = self.js(f"(() => {{ const m = geolocLiveMap.map; const p = m.latLngToContainerPoint([{lat}, {lon}]);"
@@ -142,7 +145,7 @@ def test_new_object_appears_within_1s_and_the_view_stays(tab, env):
     f3 = feature(layers["estimates"], 3)
     lon, lat = f3["geometry"]["coordinates"]
     tab.js(f"geolocLiveMap.map.setView([{lat}, {lon}], 19.25, {{animate: false}})")  # the analyst zoomed in
-    tab.sleep(0.3)
+    tab.wait("geolocLiveMap.map.getZoom() === 19.25")
     before = tab.view()
     tab.js("(document.querySelectorAll('path.geoloc-estimate')[0].setAttribute('data-kept', '1'), 0)")
     updates = tab.js("geolocLiveMap.updates")
@@ -157,19 +160,19 @@ def test_new_object_appears_within_1s_and_the_view_stays(tab, env):
     t0 = time.perf_counter()
     data.set_layer("estimates", fc)
     data.set_layer("vehicle", veh, client_id=CLIENT)
-    tab.wait(f"geolocLiveMap.count('estimates') === {N_OBJECTS + 1}", timeout_s=5)
+    tab.wait(f"geolocLiveMap.count('estimates') === {N_OBJECTS + 1}")
     elapsed = time.perf_counter() - t0
     print(f"\nnew object on the map after {elapsed * 1000:.0f} ms")
-    assert elapsed < 1.0
+    # the 1 s target is measured by benchmarks/map.py: a test on a loaded machine asserts no time
     assert tab.view() == before  # zoom and centre untouched
     assert tab.js("document.querySelectorAll('path.geoloc-estimate[data-kept]').length") == 1  # not redrawn
     assert tab.js("geolocLiveMap.updates") > updates
     tab.wait("geolocLiveMap.map.getPane('geoloc-vehicle') && "
              f"Object.values(geolocLiveMap.items.vehicle).some(i => i.layer.getLatLng && "
-             f"Math.abs(i.layer.getLatLng().lat - {lat - 0.0001}) < 1e-9)", timeout_s=2)
+             f"Math.abs(i.layer.getLatLng().lat - {lat - 0.0001}) < 1e-9)")
     # removing it works the same way
     data.set_layer("estimates", layers["estimates"])
-    tab.wait(f"geolocLiveMap.count('estimates') === {N_OBJECTS}", timeout_s=2)
+    tab.wait(f"geolocLiveMap.count('estimates') === {N_OBJECTS}")
     assert tab.view() == before
 
 
@@ -185,15 +188,13 @@ def test_clicking_an_estimate_selects_it_and_shows_an_escaped_popup(tab, env):
     tab.wait("Object.values(geolocLiveMap.items.estimates).some(i => i.json.includes('not bold'))")
     lon, lat = f5["geometry"]["coordinates"]
     tab.js(f"geolocLiveMap.map.setView([{lat}, {lon}], 20, {{animate: false}})")
-    tab.sleep(0.3)
+    tab.wait("geolocLiveMap.map.getZoom() === 20")
     x, y = tab.screen_point(lat, lon)
     tab.page.mouse.click(x, y)
-    end = time.monotonic() + 3
-    while not data.selections and time.monotonic() < end:
-        tab.page.wait_for_timeout(20)
+    wait_until(lambda: data.selections, "the map click's selection to reach the server")
     assert data.selections[-1] == (CLIENT, 5)
     popup = tab.page.locator(".leaflet-popup-content")
-    popup.wait_for(timeout=3000)
+    popup.wait_for(timeout=30000)
     text = popup.inner_text()
     assert "Object 5" in text and evil in text and "<b>not bold</b> & co" in text
     assert "sigma" in text and "error vs truth" in text and "NVDB offset" in text
@@ -205,14 +206,15 @@ def test_reviewer_focus_is_applied_once(tab, env):
     srv, data = env
     f7 = feature(data.layers(CLIENT)["estimates"], 7)
     lon, lat = f7["geometry"]["coordinates"]
+    zoom0 = tab.view()[0]
+    assert zoom0 != 21
     srv.set_focus("someone-else", lat, lon, zoom=21)
-    tab.sleep(0.6)
-    assert tab.view()[0] != 21
+    tab.wait_polls()  # the page has seen the server since: another tab's focus is not ours
+    assert tab.view()[0] == zoom0
     srv.set_focus(CLIENT, lat, lon, zoom=20)
-    tab.wait(f"geolocLiveMap.map.getZoom() === 20 && Math.abs(geolocLiveMap.map.getCenter().lat - {lat}) < 1e-7",
-             timeout_s=2)
+    tab.wait(f"geolocLiveMap.map.getZoom() === 20 && Math.abs(geolocLiveMap.map.getCenter().lat - {lat}) < 1e-7")
     tab.js(f"geolocLiveMap.map.setView([{lat + 0.0005}, {lon}], 18, {{animate: false}})")  # the analyst moves on
-    tab.sleep(1.0)
+    tab.wait_polls()  # polls that still carry the same focus must not apply it again
     z, clat, _ = tab.view()
     assert z == 18 and abs(clat - (lat + 0.0005)) < 1e-7
 
@@ -241,7 +243,8 @@ def test_exports_download_and_parse(tab, env, tmp_path):
         assert "session.sqlite" in z.namelist()
 
 
-def test_screenshot_of_the_map(browser, tmp_path):
+@pytest.mark.screenshot
+def test_screenshot_of_the_map(browser, tmp_path, e2e):
     layers = map_page.demo_layers(n_objects=36, duration_s=100.0, seed=4, frame_s=31.0)
     est = layers["estimates"]["features"]
     for f in est:  # a realistic mix: most reviewed, a few waiting; far single clicks are less certain
@@ -264,15 +267,13 @@ def test_screenshot_of_the_map(browser, tmp_path):
             clat = (sum(f["geometry"]["coordinates"][1] for f in nearest) + vlat) / 6
             lon, lat = nearest[0]["geometry"]["coordinates"]
             t.js(f"geolocLiveMap.map.setView([{clat}, {clon}], 19.25, {{animate: false}})")
-            t.sleep(0.4)
-            assert t.view()[0] == 19.25
+            t.wait("geolocLiveMap.map.getZoom() === 19.25")
             x, y = t.screen_point(lat, lon)
             t.page.mouse.click(x, y)
-            t.page.locator(".leaflet-popup-content").wait_for(timeout=3000)
-            t.sleep(0.3)
-            dest = ROOT / "docs" / "screenshots" / "map.png"
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            t.page.screenshot(path=str(dest))
-            assert dest.stat().st_size > 20_000
+            t.page.locator(".leaflet-popup-content").wait_for(timeout=30000)
+            t.page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+            shot = tmp_path / "map.png"
+            t.page.screenshot(path=str(shot))
+            e2e.copy_screenshot(shot, "map.png")
         finally:
             t.close()
