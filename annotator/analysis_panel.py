@@ -59,6 +59,12 @@ class AnalysisPanel:
         self.summary = gui.add_markdown("*Press Refresh to compute the plots from the session as it is now.*")
         self.which = gui.add_dropdown("Plot", opts, initial_value=opts[0])
         self.refresh_btn = gui.add_button("Refresh plots")
+        # The panel shows the report's own PNG (geoloc.plots, matplotlib), not a viser plot element: viser 1.1.1's
+        # `add_plotly` needs the plotly package (not in the lock) and ships plotly.min.js to the browser, and
+        # `add_uplot` takes only uPlot's aligned data (one sorted x array shared by every series, all of one length)
+        # with no way to send a `paths` builder (JS callbacks are typed `Never`), so a scatter of two groups with
+        # their own x values plus binned median/p95 lines can only be faked with NaN-padded line series. The PNG
+        # is the same figure the reviewer gets in the report zip, and it is tested without a browser.
         self.image = gui.add_image(np.full((60, 100, 3), 255, np.uint8), label=None, format="png")
         gui.add_markdown("**GNSS latency** (from the spread of repeated observations: the latency at which each "
                          "object's clicks agree best)")

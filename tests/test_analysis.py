@@ -73,6 +73,22 @@ def test_spread_and_pngs():
     assert set(analysis_pngs(empty, fused.iloc[:0], truth())) == {"spread.png"}
 
 
+def test_analysis_pngs_are_byte_identical_for_the_same_session():
+    """The report zip carries these: two runs on one session give the same bytes, a changed click other bytes."""
+    import cv2
+
+    fused = pd.DataFrame({"object_id": [1, 2], "error_m": [0.2, 0.5], "truth_id": ["T1", "T2"]})
+    first = analysis_pngs(observations(), fused, truth(), straight_track())
+    assert analysis_pngs(observations(), fused.copy(), truth(), straight_track()) == first
+    for png in first.values():
+        assert cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape == (600, 1000, 3)
+    moved = observations()
+    moved.loc[0, "range_m"] = 30.0  # the first click now counts as a far one
+    other = analysis_pngs(moved, fused, truth(), straight_track())
+    assert other["error_vs_distance.png"] != first["error_vs_distance.png"]
+    assert other["spread.png"] == first["spread.png"]  # the positions did not move
+
+
 def test_session_latency_without_repeated_clicks_says_so(rig8):
     obs = observations()[["object_id", "camera", "t_us", "u", "v"]]
     est = session_latency(rig8, straight_track(), obs)
