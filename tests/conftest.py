@@ -1,9 +1,49 @@
-"""Shared fixtures. Helpers and paths live in `synth.py` (importable by name from any test)."""
+"""Shared fixtures. Helpers and paths live in `synth.py` (importable by name from any test).
+
+Tests that read the reference data in ../shared (`synth.SHARED`, or $GEOLOC_SHARED) carry the marker `shared`, set
+by hand (`pytest.mark.shared`) or here for every test that uses the `rig8`, `recording` or `demo_recording` fixtures,
+lives in a module holding a path inside ../shared, or builds recordings with `annotator.testing.make_recording`.
+Without ../shared they FAIL in set-up saying so: a skipped test would pass vacuously, and CI always has it.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
-from synth import RIG_8CAM
+from synth import RIG_8CAM, SHARED
+
+SHARED_FIXTURES = {"rig8", "recording", "demo_recording"}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "shared: reads the reference data in ../shared (fails without it)")
+
+
+def _reads_shared(item) -> bool:
+    if SHARED_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return True
+    mod = getattr(item, "module", None)
+    if mod is None:
+        return False
+    for v in vars(mod).values():
+        if isinstance(v, Path) and (v == SHARED or SHARED in v.parents):
+            return True
+        if getattr(v, "__module__", None) == "annotator.testing" and getattr(v, "__name__", "") == "make_recording":
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("shared") is None and _reads_shared(item):
+            item.add_marker(pytest.mark.shared)
+
+
+def pytest_runtest_setup(item):
+    if item.get_closest_marker("shared") is not None and not SHARED.is_dir():
+        pytest.fail(f"../shared not found at {SHARED}: the tests read the reference data there "
+                    "(clone the repository beside shared/, or point $GEOLOC_SHARED at it)", pytrace=False)
 
 
 @pytest.fixture(scope="session")

@@ -5,12 +5,14 @@ A normal module (not conftest.py) so tests can import it by name: `from synth im
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+# the reference data beside the checkout (CI clones with shared/ next to it); $GEOLOC_SHARED points elsewhere
+SHARED = Path(os.environ.get("GEOLOC_SHARED") or ROOT.parent / "shared").resolve()
 RIG_8CAM = SHARED / "reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json"
 RIG_3CAM = SHARED / "reference/rigs/naplab_ntnu_nobadcam_rig.json"
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import gzip
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -12,16 +11,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
+from synth import SHARED
 
 from geoloc import geodesy as g
 
-REF = Path("/work/shared/reference/geodesy")
+REF = SHARED / "reference/geodesy"
 GEODTEST = REF / "GeodTest-short.dat.gz"
 TRONDHEIM = REF / "trondheim_short_direct.csv"
 GEOD = pyproj.Geod(ellps="WGS84")
 M_PER_DEG = 111_320.0  # metres per degree of arc, near enough to turn degree tolerances into metres
 
-needs_ref = pytest.mark.skipif(not GEODTEST.is_file(), reason="reference data not available")
+needs_ref = pytest.mark.shared  # fails (never skips) without ../shared: see tests/conftest.py
 prop = settings(max_examples=300, deadline=None)
 
 lat_no_pole = st.floats(-85.0, 85.0)

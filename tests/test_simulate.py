@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import filecmp
+import hashlib
 import json
 from pathlib import Path
 
@@ -13,13 +14,15 @@ import pandas as pd
 import pytest
 
 from geoloc import simulate as sim
+from geoloc.errors import InputError
 from geoloc.evaluate import evaluate
 from geoloc.ground import on_car_mask
 from geoloc.locate import locate
 from geoloc.rig import load_rig
+from geoloc.simulate import writer
 
 RIG = sim.default_rig_path()
-pytestmark = pytest.mark.skipif(not RIG.is_file(), reason="NAPLab rig not found in ../shared/reference/rigs")
+pytestmark = pytest.mark.shared  # the NAPLab rig in ../shared/reference/rigs: fails (never skips) without it
 
 
 def _files(root: Path) -> list[str]:
@@ -61,6 +64,65 @@ def test_rewrite_replaces_the_folder_atomically(tmp_path):
     sim.simulate("demo", out, render=False)
     assert not (out / "stale.txt").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["rec"]  # no temporary folders left behind
+
+
+def test_default_rig_is_the_shared_naplab_rig_beside_the_checkout(monkeypatch):
+    monkeypatch.delenv("GEOLOC_SIM_RIG", raising=False)
+    checkout = Path(__file__).resolve().parents[1]
+    assert sim.default_rig_path() == checkout.parent / "shared" / "reference" / "rigs" / sim.RIG_FILE
+    monkeypatch.setenv("GEOLOC_SIM_RIG", "/elsewhere/rig.json")
+    assert sim.default_rig_path() == Path("/elsewhere/rig.json")
+
+
+# sha256 of every file of `simulate("demo", seed=0, render=False)`, pinned when geoloc/simulate.py became the
+# package geoloc/simulate/ (the split changed no byte). A deliberate change of the output updates these.
+DEMO_SEED0_SHA256 = {
+    "clicks_truth.csv": "e51f8b94dbbdde62cac8a7a3d46e9c5cf0301390ab95f1f451bf87ff7ee9fb6d",
+    "nvdb/pages/sim/95_0001.json": "ede777825dbee0615128a17541c6779c3789dd05626fca5a81d2e485d8879c09",
+    "nvdb/pages/sim/95_0002.json": "1f622888eff07bfd30863efb336aaea5264b89a9dd33405d089353e9b09850f1",
+    "nvdb/pages/sim/96_0001.json": "41feddf3d88cda98c6a841748700bc0bd079c0a1f8894c2c21bad4b4cf0f5fcc",
+    "nvdb/pages/sim/96_0002.json": "3e645e5d88512756ef15fec7d994bb6a96846e6879a55f155fd2b0031e13dc78",
+    "nvdb/query.json": "3c5f24bf4978111206d707e0553b37892e3b22c98781b1d6dafba4c7d4f27c08",
+    "nvdb/signs.csv": "de0345ebbda70f5f7d43ce65ca72c666a8b7ba837fbcc7ef6e02977bad746252",
+    "nvdb/truth_labels.csv": "5060f7b6174e75598d36da00ba3d8a293863943d1f6d0ade60866859a2f33f58",
+    "recording.json": "2c57497c71e871a1c4616759f498d4ad2b19f098cfa6c796eff7d4a88665d142",
+    "track.csv": "0ceefffa6419d4222d24974bc423a38e36d59ed7447658c778d6f11cd06bee51",
+    "truth.csv": "b0efa51fa08cb535fb48227e3d26d4899fd42bd47ec23e6f97fb4c66aeefa175",
+}
+
+
+def test_demo_files_are_byte_for_byte_the_pinned_ones(tmp_path):
+    s = sim.simulate("demo", tmp_path / "demo", seed=0, render=False)
+    got = {f: hashlib.sha256((s.out_dir / f).read_bytes()).hexdigest() for f in _files(s.out_dir)}
+    assert got.pop("rig.json") == hashlib.sha256(RIG.read_bytes()).hexdigest()
+    assert got == DEMO_SEED0_SHA256
+
+
+def test_bad_input_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "rec"
+    with pytest.raises(InputError, match="frame_step"):
+        sim.simulate("demo", out, frame_step=-1)
+    with pytest.raises(InputError, match="gnss_rate_hz"):
+        sim.simulate("demo", out, knobs=sim.Knobs(gnss_rate_hz=0.0), render=False)
+    with pytest.raises(InputError, match="unknown scenario"):
+        sim.simulate("motorway", out, render=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_build_keeps_the_old_recording_and_leaves_no_temporary_folder(tmp_path):
+    out = tmp_path / "rec"
+    out.mkdir()
+    (out / "track.csv").write_text("old")
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        with writer.building_aside(out) as tmp:
+            (tmp / "track.csv").write_text("new")
+            raise RuntimeError("disk on fire")
+    assert [p.name for p in tmp_path.iterdir()] == ["rec"]
+    assert (out / "track.csv").read_text() == "old"
+    with writer.building_aside(out) as tmp:
+        (tmp / "track.csv").write_text("new")
+    assert [p.name for p in tmp_path.iterdir()] == ["rec"]
+    assert (out / "track.csv").read_text() == "new"
 
 
 @pytest.mark.parametrize("name", sim.scenario_names())
