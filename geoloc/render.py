@@ -22,7 +22,8 @@ What a frame is made of
 - The car: pixels where the rig's `car-mask` is True are painted dark.
 
 Speed: about 40-70 ms per 1920x1208 frame on one core (remap ~15 ms, map arithmetic ~15 ms, haze ~8 ms,
-objects a few ms); `simulate` renders two frames at a time in threads (OpenCV and numpy release the GIL).
+objects a few ms); `geoloc.simulate.writer` renders two frames at a time in threads (OpenCV and numpy release
+the GIL).
 
 Frames: world coordinates are a local ENU plane (metres); a pose is the rig origin (e, n) and the heading of the
 rig's x axis in degrees clockwise from north, in that plane. Nothing here knows about latitudes, GNSS or time.

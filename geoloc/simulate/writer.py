@@ -1,0 +1,150 @@
+"""Writing a simulated recording folder: built aside and swapped in, frames rendered, recording.json described.
+
+The driver (`geoloc.simulate.simulate`) computes the drive and calls these: `building_aside` (a temporary folder
+beside the target, renamed into place at the end), `format_clicks` (clicks_truth.csv's rounding), `write_frames`
+(cameras/<name>/: JPEG frames through `geoloc.render` and frames.csv) and `recording_meta` (recording.json).
+The NVDB set is written by `geoloc.simulate.nvdb_out`.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from geoloc.io import write_csv_atomic
+from geoloc.simulate.scenarios import Scenario
+from geoloc.simulate.scene import ANCHOR_LAT, ANCHOR_LON, GROUND_H_M
+from geoloc.simulate.sensors import FRAME_RATE_HZ, MAX_CLICK_RANGE_M, T0_US, Knobs
+
+JPEG_QUALITY = 85
+
+
+@contextmanager
+def building_aside(out_dir: Path):
+    """Yield an empty temporary folder beside `out_dir`; when the block ends without an error, rename it to
+    `out_dir` (replacing a folder already there), and when it fails, remove it."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = None
+        if out_dir.exists():
+            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+            os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def format_clicks(df: pd.DataFrame) -> pd.DataFrame:
+    """clicks_truth as written: u, v and distance_m rounded to 4 decimals."""
+    out = df.copy()
+    out["u"] = out["u"].round(4)
+    out["v"] = out["v"].round(4)
+    out["distance_m"] = out["distance_m"].round(4)
+    return out
+
+
+def write_frames(cameras_dir: Path, sc: Scenario, rig_true, t_us: np.ndarray, seed: int, quality: int,
+                 threads: int, say) -> dict:
+    """Render every camera of `sc` at the frame times `t_us` into cameras_dir/<name>/; {camera: frames written}."""
+    from geoloc.render import build_textures
+
+    say(f"{sc.name}: building textures")
+    textures = build_textures(sc.world, seed)
+    n_frames = {}
+    for c in sc.cameras:
+        say(f"{sc.name}: rendering {len(t_us)} frames of {c}")
+        n_frames[c] = _render_camera(sc, rig_true.camera(c), textures, t_us, cameras_dir / c, quality, threads)
+    return n_frames
+
+
+def _render_camera(sc: Scenario, cam, textures, t_us: np.ndarray, folder: Path, quality: int, threads: int) -> int:
+    """One camera's JPEG frames (rendered `threads` at a time, in order of submission) and its frames.csv."""
+    from geoloc.render import Renderer
+
+    folder.mkdir(parents=True, exist_ok=True)
+    renderer = Renderer(sc.world, cam, textures)
+    t_s = (t_us - T0_US) * 1e-6
+    e, n, h, _ = sc.pose_enu(t_s)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+
+    def one(i):
+        img = renderer.render(float(e[i]), float(n[i]), float(h[i]))
+        ok, buf = cv2.imencode(".jpg", img, params)
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for frame {i}")
+        (folder / f"{i:06d}.jpg").write_bytes(buf.tobytes())
+        return i
+
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            pending = deque()
+            for i in range(len(t_us)):
+                pending.append(pool.submit(one, i))
+                if len(pending) > 2 * threads:
+                    pending.popleft().result()
+            while pending:
+                pending.popleft().result()
+    else:
+        for i in range(len(t_us)):
+            one(i)
+    frames = pd.DataFrame({"frame": np.arange(len(t_us)), "t_us": t_us,
+                           "file": [f"{i:06d}.jpg" for i in range(len(t_us))]})
+    write_csv_atomic(frames, folder / "frames.csv")
+    return len(t_us)
+
+
+def recording_meta(sc: Scenario, seed: int, camera: str, knobs: Knobs, render: bool, frame_step: int,
+                   jpeg_quality: int, nvdb_meta: dict | None, latency_cal) -> dict:
+    """recording.json: what was simulated, the knobs, the truth the files do not say, the runs, the NVDB counts.
+
+    `latency_cal` is the `geoloc.latency` estimate from this drive's clicks (the GNSS latency as a lab would
+    calibrate it, never copied from the truth); its value is None where the drive cannot tell (a parked car).
+    """
+    return {
+        "name": f"simulated {sc.name} (seed {seed})",
+        "gnss_latency_ms": round(latency_cal.latency_ms, 1) if latency_cal.observable else None,
+        "gnss_latency_note": "estimated with geoloc.latency from this drive's clicks (1 px noise): "
+                             + latency_cal.message,
+        "description": sc.description,
+        "simulated": True,
+        "simulator": "geoloc.simulate",
+        "scenario": sc.name,
+        "mirrors": sc.mirrors,
+        "seed": int(seed),
+        "camera": camera if len(sc.cameras) == 1 else sc.cameras[-1],
+        "cameras": list(sc.cameras),
+        "rendered": bool(render),
+        "frame_rate_hz": FRAME_RATE_HZ / (frame_step if render else 1),
+        "jpeg_quality": int(jpeg_quality) if render else None,
+        "knobs": knobs.to_dict(),
+        "truth": {
+            "gnss_latency_ms": knobs.gnss_latency_ms,
+            "calibration_offset": {"d_pitch_deg": knobs.calib_pitch_deg, "d_yaw_deg": knobs.calib_yaw_deg,
+                                   "d_height_m": knobs.cam_height_m,
+                                   "note": "true camera = rig.json camera .with_extrinsics_offset(...)"},
+            "anchor": {"lat": ANCHOR_LAT, "lon": ANCHOR_LON, "ground_h_m": GROUND_H_M},
+            "max_click_range_m": MAX_CLICK_RANGE_M,
+        },
+        "t0_us": int(T0_US),
+        "duration_s": round(sc.duration_s, 3),
+        "runs": [{"name": r.name, "t_start_us": int(T0_US + round(r.t_start_s * 1e6)),
+                  "t_end_us": int(T0_US + round(r.t_end_s * 1e6)), "description": r.description,
+                  "objects": r.objects, "speed_kmh": r.speed_kmh} for r in sc.runs],
+        "nvdb": nvdb_meta,
+    }
