@@ -35,7 +35,7 @@ from geoloc.errors import InputError
 # cells starting with one of these are run as a formula by spreadsheets (CSV injection)
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 _GUARDED = tuple("'" + c for c in FORMULA_START)
-# the largest |t_us| accepted (2**53 us, about 285 years): every such integer is exact as a float
+# |t_us| must stay below 2**53 us (about 285 years): every such integer is exact as a float
 MAX_ABS_T_US = 2**53
 
 _KIND = {stat.S_IFLNK: "a symbolic link", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFSOCK: "a socket",
@@ -220,7 +220,7 @@ def read_csv_checked(
 
     `required` columns must exist; `numeric` (a subset of required) must parse as finite numbers in every row;
     `optional_numeric` columns, where present, must parse as numbers (empty cells become NaN and are allowed);
-    `integer` columns must hold whole numbers within +-`MAX_ABS_T_US` (2**53: exact as floats); `nonempty` text
+    `integer` columns must hold whole numbers below +-`MAX_ABS_T_US` (2**53: exact as floats); `nonempty` text
     columns must not be empty or blank. Text cells guarded by `csv_safe_cell` ("'=x") read back as written ("=x").
     Rows are numbered as in a spreadsheet: the header is row 1, the first
     data row is row 2. Column names are stripped of surrounding white space.
@@ -272,10 +272,10 @@ def read_csv_checked(
             i = int(frac[0])
             raise InputError(f"column {c!r} has {shown.iloc[i].strip()!r}, not a whole number", src,
                              f"row {i + 2}")
-        big = np.flatnonzero(np.abs(vals) > MAX_ABS_T_US)
+        big = np.flatnonzero(np.abs(vals) >= MAX_ABS_T_US)
         if big.size:
             i = int(big[0])
-            raise InputError(f"column {c!r} has {shown.iloc[i].strip()!r}, beyond +-2**53 (the largest whole "
-                             "number kept exactly)", src, f"row {i + 2}")
+            raise InputError(f"column {c!r} has {shown.iloc[i].strip()!r}, at or beyond +-2**53 (whole numbers "
+                             "are exact only below)", src, f"row {i + 2}")
         df[c] = vals.astype(np.int64)
     return df

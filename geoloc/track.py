@@ -276,11 +276,11 @@ class Track:
                 i = int(bad[0])
                 raise InputError(f"column {name!r} has {af[i]!r}, not a finite number", src, label(i))
             if name == "t_us":
-                big = np.flatnonzero(np.abs(af) > MAX_ABS_T_US)
+                big = np.flatnonzero(np.abs(af) >= MAX_ABS_T_US)
                 if big.size:
                     i = int(big[0])
-                    raise InputError(f"column 't_us' has {af[i]:.17g}, beyond +-2**53 (the largest whole number "
-                                     "kept exactly)", src, label(i))
+                    raise InputError(f"column 't_us' has {af[i]:.17g}, at or beyond +-2**53 (whole numbers are "
+                                     "exact only below)", src, label(i))
                 if a.dtype.kind == "f":
                     frac = np.flatnonzero(a != np.round(a))
                     if frac.size:
