@@ -2,12 +2,11 @@
 
 What each analyst's map shows, built with the `annotator.map_page` layer builders from `geoloc` results:
 
-* `track`, `truth`, `nvdb`: fixed for the recording, built once (the NVDB sign points from the recording's NVDB
-  cache through `geoloc.nvdb.load_cache` and `geoloc.matching.sign_points`);
-* `estimates` and `matches`: the fused estimates of every live object (the workspace's fusion, the same
-  `geoloc.locate.fuse` as `geoloc.session.session_estimates`) and `geoloc.matching.match_estimates` of the signs
-  that are not rejected against the NVDB points (the radius and threshold of `geoloc report`), rebuilt when the
-  session changes; the analyst's selected object is marked;
+* `track`, `truth`, `nvdb`: fixed for the recording, built once (the NVDB sign points are the workflow's one
+  join, `geoloc.workflow.NvdbData.points`);
+* `estimates` and `matches`: the workflow's fused estimates of every live object (`SessionWorkflow.live_estimates`)
+  and their NVDB matches (`SessionWorkflow.nvdb_matches`: the radius and threshold of the report), rebuilt when
+  the session changes; the analyst's selected object is marked;
 * `vehicle`: that analyst's camera at their current frame with its field-of-view wedge (`geoloc.project.camera_view`).
 
 `version()` changes whenever any of that may have changed: a committed change (the session's and the workspace's
@@ -29,14 +28,9 @@ import numpy as np
 import pandas as pd
 
 from annotator import map_page
-from geoloc.errors import InputError
 
-MATCH_RADIUS_M = 10.0  # as `geoloc report`
-MATCH_THRESHOLD_M = 1.0
 WEDGE_RANGE_M = 30.0  # as far as the frame overlays go
 EMPTY = {"type": "FeatureCollection", "features": []}
-ESTIMATE_COLUMNS = ["object_id", "kind", "sign_code", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs",
-                    "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by"]
 
 
 @dataclass
@@ -66,38 +60,27 @@ class Snapshot:
         return fc
 
 
-def load_nvdb_points(nvdb_dir) -> tuple[pd.DataFrame | None, pd.DataFrame | None, dict | None, str]:
-    """(parsed NVDB signs, sign points, query.json, problem text) from a recording's NVDB cache folder
-    (None, None, None, why when there is none or it cannot be read)."""
-    if nvdb_dir is None:
-        return None, None, None, "the recording has no NVDB cache (nvdb/): run `geoloc nvdb fetch` for it"
-    from geoloc.matching import sign_points
-    from geoloc.nvdb import load_cache
-
-    try:
-        signs, query = load_cache(nvdb_dir)
-        return signs, sign_points(signs), query, ""
-    except (InputError, OSError, ValueError, KeyError) as exc:
-        return None, None, None, f"NVDB signs not available: {exc}"
-
-
 class SessionMapData:
     """See the module docstring. `clients`: the app's `annotator.state.Clients` (client_id -> ClientSession)."""
 
-    def __init__(self, ws, clients, on_select=None, radius_m: float = MATCH_RADIUS_M,
-                 threshold_m: float = MATCH_THRESHOLD_M):
+    def __init__(self, ws, clients, on_select=None):
         self.ws = ws
         self.clients = clients
         self.on_select = on_select
-        self.radius_m = float(radius_m)
-        self.threshold_m = float(threshold_m)
         self._lock = threading.Lock()
         self._snap_lock = threading.Lock()
         self._sig = None
         self._version = 0
         self._snap: Snapshot | None = None
-        self.nvdb_signs, self.nvdb_points, self.nvdb_query, self.nvdb_problem = load_nvdb_points(ws.recording.nvdb_dir)
         self._static = self._static_layers()
+
+    @property
+    def nvdb_problem(self) -> str:
+        return self.ws.nvdb_data.problem
+
+    @property
+    def nvdb_available(self) -> bool:
+        return self.ws.nvdb_data.available
 
     # -- fixed layers -------------------------------------------------------------------------------------
     def _static_layers(self) -> dict:
@@ -107,20 +90,20 @@ class SessionMapData:
         t = self.ws.recording.truth
         if t is not None and len(t):
             out["truth"] = map_page.truth_layer(t)
-        if self.nvdb_points is not None and len(self.nvdb_points):
-            out["nvdb"] = map_page.nvdb_layer(self.nvdb_points)
+        points = self.ws.nvdb_data.points
+        if points is not None and len(points):
+            out["nvdb"] = map_page.nvdb_layer(points)
         return out
 
     # -- the provider protocol ---------------------------------------------------------------------------
     def _signature(self) -> tuple:
-        ws = self.ws
         per = []
         for cs in self.clients.all():
             st = getattr(cs, "state", None)
             if st is not None:
                 per.append((st.client_id, st.camera, st.frame, st.selected))
         per.sort(key=lambda x: x[0])
-        return (ws.version, ws.session.version, ws.mode, ws.latency_ms, tuple(per))
+        return (*self.ws.state_key(), tuple(per))
 
     def version(self) -> int:
         sig = self._signature()
@@ -178,56 +161,18 @@ class SessionMapData:
                                       yaw_deg=ws.rig.camera(cam).yaw_deg, range_m=WEDGE_RANGE_M, camera=cam,
                                       t_us=t_us, frame=frame, label=f"{cam}, frame {frame}")
 
-    def _key(self) -> tuple:
-        ws = self.ws
-        return (ws.version, ws.session.version, ws.mode, ws.latency_ms)
-
     def snapshot(self) -> Snapshot:
         """The shared layers and the NVDB match at the current session state (rebuilt only after a change)."""
-        key = self._key()
+        key = self.ws.state_key()
         with self._snap_lock:
             if self._snap is not None and self._snap.key == key:
                 return self._snap
-            est = self.estimates_frame()
-            matches = self.match(est)
-            offsets = {}
-            if len(matches):
-                m = matches[matches["outcome"] == "matched"]
-                offsets = {int(o): float(x) for o, x in zip(m["object_id"], m["offset_m"], strict=True)}
+            est = self.ws.live_estimates()
+            matches = self.ws.nvdb_matches(est)
+            offsets = self.ws.nvdb_offsets(matches)
             base = map_page.estimates_layer(est, matches)
             self._snap = Snapshot(key, est, matches, offsets, base, map_page.matches_layer(matches))
             return self._snap
-
-    def estimates_frame(self) -> pd.DataFrame:
-        """One row per live object with a fused position (`ESTIMATE_COLUMNS`)."""
-        ws = self.ws
-        with ws.lock:
-            fused = list(ws.fused.values())
-            objs = {o.id: o for o in ws.session.live_objects()}
-        rows = []
-        for f in fused:
-            o = objs.get(f.object_id)
-            if o is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
-                continue
-            rows.append({"object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "lat": f.lat, "lon": f.lon,
-                         "e_utm33": f.e_utm33, "n_utm33": f.n_utm33, "sigma_m": f.sigma_m, "n_obs": f.n_obs,
-                         "review_status": o.review_status, "error_m": f.error_m, "truth_id": f.truth_id,
-                         "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by})
-        df = pd.DataFrame(rows, columns=ESTIMATE_COLUMNS)
-        return df.sort_values("object_id", kind="stable").reset_index(drop=True)
-
-    def match(self, est: pd.DataFrame) -> pd.DataFrame:
-        """`geoloc.matching.match_estimates` of the signs not rejected (as the report matches them)."""
-        if self.nvdb_points is None or not len(est):
-            return pd.DataFrame(columns=["outcome", "object_id", "offset_m"])
-        from geoloc.matching import match_estimates
-
-        use = est[(est["kind"] == "sign") & (est["review_status"] != "rejected")]
-        if not len(use):
-            return pd.DataFrame(columns=["outcome", "object_id", "offset_m"])
-        use = use[["object_id", "e_utm33", "n_utm33", "sigma_m", "n_obs", "sign_code"]]  # what the map shows
-        m = match_estimates(use, self.nvdb_points, radius_m=self.radius_m, threshold_m=self.threshold_m)
-        return m[m["outcome"].isin(["matched", "missing_in_nvdb"])].reset_index(drop=True)
 
     def offsets(self) -> dict[int, float]:
         """object_id -> metres to its matched NVDB sign (objects without a match are absent)."""

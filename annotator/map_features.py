@@ -35,7 +35,7 @@ class MapFeatures:
         except ValueError as exc:
             raise InputError(str(exc), where="--tiles") from None
         self.server: MapServer | None = None
-        self.exports = Exports(app.ws, self.data, app.clients)
+        self.exports = Exports(app.ws, app.clients)
 
     def start(self) -> MapFeatures:
         tries = [self.port] if self.port else []

@@ -14,7 +14,7 @@ from annotator import overlays as ov
 from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
 from annotator.text import NO_CODE, OTHER_CODE, code_from_option, code_options, fmt_m, md, option_for_code, plain
-from geoloc.session import KINDS, MODES
+from geoloc.vocab import KINDS, MODES
 
 NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"

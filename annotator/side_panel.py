@@ -96,7 +96,7 @@ class SidePanel:
             gui.add_markdown("Downloads (plain HTTP from the map server; the NVDB report takes only "
                              "**confirmed** signs into the corrections, see its README.txt):")
             md = self.review.map_data
-            unavailable = {"nvdb-report": md.nvdb_problem} if md is not None and md.nvdb_signs is None else {}
+            unavailable = {"nvdb-report": md.nvdb_problem} if md is not None and not md.nvdb_available else {}
             self.exports = gui.add_html(exports_html(map_server, cid, unavailable))
         else:
             gui.add_markdown("*Exports need the map server.*")

@@ -114,13 +114,17 @@ def _write_nvdb(folder: Path, truth: pd.DataFrame, lat, lon, fwd) -> None:
     la[0], lo[0] = geodesy.latlon_from_enu(la[0], lo[0], 3 * fwd[0], 3 * fwd[1])
     e, n = geodesy.utm33_from_latlon(la, lo)
     k = len(la)
-    df = pd.DataFrame({
+    # as NVDB holds them: a sign point (95) with the position, and its plate (96) with the sign number
+    points = pd.DataFrame({
         "nvdb_id": 1000 + np.arange(k), "type_id": 95, "versjon": 1, "sist_modifisert": "2024-01-01T00:00:00",
         "egengeometri": "true", "e_utm33": e, "n_utm33": n, "h": 40.0, "lat": la, "lon": lo,
-        "skiltnummer": ["302"] * k, "tekst": ["<b>Innkjøring forbudt</b>"] + [""] * (k - 1), "ansiktsside": "",
-        "parent_id": "", "child_ids": "",
+        "skiltnummer": "", "tekst": "", "ansiktsside": "", "parent_id": "",
+        "child_ids": [str(2000 + i) for i in range(k)],
     })
-    df[SIGN_COLUMNS].to_csv(folder / "signs.csv", index=False)
+    plates = points.assign(nvdb_id=2000 + np.arange(k), type_id=96, egengeometri="false", skiltnummer="302",
+                           tekst=["<b>Innkjøring forbudt</b>"] + [""] * (k - 1), parent_id=points["nvdb_id"],
+                           child_ids="")
+    pd.concat([points, plates])[SIGN_COLUMNS].to_csv(folder / "signs.csv", index=False)
 
 
 # ------------------------------------------------------------------------------------------- websocket client

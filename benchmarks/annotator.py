@@ -135,7 +135,8 @@ def bench_clicks_and_frames(rec: Path, n_clicks: int, n_frames: int) -> dict:
 def make_big_session(rec: Path, session_dir: Path, n_obs: int = 10_000, per_object: int = 20) -> None:
     """A session with `n_obs` real observations (clicks_truth pixels with 1 px noise), 20 per object."""
     from geoloc.recording import open_recording
-    from geoloc.session import Session, locate_observations, sqlite_path, write_config
+    from geoloc.session import Session, sqlite_path, write_config
+    from geoloc.workflow import locate_observations
 
     r = open_recording(rec)
     clicks = r.clicks_truth

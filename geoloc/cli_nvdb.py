@@ -10,7 +10,7 @@ for bad input and failed fetches; `geoloc.cli.main` turns that into one line and
 
 Hook for the annotator's sessions: `run_report(estimates_df, nvdb_dir, out_dir, ...)` does everything after the
 estimates are loaded. `--session S` reads them with `SESSION_LOADER(S)` when set, else
-`geoloc.session.session_estimates(S)` (fused rows with `kind, sign_code, review_status, analyst, reviewed_by`;
+`geoloc.workflow.session_estimates(S)` (fused rows with `kind, sign_code, review_status, analyst, reviewed_by`;
 only `kind == "sign"` rows are matched); the session's recording (session.json) is then the default
 `--recording`, and its `nvdb/` folder the default `--nvdb`.
 """
@@ -141,7 +141,7 @@ def _session_loader() -> Callable[[Path], pd.DataFrame] | None:
     if SESSION_LOADER is not None:
         return SESSION_LOADER
     try:
-        from geoloc import session  # the annotator's session store
+        from geoloc import workflow as session  # the annotator's session workflow
     except ImportError:
         return None
     return getattr(session, "session_estimates", None)

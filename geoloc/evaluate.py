@@ -77,3 +77,27 @@ def evaluate(
     else:
         by_bin = pd.DataFrame(columns=["bin", "n", "median_m", "p95_m", "max_m", "mean_m"])
     return rows, summary, by_bin
+
+
+def nearest_truth(lat, lon, kinds, truth: pd.DataFrame | None, radius_m: float) -> tuple[np.ndarray, list[str]]:
+    """(error_m, truth_id) of each estimate against the nearest CPOS truth object of the same kind within
+    `radius_m` (NaN and "" when there is none). `truth`: `object_id, kind, lat, lon`. The horizontal distance is
+    taken in the tangent plane at the estimate (sub-millimetre within a few metres)."""
+    lat = np.atleast_1d(np.asarray(lat, float))
+    lon = np.atleast_1d(np.asarray(lon, float))
+    n = lat.size
+    errs = np.full(n, np.nan)
+    tids = [""] * n
+    if truth is None or len(truth) == 0 or n == 0:
+        return errs, tids
+    de, dn = geodesy.enu_from_latlon(lat[:, None], lon[:, None], truth["lat"].to_numpy(float)[None, :],
+                                     truth["lon"].to_numpy(float)[None, :])
+    d = np.hypot(de, dn)
+    d = np.where(np.asarray(kinds, dtype=object)[:, None] == truth["kind"].to_numpy()[None, :], d, np.inf)
+    j = np.argmin(d, axis=1)
+    best = d[np.arange(n), j]
+    ids = truth["object_id"].astype(str).to_numpy()
+    for k in np.flatnonzero(best <= radius_m):
+        errs[k] = best[k]
+        tids[k] = str(ids[j[k]])
+    return errs, tids

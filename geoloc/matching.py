@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.nvdb import TYPE_SKILTPLATE, TYPE_SKILTPUNKT
+from geoloc.vocab import TYPE_SKILTPLATE, TYPE_SKILTPUNKT, codes_agree, normalize_codes
 
 OUTCOMES = ("matched", "missing_in_nvdb", "not_seen", "out_of_view", "no_position")
 POINT_COLUMNS = [
@@ -61,30 +61,6 @@ def offset_and_bearing(e_from, n_from, e_to, n_to) -> tuple[np.ndarray, np.ndarr
     dist = np.asarray(dist, float)
     az = np.where(dist > 0, az, np.nan)
     return dist, az
-
-
-def normalize_codes(value) -> frozenset[str]:
-    """A sign-code cell ("362.50", "362.50;808", a list, NaN) -> a set of normalised codes."""
-    if value is None:
-        return frozenset()
-    if isinstance(value, list | tuple | set | frozenset):
-        items = value
-    else:
-        if isinstance(value, float) and np.isnan(value):
-            return frozenset()
-        items = str(value).replace(",", ";").split(";")
-    return frozenset(c.strip().upper().replace(" ", "") for c in items if str(c).strip() and str(c) != "nan")
-
-
-def codes_agree(a: frozenset[str], b: frozenset[str]) -> bool | None:
-    """True if some code is in both (or one is the other's main number), False if none, None if unknown."""
-    if not a or not b:
-        return None
-    for x in a:
-        for y in b:
-            if x == y or y.startswith(x + ".") or x.startswith(y + "."):
-                return True
-    return False
 
 
 def sign_points(nvdb_signs: pd.DataFrame) -> pd.DataFrame:

@@ -31,12 +31,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from geoloc.errors import InputError
-from geoloc.matching import codes_agree, normalize_codes
+from geoloc.vocab import ACTION_LABELS, ACTIONS, NO_CODE, STATUS_LABELS, codes_agree, normalize_codes
+from geoloc.vocab import REVIEW_STATUSES as STATUSES
 
-STATUSES = ("draft", "needs_review", "confirmed", "rejected")
-STATUS_LABELS = {"draft": "draft", "needs_review": "needs review", "confirmed": "confirmed", "rejected": "rejected"}
-ACTIONS = {"submit": "needs_review", "confirm": "confirmed", "reject": "rejected", "send_back": "draft",
-           "reopen": "needs_review"}
 ALLOWED_FROM = {
     "submit": ("draft",),
     "confirm": ("draft", "needs_review", "rejected"),
@@ -44,10 +41,7 @@ ALLOWED_FROM = {
     "send_back": ("draft", "needs_review", "confirmed", "rejected"),
     "reopen": ("confirmed", "rejected"),
 }
-ACTION_LABELS = {"submit": "send for review", "confirm": "confirm", "reject": "reject", "send_back": "send back",
-                 "reopen": "reopen for review"}
 MAX_TEXT = 2000
-NO_CODE = "(none)"  # the sign-code filter value for objects without a code
 
 
 @dataclass(frozen=True)

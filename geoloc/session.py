@@ -36,7 +36,6 @@ from __future__ import annotations
 import datetime as _dt
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import socket
@@ -52,13 +51,11 @@ import pandas as pd
 
 from geoloc.errors import InputError
 from geoloc.io import atomic_write_text
+from geoloc.vocab import DEFAULT_MODE, KINDS, MODES, REVIEW_STATUSES
 
 SCHEMA_VERSION = 3
 SESSION_FORMAT = "geoloc-annotator-session"
-KINDS = ("sign", "marker")
-REVIEW_STATUSES = ("draft", "needs_review", "confirmed", "rejected")
-MODES = ("precise", "paper")
-DEFAULT_SETTINGS = {"mode": "precise", "latency_ms": 0.0}
+DEFAULT_SETTINGS = {"mode": DEFAULT_MODE, "latency_ms": 0.0}
 OBJECT_FIELDS = ("kind", "sign_code", "note")  # what analysts edit
 ESTIMATE_FIELDS = ("status", "lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn")
 LOCK_HEARTBEAT_S = 10.0
@@ -1069,83 +1066,3 @@ def open_session(session, readonly: bool = False) -> Session:
     if p.is_dir() or p.suffix != ".sqlite":
         p = sqlite_path(p)
     return Session(p, readonly=readonly)
-
-
-def estimates_key(rig_path, track_path, mode: str, latency_ms: float) -> str:
-    """What observation estimates depend on besides their pixels: the calibration, the track and the settings."""
-    h = hashlib.sha256()
-    for p in (rig_path, track_path):
-        try:
-            h.update(Path(p).read_bytes())
-        except OSError:
-            h.update(b"-")
-    h.update(f"{mode}|{float(latency_ms):.6f}|v1".encode())
-    return h.hexdigest()[:32]
-
-
-def locate_observations(rig, track, df: pd.DataFrame, mode: str, latency_ms: float) -> dict:
-    """ESTIMATE_FIELDS arrays for stored clicks (columns camera, t_us, u, v), through `geoloc.locate`."""
-    from geoloc import status as st
-    from geoloc.locate import locate_arrays
-
-    n = len(df)
-    out = {k: np.full(n, np.nan) for k in ESTIMATE_FIELDS[1:]}
-    status = np.full(n, "unknown_camera", dtype=object)
-    cams = df["camera"].astype(str).to_numpy()
-    known = np.isin(cams, list(rig.cameras))
-    if known.any():
-        loc = locate_arrays(rig, track, cams[known], df["t_us"].to_numpy(np.int64)[known],
-                            df[["u", "v"]].to_numpy(float)[known], mode, latency_ms)
-        status[known] = st.names(loc.status)
-        for k in out:
-            out[k][known] = getattr(loc, k)
-    out["status"] = status
-    return out
-
-
-def fuse_objects(session: Session, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
-    """`geoloc.locate.fuse` of the live `ok` observations, per object (objects without any get no row)."""
-    from geoloc.locate import fuse
-
-    obs = session.observations_frame(object_ids)
-    obs = obs[obs["status"] == "ok"]
-    if obs.empty:
-        return pd.DataFrame(columns=["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status",
-                                     "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en",
-                                     "cov_nn", "mean_range_m"])
-    return fuse(obs.reset_index(drop=True))
-
-
-ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
-                           "review_status", "analyst", "reviewed_by"]
-
-
-def session_estimates(session) -> pd.DataFrame:
-    """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
-    reviewed_at, fuse_status). `session` is a Session, a session folder or a session.sqlite path (opened
-    read-only). Objects without a usable observation keep NaN positions and n_obs 0."""
-    own = not isinstance(session, Session)
-    s = open_session(session, readonly=True) if own else session
-    try:
-        objs = s.live_objects()
-        fused = fuse_objects(s).set_index("object_id") if objs else pd.DataFrame()
-        rows = []
-        for o in sorted(objs, key=lambda o: o.id):
-            f = fused.loc[o.id] if o.id in fused.index else None
-
-            def g(k, f=f):
-                return float(f[k]) if f is not None and pd.notna(f[k]) else float("nan")
-
-            rows.append({
-                "object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "e_utm33": g("e_utm33"),
-                "n_utm33": g("n_utm33"), "lat": g("lat"), "lon": g("lon"), "sigma_m": g("sigma_m"),
-                "n_obs": int(f["n_obs"]) if f is not None else 0, "review_status": o.review_status,
-                "analyst": o.created_by, "reviewed_by": o.reviewed_by, "note": o.note,
-                "review_reason": o.review_reason, "reviewed_at": o.reviewed_at,
-                "fuse_status": str(f["status"]) if f is not None else "no_observations",
-            })
-        cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status"]
-        return pd.DataFrame(rows, columns=cols)
-    finally:
-        if own:
-            s.close()

@@ -189,12 +189,13 @@ def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
     assert cs.state.selected == s2
     srv = app.features.server
     assert srv.bound_host == "127.0.0.1"  # the app's host
+    tok = srv.client_token(cs.state.client_id)  # the tab's unguessable token, not its small integer id
     req = urllib.request.Request(srv.url + "/api/select", data=json.dumps(
-        {"client": str(cs.state.client_id), "object_id": s1}).encode(), headers={"Content-Type": "application/json"})
+        {"client": tok, "object_id": s1}).encode(), headers={"Content-Type": "application/json"})
     assert json.loads(urllib.request.urlopen(req, timeout=5).read()) == {"ok": True}
     until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.best_frame(s1))
-    # the map page of this tab is in the side panel, and the exports carry the tab's client id
-    cid = str(cs.state.client_id)
+    # the map page of this tab is in the side panel, and the exports carry the tab's token
+    cid = tok
     assert f'src="{srv.url}/map?client={cid}"' in cs.side.map_html.content
     assert f"{srv.url}/download/nvdb-report?client={cid}" in cs.side.exports.content
     layers = json.loads(urllib.request.urlopen(srv.url + f"/api/layers.geojson?client={cid}", timeout=5).read())

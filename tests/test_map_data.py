@@ -209,7 +209,7 @@ def test_exports_from_the_browser_parse(world, recording, tmp_path):
     ws, md, (a, b) = world
     ids = {k: click_truth(ws, a, recording, k) for k in ("S1", "M1", "S2", "S3")}
     ws.session.set_review("kari", ids["S1"], "confirmed")
-    ex = Exports(ws, md, md.clients)
+    ex = Exports(ws, md.clients)
     name, data, ctype = ex.estimates_geojson("0")
     fc = json.loads(data)
     assert name.endswith(".geojson") and ctype == "application/geo+json"
@@ -258,7 +258,7 @@ def test_report_needs_a_name(world):
     ws, md, (a, b) = world
     b.state.analyst = ""
     with pytest.raises(InputError, match="name"):
-        Exports(ws, md, md.clients).report("1")
+        Exports(ws, md.clients).report("1")
 
 
 # ------------------------------------------------------------------------------- the CLI on an app session

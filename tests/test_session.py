@@ -16,7 +16,6 @@ from smallfs import read_only, small_fs
 
 from geoloc.errors import InputError
 from geoloc.session import (
-    ESTIMATE_REPORT_COLUMNS,
     MIGRATIONS,
     SCHEMA_VERSION,
     Session,
@@ -27,9 +26,9 @@ from geoloc.session import (
     open_session,
     read_config,
     recording_path,
-    session_estimates,
     write_config,
 )
+from geoloc.workflow import ESTIMATE_REPORT_COLUMNS, session_estimates
 
 
 def est(lat=63.43, lon=10.39, sigma=0.1):

@@ -1,0 +1,754 @@
+"""The session workflow: one place for every rule of an annotation session, used by the app and by the CLI.
+
+    flow = open_workflow("sessions/demo")            # or SessionWorkflow(session_dir, recording, session, settings)
+    r = flow.add_click("Ada", "C3_tricam120", frame=120, u=812.4, v=655.0)  # locate, store, fuse (or refuse)
+    flow.update_object("Ada", r.change.object_id, sign_code="362")
+    flow.review_object("Rita", r.change.object_id, "confirm")
+    flow.write_report(out_dir, analyst="Rita")       # the NVDB correction report, exactly as the app's download
+
+No UI here. The app (`annotator/`) keeps each browser tab's camera, frame and selection and turns widget events into
+these calls; the CLI (`geoloc report --session`, `geoloc export-estimates --session`) opens the same workflow. What
+lives here, in data-path order:
+
+1. settings: `mode` (`geoloc.vocab.MODES`) and GNSS `latency_ms`, stored in session.json; changing them recomputes
+   every stored click's estimate from its stored pixel (`recompute`, keyed by `estimates_key`);
+2. a click -> `geoloc.locate.locate_arrays` -> refused with a reason (`REFUSALS`) or stored as an observation with
+   its estimate record (`estimate_record`) -> the object's fused position (`geoloc.locate.fuse`) -> compared with the
+   nearest CPOS truth of its kind (`geoloc.evaluate.nearest_truth`);
+3. edits, deletes, undo/redo, review actions and comments, each committed by `geoloc.session.Session` before the
+   call returns; a confirmed object whose observations or fields change goes back to "needs review";
+4. NVDB: the recording's cache loaded once and joined once (`geoloc.matching.sign_points`), matched with the
+   estimates (`nvdb_matches`), the seen-mask of the drive (`seen_mask`);
+5. outputs: `estimates_frame` (the fused table every export starts from) and `write_report` (the one NVDB report
+   pipeline, `nvdb_report`).
+
+Thread-safe: every change holds `lock`; listeners (`listeners`, called as fn(change, text)) hear of every change.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import threading
+import time
+from collections.abc import Callable, Iterable
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geoloc import geodesy
+from geoloc import status as st
+from geoloc.errors import InputError
+from geoloc.evaluate import nearest_truth
+from geoloc.locate import locate_arrays
+from geoloc.session import (
+    ESTIMATE_FIELDS,
+    Change,
+    Session,
+    StoreError,
+    open_session,
+    read_config,
+    recording_path,
+    sqlite_path,
+    write_config,
+)
+from geoloc.vocab import (
+    ACTION_LABELS,
+    KINDS,
+    MATCH_RADIUS_M,
+    MATCH_THRESHOLD_M,
+    MAX_LATENCY_MS,
+    MODES,
+    SEEN_RANGE_M,
+    STATUS_LABELS,
+    TRUTH_MATCH_M,
+)
+
+REFUSALS = {
+    st.OUTSIDE_IMAGE: "Not stored: the click is outside the image.",
+    st.OUTSIDE_FIELD: "Not stored: that pixel is outside the camera model's valid field of view.",
+    st.ABOVE_HORIZON: "Not stored: that point is above the horizon (its ray meets no ground within 500 m). "
+                      "Click where the pole meets the ground.",
+    st.NO_POSE: "Not stored: there is no GNSS position at this frame's time.",
+    st.CAR_MASK: "Not stored: that is the car's bonnet (the rig's car-mask). Click on the road.",
+    st.BEHIND_CAMERA: "Not stored: that point is behind the camera.",
+}
+PLOT_FILES = ("error_vs_distance.png", "error_vs_speed.png")  # what a report carries when the drive has truth
+FUSED_COLUMNS = ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status", "sigma_major_m",
+                 "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en", "cov_nn", "mean_range_m"]
+ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
+                           "review_status", "analyst", "reviewed_by"]
+
+
+# --------------------------------------------------------------------------------------------- records
+
+
+@dataclass
+class ClickResult:
+    ok: bool
+    message: str
+    change: Change | None = None
+    label: str = ""
+    u: float = float("nan")
+    v: float = float("nan")
+    seconds: float = 0.0  # how long locating, storing and fusing took
+
+
+@dataclass
+class Fused:
+    object_id: int
+    lat: float
+    lon: float
+    sigma_m: float
+    n_obs: int
+    cov: tuple[float, float, float]
+    status: str
+    error_m: float = float("nan")  # against the nearest CPOS truth object of the same kind
+    truth_id: str = ""
+    e_utm33: float = float("nan")
+    n_utm33: float = float("nan")
+
+
+def estimate_record(loc, k: int = 0) -> dict:
+    """The stored estimate of element `k` of a `geoloc.locate.locate_arrays` result (`ESTIMATE_FIELDS`; NaN where
+    the click has no position)."""
+    rec = {"status": st.NAMES[int(loc.status[k])]}
+    for name in ESTIMATE_FIELDS[1:]:
+        rec[name] = float(getattr(loc, name)[k])
+    return rec
+
+
+def estimates_key(rig_path, track_path, mode: str, latency_ms: float) -> str:
+    """What observation estimates depend on besides their pixels: the calibration, the track and the settings."""
+    h = hashlib.sha256()
+    for p in (rig_path, track_path):
+        try:
+            h.update(Path(p).read_bytes())
+        except OSError:
+            h.update(b"-")
+    h.update(f"{mode}|{float(latency_ms):.6f}|v1".encode())
+    return h.hexdigest()[:32]
+
+
+def locate_observations(rig, track, df: pd.DataFrame, mode: str, latency_ms: float) -> dict:
+    """`ESTIMATE_FIELDS` arrays for stored clicks (columns camera, t_us, u, v), through `geoloc.locate`."""
+    n = len(df)
+    out = {k: np.full(n, np.nan) for k in ESTIMATE_FIELDS[1:]}
+    status = np.full(n, "unknown_camera", dtype=object)
+    cams = df["camera"].astype(str).to_numpy()
+    known = np.isin(cams, list(rig.cameras))
+    if known.any():
+        loc = locate_arrays(rig, track, cams[known], df["t_us"].to_numpy(np.int64)[known],
+                            df[["u", "v"]].to_numpy(float)[known], mode, latency_ms)
+        status[known] = st.names(loc.status)
+        for k in out:
+            out[k][known] = getattr(loc, k)
+    out["status"] = status
+    return out
+
+
+def fuse_objects(session: Session, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
+    """`geoloc.locate.fuse` of the live `ok` observations, per object (objects without any get no row)."""
+    from geoloc.locate import fuse
+
+    obs = session.observations_frame(object_ids)
+    obs = obs[obs["status"] == "ok"]
+    if obs.empty:
+        return pd.DataFrame(columns=FUSED_COLUMNS)
+    return fuse(obs.reset_index(drop=True))
+
+
+def session_estimates(session) -> pd.DataFrame:
+    """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
+    reviewed_at, fuse_status). `session` is a Session, a session folder or a session.sqlite path (opened
+    read-only). Objects without a usable observation keep NaN positions and n_obs 0."""
+    own = not isinstance(session, Session)
+    s = open_session(session, readonly=True) if own else session
+    try:
+        objs = s.live_objects()
+        fused = fuse_objects(s).set_index("object_id") if objs else pd.DataFrame()
+        rows = []
+        for o in sorted(objs, key=lambda o: o.id):
+            f = fused.loc[o.id] if o.id in fused.index else None
+
+            def g(k, f=f):
+                return float(f[k]) if f is not None and pd.notna(f[k]) else float("nan")
+
+            rows.append({
+                "object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "e_utm33": g("e_utm33"),
+                "n_utm33": g("n_utm33"), "lat": g("lat"), "lon": g("lon"), "sigma_m": g("sigma_m"),
+                "n_obs": int(f["n_obs"]) if f is not None else 0, "review_status": o.review_status,
+                "analyst": o.created_by, "reviewed_by": o.reviewed_by, "note": o.note,
+                "review_reason": o.review_reason, "reviewed_at": o.reviewed_at,
+                "fuse_status": str(f["status"]) if f is not None else "no_observations",
+            })
+        cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status"]
+        return pd.DataFrame(rows, columns=cols)
+    finally:
+        if own:
+            s.close()
+
+
+# --------------------------------------------------------------------------------------------- recording data
+
+
+def load_truth(recording) -> pd.DataFrame | None:
+    """The recording's CPOS truth with WGS84 positions: `object_id, kind, lat, lon` (None without truth)."""
+    t = recording.truth
+    if t is None or len(t) == 0:
+        return None
+    lat, lon = geodesy.latlon_from_utm33(t["e_utm33"].to_numpy(float), t["n_utm33"].to_numpy(float))
+    return pd.DataFrame({"object_id": t["object_id"].astype(str).to_numpy(), "kind": t["kind"].astype(str),
+                         "lat": lat, "lon": lon})
+
+
+@dataclass
+class NvdbData:
+    """A recording's NVDB cache, read once: the parsed rows (`signs`, points and plates), one row per sign point
+    with its plates' codes (`points`, `geoloc.matching.sign_points`), `query.json`, and why it is missing."""
+
+    signs: pd.DataFrame | None = None
+    points: pd.DataFrame | None = None
+    query: dict | None = None
+    problem: str = ""
+
+    @property
+    def available(self) -> bool:
+        return self.signs is not None and self.points is not None
+
+    def overlay(self) -> pd.DataFrame | None:
+        """The sign points for drawing: `nvdb_id, lat, lon, code` (plate codes joined by " + "), `own_geometry`."""
+        p = self.points
+        if p is None or len(p) == 0:
+            return None
+        lat, lon = geodesy.latlon_from_utm33(p["e_utm33"].to_numpy(float), p["n_utm33"].to_numpy(float))
+        ok = np.isfinite(lat) & np.isfinite(lon)
+        own = p["egengeometri"].astype(object).where(p["egengeometri"].notna(), True).astype(bool).to_numpy()
+        code = p["sign_codes"].fillna("").astype(str).str.replace(";", " + ").to_numpy()
+        return pd.DataFrame({"nvdb_id": p["nvdb_id"].to_numpy()[ok], "lat": lat[ok], "lon": lon[ok],
+                             "code": code[ok], "own_geometry": own[ok]})
+
+
+def load_nvdb(nvdb_dir) -> NvdbData:
+    """`NvdbData` of a `geoloc nvdb fetch` folder (with `problem` set when there is none or it cannot be read)."""
+    if nvdb_dir is None:
+        return NvdbData(problem="the recording has no NVDB cache (nvdb/): run `geoloc nvdb fetch` for it")
+    from geoloc.matching import sign_points
+    from geoloc.nvdb import load_cache
+
+    try:
+        signs, query = load_cache(nvdb_dir)
+        return NvdbData(signs, sign_points(signs), query)
+    except (InputError, OSError, ValueError, KeyError) as exc:
+        return NvdbData(problem=f"NVDB signs not available: {exc}")
+
+
+def capture_date(track) -> str | None:
+    """The drive's date (UTC, ISO) from the track's first time, when that is a plausible epoch time."""
+    try:
+        d = _dt.datetime.fromtimestamp(int(track.t_us[0]) / 1e6, _dt.UTC).date()
+    except (OverflowError, OSError, ValueError, IndexError):
+        return None
+    return d.isoformat() if 2000 <= d.year <= 2100 else None
+
+
+def seen_mask(rig, track, cameras, signs: pd.DataFrame, max_range_m: float = SEEN_RANGE_M) -> np.ndarray:
+    """Which rows of the parsed NVDB table a camera had in view during the drive (`geoloc.project`)."""
+    from geoloc.project import seen_by_cameras
+
+    return seen_by_cameras(rig, track, signs["e_utm33"].to_numpy(float), signs["n_utm33"].to_numpy(float),
+                           cameras=list(cameras), max_range_m=max_range_m)
+
+
+def signs_only(estimates: pd.DataFrame, progress: Callable[[str], None] | None = None) -> pd.DataFrame:
+    """The rows of kind `sign` (a table without `kind` is all signs): only signs are matched with NVDB."""
+    if "kind" not in estimates.columns:
+        return estimates
+    kinds = estimates["kind"].astype(str).str.strip().str.lower()
+    n_other = int((kinds != "sign").sum())
+    if n_other and progress:
+        progress(f"report: {n_other} objects that are not signs (e.g. control markers) left out of matching")
+    return estimates[kinds == "sign"]
+
+
+def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: str, analyst: str, *,
+                seen: np.ndarray | None = None, capture_date: str | None = None, include_unreviewed: bool = False,
+                skriv: bool = False, radius_m: float = MATCH_RADIUS_M, threshold_m: float = MATCH_THRESHOLD_M,
+                plots: dict[str, bytes] | None = None) -> dict:
+    """THE report pipeline (the app's download and `geoloc report` both end here): signs only, matched with the
+    NVDB sign points, written by `geoloc.report.write_report` into `out_dir`, plus the error plots `plots`
+    ({file name: PNG bytes}). Returns the summary (`plots` lists the plot files written)."""
+    from geoloc.io import atomic_write_bytes
+    from geoloc.report import write_report
+
+    if not nvdb.available:
+        raise InputError(nvdb.problem or "no NVDB cache", "NVDB")
+    summary = write_report(signs_only(estimates), nvdb.signs, out_dir, session_name, analyst,
+                           include_unreviewed=include_unreviewed, seen_mask=seen, skriv=skriv,
+                           capture_date=capture_date, radius_m=radius_m, threshold_m=threshold_m,
+                           read_time=(nvdb.query or {}).get("fetched_at"))
+    written = []
+    for name in PLOT_FILES:
+        if plots and name in plots:
+            atomic_write_bytes(Path(out_dir) / name, plots[name])
+            written.append(name)
+    summary["plots"] = written
+    return summary
+
+
+# --------------------------------------------------------------------------------------------- the workflow
+
+
+class SessionWorkflow:
+    """One open session over its recording (see the module docstring)."""
+
+    def __init__(self, session_dir, recording, session: Session, settings: dict, default_analyst: str = ""):
+        self.session_dir = Path(session_dir)
+        self.recording = recording
+        self.session = session
+        self.settings = dict(settings)
+        self.default_analyst = default_analyst
+        self.rig = recording.rig
+        self.track = recording.track
+        self.cameras = dict(recording.cameras)
+        self.lock = threading.RLock()
+        self.fused: dict[int, Fused] = {}
+        self.listeners: list[Callable] = []
+        self.version = 0
+        self.messages: list[str] = []  # problems worth showing everyone (recording warnings, NVDB)
+        self.truth = load_truth(recording)
+        self.nvdb_data = load_nvdb(recording.nvdb_dir)
+        if recording.nvdb_dir is not None and not self.nvdb_data.available:
+            self.messages.append(self.nvdb_data.problem)
+        self.nvdb = self.nvdb_data.overlay()  # sign points to draw (None without NVDB)
+        self._seen: np.ndarray | None = None
+        self._seen_lock = threading.Lock()
+        self._matches: tuple[tuple, pd.DataFrame] | None = None
+        self.ensure_estimates("system")
+        self.refresh_fused()
+
+    # -- settings and estimates -----------------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        return self.settings["mode"]
+
+    @property
+    def latency_ms(self) -> float:
+        return float(self.settings["latency_ms"])
+
+    @property
+    def session_name(self) -> str:
+        return self.session_dir.resolve().name or "session"
+
+    def _key(self) -> str:
+        p = Path(self.recording.path)
+        return estimates_key(p / "rig.json", p / "track.csv", self.mode, self.latency_ms)
+
+    def ensure_estimates(self, analyst: str, reason: str = "calibration, track or settings changed") -> bool:
+        """Recompute every stored click's estimate when what they depend on changed (pixels stay as stored)."""
+        def fn(df):
+            return locate_observations(self.rig, self.track, df, self.mode, self.latency_ms)
+
+        if self.session.readonly:  # a report or an export from the CLI: never write, but say so
+            if self.session.meta("estimates_key") != self._key():
+                self.messages.append("the stored estimates were computed with other settings, calibration or "
+                                     "track: open the session in the app once to recompute them")
+            return False
+        return self.session.recompute(analyst, fn, self._key(), reason) is not None
+
+    def apply_settings(self, analyst: str, mode: str, latency_ms: float) -> str:
+        if mode not in MODES:
+            raise InputError(f"mode must be one of {', '.join(MODES)}")
+        latency_ms = float(latency_ms)
+        if not np.isfinite(latency_ms) or abs(latency_ms) > MAX_LATENCY_MS:
+            raise InputError(f"latency must be a number of milliseconds between -{MAX_LATENCY_MS:g} and "
+                             f"{MAX_LATENCY_MS:g}")
+        with self.writing():
+            old = dict(self.settings)
+            new = {"mode": mode, "latency_ms": latency_ms}
+            if old == new:
+                return "Settings unchanged."
+            write_config(self.session_dir, self.recording.path, new)
+            self.settings = new
+            try:
+                self.session.log_settings(analyst, old, new)
+                t0 = time.perf_counter()
+                self.ensure_estimates(analyst, reason=f"settings changed by {analyst}")
+            except StoreError:  # back to what the estimates in the store were computed with
+                self.settings = old
+                try:
+                    write_config(self.session_dir, self.recording.path, old)
+                except StoreError:
+                    pass
+                raise
+            self.refresh_fused()
+            dt = time.perf_counter() - t0
+        msg = (f"Settings saved ({mode}, latency {latency_ms:g} ms); {len(self.session.observations)} estimates "
+               f"recomputed from the stored pixels in {dt * 1000:.0f} ms.")
+        self._notify(None, f"{analyst} changed the settings: estimates recomputed")
+        return msg
+
+    # -- fused estimates ----------------------------------------------------------------------------------------
+    def refresh_fused(self, object_ids=None) -> None:
+        with self.lock:
+            ids = None if object_ids is None else [int(i) for i in object_ids]
+            df = fuse_objects(self.session, ids)
+            if ids is None:
+                self.fused = {}
+            else:
+                for i in ids:
+                    self.fused.pop(i, None)
+            df = df[df["n_obs"] > 0]
+            if len(df) == 0:
+                return
+            kinds = [self.session.objects[int(i)].kind for i in df["object_id"]]
+            errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
+                                       TRUTH_MATCH_M)
+            col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
+                                                  "cov_nn", "status", "e_utm33", "n_utm33")}
+            for k in range(len(df)):
+                oid = int(col["object_id"][k])
+                self.fused[oid] = Fused(
+                    oid, float(col["lat"][k]), float(col["lon"][k]), float(col["sigma_m"][k]), int(col["n_obs"][k]),
+                    (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
+                    str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
+                    float(col["n_utm33"][k]))
+
+    # -- failed writes -----------------------------------------------------------------------------------------
+    @contextmanager
+    def writing(self):
+        """Hold the write lock around a change; when the store refuses it (disk full, read-only, I/O), the
+        session has already reloaded its mirror from the file: rebuild the fused estimates from it and tell
+        everyone, so no view shows what is not on disk, then raise the `StoreError` for the caller to show."""
+        try:
+            with self.lock:
+                yield
+        except StoreError as exc:
+            self.resync(exc)
+            raise
+
+    def resync(self, problem: StoreError | None = None) -> None:
+        with self.lock:
+            self.refresh_fused()
+        self._notify(None, f"NOT SAVED: {problem}" if problem else "reloaded from the store")
+
+    @property
+    def write_problem(self) -> StoreError | None:
+        """The last write's failure, until a write succeeds again (the status line keeps saying so)."""
+        return getattr(self.session, "write_problem", None)
+
+    # -- notifications ----------------------------------------------------------------------------------------
+    def _notify(self, change: Change | None, text: str) -> None:
+        self.version += 1
+        for fn in list(self.listeners):
+            try:
+                fn(change, text)
+            except Exception as exc:  # a broken listener must not break the write path
+                print(f"geoloc: listener failed: {exc}")
+
+    def _after(self, change: Change, text: str) -> None:
+        if change.objects:
+            with self.writing():
+                self._reopen_changed(change)
+                self.refresh_fused(change.objects)
+        self._notify(change, text)
+
+    def _reopen_changed(self, change: Change, analyst: str | None = None) -> None:
+        """A confirmed object whose observations or fields changed goes back to "needs review" (a review action of
+        its own, with a comment saying why): what the reviewer confirmed is no longer what is stored."""
+        for oid in sorted(change.objects):
+            o = self.session.objects.get(oid)
+            if o is None or o.deleted or o.review_status != "confirmed":
+                continue
+            who = analyst
+            if who is None and change.audit_ids:
+                who = self.session.audit_analyst(change.audit_ids[0])
+            with self.lock:
+                self.session.review(who or "system", oid, "reopen",
+                                    comment=f"changed by {who or 'system'} after it was confirmed: review it again")
+
+    # -- frames ------------------------------------------------------------------------------------------------
+    def frame_t_us(self, camera: str, frame: int) -> int:
+        return int(self.cameras[camera].t_us[frame])
+
+    def frame_info(self, camera: str, frame: int) -> dict:
+        src = self.cameras[camera]
+        t = int(src.t_us[frame])
+        pose = self.track.pose_at(np.array([t]), self.latency_ms)
+        speed = float(pose.speed_mps[0]) if pose.status[0] == st.OK else float("nan")
+        t0 = min(int(s.t_us[0]) for s in self.cameras.values())
+        return {"frame": frame, "n_frames": src.n_frames, "t_us": t, "t_rel_s": (t - t0) * 1e-6,
+                "speed_mps": speed, "readable": frame not in src.unreadable}
+
+    def frame_at_time(self, camera: str, t_us: int) -> int:
+        return int(self.cameras[camera].frame_at_time(int(t_us)))
+
+    def step_frames(self, camera: str, frame: int, seconds: float) -> int:
+        """The frame nearest `seconds` after frame `frame` (clamped to the recording)."""
+        src = self.cameras[camera]
+        return int(src.frame_at_time(int(src.t_us[frame]) + int(seconds * 1e6)))
+
+    # -- clicks and edits ----------------------------------------------------------------------------------------
+    @staticmethod
+    def _need_analyst(analyst: str) -> None:
+        if not analyst:
+            raise InputError("enter your name first")
+
+    def add_click(self, analyst: str, camera: str, frame: int, u: float, v: float, object_id: int | None = None,
+                  new_object: dict | None = None) -> ClickResult:
+        """A click at DriveWorks pixel (u, v) of `camera`'s frame `frame`: located, then stored as an observation of
+        `object_id` (a live object) or of a new object with the fields `new_object` (kind, sign_code, note), and
+        fused; or refused with the reason, stored nowhere."""
+        t0 = time.perf_counter()
+        if not analyst:
+            return ClickResult(False, "Not stored: enter your name first (Analyst, top of the panel).")
+        cam = self.rig.camera(camera)
+        if frame in self.cameras[camera].unreadable:
+            return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
+        w, h = cam.model.width, cam.model.height
+        if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+            return ClickResult(False, REFUSALS[st.OUTSIDE_IMAGE], u=u, v=v)
+        t_us = self.frame_t_us(camera, frame)
+        loc = locate_arrays(self.rig, self.track, camera, np.array([t_us]), np.array([[u, v]]), self.mode,
+                            self.latency_ms)
+        code = int(loc.status[0])
+        if code != st.OK:
+            return ClickResult(False, REFUSALS.get(code, f"Not stored: {st.NAMES[code]}"), u=u, v=v)
+        est = estimate_record(loc)
+        if object_id is not None and (object_id not in self.session.objects or self.session.objects[object_id].deleted):
+            object_id = None
+        fields = None
+        if object_id is None:
+            fields = {"kind": "sign", "sign_code": "", "note": "", **(new_object or {})}
+        with self.writing():
+            change = self.session.add_observation(analyst, object_id, camera, frame, t_us, u, v, est, fields)
+            if fields is None:
+                self._reopen_changed(change, analyst)
+            self.refresh_fused(change.objects)
+        label = f"{est['distance_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
+        f = self.fused.get(change.object_id)
+        fused_txt = f"; #{change.object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else ""
+        msg = (f"Saved: {'new object ' if fields else ''}#{change.object_id} observation at "
+               f"({u:.1f}, {v:.1f}) px: {label}{fused_txt}.")
+        seconds = time.perf_counter() - t0
+        self._notify(change, f"{analyst} clicked #{change.object_id}")
+        return ClickResult(True, msg, change, label, u, v, seconds)
+
+    @staticmethod
+    def check_object_fields(fields: dict) -> dict:
+        if "kind" in fields and fields["kind"] not in KINDS:
+            raise InputError(f"kind must be one of {', '.join(KINDS)}")
+        return {k: ("" if v is None else str(v)) for k, v in fields.items()}
+
+    def update_object(self, analyst: str, object_id: int, **fields) -> Change | None:
+        """Edit an object's kind / sign_code / note; None when nothing changed."""
+        fields = self.check_object_fields(fields)
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.update_object(analyst, object_id, **fields)
+        if not ch.audit_ids:
+            return None
+        self._after(ch, f"{analyst} edited #{object_id}")
+        return ch
+
+    def remove_observation(self, analyst: str, observation_id: int) -> Change:
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.delete_observation(analyst, observation_id)
+        self._after(ch, f"{analyst} deleted an observation")
+        return ch
+
+    def remove_object(self, analyst: str, object_id: int) -> Change:
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.delete_object(analyst, object_id)
+        self._after(ch, f"{analyst} deleted #{object_id}")
+        return ch
+
+    def undo_last(self, analyst: str, redo: bool = False) -> Change:
+        """Undo (or redo) the analyst's last change; raises `geoloc.session.UndoError` when there is none."""
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.redo(analyst) if redo else self.session.undo(analyst)
+        self._after(ch, f"{analyst} {'redid' if redo else 'undid'} a change")
+        return ch
+
+    # -- review ------------------------------------------------------------------------------------------------
+    def review_object(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
+        """A review action (`geoloc.review`: submit, confirm, reject, send_back, reopen) on an object, saved."""
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.review(analyst, object_id, action, reason=reason, comment=comment)
+            self.refresh_fused(ch.objects)
+        self._notify(ch, f"{analyst}: {action} #{object_id}")
+        o = self.session.objects[int(object_id)]
+        return f"Saved: #{object_id} {ACTION_LABELS[action]} → {STATUS_LABELS[o.review_status]}."
+
+    def add_comment(self, analyst: str, object_id: int, text: str) -> str:
+        self._need_analyst(analyst)
+        with self.writing():
+            ch = self.session.add_comment(analyst, object_id, text)
+        self._notify(ch, f"{analyst} commented on #{object_id}")
+        return f"Saved: comment on #{object_id}."
+
+    # -- queries ------------------------------------------------------------------------------------------------
+    def best_frame(self, object_id: int) -> tuple[str, int] | None:
+        """(camera, frame) of the object's most precise observation (smallest sigma), if any."""
+        obs = [o for o in self.session.observations_of(object_id) if o.status == "ok" and o.camera in self.cameras]
+        if not obs:
+            return None
+        best = min(obs, key=lambda o: (o.sigma_m if np.isfinite(o.sigma_m) else 1e9))
+        return best.camera, best.frame
+
+    def object_rows(self) -> list[dict]:
+        """One dict per live object, newest first: id, kind, code, note, n_obs, sigma, error vs truth, by."""
+        out = []
+        for o in sorted(self.session.live_objects(), key=lambda o: -o.id):
+            f = self.fused.get(o.id)
+            out.append({"id": o.id, "kind": o.kind, "code": o.sign_code, "note": o.note,
+                        "n_obs": f.n_obs if f else 0, "sigma_m": f.sigma_m if f else float("nan"),
+                        "error_m": f.error_m if f else float("nan"), "truth_id": f.truth_id if f else "",
+                        "by": o.created_by, "review": o.review_status})
+        return out
+
+    def fused_frame(self) -> pd.DataFrame:
+        """`object_id, error_m, truth_id` of every fused object (what the error analysis needs of them)."""
+        with self.lock:
+            fused = list(self.fused.values())
+        return pd.DataFrame({"object_id": [f.object_id for f in fused], "error_m": [f.error_m for f in fused],
+                             "truth_id": [f.truth_id for f in fused]}, columns=["object_id", "error_m", "truth_id"])
+
+    def analysis_pngs(self) -> dict[str, bytes]:
+        """The error-analysis PNGs of the session as it is now (also what the report carries)."""
+        from geoloc.analysis import analysis_pngs
+
+        with self.lock:
+            obs = self.session.observations_frame()
+        return analysis_pngs(obs, self.fused_frame(), self.truth, self.track, self.latency_ms)
+
+    def live_estimates(self) -> pd.DataFrame:
+        """One row per live object with a fused position, in memory (the map's estimates): object fields, fused
+        position and 1-sigma, review status, error against truth."""
+        cols = ["object_id", "kind", "sign_code", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs",
+                "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by"]
+        with self.lock:
+            fused = list(self.fused.values())
+            objs = {o.id: o for o in self.session.live_objects()}
+        rows = []
+        for f in fused:
+            o = objs.get(f.object_id)
+            if o is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
+                continue
+            rows.append({"object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "lat": f.lat, "lon": f.lon,
+                         "e_utm33": f.e_utm33, "n_utm33": f.n_utm33, "sigma_m": f.sigma_m, "n_obs": f.n_obs,
+                         "review_status": o.review_status, "error_m": f.error_m, "truth_id": f.truth_id,
+                         "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by})
+        df = pd.DataFrame(rows, columns=cols)
+        return df.sort_values("object_id", kind="stable").reset_index(drop=True)
+
+    def state_key(self) -> tuple:
+        """Changes whenever anything the estimates, the matches or the map show may have changed."""
+        return (self.version, self.session.version, self.mode, self.latency_ms)
+
+    def nvdb_matches(self, estimates: pd.DataFrame | None = None) -> pd.DataFrame:
+        """`geoloc.matching.match_estimates` of the signs not rejected against the NVDB sign points, with the
+        report's radius and threshold: the `matched` and `missing_in_nvdb` rows (cached per `state_key`)."""
+        from geoloc.matching import match_estimates
+
+        key = self.state_key()
+        cached = self._matches
+        if estimates is None and cached is not None and cached[0] == key:
+            return cached[1]
+        est = self.live_estimates() if estimates is None else estimates
+        empty = pd.DataFrame(columns=["outcome", "object_id", "offset_m"])
+        m = empty
+        if self.nvdb_data.available and len(est):
+            use = est[(est["kind"] == "sign") & (est["review_status"] != "rejected")]
+            if len(use):
+                use = use[["object_id", "e_utm33", "n_utm33", "sigma_m", "n_obs", "sign_code"]]
+                m = match_estimates(use, self.nvdb_data.points, radius_m=MATCH_RADIUS_M,
+                                    threshold_m=MATCH_THRESHOLD_M)
+                m = m[m["outcome"].isin(["matched", "missing_in_nvdb"])].reset_index(drop=True)
+        if estimates is None:
+            self._matches = (key, m)
+        return m
+
+    def nvdb_offsets(self, matches: pd.DataFrame | None = None) -> dict[int, float]:
+        """object_id -> metres to its matched NVDB sign (objects without a match are absent)."""
+        m = self.nvdb_matches() if matches is None else matches
+        if not len(m):
+            return {}
+        m = m[m["outcome"] == "matched"]
+        return {int(o): float(x) for o, x in zip(m["object_id"], m["offset_m"], strict=True)}
+
+    def estimates_frame(self) -> pd.DataFrame:
+        """`session_estimates` of the committed store, with `error_m`, `truth_id` and `nvdb_offset_m`: what every
+        export of the estimates starts from."""
+        df = session_estimates(self.session.path)
+        with self.lock:
+            fused = dict(self.fused)
+        df["error_m"] = [fused[o].error_m if o in fused else np.nan for o in df["object_id"]]
+        df["truth_id"] = [fused[o].truth_id if o in fused else "" for o in df["object_id"]]
+        offsets = self.nvdb_offsets()
+        df["nvdb_offset_m"] = [offsets.get(int(o), np.nan) for o in df["object_id"]]
+        return df
+
+    # -- the NVDB report --------------------------------------------------------------------------------------
+    def seen_mask(self) -> np.ndarray | None:
+        """Which NVDB rows a camera had in view during the drive (computed once, thread-safe)."""
+        with self._seen_lock:
+            if self._seen is None and self.nvdb_data.available:
+                self._seen = seen_mask(self.rig, self.track, self.cameras, self.nvdb_data.signs)
+            return self._seen
+
+    def write_report(self, out_dir, analyst: str, session_name: str | None = None, *,
+                     capture_date_iso: str | None = None, include_unreviewed: bool = False, skriv: bool = False,
+                     radius_m: float = MATCH_RADIUS_M, threshold_m: float = MATCH_THRESHOLD_M,
+                     progress: Callable[[str], None] | None = None) -> dict:
+        """The NVDB correction report of the committed session into `out_dir` (`nvdb_report`): the capture date
+        from the track unless given, the camera view checked along the drive, the error plots when there is truth,
+        and an `export.report` entry in the audit log."""
+        self._need_analyst(analyst)
+        summary = nvdb_report(session_estimates(self.session.path), self.nvdb_data, out_dir,
+                              session_name or self.session_name, analyst, seen=self.seen_mask(),
+                              capture_date=capture_date_iso or capture_date(self.track),
+                              include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,
+                              threshold_m=threshold_m, plots=self.analysis_pngs() if self.truth is not None else None)
+        self.log_export(analyst, "export.report", {
+            k: summary.get(k) for k in ("matched", "to_correct", "corrections_written", "missing_in_nvdb",
+                                        "not_seen", "plots")})
+        if progress:
+            progress(report_line(summary, out_dir))
+        return summary
+
+    def log_export(self, analyst: str, what: str, detail: dict) -> None:
+        if analyst and not self.session.readonly:
+            with self.lock:
+                self.session.log_event(analyst, what, detail)
+
+
+def report_line(summary: dict, out_dir) -> str:
+    """One line saying what a report holds."""
+    lo = summary["left_out"]
+    return (f"report: {summary['matched']} matched, {summary['to_correct']} to correct, "
+            f"{summary['corrections_written']} features in nvdb_corrections.geojson "
+            f"({lo['not_confirmed']} left out as not confirmed, {lo['version_unknown']} for unknown version), "
+            f"{summary['missing_in_nvdb']} missing in NVDB, {summary['not_seen']} not seen"
+            + ("" if summary["view_checked"] else " (camera view not checked: give --recording)")
+            + f"; wrote {out_dir}")
+
+
+def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "") -> SessionWorkflow:
+    """The workflow of an existing session folder (its recording from session.json), for the CLI."""
+    from geoloc.recording import open_recording
+
+    session_dir = Path(session_dir)
+    cfg = read_config(session_dir)
+    if cfg is None:
+        raise InputError("not an annotator session (no session.json)", str(session_dir))
+    rec = open_recording(recording_path(session_dir, cfg), cache="off")
+    session = Session(sqlite_path(session_dir), readonly=readonly)
+    return SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]), default_analyst)
