@@ -1,7 +1,7 @@
 """The Analysis tab of one browser tab: error plots against CPOS truth, the spread of repeated observations, and
 the GNSS latency estimated from the clicks with a button to apply it to the session.
 
-Thin: the numbers and images come from `geoloc.analysis` (which uses `geoloc.plots` and `geoloc.latency`); the
+Thin: the numbers and images come from the workflow (`SessionWorkflow.error_analysis`, `estimate_latency`); the
 latency is applied through `ClientSession.apply_settings`, which stores it in the session (session.json and the
 audit log) and recomputes every estimate from the stored pixels (the pixels never change). Plots are computed
 on demand ("Refresh"), not on every click.
@@ -14,11 +14,9 @@ import time
 
 import cv2
 import numpy as np
-import pandas as pd
 
 from annotator.events import from_client
 from annotator.text import md
-from geoloc.analysis import analysis_pngs, error_summary, error_tables, session_latency, spread_table
 
 PLOTS = {"error vs distance": "error_vs_distance.png", "error vs speed": "error_vs_speed.png",
          "spread of repeated observations": "spread.png"}
@@ -27,20 +25,6 @@ PLOTS = {"error vs distance": "error_vs_distance.png", "error vs speed": "error_
 def png_to_rgb(png: bytes) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def fused_frame(ws) -> pd.DataFrame:
-    with ws.lock:
-        fused = list(ws.fused.values())
-    return pd.DataFrame({"object_id": [f.object_id for f in fused], "error_m": [f.error_m for f in fused],
-                         "truth_id": [f.truth_id for f in fused]}, columns=["object_id", "error_m", "truth_id"])
-
-
-def session_pngs(ws) -> dict[str, bytes]:
-    """The analysis PNGs of the session as it is now (also what the report zip carries)."""
-    with ws.lock:
-        obs = ws.session.observations_frame()
-    return analysis_pngs(obs, fused_frame(ws), ws.truth, ws.track, ws.latency_ms)
 
 
 class AnalysisPanel:
@@ -81,19 +65,15 @@ class AnalysisPanel:
     def refresh_plots(self) -> None:
         ws = self.ws
         t0 = time.perf_counter()
-        with ws.lock:
-            obs = ws.session.observations_frame()
-        fused = fused_frame(ws)
-        self.pngs = analysis_pngs(obs, fused, ws.truth, ws.track, ws.latency_ms)
+        result = ws.error_analysis()
+        self.pngs = result["pngs"]
         lines = []
-        if ws.truth is not None:
-            per_obs, per_obj = error_tables(obs, fused, ws.truth, ws.track, ws.latency_ms)
-            for label, err in (("per observation", per_obs["error_m"]), ("fused objects", per_obj["error_m"])):
-                s = error_summary(err)
+        if result["errors"] is not None:
+            for label, s in result["errors"].items():
                 lines.append(f"- Error {label}: n = **{s['n']}**" + (
                     f", median **{s['median']:.2f} m**, p95 **{s['p95']:.2f} m**, max {s['max']:.2f} m"
                     if s["n"] else " (no object matched to CPOS truth yet)"))
-        sp = spread_table(obs)
+        sp = result["spread"]
         if len(sp):
             worst = sp.sort_values("rms_m").iloc[-1]
             lines.append(f"- Spread of repeated observations: {len(sp)} objects observed 2+ times, median RMS "
@@ -125,10 +105,8 @@ class AnalysisPanel:
         def run():
             try:
                 ws = self.ws
-                with ws.lock:
-                    obs = ws.session.observations_frame()
                 t0 = time.perf_counter()
-                est = session_latency(ws.rig, ws.track, obs)
+                est = ws.estimate_latency()
                 self.latency = est
                 dt = time.perf_counter() - t0
                 if est.observable:

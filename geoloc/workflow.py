@@ -629,6 +629,31 @@ class SessionWorkflow:
             obs = self.session.observations_frame()
         return analysis_pngs(obs, self.fused_frame(), self.truth, self.track, self.latency_ms)
 
+    def error_analysis(self) -> dict:
+        """The session's error analysis as it is now: `pngs` (as `analysis_pngs`), `errors` ({"per observation":
+        summary, "fused objects": summary} of `geoloc.analysis.error_summary`, None without truth) and `spread`
+        (`geoloc.analysis.spread_table`: objects observed twice or more)."""
+        from geoloc.analysis import analysis_pngs, error_summary, error_tables, spread_table
+
+        with self.lock:
+            obs = self.session.observations_frame()
+        fused = self.fused_frame()
+        errors = None
+        if self.truth is not None:
+            per_obs, per_obj = error_tables(obs, fused, self.truth, self.track, self.latency_ms)
+            errors = {"per observation": error_summary(per_obs["error_m"]),
+                      "fused objects": error_summary(per_obj["error_m"])}
+        return {"pngs": analysis_pngs(obs, fused, self.truth, self.track, self.latency_ms), "errors": errors,
+                "spread": spread_table(obs)}
+
+    def estimate_latency(self):
+        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`)."""
+        from geoloc.analysis import session_latency
+
+        with self.lock:
+            obs = self.session.observations_frame()
+        return session_latency(self.rig, self.track, obs)
+
     def live_estimates(self) -> pd.DataFrame:
         """One row per live object with a fused position, in memory (the map's estimates): object fields, fused
         position and 1-sigma, review status, error against truth."""
