@@ -1,47 +1,17 @@
-"""The annotation session store: analysts' objects and clicks on one recording, in SQLite, never lost.
-
-A session is a folder:
-
-    session.json     where the recording lives and the settings (mode, latency_ms); written atomically
-    session.sqlite   the store (SQLite, WAL mode, synchronous=FULL), read by `geoloc report --session`
-    session.lock     held by the one server that has the session open (PID + host inside)
-
-Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date):
-
-- `objects`: id, kind (sign | marker), sign_code, note, created, created_by, deleted, and the review columns
-  review_status (draft | needs_review | confirmed | rejected), review_reason, reviewed_by, reviewed_at.
-- `observations`: id, object_id, camera, frame, t_us, u, v (the stored pixel, DriveWorks convention), analyst,
-  created, deleted, and the estimate derived from the pixel (status, lat, lon, distance_m, range_m, cov_ee,
-  cov_en, cov_nn). A trigger refuses any change of a stored pixel; estimates are recomputed from the pixels
-  (`Session.recompute`) when the calibration, the track or the settings change.
-- `audit`: append-only (triggers refuse UPDATE and DELETE): who, when, what, entity, old and new values as JSON.
-  Rows of one user action share an `action_id`; undo and redo are new rows (`undo_of` / `redo_of` name the
-  action they revert or repeat), so history is never rewritten.
-- `comments`: append-only (triggers refuse UPDATE and DELETE): id, object_id, at, author, kind (`comment`, or the
-  review action it came with: `reject`, `send_back`, ...), text. The thread of an object is its comments by time.
-- `meta`: key/value (created, estimates_key, ...).
+"""The session store: `Session`, an open session.sqlite with its in-memory mirror, and every write to it.
 
 Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
-"saved" only after that. Deleting is a flag (`deleted = 1`), so every delete can be undone.
-
-Concurrency: one process writes (the annotator server; a second one is refused by `SessionLock`); inside it all
-writes are serialised by a lock, and readers (the CLI) may read at any time thanks to WAL.
-`Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL.
-
-Pure data: stdlib sqlite3 plus numpy/pandas for the estimate tables; no UI.
+"saved" only after that; a failed write raises `StoreError` and reloads the mirror from the file. Deleting is a
+flag (`deleted = 1`), so every delete can be undone (`geoloc.session.undo`). Each write also appends its audit
+rows; `Change` says what a write did. The tables are in `geoloc.session.schema`.
 """
 
 from __future__ import annotations
 
-import datetime as _dt
-import errno
-import fcntl
 import json
 import os
-import socket
 import sqlite3
 import threading
-import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,386 +20,26 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text
-from geoloc.vocab import DEFAULT_MODE, KINDS, MODES, REVIEW_STATUSES
-
-SCHEMA_VERSION = 3
-SESSION_FORMAT = "geoloc-annotator-session"
-DEFAULT_SETTINGS = {"mode": DEFAULT_MODE, "latency_ms": 0.0}
-OBJECT_FIELDS = ("kind", "sign_code", "note")  # what analysts edit
-ESTIMATE_FIELDS = ("status", "lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn")
-LOCK_HEARTBEAT_S = 10.0
-LOCK_STALE_S = 60.0
-
-# version -> statements bringing a file from version-1 to version. Never edit a released step: add one.
-MIGRATIONS: dict[int, list[str]] = {
-    1: [
-        """CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)""",
-        """CREATE TABLE objects (
-            id INTEGER PRIMARY KEY,
-            kind TEXT NOT NULL CHECK (kind IN ('sign', 'marker')),
-            sign_code TEXT NOT NULL DEFAULT '',
-            note TEXT NOT NULL DEFAULT '',
-            created TEXT NOT NULL,
-            created_by TEXT NOT NULL,
-            deleted INTEGER NOT NULL DEFAULT 0 CHECK (deleted IN (0, 1)))""",
-        """CREATE TABLE observations (
-            id INTEGER PRIMARY KEY,
-            object_id INTEGER NOT NULL REFERENCES objects(id),
-            camera TEXT NOT NULL,
-            frame INTEGER NOT NULL,
-            t_us INTEGER NOT NULL,
-            u REAL NOT NULL,
-            v REAL NOT NULL,
-            analyst TEXT NOT NULL,
-            created TEXT NOT NULL,
-            deleted INTEGER NOT NULL DEFAULT 0 CHECK (deleted IN (0, 1)),
-            status TEXT,
-            lat REAL, lon REAL, distance_m REAL, range_m REAL, cov_ee REAL, cov_en REAL, cov_nn REAL)""",
-        """CREATE INDEX observations_object ON observations(object_id)""",
-        """CREATE TABLE audit (
-            id INTEGER PRIMARY KEY AUTOINCREMENT,
-            action_id INTEGER NOT NULL,
-            at TEXT NOT NULL,
-            analyst TEXT NOT NULL,
-            what TEXT NOT NULL,
-            entity TEXT NOT NULL,
-            entity_id INTEGER,
-            old TEXT,
-            new TEXT,
-            undo_of INTEGER,
-            redo_of INTEGER)""",
-        """CREATE INDEX audit_analyst ON audit(analyst, action_id)""",
-        """CREATE TRIGGER audit_append_only_update BEFORE UPDATE ON audit
-            BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END""",
-        """CREATE TRIGGER audit_append_only_delete BEFORE DELETE ON audit
-            BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END""",
-        """CREATE TRIGGER observations_pixels_fixed
-            BEFORE UPDATE OF object_id, camera, frame, t_us, u, v, analyst, created ON observations
-            WHEN NEW.object_id IS NOT OLD.object_id OR NEW.camera IS NOT OLD.camera OR NEW.frame IS NOT OLD.frame
-              OR NEW.t_us IS NOT OLD.t_us OR NEW.u IS NOT OLD.u OR NEW.v IS NOT OLD.v
-              OR NEW.analyst IS NOT OLD.analyst OR NEW.created IS NOT OLD.created
-            BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
-        """CREATE TRIGGER observations_no_delete BEFORE DELETE ON observations
-            BEGIN SELECT RAISE(ABORT, 'observations are deleted by flag, never removed'); END""",
-    ],
-    2: [  # the review workflow (Annotator 2/2) and the NVDB report
-        """ALTER TABLE objects ADD COLUMN review_status TEXT NOT NULL DEFAULT 'draft'
-            CHECK (review_status IN ('draft', 'needs_review', 'confirmed', 'rejected'))""",
-        """ALTER TABLE objects ADD COLUMN review_reason TEXT NOT NULL DEFAULT ''""",
-        """ALTER TABLE objects ADD COLUMN reviewed_by TEXT NOT NULL DEFAULT ''""",
-        """ALTER TABLE objects ADD COLUMN reviewed_at TEXT NOT NULL DEFAULT ''""",
-    ],
-    3: [  # comments on objects (review threads), append-only like the audit log
-        """CREATE TABLE comments (
-            id INTEGER PRIMARY KEY,
-            object_id INTEGER NOT NULL REFERENCES objects(id),
-            at TEXT NOT NULL,
-            author TEXT NOT NULL,
-            kind TEXT NOT NULL DEFAULT 'comment',
-            text TEXT NOT NULL)""",
-        """CREATE INDEX comments_object ON comments(object_id, at)""",
-        """CREATE TRIGGER comments_append_only_update BEFORE UPDATE ON comments
-            BEGIN SELECT RAISE(ABORT, 'comments are never altered'); END""",
-        """CREATE TRIGGER comments_append_only_delete BEFORE DELETE ON comments
-            BEGIN SELECT RAISE(ABORT, 'comments are never deleted'); END""",
-    ],
-}
-
-
-class StoreError(Exception):
-    """A write the session store (or session folder) could not make: nothing of it was saved, and the in-memory
-    mirror was reloaded from the file. `kind` is "full" (SQLITE_FULL, ENOSPC, EDQUOT), "readonly" (SQLITE_READONLY,
-    EROFS, EACCES, EPERM) or "io" (anything else); str() is the line to show: "disk full: not saved", "read-only:
-    not saved", or "not saved: <the error>". Not an `InputError`: nothing the analyst typed was wrong, and the
-    same write works again once the disk has room (or the folder is writable) again."""
-
-    def __init__(self, kind: str, detail: str):
-        self.kind = kind
-        self.detail = detail
-        super().__init__(str(self))
-
-    def __str__(self) -> str:
-        if self.kind == "full":
-            return "disk full: not saved (free space where the session is stored; saving resumes by itself)"
-        if self.kind == "readonly":
-            return "read-only: not saved (the session folder cannot be written)"
-        return f"not saved: {self.detail}"
-
-
-_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
-_READONLY_ERRNOS = {errno.EROFS, errno.EACCES, errno.EPERM}
-
-
-def store_error(exc: BaseException) -> StoreError:
-    """The `StoreError` for an sqlite3 or OS error of a write (the real cause, not a failed rollback's)."""
-    if isinstance(exc, StoreError):
-        return exc
-    if isinstance(exc, sqlite3.Error):
-        code = (getattr(exc, "sqlite_errorcode", None) or 0) & 0xFF
-        text = str(exc)
-        if code == sqlite3.SQLITE_FULL or "disk is full" in text:
-            return StoreError("full", text)
-        if code == sqlite3.SQLITE_READONLY or "readonly database" in text:
-            return StoreError("readonly", text)
-        return StoreError("io", f"{type(exc).__name__}: {text}")
-    if isinstance(exc, OSError):
-        text = f"{exc.strerror or exc}" + (f" ({exc.filename})" if exc.filename else "")
-        if exc.errno in _FULL_ERRNOS:
-            return StoreError("full", text)
-        if exc.errno in _READONLY_ERRNOS:
-            return StoreError("readonly", text)
-        return StoreError("io", text)
-    return StoreError("io", f"{type(exc).__name__}: {exc}")
-
-
-def store_problem(exc: BaseException) -> str:
-    """What stops a session folder from being written, for a one-line start-up error."""
-    se = store_error(exc)
-    if se.kind == "full":
-        return f"the disk is full ({se.detail})"
-    if se.kind == "readonly":
-        return f"the session folder is read-only ({se.detail})"
-    return se.detail
-
-
-def now_iso() -> str:
-    """UTC time, ISO 8601 with milliseconds."""
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+from geoloc.session.config import sqlite_path
+from geoloc.session.errors import StoreError, UndoError, store_error, store_problem
+from geoloc.session.schema import (
+    ESTIMATE_FIELDS,
+    MIGRATIONS,
+    OBJECT_COLUMNS,
+    OBJECT_FIELDS,
+    OBSERVATION_COLUMNS,
+    SCHEMA_VERSION,
+    CommentRow,
+    ObjectRow,
+    ObservationRow,
+    now_iso,
+)
+from geoloc.session.undo import plan_replay, undo_stacks
+from geoloc.vocab import KINDS, REVIEW_STATUSES
 
 
 def _json(d) -> str | None:
     return None if d is None else json.dumps(d, ensure_ascii=False, sort_keys=True, allow_nan=True)
-
-
-# ------------------------------------------------------------------------------------------- session.json
-
-
-def sqlite_path(session_dir) -> Path:
-    return Path(session_dir) / "session.sqlite"
-
-
-def read_config(session_dir) -> dict | None:
-    """session.json as a dict (settings completed with defaults), or None when the folder has none."""
-    p = Path(session_dir) / "session.json"
-    if not p.is_file():
-        return None
-    try:
-        cfg = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError) as exc:
-        raise InputError(f"not readable JSON ({exc})", str(p)) from None
-    if not isinstance(cfg, dict) or cfg.get("format") != SESSION_FORMAT:
-        raise InputError(f"not a session file (no \"format\": \"{SESSION_FORMAT}\")", str(p))
-    settings = dict(DEFAULT_SETTINGS)
-    settings.update(cfg.get("settings") or {})
-    if settings["mode"] not in MODES:
-        raise InputError(f"unknown mode {settings['mode']!r} (use {' or '.join(MODES)})", str(p), "settings.mode")
-    try:
-        settings["latency_ms"] = float(settings["latency_ms"])
-    except (TypeError, ValueError):
-        raise InputError("latency_ms is not a number", str(p), "settings.latency_ms") from None
-    cfg["settings"] = settings
-    return cfg
-
-
-def write_config(session_dir, recording, settings: dict | None = None) -> dict:
-    """Write session.json: the recording's path (relative to the session folder when inside it) and settings."""
-    session_dir = Path(session_dir)
-    rec = Path(recording)
-    try:
-        rec_s = str(rec.resolve().relative_to(session_dir.resolve()))
-    except ValueError:
-        rec_s = str(rec.resolve())
-    s = dict(DEFAULT_SETTINGS)
-    s.update(settings or {})
-    cfg = {"format": SESSION_FORMAT, "version": 1, "recording": rec_s, "settings": s}
-    try:
-        session_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(session_dir / "session.json", json.dumps(cfg, indent=2) + "\n")
-    except OSError as exc:
-        raise store_error(exc) from None
-    return cfg
-
-
-def recording_path(session_dir, cfg: dict) -> Path:
-    p = Path(cfg["recording"])
-    return p if p.is_absolute() else Path(session_dir) / p
-
-
-# ----------------------------------------------------------------------------------------------- the lock
-
-
-class SessionBusy(InputError):
-    """Another live server holds the session."""
-
-
-class SessionLock:
-    """One server per session: `session.lock` holds an exclusive `flock` and says who holds it.
-
-    The kernel drops an flock when its process dies (kill -9 included), so a lock left by a dead process on this
-    host is taken over at once. The file also carries PID, host and a heartbeat (its mtime, touched every
-    `LOCK_HEARTBEAT_S`): on a network file system where flock may not reach other hosts, a lock from another host
-    that beat in the last `LOCK_STALE_S` seconds is refused too, and an older one is taken over as stale.
-    """
-
-    def __init__(self, session_dir, url: str = ""):
-        self.path = Path(session_dir) / "session.lock"
-        self.url = url
-        self._fd: int | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.took_over: dict | None = None
-
-    def _holder(self) -> dict:
-        try:
-            return json.loads(self.path.read_text(encoding="utf-8") or "{}")
-        except (OSError, ValueError):
-            return {}
-
-    def acquire(self) -> SessionLock:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise InputError(f"cannot take the session lock: {store_problem(exc)}", str(self.path.parent)) from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            h = self._holder()
-            raise SessionBusy(
-                f"this session is already open in another annotator (PID {h.get('pid', '?')} on host "
-                f"{h.get('host', '?')}{', ' + h['url'] if h.get('url') else ''}, since {h.get('started', '?')}); "
-                "use that one, or stop it first", str(self.path.parent)) from None
-        h = self._holder()
-        here = socket.gethostname()
-        if h.get("host") and h.get("host") != here:
-            try:
-                age = time.time() - os.fstat(fd).st_mtime
-            except OSError:
-                age = LOCK_STALE_S + 1
-            if age < LOCK_STALE_S:
-                fcntl.flock(fd, fcntl.LOCK_UN)
-                os.close(fd)
-                raise SessionBusy(
-                    f"this session is open on another host ({h.get('host')}, PID {h.get('pid', '?')}, lock "
-                    f"refreshed {age:.0f} s ago); stop it there first", str(self.path.parent))
-        if h.get("pid"):
-            self.took_over = h  # a stale lock: its process is gone (or its host stopped beating)
-        self._fd = fd
-        try:
-            self._write()
-        except OSError as exc:
-            self._fd = None
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
-            raise InputError(f"cannot take the session lock: {store_problem(exc)}", str(self.path.parent)) from None
-        self._thread = threading.Thread(target=self._beat, name="session-lock-heartbeat", daemon=True)
-        self._thread.start()
-        return self
-
-    def _write(self) -> None:
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "url": self.url, "started": now_iso()}
-        data = (json.dumps(info) + "\n").encode()
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, data, 0)
-        os.fsync(self._fd)
-
-    def set_url(self, url: str) -> None:
-        self.url = url
-        if self._fd is not None:
-            try:
-                self._write()
-            except OSError:  # the holder's URL is advice for the next one; the flock is what counts
-                pass
-
-    def _beat(self) -> None:
-        while not self._stop.wait(LOCK_HEARTBEAT_S):
-            try:
-                os.utime(self.path)
-            except OSError:
-                pass
-
-    def release(self) -> None:
-        self._stop.set()
-        if self._fd is not None:
-            try:
-                os.ftruncate(self._fd, 0)
-                fcntl.flock(self._fd, fcntl.LOCK_UN)
-            finally:
-                os.close(self._fd)
-                self._fd = None
-
-    def __enter__(self):
-        return self.acquire()
-
-    def __exit__(self, *exc):
-        self.release()
-
-
-# ------------------------------------------------------------------------------------------ rows in memory
-
-
-@dataclass
-class ObjectRow:
-    id: int
-    kind: str
-    sign_code: str
-    note: str
-    created: str
-    created_by: str
-    deleted: int = 0
-    review_status: str = "draft"
-    review_reason: str = ""
-    reviewed_by: str = ""
-    reviewed_at: str = ""
-
-    def public(self) -> dict:
-        return {k: getattr(self, k) for k in OBJECT_FIELDS}
-
-
-@dataclass
-class ObservationRow:
-    id: int
-    object_id: int
-    camera: str
-    frame: int
-    t_us: int
-    u: float
-    v: float
-    analyst: str
-    created: str
-    deleted: int = 0
-    status: str | None = None
-    lat: float = float("nan")
-    lon: float = float("nan")
-    distance_m: float = float("nan")
-    range_m: float = float("nan")
-    cov_ee: float = float("nan")
-    cov_en: float = float("nan")
-    cov_nn: float = float("nan")
-
-    @property
-    def sigma_m(self) -> float:
-        return float(np.sqrt(self.cov_ee + self.cov_nn))
-
-    def record(self) -> dict:
-        return {k: getattr(self, k) for k in ("object_id", "camera", "frame", "t_us", "u", "v", "analyst",
-                                              "created")}
-
-
-@dataclass
-class CommentRow:
-    id: int
-    object_id: int
-    at: str
-    author: str
-    kind: str
-    text: str
-
-
-_OBJ_COLS = [f.name for f in ObjectRow.__dataclass_fields__.values()]
-_OBS_COLS = [f.name for f in ObservationRow.__dataclass_fields__.values()]
 
 
 @dataclass
@@ -442,13 +52,6 @@ class Change:
     observation_id: int | None = None
     object_id: int | None = None
     message: str = ""
-
-
-class UndoError(InputError):
-    """Nothing to undo/redo, or the change was overtaken by someone else's."""
-
-
-# ----------------------------------------------------------------------------------------------- the store
 
 
 class Session:
@@ -532,10 +135,10 @@ class Session:
         self._last_action = None
         self.objects: dict[int, ObjectRow] = {}
         self.observations: dict[int, ObservationRow] = {}
-        cur = self._db.execute(f"SELECT {', '.join(_OBJ_COLS)} FROM objects")
+        cur = self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects")
         for r in cur:
             self.objects[r[0]] = ObjectRow(*r)
-        cur = self._db.execute(f"SELECT {', '.join(_OBS_COLS)} FROM observations")
+        cur = self._db.execute(f"SELECT {', '.join(OBSERVATION_COLUMNS)} FROM observations")
         nan = float("nan")
         for r in cur:
             vals = [nan if (x is None and i >= 11) else x for i, x in enumerate(r)]
@@ -853,81 +456,11 @@ class Session:
         for k, v in values.items():
             setattr(obs, k, v)
 
-    # -- undo / redo ---------------------------------------------------------------------------------------
-    UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete")
-
-    def _stacks(self, analyst: str) -> tuple[list[int], list[int]]:
-        """(done, undone) action ids of `analyst`, from the audit log: undo pops done onto undone, redo the
-        reverse, a new action clears undone."""
-        rows = self._db.execute(
-            "SELECT action_id, MAX(undo_of), MAX(redo_of), MIN(what) FROM audit WHERE analyst = ? "
-            "GROUP BY action_id ORDER BY action_id", (analyst,)).fetchall()
-        done: list[int] = []
-        undone: list[int] = []
-        for aid, undo_of, redo_of, what in rows:
-            if undo_of is not None:
-                if done and done[-1] == undo_of:
-                    done.pop()
-                undone.append(undo_of)
-            elif redo_of is not None:
-                if undone and undone[-1] == redo_of:
-                    undone.pop()
-                done.append(redo_of)
-            elif what.split(":")[-1] in self.UNDOABLE:
-                done.append(aid)
-                undone.clear()
-        return done, undone
-
-    def can_undo(self, analyst: str) -> tuple[bool, bool]:
-        done, undone = self._stacks(analyst)
-        return bool(done), bool(undone)
-
-    def _action_rows(self, action_id: int):
-        return self._db.execute(
-            "SELECT what, entity, entity_id, old, new FROM audit WHERE action_id = ? ORDER BY id",
-            (action_id,)).fetchall()
-
-    def _entity(self, entity: str, eid: int):
-        return (self.objects if entity == "object" else self.observations).get(int(eid))
-
+    # -- undo / redo (the rules in geoloc.session.undo) ------------------------------------------------------
     def _replay(self, analyst: str, action_id: int, forward: bool) -> Change:
-        """Revert (forward=False) or repeat (forward=True) action `action_id` as a new action.
-
-        A row whose entity already has the target values is skipped; one changed since by someone else is a
-        conflict (UndoError). Undoing the creation of an object that other observations now use keeps the object
-        (only this action's own observation goes), so nobody else's work disappears."""
-        rows = self._action_rows(action_id)
-        created_obs = {int(eid) for what, entity, eid, _o, _n in rows if what.endswith("observation.create")}
-        plan, kept = [], []
-        for what, entity, eid, old, new in (rows if forward else reversed(rows)):
-            old = json.loads(old) if old else None
-            new = json.loads(new) if new else None
-            row = self._entity(entity, eid)
-            if row is None:
-                raise UndoError(f"{entity} {eid} no longer exists")
-            if what.endswith(".create"):
-                want_before, values = ({"deleted": 1}, {"deleted": 0}) if forward else ({"deleted": 0},
-                                                                                        {"deleted": 1})
-            else:
-                want_before, values = (old, new) if forward else (new, old)
-            if all(getattr(row, k) == v for k, v in values.items()):
-                continue  # already so
-            if not forward and what.endswith("object.create"):
-                others = [o for o in self.observations_of(row.id) if o.id not in created_obs]
-                if others:
-                    kept.append(f"#{row.id} stays: it has {len(others)} other observation(s)")
-                    continue
-            changed = [k for k, v in want_before.items() if getattr(row, k) != v]
-            if changed:
-                who = self._db.execute(
-                    "SELECT analyst FROM audit WHERE entity = ? AND entity_id = ? ORDER BY id DESC LIMIT 1",
-                    (entity, eid)).fetchone()
-                label = f"#{eid}" if entity == "object" else f"observation {eid}"
-                raise UndoError(f"cannot {'redo' if forward else 'undo'}: {label} was changed since"
-                                f"{' by ' + who[0] if who else ''}")
-            plan.append((what, entity, row, want_before, values))
-        if not plan:
-            raise UndoError(f"nothing left to {'redo' if forward else 'undo'} in that change")
+        """Revert (forward=False) or repeat (forward=True) action `action_id` as a new action (see
+        `geoloc.session.undo.plan_replay` for what it changes and when it refuses)."""
+        plan, kept = plan_replay(self, action_id, forward)
 
         def fn(ch, at):
             for what, entity, row, before, values in plan:
@@ -944,7 +477,7 @@ class Session:
         """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change."""
         analyst = self._analyst(analyst)
         with self._lock:
-            done, _ = self._stacks(analyst)
+            done, _ = undo_stacks(self._db, analyst)
             if not done:
                 raise UndoError("nothing of yours to undo")
             return self._replay(analyst, done[-1], forward=False)
@@ -952,7 +485,7 @@ class Session:
     def redo(self, analyst: str) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
-            _, undone = self._stacks(analyst)
+            _, undone = undo_stacks(self._db, analyst)
             if not undone:
                 raise UndoError("nothing of yours to redo")
             return self._replay(analyst, undone[-1], forward=True)

@@ -1,0 +1,91 @@
+"""The annotation session store: analysts' objects and clicks on one recording, in SQLite, never lost.
+
+A session is a folder:
+
+    session.json     where the recording lives and the settings (mode, latency_ms); written atomically
+    session.sqlite   the store (SQLite, WAL mode, synchronous=FULL), read by `geoloc report --session`
+    session.lock     held by the one server that has the session open (PID + host inside)
+
+Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date):
+
+- `objects`: id, kind (sign | marker), sign_code, note, created, created_by, deleted, and the review columns
+  review_status (draft | needs_review | confirmed | rejected), review_reason, reviewed_by, reviewed_at.
+- `observations`: id, object_id, camera, frame, t_us, u, v (the stored pixel, DriveWorks convention), analyst,
+  created, deleted, and the estimate derived from the pixel (status, lat, lon, distance_m, range_m, cov_ee,
+  cov_en, cov_nn). A trigger refuses any change of a stored pixel; estimates are recomputed from the pixels
+  (`Session.recompute`) when the calibration, the track or the settings change.
+- `audit`: append-only (triggers refuse UPDATE and DELETE): who, when, what, entity, old and new values as JSON.
+  Rows of one user action share an `action_id`; undo and redo are new rows (`undo_of` / `redo_of` name the
+  action they revert or repeat), so history is never rewritten.
+- `comments`: append-only (triggers refuse UPDATE and DELETE): id, object_id, at, author, kind (`comment`, or the
+  review action it came with: `reject`, `send_back`, ...), text. The thread of an object is its comments by time.
+- `meta`: key/value (created, estimates_key, ...).
+
+Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
+"saved" only after that. Deleting is a flag (`deleted = 1`), so every delete can be undone.
+
+Concurrency: one process writes (the annotator server; a second one is refused by `SessionLock`); inside it all
+writes are serialised by a lock, and readers (the CLI) may read at any time thanks to WAL.
+`Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL.
+
+Pure data: stdlib sqlite3 plus numpy/pandas for the estimate tables; no UI.
+
+Where each part lives (every name is re-exported here, so `from geoloc.session import X` is the way in):
+
+    config.py   session.json: read_config, write_config, recording_path, sqlite_path, DEFAULT_SETTINGS
+    lock.py     session.lock: SessionLock, SessionBusy
+    schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow)
+    store.py    Session (the store and its writes), Change, open_session
+    undo.py     undo/redo replay from the audit log
+    errors.py   StoreError (store_error, store_problem), UndoError
+"""
+
+from geoloc.session.config import (
+    DEFAULT_SETTINGS,
+    SESSION_FORMAT,
+    read_config,
+    recording_path,
+    sqlite_path,
+    write_config,
+)
+from geoloc.session.errors import StoreError, UndoError, store_error, store_problem
+from geoloc.session.lock import LOCK_HEARTBEAT_S, LOCK_STALE_S, SessionBusy, SessionLock
+from geoloc.session.schema import (
+    ESTIMATE_FIELDS,
+    MIGRATIONS,
+    OBJECT_FIELDS,
+    SCHEMA_VERSION,
+    CommentRow,
+    ObjectRow,
+    ObservationRow,
+    now_iso,
+)
+from geoloc.session.store import Change, Session, open_session
+
+__all__ = [
+    "DEFAULT_SETTINGS",
+    "ESTIMATE_FIELDS",
+    "LOCK_HEARTBEAT_S",
+    "LOCK_STALE_S",
+    "MIGRATIONS",
+    "OBJECT_FIELDS",
+    "SCHEMA_VERSION",
+    "SESSION_FORMAT",
+    "Change",
+    "CommentRow",
+    "ObjectRow",
+    "ObservationRow",
+    "Session",
+    "SessionBusy",
+    "SessionLock",
+    "StoreError",
+    "UndoError",
+    "now_iso",
+    "open_session",
+    "read_config",
+    "recording_path",
+    "sqlite_path",
+    "store_error",
+    "store_problem",
+    "write_config",
+]

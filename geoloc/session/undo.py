@@ -1,0 +1,89 @@
+"""Undo and redo in the session store, read from the append-only audit log (history is never rewritten).
+
+Each analyst has their own history. `undo_stacks` replays the audit log into (done, undone) action ids: undo
+pops done onto undone, redo the reverse, a new undoable action clears undone. `plan_replay` works out which
+rows an undo (or redo) of one action changes, and refuses it when someone changed them since; the store
+(`Session.undo` / `Session.redo`) then writes that plan as a new action whose audit rows name the action they
+revert (`undo_of`) or repeat (`redo_of`).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from typing import TYPE_CHECKING
+
+from geoloc.session.errors import UndoError
+
+if TYPE_CHECKING:
+    from geoloc.session.store import Session
+
+UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete")
+
+
+def undo_stacks(db: sqlite3.Connection, analyst: str) -> tuple[list[int], list[int]]:
+    """(done, undone) action ids of `analyst`, from the audit log: undo pops done onto undone, redo the
+    reverse, a new action clears undone."""
+    rows = db.execute(
+        "SELECT action_id, MAX(undo_of), MAX(redo_of), MIN(what) FROM audit WHERE analyst = ? "
+        "GROUP BY action_id ORDER BY action_id", (analyst,)).fetchall()
+    done: list[int] = []
+    undone: list[int] = []
+    for aid, undo_of, redo_of, what in rows:
+        if undo_of is not None:
+            if done and done[-1] == undo_of:
+                done.pop()
+            undone.append(undo_of)
+        elif redo_of is not None:
+            if undone and undone[-1] == redo_of:
+                undone.pop()
+            done.append(redo_of)
+        elif what.split(":")[-1] in UNDOABLE:
+            done.append(aid)
+            undone.clear()
+    return done, undone
+
+
+def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[tuple], list[str]]:
+    """What reverting (forward=False) or repeating (forward=True) action `action_id` changes: (plan, kept), plan
+    a list of (what, entity, row, values before, values after), kept the notes on objects left in place.
+
+    A row whose entity already has the target values is skipped; one changed since by someone else is a
+    conflict (UndoError). Undoing the creation of an object that other observations now use keeps the object
+    (only this action's own observation goes), so nobody else's work disappears."""
+    db = session._db
+    rows = db.execute(
+        "SELECT what, entity, entity_id, old, new FROM audit WHERE action_id = ? ORDER BY id",
+        (action_id,)).fetchall()
+    created_obs = {int(eid) for what, entity, eid, _o, _n in rows if what.endswith("observation.create")}
+    plan, kept = [], []
+    for what, entity, eid, old, new in (rows if forward else reversed(rows)):
+        old = json.loads(old) if old else None
+        new = json.loads(new) if new else None
+        row = (session.objects if entity == "object" else session.observations).get(int(eid))
+        if row is None:
+            raise UndoError(f"{entity} {eid} no longer exists")
+        if what.endswith(".create"):
+            want_before, values = ({"deleted": 1}, {"deleted": 0}) if forward else ({"deleted": 0},
+                                                                                    {"deleted": 1})
+        else:
+            want_before, values = (old, new) if forward else (new, old)
+        if all(getattr(row, k) == v for k, v in values.items()):
+            continue  # already so
+        if not forward and what.endswith("object.create"):
+            others = [o for o in session.observations_of(row.id) if o.id not in created_obs]
+            if others:
+                kept.append(f"#{row.id} stays: it has {len(others)} other observation(s)")
+                continue
+        changed = [k for k, v in want_before.items() if getattr(row, k) != v]
+        if changed:
+            who = db.execute(
+                "SELECT analyst FROM audit WHERE entity = ? AND entity_id = ? ORDER BY id DESC LIMIT 1",
+                (entity, eid)).fetchone()
+            label = f"#{eid}" if entity == "object" else f"observation {eid}"
+            raise UndoError(f"cannot {'redo' if forward else 'undo'}: {label} was changed since"
+                            f"{' by ' + who[0] if who else ''}")
+        plan.append((what, entity, row, want_before, values))
+    if not plan:
+        raise UndoError(f"nothing left to {'redo' if forward else 'undo'} in that change")
+    return plan, kept
