@@ -158,7 +158,7 @@ class SessionMapData:
         if v is None:
             return EMPTY
         return map_page.vehicle_layer(v["lat"], v["lon"], v["heading_deg"], hfov_deg=v["hfov_deg"],
-                                      yaw_deg=ws.rig.camera(cam).yaw_deg, range_m=WEDGE_RANGE_M, camera=cam,
+                                      azimuth_deg=v["azimuth_deg"], range_m=WEDGE_RANGE_M, camera=cam,
                                       t_us=t_us, frame=frame, label=f"{cam}, frame {frame}")
 
     def snapshot(self) -> Snapshot:

@@ -15,8 +15,8 @@ note shows as text.
 Layers (`LAYERS`, drawn bottom to top), and the builders the app calls to make them:
 
 * `track`: `track_layer(lat, lon)`, the GNSS track, Douglas-Peucker simplified to 0.5 m for display;
-* `vehicle`: `vehicle_layer(lat, lon, heading_deg, hfov_deg, yaw_deg)`, the vehicle at the client's frame and the
-  camera's field-of-view wedge;
+* `vehicle`: `vehicle_layer(lat, lon, heading_deg, hfov_deg, azimuth_deg)`, the vehicle at the client's frame and
+  the camera's field-of-view wedge (`geoloc.project.camera_view` and `fov_wedge_latlon`);
 * `matches`: `matches_layer(match_df)`, NVDB record -> estimate lines labelled with the offset (rows of
   `geoloc.matching.match_estimates`);
 * `nvdb`: `nvdb_layer(points)`, NVDB sign points (`geoloc.matching.sign_points`); `egengeometri: false` hollow, dashed;
@@ -33,13 +33,14 @@ from __future__ import annotations
 import html
 import json
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
 
 from geoloc import geodesy
 from geoloc.export import estimates_geojson, jsonable, positions, simplify_track
+from geoloc.project import fov_wedge_latlon
 
 STATUS_COLORS = {"draft": "#8e44ad", "needs_review": "#e67e22", "confirmed": "#1e9e4a", "rejected": "#c0392b"}
 STATUS_LABELS = {"draft": "draft", "needs_review": "needs review", "confirmed": "confirmed", "rejected": "rejected"}
@@ -81,27 +82,24 @@ def track_layer(lat, lon, tolerance_m: float = 0.5) -> dict:
     return _fc(feats)
 
 
-def fov_wedge(lat, lon, azimuth_deg, hfov_deg, range_m=25.0, step_deg=4.0) -> list[list[float]]:
-    """A closed counter-clockwise ring ([lon, lat] pairs) of the ground sector a camera sees (RFC 7946 winding)."""
-    fov = float(min(max(hfov_deg, 1.0), 358.0))
-    n = max(2, int(np.ceil(fov / step_deg)) + 1)
-    az = float(azimuth_deg) + np.linspace(-fov / 2, fov / 2, n)
-    la, lo = geodesy.destination(np.full(n, float(lat)), np.full(n, float(lon)), az, np.full(n, float(range_m)))
-    arc = [[round(float(x), 9), round(float(y), 9)] for x, y in zip(np.atleast_1d(lo), np.atleast_1d(la), strict=True)]
+def _wedge_ring(lat, lon, azimuth_deg, hfov_deg, range_m) -> list[list[float]]:
+    """`geoloc.project.fov_wedge_latlon`'s arc closed at the camera as a counter-clockwise GeoJSON ring ([lon, lat]
+    pairs, RFC 7946 winding)."""
+    la, lo = fov_wedge_latlon(lat, lon, azimuth_deg, hfov_deg, range_m)
+    arc = [[round(float(x), 9), round(float(y), 9)] for x, y in zip(lo, la, strict=True)]
     apex = [round(float(lon), 9), round(float(lat), 9)]
-    ring = [apex] + arc[::-1] + [apex]  # azimuth grows clockwise: reverse the arc for a counter-clockwise ring
-    return ring
+    return [apex] + arc[::-1] + [apex]  # the arc runs clockwise (azimuth grows): reversed for counter-clockwise
 
 
-def vehicle_layer(lat, lon, heading_deg, hfov_deg=None, yaw_deg=0.0, range_m=25.0, camera: str = "",
+def vehicle_layer(lat, lon, heading_deg, hfov_deg=None, azimuth_deg=None, range_m=25.0, camera: str = "",
                   t_us: int | None = None, frame: int | None = None, label: str = "") -> dict:
-    """The vehicle at a frame and, when `hfov_deg` is given, the camera's view wedge (`yaw_deg` left of forward,
-    as the rig's camera yaw: positive turns left)."""
+    """The vehicle at a frame and, when `hfov_deg` is given, the camera's view wedge around the ground
+    `azimuth_deg` of its optical axis (`geoloc.project.camera_view`'s; None: straight ahead, `heading_deg`)."""
     feats = []
     if hfov_deg is not None and np.isfinite(hfov_deg):
-        az = float(heading_deg) - float(yaw_deg)
+        az = float(heading_deg if azimuth_deg is None else azimuth_deg)
         feats.append({"type": "Feature", "id": "fov",
-                      "geometry": {"type": "Polygon", "coordinates": [fov_wedge(lat, lon, az, hfov_deg, range_m)]},
+                      "geometry": {"type": "Polygon", "coordinates": [_wedge_ring(lat, lon, az, hfov_deg, range_m)]},
                       "properties": {"part": "fov", "camera": camera, "hfov_deg": jsonable(hfov_deg, 1)}})
     feats.append({"type": "Feature", "id": "vehicle", "geometry": _point(lon, lat),
                   "properties": {"part": "vehicle", "camera": camera, "heading_deg": jsonable(heading_deg, 1),
@@ -340,63 +338,3 @@ def _LiveScript(map_var: str, groups: dict[str, str], cfg: dict):  # noqa: N802 
         if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", v):
             raise ValueError(f"unexpected folium variable name {v!r}")
     return _live_script_class()(map_var, groups, cfg)
-
-
-# --------------------------------------------------------------------------------------------------- demo
-
-
-def demo_layers(n_objects: int = 12, duration_s: float = 120.0, rate_hz: float = 10.0, seed: int = 0,
-                lat0: float = 63.4184, lon0: float = 10.4028, frame_s: float | None = None,
-                sign_code_of: Iterable[str] | None = None) -> dict:
-    """Made-up layers for the map's tests, benchmark and demo: a winding drive, signs beside it with estimates,
-    truth, NVDB points (every fifth without egengeometri) and match lines."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(0.0, duration_s, 1.0 / rate_hz)
-    speed = 11.0
-    heading = np.radians(35.0 + 40.0 * np.sin(t / 45.0) + 25.0 * np.sin(t / 13.0))
-    e = np.concatenate([[0.0], np.cumsum(speed / rate_hz * np.sin(heading[:-1]))])
-    n = np.concatenate([[0.0], np.cumsum(speed / rate_hz * np.cos(heading[:-1]))])
-    lat, lon = geodesy.latlon_from_enu(lat0, lon0, e, n)
-    # signs 4-7 m beside the road at evenly spaced places
-    idx = np.linspace(20, t.size - 20, n_objects).astype(int)
-    side = np.where(rng.random(n_objects) < 0.5, -1.0, 1.0) * rng.uniform(4.0, 7.0, n_objects)
-    te = e[idx] + side * np.cos(heading[idx])
-    tn = n[idx] - side * np.sin(heading[idx])
-    sig = rng.uniform(0.08, 0.45, n_objects)
-    ee = te + rng.normal(0, 1, n_objects) * sig * 0.7
-    en = tn + rng.normal(0, 1, n_objects) * sig * 0.7
-    ve = te + rng.normal(0, 1.2, n_objects)
-    vn = tn + rng.normal(0, 1.2, n_objects)
-    tla, tlo = geodesy.latlon_from_enu(lat0, lon0, te, tn)
-    ela, elo = geodesy.latlon_from_enu(lat0, lon0, ee, en)
-    vla, vlo = geodesy.latlon_from_enu(lat0, lon0, ve, vn)
-    codes = list(sign_code_of) if sign_code_of is not None else [
-        ["362.50", "202", "516", "302", "372", "106.1"][k % 6] for k in range(n_objects)]
-    statuses = np.array(list(STATUS_COLORS))[rng.integers(0, 4, n_objects)]
-    ids = np.arange(1, n_objects + 1)
-    err = geodesy.geodesic_distance_m(tla, tlo, ela, elo)
-    fused = pd.DataFrame({"object_id": ids, "kind": "sign", "sign_code": codes[:n_objects], "lat": ela, "lon": elo,
-                          "sigma_m": sig, "n_obs": rng.integers(1, 9, n_objects), "review_status": statuses,
-                          "error_m": err, "note": ""})
-    ve_u, vn_u = geodesy.utm33_from_latlon(vla, vlo)
-    me_u, mn_u = geodesy.utm33_from_latlon(ela, elo)
-    off = geodesy.geodesic_distance_m(vla, vlo, ela, elo)
-    matched = np.arange(n_objects) % 7 != 3  # some estimates have no NVDB record
-    matches = pd.DataFrame({"outcome": np.where(matched, "matched", "missing_in_nvdb"), "object_id": ids,
-                            "nvdb_id": 80_000_000 + ids, "nvdb_e": ve_u, "nvdb_n": vn_u, "measured_e": me_u,
-                            "measured_n": mn_u, "offset_m": off, "bearing_deg": 0.0, "exceeds": off > 1.0,
-                            "sign_code": codes[:n_objects]})
-    points = pd.DataFrame({"nvdb_id": 80_000_000 + ids[matched], "type_id": 95,
-                           "egengeometri": (ids[matched] % 5 != 0), "lat": vla[matched], "lon": vlo[matched],
-                           "sign_codes": [[c] for c, k in zip(codes, matched, strict=False) if k]})
-    truth = pd.DataFrame({"object_id": ids, "kind": "sign", "lat": tla, "lon": tlo})
-    k = int(t.size * 0.3) if frame_s is None else int(np.clip(frame_s * rate_hz, 0, t.size - 1))
-    return {
-        "track": track_layer(lat, lon),
-        "vehicle": vehicle_layer(lat[k], lon[k], np.degrees(heading[k]), hfov_deg=120.0, camera="C3_tricam120",
-                                 t_us=int(t[k] * 1e6)),
-        "estimates": estimates_layer(fused, matches),
-        "truth": truth_layer(truth),
-        "nvdb": nvdb_layer(points),
-        "matches": matches_layer(matches[matched]),
-    }

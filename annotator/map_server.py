@@ -805,32 +805,3 @@ class _Handler(BaseHTTPRequestHandler):
             self.rfile.read(length)
         elif length:
             self.close_connection = True
-
-
-def main(argv=None) -> int:
-    """`python -m annotator.map_server [--host H] [--port P] [--objects N] [--minutes M] [--tiles URL]`: the map
-    alone on made-up data (a preview of the page, and what the benchmark and screenshots use)."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m annotator.map_server", description=main.__doc__)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8081)
-    p.add_argument("--objects", type=int, default=40)
-    p.add_argument("--minutes", type=float, default=3.0)
-    p.add_argument("--tiles", default=None, help="tile URL template with {z}/{x}/{y}")
-    p.add_argument("--tiles-attribution", default=None)
-    a = p.parse_args(argv)
-    data = InMemoryMapData(map_page.demo_layers(a.objects, a.minutes * 60.0),
-                           on_select=lambda c, o: print(f"map select: client={c} object={o}", flush=True))
-    with MapServer(data, a.host, a.port, a.tiles, a.tiles_attribution) as srv:
-        print(f"map: {srv.map_url()}", flush=True)
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

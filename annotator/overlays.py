@@ -17,12 +17,11 @@ from annotator.state import ClientState
 from annotator.text import plain
 from geoloc import geodesy
 from geoloc import status as st
-from geoloc.locate import ellipse_axes
-from geoloc.project import world_to_pixel
+from geoloc.locate import ellipse_outline_enu
+from geoloc.project import ground_rings_latlon, world_to_pixel
 
 NEAR_M = 30.0
 RINGS_M = (5.0, 10.0, 15.0)
-ELLIPSE_K = 2.4477  # 95 % of a 2-D normal
 COLORS = {
     "obs_here": (255, 220, 0),  # this frame's clicks of the selected object
     "obs_other": (255, 170, 60),  # the selected object's clicks in other frames, projected
@@ -109,16 +108,6 @@ class _Batch:
         return np.stack([uv[a[keep]], uv[b[keep]]], axis=1)
 
 
-def ellipse_offsets(cov, k=ELLIPSE_K, n=48) -> tuple[np.ndarray, np.ndarray]:
-    """East/north offsets (m) of the k-sigma ellipse of a 2x2 ENU covariance (cov_ee, cov_en, cov_nn)."""
-    major, minor, az = ellipse_axes(*[np.float64(c) for c in cov])
-    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    a, b = np.radians(az), np.radians(az + 90.0)
-    east = k * (major * np.cos(th) * np.sin(a) + minor * np.sin(th) * np.sin(b))
-    north = k * (major * np.cos(th) * np.cos(a) + minor * np.sin(th) * np.cos(b))
-    return east, north
-
-
 def compute(ws, state: ClientState) -> list[Layer]:
     """All enabled layers for `state`'s current camera and frame."""
     cam, frame = state.camera, state.frame
@@ -133,9 +122,8 @@ def compute(ws, state: ClientState) -> list[Layer]:
     # -- phase 1: every ground point to project -------------------------------------------------------
     rings = []
     if on.get("rings") and have_pose:
-        th = np.radians(np.arange(0, 360, 3.0))
-        rings = [(r, B.add_offsets(pose.lat_deg[0], pose.lon_deg[0], r * np.sin(th), r * np.cos(th)))
-                 for r in RINGS_M]
+        ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
+        rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
     truth_sl = B.add(ws.truth["lat"], ws.truth["lon"]) if on.get("truth") and ws.truth is not None else None
     nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
     others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
@@ -146,7 +134,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
                                        np.array([f.lon for f in others]))
         for f, d in zip(others, np.hypot(e, n), strict=True):
             if d <= NEAR_M + 5:
-                other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_offsets(f.cov)))
+                other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_outline_enu(*f.cov)))
     f_sel = ws.fused.get(sel) if sel is not None else None
     here, other_obs = [], []
     other_sl = fused_sl = ell_sl = None
@@ -159,7 +147,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
         if f_sel is not None:
             fused_sl = B.add(f_sel.lat, f_sel.lon)
     if sel is not None and on.get("ellipse") and f_sel is not None:
-        ell_sl = B.add_offsets(f_sel.lat, f_sel.lon, *ellipse_offsets(f_sel.cov))
+        ell_sl = B.add_offsets(f_sel.lat, f_sel.lon, *ellipse_outline_enu(*f_sel.cov))
     B.run()
 
     # -- phase 2: layers --------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """Live-map benchmark: `python -m benchmarks.map [--objects 2000] [--minutes 30] [--updates 20]`.
 
-Serves made-up session data (`annotator.map_page.demo_layers`: a winding drive of `--minutes` at 10 Hz, `--objects`
+Serves made-up session data (`tests/map_demo.py`'s `demo_layers`: a winding drive of `--minutes` at 10 Hz, `--objects`
 signs with estimates, 1-sigma circles, CPOS truth, NVDB points and match lines) from the real side server
 (`annotator.map_server.MapServer`) to headless Debian Chromium (Playwright, software rendering) and measures:
 
@@ -28,6 +28,7 @@ import urllib.request
 from annotator import map_page
 from annotator.map_server import InMemoryMapData, MapServer
 from geoloc.export import geojson_bytes
+from tests.map_demo import demo_layers
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -47,7 +48,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     t0 = time.perf_counter()
-    layers = map_page.demo_layers(n_objects=a.objects, duration_s=a.minutes * 60.0, rate_hz=10.0)
+    layers = demo_layers(n_objects=a.objects, duration_s=a.minutes * 60.0, rate_hz=10.0)
     t_build = time.perf_counter() - t0
     n_track_in = layers["track"]["features"][0]["properties"]["n_points"]
     n_track_out = sum(len(f["geometry"]["coordinates"]) for f in layers["track"]["features"])

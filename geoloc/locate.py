@@ -108,6 +108,23 @@ def ellipse_axes(cov_ee, cov_en, cov_nn):
     return major, minor, azimuth
 
 
+# radius, in sigmas, of the 95 % region of a 2-D normal: sqrt(chi2_2dof(0.95)) = sqrt(-2 ln 0.05) = 2.44775,
+# rounded to the four decimals the app has always drawn its ellipses with
+K95 = 2.4477
+
+
+def ellipse_outline_enu(cov_ee, cov_en, cov_nn, k: float = K95, n: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """`n` points (east_m, north_m) of the k-sigma ellipse of a 2x2 ENU covariance, as offsets from its centre,
+    clockwise seen from above from one end of the major axis. Scalars give (n,) arrays, arrays give (..., n)."""
+    cov = np.broadcast_arrays(*(np.asarray(c, dtype=np.float64) for c in (cov_ee, cov_en, cov_nn)))
+    major, minor, az = ellipse_axes(*(c[..., None] for c in cov))  # (..., 1): one ellipse per covariance
+    th = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    a, b = np.radians(az), np.radians(az + 90.0)
+    east_m = k * (major * np.cos(th) * np.sin(a) + minor * np.sin(th) * np.sin(b))
+    north_m = k * (major * np.cos(th) * np.cos(a) + minor * np.sin(th) * np.cos(b))
+    return east_m, north_m
+
+
 _FIELDS = ["lat", "lon", "east_m", "north_m", "range_m", "cov_ee", "cov_en", "cov_nn", "speed_mps"]
 
 

@@ -89,3 +89,27 @@ def camera_view(rig, camera: str, track, t_us: int, latency_ms: float = 0.0) -> 
             "heading_deg": heading, "azimuth_deg": float((heading - cam.yaw_deg) % 360.0),
             "hfov_deg": float(cam.model.hfov_deg), "gnss_lat": float(pose.lat_deg[0]),
             "gnss_lon": float(pose.lon_deg[0]), "speed_mps": float(pose.speed_mps[0])}
+
+
+def ground_rings_latlon(lat_deg: float, lon_deg: float, radii_m, step_deg: float = 3.0):
+    """Circles on the ground of `radii_m` metres around (lat_deg, lon_deg), a point every `step_deg` clockwise
+    from north: `(lat_deg, lon_deg)`, each (len(radii_m), 360 / step_deg). The frame's distance rings."""
+    radii_m = np.asarray(radii_m, dtype=np.float64).reshape(-1, 1)
+    th = np.radians(np.arange(0, 360, float(step_deg)))
+    east_m, north_m = radii_m * np.sin(th), radii_m * np.cos(th)
+    return geodesy.destination_local(np.full(east_m.shape, float(lat_deg)), np.full(east_m.shape, float(lon_deg)),
+                                     east_m, north_m)
+
+
+def fov_wedge_latlon(lat_deg: float, lon_deg: float, azimuth_deg: float, hfov_deg: float, range_m: float = 25.0,
+                     step_deg: float = 4.0):
+    """The far arc of the ground sector a camera at (lat_deg, lon_deg) sees, `range_m` away along ground
+    azimuths `azimuth_deg` +- hfov/2 (hfov clipped to 1..358 deg), a point at most every `step_deg`, in
+    increasing azimuth (left edge to right edge, clockwise): `(lat_deg, lon_deg)` arrays. The map's view wedge is
+    this arc closed at the camera (`camera_view` gives the camera's position, azimuth and hfov)."""
+    fov = float(min(max(hfov_deg, 1.0), 358.0))
+    n = max(2, int(np.ceil(fov / step_deg)) + 1)
+    az = float(azimuth_deg) + np.linspace(-fov / 2, fov / 2, n)
+    lat, lon = geodesy.destination(np.full(n, float(lat_deg)), np.full(n, float(lon_deg)), az,
+                                   np.full(n, float(range_m)))
+    return np.atleast_1d(lat), np.atleast_1d(lon)

@@ -219,3 +219,32 @@ def test_nan_and_far_off_pixels_get_a_status_not_a_crash(rig8):
         loc = locate_arrays(rig8, track, "C3_tricam120", np.full(4, 1_000_000), uv, mode=mode)
         assert (loc.status == 1).all()  # outside_image
         assert np.isnan(loc.lat).all()
+
+
+def test_ellipse_outline_lies_on_the_k_sigma_ellipse_and_k95_holds_95_percent():
+    from scipy.stats import chi2
+
+    from geoloc.locate import K95, ellipse_axes, ellipse_outline_enu
+
+    assert K95 == pytest.approx(np.sqrt(chi2.ppf(0.95, 2)), abs=1e-4)
+    cov = np.array([[0.09, 0.05], [0.05, 0.04]])  # tilted, elongated
+    east, north = ellipse_outline_enu(cov[0, 0], cov[0, 1], cov[1, 1])
+    assert east.shape == north.shape == (48,)
+    d = np.stack([east, north], axis=1)
+    mahalanobis2 = np.einsum("ij,jk,ik->i", d, np.linalg.inv(cov), d)
+    np.testing.assert_allclose(mahalanobis2, K95**2, rtol=1e-12)
+    major, minor, az = ellipse_axes(cov[0, 0], cov[0, 1], cov[1, 1])
+    assert np.hypot(east[0], north[0]) == pytest.approx(K95 * major)  # starts at the end of the major axis
+    assert np.degrees(np.arctan2(east[0], north[0])) % 180.0 == pytest.approx(az)
+    assert np.hypot(east, north).min() == pytest.approx(K95 * minor, rel=0.01)
+    # one call for many covariances gives the same outlines as one call each
+    ee, en, nn = np.array([0.09, 0.01]), np.array([0.05, 0.0]), np.array([0.04, 0.25])
+    e2, n2 = ellipse_outline_enu(ee, en, nn, k=1.0, n=12)
+    assert e2.shape == (2, 12)
+    for i in range(2):
+        e1, n1 = ellipse_outline_enu(ee[i], en[i], nn[i], k=1.0, n=12)
+        np.testing.assert_array_equal(e2[i], e1)
+        np.testing.assert_array_equal(n2[i], n1)
+    # a round 1-sigma = 0.5 m covariance: a circle of 0.5 m
+    e3, n3 = ellipse_outline_enu(0.25, 0.0, 0.25, k=1.0)
+    np.testing.assert_allclose(np.hypot(e3, n3), 0.5)

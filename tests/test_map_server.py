@@ -10,12 +10,12 @@ import json
 import math
 import re
 import socket
-import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from map_demo import demo_layers
 
 from annotator import map_page
 from annotator.map_server import InMemoryMapData, MapServer, content_disposition
@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture()
 def data():
-    return InMemoryMapData(map_page.demo_layers(n_objects=8, duration_s=60.0))
+    return InMemoryMapData(demo_layers(n_objects=8, duration_s=60.0))
 
 
 @pytest.fixture()
@@ -527,22 +527,21 @@ def test_layer_builders():
     wedge = veh["features"][0]["geometry"]["coordinates"][0]
     lats = [p[1] for p in wedge]
     assert max(lats) > 63.42 + 0.9 * 20 / 111_000  # looking north
-    left = map_page.vehicle_layer(63.42, 10.41, heading_deg=0.0, hfov_deg=30.0, yaw_deg=90.0)
-    assert max(p[0] for p in left["features"][0]["geometry"]["coordinates"][0]) <= 10.41 + 1e-12  # yaw left = west
+    left = map_page.vehicle_layer(63.42, 10.41, heading_deg=0.0, hfov_deg=30.0, azimuth_deg=270.0)
+    assert max(p[0] for p in left["features"][0]["geometry"]["coordinates"][0]) <= 10.41 + 1e-12  # looking west
     assert map_page.layer_bounds({}) is None
     (s, w), (n, e) = map_page.layer_bounds({"estimates": est})
     assert s < n and w < e
 
 
 def test_track_layer_is_light_for_a_30_minute_drive():
-    layers = map_page.demo_layers(n_objects=5, duration_s=1800.0, rate_hz=10.0)
+    layers = demo_layers(n_objects=5, duration_s=1800.0, rate_hz=10.0)
     track = layers["track"]["features"]
     n_in = track[0]["properties"]["n_points"]
     n_out = sum(len(f["geometry"]["coordinates"]) for f in track)
     assert n_in == 18000 and n_out < n_in / 4
-    t0 = time.perf_counter()
-    map_page.demo_layers(n_objects=2000, duration_s=1800.0)
-    assert time.perf_counter() - t0 < 30  # generous: just that it is not quadratic
+    big = demo_layers(n_objects=2000, duration_s=1800.0)  # the benchmark's size builds (its time: benchmarks.map)
+    assert len(big["estimates"]["features"]) == 2000 and len(big["truth"]["features"]) == 2000
 
 
 def test_empty_provider_and_sloppy_numbers():

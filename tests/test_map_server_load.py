@@ -8,6 +8,7 @@ import socket
 import threading
 
 import pytest
+from map_demo import demo_layers
 from test_map_server import get, post_json, request, tok
 
 from annotator import map_page
@@ -16,7 +17,7 @@ from annotator.map_server import InMemoryMapData, MapServer
 
 @pytest.fixture()
 def data():
-    return InMemoryMapData(map_page.demo_layers(n_objects=4, duration_s=30.0))
+    return InMemoryMapData(demo_layers(n_objects=4, duration_s=30.0))
 
 
 @pytest.fixture()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from map_demo import demo_layers
 from waiting import wait_until
 
 from annotator import map_page
@@ -26,7 +27,7 @@ N_OBJECTS = 12
 
 @pytest.fixture
 def env(tmp_path):
-    layers = map_page.demo_layers(n_objects=N_OBJECTS, duration_s=120.0)
+    layers = demo_layers(n_objects=N_OBJECTS, duration_s=120.0)
     data = InMemoryMapData(layers)
     srv = MapServer(data, host="127.0.0.1", port=0).start()
     fc = layers["estimates"]
@@ -245,7 +246,7 @@ def test_exports_download_and_parse(tab, env, tmp_path):
 
 @pytest.mark.screenshot
 def test_screenshot_of_the_map(browser, tmp_path, e2e):
-    layers = map_page.demo_layers(n_objects=36, duration_s=100.0, seed=4, frame_s=31.0)
+    layers = demo_layers(n_objects=36, duration_s=100.0, seed=4, frame_s=31.0)
     est = layers["estimates"]["features"]
     for f in est:  # a realistic mix: most reviewed, a few waiting; far single clicks are less certain
         k = f["properties"]["object_id"]
