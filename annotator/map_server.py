@@ -61,7 +61,8 @@ being produced is not cut); a non-numeric or repeated Content-Length, Transfer-E
 that is not JSON or nested too deeply are 400 with a message.
 
 Security: binds only the given host (the app's; 127.0.0.1 by default). On a loopback host, requests whose `Host`
-header is not a loopback name are refused (403: DNS rebinding); pass `allowed_hosts` for a reverse proxy. POST
+header is not a loopback name are refused (403: DNS rebinding; the loopback rule and names are `annotator.origins`');
+pass `allowed_hosts` (the app passes its `AllowedOrigins.hosts`) for a reverse proxy or a wildcard bind. POST
 needs `Content-Type: application/json` and, if an Origin is sent, this server's own (`Origin: null` is refused),
 so other sites cannot post selections.
 Pages carry a Content-Security-Policy allowing only this origin (plus the tile server's origin for images).
@@ -86,6 +87,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Protocol, runtime_checkable
 
 from annotator import map_page
+from annotator.origins import AllowedOrigins, is_loopback, split_host
 from annotator.static_assets import check_assets, load_assets
 from geoloc.errors import InputError
 from geoloc.export import finite_json, geojson_bytes
@@ -98,7 +100,6 @@ REQUEST_QUEUE_SIZE = 128  # the listen backlog: a burst of page loads and polls 
 REQUEST_TIMEOUT_S = 10.0  # a request's line, headers and body must all arrive within this (slowloris)
 CACHE_CLIENTS = 64
 HISTORY_PER_LAYER = 16  # recent contents per layer a page may still have (for deltas)
-LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1", "[::1]"}
 
 
 @runtime_checkable
@@ -325,10 +326,11 @@ class MapServer:
         self._token_of: dict[str, str] = {}
         self._static_root = static_root
         self.assets: dict = {}
+        # host names a request's `Host` may carry (as `annotator.origins.split_host` gives them), "*" for any
         if allowed_hosts is not None:
-            self.allowed_hosts = {h.lower() for h in allowed_hosts}
-        elif _is_loopback(host):
-            self.allowed_hosts = {h.lower() for h in LOOPBACK_NAMES | {host}}
+            self.allowed_hosts = {split_host(h) for h in allowed_hosts} - {""}
+        elif is_loopback(host):
+            self.allowed_hosts = set(AllowedOrigins(host).hosts)  # the app's loopback policy: its aliases too
         else:
             self.allowed_hosts = {"*"}
         self._downloads: dict[str, _Download] = {}
@@ -509,10 +511,6 @@ class MapServer:
             return self._focus.get(client_id)
 
 
-def _is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
-
-
 def _check_client(client_id: str) -> str:
     if not map_page.CLIENT_ID_RE.match(client_id):
         raise ValueError(f"bad client id {client_id!r}")
@@ -566,14 +564,8 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _host_ok(self) -> bool:
         allowed = self.ms.allowed_hosts
-        if "*" in allowed:
-            return True
-        host = (self.headers.get("Host") or "").strip().lower()
-        if host.startswith("["):
-            name = host[: host.find("]") + 1] if "]" in host else host
-        else:
-            name = host.rsplit(":", 1)[0] if host.count(":") == 1 else host
-        return name in allowed or name.strip("[]") in allowed
+        host = self.headers.get("Host")
+        return "*" in allowed or (bool(host) and split_host(host) in allowed)
 
     def _route(self) -> tuple[str, dict] | None:
         raw = self.path

@@ -200,6 +200,22 @@ def test_refuses_foreign_host_header(server):
     assert get(server, "/map", headers={"Host": "evil.example:80"})[0] == 403
     assert get(server, "/api/version", headers={"Host": f"localhost:{server.port}"})[0] == 200
     assert get(server, "/api/version", headers={"Host": f"[::1]:{server.port}"})[0] == 200
+    assert get(server, "/api/version", headers={"Host": ""})[0] == 403
+
+
+def test_host_check_follows_the_apps_loopback_rule(data):
+    """The loopback decision and the Host names are annotator.origins' (the viser port's), not a second rule."""
+    from annotator.origins import AllowedOrigins
+
+    assert MapServer(data, host="localhost.localdomain").allowed_hosts == AllowedOrigins("127.0.0.1").hosts
+    assert "*" in MapServer(data, host="127.evil.example").allowed_hosts  # a DNS name, not a loopback address
+    srv = MapServer(data, host="127.0.0.1", port=0, allowed_hosts=["[::1]", "Proxy.Example.org"]).start()
+    try:
+        assert get(srv, "/api/version", headers={"Host": "proxy.example.org:443"})[0] == 200
+        assert get(srv, "/api/version", headers={"Host": f"[::1]:{srv.port}"})[0] == 200
+        assert get(srv, "/api/version", headers={"Host": f"localhost:{srv.port}"})[0] == 403  # not in the list
+    finally:
+        srv.stop()
 
 
 def test_stop_is_clean_and_start_is_idempotent(data):
