@@ -86,14 +86,20 @@ def cmd_nvdb_fetch(args) -> int:
         timeout_s=args.timeout,
         max_retries=args.retries,
         notify=_progress,
+        deadline_s=args.deadline,
+        retry_wait_s=args.retry_wait,
+        max_body_bytes=int(args.max_body_mb * 1024 * 1024) if args.max_body_mb > 0 else 0,
     )
     _progress(
         f"nvdb: kartutsnitt {nvdb.format_bbox(bbox)} (EPSG:25833), types {','.join(map(str, types))}, "
         f"from {client.base_url}"
     )
-    info = nvdb.fetch_to_cache(
-        client, out, types=types, bbox=bbox, refresh=args.refresh, antall=args.page_size, progress=_progress
-    )
+    try:
+        info = nvdb.fetch_to_cache(
+            client, out, types=types, bbox=bbox, refresh=args.refresh, antall=args.page_size, progress=_progress
+        )
+    except OSError as exc:  # writing the cache (disk full, read-only folder): the old cache stays as it was
+        raise InputError(f"cannot write the NVDB cache ({exc.strerror or exc})", exc.filename or str(out)) from None
     counts = ", ".join(f"{n} of type {t}" for t, n in info["n_objects"].items())
     if info["reused"]:
         _progress(f"nvdb: {counts} from the cache in {out} (no request sent)")
@@ -290,7 +296,19 @@ def _user() -> str:
 
 
 def add_commands(subparsers) -> None:
-    from geoloc.nvdb import DEFAULT_BASE_URL, DEFAULT_X_CLIENT
+    from geoloc.nvdb import (
+        DEFAULT_BASE_URL,
+        DEFAULT_DEADLINE_S,
+        DEFAULT_MAX_BODY_BYTES,
+        DEFAULT_RETRY_WAIT_S,
+        DEFAULT_X_CLIENT,
+    )
+
+    nvdb_defaults = {
+        "deadline": DEFAULT_DEADLINE_S,
+        "retry_wait": DEFAULT_RETRY_WAIT_S,
+        "max_body_mb": DEFAULT_MAX_BODY_BYTES / (1024 * 1024),
+    }
 
     q = subparsers.add_parser("nvdb", help="NVDB road-database sign data (fetch and cache)")
     sub = q.add_subparsers(dest="nvdb_command", required=True)
@@ -330,6 +348,21 @@ def add_commands(subparsers) -> None:
     f.add_argument("--x-client", default=DEFAULT_X_CLIENT, help=f"X-Client header (default {DEFAULT_X_CLIENT!r})")
     f.add_argument("--timeout", type=float, default=30.0, help="seconds per request (default 30)")
     f.add_argument("--retries", type=int, default=5, help="retries after 429/5xx/timeouts (default 5)")
+    f.add_argument(
+        "--deadline", type=float, default=nvdb_defaults["deadline"], help="seconds for one whole request (default 60)"
+    )
+    f.add_argument(
+        "--retry-wait",
+        type=float,
+        default=nvdb_defaults["retry_wait"],
+        help="seconds of waiting between the retries of one request, in all (default 60)",
+    )
+    f.add_argument(
+        "--max-body-mb",
+        type=float,
+        default=nvdb_defaults["max_body_mb"],
+        help="largest answer accepted, decompressed, in MiB (default 64)",
+    )
     f.add_argument("--page-size", type=int, default=None, help="objects per page (antall; server default)")
     f.set_defaults(func=cmd_nvdb_fetch)
 

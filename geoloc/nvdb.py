@@ -36,6 +36,7 @@ import json
 import random
 import re
 import shutil
+import socket
 import threading
 import time
 import uuid
@@ -43,11 +44,15 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, urljoin, urlsplit
 
 import numpy as np
 import pandas as pd
 import requests
+import urllib3
+from requests.adapters import HTTPAdapter
+from urllib3.connection import HTTPConnection, HTTPSConnection
+from urllib3.connectionpool import HTTPConnectionPool, HTTPSConnectionPool
 
 from geoloc import geodesy
 from geoloc.errors import InputError
@@ -58,6 +63,15 @@ DEFAULT_X_CLIENT = "geoloc/0.1 (NTNU road-object geolocation)"
 DEFAULT_INKLUDER = "metadata,egenskaper,geometri,lokasjon,relasjoner"
 DEFAULT_SRID = 5973
 RETRY_STATUSES = frozenset({429, 502, 503, 504})
+# Bounds on every fetch (see the module docstring); each is a NvdbClient argument.
+DEFAULT_DEADLINE_S = 60.0  # total time for one request: connect, headers and the whole body
+DEFAULT_RETRY_WAIT_S = 60.0  # total time spent waiting between retries of one request
+DEFAULT_MAX_BODY_BYTES = 64 * 1024 * 1024  # decompressed size of one answer
+DEFAULT_MAX_REDIRECTS = 5
+DEFAULT_OBJECTS_PER_KM2 = 10_000  # page budget: at most this many objects of one type per km2 of kartutsnitt ...
+DEFAULT_MIN_OBJECTS = 10_000  # ... but never fewer than this many
+DEFAULT_MAX_PAGES = 100_000  # absolute page cap (a query without kartutsnitt has only this)
+_CHUNK = 64 * 1024
 
 TYPE_SKILTPUNKT = 95
 TYPE_SKILTPLATE = 96
@@ -221,22 +235,47 @@ def _utc_now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
+def _first_line(exc) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _loads_answer(body: bytes, url: str, what: str, status=None, request_id=None):
+    """json.loads for an NVDB answer; NvdbError (naming the URL) for invalid or too deeply nested JSON."""
+    try:
+        return json.loads(body)
+    except RecursionError:
+        raise NvdbError(
+            f"NVDB answer is JSON nested too deeply to read ({len(body)} bytes, {what})", url, status,
+            request_id=request_id,
+        ) from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise NvdbError(
+            f"NVDB answer is not valid JSON ({_first_line(exc)}; {len(body)} bytes, {what})", url, status,
+            request_id=request_id,
+        ) from None
+
+
 def _describe_error_answer(resp: requests.Response) -> tuple[str, str | None, str | None]:
     """(one-line message, title, detail) for an HTTP error answer, from its ProblemDetail when it has one."""
     rid = resp.headers.get("X-REQUEST-ID")
     title = detail = None
     try:
-        body = resp.json()
-    except ValueError:
+        body = json.loads(resp.content)
+    except (ValueError, UnicodeDecodeError, RecursionError):
         body = None
     if isinstance(body, dict):
-        title = body.get("title")
-        detail = body.get("detail")
+        title = body.get("title") if isinstance(body.get("title"), str) else None
+        detail = body.get("detail") if isinstance(body.get("detail"), str) else None
         if detail is None and isinstance(body.get("message"), str):
             detail = body["message"]
     else:
-        text = resp.text.strip().replace("\n", " ")
+        text = resp.content[:400].decode("utf-8", "replace").strip().replace("\n", " ")
         detail = text[:200] if text else None
+    if title:
+        title = " ".join(title.split())[:200]
+    if detail:
+        detail = " ".join(detail.split())[:300]
     reason = title or resp.reason or ""
     msg = f"NVDB answered HTTP {resp.status_code}"
     if reason:
@@ -247,13 +286,137 @@ def _describe_error_answer(resp: requests.Response) -> tuple[str, str | None, st
     return msg, title, detail
 
 
-class NvdbClient:
-    """NVDB API Les V4 client (read only). See the module docstring for the behaviour.
+# ------------------------------------------------------------------------------------- request deadline
 
-    `timeout_s` bounds every request (connect and each read); `max_retries` is the number of retries after the
-    first attempt; `backoff_s` the first backoff (doubling, with jitter, capped at `backoff_max_s`); a
-    `Retry-After` answer is waited at least that long (capped at `retry_after_max_s`). `session` may be any
-    `requests.Session`.
+_ACTIVE = threading.local()  # the _Watchdog of the request this thread has in flight
+
+
+class _Watchdog:
+    """Shuts the socket of the request in flight when its total deadline passes.
+
+    The socket timeout only bounds each read, so a server dripping one byte a second never trips it; shutting
+    the socket down makes the blocked read return at once, and the client reports the deadline.
+    """
+
+    def __init__(self, seconds: float):
+        self.expired = False
+        self._conns: list = []
+        self._lock = threading.Lock()
+        self._timer = threading.Timer(max(seconds, 0.0), self._expire)
+        self._timer.daemon = True
+
+    def __enter__(self):
+        _ACTIVE.watchdog = self
+        self._timer.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._timer.cancel()
+        _ACTIVE.watchdog = None
+        return False
+
+    def _expire(self):
+        with self._lock:
+            self.expired = True
+            conns = list(self._conns)
+        for c in conns:
+            _shut(c)
+
+    def attach(self, conn) -> None:
+        """Watch `conn` (a urllib3 connection); shut it now if the deadline has already passed."""
+        if conn is None:
+            return
+        with self._lock:
+            self._conns.append(conn)
+            expired = self.expired
+        if expired:
+            _shut(conn)
+
+
+def _shut(conn) -> None:
+    sock = getattr(conn, "sock", None)
+    if sock is not None:
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+
+def _watch(conn) -> None:
+    wd = getattr(_ACTIVE, "watchdog", None)
+    if wd is not None:
+        wd.attach(conn)
+
+
+class _WatchedHTTPConnection(HTTPConnection):
+    def connect(self):
+        super().connect()
+        _watch(self)
+
+    def request(self, *args, **kwargs):
+        _watch(self)
+        return super().request(*args, **kwargs)
+
+
+class _WatchedHTTPSConnection(HTTPSConnection):
+    def connect(self):
+        super().connect()
+        _watch(self)
+
+    def request(self, *args, **kwargs):
+        _watch(self)
+        return super().request(*args, **kwargs)
+
+
+class _WatchedHTTPPool(HTTPConnectionPool):
+    ConnectionCls = _WatchedHTTPConnection
+
+
+class _WatchedHTTPSPool(HTTPSConnectionPool):
+    ConnectionCls = _WatchedHTTPSConnection
+
+
+class _WatchedAdapter(HTTPAdapter):
+    """requests' adapter whose connections the request deadline can shut (headers dripped included)."""
+
+    def init_poolmanager(self, *args, **kwargs):
+        super().init_poolmanager(*args, **kwargs)
+        self.poolmanager.pool_classes_by_scheme = {"http": _WatchedHTTPPool, "https": _WatchedHTTPSPool}
+
+
+def _new_session() -> requests.Session:
+    s = requests.Session()
+    a = _WatchedAdapter()
+    s.mount("http://", a)
+    s.mount("https://", a)
+    return s
+
+
+@dataclass
+class _Transient:
+    """A failed attempt worth retrying."""
+
+    problem: str
+    status: int | None = None
+    request_id: str | None = None
+    retry_after: float | None = None
+
+
+def _mib(n: int) -> str:
+    return f"{n / (1024 * 1024):g} MiB"
+
+
+class NvdbClient:
+    """NVDB API Les V4 client (read only). See the module docstring for the behaviour and its bounds.
+
+    `timeout_s` bounds connecting and each read; `deadline_s` the whole of one request (connect, headers, body);
+    `max_body_bytes` the decompressed size of one answer; `max_redirects` the redirects followed per request.
+    `max_retries` is the number of retries after the first attempt; `backoff_s` the first backoff (doubling,
+    with jitter, capped at `backoff_max_s`); a `Retry-After` answer is waited at least that long (capped at
+    `retry_after_max_s`), and all waits between the attempts of one request together stay within `retry_wait_s`:
+    a retry that would need more is not made. Paging stops after the page budget (`objects_per_km2`,
+    `min_objects`, `max_pages`). `session` may be any `requests.Session` (without this module's adapter the
+    deadline is checked between body chunks only).
     """
 
     def __init__(
@@ -269,27 +432,45 @@ class NvdbClient:
         backoff_max_s: float = 30.0,
         retry_after_max_s: float = 120.0,
         session_id: str | None = None,
-        max_pages: int = 100_000,
+        max_pages: int = DEFAULT_MAX_PAGES,
         sleep: Callable[[float], None] = time.sleep,
         notify: Callable[[str], None] | None = None,
+        deadline_s: float = DEFAULT_DEADLINE_S,
+        retry_wait_s: float = DEFAULT_RETRY_WAIT_S,
+        max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+        max_redirects: int = DEFAULT_MAX_REDIRECTS,
+        objects_per_km2: float = DEFAULT_OBJECTS_PER_KM2,
+        min_objects: int = DEFAULT_MIN_OBJECTS,
     ):
         if not base_url or not re.match(r"^https?://", base_url):
             raise InputError(f"NVDB base URL must start with http:// or https://, not {base_url!r}", "NVDB client")
         if not x_client or not x_client.strip():
             raise InputError("X-Client must not be empty (NVDB refuses requests without it)", "NVDB client")
-        if timeout_s <= 0:
-            raise InputError(f"timeout must be positive, not {timeout_s}", "NVDB client")
+        for name, v in (("timeout", timeout_s), ("deadline", deadline_s), ("body cap", max_body_bytes)):
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise InputError(f"{name} must be a positive number, not {v}", "NVDB client")
+        for name, v in (("retry wait budget", retry_wait_s), ("max redirects", max_redirects)):
+            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise InputError(f"{name} must be a number >= 0, not {v}", "NVDB client")
+        if max_pages < 1 or min_objects < 1 or objects_per_km2 <= 0:
+            raise InputError("the page budget (max_pages, min_objects, objects_per_km2) must be positive", "NVDB")
         self.base_url = base_url.rstrip("/")
         self.x_client = x_client.strip()
         self.contact = contact.strip() if contact else None
         self.timeout_s = float(timeout_s)
+        self.deadline_s = float(deadline_s)
+        self.retry_wait_s = float(retry_wait_s)
+        self.max_body_bytes = int(max_body_bytes)
+        self.max_redirects = int(max_redirects)
         self.max_retries = max(0, int(max_retries))
         self.backoff_s = float(backoff_s)
         self.backoff_max_s = float(backoff_max_s)
         self.retry_after_max_s = float(retry_after_max_s)
         self.session_id = session_id or RUN_SESSION_ID
         self.max_pages = int(max_pages)
-        self.session = session if session is not None else requests.Session()
+        self.objects_per_km2 = float(objects_per_km2)
+        self.min_objects = int(min_objects)
+        self.session = session if session is not None else _new_session()
         self.limiter = RateLimiter(max_rps, 1.0)
         self._sleep = sleep
         self.notify = notify
@@ -319,55 +500,167 @@ class NvdbClient:
         return delay
 
     def get(self, url: str, params: dict | None = None) -> requests.Response:
-        """GET with rate limit, timeout and bounded retries; returns a 2xx response or raises NvdbError."""
-        last = "no attempt made"
-        last_status = last_rid = None
+        """GET with rate limit, deadline, body cap and bounded retries; a 2xx response (body read) or NvdbError."""
+        try:
+            full = requests.Request("GET", url, params=params).prepare().url
+        except requests.RequestException as exc:
+            raise NvdbError(f"not a usable URL ({type(exc).__name__}: {_first_line(exc)})", url) from None
         attempts = self.max_retries + 1
+        waited = 0.0
+        last = _Transient("no attempt made")
+        stop = ""
+        n = 0
         for attempt in range(attempts):
             self.limiter.acquire()
             self.requests_sent += 1
-            retry_after = None
-            try:
-                resp = self.session.get(url, params=params, headers=self.headers, timeout=self.timeout_s)
-            except requests.Timeout:
-                last = f"no answer within the {self.timeout_s:g} s timeout"
-            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
-                last = f"connection failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160]})"
-            else:
+            n += 1
+            result = self._attempt(full)
+            if isinstance(result, requests.Response):
+                return result
+            last = result
+            if attempt + 1 >= attempts:
+                break
+            delay = self._backoff(attempt, last.retry_after)
+            left = self.retry_wait_s - waited
+            if last.retry_after is not None and min(last.retry_after, self.retry_after_max_s) > left:
+                stop = (
+                    f"; NVDB asked to wait {last.retry_after:g} s (Retry-After), more than the "
+                    f"{max(left, 0.0):.1f} s left of the {self.retry_wait_s:g} s retry wait budget: not retried"
+                )
+                break
+            if left <= 0:
+                stop = f"; the {self.retry_wait_s:g} s retry wait budget is used up: not retried"
+                break
+            delay = min(delay, left)
+            self.retries += 1
+            if self.notify is not None:
+                self.notify(f"nvdb: {last.problem}; retry {attempt + 1} of {self.max_retries} in {delay:.1f} s")
+            self._sleep(delay)
+            waited += delay
+        raise NvdbError(
+            f"NVDB request failed after {n} attempt(s): {last.problem}{stop}", full, last.status,
+            request_id=last.request_id,
+        )
+
+    def _attempt(self, url: str) -> requests.Response | _Transient:
+        """One request (redirects followed by hand, at most `max_redirects`) within `deadline_s`."""
+        t_end = time.monotonic() + self.deadline_s
+        seen = [url]
+        with _Watchdog(self.deadline_s) as wd:
+            for _hop in range(self.max_redirects + 1):
+                left = max(t_end - time.monotonic(), 0.001)
+                t = min(self.timeout_s, left)
+                try:
+                    resp = self.session.get(
+                        url, headers=self.headers, timeout=(t, t), stream=True, allow_redirects=False
+                    )
+                except requests.Timeout:
+                    if wd.expired:
+                        raise self._deadline_error(url) from None
+                    return _Transient(f"no answer within the {self.timeout_s:g} s timeout")
+                except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
+                    if wd.expired:
+                        raise self._deadline_error(url) from None
+                    return _Transient(f"connection failed ({type(exc).__name__}: {_first_line(exc)[:160]})")
+                except requests.RequestException as exc:
+                    raise NvdbError(f"request failed ({type(exc).__name__}: {_first_line(exc)[:160]})", url) from None
+                if resp.is_redirect:
+                    loc = resp.headers.get("Location", "")
+                    resp.close()
+                    nxt = urljoin(url, loc)
+                    if urlsplit(nxt).scheme not in ("http", "https"):
+                        raise NvdbError(f"NVDB redirected to {loc[:200]!r}, not an http(s) URL", url, resp.status_code)
+                    if nxt in seen:
+                        raise NvdbError(
+                            f"redirect loop: after {len(seen) - 1} redirect(s) NVDB sent the client back to {nxt} "
+                            f"(HTTP {resp.status_code}); stopped",
+                            seen[0],
+                            resp.status_code,
+                        )
+                    seen.append(nxt)
+                    url = nxt
+                    continue
+                wd.attach(getattr(resp.raw, "connection", None) or getattr(resp.raw, "_connection", None))
+                body = self._read_body(resp, url, wd, t_end)
+                if isinstance(body, _Transient):
+                    return body
+                resp._content = body
+                resp._content_consumed = True
                 if 200 <= resp.status_code < 300:
                     return resp
                 msg, title, detail = _describe_error_answer(resp)
-                last_status, last_rid = resp.status_code, resp.headers.get("X-REQUEST-ID")
+                rid = resp.headers.get("X-REQUEST-ID")
                 if resp.status_code not in RETRY_STATUSES:
-                    raise NvdbError(msg, resp.url, resp.status_code, title, detail, last_rid)
-                last = msg
-                retry_after = _parse_retry_after(resp.headers.get("Retry-After"))
-                resp.close()
-            if attempt + 1 < attempts:
-                self.retries += 1
-                delay = self._backoff(attempt, retry_after)
-                if self.notify is not None:
-                    self.notify(f"nvdb: {last}; retry {attempt + 1} of {self.max_retries} in {delay:.1f} s")
-                self._sleep(delay)
-        full = requests.Request("GET", url, params=params).prepare().url
+                    raise NvdbError(msg, resp.url, resp.status_code, title, detail, rid)
+                return _Transient(msg, resp.status_code, rid, _parse_retry_after(resp.headers.get("Retry-After")))
         raise NvdbError(
-            f"NVDB request failed after {attempts} attempt(s): {last}", full, last_status, request_id=last_rid
+            f"more than {self.max_redirects} redirects (the last to {seen[-1]}); stopped", seen[0]
         )
+
+    def _deadline_error(self, url: str) -> NvdbError:
+        return NvdbError(
+            f"no complete answer within the {self.deadline_s:g} s deadline for one request "
+            "(the server is too slow or drips its answer); not retried",
+            url,
+        )
+
+    def _read_body(self, resp: requests.Response, url: str, wd: _Watchdog, t_end: float) -> bytes | _Transient:
+        """The decompressed body, read in chunks: at most `max_body_bytes`, before the deadline."""
+        cap = self.max_body_bytes
+        rid = resp.headers.get("X-REQUEST-ID")
+        rid_txt = f"X-REQUEST-ID {rid or 'not given'}"
+        enc = resp.headers.get("Content-Encoding", "").strip().lower()
+        too_big = NvdbError(
+            f"the answer is larger than the {_mib(cap)} cap on one (decompressed) body; refused ({rid_txt})",
+            url,
+            resp.status_code,
+            request_id=rid,
+        )
+        cl = resp.headers.get("Content-Length", "").strip()
+        buf = bytearray()
+        try:
+            if cl.isdigit() and int(cl) > cap and enc in ("", "identity"):
+                raise too_big
+            while True:
+                chunk = resp.raw.read(_CHUNK, decode_content=True)
+                if wd.expired or time.monotonic() > t_end:
+                    raise self._deadline_error(url)
+                if not chunk:
+                    break
+                buf += chunk
+                if len(buf) > cap:
+                    raise too_big
+        except urllib3.exceptions.DecodeError as exc:
+            if wd.expired:
+                raise self._deadline_error(url) from None
+            why = next((str(a) for a in exc.args if isinstance(a, Exception)), _first_line(exc))
+            raise NvdbError(
+                f"the answer is not valid {enc or 'encoded'} data (Content-Encoding {enc or 'none'}: "
+                f"{why[:120]}; {rid_txt})",
+                url,
+                resp.status_code,
+                request_id=rid,
+            ) from None
+        except (urllib3.exceptions.HTTPError, requests.RequestException, OSError) as exc:
+            if wd.expired:
+                raise self._deadline_error(url) from None
+            if isinstance(exc, urllib3.exceptions.ReadTimeoutError | TimeoutError):
+                return _Transient(f"no answer within the {self.timeout_s:g} s timeout", resp.status_code, rid)
+            return _Transient(
+                f"connection failed while reading the answer ({type(exc).__name__}: {_first_line(exc)[:160]})",
+                resp.status_code,
+                rid,
+            )
+        finally:
+            resp.close()
+        return bytes(buf)
 
     def get_json(self, url: str, params: dict | None = None) -> tuple[dict | list, requests.Response]:
         resp = self.get(url, params)
         rid = resp.headers.get("X-REQUEST-ID")
-        try:
-            data = json.loads(resp.content)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise NvdbError(
-                f"NVDB answer is not valid JSON ({str(exc).splitlines()[0]}; {len(resp.content)} bytes, "
-                f"X-REQUEST-ID {rid or 'not given'})",
-                resp.url,
-                resp.status_code,
-                request_id=rid,
-            ) from None
+        data = _loads_answer(resp.content, resp.url, f"X-REQUEST-ID {rid or 'not given'}", resp.status_code, rid)
         return data, resp
+
 
     # ---------------------------------------------------------------------------------------------- paging
 
@@ -393,9 +686,15 @@ class NvdbClient:
         ids: set[int] = set()
         start = None
         n_total = 0
+        area = _bbox_area_km2(kartutsnitt, srid) if kartutsnitt is not None else None
+        budget = _Budget(self, area, None if antall is None else int(antall))
         for page_no in range(1, self.max_pages + 2):
-            if page_no > self.max_pages:
-                raise NvdbError(f"more than {self.max_pages} pages for type {type_id}; stopped", url)
+            if page_no > budget.pages:
+                raise NvdbError(
+                    f"type {type_id}: NVDB kept handing out new paging cursors: more than {budget.pages} pages "
+                    f"({n_total} objects), the page budget {budget.why}; stopped",
+                    url,
+                )
             q = dict(base)
             if start is not None:
                 q["start"] = start
@@ -403,6 +702,8 @@ class NvdbClient:
             rid = resp.headers.get("X-REQUEST-ID")
             where = f"type {type_id} page {page_no} (X-REQUEST-ID {rid or 'not given'})"
             objs = _check_page(data, resp.url, where)
+            if page_no == 1:
+                budget.first_page(data["metadata"], len(objs))
             token = _next_cursor(data) if objs else None
             if token is not None and (token in cursors or token == start):
                 raise NvdbError(
@@ -416,8 +717,15 @@ class NvdbClient:
                 if oid in ids:
                     raise NvdbError(f"{where}: object {oid} came twice; the paging is broken", resp.url, request_id=rid)
                 ids.add(oid)
-            page = Page(int(type_id), resp.url, q, _utc_now_iso(), resp.content, data, rid)
             n_total += len(objs)
+            if n_total > budget.objects:
+                raise NvdbError(
+                    f"{where}: {n_total} objects of type {type_id} so far, more than {budget.objects}, "
+                    f"the budget {budget.why}; stopped",
+                    resp.url,
+                    request_id=rid,
+                )
+            page = Page(int(type_id), resp.url, q, _utc_now_iso(), resp.content, data, rid)
             if progress is not None:
                 progress(
                     f"nvdb: type {type_id} ({TYPE_NAMES.get(int(type_id), '?')}) page {page_no}: "
@@ -454,6 +762,63 @@ class NvdbClient:
         for page in self.iter_pages(type_id, kartutsnitt, srid, inkluder, antall, progress=progress):
             out.extend(page.objects)
         return out
+
+
+def _bbox_area_km2(bbox: Sequence[float], srid) -> float:
+    """The kartutsnitt's area in km2 (metres for UTM srids; degrees taken as 111 km, an upper bound, for 4326)."""
+    b = [float(v) for v in bbox]
+    w, h = abs(b[2] - b[0]), abs(b[3] - b[1])
+    try:
+        code = _srid_code(srid)
+    except ValueError:
+        code = DEFAULT_SRID
+    if code == 4326:
+        return w * h * 111.32**2
+    return w * h / 1e6
+
+
+class _Budget:
+    """How many objects and pages one type's paging may take.
+
+    From the box: `objects_per_km2` per km2 of kartutsnitt, at least `min_objects`; tightened to the count the
+    server reports (`metadata.antall` on the first page) when it reports one. Pages: that many objects at the
+    page size (the `antall` asked for, else the server's `sidestørrelse`) plus the end page, at most `max_pages`.
+    """
+
+    def __init__(self, client: NvdbClient, area_km2: float | None, antall: int | None):
+        self.client = client
+        self.per_page = antall if antall and antall > 0 else None
+        if area_km2 is None:
+            self.objects = _UNBOUNDED
+            self.why = f"(max_pages {client.max_pages}, no kartutsnitt to derive one from)"
+        else:
+            self.objects = max(client.min_objects, int(np.ceil(area_km2 * client.objects_per_km2)))
+            self.why = (
+                f"derived from the {area_km2:.3g} km2 kartutsnitt ({client.objects_per_km2:g} objects per km2, "
+                f"at least {client.min_objects})"
+            )
+        self.pages = client.max_pages if area_km2 is None else self._pages()
+
+    def _pages(self) -> int:
+        per = self.per_page or PAGE_SIZE_ASSUMED
+        return int(min(self.client.max_pages, -(-self.objects // max(per, 1)) + 1))
+
+    def first_page(self, md: dict, n: int) -> None:
+        size = md.get("sidestørrelse", md.get("sidestorrelse"))
+        if self.per_page is None and _is_int(size) and size > 0:
+            self.per_page = int(size)
+        total = md.get("antall")
+        if _is_int(total) and total >= 0:
+            slack = max(self.per_page or n, 10)  # objects added while paging
+            if total + slack < self.objects:
+                self.objects = int(total) + slack
+                self.why = f"from the {total} objects NVDB reported (metadata.antall) plus {slack}"
+        if self.objects < _UNBOUNDED:
+            self.pages = self._pages()
+
+
+_UNBOUNDED = 10**12
+PAGE_SIZE_ASSUMED = 1000  # V4's page size cap, used for the page budget when neither antall nor sidestørrelse is known
 
 
 def format_bbox(bbox: Sequence[float]) -> str:
@@ -493,9 +858,99 @@ def _check_page(data, url: str, where: str) -> list[dict]:
     if md["returnert"] != len(objs):
         raise NvdbError(f"{where}: metadata.returnert is {md['returnert']} but the page holds {len(objs)} objects", url)
     for i, o in enumerate(objs):
-        if not isinstance(o, dict) or not isinstance(o.get("id"), int):
+        if not isinstance(o, dict) or not _is_int(o.get("id")):
             raise NvdbError(f"{where}: object #{i + 1} has no integer 'id'", url)
+        problem = _object_problem(o)
+        if problem:
+            raise NvdbError(f"{where}: object {o['id']} (#{i + 1}): {problem}; refused", url)
     return objs
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _kind(v) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}.get(
+        type(v), f"a {type(v).__name__}"
+    )
+
+
+_VALUE_PROPS = (PROP_SKILTNUMMER, PROP_TEKST, PROP_ANSIKTSSIDE, *PROP_GEOM.values())
+
+
+def _object_problem(o: dict) -> str | None:
+    """What is wrong with the shape of the parts of one object that `parse_objects` reads, or None.
+
+    Keys may be missing or null; when present they must have the V4 shape (egenskaper a list of objects with
+    an integer id, geometri an object with a string wkt, relations lists of objects with id lists, ...).
+    """
+
+    def want(v, types, name: str, what: str) -> str | None:
+        if v is None or (isinstance(v, types) and (types is bool or not isinstance(v, bool))):
+            return None
+        return f"'{name}' is {_kind(v)}, not {what}"
+
+    md = o.get("metadata")
+    if bad := want(md, dict, "metadata", "an object"):
+        return bad
+    md = md or {}
+    t = md.get("type")
+    if t is not None and not (isinstance(t, dict) and _is_int(t.get("id"))):
+        return f"'metadata.type' is {_kind(t)} without an integer 'id'"
+    if (bad := want(md.get("versjon"), int, "metadata.versjon", "an integer")) or (
+        bad := want(md.get("sist_modifisert"), str, "metadata.sist_modifisert", "a string")
+    ):
+        return bad
+    if bad := want(o.get("href"), str, "href", "a string"):
+        return bad
+    eg = o.get("egenskaper")
+    if bad := want(eg, list, "egenskaper", "a list"):
+        return bad
+    for j, p in enumerate(eg or []):
+        if not isinstance(p, dict) or not _is_int(p.get("id")):
+            return f"'egenskaper[{j}]' is {_kind(p)}, not an object with an integer 'id'"
+        verdi = p.get("verdi")
+        if p["id"] in _VALUE_PROPS and (bad := want(verdi, str | int | float, f"egenskaper[{j}].verdi", "text")):
+            return bad
+    geo = o.get("geometri")
+    if bad := want(geo, dict, "geometri", "an object"):
+        return bad
+    lok = o.get("lokasjon")
+    if bad := want(lok, dict, "lokasjon", "an object"):
+        return bad
+    lgeo = (lok or {}).get("geometri")
+    if bad := want(lgeo, dict, "lokasjon.geometri", "an object"):
+        return bad
+    for name, g in (("geometri", geo), ("lokasjon.geometri", lgeo)):
+        if g is None:
+            continue
+        if (bad := want(g.get("wkt"), str, f"{name}.wkt", "a string")) or (
+            bad := want(g.get("srid"), int | str, f"{name}.srid", "a number")
+        ):
+            return bad
+    if bad := want((geo or {}).get("egengeometri"), bool, "geometri.egengeometri", "true or false"):
+        return bad
+    rel = o.get("relasjoner")
+    if bad := want(rel, dict, "relasjoner", "an object"):
+        return bad
+    for side in ("foreldre", "barn"):
+        lst = (rel or {}).get(side)
+        if bad := want(lst, list, f"relasjoner.{side}", "a list"):
+            return bad
+        for j, r in enumerate(lst or []):
+            name = f"relasjoner.{side}[{j}]"
+            if not isinstance(r, dict):
+                return f"'{name}' is {_kind(r)}, not an object"
+            if bad := want(r.get("type"), dict, f"{name}.type", "an object"):
+                return bad
+            vo = r.get("vegobjekter")
+            if bad := want(vo, list, f"{name}.vegobjekter", "a list"):
+                return bad
+            for v in vo or []:
+                if not (_is_int(v) or isinstance(v, dict) and _is_int(v.get("id"))):
+                    return f"'{name}.vegobjekter' holds {_kind(v)}, not an object id"
+    return None
 
 
 def _next_cursor(data: dict) -> str | None:
@@ -598,6 +1053,9 @@ def parse_objects(objects: Iterable[dict], type_id: int | None = None, source: s
             oid = int(o["id"])
         except (TypeError, ValueError):
             raise InputError(f"object id {o.get('id')!r} is not an integer", source, f"object #{i + 1}") from None
+        problem = _object_problem(o)
+        if problem:
+            raise InputError(problem, source, f"id {oid}")
         md = o.get("metadata") or {}
         href_m = _HREF_TYPE.search(str(o.get("href") or ""))
         tid = (md.get("type") or {}).get("id")
@@ -815,8 +1273,8 @@ def _signs_from_pages(out_dir: Path, q: dict) -> pd.DataFrame:
         f = out_dir / p["file"]
         try:
             data = json.loads(f.read_bytes())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cached page is unreadable ({exc})", str(f)) from None
+        except (OSError, ValueError, RecursionError) as exc:
+            raise InputError(f"cached page is unreadable ({_first_line(exc)})", str(f)) from None
         by_type.setdefault(int(p["type_id"]), []).extend(_check_page(data, str(f), p["file"]))
     frames = [parse_objects(objs, type_id=t, source=str(out_dir)) for t, objs in by_type.items()]
     return _merge_types(frames)

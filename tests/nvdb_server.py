@@ -16,13 +16,23 @@ Served: `GET /vegobjekter/api/v4/vegobjekter/{type}` and the short form `/vegobj
   are ignored.
 Every answer has an `X-REQUEST-ID`. Without `X-Client` the answer is 400 with a ProblemDetail, as V4's.
 
-Fault modes (`Faults`): answer the first requests with given statuses (429 bursts with `Retry-After`, 5xx),
-every request with one status, slow answers, malformed JSON or a page without `objekter` on request k, a
-cursor that repeats forever.
+Fault modes (`Faults`): answer the first requests with given statuses (429 bursts with `Retry-After`, any
+value, e.g. "100000"; 5xx), every request with one status, slow answers, malformed JSON or a page without
+`objekter` on request k, a cursor that repeats forever, and the broken servers of issue 16:
+* `drip="body"` / `drip="headers"`: a real page whose body (or whose status line and headers) leaves one byte
+  every `drip_interval_s`;
+* `endless_cursors`: every page holds `antall` new objects and a new cursor, forever (`report_antall`: also
+  claim that many objects in `metadata.antall`);
+* `gzip_bomb_mb`: a 200 answer, `Content-Encoding: gzip`, that many MB of zeros (a few hundred KB on the wire);
+* `bad_gzip`: `Content-Encoding: gzip` on bytes that are not gzip;
+* `redirect="loop"` (two URLs redirecting to each other) / `redirect="chain"` (a new URL every time);
+* `deep_json`: a page whose `objekter` is a list nested that deep;
+* `bad_egenskaper`: the first object of every page has `egenskaper: "not a list"`.
 """
 
 from __future__ import annotations
 
+import gzip
 import json
 import re
 import threading
@@ -54,6 +64,16 @@ class Faults:
     no_objekter_on: int | None = None  # request k answers a page without "objekter"
     repeat_cursor: bool = False  # every page answers the same non-empty page and the same cursor
     require_x_client: bool = True
+    drip: str | None = None  # "body" or "headers": send the answer one byte per drip_interval_s
+    drip_interval_s: float = 1.0
+    endless_cursors: bool = False  # new objects and a new cursor on every page, forever
+    report_antall: int | None = None  # metadata.antall claimed on every page (endless_cursors)
+    endless_page_objects: int | None = None  # objects per endless page (None: antall), sidestørrelse stays antall
+    gzip_bomb_mb: int | None = None  # a gzip answer that decompresses to this many MB of zeros
+    bad_gzip: bool = False  # Content-Encoding: gzip on bytes that are not gzip
+    redirect: str | None = None  # "loop" (A -> B -> A) or "chain" (a new URL every time)
+    deep_json: int | None = None  # objekter nested this deep: [[[...]]]
+    bad_egenskaper: bool = False  # the first object of a page has egenskaper "not a list"
 
 
 @dataclass
@@ -74,6 +94,7 @@ class ServerState:
         self.coords: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.pages = {int(k): list(v) for k, v in (pages or {}).items()}
         self._filtered: dict[tuple, list[dict]] = {}
+        self._bombs: dict[int, bytes] = {}
         for o in objects or []:
             self.by_type.setdefault(_type_of(o), []).append(o)
         for t, objs in self.by_type.items():
@@ -83,6 +104,20 @@ class ServerState:
             for i, o in enumerate(objs):
                 e[i], n[i] = _point_utm33(o)
             self.coords[t] = (np.array([o["id"] for o in objs], dtype=np.int64), e, n)
+
+    def bomb(self, mb: int) -> bytes:
+        """gzip of `mb` MB of zeros (made once, in 1 MB pieces)."""
+        with self.lock:
+            if mb not in self._bombs:
+                import io
+
+                buf = io.BytesIO()
+                zero = bytes(1 << 20)
+                with gzip.GzipFile(fileobj=buf, mode="wb", compresslevel=9) as g:
+                    for _ in range(mb):
+                        g.write(zero)
+                self._bombs[mb] = buf.getvalue()
+            return self._bombs[mb]
 
     def times(self) -> np.ndarray:
         with self.lock:
@@ -183,17 +218,40 @@ class _Handler(BaseHTTPRequestHandler):
         pass
 
     def _send(self, status: int, body: bytes, headers: dict | None = None):
+        drip = self.server.state.faults.drip if status == 200 else None  # type: ignore[attr-defined]
         try:
+            if drip == "headers":
+                self._headers_buffer = []
             self.send_response(status)
             self.send_header("Content-Type", "application/json;charset=utf-8")
             self.send_header("Content-Length", str(len(body)))
             self.send_header("X-REQUEST-ID", uuid.uuid4().hex)
             for k, v in (headers or {}).items():
                 self.send_header(k, v)
-            self.end_headers()
-            self.wfile.write(body)
-        except (BrokenPipeError, ConnectionResetError):
+            if drip is None:
+                self.end_headers()
+                self.wfile.write(body)
+                return
+            if drip == "headers":
+                self._headers_buffer.append(b"\r\n")
+                head = b"".join(self._headers_buffer)
+                self._headers_buffer = []
+                self._drip(head + body)
+            else:
+                self.end_headers()
+                self.wfile.flush()
+                self._drip(body)
+        except (BrokenPipeError, ConnectionResetError, OSError):
             self.close_connection = True
+
+    def _drip(self, data: bytes):
+        """One byte every drip_interval_s until done or the client hangs up."""
+        interval = self.server.state.faults.drip_interval_s  # type: ignore[attr-defined]
+        self.close_connection = True
+        for i in range(len(data)):
+            self.wfile.write(data[i : i + 1])
+            self.wfile.flush()
+            time.sleep(interval)
 
     def _json(self, status: int, obj, headers=None):
         self._send(status, json.dumps(obj, ensure_ascii=False).encode("utf-8"), headers)
@@ -240,6 +298,20 @@ class _Handler(BaseHTTPRequestHandler):
             return self._send(200, b'{"objekter": [{"id": 1, "href": "http://x/vegobjekter/96/1", "egenska')
         if f.no_objekter_on == k:
             return self._json(200, {"metadata": {"returnert": 0, "sidestørrelse": PAGE_CAP}})
+        if f.redirect is not None:
+            hop = int(query.get("hop", "0"))
+            nxt = (1 - hop) if f.redirect == "loop" else hop + 1
+            q = dict(query, hop=str(nxt))
+            rec.status = 302
+            return self._send(302, b"", {"Location": parts.path + "?" + "&".join(f"{a}={b}" for a, b in q.items())})
+        if f.gzip_bomb_mb:
+            return self._send(200, state.bomb(f.gzip_bomb_mb), {"Content-Encoding": "gzip"})
+        if f.bad_gzip:
+            return self._send(200, b"\x1f\x8bthis is not gzip at all" * 20, {"Content-Encoding": "gzip"})
+        if f.deep_json:
+            d = f.deep_json
+            body = b'{"objekter": ' + b"[" * d + b"]" * d + b', "metadata": {"returnert": 1}}'
+            return self._send(200, body)
         type_id = int(m.group(1))
         base_href = f"http://{self.server.server_address[0]}:{self.server.server_address[1]}" + parts.path
         if type_id in state.pages:
@@ -282,9 +354,11 @@ class _Handler(BaseHTTPRequestHandler):
             raise ValueError(f"Ugyldig antall {query.get('antall')!r}") from None
         if antall < 1:
             raise ValueError("antall må være minst 1")
+        start = query.get("start")
+        if state.faults.endless_cursors:
+            return self._endless(state, type_id, query, base_href, antall)
         objs = state.filtered(type_id, bbox)
         ids = np.array([o["id"] for o in objs], dtype=np.int64)
-        start = query.get("start")
         if state.faults.repeat_cursor:
             i0 = 0
         elif start:
@@ -299,6 +373,8 @@ class _Handler(BaseHTTPRequestHandler):
         if query.get("srid", "5973").upper() in ("4326", "WGS84"):
             chunk = _to_4326(chunk)
         token = f"{chunk[-1]['id']}:1" if chunk else (start or "0:1")
+        if state.faults.bad_egenskaper and chunk:
+            chunk = [dict(chunk[0], egenskaper="not a list"), *chunk[1:]]
         q = {k: v for k, v in query.items() if k != "start"}
         q["start"] = token
         href = base_href + "?" + "&".join(f"{k}={v}" for k, v in q.items())
@@ -312,10 +388,39 @@ class _Handler(BaseHTTPRequestHandler):
         }
 
 
+    def _endless(self, state: ServerState, type_id: int, query: dict, base_href: str, antall: int) -> dict:
+        """`antall` new objects after the cursor's id and a new cursor: a server that never ends."""
+        start = query.get("start")
+        after = int(start.split(":")[0]) if start else 0
+        objs = state.by_type.get(type_id) or [
+            {
+                "id": 1,
+                "href": f"{base_href}/1/1",
+                "metadata": {"type": {"id": type_id, "navn": "?"}, "versjon": 1},
+                "egenskaper": [],
+                "geometri": {"wkt": "POINT Z (270000 7040000 10)", "srid": 5973, "egengeometri": True},
+            }
+        ]
+        n = state.faults.endless_page_objects or antall
+        chunk = [dict(objs[i % len(objs)], id=after + 1 + i) for i in range(n)]
+        token = f"{after + n}:1"
+        neste = {"start": token, "href": f"{base_href}?start={token}"}
+        md = {"returnert": n, "sidestørrelse": antall, "neste": neste}
+        if state.faults.report_antall is not None:
+            md["antall"] = state.faults.report_antall
+        return {"objekter": chunk, "metadata": md}
+
+
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = False
     allow_reuse_address = True
+
+    def handle_error(self, request, client_address):  # a client hanging up mid-answer is no server error
+        import sys
+
+        if not isinstance(sys.exc_info()[1], ConnectionError):
+            super().handle_error(request, client_address)
 
 
 class ServerUrl(str):

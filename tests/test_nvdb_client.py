@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 import uuid
 from pathlib import Path
@@ -229,3 +230,153 @@ def test_client_rejects_bad_settings():
         nvdb.NvdbClient("http://127.0.0.1:1", x_client=" ")
     with pytest.raises(InputError):
         nvdb.NvdbClient("http://127.0.0.1:1", timeout_s=0)
+
+
+# ------------------------------------------------------------------ bounds (issue 16, point 4): broken servers
+
+
+SMALL_BOX = (270000.0, 7040000.0, 271000.0, 7041000.0)  # 1 km2
+
+
+@pytest.mark.parametrize("where", ["body", "headers"])
+def test_a_dripping_server_ends_at_the_total_deadline(where):
+    # one byte every 0.2 s never trips the 5 s per-read timeout; the 1 s deadline for the whole request does
+    objs = nvdb.build_v4_objects(poles(4))
+    with serve(objects=objs, faults=Faults(drip=where, drip_interval_s=0.2)) as url:
+        c = fast_client(url, deadline_s=1.0)
+        with pytest.raises(nvdb.NvdbError, match=r"no complete answer within the 1 s deadline") as ei:
+            c.fetch_objects(96)
+        assert url.state.count() == 1  # not retried
+    assert "/vegobjekter/api/v4/vegobjekter/96" in str(ei.value) and ei.value.url.startswith(url)
+
+
+def test_endless_cursors_stop_at_the_page_budget_from_the_box():
+    with serve(objects=nvdb.build_v4_objects(poles(3)), faults=Faults(endless_cursors=True)) as url:
+        c = fast_client(url, objects_per_km2=40, min_objects=20)
+        with pytest.raises(nvdb.NvdbError, match=r"more than 40, the budget derived from the 1 km2 kartutsnitt"):
+            c.fetch_objects(96, kartutsnitt=SMALL_BOX, antall=10)
+        assert url.state.count() == 5  # 50 objects > 40: stopped on page 5, not at 100,000 pages
+    # one object a page while the page size is 10: the page count is what runs out (20 objects: 2 pages + end)
+    with serve(objects=[], faults=Faults(endless_cursors=True, endless_page_objects=1)) as url:
+        c = fast_client(url, objects_per_km2=1, min_objects=20)
+        with pytest.raises(nvdb.NvdbError, match=r"new paging cursors: more than 3 pages \(3 objects\)"):
+            c.fetch_objects(95, kartutsnitt=SMALL_BOX, antall=10)
+        assert url.state.count() == 3
+
+
+def test_endless_cursors_stop_at_the_count_the_server_reported():
+    with serve(objects=[], faults=Faults(endless_cursors=True, report_antall=25)) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"from the 25 objects NVDB reported \(metadata.antall\)"):
+            fast_client(url).fetch_objects(96, kartutsnitt=SMALL_BOX, antall=10)
+        assert url.state.count() == 4  # 25 + one page of slack = 35 < 40
+
+
+def test_the_page_budget_lets_an_honest_fetch_through():
+    objs = nvdb.build_v4_objects(poles(30))  # 90 objects in the box, pages of 7
+    with serve(objects=objs) as url:
+        c = fast_client(url, objects_per_km2=30, min_objects=30)  # type 96 holds exactly 60
+        assert len(c.fetch_objects(96, kartutsnitt=BBOX, antall=7)) == 60
+
+
+def test_a_gzip_bomb_is_refused_at_the_body_cap():
+    # 200 MB of zeros, about 200 KB on the wire, against a 16 MiB cap
+    with serve(objects=[], faults=Faults(gzip_bomb_mb=200)) as url:
+        assert len(url.state.bomb(200)) < 1_000_000
+        c = fast_client(url, max_body_bytes=16 * 1024 * 1024)
+        with pytest.raises(nvdb.NvdbError, match=r"larger than the 16 MiB cap on one \(decompressed\) body") as ei:
+            c.fetch_objects(96)
+        assert url.state.count() == 1
+    assert ei.value.url.startswith(url)
+
+
+def test_a_body_over_the_cap_without_compression_is_refused():
+    objs = nvdb.build_v4_objects(poles(20))
+    with serve(objects=objs) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"larger than the 0.0\d+ MiB cap"):
+            fast_client(url, max_body_bytes=5000).fetch_objects(96)
+
+
+def test_bad_gzip_is_a_clear_error_naming_the_url():
+    with serve(objects=[], faults=Faults(bad_gzip=True)) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"not valid gzip data \(Content-Encoding gzip: .*X-REQUEST-ID") as ei:
+            fast_client(url).fetch_objects(96)
+    assert ei.value.url.startswith(url + "/vegobjekter/api/v4/vegobjekter/96")
+
+
+def test_redirect_loop_and_endless_redirects_are_capped():
+    with serve(objects=[], faults=Faults(redirect="loop")) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"redirect loop: after 2 redirect\(s\)") as ei:
+            fast_client(url).fetch_objects(96)
+        assert url.state.count() == 3
+    assert ei.value.url.startswith(url) and ei.value.status == 302
+    with serve(objects=[], faults=Faults(redirect="chain")) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"more than 3 redirects \(the last to .*hop=4\)"):
+            fast_client(url, max_redirects=3).fetch_objects(96)
+        assert url.state.count() == 4
+
+
+def test_deeply_nested_json_is_a_clear_error():
+    with serve(objects=[], faults=Faults(deep_json=100_000)) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"nested too deeply .*X-REQUEST-ID [0-9a-f]{32}") as ei:
+            fast_client(url).fetch_objects(96)
+    assert ei.value.url.startswith(url)
+
+
+def test_a_page_with_egenskaper_not_a_list_is_refused():
+    objs = nvdb.build_v4_objects(poles(3))
+    with serve(objects=objs, faults=Faults(bad_egenskaper=True)) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"page 1 .*: object \d+ \(#1\): 'egenskaper' is a string, not a list"):
+            fast_client(url).fetch_objects(96)
+
+
+@pytest.mark.parametrize(
+    "change, problem",
+    [
+        ({"metadata": []}, "'metadata' is a list, not an object"),
+        ({"metadata": {"type": 96}}, "'metadata.type' is a int without an integer 'id'"),
+        ({"metadata": {"versjon": "2"}}, "'metadata.versjon' is a string, not an integer"),
+        ({"egenskaper": [1]}, "'egenskaper[0]' is a int, not an object with an integer 'id'"),
+        ({"egenskaper": [{"id": 5530, "verdi": {"x": 1}}]}, "'egenskaper[0].verdi' is an object, not text"),
+        ({"geometri": "POINT (1 2)"}, "'geometri' is a string, not an object"),
+        ({"geometri": {"wkt": 5, "srid": 5973}}, "'geometri.wkt' is a int, not a string"),
+        ({"geometri": {"wkt": "POINT (1 2)", "egengeometri": "ja"}}, "'geometri.egengeometri' is a string"),
+        ({"relasjoner": {"foreldre": {"a": 1}}}, "'relasjoner.foreldre' is an object, not a list"),
+        ({"relasjoner": {"barn": [{"vegobjekter": ["x"]}]}}, "'relasjoner.barn[0].vegobjekter' holds a string"),
+    ],
+)
+def test_every_part_the_parser_reads_is_shape_checked(change, problem):
+    o = dict(nvdb.build_v4_objects(poles(1))[1], **change)
+    assert nvdb._object_problem(o) == problem or nvdb._object_problem(o).startswith(problem)
+    with pytest.raises(InputError, match=re.escape(problem)):
+        nvdb.parse_objects([o])
+    page = {"objekter": [o], "metadata": {"returnert": 1}}
+    with pytest.raises(nvdb.NvdbError, match=re.escape(problem)):
+        nvdb._check_page(page, "http://x/", "page 1")
+
+
+def test_a_huge_retry_after_is_not_waited_and_the_error_says_so():
+    slept = []
+    with serve(objects=[], faults=Faults(always_status=429, retry_after="100000")) as url:
+        c = fast_client(url, sleep=slept.append)
+        with pytest.raises(nvdb.NvdbError) as ei:
+            c.fetch_objects(96)
+        assert url.state.count() == 1
+    assert slept == [] and ei.value.status == 429
+    msg = str(ei.value)
+    assert "Retry-After" in msg and "100000 s" in msg and "60 s retry wait budget" in msg and "HTTP 429" in msg
+
+
+def test_the_total_wait_across_retries_is_capped():
+    slept = []
+    with serve(objects=[], faults=Faults(always_status=429, retry_after="1")) as url:
+        c = fast_client(url, sleep=slept.append, retry_wait_s=2.5, max_retries=10)
+        with pytest.raises(nvdb.NvdbError, match=r"more than the 0.\d s left of the 2.5 s retry wait budget"):
+            c.fetch_objects(96)
+        assert url.state.count() == 3  # waited about 1 s twice; a third wait would pass 2.5 s
+    assert len(slept) == 2 and sum(slept) <= 2.5
+    with serve(objects=[], faults=Faults(always_status=503, retry_after=None)) as url:
+        slept.clear()
+        c = fast_client(url, sleep=slept.append, backoff_s=1.0, retry_wait_s=2.0, max_retries=10)
+        with pytest.raises(nvdb.NvdbError, match=r"the 2 s retry wait budget is used up"):
+            c.fetch_objects(96)
+    assert sum(slept) == pytest.approx(2.0) and len(slept) < 10
