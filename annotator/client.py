@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import viser
 
@@ -19,6 +20,9 @@ from annotator.state import ClientState
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
 from geoloc.session import StoreError
+
+if TYPE_CHECKING:
+    from annotator.side_panel import SidePanel
 
 LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
 
@@ -39,6 +43,8 @@ class ClientSession:
         self._pending_timer: threading.Timer | None = None
         self._busy = 0  # callbacks in flight (App.stop waits for them before closing the store)
         self._idle = threading.Condition()
+        # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
+        self.side: SidePanel | None = None
         model = ws.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)
@@ -344,9 +350,8 @@ class ClientSession:
             self.panel.refresh_objects()
         self.state.seen_version = self.ws.version
         self.ws.stats.add("click", time.perf_counter() - t0)
-        side = getattr(self, "side", None)  # the Review tab (after the click is shown: not on its latency path)
-        if side is not None:
-            side.refresh()
+        if self.side is not None:  # the Review tab (after the click is shown: not on its latency path)
+            self.side.refresh()
 
     def edit(self, **fields) -> None:
         self.flush_text()
@@ -466,6 +471,5 @@ class ClientSession:
             self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
             self._settled()
             self.redraw_overlays()
-            side = getattr(self, "side", None)  # Map / Review / Analysis / Export (annotator.side_panel)
-            if side is not None:
-                side.refresh()
+            if self.side is not None:
+                self.side.refresh()

@@ -215,7 +215,7 @@ class Panel:
         sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
                  + ")", "", head, sep]
-        side = getattr(cs, "side", None)  # the Review tab's filter (annotator.review_panel)
+        side = cs.side  # the Review tab's filter (annotator.review_panel)
         if side is not None and side.review.filter.active:
             every = len(rows)
             rows = side.filter_rows(rows)

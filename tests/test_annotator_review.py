@@ -29,7 +29,7 @@ def recording(tmp_path_factory):
 def wait_session(app, n=1, timeout=30.0):
     def started():
         sessions = app.clients.all()
-        ok = len(sessions) >= n and all(s.started.is_set() and getattr(s, "side", None) for s in sessions)
+        ok = len(sessions) >= n and all(s.started.is_set() and s.side is not None for s in sessions)
         return sessions if ok else None
 
     s = wait_until(started, f"{n} started client session(s) with their side panel", timeout)[-1]
