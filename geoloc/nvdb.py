@@ -7,8 +7,25 @@ repeated cursor is an error, never an endless loop). Every request carries `X-Cl
 (when given), one `X-Client-Session` UUID per run and `Accept: application/json`, a timeout, and goes
 through a sliding-window rate limiter (at most `max_rps` requests in any 1 s window, no other delays).
 429/502/503/504, timeouts and connection errors are retried with exponential backoff and jitter, honouring
-`Retry-After`. Every failure is an `NvdbError` (an `InputError`) whose message has the HTTP status, the
-ProblemDetail title and detail and the `X-REQUEST-ID`.
+`Retry-After`. Every failure is an `NvdbError` (an `InputError`) whose message names the URL and has the HTTP
+status, the ProblemDetail title and detail and the `X-REQUEST-ID`.
+
+Bounds (each a `NvdbClient` argument; a fetch ends with an `NvdbError` saying which one it hit):
+* deadline: one request (connect, headers, whole body) takes at most `deadline_s` (60 s); `timeout_s` (30 s)
+  bounds each read. A watchdog shuts the socket when the deadline passes, so a server dripping its headers or
+  body a byte a second is cut off; a deadline hit is not retried.
+* retry wait: the waits between the attempts of one request add up to at most `retry_wait_s` (60 s); a
+  `Retry-After` beyond what is left is not waited (the error says so), and each wait is capped at
+  `retry_after_max_s`.
+* body: at most `max_body_bytes` (64 MiB) after decompression, read in chunks (`stream=True`); a bigger answer
+  (a gzip bomb) is refused. Undecodable gzip/deflate, invalid JSON and JSON nested too deeply to read are errors.
+* redirects: followed by hand, at most `max_redirects` (5); a redirect loop is named as one.
+* page budget: per type, `objects_per_km2` (10,000) objects per km2 of kartutsnitt, at least `min_objects`
+  (10,000), or the count the server reports in `metadata.antall` (plus one page of slack) when smaller; pages: that
+  many objects at the page size plus the end page, never more than `max_pages` (100,000). A server handing out
+  new cursors forever is stopped there.
+* shape: every object part the parser reads is checked (`egenskaper` a list of objects with integer ids,
+  `geometri` an object with a string `wkt`, relation lists, ...); a page with a badly shaped object is refused.
 
 Parsing: `parse_objects(objects) -> DataFrame` with `SIGN_COLUMNS`, one row per object; positions in
 EPSG:25833 (`e_utm33, n_utm33`), WGS84 (`lat, lon`) and NN2000 height `h` (NaN when NVDB says -999999). Both

@@ -212,3 +212,40 @@ def test_cli_nvdb_fetch_recording_bbox_from_track(tmp_path, capsys):
     assert signs["skiltnummer"].tolist() == ["", "202"]
     assert main(["nvdb", "fetch", "--recording", str(tmp_path / "nope")]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+BROKEN_SERVERS = {
+    "drip body": Faults(drip="body", drip_interval_s=0.2),
+    "drip headers": Faults(drip="headers", drip_interval_s=0.2),
+    "endless cursors": Faults(endless_cursors=True, report_antall=25),
+    "gzip bomb": Faults(gzip_bomb_mb=200),
+    "bad gzip": Faults(bad_gzip=True),
+    "redirect loop": Faults(redirect="loop"),
+    "redirect chain": Faults(redirect="chain"),
+    "deep json": Faults(deep_json=100_000),
+    "bad egenskaper": Faults(bad_egenskaper=True),
+    "huge retry-after": Faults(always_status=429, retry_after="100000"),
+}
+
+
+@pytest.fixture(scope="module")
+def cached(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cache") / "nvdb"
+    with serve(objects=objects()) as url:
+        nvdb.fetch_to_cache(client(url), out, bbox=BBOX, antall=5)
+    return out
+
+
+@pytest.mark.parametrize("kind", list(BROKEN_SERVERS))
+def test_cli_fetch_from_a_broken_server_is_one_line_exit_2_and_keeps_the_cache(kind, cached, capsys):
+    from geoloc.cli import main
+
+    before = snapshot(cached)
+    with serve(objects=objects(), faults=BROKEN_SERVERS[kind]) as url:
+        argv = ["nvdb", "fetch", "--bbox", ",".join(map(str, BBOX)), "--base-url", url, "--out", str(cached)]
+        rc = main([*argv, "--refresh", "--page-size", "10", "--deadline", "1", "--max-body-mb", "16"])
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert rc == 2 and "Traceback" not in err
+    assert last.startswith("geoloc nvdb: error: http://127.0.0.1:") and "/vegobjekter/" in last
+    assert snapshot(cached) == before
