@@ -207,6 +207,119 @@ def _check_header(path: Path, src: str) -> list[str] | None:
     return cols
 
 
+def _numeric_columns(cols: dict, src: str) -> tuple[dict[str, np.ndarray | None], int]:
+    """The numeric columns as 1-D arrays of one length (None where absent; t_us as given, the rest float64),
+    and that length: the required ones present, at least 2 fixes."""
+    arrays: dict[str, np.ndarray | None] = {}
+    n = None
+    for name in NUMERIC:
+        v = cols.get(name)
+        if v is None:
+            arrays[name] = None
+            continue
+        try:
+            a = np.asarray(v, dtype=np.float64) if name != "t_us" else np.asarray(v)
+        except (TypeError, ValueError):
+            raise InputError(f"column {name!r} is not numeric", src) from None
+        if a.ndim != 1:
+            raise InputError(f"column {name!r} must be one-dimensional, has shape {a.shape}", src)
+        if n is None:
+            n = len(a)
+        elif len(a) != n:
+            raise InputError(f"column {name!r} has {len(a)} values, column 't_us' has {n}", src)
+        arrays[name] = a
+    for name in REQUIRED:
+        if arrays[name] is None:
+            raise InputError(f"missing column {name!r}", src)
+    if n < 2:
+        raise InputError(f"a track needs at least 2 fixes, this one has {n}", src)
+    return arrays, n
+
+
+def _check_values(arrays: dict, src: str, label) -> None:
+    """Finite numbers everywhere, t_us whole and below 2**53 (made int64 in `arrays`), strictly increasing;
+    lat/lon in range, sigma_m not negative. `label(i)` names element i in an error."""
+    for name in NUMERIC:
+        a = arrays[name]
+        if a is None:
+            continue
+        if name == "t_us":
+            if a.dtype.kind not in "iuf":
+                try:
+                    a = a.astype(np.float64)
+                except (TypeError, ValueError):
+                    raise InputError("column 't_us' is not numeric", src) from None
+            af = a.astype(np.float64)
+        else:
+            af = a
+        bad = np.flatnonzero(~np.isfinite(af))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(f"column {name!r} has {af[i]!r}, not a finite number", src, label(i))
+        if name == "t_us":
+            big = np.flatnonzero(np.abs(af) >= MAX_ABS_T_US)
+            if big.size:
+                i = int(big[0])
+                raise InputError(f"column 't_us' has {af[i]:.17g}, at or beyond +-2**53 (whole numbers are "
+                                 "exact only below)", src, label(i))
+            if a.dtype.kind == "f":
+                frac = np.flatnonzero(a != np.round(a))
+                if frac.size:
+                    i = int(frac[0])
+                    raise InputError(f"column 't_us' has {a[i]!r}, not a whole number", src, label(i))
+            arrays[name] = a.astype(np.int64)
+    _check_order_and_ranges(arrays, src, label)
+
+
+def _check_order_and_ranges(arrays: dict, src: str, label) -> None:
+    """t_us strictly increasing (duplicates and unsorted rows named), lat/lon in range, sigma_m >= 0."""
+    t = arrays["t_us"]
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        if dt[i - 1] == 0:
+            raise InputError(
+                f"column 't_us': duplicate timestamp {int(t[i])} (same as {label(i - 1)})", src, label(i)
+            )
+        raise InputError(
+            f"column 't_us': unsorted, {int(t[i])} is earlier than {int(t[i - 1])} in {label(i - 1)} "
+            "(t_us must be strictly increasing)",
+            src,
+            label(i),
+        )
+    for name, lo, hi in (("lat", -90.0, 90.0), ("lon", -180.0, 180.0)):
+        a = arrays[name]
+        bad = np.flatnonzero((a < lo) | (a > hi))
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(f"column {name!r} is {a[i]!r}, outside [{lo:g}, {hi:g}]", src, label(i))
+    if arrays["sigma_m"] is not None:
+        bad = np.flatnonzero(arrays["sigma_m"] < 0)
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(f"column 'sigma_m' is {arrays['sigma_m'][i]!r}, negative", src, label(i))
+
+
+def _heading_sources(hs, n: int, src: str, label) -> np.ndarray | None:
+    """The heading_source column, lower-cased and stripped, each `measured` or `derived` (None when absent)."""
+    if hs is None:
+        return None
+    hs = np.asarray(hs).astype(str)
+    hs = np.char.lower(np.char.strip(hs))
+    if hs.shape != (n,):
+        raise InputError(f"column 'heading_source' has {hs.size} values, column 't_us' has {n}", src)
+    bad = np.flatnonzero(~np.isin(hs, HEADING_SOURCES))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"column 'heading_source' is {hs[i]!r}, not one of {', '.join(HEADING_SOURCES)}",
+            src,
+            label(i),
+        )
+    return hs
+
+
 # ------------------------------------------------------------------------------------------------------ Track
 
 
@@ -224,6 +337,9 @@ class Track:
         """Validate and build; use `from_arrays` or `load_track` rather than calling this directly.
 
         Errors name element i as "row i+2" (spreadsheet rows, header = row 1) if `csv_rows`, else "index i".
+        The steps: the numeric columns (`_numeric_columns`), their values (`_check_values`), heading_source
+        (`_heading_sources`), a missing heading derived (`_fill_heading`), the arrays (`_set_columns`) and the
+        per-segment tables `pose_at` uses (`_build_segments`).
         """
         self.source = str(source)
         src = self.source
@@ -232,107 +348,20 @@ class Track:
             raise InputError(f"max_gap_s must be a positive number of seconds, not {max_gap_s!r}", src)
         self.max_gap_s = float(max_gap_s)
         self.notes: list[str] = []
+        arrays, n = _numeric_columns(cols, src)
+        _check_values(arrays, src, label)
+        hs = _heading_sources(cols.get("heading_source"), n, src, label)
+        hs = self._fill_heading(arrays, hs, n)
+        self._set_columns(arrays, hs, n)
+        self._build_segments()
 
-        arrays: dict[str, np.ndarray | None] = {}
-        n = None
-        for name in NUMERIC:
-            v = cols.get(name)
-            if v is None:
-                arrays[name] = None
-                continue
-            try:
-                a = np.asarray(v, dtype=np.float64) if name != "t_us" else np.asarray(v)
-            except (TypeError, ValueError):
-                raise InputError(f"column {name!r} is not numeric", src) from None
-            if a.ndim != 1:
-                raise InputError(f"column {name!r} must be one-dimensional, has shape {a.shape}", src)
-            if n is None:
-                n = len(a)
-            elif len(a) != n:
-                raise InputError(f"column {name!r} has {len(a)} values, column 't_us' has {n}", src)
-            arrays[name] = a
-        for name in REQUIRED:
-            if arrays[name] is None:
-                raise InputError(f"missing column {name!r}", src)
-        if n < 2:
-            raise InputError(f"a track needs at least 2 fixes, this one has {n}", src)
-
-        # finite numbers everywhere
-        for name in NUMERIC:
-            a = arrays[name]
-            if a is None:
-                continue
-            if name == "t_us":
-                if a.dtype.kind not in "iuf":
-                    try:
-                        a = a.astype(np.float64)
-                    except (TypeError, ValueError):
-                        raise InputError("column 't_us' is not numeric", src) from None
-                af = a.astype(np.float64)
-            else:
-                af = a
-            bad = np.flatnonzero(~np.isfinite(af))
-            if bad.size:
-                i = int(bad[0])
-                raise InputError(f"column {name!r} has {af[i]!r}, not a finite number", src, label(i))
-            if name == "t_us":
-                big = np.flatnonzero(np.abs(af) >= MAX_ABS_T_US)
-                if big.size:
-                    i = int(big[0])
-                    raise InputError(f"column 't_us' has {af[i]:.17g}, at or beyond +-2**53 (whole numbers are "
-                                     "exact only below)", src, label(i))
-                if a.dtype.kind == "f":
-                    frac = np.flatnonzero(a != np.round(a))
-                    if frac.size:
-                        i = int(frac[0])
-                        raise InputError(f"column 't_us' has {a[i]!r}, not a whole number", src, label(i))
-                arrays[name] = a.astype(np.int64)
-
-        t = arrays["t_us"]
-        dt = np.diff(t)
-        bad = np.flatnonzero(dt <= 0)
-        if bad.size:
-            i = int(bad[0]) + 1
-            if dt[i - 1] == 0:
-                raise InputError(
-                    f"column 't_us': duplicate timestamp {int(t[i])} (same as {label(i - 1)})", src, label(i)
-                )
-            raise InputError(
-                f"column 't_us': unsorted, {int(t[i])} is earlier than {int(t[i - 1])} in {label(i - 1)} "
-                "(t_us must be strictly increasing)",
-                src,
-                label(i),
-            )
-        for name, lo, hi in (("lat", -90.0, 90.0), ("lon", -180.0, 180.0)):
-            a = arrays[name]
-            bad = np.flatnonzero((a < lo) | (a > hi))
-            if bad.size:
-                i = int(bad[0])
-                raise InputError(f"column {name!r} is {a[i]!r}, outside [{lo:g}, {hi:g}]", src, label(i))
-        if arrays["sigma_m"] is not None:
-            bad = np.flatnonzero(arrays["sigma_m"] < 0)
-            if bad.size:
-                i = int(bad[0])
-                raise InputError(f"column 'sigma_m' is {arrays['sigma_m'][i]!r}, negative", src, label(i))
-
-        hs = cols.get("heading_source")
-        if hs is not None:
-            hs = np.asarray(hs).astype(str)
-            hs = np.char.lower(np.char.strip(hs))
-            if hs.shape != (n,):
-                raise InputError(f"column 'heading_source' has {hs.size} values, column 't_us' has {n}", src)
-            bad = np.flatnonzero(~np.isin(hs, HEADING_SOURCES))
-            if bad.size:
-                i = int(bad[0])
-                raise InputError(
-                    f"column 'heading_source' is {hs[i]!r}, not one of {', '.join(HEADING_SOURCES)}",
-                    src,
-                    label(i),
-                )
-
+    def _fill_heading(self, arrays: dict, hs: np.ndarray | None, n: int) -> np.ndarray | None:
+        """Derive a missing heading_deg from the course over ground (in `arrays`); set `heading_derived` and its
+        note. Returns heading_source (all "derived" for a derived heading)."""
+        src = self.source
         self.heading_derived = False
         if arrays["heading_deg"] is None:
-            heading, moving = derive_heading_deg(t, arrays["lat"], arrays["lon"])
+            heading, moving = derive_heading_deg(arrays["t_us"], arrays["lat"], arrays["lon"])
             if not moving.any():
                 raise InputError(
                     "no column 'heading_deg' and the vehicle never moves faster than "
@@ -354,6 +383,10 @@ class Track:
                 f"{src}: column heading_source marks {int(np.sum(hs == 'derived'))} of {n} headings as "
                 "derived (course over ground), not measured."
             )
+        return hs
+
+    def _set_columns(self, arrays: dict, hs: np.ndarray | None, n: int) -> None:
+        """The read-only column arrays, the optional ones the input lacked filled in (see the class docstring)."""
 
         def ro(a):
             if a is None:
@@ -362,6 +395,7 @@ class Track:
             a.setflags(write=False)
             return a
 
+        t = arrays["t_us"]
         # the columns the track had (to_frame writes these back; heading_deg always)
         self.columns = tuple(c for c in COLUMNS if c == "heading_deg" or (c in arrays and arrays[c] is not None))
         if hs is not None:
@@ -380,7 +414,9 @@ class Track:
         self.sigma_m = ro(arrays["sigma_m"] if arrays["sigma_m"] is not None else np.full(n, DEFAULT_SIGMA_M))
         self.heading_source = ro(hs)
 
-        # per-segment quantities (segment i runs from fix i to fix i+1)
+    def _build_segments(self) -> None:
+        """Per-segment quantities (segment i runs from fix i to fix i+1) and the bucket table of the look-up."""
+        t = self.t_us
         self._trel = (t - t[0]).astype(np.float64)  # µs since the first fix, exact in float64
         seg_dt_us = np.diff(self._trel)
         e, nn = geodesy.enu_from_latlon(self.lat_deg[:-1], self.lon_deg[:-1], self.lat_deg[1:], self.lon_deg[1:])
@@ -410,7 +446,7 @@ class Track:
         n_gaps = int(np.sum(~self._seg_ok))
         if n_gaps:
             self.notes.append(
-                f"{src}: {n_gaps} gap(s) between fixes longer than {self.max_gap_s:g} s (longest "
+                f"{self.source}: {n_gaps} gap(s) between fixes longer than {self.max_gap_s:g} s (longest "
                 f"{seg_dt_us.max() * 1e-6:.3g} s); frames there get status no_pose."
             )
 
