@@ -106,6 +106,11 @@ class ClientSession:
         self.panel.set_message(f"Welcome, {name}. Click the base of a sign or marker (where it meets the ground).",
                                "info")
 
+    @property
+    def closed(self) -> bool:
+        """The tab is gone (`close` was called): its background work stops."""
+        return self._closed
+
     def close(self) -> None:
         self.flush_text()  # typed text is saved, not lost
         self._closed = True

@@ -194,15 +194,6 @@ class FrameView:
         fit_view(self.client, self.geom)
 
     # -- overlays --------------------------------------------------------------------------------------
-    def clear_overlays(self) -> None:
-        with self.lock:
-            for h in self._nodes.values():
-                try:
-                    h.remove()
-                except (RuntimeError, KeyError):
-                    pass
-            self._nodes = {}
-
     def _wanted(self, layers: list[Layer]) -> dict[str, tuple]:
         """node name -> (kind, data) for the layers, in node-local coordinates."""
         g = self.geom

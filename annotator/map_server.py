@@ -133,18 +133,6 @@ class InMemoryMapData:
             self._version += 1
             return self._version
 
-    def set_layers(self, layers: dict[str, dict]) -> int:
-        with self._lock:
-            self._shared.update(layers)
-            self._version += 1
-            return self._version
-
-    def remove_layer(self, name: str, client_id: str | None = None) -> int:
-        with self._lock:
-            (self._shared if client_id is None else self._per_client.get(str(client_id), {})).pop(name, None)
-            self._version += 1
-            return self._version
-
     def layers(self, client_id: str | None) -> dict[str, dict]:
         with self._lock:
             self.layer_calls += 1
@@ -465,12 +453,6 @@ class MapServer:
             self._focus_seq += 1
             self._focus[key] = {"seq": self._focus_seq, "lat": float(lat), "lon": float(lon),
                                 "zoom": None if zoom is None else float(zoom)}
-
-    def touch(self) -> None:
-        """Make every page refetch (e.g. after the provider replaced its data without bumping its version)."""
-        with self._lock:
-            self._rev += 1
-            self._cache.clear()
 
     # -- request helpers --------------------------------------------------------------------------------------
     def _version_text(self) -> str:

@@ -109,18 +109,15 @@ class SidePanel:
         the tab never wait for it."""
         self._dirty.set()
 
-    def refresh_now(self) -> None:
-        self.review.refresh()
-
     def _refresher(self) -> None:
-        while not getattr(self.cs, "_closed", False):
+        while not self.cs.closed:
             if not self._dirty.wait(1.0):
                 continue
             self._dirty.clear()
             try:
                 self.review.refresh()
             except Exception as exc:  # a failed redraw must not stop the next ones
-                if not getattr(self.cs, "_closed", False):
+                if not self.cs.closed:
                     print(f"annotator: side panel refresh failed: {exc!r}")
             time.sleep(0.05)
 

@@ -47,15 +47,3 @@ def enu_to_level(east, north, heading_deg):
     s, c = np.sin(np.radians(heading_deg)), np.cos(np.radians(heading_deg))
     return east * s + north * c, -east * c + north * s
 
-
-def rig_to_enu(x, y, z, heading_deg, pitch_deg=0.0, roll_deg=0.0):
-    """Rig-frame vectors -> ENU vectors (east, north, up) at a pose."""
-    xl, yl, zl = rig_to_level(x, y, z, pitch_deg, roll_deg)
-    e, n = level_to_enu(xl, yl, heading_deg)
-    return e, n, zl
-
-
-def enu_to_rig(east, north, up, heading_deg, pitch_deg=0.0, roll_deg=0.0):
-    """ENU vectors -> rig-frame vectors at a pose."""
-    xl, yl = enu_to_level(east, north, heading_deg)
-    return level_to_rig(xl, yl, up, pitch_deg, roll_deg)
