@@ -25,7 +25,6 @@ import os
 import shutil
 import threading
 import time
-import uuid
 from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -36,7 +35,7 @@ import cv2
 import numpy as np
 
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text, read_csv_checked
+from geoloc.io import atomic_write_text, read_csv_checked, replace_dir_atomically
 
 CACHE_FORMAT = "geoloc-frame-cache"
 CACHE_VERSION = 1
@@ -45,6 +44,10 @@ MAX_LISTED = 20  # per kind of problem and file: list this many rows, then say h
 
 _SOI = b"\xff\xd8\xff"
 _EOI = b"\xff\xd9"
+
+
+class _NoCache(Exception):
+    """Raised inside a cache build to drop its folder without swapping it in (stopped, or nothing decoded)."""
 
 
 @runtime_checkable
@@ -594,17 +597,60 @@ class VideoSource(_SourceBase):
                     self._builder = None
 
     def _build_inner(self, progress=None) -> None:
-        parent = self.cache_dir.parent
-        tmp = parent / f".{self.cache_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        """Decode the video into a new cache folder and swap it in (`geoloc.io.replace_dir_atomically`); a valid
+        cache another process completed meanwhile is kept instead. A folder that cannot be written turns the
+        cache off (frames are then decoded from the video); a stopped build, or a video of which no frame
+        decodes, leaves no folder behind."""
+        entered = False
+        built = None  # (frames, (width, height)) once the new cache is in place
         try:
-            tmp.mkdir(parents=True)
-        except OSError as exc:
+            with replace_dir_atomically(self.cache_dir, keep_existing=lambda _d: self._read_manifest() is not None
+                                        ) as tmp:
+                entered = True
+                with self._lock:
+                    self._partial_dir = tmp
+                    self._built = 0
+                k, size, ok_all = self._decode_into(tmp, progress)
+                if self._stop.is_set() or not ok_all or k == 0:
+                    if not ok_all or k == 0:
+                        with self._lock:
+                            self._cache_mode = "off"
+                            self.problems.append(f"{self.label}: OpenCV could not decode any frame of this video")
+                            self.unreadable.update(range(self.n_frames))
+                    raise _NoCache
+                manifest = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "video": self.video.name,
+                            "video_fingerprint": self._fingerprint, "n_frames": k,
+                            "jpeg_quality": self.jpeg_quality,
+                            "width": size[0] if size else None, "height": size[1] if size else None,
+                            "unreadable": [], "created_unix": int(time.time())}
+                atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1) + "\n")
+                built = (k, size)
+        except _NoCache:
+            pass
+        except (OSError, InputError) as exc:
+            if entered:
+                raise
             with self._lock:
                 self._cache_mode = "off"
-                self.problems.append(f"{self.label}: cannot write the frame cache in {parent} "
-                                     f"({exc.strerror or exc}); frames are decoded from the video "
-                                     "(slow random access)")
-            return
+                self.problems.append(f"{self.label}: cannot write the frame cache in {self.cache_dir.parent} "
+                                     f"({getattr(exc, 'strerror', None) or exc}); frames are decoded from the "
+                                     "video (slow random access)")
+        finally:
+            # a reader that looked in the partial folder just before the swap retries (see _cached_bytes)
+            with self._lock:
+                self._partial_dir = None
+                if built is None:
+                    self._built = 0
+                else:
+                    self._cache_ready = True
+                    self._after_count(built[0])
+        if built is not None and progress:
+            progress(built[0], built[0])
+
+    def _decode_into(self, folder: Path, progress=None) -> tuple[int, tuple[int, int] | None, bool]:
+        """Decode the video sequentially into `folder` (000000.jpg, ...; two encoder threads), counting
+        `_built` as frames land. Returns (frames written, (width, height) of the last, whether OpenCV opened it);
+        stops early when `_stop` is set."""
         cap = cv2.VideoCapture(str(self.video))
         ok_all = cap.isOpened()
         params = [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality]
@@ -613,15 +659,12 @@ class VideoSource(_SourceBase):
             ok, buf = cv2.imencode(".jpg", img, params)
             if not ok:
                 raise RuntimeError(f"JPEG encoding failed for frame {k}")
-            with open(self._cache_file(tmp, k), "wb") as f:
+            with open(self._cache_file(folder, k), "wb") as f:
                 f.write(buf.tobytes())
                 f.flush()
                 os.fsync(f.fileno())
             return img.shape[1], img.shape[0]
 
-        with self._lock:
-            self._partial_dir = tmp
-            self._built = 0
         pending: deque = deque()
         size = None
         k = 0
@@ -646,54 +689,9 @@ class VideoSource(_SourceBase):
                     size = pending.popleft().result()
                     with self._lock:
                         self._built += 1
+        finally:
             cap.release()
-            if self._stop.is_set() or not ok_all or k == 0:
-                shutil.rmtree(tmp, ignore_errors=True)
-                with self._lock:
-                    self._partial_dir = None
-                    self._built = 0
-                    if not ok_all or k == 0:
-                        self._cache_mode = "off"
-                        self.problems.append(f"{self.label}: OpenCV could not decode any frame of this video")
-                        self.unreadable.update(range(self.n_frames))
-                return
-            manifest = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "video": self.video.name,
-                        "video_fingerprint": self._fingerprint, "n_frames": k,
-                        "jpeg_quality": self.jpeg_quality,
-                        "width": size[0] if size else None, "height": size[1] if size else None,
-                        "unreadable": [], "created_unix": int(time.time())}
-            atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1) + "\n")
-            with self._lock:
-                old = None
-                theirs = False
-                if self.cache_dir.exists():  # stale cache (other video) or one another process just finished
-                    if self._read_manifest() is not None:
-                        theirs = True
-                        shutil.rmtree(tmp, ignore_errors=True)
-                    else:
-                        old = parent / f".{self.cache_dir.name}.old-{uuid.uuid4().hex[:8]}"
-                        os.replace(self.cache_dir, old)
-                if not theirs:
-                    try:
-                        os.replace(tmp, self.cache_dir)
-                    except OSError:  # another process renamed its (equivalent) cache into place first
-                        if self._read_manifest() is None:
-                            raise
-                        shutil.rmtree(tmp, ignore_errors=True)
-                self._cache_ready = True
-                self._partial_dir = None
-                self._after_count(k)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
-            if progress:
-                progress(k, k)
-        except BaseException:
-            cap.release()
-            shutil.rmtree(tmp, ignore_errors=True)
-            with self._lock:
-                self._partial_dir = None
-                self._built = 0
-            raise
+        return k, size, ok_all
 
     def _after_count(self, n_video: int) -> None:
         """The true number of video frames is now known: report a mismatch, mark frames past the end."""
@@ -792,8 +790,3 @@ class VideoSource(_SourceBase):
                 self._cap.release()
                 self._cap = None
         super().close()
-
-
-def open_video_source(video, **kw) -> VideoSource:
-    """Convenience: `VideoSource(video, **kw)`."""
-    return VideoSource(video, **kw)

@@ -12,7 +12,8 @@ over ground, `heading_source = derived`), and each camera's video and timestamps
 is impossible or `copy=True`) as cameras/<sensor name>.h264 (+ .timestamps). The videos are not exploded into
 JPEG folders: the originals stay the only copy of the pixels, and a JPEG frame cache (cameras/.cache/<name>/) is
 built at import so random access is fast (skip it with `build_cache=False`; it is then built on first use).
-Everything is written into a temporary folder beside the output and renamed into place at the end.
+Everything is written into a temporary folder beside the output and renamed into place at the end
+(`geoloc.io.replace_dir_atomically`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import json
 import os
 import re
 import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +29,7 @@ import numpy as np
 
 from geoloc.errors import InputError
 from geoloc.frames import VideoSource, read_timestamps
+from geoloc.io import replace_dir_atomically
 
 __all__ = ["GnssLog", "ImportReport", "find_gnss_logs", "import_drive", "parse_gnss_log", "rig_gnss_sensors"]
 
@@ -272,29 +273,62 @@ def import_drive(trip_dir, out_dir, gnss: str | os.PathLike | None = None, copy:
 
     `gnss` forces the GNSS log to use; `heading_deg` gives a constant heading for a trip in which the vehicle
     never moves (the heading cannot be derived then). Raises InputError for an unusable trip; `out_dir` must not
-    exist unless `force`.
+    exist unless `force`. Every check runs before anything is written; the recording is then built in a folder
+    beside `out_dir` and swapped in (`geoloc.io.replace_dir_atomically`).
     """
     from geoloc.recording import open_recording
-    from geoloc.track import Track, write_track
+    from geoloc.rig import load_rig
 
+    trip, out = _check_folders(trip_dir, out_dir, force)
+    rig = load_rig(trip / "rig.json")  # validates the rig the same way the recording will
+    notes: list[str] = []
+    videos = _find_videos(trip, rig, notes)
+    log, why = _choose_gnss_log(trip, rig.raw, gnss, notes)
+    track = _gnss_track(log, heading_deg, notes)
+    _check_clocks(videos, track, notes)
+    cache_built = False
+    with replace_dir_atomically(out) as tmp:
+        meta = {
+            "name": trip.resolve().name,
+            "description": f"imported from the DriveWorks trip {trip.resolve()} by geoloc import-drive",
+            "import": {"trip_dir": str(trip.resolve()), "gnss_log": str(log.path.resolve()),
+                       "gnss_receiver": log.receiver, "gnss_choice": why, "gnss_junk_lines": log.junk,
+                       "heading": "fixed" if heading_deg is not None else "derived",
+                       "videos": {n: v[0].name for n, v in videos.items()}},
+        }
+        dsts, linked_all = _write_recording(tmp, trip, track, videos, meta, copy)
+        if build_cache:
+            _build_caches(dsts, progress)
+            cache_built = True
+        with open_recording(tmp, cache="off") as rec:
+            problems = rec.problems
+            counts = {n: s.n_frames for n, s in rec.cameras.items()}
+        _fsync_tree(tmp)
+    problems = [p.replace(str(tmp), str(out)) for p in problems]
+    return ImportReport(out=out, cameras=counts, gnss=why, n_fixes=len(track),
+                        heading="fixed" if heading_deg is not None else "derived", junk_lines=log.junk,
+                        junk_examples=log.junk_examples, linked=linked_all, cache_built=cache_built, notes=notes,
+                        problems=problems)
+
+
+def _check_folders(trip_dir, out_dir, force: bool) -> tuple[Path, Path]:
+    """The trip is a folder with a rig.json; the output is not the trip and does not exist (unless `force`)."""
     trip = Path(trip_dir)
     out = Path(out_dir)
     if not trip.is_dir():
         raise InputError("not a folder", str(trip))
-    rig_path = trip / "rig.json"
-    if not rig_path.is_file():
+    if not (trip / "rig.json").is_file():
         raise InputError("no rig.json in the trip folder", str(trip))
     if out.exists() and not force:
         raise InputError("already exists (pass --force to replace it)", str(out))
     if out.resolve() == trip.resolve():
         raise InputError("the output folder must not be the trip folder", str(out))
-    from geoloc.rig import load_rig
+    return trip, out
 
-    rig = load_rig(rig_path)  # validates the rig the same way the recording will
-    rig_json = rig.raw
-    notes: list[str] = []
 
-    # cameras: rig camera sensors with a video= parameter whose files exist
+def _find_videos(trip: Path, rig, notes: list[str]) -> dict[str, tuple[Path, Path, int]]:
+    """Camera -> (video, timestamps, number of timestamps): the rig's camera sensors with a video= parameter whose
+    files exist in the trip (the others are skipped with a note). None at all is an InputError."""
     videos: dict[str, tuple[Path, Path, int]] = {}
     for name, cam in rig.cameras.items():
         params = dict(cam.parameters)
@@ -316,8 +350,11 @@ def import_drive(trip_dir, out_dir, gnss: str | os.PathLike | None = None, copy:
     if not videos:
         raise InputError("no camera of rig.json has its video and timestamps file in the trip folder "
                          f"({'; '.join(notes)})", str(trip))
+    return videos
 
-    # GNSS
+
+def _choose_gnss_log(trip: Path, rig_json: dict, gnss, notes: list[str]) -> tuple[GnssLog, str]:
+    """The receiver's log to use (the forced one, or the one `choose_receiver` picks) and why."""
     forced = Path(gnss) if gnss else None
     if forced is not None and not forced.is_file():
         raise InputError("GNSS log not found", str(forced))
@@ -333,20 +370,28 @@ def import_drive(trip_dir, out_dir, gnss: str | os.PathLike | None = None, copy:
     if len(log) < 2:
         raise InputError(f"receiver GPS[{log.receiver}] has {len(log)} usable fix(es); a track needs 2",
                          str(log.path))
+    return log, why
+
+
+def _gnss_track(log: GnssLog, heading_deg: float | None, notes: list[str]):
+    """The track of `log`: heading derived from the course over ground, or fixed at `heading_deg`."""
+    from geoloc.track import Track
+
     src_label = str(log.path)
     if heading_deg is not None:
-        track = Track.from_arrays(log.t_us, log.lat, log.lon, heading_deg=np.full(len(log), float(heading_deg)),
-                                  height_m=log.alt, source=src_label, heading_source=np.full(len(log), "measured"))
         notes.append(f"heading fixed at {heading_deg:g} deg for every fix (--heading-deg)")
-    else:
-        try:
-            track = Track.from_arrays(log.t_us, log.lat, log.lon, heading_deg=None, height_m=log.alt,
-                                      source=src_label)
-        except InputError as exc:
-            if "never moves" in exc.problem:
-                raise InputError(exc.problem + "; give the heading with --heading-deg", exc.source) from None
-            raise
+        return Track.from_arrays(log.t_us, log.lat, log.lon, heading_deg=np.full(len(log), float(heading_deg)),
+                                 height_m=log.alt, source=src_label, heading_source=np.full(len(log), "measured"))
+    try:
+        return Track.from_arrays(log.t_us, log.lat, log.lon, heading_deg=None, height_m=log.alt, source=src_label)
+    except InputError as exc:
+        if "never moves" in exc.problem:
+            raise InputError(exc.problem + "; give the heading with --heading-deg", exc.source) from None
+        raise
 
+
+def _check_clocks(videos: dict[str, tuple[Path, Path, int]], track, notes: list[str]) -> None:
+    """A note for each camera none of whose frame times falls within the track (a different clock?)."""
     t0, t1 = int(track.t_us[0]), int(track.t_us[-1])
     for name, (_, tp, _) in videos.items():
         _, t, _ = read_timestamps(tp, str(tp))
@@ -355,56 +400,34 @@ def import_drive(trip_dir, out_dir, gnss: str | os.PathLike | None = None, copy:
             notes.append(f"camera {name}: no frame time falls within the GNSS track ({t0}..{t1}); "
                          "check that both use the same clock (microseconds)")
 
-    # write into a temporary folder beside the output, then rename
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
+
+def _write_recording(tmp: Path, trip: Path, track, videos: dict[str, tuple[Path, Path, int]], meta: dict,
+                     copy: bool) -> tuple[dict[str, Path], bool]:
+    """Fill the recording folder `tmp`: rig.json (byte for byte), track.csv, the videos linked (or copied) as
+    cameras/<name>.h264|.mp4 with their timestamps copied, recording.json. Returns (camera -> video in `tmp`,
+    whether every video was hard-linked)."""
+    from geoloc.track import write_track
+
+    shutil.copyfile(trip / "rig.json", tmp / "rig.json")
+    write_track(track, tmp / "track.csv")
+    dsts: dict[str, Path] = {}
     linked_all = True
-    cache_built = False
-    try:
-        shutil.copyfile(rig_path, tmp / "rig.json")
-        write_track(track, tmp / "track.csv")
-        dsts: dict[str, Path] = {}
-        for name, (vp, tp, _) in videos.items():
-            suffix = ".mp4" if vp.suffix.lower() == ".mp4" else ".h264"
-            dst = dsts[name] = tmp / "cameras" / f"{name}{suffix}"
-            linked_all &= _link_or_copy(vp, dst, copy)
-            _link_or_copy(tp, Path(str(dst) + ".timestamps"), copy=True)  # small; never shared
-        meta = {
-            "name": trip.resolve().name,
-            "description": f"imported from the DriveWorks trip {trip.resolve()} by geoloc import-drive",
-            "import": {"trip_dir": str(trip.resolve()), "gnss_log": str(log.path.resolve()),
-                       "gnss_receiver": log.receiver, "gnss_choice": why, "gnss_junk_lines": log.junk,
-                       "heading": "fixed" if heading_deg is not None else "derived",
-                       "videos": {n: v[0].name for n, v in videos.items()}},
-        }
-        (tmp / "recording.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
-        if build_cache:
-            for name, vid in dsts.items():
-                src = VideoSource(vid, camera=name, label=f"cameras/{vid.name}", cache="off")
-                cb = None
-                if progress:
-                    def cb(done, total, name=name):
-                        progress(f"{name}: {done}/{total} frames cached")
-                src.build_cache(cb)
-                src.close()
-            cache_built = True
-        with open_recording(tmp, cache="off") as rec:
-            problems = rec.problems
-            counts = {n: s.n_frames for n, s in rec.cameras.items()}
-        _fsync_tree(tmp)
-        if out.exists():  # force
-            trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    problems = [p.replace(str(tmp), str(out)) for p in problems]
-    return ImportReport(out=out, cameras=counts, gnss=why, n_fixes=len(track),
-                        heading="fixed" if heading_deg is not None else "derived", junk_lines=log.junk,
-                        junk_examples=log.junk_examples, linked=linked_all, cache_built=cache_built, notes=notes,
-                        problems=problems)
+    for name, (vp, tp, _) in videos.items():
+        suffix = ".mp4" if vp.suffix.lower() == ".mp4" else ".h264"
+        dst = dsts[name] = tmp / "cameras" / f"{name}{suffix}"
+        linked_all &= _link_or_copy(vp, dst, copy)
+        _link_or_copy(tp, Path(str(dst) + ".timestamps"), copy=True)  # small; never shared
+    (tmp / "recording.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    return dsts, linked_all
+
+
+def _build_caches(dsts: dict[str, Path], progress) -> None:
+    """Decode each video once into its JPEG frame cache (cameras/.cache/<name>/), reporting progress."""
+    for name, vid in dsts.items():
+        src = VideoSource(vid, camera=name, label=f"cameras/{vid.name}", cache="off")
+        cb = None
+        if progress:
+            def cb(done, total, name=name):
+                progress(f"{name}: {done}/{total} frames cached")
+        src.build_cache(cb)
+        src.close()

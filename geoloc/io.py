@@ -13,6 +13,9 @@ The output rules live here too, so every command applies the same ones:
   command's inputs: the same file after resolving `..` and links (the same path, or the same st_dev/st_ino, which
   catches hard links). `check_output_dir(out, inputs, replaces=...)` does the same for a folder output: it must be a
   folder (or not exist yet), not an input, and, when the command replaces the whole folder, not contain an input.
+* `replace_dir_atomically(dest)` is the one way a whole folder (a recording, a frame cache) is written: built in a
+  temporary folder beside it and renamed into place when complete, so a reader sees the old folder or the new one,
+  never half of one; it refuses to replace anything but a folder.
 * `csv_text(df)` is the one way the project turns a table into CSV: text cells a spreadsheet would run as a formula
   (`= + - @`, tab or CR at the start, and not a number) get a leading `'`; NaN and +-inf are written as empty
   cells (the row's `status` says why there is no value).
@@ -22,9 +25,12 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import stat
 import tempfile
-from collections.abc import Iterable
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -157,6 +163,65 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+TMP_DIR_TAG = "tmp"  # a folder being built: .<name>.tmp-<pid>-<hex>
+OLD_DIR_TAG = "old"  # a replaced folder about to be removed: .<name>.old-<hex>
+
+
+def _check_dir_replaceable(dest: Path) -> None:
+    """`dest` may be swapped for a new folder: it does not exist or is a folder itself (not a link to one)."""
+    _check_parents(dest)
+    st = _lstat(dest)
+    if st is not None and not stat.S_ISDIR(st.st_mode):
+        raise InputError(f"is {_kind(st.st_mode)}; refusing to replace anything but a folder", str(dest))
+
+
+@contextmanager
+def replace_dir_atomically(dest: str | os.PathLike,
+                           keep_existing: Callable[[Path], bool] | None = None) -> Iterator[Path]:
+    """Yield a new empty folder `.<name>.tmp-<pid>-<hex>` beside `dest` to fill; when the block ends without an
+    error, rename it to `dest`. A folder already at `dest` is renamed aside (`.<name>.old-<hex>`) first and
+    removed after, so `dest` is at every moment the old folder or the complete new one. When the block raises,
+    the temporary folder is removed, `dest` is left as it was, and the error goes on.
+
+    Refused (`InputError`, before anything is made): a `dest` that exists and is not a folder (a file, a
+    symbolic link, ...) or whose path runs through a file. `keep_existing(dest)`, when given, is asked just
+    before the swap: True means the folder now at `dest` is as good as the new one (another process finished
+    the same work first), and the new one is removed instead of swapped in; it is asked again if another
+    process renamed its folder into place in between (the rename then fails). The file contents are the
+    caller's to flush (`atomic_write_bytes` does); the renames are atomic on one file system.
+    """
+    dest = Path(dest)
+    _check_dir_replaceable(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.parent / f".{dest.name}.{TMP_DIR_TAG}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    old = None
+    try:
+        yield tmp
+        if keep_existing is not None and dest.exists() and keep_existing(dest):
+            shutil.rmtree(tmp, ignore_errors=True)
+            return
+        _check_dir_replaceable(dest)
+        if dest.exists():
+            old = dest.parent / f".{dest.name}.{OLD_DIR_TAG}-{uuid.uuid4().hex[:8]}"
+            os.replace(dest, old)
+        try:
+            os.replace(tmp, dest)
+        except OSError:  # another process renamed its folder into place since
+            if keep_existing is None or not dest.exists() or not keep_existing(dest):
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None and not dest.exists():
+            os.replace(old, dest)  # put the old folder back: the swap did not happen
+            old = None
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def csv_safe_cell(value):

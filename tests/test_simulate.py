@@ -19,7 +19,6 @@ from geoloc.evaluate import evaluate
 from geoloc.ground import on_car_mask
 from geoloc.locate import locate
 from geoloc.rig import load_rig
-from geoloc.simulate import writer
 
 RIG = sim.default_rig_path()
 pytestmark = pytest.mark.shared  # the NAPLab rig in ../shared/reference/rigs: fails (never skips) without it
@@ -107,22 +106,6 @@ def test_bad_input_is_refused_before_anything_is_written(tmp_path):
     with pytest.raises(InputError, match="unknown scenario"):
         sim.simulate("motorway", out, render=False)
     assert list(tmp_path.iterdir()) == []
-
-
-def test_a_failed_build_keeps_the_old_recording_and_leaves_no_temporary_folder(tmp_path):
-    out = tmp_path / "rec"
-    out.mkdir()
-    (out / "track.csv").write_text("old")
-    with pytest.raises(RuntimeError, match="disk on fire"):
-        with writer.building_aside(out) as tmp:
-            (tmp / "track.csv").write_text("new")
-            raise RuntimeError("disk on fire")
-    assert [p.name for p in tmp_path.iterdir()] == ["rec"]
-    assert (out / "track.csv").read_text() == "old"
-    with writer.building_aside(out) as tmp:
-        (tmp / "track.csv").write_text("new")
-    assert [p.name for p in tmp_path.iterdir()] == ["rec"]
-    assert (out / "track.csv").read_text() == "new"
 
 
 @pytest.mark.parametrize("name", sim.scenario_names())

@@ -22,7 +22,8 @@ One concept per module:
     sensors.py      Knobs, the true (perturbed) rig, the noisy late GNSS track, frame times, clicks_truth,
                     click noise, the seeded random streams
     nvdb_out.py     the simulated NVDB set (ok / displaced / centreline / missing / extra) as a cache folder
-    writer.py       the folder built aside and swapped in, the frames (through geoloc.render), recording.json
+    writer.py       the frames (through geoloc.render), recording.json (the folder is built aside and swapped in
+                    by geoloc.io.replace_dir_atomically)
     __init__.py     this driver, `simulate`, and the public names
 
 Truth versus what the recording says
@@ -53,7 +54,7 @@ from pathlib import Path
 import pandas as pd
 
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text, write_csv_atomic
+from geoloc.io import atomic_write_text, replace_dir_atomically, write_csv_atomic
 from geoloc.rig import load_rig
 from geoloc.simulate import writer
 from geoloc.simulate.nvdb_out import nvdb_set, write_nvdb
@@ -172,7 +173,7 @@ def simulate(
     setup = _check(scenario, camera, knobs, frame_step, rig_path)
     sc = setup.scenario
     out_dir = Path(out_dir)
-    with writer.building_aside(out_dir) as tmp:
+    with replace_dir_atomically(out_dir) as tmp:
         drive = _write_drive(tmp, setup, knobs, seed, render, jpeg_quality, threads, say)
         meta = writer.recording_meta(sc, seed, setup.camera, knobs, render, setup.frame_step, jpeg_quality,
                                      drive.nvdb_meta, _lab_latency(setup.rig, drive.track, drive.clicks, knobs, seed))

@@ -1,18 +1,15 @@
-"""Writing a simulated recording folder: built aside and swapped in, frames rendered, recording.json described.
+"""Writing a simulated recording folder: frames rendered, recording.json described.
 
-The driver (`geoloc.simulate.simulate`) computes the drive and calls these: `building_aside` (a temporary folder
-beside the target, renamed into place at the end), `format_clicks` (clicks_truth.csv's rounding), `write_frames`
+The driver (`geoloc.simulate.simulate`) computes the drive, builds the folder aside and swaps it in
+(`geoloc.io.replace_dir_atomically`), and calls these: `format_clicks` (clicks_truth.csv's rounding), `write_frames`
 (cameras/<name>/: JPEG frames through `geoloc.render` and frames.csv) and `recording_meta` (recording.json).
 The NVDB set is written by `geoloc.simulate.nvdb_out`.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -25,29 +22,6 @@ from geoloc.simulate.scene import ANCHOR_LAT, ANCHOR_LON, GROUND_H_M
 from geoloc.simulate.sensors import FRAME_RATE_HZ, MAX_CLICK_RANGE_M, T0_US, Knobs
 
 JPEG_QUALITY = 85
-
-
-@contextmanager
-def building_aside(out_dir: Path):
-    """Yield an empty temporary folder beside `out_dir`; when the block ends without an error, rename it to
-    `out_dir` (replacing a folder already there), and when it fails, remove it."""
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        yield tmp
-        old = None
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def format_clicks(df: pd.DataFrame) -> pd.DataFrame:
