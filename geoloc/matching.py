@@ -22,6 +22,8 @@ Outcomes, one row each:
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import pandas as pd
 from scipy.optimize import linear_sum_assignment
@@ -209,22 +211,39 @@ def match_estimates(
         else (None if seen_mask is None else np.asarray(seen_mask, dtype=bool))
     )
     est = estimates.reset_index(drop=True)
-    me = est["e_utm33"].to_numpy(float)
-    mn = est["n_utm33"].to_numpy(float)
-    sigma = est["sigma_m"].to_numpy(float) if "sigma_m" in est.columns else np.full(len(est), np.nan)
     est_codes = (
         [normalize_codes(v) for v in est["sign_code"]]
         if "sign_code" in est.columns
         else ([frozenset()] * len(est))
     )
-    pe = pts["e_utm33"].to_numpy(float)
-    pn = pts["n_utm33"].to_numpy(float)
+    pairing = _pair(est, est_codes, pts, radius_m, extended_radius_m, penalty)
+    records, extra_out = _match_records(est, est_codes, pts, seen, threshold_m, pairing)
+    return _match_frame(records, extra_out)
+
+
+class _Pairing(NamedTuple):
+    """Which NVDB point each estimate got (-1: none), whether their codes agreed, whether in the extended pass,
+    and which points were used."""
+
+    pair_of_est: np.ndarray
+    agree_of_est: dict[int, bool | None]
+    extended: np.ndarray
+    used: np.ndarray
+
+
+def _xy(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    return df["e_utm33"].to_numpy(float), df["n_utm33"].to_numpy(float)
+
+
+def _pair(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, radius_m: float, extended_radius_m: float | None,
+          penalty: float) -> _Pairing:
+    """Pass 1: any codes, within the radius. Pass 2: what is left, with AGREEING codes, within the extended radius
+    (a sign registered 10-20 m off is still the same sign when its code says so)."""
+    me, mn = _xy(est)
+    pe, pn = _xy(pts)
     pt_codes = [normalize_codes(v) for v in pts["sign_codes"]]
     ok_est = np.isfinite(me) & np.isfinite(mn)
     ok_pt = np.isfinite(pe) & np.isfinite(pn)
-
-    # Pass 1: any codes, within the radius. Pass 2: what is left, with AGREEING codes, within the extended radius
-    # (a sign registered 10-20 m off is still the same sign when its code says so).
     pair_of_est = np.full(len(est), -1)
     agree_of_est: dict[int, bool | None] = {}
     extended = np.zeros(len(est), dtype=bool)
@@ -241,14 +260,22 @@ def match_estimates(
             agree_of_est[i] = a
             used[j] = True
             extended[i] = k > 0
+    return _Pairing(pair_of_est, agree_of_est, extended, used)
 
-    # Rows.
+
+def _match_records(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, seen, threshold_m: float,
+                   pairing: _Pairing) -> tuple[list[dict], list[str]]:
+    """The rows of the result as dicts (matched pairs, then unmatched estimates, then unmatched points), and the
+    names of the estimates' extra columns carried along."""
+    me, mn = _xy(est)
+    pe, pn = _xy(pts)
+    ok_est = np.isfinite(me) & np.isfinite(mn)
+    pair_of_est, agree_of_est, extended, used_pt = pairing
+    sigma = est["sigma_m"].to_numpy(float) if "sigma_m" in est.columns else np.full(len(est), np.nan)
     matched_e = np.flatnonzero(pair_of_est >= 0)
     matched_p = pair_of_est[matched_e]
     off, brg = offset_and_bearing(pe[matched_p], pn[matched_p], me[matched_e], mn[matched_e])
     limit = np.maximum(threshold_m, 3.0 * np.nan_to_num(sigma, nan=0.0))
-    used_pt = used
-
     extra = [
         c
         for c in est.columns
@@ -308,33 +335,40 @@ def match_estimates(
         oc = "not_seen" if seen is None or seen[j] else "out_of_view"
         records.append({"outcome": oc, **pt_part(j)})
 
-    cols = [
-        "outcome",
-        "object_id",
-        "nvdb_id",
-        "type_id",
-        "versjon",
-        "sign_code",
-        "nvdb_codes",
-        "code_match",
-        "extended",
-        "egengeometri",
-        "nvdb_e",
-        "nvdb_n",
-        "measured_e",
-        "measured_n",
-        "offset_m",
-        "bearing_deg",
-        "sigma_m",
-        "n_obs",
-        "limit_m",
-        "exceeds",
-        "seen",
-        "view_checked",
-        "plate_ids",
-        "sist_modifisert",
-    ]
-    extra_out = [rename.get(c, c) for c in extra]
+    return records, [rename.get(c, c) for c in extra]
+
+
+MATCH_COLUMNS = [
+    "outcome",
+    "object_id",
+    "nvdb_id",
+    "type_id",
+    "versjon",
+    "sign_code",
+    "nvdb_codes",
+    "code_match",
+    "extended",
+    "egengeometri",
+    "nvdb_e",
+    "nvdb_n",
+    "measured_e",
+    "measured_n",
+    "offset_m",
+    "bearing_deg",
+    "sigma_m",
+    "n_obs",
+    "limit_m",
+    "exceeds",
+    "seen",
+    "view_checked",
+    "plate_ids",
+    "sist_modifisert",
+]
+
+
+def _match_frame(records: list[dict], extra_out: list[str]) -> pd.DataFrame:
+    """The result table: MATCH_COLUMNS then the carried extra columns, with nullable ints and booleans."""
+    cols = MATCH_COLUMNS
     res = pd.DataFrame.from_records(records, columns=cols + [c for c in extra_out if c not in cols])
     res["nvdb_id"] = pd.array([None if pd.isna(v) else int(v) for v in res["nvdb_id"]], dtype="Int64")
     res["type_id"] = pd.array([None if pd.isna(v) else int(v) for v in res["type_id"]], dtype="Int64")
