@@ -30,6 +30,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -205,8 +206,57 @@ def write_report(
     review_status, analyst, reviewed_by`). `nvdb_signs`: the parsed NVDB table (`geoloc.nvdb`). `seen_mask`:
     booleans per NVDB row, True where a camera had the sign in view (see `geoloc.matching`).
     `capture_date`: the drive's date (default today). `read_time`: when the NVDB data was read (query.json).
+
+    The steps: the arguments (`_report_args`), the matching (`_match_for_report`), a status and note per row with
+    the corrections (`_classify`), the tables of the other files (`_review_table`, `_missing_features`,
+    `_not_seen_table`), the summary (`_summary`) and the files (`_write_files`).
     """
     out_dir = Path(out_dir)
+    ctx = _report_args(session_name, analyst, capture_date, include_unreviewed, radius_m, data_catalog_version,
+                       measurement_method, read_time)
+    est, rejected, signs, points, m = _match_for_report(estimates, nvdb_signs, seen_mask, radius_m, threshold_m)
+    out = _classify(m, signs, ctx)
+    m["status"] = out.statuses
+    m["note"] = out.notes
+    summary = _summary(m, est, rejected, signs, points, out, ctx, seen_mask is not None, out_dir, skriv)
+    _write_files(out_dir, m, out, ctx, summary, radius_m, threshold_m, skriv)
+    return summary
+
+
+@dataclass(frozen=True)
+class _Ctx:
+    """What every part of one report is written with."""
+
+    session_name: str
+    analyst: str
+    capture_date: str
+    include_unreviewed: bool
+    radius_m: float
+    data_catalog_version: str
+    measurement_method: str
+    lest: str | None  # validering.lestFraNvdb
+
+
+@dataclass
+class _Rows:
+    """Per matching row its status and note; the Datafangst features and Skriv objects written; what was left
+    out (object ids)."""
+
+    statuses: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    features: list[dict] = field(default_factory=list)
+    skriv_objs: list[dict] = field(default_factory=list)
+    left_unreviewed: list[str] = field(default_factory=list)
+    left_version: list[str] = field(default_factory=list)
+
+    def add(self, status: str, note: str) -> None:
+        self.statuses.append(status)
+        self.notes.append(note)
+
+
+def _report_args(session_name, analyst, capture_date, include_unreviewed, radius_m, data_catalog_version,
+                 measurement_method, read_time) -> _Ctx:
+    """Check the names (needed in every comment) and make the capture date ISO (default today)."""
     if not session_name or not str(session_name).strip():
         raise InputError("a session name is needed for the report (it goes into every comment)", "report")
     if not analyst or not str(analyst).strip():
@@ -221,7 +271,14 @@ def write_report(
         except ValueError:
             raise InputError(f"capture date {capture_date!r} is not an ISO date (YYYY-MM-DD)", "report") from None
     session_name, analyst = str(session_name).strip(), str(analyst).strip()
+    return _Ctx(session_name, analyst, capture_date, bool(include_unreviewed), radius_m, data_catalog_version,
+                measurement_method, _lestfranvdb(read_time))
 
+
+def _match_for_report(estimates: pd.DataFrame, nvdb_signs: pd.DataFrame, seen_mask, radius_m: float,
+                      threshold_m: float):
+    """(estimates with review_status, rejected mask, NVDB rows, sign points, the matching): rejected estimates
+    are left out of the matching; `seen_mask` per NVDB row becomes one per sign point."""
     est = estimates.reset_index(drop=True).copy()
     est["review_status"] = review_status(est).to_numpy()
     rejected = est["review_status"] == "rejected"
@@ -239,45 +296,22 @@ def write_report(
             raise InputError(f"seen_mask has {mask.size} values for {len(signs)} NVDB rows", "seen_mask")
         mask = np.array([bool(mask[m].any()) for m in points["members"]], dtype=bool)
     m = match_estimates(use, points, radius_m=radius_m, threshold_m=threshold_m, seen_mask=mask)
+    return est, rejected, signs, points, m
 
+
+def _classify(m: pd.DataFrame, signs: pd.DataFrame, ctx: _Ctx) -> _Rows:
+    """A status and a note for every matching row; a matched sign to correct gets its features (see
+    `_add_correction`) unless it is not confirmed (and `include_unreviewed` is off) or its version is unknown."""
+    out = _Rows()
     by_id = {int(i): k for k, i in enumerate(signs["nvdb_id"].to_numpy())}
-    features: list[dict] = []
-    skriv_objs: list[dict] = []
-    left_unreviewed: list[str] = []
-    left_version: list[str] = []
-    statuses: list[str] = []
-    notes: list[str] = []
-    lest = _lestfranvdb(read_time)
-
-    def targets_for(row) -> list[tuple[int, int, object]]:
-        """(type_id, nvdb_id, versjon) of every NVDB object to correct for a matched row."""
-        limit = float(row["limit_m"])
-        if int(row["type_id"]) == TYPE_SKILTPLATE:
-            out = []
-            for pid in split_ids(row["plate_ids"]):
-                k = by_id.get(pid)
-                out.append((TYPE_SKILTPLATE, pid, signs["versjon"].iloc[k] if k is not None else pd.NA))
-            return out
-        out = [(int(row["type_id"]), int(row["nvdb_id"]), row["versjon"])]
-        for pid in split_ids(row["plate_ids"]):
-            k = by_id.get(pid)
-            if k is None or not _is(signs["egengeometri"].iloc[k], True):
-                continue
-            d, _ = offset_and_bearing(
-                signs["e_utm33"].iloc[k], signs["n_utm33"].iloc[k], row["measured_e"], row["measured_n"]
-            )
-            if float(d[0]) > limit:
-                out.append((TYPE_SKILTPLATE, pid, signs["versjon"].iloc[k]))
-        return out
-
     unmatched = m[m["outcome"].isin(["not_seen", "out_of_view"])]
+    radius_m = ctx.radius_m
     for _, row in m.iterrows():
         oc = row["outcome"]
         if oc == "matched":
             centre = _is(row["egengeometri"], False)
             if not (bool(row["exceeds"]) or centre):
-                statuses.append("ok")
-                notes.append(f"offset {_fmt(row['offset_m'])} m within {_fmt(row['limit_m'])} m")
+                out.add("ok", f"offset {_fmt(row['offset_m'])} m within {_fmt(row['limit_m'])} m")
                 continue
             why = []
             if bool(row["exceeds"]):
@@ -287,93 +321,115 @@ def write_report(
             if _is(row.get("extended"), True):
                 why.append(f"matched beyond {radius_m:g} m by its sign code")
             reason = "; ".join(why)
-            if row["review_status"] != "confirmed" and not include_unreviewed:
-                statuses.append("left_out_not_confirmed")
-                notes.append(f"{reason}; left out: review status {row['review_status']}")
-                left_unreviewed.append(str(row["object_id"]))
+            if row["review_status"] != "confirmed" and not ctx.include_unreviewed:
+                out.add("left_out_not_confirmed", f"{reason}; left out: review status {row['review_status']}")
+                out.left_unreviewed.append(str(row["object_id"]))
                 continue
-            tg = targets_for(row)
+            tg = _targets_for(row, signs, by_id)
             if any(pd.isna(v) for _, _, v in tg):
-                statuses.append("left_out_version_unknown")
-                notes.append(f"{reason}; left out: NVDB version unknown (fetch with inkluder=metadata)")
-                left_version.append(str(row["object_id"]))
+                out.add("left_out_version_unknown",
+                        f"{reason}; left out: NVDB version unknown (fetch with inkluder=metadata)")
+                out.left_version.append(str(row["object_id"]))
                 continue
-            statuses.append("correction")
             extra = [f"{t}/{i}" for t, i, _ in tg[1:]] if len(tg) > 1 else []
-            notes.append(reason + (f"; also corrects {', '.join(extra)}" if extra else ""))
-            sig = _clean(row["sigma_m"])
-            n_obs = _clean(row["n_obs"])
-            who = row.get("analyst") if _clean(row.get("analyst")) else analyst
-            parts = [
-                f"geoloc session {session_name}: NVDB position off by {_fmt(row['offset_m'])} m "
-                f"(towards {_fmt(row['bearing_deg'], 0)} deg)",
-                "NVDB position was road-network derived" if centre else "",
-                f"measured from {'?' if n_obs is None else int(n_obs)} observations, sigma {_fmt(sig)} m",
-                f"analyst {who}",
-                f"reviewed by {row['reviewed_by']}" if _clean(row.get("reviewed_by")) else "",
-            ]
-            comment = "; ".join(p for p in parts if p)
-            geo_attr = {"captureDate": capture_date, "measurementMethod": str(measurement_method)}
-            if sig is not None:
-                geo_attr["accuracy"] = str(max(1, int(round(sig * 100))))
-            e, n = round(float(row["measured_e"]), 3), round(float(row["measured_n"]), 3)
-            for tid, oid, ver in tg:
-                features.append(
-                    {
-                        "id": str(len(features) + 1),
-                        "type": "Feature",
-                        "properties": {
-                            "tag": str(oid),
-                            "typeId": int(tid),
-                            "nvdbId": int(oid),
-                            "nvdbVersion": int(ver),
-                            "operation": "CORRECT",
-                            "dataCatalogVersion": str(data_catalog_version),
-                            "comment": comment,
-                            "attributes": {},
-                            "geometryAttributes": dict(geo_attr),
-                        },
-                        "geometry": {"type": "Point", "coordinates": [e, n]},
-                    }
-                )
-                kval = {"målemetode": int(measurement_method)} if str(measurement_method).isdigit() else {}
-                if sig is not None:
-                    kval["nøyaktighet"] = max(1, int(round(sig * 100)))
-                geom = {"srid": 5973, "wkt": f"POINT ({e:.3f} {n:.3f})", "datafangstdato": capture_date}
-                if kval:
-                    geom["kvalitet"] = kval
-                skriv_objs.append(
-                    {
-                        "typeId": int(tid),
-                        "nvdbId": int(oid),
-                        "versjon": int(ver),
-                        "validering": {"lestFraNvdb": lest},
-                        "egenskaper": [
-                            {
-                                "typeId": PROP_GEOM[tid] if tid in PROP_GEOM else PROP_GEOM[TYPE_SKILTPUNKT],
-                                "operasjon": "oppdater",
-                                "geometri": geom,
-                            }
-                        ],
-                    }
-                )
+            out.add("correction", reason + (f"; also corrects {', '.join(extra)}" if extra else ""))
+            _add_correction(out, row, tg, centre, ctx)
         elif oc == "missing_in_nvdb":
-            statuses.append("missing_in_nvdb")
-            notes.append(f"no NVDB sign within {radius_m:g} m" + _far_same_code(row, unmatched, radius_m))
+            out.add("missing_in_nvdb", f"no NVDB sign within {radius_m:g} m" + _far_same_code(row, unmatched, radius_m))
         elif oc == "not_seen":
-            statuses.append("not_seen")
-            notes.append(
-                "in view of a camera but not measured"
-                if row["view_checked"] is True
-                else "not measured (camera view not checked)"
-            )
+            out.add("not_seen", "in view of a camera but not measured" if row["view_checked"] is True
+                    else "not measured (camera view not checked)")
         else:
-            statuses.append(oc)
-            notes.append("")
-    m["status"] = statuses
-    m["note"] = notes
+            out.add(oc, "")
+    return out
 
-    # nvdb_review.csv
+
+def _targets_for(row, signs: pd.DataFrame, by_id: dict[int, int]) -> list[tuple[int, int, object]]:
+    """(type_id, nvdb_id, versjon) of every NVDB object to correct for a matched row: the sign point and those of
+    its plates with their own geometry that is off too; a plate row (point not in NVDB's answer): its plates."""
+    limit = float(row["limit_m"])
+    if int(row["type_id"]) == TYPE_SKILTPLATE:
+        out = []
+        for pid in split_ids(row["plate_ids"]):
+            k = by_id.get(pid)
+            out.append((TYPE_SKILTPLATE, pid, signs["versjon"].iloc[k] if k is not None else pd.NA))
+        return out
+    out = [(int(row["type_id"]), int(row["nvdb_id"]), row["versjon"])]
+    for pid in split_ids(row["plate_ids"]):
+        k = by_id.get(pid)
+        if k is None or not _is(signs["egengeometri"].iloc[k], True):
+            continue
+        d, _ = offset_and_bearing(
+            signs["e_utm33"].iloc[k], signs["n_utm33"].iloc[k], row["measured_e"], row["measured_n"]
+        )
+        if float(d[0]) > limit:
+            out.append((TYPE_SKILTPLATE, pid, signs["versjon"].iloc[k]))
+    return out
+
+
+def _add_correction(out: _Rows, row, tg: list[tuple[int, int, object]], centre: bool, ctx: _Ctx) -> None:
+    """One Datafangst feature and one Skriv object per target of a matched row, with the comment saying why."""
+    sig = _clean(row["sigma_m"])
+    n_obs = _clean(row["n_obs"])
+    who = row.get("analyst") if _clean(row.get("analyst")) else ctx.analyst
+    parts = [
+        f"geoloc session {ctx.session_name}: NVDB position off by {_fmt(row['offset_m'])} m "
+        f"(towards {_fmt(row['bearing_deg'], 0)} deg)",
+        "NVDB position was road-network derived" if centre else "",
+        f"measured from {'?' if n_obs is None else int(n_obs)} observations, sigma {_fmt(sig)} m",
+        f"analyst {who}",
+        f"reviewed by {row['reviewed_by']}" if _clean(row.get("reviewed_by")) else "",
+    ]
+    comment = "; ".join(p for p in parts if p)
+    measurement_method = ctx.measurement_method
+    geo_attr = {"captureDate": ctx.capture_date, "measurementMethod": str(measurement_method)}
+    if sig is not None:
+        geo_attr["accuracy"] = str(max(1, int(round(sig * 100))))
+    e, n = round(float(row["measured_e"]), 3), round(float(row["measured_n"]), 3)
+    for tid, oid, ver in tg:
+        out.features.append(
+            {
+                "id": str(len(out.features) + 1),
+                "type": "Feature",
+                "properties": {
+                    "tag": str(oid),
+                    "typeId": int(tid),
+                    "nvdbId": int(oid),
+                    "nvdbVersion": int(ver),
+                    "operation": "CORRECT",
+                    "dataCatalogVersion": str(ctx.data_catalog_version),
+                    "comment": comment,
+                    "attributes": {},
+                    "geometryAttributes": dict(geo_attr),
+                },
+                "geometry": {"type": "Point", "coordinates": [e, n]},
+            }
+        )
+        kval = {"målemetode": int(measurement_method)} if str(measurement_method).isdigit() else {}
+        if sig is not None:
+            kval["nøyaktighet"] = max(1, int(round(sig * 100)))
+        geom = {"srid": 5973, "wkt": f"POINT ({e:.3f} {n:.3f})", "datafangstdato": ctx.capture_date}
+        if kval:
+            geom["kvalitet"] = kval
+        out.skriv_objs.append(
+            {
+                "typeId": int(tid),
+                "nvdbId": int(oid),
+                "versjon": int(ver),
+                "validering": {"lestFraNvdb": ctx.lest},
+                "egenskaper": [
+                    {
+                        "typeId": PROP_GEOM[tid] if tid in PROP_GEOM else PROP_GEOM[TYPE_SKILTPUNKT],
+                        "operasjon": "oppdater",
+                        "geometri": geom,
+                    }
+                ],
+            }
+        )
+
+
+def _review_table(m: pd.DataFrame, analyst: str) -> pd.DataFrame:
+    """nvdb_review.csv: the matched, missing and not-seen rows in REVIEW_COLUMNS + REVIEW_EXTRA, rounded."""
     rv = m[m["outcome"].isin(["matched", "missing_in_nvdb", "not_seen"])].copy()
     rv["skiltnummer"] = np.where(rv["outcome"] == "missing_in_nvdb", rv["sign_code"], rv["nvdb_codes"])
     if "analyst" not in rv.columns:
@@ -398,8 +454,11 @@ def write_report(
         ("limit_m", 3),
     ):
         rv[c] = rv[c].astype(float).round(nd)
+    return rv
 
-    # missing_in_nvdb.geojson (RFC 7946)
+
+def _missing_features(m: pd.DataFrame, session_name: str, analyst: str) -> list[dict]:
+    """missing_in_nvdb.geojson's features (RFC 7946: WGS84 lon, lat)."""
     miss = m[m["outcome"] == "missing_in_nvdb"]
     lat, lon = geodesy.latlon_from_utm33(miss["measured_e"].to_numpy(float), miss["measured_n"].to_numpy(float))
     miss_features = []
@@ -426,14 +485,25 @@ def write_report(
                 },
             }
         )
+    return miss_features
 
-    # not_seen.csv
+
+def _not_seen_table(m: pd.DataFrame) -> pd.DataFrame:
+    """not_seen.csv: NVDB signs in view of a camera but not measured, with their WGS84 position."""
     ns = m[m["outcome"] == "not_seen"].copy()
     nla, nlo = geodesy.latlon_from_utm33(ns["nvdb_e"].to_numpy(float), ns["nvdb_n"].to_numpy(float))
     ns["lat"], ns["lon"] = np.round(nla, 8), np.round(nlo, 8)
     ns["skiltnummer"] = ns["nvdb_codes"]
     ns = ns[NOT_SEEN_COLUMNS]
+    return ns
 
+
+def _summary(m: pd.DataFrame, est: pd.DataFrame, rejected: pd.Series, signs: pd.DataFrame, points: pd.DataFrame,
+             out: _Rows, ctx: _Ctx, view_checked: bool, out_dir: Path, skriv: bool) -> dict:
+    """The summary write_report returns (and README.txt tells)."""
+    session_name, analyst, capture_date = ctx.session_name, ctx.analyst, ctx.capture_date
+    include_unreviewed = ctx.include_unreviewed
+    features, left_unreviewed, left_version = out.features, out.left_unreviewed, out.left_version
     counts = {
         o: int((m["outcome"] == o).sum())
         for o in ("matched", "missing_in_nvdb", "not_seen", "out_of_view", "no_position")
@@ -454,13 +524,21 @@ def write_report(
         "left_out": {"not_confirmed": len(left_unreviewed), "version_unknown": len(left_version)},
         "left_out_ids": {"not_confirmed": left_unreviewed, "version_unknown": left_version},
         "include_unreviewed": bool(include_unreviewed),
-        "view_checked": seen_mask is not None,
+        "view_checked": view_checked,
         "capture_date": capture_date,
         "out_dir": str(out_dir),
         "files": [CORRECTIONS, REVIEW, MISSING, NOT_SEEN] + ([ENDRINGSSETT] if skriv else []) + [README],
     }
+    return summary
 
-    atomic_write_text(out_dir / CORRECTIONS, _json_text(_feature_collection(features, "EPSG:25833")))
+
+def _write_files(out_dir: Path, m: pd.DataFrame, out: _Rows, ctx: _Ctx, summary: dict, radius_m: float,
+                 threshold_m: float, skriv: bool) -> None:
+    """Every report file, each atomically; a Skriv file of an earlier run is removed when `skriv` is off."""
+    session_name, analyst, data_catalog_version = ctx.session_name, ctx.analyst, ctx.data_catalog_version
+    # every table is made before the first file is written
+    rv, miss_features, ns = _review_table(m, analyst), _missing_features(m, session_name, analyst), _not_seen_table(m)
+    atomic_write_text(out_dir / CORRECTIONS, _json_text(_feature_collection(out.features, "EPSG:25833")))
     atomic_write_text(out_dir / REVIEW, csv_text(rv))
     atomic_write_text(out_dir / MISSING, _json_text(_feature_collection(miss_features, None)))
     atomic_write_text(out_dir / NOT_SEEN, csv_text(ns))
@@ -469,14 +547,13 @@ def write_report(
         es = {
             "eksternRef": f"geoloc UNVALIDATED {session_name}",
             "_geoloc_warning": SKRIV_WARNING,
-            "delvisKorriger": {"vegobjekter": skriv_objs},
+            "delvisKorriger": {"vegobjekter": out.skriv_objs},
             "datakatalogversjon": str(data_catalog_version),
         }
         atomic_write_text(stale, _json_text(es))
     elif stale.exists():
         stale.unlink()  # a Skriv file from an earlier run would no longer match this report
     atomic_write_text(out_dir / README, readme_text(summary, radius_m, threshold_m, skriv))
-    return summary
 
 
 def readme_text(s: dict, radius_m: float, threshold_m: float, skriv: bool) -> str:
