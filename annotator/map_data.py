@@ -154,7 +154,7 @@ class SessionMapData:
         if src is None or not (0 <= frame < src.n_frames):
             return EMPTY
         t_us = int(src.t_us[frame])
-        v = camera_view(ws.rig, cam, ws.track, t_us, ws.latency_ms)
+        v = camera_view(ws.rig, ws.track, cam, t_us, ws.latency_ms)
         if v is None:
             return EMPTY
         return map_page.vehicle_layer(v["lat"], v["lon"], v["heading_deg"], hfov_deg=v["hfov_deg"],

@@ -89,7 +89,7 @@ class _Batch:
             self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
             return
         lat, lon = np.concatenate(self._lat), np.concatenate(self._lon)
-        self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.camera, self.ws.track, self.t_us, lat, lon,
+        self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
                                                         0.0, self.ws.latency_ms)
 
     def points(self, sl: slice, near=NEAR_M):

@@ -76,7 +76,7 @@ def make_recording(out_dir, n_frames: int = 40, fps: float = 10.0, camera: str =
     rows, clicks = [], []
     for i, t in enumerate(ft):
         img = base.copy()
-        uv, status, rng_m = world_to_pixel(rig, camera, track, int(t), olat, olon)
+        uv, status, rng_m = world_to_pixel(rig, track, camera, int(t), olat, olon)
         for k, (oid, kind, *_rest) in enumerate(objs):
             if status[k] != 0 or rng_m[k] > 60:
                 continue

@@ -60,7 +60,7 @@ class Workspace(SessionWorkflow):
 
         t = np.array([int(self.cameras[camera].t_us[0])])
         loc = locate_arrays(self.rig, self.track, camera, t, np.array([[u, v]]), self.mode, self.latency_ms)
-        world_to_pixel(self.rig, camera, self.track, int(t[0]), loc.lat, loc.lon, 0.0, self.latency_ms)
+        world_to_pixel(self.rig, self.track, camera, int(t[0]), loc.lat, loc.lon, 0.0, self.latency_ms)
         fuse(_two_fake_observations())
 
     # -- frames ----------------------------------------------------------------------------------------------

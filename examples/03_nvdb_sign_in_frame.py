@@ -37,7 +37,7 @@ def main() -> None:
     sign = parse_objects([RECORD]).iloc[0]
     print(f"NVDB {sign['nvdb_id']} sign {sign['skiltnummer']}: e_utm33={sign['e_utm33']:.2f} "
           f"n_utm33={sign['n_utm33']:.2f}")
-    uv_px, st, range_m = world_to_pixel(rig, CAMERA, track, T_US, sign["lat"], sign["lon"])
+    uv_px, st, range_m = world_to_pixel(rig, track, CAMERA, T_US, sign["lat"], sign["lon"])
     model = rig.camera(CAMERA).model
     print(f"frame: {CAMERA} t={T_US} us, image {model.width}x{model.height} px")
     print(f"pixel: u={uv_px[0, 0]:.1f} v={uv_px[0, 1]:.1f}")

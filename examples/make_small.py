@@ -50,7 +50,7 @@ def main():
     rows = []
     for frame in range(0, int(12 * 30), 5):
         t_us = int(round(frame / 30 * 1e6))
-        uv, status, rng_m = world_to_pixel(rig, CAM, track, t_us, olat, olon)
+        uv, status, rng_m = world_to_pixel(rig, track, CAM, t_us, olat, olon)
         for k in np.flatnonzero((status == 0) & (rng_m > 6) & (rng_m < 25)):
             u, v = uv[k] + rng.normal(0, 0.5, 2)
             rows.append({"object_id": objects["object_id"][k], "camera": CAM, "t_us": t_us,

@@ -7,7 +7,8 @@ cached; pyproj >= 3.1 makes them thread-safe). Latitudes and longitudes are degr
 clockwise from true north, distances metres. Argument order is always latitude before longitude (unlike
 pyproj, which takes longitude first).
 
-Three ways to step from a point by a distance and a heading:
+Three ways to step from a point by a distance and a heading (the first two both take `(lat_deg, lon_deg,
+azimuth_deg, distance_m)`, the order of `pyproj.Geod.fwd`'s `(lons, lats, az, dist)` with latitude first):
 
 * `inverse_haversine` - exactly the paper's two equations (Shami et al., "Geolocation Estimation") on a sphere
   of radius R. At 63.43 N it misses the WGS84 answer by 0.246 % of the distance going north and 0.381 % going
@@ -112,7 +113,7 @@ def _wrap_lon(lon_deg: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------- the paper: a sphere
 
 
-def inverse_haversine(lat_deg, lon_deg, distance_m, heading_deg, radius_m=EARTH_RADIUS_M):
+def inverse_haversine(lat_deg, lon_deg, azimuth_deg, distance_m, radius_m=EARTH_RADIUS_M):
     """The paper's inverse haversine on a sphere of radius `radius_m`, returns (lat_deg, lon_deg).
 
     phi2 = asin(sin phi1 cos(d/R) + cos phi1 sin(d/R) cos theta)
@@ -124,7 +125,7 @@ def inverse_haversine(lat_deg, lon_deg, distance_m, heading_deg, radius_m=EARTH_
     """
     phi1 = np.radians(lat_deg)
     lam1 = np.radians(lon_deg)
-    theta = np.radians(heading_deg)
+    theta = np.radians(azimuth_deg)
     delta = np.asarray(distance_m, dtype=np.float64) / radius_m
     sin_phi1, cos_phi1 = np.sin(phi1), np.cos(phi1)
     sin_d, cos_d = np.sin(delta), np.cos(delta)

@@ -28,7 +28,7 @@ def pose_points_to_rig(rig, pose, lat_deg, lon_deg, z_ground_m=0.0) -> np.ndarra
     return np.stack(np.broadcast_arrays(x, y, zr), axis=-1).reshape(-1, 3)
 
 
-def world_to_pixel(rig, camera: str, track, t_us, lat_deg, lon_deg, z_ground_m=0.0, latency_ms=0.0):
+def world_to_pixel(rig, track, camera: str, t_us, lat_deg, lon_deg, z_ground_m=0.0, latency_ms=0.0):
     """Pixels of world points in `camera` at time(s) `t_us` (scalar: one frame, or one time per point).
 
     Returns `(uv_px (N,2), status (N,), range_m (N,))`, range = horizontal distance from the camera. Status is
@@ -59,7 +59,7 @@ def seen_by_cameras(
     times = np.arange(track.t_us[0], track.t_us[-1] + 1, int(step_s * 1e6), dtype=np.int64)
     for t in times:
         for name in names:
-            uv, status, rng = world_to_pixel(rig, name, track, t, lat, lon)
+            uv, status, rng = world_to_pixel(rig, track, name, t, lat, lon)
             ok = (status == st.OK) & (rng <= max_range_m)
             if ok.any():
                 ok[ok] = ~on_car_mask(rig.camera(name), uv[ok])
@@ -67,7 +67,7 @@ def seen_by_cameras(
     return seen
 
 
-def camera_view(rig, camera: str, track, t_us: int, latency_ms: float = 0.0) -> dict | None:
+def camera_view(rig, track, camera: str, t_us: int, latency_ms: float = 0.0) -> dict | None:
     """Where a camera is and looks at frame time `t_us`, for the map: `lat, lon` of the camera centre, the
     vehicle's `heading_deg`, the optical axis' ground `azimuth_deg` (clockwise from north), `hfov_deg` and the
     GNSS antenna's `gnss_lat, gnss_lon`, `speed_mps`. None when there is no pose at that time."""

@@ -100,7 +100,7 @@ def test_camera_view_on_the_map(rig8):
 
     tr = straight_track()
     for name in ("C1_front60Single", "C4_rearCam"):
-        v = camera_view(rig8, name, tr, T0 + 2_000_000)
+        v = camera_view(rig8, tr, name, T0 + 2_000_000)
         cam = rig8.camera(name)
         assert v["heading_deg"] == pytest.approx(0.0)
         assert v["azimuth_deg"] == pytest.approx((-cam.yaw_deg) % 360, abs=1e-6)
@@ -110,4 +110,4 @@ def test_camera_view_on_the_map(rig8):
         de, dn = geodesy.enu_from_latlon(v["gnss_lat"], v["gnss_lon"], v["lat"], v["lon"])
         assert dn == pytest.approx(cam.t_rig_m[0] - lever[0], abs=1e-3)
         assert de == pytest.approx(-(cam.t_rig_m[1] - lever[1]), abs=1e-3)
-    assert camera_view(rig8, "C1_front60Single", tr, T0 - 10_000_000) is None  # no pose before the track
+    assert camera_view(rig8, tr, "C1_front60Single", T0 - 10_000_000) is None  # no pose before the track

@@ -267,7 +267,7 @@ def _dlon(a, b):
 @prop
 @given(st.floats(-80.0, 80.0), lon_any, st.floats(0.0, 100_000.0), azimuth)
 def test_inverse_haversine_matches_vector_rotation(lat, lon, d, heading):
-    lat2, lon2 = g.inverse_haversine(lat, lon, d, heading)
+    lat2, lon2 = g.inverse_haversine(lat, lon, heading, d)
     ref_lat, ref_lon = _rotate_on_sphere(lat, lon, d, heading, g.EARTH_RADIUS_M)
     assert abs(lat2 - ref_lat) < 1e-9
     assert abs(_dlon(lon2, ref_lon)) < 1e-9
@@ -277,7 +277,7 @@ def test_inverse_haversine_vectorised_matches_vector_rotation():
     lat, lon, d, th = np.meshgrid(
         np.arange(-80.0, 81, 10), [-170.0, 10.4], [1.0, 50.0, 1e4], np.arange(0, 360, 30.0)
     )
-    lat2, lon2 = g.inverse_haversine(lat, lon, d, th, radius_m=6_371_000.0)
+    lat2, lon2 = g.inverse_haversine(lat, lon, th, d, radius_m=6_371_000.0)
     ref_lat, ref_lon = _rotate_on_sphere(lat, lon, d, th, 6_371_000.0)
     assert lat2.shape == lat.shape
     assert np.abs(lat2 - ref_lat).max() < 1e-9
@@ -286,7 +286,7 @@ def test_inverse_haversine_vectorised_matches_vector_rotation():
 
 def test_inverse_haversine_is_exactly_the_papers_equations():
     """No longitude wrapping or other extras: lambda2 = lambda1 + atan2(...) even past 180."""
-    lat2, lon2 = g.inverse_haversine(0.0, 179.9999, 100.0, 90.0)
+    lat2, lon2 = g.inverse_haversine(0.0, 179.9999, 90.0, 100.0)
     assert lon2 > 180.0
     assert lat2 == pytest.approx(0.0, abs=1e-12)
 
@@ -294,7 +294,7 @@ def test_inverse_haversine_is_exactly_the_papers_equations():
 @prop
 @given(lat_no_pole, lon_any, st.floats(0.0, 1e6), azimuth)
 def test_haversine_distance_inverts_inverse_haversine(lat, lon, d, heading):
-    lat2, lon2 = g.inverse_haversine(lat, lon, d, heading)
+    lat2, lon2 = g.inverse_haversine(lat, lon, heading, d)
     assert g.haversine_distance_m(lat, lon, lat2, lon2) == pytest.approx(d, abs=1e-6)
 
 
@@ -302,7 +302,7 @@ def test_haversine_distance_inverts_inverse_haversine(lat, lon, d, heading):
 def test_trondheim_table_sphere_and_wgs84(trondheim):
     t = trondheim
     assert len(t) == 144
-    lat2, lon2 = g.inverse_haversine(t.lat1_deg, t.lon1_deg, t.s12_m, t.azi1_deg)
+    lat2, lon2 = g.inverse_haversine(t.lat1_deg, t.lon1_deg, t.azi1_deg, t.s12_m)
     assert np.abs(lat2 - t.lat2_sphere_deg).max() < 1e-9  # haversine 2.9.0, R = 6371.0088 km
     assert np.abs(lon2 - t.lon2_sphere_deg).max() < 1e-9
     wlat, wlon = g.destination(t.lat1_deg, t.lon1_deg, t.azi1_deg, t.s12_m)
@@ -315,7 +315,7 @@ def test_trondheim_table_sphere_and_wgs84(trondheim):
 @needs_ref
 def test_sphere_error_is_0p25_to_0p38_percent_at_trondheim(trondheim):
     t = trondheim
-    lat2, lon2 = g.inverse_haversine(t.lat1_deg, t.lon1_deg, t.s12_m, t.azi1_deg)
+    lat2, lon2 = g.inverse_haversine(t.lat1_deg, t.lon1_deg, t.azi1_deg, t.s12_m)
     wlat, wlon = g.destination(t.lat1_deg, t.lon1_deg, t.azi1_deg, t.s12_m)
     pct = 100 * g.geodesic_distance_m(lat2, lon2, wlat, wlon) / t.s12_m
     assert pct.min() > 0.245 and pct.max() < 0.382
@@ -334,7 +334,7 @@ def test_sphere_error_is_0p25_to_0p38_percent_at_trondheim(trondheim):
 
 def miss_at(t, s12, azi):
     row = t[(t.s12_m == s12) & (t.azi1_deg == azi)].iloc[0]
-    lat2, lon2 = g.inverse_haversine(row.lat1_deg, row.lon1_deg, row.s12_m, row.azi1_deg)
+    lat2, lon2 = g.inverse_haversine(row.lat1_deg, row.lon1_deg, row.azi1_deg, row.s12_m)
     wlat, wlon = g.destination(row.lat1_deg, row.lon1_deg, row.azi1_deg, row.s12_m)
     return g.geodesic_distance_m(lat2, lon2, wlat, wlon)
 

@@ -82,7 +82,7 @@ def test_paper_mode_uses_nearest_fix_and_spherical_earth(rig8):
     p, _ = ground_point(cam, uv)
     d = np.linalg.norm(p - cam.t_rig_m, axis=1)
     hdg = cam.model.hfov_deg / 1920 * (uv[:, 0] - 960) - cam.yaw_deg + track.heading_deg[idx]
-    lat, lon = geodesy.inverse_haversine(track.lat_deg[idx], track.lon_deg[idx], d, hdg, 6371008.8)
+    lat, lon = geodesy.inverse_haversine(track.lat_deg[idx], track.lon_deg[idx], hdg, d, 6371008.8)
     np.testing.assert_allclose(loc.lat, lat, atol=1e-12)
     np.testing.assert_allclose(loc.lon, lon, atol=1e-12)
 
