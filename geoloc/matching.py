@@ -89,21 +89,7 @@ def sign_points(nvdb_signs: pd.DataFrame) -> pd.DataFrame:
     parent = col("parent_id", pd.NA)
     point_rows = {int(ids[k]): k for k in range(n) if types[k] != TYPE_SKILTPLATE}
 
-    groups: dict[tuple, list[int]] = {}
-    plates_of: dict[int, list[int]] = {}
-    for k in range(n):
-        if types[k] != TYPE_SKILTPLATE:
-            continue
-        p = parent[k]
-        if p is not None and not pd.isna(p) and int(p) in point_rows:
-            plates_of.setdefault(int(p), []).append(k)
-        elif p is not None and not pd.isna(p):
-            groups.setdefault(("parent", int(p)), []).append(k)
-        else:
-            groups.setdefault(("xy", round(float(e[k]), 2), round(float(nn[k]), 2)), []).append(k)
-    for pid in point_rows:
-        plates_of.setdefault(pid, [])
-
+    plates_of, groups = _group_plates(types, parent, point_rows, e, nn)
     out = {c: [] for c in POINT_COLUMNS}
 
     def add(nvdb_id, type_id, versjon, sist, eg, ee, en, eh, plates, members):
@@ -161,6 +147,27 @@ def sign_points(nvdb_signs: pd.DataFrame) -> pd.DataFrame:
     res["n_utm33"] = res["n_utm33"].astype(float)
     res["h"] = res["h"].astype(float)
     return res
+
+
+def _group_plates(types: np.ndarray, parent: list, point_rows: dict[int, int], e_m: np.ndarray, n_m: np.ndarray
+                  ) -> tuple[dict[int, list[int]], dict[tuple, list[int]]]:
+    """Plate rows by their sign point: (point id -> its plate rows, every point included; the plates whose point
+    is not in the table, grouped by parent id or else by position to the cm -> their rows)."""
+    groups: dict[tuple, list[int]] = {}
+    plates_of: dict[int, list[int]] = {}
+    for k in range(len(types)):
+        if types[k] != TYPE_SKILTPLATE:
+            continue
+        p = parent[k]
+        if p is not None and not pd.isna(p) and int(p) in point_rows:
+            plates_of.setdefault(int(p), []).append(k)
+        elif p is not None and not pd.isna(p):
+            groups.setdefault(("parent", int(p)), []).append(k)
+        else:
+            groups.setdefault(("xy", round(float(e_m[k]), 2), round(float(n_m[k]), 2)), []).append(k)
+    for pid in point_rows:
+        plates_of.setdefault(pid, [])
+    return plates_of, groups
 
 
 def _seen_per_point(points: pd.DataFrame, nvdb_signs: pd.DataFrame, seen_mask) -> np.ndarray | None:
