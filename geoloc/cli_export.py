@@ -9,7 +9,8 @@ for bad input; `geoloc.cli.main` turns that into one line and exit status 2.
 `export-estimates` writes `DIR/STEM.geojson` (RFC 7946, WGS84) and `DIR/STEM.csv` (WGS84 and UTM33 columns); with
 `--truth` it adds `error_m` (geodesic metres to the CPOS truth object of the same id) and writes
 `DIR/STEM_error_vs_distance.png` when the estimates carry a distance (`mean_range_m`, `range_m` or `distance_m`).
-`--session S` reads the fused estimates of an annotator session (`geoloc.workflow.session_estimates`).
+`--session S` exports what the app's estimates download holds (`geoloc.workflow.SessionWorkflow.estimates_frame`:
+the fused estimates with `error_m` against CPOS truth and `nvdb_offset_m`).
 `backup` copies `S/session.sqlite` with SQLite's backup API (safe while the annotator is running) together with
 `session.json` and a `manifest.json` into a zip (FILE ending in .zip) or a new folder.
 """
@@ -40,9 +41,15 @@ def _load_estimates(args) -> tuple[pd.DataFrame, str]:
                               optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "error_m",
                                                 "mean_range_m", "range_m", "distance_m"])
         return df, src
-    from geoloc.workflow import session_estimates
+    from geoloc.workflow import open_workflow
 
-    return session_estimates(Path(args.session)), str(args.session)
+    flow = open_workflow(Path(args.session), readonly=True)  # the same table as the app's estimates download
+    try:
+        for m in flow.messages:
+            _progress(f"export-estimates: note: {m}")
+        return flow.estimates_frame(), str(args.session)
+    finally:
+        flow.close()
 
 
 def _add_errors(df: pd.DataFrame, truth_path: str, src: str) -> pd.DataFrame:

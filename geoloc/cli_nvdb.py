@@ -8,11 +8,11 @@
 `add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
 for bad input and failed fetches; `geoloc.cli.main` turns that into one line and exit status 2.
 
-Hook for the annotator's sessions: `run_report(estimates_df, nvdb_dir, out_dir, ...)` does everything after the
-estimates are loaded. `--session S` reads them with `SESSION_LOADER(S)` when set, else
-`geoloc.workflow.session_estimates(S)` (fused rows with `kind, sign_code, review_status, analyst, reviewed_by`;
-only `kind == "sign"` rows are matched); the session's recording (session.json) is then the default
-`--recording`, and its `nvdb/` folder the default `--nvdb`.
+Both ways end in the one report pipeline, `geoloc.workflow.nvdb_report`: `--session S` opens the session's workflow
+(read-only) and writes exactly what the app's "NVDB correction report" download holds (signs only, the capture date
+from the track, the camera view checked along the session's recording, the error plots when it has CPOS truth);
+`--estimates FUSED.csv` goes through `run_report` (the seen-mask and capture date from `--recording` when given,
+else no view check and today's date).
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
+from geoloc.vocab import MATCH_RADIUS_M, MATCH_THRESHOLD_M
 
 DEFAULT_MARGIN_M = 50.0
-SESSION_LOADER: Callable[[Path], pd.DataFrame] | None = None
 
 
 def _progress(msg: str) -> None:
@@ -88,7 +88,7 @@ def cmd_nvdb_fetch(args) -> int:
         notify=_progress,
         deadline_s=args.deadline,
         retry_wait_s=args.retry_wait,
-        max_body_bytes=int(args.max_body_mb * 1024 * 1024) if args.max_body_mb > 0 else 0,
+        max_body_bytes=args.max_body_mb * 1024 * 1024,  # the client refuses NaN, inf and <= 0
     )
     _progress(
         f"nvdb: kartutsnitt {nvdb.format_bbox(bbox)} (EPSG:25833), types {','.join(map(str, types))}, "
@@ -143,44 +143,6 @@ def load_estimates(path) -> pd.DataFrame:
     return df
 
 
-def _session_loader() -> Callable[[Path], pd.DataFrame] | None:
-    if SESSION_LOADER is not None:
-        return SESSION_LOADER
-    try:
-        from geoloc import workflow as session  # the annotator's session workflow
-    except ImportError:
-        return None
-    return getattr(session, "session_estimates", None)
-
-
-def _session_recording(session_dir) -> Path | None:
-    try:
-        from geoloc.session import read_config, recording_path
-    except ImportError:
-        return None
-    cfg = read_config(session_dir)
-    return None if not cfg or not cfg.get("recording") else recording_path(session_dir, cfg)
-
-
-def seen_mask_for(recording, signs: pd.DataFrame, max_range_m: float = 30.0) -> np.ndarray:
-    """Which NVDB rows a camera of `recording` had in view during its drive (geoloc.project.seen_by_cameras)."""
-    from geoloc.project import seen_by_cameras
-    from geoloc.recording import open_recording
-
-    rec = open_recording(recording, cache="off")
-    try:
-        return seen_by_cameras(
-            rec.rig,
-            rec.track,
-            signs["e_utm33"].to_numpy(float),
-            signs["n_utm33"].to_numpy(float),
-            cameras=list(rec.cameras),
-            max_range_m=max_range_m,
-        )
-    finally:
-        rec.close()
-
-
 def run_report(
     estimates: pd.DataFrame,
     nvdb_dir,
@@ -191,100 +153,87 @@ def run_report(
     skriv: bool = False,
     recording=None,
     capture_date: str | None = None,
-    radius_m: float = 10.0,
-    threshold_m: float = 1.0,
-    max_range_m: float = 30.0,
+    radius_m: float = MATCH_RADIUS_M,
+    threshold_m: float = MATCH_THRESHOLD_M,
     progress: Callable[[str], None] | None = _progress,
 ) -> dict:
-    """Everything `geoloc report` does once the estimates are in a DataFrame (the hook for session stores)."""
-    from geoloc.nvdb import load_cache
-    from geoloc.report import write_report
+    """`geoloc report --estimates`: a fused-estimates table through the one report pipeline
+    (`geoloc.workflow.nvdb_report`); `recording` gives the seen-mask and the capture date (else today)."""
+    from geoloc import workflow
+    from geoloc.recording import open_recording
 
-    if "kind" in estimates.columns:
-        kinds = estimates["kind"].astype(str).str.strip().str.lower()
-        n_other = int((kinds != "sign").sum())
-        estimates = estimates[kinds == "sign"]
-        if n_other and progress:
-            progress(f"report: {n_other} objects that are not signs (e.g. control markers) left out of matching")
-    signs, query = load_cache(nvdb_dir)
+    nvdb = workflow.load_nvdb(nvdb_dir)
+    if not nvdb.available:
+        from geoloc.nvdb import load_cache
+
+        load_cache(nvdb_dir)  # raises the InputError that says what is wrong with the folder
+        raise InputError(nvdb.problem, str(nvdb_dir))
     seen = None
     if recording is not None:
-        seen = seen_mask_for(recording, signs, max_range_m)
+        rec = open_recording(recording, cache="off")
+        try:
+            seen = workflow.seen_mask(rec.rig, rec.track, rec.cameras, nvdb.signs)
+            capture_date = capture_date or workflow.capture_date(rec.track)
+        finally:
+            rec.close()
         if progress:
-            progress(f"report: {int(seen.sum())} of {len(signs)} NVDB objects were in a camera's view")
-    summary = write_report(
-        estimates,
-        signs,
-        out_dir,
-        session_name,
-        analyst,
-        include_unreviewed=include_unreviewed,
-        seen_mask=seen,
-        skriv=skriv,
-        capture_date=capture_date,
-        radius_m=radius_m,
-        threshold_m=threshold_m,
-        read_time=(query or {}).get("fetched_at"),
-    )
+            progress(f"report: {int(seen.sum())} of {len(nvdb.signs)} NVDB objects were in a camera's view")
+    summary = workflow.nvdb_report(
+        estimates, nvdb, out_dir, session_name, analyst, seen=seen, capture_date=capture_date,
+        include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m, threshold_m=threshold_m,
+        progress=progress)
     if progress:
-        lo = summary["left_out"]
-        progress(
-            f"report: {summary['matched']} matched, {summary['to_correct']} to correct, "
-            f"{summary['corrections_written']} features in nvdb_corrections.geojson "
-            f"({lo['not_confirmed']} left out as not confirmed, {lo['version_unknown']} for unknown version), "
-            f"{summary['missing_in_nvdb']} missing in NVDB, {summary['not_seen']} not seen"
-            + ("" if summary["view_checked"] else " (camera view not checked: give --recording)")
-            + f"; wrote {out_dir}"
-        )
+        progress(workflow.report_line(summary, out_dir))
     return summary
+
+
+def report_session(args, analyst: str) -> dict:
+    """`geoloc report --session S`: the session's own workflow writes the report, exactly as the app's download."""
+    from geoloc import workflow
+
+    session = Path(args.session)
+    if not session.exists():
+        raise InputError("no such session folder", str(session))
+    flow = workflow.open_workflow(session, readonly=True)
+    try:
+        if args.recording is not None and Path(args.recording).resolve() != Path(flow.recording.path).resolve():
+            raise InputError("a session's report uses the session's own recording; leave --recording out",
+                             "--recording")
+        if args.nvdb is not None:
+            flow.nvdb_data = workflow.load_nvdb(args.nvdb)
+        for m in flow.messages:
+            _progress(f"report: note: {m}")
+        return flow.write_report(args.out, analyst, args.session_name, capture_date_iso=args.capture_date,
+                                 include_unreviewed=args.include_unreviewed, skriv=args.skriv, radius_m=args.radius,
+                                 threshold_m=args.threshold, progress=_progress)
+    finally:
+        flow.close()
 
 
 def cmd_report(args) -> int:
     from geoloc import report
     from geoloc.io import check_output_dir, check_output_file
+    from geoloc.workflow import PLOT_FILES
 
-    recording = args.recording
     inputs = [args.estimates, args.session, args.nvdb, args.recording]
     check_output_dir(args.out, inputs)
     for name in (report.CORRECTIONS, report.REVIEW, report.MISSING, report.NOT_SEEN, report.ENDRINGSSETT,
-                 report.README):
+                 report.README, *PLOT_FILES):
         check_output_file(Path(args.out) / name, inputs)
+    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or _user()
     if args.session:
-        loader = _session_loader()
-        if loader is None:
-            raise InputError(
-                "reading annotator sessions is not available; export the fused estimates with "
-                "`geoloc locate --fuse --out FUSED.csv` and use --estimates FUSED.csv",
-                "--session",
-            )
-        if not Path(args.session).exists():
-            raise InputError("no such session folder", str(args.session))
-        estimates = loader(Path(args.session))
-        default_name = Path(args.session).resolve().name
-        if recording is None and Path(args.session).is_dir():
-            recording = _session_recording(Path(args.session))
-    else:
-        estimates = load_estimates(args.estimates)
-        default_name = Path(args.estimates).resolve().parent.name or Path(args.estimates).stem
+        report_session(args, analyst)
+        return 0
     nvdb_dir = args.nvdb
     if nvdb_dir is None:
-        if not recording:
+        if not args.recording:
             raise InputError("--nvdb DIR is needed (the folder `geoloc nvdb fetch` wrote)", "--nvdb")
-        nvdb_dir = Path(recording) / "nvdb"
-    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or _user()
-    run_report(
-        estimates,
-        nvdb_dir,
-        args.out,
-        args.session_name or default_name,
-        analyst,
-        include_unreviewed=args.include_unreviewed,
-        skriv=args.skriv,
-        recording=recording,
-        capture_date=args.capture_date,
-        radius_m=args.radius,
-        threshold_m=args.threshold,
-    )
+        nvdb_dir = Path(args.recording) / "nvdb"
+    estimates = load_estimates(args.estimates)
+    default_name = Path(args.estimates).resolve().parent.name or Path(args.estimates).stem
+    run_report(estimates, nvdb_dir, args.out, args.session_name or default_name, analyst,
+               include_unreviewed=args.include_unreviewed, skriv=args.skriv, recording=args.recording,
+               capture_date=args.capture_date, radius_m=args.radius, threshold_m=args.threshold)
     return 0
 
 

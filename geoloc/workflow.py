@@ -277,7 +277,7 @@ def signs_only(estimates: pd.DataFrame, progress: Callable[[str], None] | None =
 def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: str, analyst: str, *,
                 seen: np.ndarray | None = None, capture_date: str | None = None, include_unreviewed: bool = False,
                 skriv: bool = False, radius_m: float = MATCH_RADIUS_M, threshold_m: float = MATCH_THRESHOLD_M,
-                plots: dict[str, bytes] | None = None) -> dict:
+                plots: dict[str, bytes] | None = None, progress: Callable[[str], None] | None = None) -> dict:
     """THE report pipeline (the app's download and `geoloc report` both end here): signs only, matched with the
     NVDB sign points, written by `geoloc.report.write_report` into `out_dir`, plus the error plots `plots`
     ({file name: PNG bytes}). Returns the summary (`plots` lists the plot files written)."""
@@ -286,7 +286,7 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
 
     if not nvdb.available:
         raise InputError(nvdb.problem or "no NVDB cache", "NVDB")
-    summary = write_report(signs_only(estimates), nvdb.signs, out_dir, session_name, analyst,
+    summary = write_report(signs_only(estimates, progress), nvdb.signs, out_dir, session_name, analyst,
                            include_unreviewed=include_unreviewed, seen_mask=seen, skriv=skriv,
                            capture_date=capture_date, radius_m=radius_m, threshold_m=threshold_m,
                            read_time=(nvdb.query or {}).get("fetched_at"))
@@ -737,8 +737,11 @@ class SessionWorkflow:
         from the track unless given, the camera view checked along the drive, the error plots when there is truth,
         and an `export.report` entry in the audit log."""
         self._need_analyst(analyst)
+        seen = self.seen_mask()
+        if progress and seen is not None:
+            progress(f"report: {int(seen.sum())} of {len(seen)} NVDB objects were in a camera's view")
         summary = nvdb_report(session_estimates(self.session.path), self.nvdb_data, out_dir,
-                              session_name or self.session_name, analyst, seen=self.seen_mask(),
+                              session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,
                               threshold_m=threshold_m, plots=self.analysis_pngs() if self.truth is not None else None)
@@ -748,6 +751,13 @@ class SessionWorkflow:
         if progress:
             progress(report_line(summary, out_dir))
         return summary
+
+    def close(self) -> None:
+        """Close the session store and the recording's frame sources."""
+        self.session.close()
+        close = getattr(self.recording, "close", None)
+        if close is not None:
+            close()
 
     def log_export(self, analyst: str, what: str, detail: dict) -> None:
         if analyst and not self.session.readonly:

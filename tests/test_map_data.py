@@ -301,6 +301,25 @@ def test_cli_report_export_and_backup_on_a_session_made_by_the_app(recording, tm
     assert verify_backup(tmp_path / "backup.zip")["tables"]["observations"] == 6
 
 
+def test_the_cli_and_the_app_write_byte_identical_reports(world, recording, tmp_path):
+    """One session, one report: `geoloc report --session` writes exactly the files of the app's download (same
+    capture date from the track, same camera-view check, same plots)."""
+    from annotator.exports import Exports
+
+    ws, md, (a, b) = world
+    ids = {k: click_truth(ws, a, recording, k) for k in ("S1", "M1", "S2", "S3")}
+    ws.session.set_review("kari", ids["S1"], "confirmed")
+    _, data, _ = Exports(ws, md.clients).report("0")
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        app_files = {Path(n).name: z.read(n) for n in z.namelist()}
+    r = geoloc_cli("report", "--session", str(ws.session_dir), "--out", str(tmp_path / "cli"), "--analyst", "kari")
+    assert r.returncode == 0, r.stderr
+    cli_files = {p.name: p.read_bytes() for p in (tmp_path / "cli").iterdir()}
+    assert set(app_files) == set(cli_files)
+    assert {"nvdb_corrections.geojson", "nvdb_review.csv", "error_vs_distance.png"} <= set(cli_files)
+    assert [n for n in sorted(app_files) if app_files[n] != cli_files[n]] == []
+
+
 def test_tiles_option_and_the_map_server_beside_the_app(recording, tmp_path):
     import urllib.request
 

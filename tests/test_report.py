@@ -386,10 +386,9 @@ def test_simulated_drive_end_to_end(tmp_path, rig8):
     assert s["out_of_view"] == 1 and s["view_checked"]
 
 
-def test_cli_report_session_hook(tmp_path, capsys, monkeypatch):
-    """`--session S`: estimates from the session loader (markers left out), S's recording as --recording."""
+def test_run_report_leaves_markers_out(tmp_path, capsys):
+    """`run_report` (the `--estimates` path): a table with a `kind` column is matched on its signs only."""
     from geoloc import cli_nvdb
-    from geoloc.cli import main
 
     signs, est = scene()
     nv = tmp_path / "rec" / "nvdb"
@@ -402,35 +401,14 @@ def test_cli_report_session_hook(tmp_path, capsys, monkeypatch):
         )
     ) as url:
         nvdb.fetch_to_cache(nvdb.NvdbClient(url), nv, bbox=(E0 - 500, N0 - 500, E0 + 500, N0 + 500))
-    sess = tmp_path / "sessions" / "kari-drive"
-    sess.mkdir(parents=True)
-    (sess / "session.json").write_text(
-        json.dumps(
-            {"format": "geoloc-annotator-session", "version": 1, "recording": str(tmp_path / "rec"), "settings": {}}
-        )
-    )
-    got = {}
-
-    def loader(path):
-        got["path"] = path
-        return est.assign(kind=["sign", "sign", "sign", "marker", "sign", "sign"])
-
-    def fake_seen(recording, signs_df, max_range_m=30.0):
-        got["recording"] = Path(recording)
-        return np.ones(len(signs_df), dtype=bool)
-
-    monkeypatch.setattr(cli_nvdb, "SESSION_LOADER", loader)
-    monkeypatch.setattr(cli_nvdb, "seen_mask_for", fake_seen)
-    assert main(["report", "--session", str(sess), "--out", str(tmp_path / "rep"), "--analyst", "A"]) == 0
+    est = est.assign(kind=["sign", "sign", "sign", "marker", "sign", "sign"])
+    s = cli_nvdb.run_report(est, nv, tmp_path / "rep", "kari-drive", "A")
     err = capsys.readouterr().err
-    assert got["path"] == sess and got["recording"] == tmp_path / "rec"
-    assert "1 objects that are not signs" in err and "camera view not checked" not in err
+    assert "1 objects that are not signs" in err and "camera view not checked" in err
+    assert s["corrected_signs"] == 1 and (tmp_path / "rep" / report.README).is_file()
     fs = features(tmp_path / "rep")
     assert [f["properties"]["nvdbId"] for f in fs] == [2, 8000]
     assert "session kari-drive" in fs[0]["properties"]["comment"]
-    # the hook itself, for the app: a DataFrame in, the report out
-    s = cli_nvdb.run_report(est, nv, tmp_path / "rep2", "app", "A", progress=None)
-    assert s["corrected_signs"] == 1 and (tmp_path / "rep2" / report.README).is_file()
 
 
 def test_a_sign_displaced_beyond_the_radius_gets_a_hint(tmp_path):
