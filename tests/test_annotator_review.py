@@ -233,7 +233,7 @@ def test_analysis_plots_and_latency(running, recording):
     md = client.wait_for(lambda: client.markdown("Error per observation"), timeout=15)
     assert "n = **9**" in md and "median" in md and "p95" in md
     assert set(an.pngs) == {"error_vs_distance.png", "error_vs_speed.png", "spread.png"}
-    assert an.image.image.shape[:2] == (600, 1000)
+    until(lambda: an.image.image.shape[:2] == (600, 1000), timeout=15)  # the image lands just after the text
     client.press("Estimate latency from the clicks")
     # a straight drive at constant speed: the latency cannot be told, and the app says so instead of guessing
     client.wait_for(lambda: client.markdown("Not applied") or client.markdown("Estimated:"), timeout=30)
