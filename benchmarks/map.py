@@ -63,10 +63,11 @@ def main(argv=None) -> int:
     from playwright.sync_api import sync_playwright
 
     with MapServer(data) as srv, sync_playwright() as pw:
+        token = srv.client_token("bench")  # what the page's ?client= carries (the server refuses a bare client id)
         t0 = time.perf_counter()
         page_html = urllib.request.urlopen(srv.map_url("bench")).read()
         t_page = time.perf_counter() - t0
-        body = urllib.request.urlopen(srv.url + "/api/layers.geojson?client=bench").read()
+        body = urllib.request.urlopen(srv.url + f"/api/layers.geojson?client={token}").read()
         known = ",".join(f"{k}:{v['hash']}" for k, v in json.loads(body)["layers"].items())
         print(f"server: page {len(page_html) / 1024:.0f} KiB in {t_page * 1e3:.0f} ms; first layers response "
               f"{len(body) / 1024:.0f} KiB")
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
                                    timeout=10_000, polling=10)
             wall.append(time.perf_counter() - t0)
             apply.append(page.evaluate("() => geolocLiveMap.lastApplyMs"))
-            res = urllib.request.urlopen(srv.url + "/api/layers.geojson?client=bench&known="
+            res = urllib.request.urlopen(srv.url + f"/api/layers.geojson?client={token}&known="
                                          + urllib.parse.quote(known)).read()
             incr.append(len(res))
             known = ",".join(f"{k}:{v['hash']}" for k, v in json.loads(res)["layers"].items())
