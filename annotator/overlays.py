@@ -109,7 +109,11 @@ class _Batch:
 
 
 def compute(ws, state: ClientState) -> list[Layer]:
-    """All enabled layers for `state`'s current camera and frame."""
+    """All enabled layers for `state`'s current camera and frame.
+
+    One function on purpose (~90 lines): phase 1 collects every ground point of the frame so that one
+    `world_to_pixel` call projects them all, phase 2 reads the slices back into layers; split, the dozen slices and
+    objects would travel between the halves as arguments."""
     cam, frame = state.camera, state.frame
     t_us = ws.frame_t_us(cam, frame)
     on = state.overlays

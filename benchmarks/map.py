@@ -41,6 +41,7 @@ def pct(values, q):
 
 
 def main(argv=None) -> int:
+    """The whole benchmark, read top to bottom as the module docstring lists it (one long script on purpose)."""
     p = argparse.ArgumentParser(prog="python -m benchmarks.map", description=__doc__.splitlines()[0])
     p.add_argument("--objects", type=int, default=2000)
     p.add_argument("--minutes", type=float, default=30.0)
