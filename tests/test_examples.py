@@ -49,9 +49,9 @@ def truth_latlon(object_id: str):
     return geodesy.latlon_from_utm33(t["e_utm33"], t["n_utm33"])
 
 
-def test_the_four_examples_are_there():
-    assert SCRIPTS[:4] == ["01_click_to_position.py", "02_paper_vs_precise.py", "03_nvdb_sign_in_frame.py",
-                           "04_fetch_nvdb_bbox.py"]
+def test_the_five_examples_are_there():
+    assert SCRIPTS == ["01_click_to_position.py", "02_paper_vs_precise.py", "03_nvdb_sign_in_frame.py",
+                       "04_fetch_nvdb_bbox.py", "05_report_from_a_session.py"]
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -105,3 +105,12 @@ def test_fetch_from_the_local_server_returns_the_stored_page(tmp_path_factory):
     assert number(out, "objects") == n_page == 32
     assert number(out, "requests") == 2  # the page, then the end page its cursor leads to
     assert "kartutsnitt=-76000%2C6615000%2C-72000%2C6621000" in out
+
+
+def test_report_from_a_session_writes_the_corrections_it_counts(tmp_path_factory):
+    out = run_example("05_report_from_a_session.py", tmp_path_factory)
+    m = re.search(r"^(\d+) corrections for Datafangst in (.+)$", out, re.M)
+    assert m, out
+    corrections = json.loads((Path(m.group(2)) / "nvdb_corrections.geojson").read_text(encoding="utf-8"))
+    assert int(m.group(1)) == len(corrections["features"]) >= 2  # the demo's displaced NVDB signs, confirmed
+    assert corrections["crs"]["properties"]["name"].endswith("25833")
