@@ -103,6 +103,8 @@ class App:
         cs = self.clients.remove(client.client_id)
         if cs is not None:
             cs.close()
+        if self.features is not None and self.features.server is not None:
+            self.features.server.forget_client(client.client_id)  # its map/download token stops working
 
     def _broadcast(self) -> None:
         """Everyone's lists follow everyone's changes (well within 2 s)."""

@@ -237,6 +237,8 @@ def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     sin_phi1, cos_phi1 = trig[0][idx], trig[1][idx]
     th = np.radians(heading)
     sin_t, cos_t = np.sin(th), np.cos(th)
+    # geodesy.inverse_haversine, inlined with the per-fix sin/cos tables (`trig`) for speed; equal to it to 1e-12
+    # deg (tests/test_locate.py::test_paper_mode_uses_nearest_fix_and_spherical_earth)
     delta = distance / PAPER_EARTH_RADIUS_M
     # sin/cos of the tiny angle d/R by their series: equal to np.sin/np.cos to float64 rounding for d < 10 km
     d2 = delta * delta
