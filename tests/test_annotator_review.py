@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import urllib.error
 import urllib.request
 
 import pandas as pd
@@ -201,6 +202,18 @@ def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
     layers = json.loads(urllib.request.urlopen(srv.url + f"/api/layers.geojson?client={cid}", timeout=5).read())
     est = layers["layers"]["estimates"]["data"]["features"]
     assert [f["properties"]["object_id"] for f in est if f["properties"]["selected"]] == [s1]
+
+
+def test_a_closed_tab_s_map_token_stops_working(running):
+    app, cs, client = running
+    srv = app.features.server
+    url = srv.url + f"/api/layers.geojson?client={srv.client_token(cs.state.client_id)}"
+    assert urllib.request.urlopen(url, timeout=10).status == 200
+    client.close()
+    until(lambda: app.clients.all() == [], what="the tab to disconnect")
+    with pytest.raises(urllib.error.HTTPError) as exc:
+        urllib.request.urlopen(url, timeout=10)
+    assert exc.value.code == 403
 
 
 def test_filters_narrow_the_object_list(running, recording):
