@@ -403,6 +403,27 @@ def locate(
     return out
 
 
+def _weighted_fit(codes, m: int, e, n, w, use):
+    """Inverse-covariance weighted mean position per object (`codes` 0..m-1) of the `use` rows of tangent-plane
+    offsets (e, n) with inverse covariances w = (wee, wen, wnn): (fe, fn, covariance (ee, en, nn), each row's
+    chi-square against its object's fit)."""
+    wee, wen, wnn = w
+
+    def s(x):
+        return np.bincount(codes[use], weights=x[use], minlength=m)
+
+    see, sen, snn = s(wee), s(wen), s(wnn)
+    be, bn = s(wee * e + wen * n), s(wen * e + wnn * n)
+    d = see * snn - sen**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fe = (snn * be - sen * bn) / d
+        fn = (see * bn - sen * be) / d
+        cov = (snn / d, -sen / d, see / d)
+    re, rn = e - fe[codes], n - fn[codes]
+    chi_i = wee * re**2 + 2 * wen * re * rn + wnn * rn**2
+    return fe, fn, cov, chi_i
+
+
 def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.DataFrame:
     """One position per `object_id` from the `ok` rows of `locate()`'s output.
 
@@ -429,23 +450,8 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     det = cee * cnn - cen**2
     wee, wen, wnn = cnn / det, -cen / det, cee / det  # inverse covariances
     use = np.ones(len(codes), dtype=bool)
-
-    def solve(use):
-        def s(x):
-            return np.bincount(codes[use], weights=x[use], minlength=m)
-
-        see, sen, snn = s(wee), s(wen), s(wnn)
-        be, bn = s(wee * e + wen * n), s(wen * e + wnn * n)
-        d = see * snn - sen**2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            fe = (snn * be - sen * bn) / d
-            fn = (see * bn - sen * be) / d
-            cov = (snn / d, -sen / d, see / d)
-        re, rn = e - fe[codes], n - fn[codes]
-        chi_i = wee * re**2 + 2 * wen * re * rn + wnn * rn**2
-        return fe, fn, cov, chi_i, s
-
-    fe, fn, cov, chi_i, s = solve(use)
+    w = (wee, wen, wnn)
+    fe, fn, cov, chi_i = _weighted_fit(codes, m, e, n, w, use)
     counts = np.bincount(codes, minlength=m)
     outlier = (chi_i > chi2_threshold) & (counts[codes] > 2)
     # an object whose every observation looks like an outlier keeps them all (its chi-square test then fails)
@@ -453,9 +459,9 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     outlier &= kept[codes] > 0
     if outlier.any():
         use = ~outlier
-        fe, fn, cov, chi_i, s = solve(use)
+        fe, fn, cov, chi_i = _weighted_fit(codes, m, e, n, w, use)
     n_obs = np.bincount(codes[use], minlength=m)
-    chi2 = s(chi_i)
+    chi2 = np.bincount(codes[use], weights=chi_i[use], minlength=m)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         flat, flon = geodesy.destination_local(lat0, lon0, fe, fn)
         fe33, fn33 = geodesy.utm33_from_latlon(flat, flon)
@@ -469,30 +475,14 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     stat = np.where(nowhere, "no_position", np.where(chi2 > limit, "inconsistent", "ok"))
     if "range_m" in ok.columns:
         rng = ok["range_m"].to_numpy(float)
-        mean_range = s(np.nan_to_num(rng)) / np.maximum(n_obs, 1)
+        mean_range = np.bincount(codes[use], weights=np.nan_to_num(rng)[use], minlength=m) / np.maximum(n_obs, 1)
     else:
         mean_range = np.full(m, np.nan)
-    fused = pd.DataFrame(
-        {
-            "object_id": uniq,
-            "lat": flat,
-            "lon": flon,
-            "e_utm33": fe33,
-            "n_utm33": fn33,
-            "sigma_m": np.sqrt(cov[0] + cov[2]),
-            "n_obs": n_obs,
-            "status": stat,
-            "n_outliers": np.bincount(codes[~use], minlength=m),
-            "chi2": chi2,
-            "sigma_major_m": major,
-            "sigma_minor_m": minor,
-            "ellipse_azimuth_deg": az,
-            "cov_ee": cov[0],
-            "cov_en": cov[1],
-            "cov_nn": cov[2],
-            "mean_range_m": mean_range,
-        }
-    )
+    fused = pd.DataFrame({"object_id": uniq, "lat": flat, "lon": flon, "e_utm33": fe33, "n_utm33": fn33,
+                          "sigma_m": np.sqrt(cov[0] + cov[2]), "n_obs": n_obs, "status": stat,
+                          "n_outliers": np.bincount(codes[~use], minlength=m), "chi2": chi2,
+                          "sigma_major_m": major, "sigma_minor_m": minor, "ellipse_azimuth_deg": az,
+                          "cov_ee": cov[0], "cov_en": cov[1], "cov_nn": cov[2], "mean_range_m": mean_range})
     seen = set(uniq)
     missing_ids = [i for i in ids_all if i not in seen]
     if missing_ids:
