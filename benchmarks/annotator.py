@@ -227,6 +227,8 @@ class Screencast:
 
 
 def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
+    """Page load, click to label and map timings in headless Chromium. One function on purpose: it is one timed
+    browser session, step after step, read top to bottom."""
     from playwright.sync_api import sync_playwright
 
     from annotator.app import start

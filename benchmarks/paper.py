@@ -313,6 +313,8 @@ def plot(stats: dict, bins: list, xlabel: str, title: str, path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    """The paper-replication run. One function on purpose: the scenarios, their tables and plots in the order the
+    report shows them."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="every third frame's clicks, coarser latency grid")
     ap.add_argument("--seed", type=int, default=0)

@@ -245,6 +245,8 @@ def _user() -> str:
 
 
 def add_commands(subparsers) -> None:
+    """`nvdb fetch` and `report` on the `geoloc` parser. One long flat list of option declarations, on purpose:
+    split up, the options of one command would be scattered over several functions."""
     from geoloc.nvdb import (
         DEFAULT_BASE_URL,
         DEFAULT_DEADLINE_S,
