@@ -177,21 +177,7 @@ class ReviewPanel:
 
     # -- reviewer mode ----------------------------------------------------------------------------------------
     def items(self) -> list[ReviewItem]:
-        """Every live object as the review queue sees it; `t_us` is the time of its most precise observation (as
-        `Workspace.best_frame` picks it), so the queue runs along the drive."""
-        ws = self.ws
-        with ws.lock:  # a consistent snapshot; the work below runs without holding up anyone's clicks
-            objs = ws.session.live_objects()
-            n_obs = {oid: f.n_obs for oid, f in ws.fused.items()}
-            obs = [(o.object_id, o.sigma_m, o.t_us) for o in ws.session.observations.values()
-                   if not o.deleted and o.status == "ok" and o.camera in ws.cameras]
-        best: dict[int, tuple[float, int]] = {}
-        for oid, sigma, t in obs:
-            s = sigma if np.isfinite(sigma) else 1e9
-            if oid not in best or s < best[oid][0]:
-                best[oid] = (s, t)
-        return [ReviewItem(o.id, o.review_status, n_obs.get(o.id, 0), best[o.id][1] if o.id in best else None,
-                           returned=o.review_status == "draft" and bool(o.reviewed_by)) for o in objs]
+        return self.ws.review_items()
 
     def start_reviewing(self) -> None:
         self.reviewing = True

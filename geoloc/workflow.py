@@ -595,13 +595,34 @@ class SessionWorkflow:
         return f"Saved: comment on #{object_id}."
 
     # -- queries ------------------------------------------------------------------------------------------------
+    def _best(self, observations):
+        """The most precise (smallest sigma) usable observation of those given, or None."""
+        obs = [o for o in observations if not o.deleted and o.status == "ok" and o.camera in self.cameras]
+        return min(obs, key=lambda o: (o.sigma_m if np.isfinite(o.sigma_m) else 1e9)) if obs else None
+
     def best_frame(self, object_id: int) -> tuple[str, int] | None:
         """(camera, frame) of the object's most precise observation (smallest sigma), if any."""
-        obs = [o for o in self.session.observations_of(object_id) if o.status == "ok" and o.camera in self.cameras]
-        if not obs:
-            return None
-        best = min(obs, key=lambda o: (o.sigma_m if np.isfinite(o.sigma_m) else 1e9))
-        return best.camera, best.frame
+        best = self._best(self.session.observations_of(object_id))
+        return None if best is None else (best.camera, best.frame)
+
+    def review_items(self) -> list:
+        """Every live object as the review queue sees it (`geoloc.review.ReviewItem`): its `t_us` is the time of its
+        most precise observation (the frame `best_frame` jumps to), so the queue runs along the drive; `returned`:
+        a draft a reviewer sent back."""
+        from geoloc.review import ReviewItem
+
+        with self.lock:  # a consistent snapshot
+            objs = self.session.live_objects()
+            n_obs = {oid: f.n_obs for oid, f in self.fused.items()}
+            by_object: dict[int, list] = {}
+            for o in self.session.observations.values():
+                by_object.setdefault(o.object_id, []).append(o)
+        items = []
+        for o in objs:
+            best = self._best(by_object.get(o.id, []))
+            items.append(ReviewItem(o.id, o.review_status, n_obs.get(o.id, 0), None if best is None else best.t_us,
+                                    returned=o.review_status == "draft" and bool(o.reviewed_by)))
+        return items
 
     def object_rows(self) -> list[dict]:
         """One dict per live object, newest first: id, kind, code, note, n_obs, sigma, error vs truth, by."""
