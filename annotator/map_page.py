@@ -41,9 +41,9 @@ import pandas as pd
 from geoloc import geodesy
 from geoloc.export import estimates_geojson, jsonable, positions, simplify_track
 from geoloc.project import fov_wedge_latlon
+from geoloc.vocab import STATUS_LABELS
 
 STATUS_COLORS = {"draft": "#8e44ad", "needs_review": "#e67e22", "confirmed": "#1e9e4a", "rejected": "#c0392b"}
-STATUS_LABELS = {"draft": "draft", "needs_review": "needs review", "confirmed": "confirmed", "rejected": "rejected"}
 COLORS = {"track": "#4a4f57", "vehicle": "#111111", "fov": "#f5b700", "truth": "#00a3a3", "nvdb": "#1f5fbf",
           "matches": "#6b4fa0", "selected": "#000000"}
 # (key, name in the layer control), bottom to top

@@ -12,6 +12,8 @@ from __future__ import annotations
 import html
 import re
 
+from geoloc.vocab import NO_CODE
+
 # Skiltnummer (Skiltforskriften / NVDB "Skiltnummer") of signs often met on a drive; free text is allowed too.
 SIGN_CODES: list[tuple[str, str]] = [
     ("100.1", "Farlig høyresving"), ("100.2", "Farlig venstresving"), ("102.1", "Farlige svinger (høyre)"),
@@ -25,7 +27,6 @@ SIGN_CODES: list[tuple[str, str]] = [
     ("372", "Parkering forbudt"), ("516", "Gangfelt"), ("600", "Serviceskilt"),
     ("701.1", "Tabellorienteringstavle"), ("802", "Avstand (underskilt)"),
 ]
-NO_CODE = "(none)"
 OTHER_CODE = "(other: type below)"
 
 
