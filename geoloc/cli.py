@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
+from geoloc.vocab import DEFAULT_MODE, MODES
 
 # decimals written per column: lat/lon 1e-9 deg (0.1 mm), UTM to the millimetre
 _ROUND = {"lat": 9, "lon": 9, "e_utm33": 3, "n_utm33": 3, "distance_m": 3, "bearing_deg": 4, "sigma_m": 3,
@@ -180,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--rig", required=True, help="DriveWorks rig.json")
     q.add_argument("--track", required=True, help="GNSS track CSV (t_us, lat, lon, heading_deg, ...)")
     q.add_argument("--clicks", required=True, help="CSV: object_id, camera, t_us, u, v")
-    q.add_argument("--mode", choices=["precise", "paper"], default="precise")
+    q.add_argument("--mode", choices=list(MODES), default=DEFAULT_MODE)
     q.add_argument("--latency-ms", type=_LATENCY_MS, default=0.0, help="GNSS latency added to frame times")
     q.add_argument("--fuse", action="store_true", help="one fused row per object")
     q.add_argument("--out", help="output CSV (written atomically)")

@@ -346,11 +346,12 @@ def add_commands(subparsers) -> None:
     r.add_argument("--session-name", metavar="N", help="session name for the comments (default: the folder name)")
     r.add_argument("--analyst", metavar="A", help="analyst for the comments (default $GEOLOC_ANALYST or the user)")
     r.add_argument("--capture-date", metavar="YYYY-MM-DD", help="date of the drive (default today)")
-    r.add_argument("--radius", type=float, default=10.0, help="match radius in metres (default 10)")
+    r.add_argument("--radius", type=float, default=MATCH_RADIUS_M,
+                   help=f"match radius in metres (default {MATCH_RADIUS_M:g})")
     r.add_argument(
         "--threshold",
         type=float,
-        default=1.0,
-        help="offset in metres above which a sign is corrected, at least 3 sigma (default 1)",
+        default=MATCH_THRESHOLD_M,
+        help=f"offset in metres above which a sign is corrected, at least 3 sigma (default {MATCH_THRESHOLD_M:g})",
     )
     r.set_defaults(func=cmd_report)

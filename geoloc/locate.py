@@ -40,9 +40,9 @@ from geoloc import geodesy
 from geoloc import status as st
 from geoloc.errors import InputError
 from geoloc.ground import DEFAULT_MAX_RANGE_M, on_car_mask
+from geoloc.vocab import MODES
 from geoloc.world import rig_to_level
 
-MODES = ("precise", "paper")
 PAPER_EARTH_RADIUS_M = 6371008.8
 CHI2_2DOF_999 = 13.815510557964274  # chi-square 99.9 % quantile, 2 degrees of freedom
 _CHUNK = 1 << 15  # points per vectorised block: keeps the temporaries in cache

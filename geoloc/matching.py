@@ -33,7 +33,14 @@ from scipy.spatial import cKDTree
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.vocab import TYPE_SKILTPLATE, TYPE_SKILTPUNKT, codes_agree, normalize_codes
+from geoloc.vocab import (
+    MATCH_RADIUS_M,
+    MATCH_THRESHOLD_M,
+    TYPE_SKILTPLATE,
+    TYPE_SKILTPUNKT,
+    codes_agree,
+    normalize_codes,
+)
 
 OUTCOMES = ("matched", "missing_in_nvdb", "not_seen", "out_of_view", "no_position")
 POINT_COLUMNS = [
@@ -187,8 +194,8 @@ def _seen_per_point(points: pd.DataFrame, nvdb_signs: pd.DataFrame, seen_mask) -
 def match_estimates(
     estimates: pd.DataFrame,
     nvdb_points: pd.DataFrame,
-    radius_m: float = 10.0,
-    threshold_m: float = 1.0,
+    radius_m: float = MATCH_RADIUS_M,
+    threshold_m: float = MATCH_THRESHOLD_M,
     seen_mask=None,
     code_penalty_m: float | None = None,
     extended_radius_m: float | None = 20.0,

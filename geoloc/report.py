@@ -41,6 +41,7 @@ from geoloc.errors import InputError
 from geoloc.io import atomic_write_text, csv_text
 from geoloc.matching import codes_agree, match_estimates, normalize_codes, offset_and_bearing, sign_points
 from geoloc.nvdb import PROP_GEOM, TYPE_SKILTPLATE, TYPE_SKILTPUNKT, split_ids
+from geoloc.vocab import MATCH_RADIUS_M, MATCH_THRESHOLD_M
 
 CORRECTIONS = "nvdb_corrections.geojson"
 REVIEW = "nvdb_review.csv"
@@ -194,8 +195,8 @@ def write_report(
     seen_mask=None,
     skriv: bool = False,
     capture_date: str | _dt.date | None = None,
-    radius_m: float = 10.0,
-    threshold_m: float = 1.0,
+    radius_m: float = MATCH_RADIUS_M,
+    threshold_m: float = MATCH_THRESHOLD_M,
     data_catalog_version: str = DATA_CATALOG_VERSION,
     measurement_method: str = MEASUREMENT_METHOD,
     read_time: str | None = None,
