@@ -293,6 +293,15 @@ def latlon_from_utm33(e_utm33, n_utm33):
     return lat, lon
 
 
+def latlon_from_crs(crs: str, x, y):
+    """Horizontal coordinates (x, y) in any projected CRS pyproj knows ("EPSG:25832", ...) -> (lat_deg, lon_deg).
+
+    pyproj's own error (`pyproj.exceptions.CRSError`) is raised for a CRS it does not know.
+    """
+    lon, lat = _transform(crs, "EPSG:4326", x, y)
+    return lat, lon
+
+
 def epsg5973_from_latlon(lat_deg, lon_deg, height_m):
     """(lat_deg, lon_deg, height_m) -> EPSG:5973 (NVDB: ETRS89 / UTM 33N + NN2000 height): (e, n, height_m).
 

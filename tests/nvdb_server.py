@@ -46,6 +46,8 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from geoloc import geodesy
+
 PAGE_CAP = 1000
 _PATH = re.compile(r"^(?:/vegobjekter/api/v4)?/vegobjekter/(\d+)/?$")
 _WKT = re.compile(r"POINT\s*Z?\s*\(\s*([-+0-9.eE]+)\s+([-+0-9.eE]+)(?:\s+([-+0-9.eE]+))?\s*\)", re.I)
@@ -157,18 +159,13 @@ def _point_utm33(o: dict) -> tuple[float, float]:
     if not m:
         return float("nan"), float("nan")
     a, b = float(m.group(1)), float(m.group(2))
-    if int(g.get("srid", 5973)) == 4326:
-        from pyproj import Transformer
-
-        e, n = Transformer.from_crs(4326, 25833, always_xy=True).transform(b, a)
+    if int(g.get("srid", 5973)) == 4326:  # latitude first
+        e, n = geodesy.utm33_from_latlon(a, b)
         return float(e), float(n)
     return a, b
 
 
 def _to_4326(objs: list[dict]) -> list[dict]:
-    from pyproj import Transformer
-
-    tr = Transformer.from_crs(25833, 4326, always_xy=True)
     out = []
     for o in objs:
         g = o.get("geometri") or {}
@@ -176,7 +173,7 @@ def _to_4326(objs: list[dict]) -> list[dict]:
         if not m or int(g.get("srid", 5973)) == 4326:
             out.append(o)
             continue
-        lon, lat = tr.transform(float(m.group(1)), float(m.group(2)))
+        lat, lon = geodesy.latlon_from_utm33(float(m.group(1)), float(m.group(2)))
         h = m.group(3) or "-999999"
         o = dict(o)
         o["geometri"] = dict(g, wkt=f"POINT Z ({lat:.8f} {lon:.8f} {h})", srid=4326)

@@ -88,15 +88,14 @@ def test_429_burst_with_retry_after_is_recovered_and_honoured():
     objs = nvdb.build_v4_objects(poles(4))
     notes = []
     with serve(objects=objs, faults=Faults(status_first=[429, 429], retry_after="1")) as url:
-        c = fast_client(url, notify=notes.append)
-        t0 = time.monotonic()
+        slept = []
+        c = fast_client(url, notify=notes.append, sleep=slept.append)
         got = c.fetch_objects(95)
-        dt = time.monotonic() - t0
-        times = url.state.times()
+        assert url.state.count() == 4  # two 429s, the page, the end page
     assert len(got) == 4
     assert c.retries == 2 and len(notes) == 2 and "429" in notes[0]
-    assert times[1] - times[0] >= 1.0 and times[2] - times[1] >= 1.0  # waited the Retry-After each time
-    assert dt < 4.0
+    # waited the Retry-After (1 s, plus at most 10 % of the 0.01 s backoff as jitter) before each retry, no more
+    assert len(slept) == 2 and all(1.0 <= s <= 1.001 for s in slept)
 
 
 def test_5xx_recovered_then_exhausted_with_a_clear_error():
@@ -121,10 +120,9 @@ def test_slow_answer_times_out_with_a_clear_error():
     objs = nvdb.build_v4_objects(poles(2))
     with serve(objects=objs, faults=Faults(slow_s=1.5)) as url:
         c = fast_client(url, timeout_s=0.3, max_retries=1)
-        t0 = time.monotonic()
         with pytest.raises(nvdb.NvdbError, match=r"no answer within the 0.3 s timeout"):
-            c.fetch_objects(95)
-        assert time.monotonic() - t0 < 1.5
+            c.fetch_objects(95)  # waiting the 1.5 s out would have got the answer: no error
+        assert url.state.count() == 2  # the first attempt and its one retry
     # one slow answer only: recovered by the retry
     with serve(objects=objs, faults=Faults(slow_s=1.0, slow_requests={1})) as url:
         assert len(fast_client(url, timeout_s=0.3).fetch_objects(95)) == 2
@@ -172,18 +170,46 @@ def test_headers_sent():
     assert all("X-Kontaktperson" not in r.headers for r in reqs[4:])
 
 
-def test_rate_limit_never_above_40_in_any_second_and_no_other_delay():
+def test_rate_limit_never_above_40_in_any_second_at_the_server():
+    # the server's own arrival times, counted in every 1 s window (no bound on the total time: that is a benchmark)
     objs = nvdb.build_v4_objects(poles(90, codes=""))  # 90 points, no plates
+    slept = []
     with serve(objects=objs) as url:
-        c = fast_client(url)
-        t0 = time.monotonic()
+        c = fast_client(url, sleep=slept.append)
         got = c.fetch_objects(95, antall=1)
-        dt = time.monotonic() - t0
         times = url.state.times()
     assert len(got) == 90 and len(times) == 91
     assert max_in_window(times, 1.0) <= 40
-    assert max_in_window(times, 1.0) >= 39  # it does use the allowance
-    assert 2.0 <= dt < 2.8  # 91 requests: two full windows plus a little, nothing more
+    assert c.retries == 0 and slept == []  # the client's own waits (retries) never came into it
+
+
+def test_the_client_waits_only_for_the_rate_limit_and_only_when_the_window_is_full():
+    # the client's limiter on a fake clock that only its waits move: 91 requests at 40 per (1 s + 20 ms margin)
+    now = [0.0]
+    waits = []
+
+    def sleep(s):
+        waits.append(s)
+        now[0] += s
+
+    objs = nvdb.build_v4_objects(poles(90, codes=""))
+    with serve(objects=objs) as url:
+        c = fast_client(url, sleep=lambda s: pytest.fail(f"the client slept {s} s outside the rate limiter"))
+        c.limiter = nvdb.RateLimiter(40, 1.0, clock=lambda: now[0], sleep=sleep)
+        stamps = []
+        real_acquire = c.limiter.acquire
+
+        def acquire():
+            waited = real_acquire()
+            stamps.append(now[0])
+            return waited
+
+        c.limiter.acquire = acquire
+        assert len(c.fetch_objects(95, antall=1)) == 90
+        assert url.state.count() == 91
+    assert waits == pytest.approx([1.02, 1.02])  # request 41 and request 81 wait for a free slot, nothing else
+    assert stamps == pytest.approx([0.0] * 40 + [1.02] * 40 + [2.04] * 11)  # 40 at once: the allowance is used
+    assert max_in_window(stamps, 1.02) == 40
 
 
 def test_rate_limiter_unit_with_a_fake_clock():
@@ -206,13 +232,13 @@ def test_rate_limiter_unit_with_a_fake_clock():
 
 
 def test_retry_after_parsing():
-    assert nvdb._parse_retry_after("2") == 2.0
-    assert nvdb._parse_retry_after("0.5") == 0.5
-    assert nvdb._parse_retry_after(None) is None and nvdb._parse_retry_after("soon") is None
+    assert nvdb.client._parse_retry_after("2") == 2.0
+    assert nvdb.client._parse_retry_after("0.5") == 0.5
+    assert nvdb.client._parse_retry_after(None) is None and nvdb.client._parse_retry_after("soon") is None
     import email.utils
 
     later = email.utils.formatdate(time.time() + 30, usegmt=True)
-    assert 25 <= nvdb._parse_retry_after(later) <= 31
+    assert 25 <= nvdb.client._parse_retry_after(later) <= 31
 
 
 def test_connection_refused_is_retried_then_a_clear_error():
@@ -346,12 +372,12 @@ def test_a_page_with_egenskaper_not_a_list_is_refused():
 )
 def test_every_part_the_parser_reads_is_shape_checked(change, problem):
     o = dict(nvdb.build_v4_objects(poles(1))[1], **change)
-    assert nvdb._object_problem(o) == problem or nvdb._object_problem(o).startswith(problem)
+    assert nvdb.parse._object_problem(o) == problem or nvdb.parse._object_problem(o).startswith(problem)
     with pytest.raises(InputError, match=re.escape(problem)):
         nvdb.parse_objects([o])
     page = {"objekter": [o], "metadata": {"returnert": 1}}
     with pytest.raises(nvdb.NvdbError, match=re.escape(problem)):
-        nvdb._check_page(page, "http://x/", "page 1")
+        nvdb.client._check_page(page, "http://x/", "page 1")
 
 
 def test_a_huge_retry_after_is_not_waited_and_the_error_says_so():
