@@ -194,3 +194,40 @@ def test_bbox_parsing():
         with pytest.raises(InputError):
             nvdb.parse_bbox(bad)
     assert nvdb.format_bbox((1.25, 2, 3.5, 4)) == "1.25,2,3.5,4"
+
+
+# the package layout (geoloc/nvdb/): every name the single module had is still there, defined once
+
+OLD_PUBLIC_NAMES = (
+    "CACHE_FORMAT DEFAULT_BASE_URL DEFAULT_DEADLINE_S DEFAULT_INKLUDER DEFAULT_MAX_BODY_BYTES DEFAULT_MAX_PAGES "
+    "DEFAULT_MAX_REDIRECTS DEFAULT_MIN_OBJECTS DEFAULT_OBJECTS_PER_KM2 DEFAULT_RETRY_WAIT_S DEFAULT_SRID "
+    "DEFAULT_X_CLIENT PAGE_SIZE_ASSUMED PROP_ANSIKTSSIDE PROP_GEOM PROP_SKILTNUMMER PROP_TEKST REL_SKILTPLATE "
+    "REL_SKILTPLATE_ASSOC RETRY_STATUSES RUN_SESSION_ID SIGN_COLUMNS TYPE_NAMES TYPE_SKILTPLATE TYPE_SKILTPUNKT "
+    "UNKNOWN_HEIGHT NvdbClient NvdbError Page RateLimiter build_v4_objects fetch_to_cache format_bbox load_cache "
+    "paginate_v4 parse_bbox parse_objects parse_wkt_point read_query read_signs_csv sign_code split_ids"
+).split()
+
+
+def test_the_package_still_offers_every_name_of_the_old_module():
+    missing = [n for n in OLD_PUBLIC_NAMES if not hasattr(nvdb, n)]
+    assert missing == []
+    assert sorted(nvdb.__all__) == sorted(OLD_PUBLIC_NAMES)
+
+
+def test_each_concept_lives_in_its_own_module_and_the_type_ids_are_the_vocabulary_s():
+    from geoloc import vocab
+
+    homes = {
+        nvdb.NvdbClient: "geoloc.nvdb.client",
+        nvdb.RateLimiter: "geoloc.nvdb.client",
+        nvdb.parse_objects: "geoloc.nvdb.parse",
+        nvdb.fetch_to_cache: "geoloc.nvdb.cache",
+        nvdb.load_cache: "geoloc.nvdb.cache",
+        nvdb.build_v4_objects: "geoloc.nvdb.v4_pages",
+        nvdb.paginate_v4: "geoloc.nvdb.v4_pages",
+    }
+    assert {f.__name__: f.__module__ for f in homes} == {f.__name__: m for f, m in homes.items()}
+    assert (nvdb.TYPE_SKILTPUNKT, nvdb.TYPE_SKILTPLATE) == (vocab.TYPE_SKILTPUNKT, vocab.TYPE_SKILTPLATE) == (95, 96)
+    package = Path(nvdb.__file__).parent
+    redefined = [f.name for f in package.glob("*.py") if "\nTYPE_SKILTP" in f.read_text(encoding="utf-8")]
+    assert redefined == []  # imported from geoloc.vocab, not defined a second time
