@@ -211,9 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("rig")
     q.set_defaults(func=cmd_rig)
 
-    from geoloc import cli_export, cli_nvdb, cli_recording, cli_sim
+    from geoloc import cli_export, cli_nvdb, cli_recording, cli_sim, cli_track
 
-    for mod in (cli_recording, cli_sim, cli_nvdb, cli_export):
+    for mod in (cli_recording, cli_sim, cli_nvdb, cli_export, cli_track):
         mod.add_commands(sub)
     return p
 
