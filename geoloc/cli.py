@@ -1,6 +1,7 @@
 """The `geoloc` command line.
 
-    geoloc locate   --rig RIG --track TRACK --clicks CLICKS [--mode precise|paper] [--latency-ms L] [--fuse] --out OUT
+    geoloc locate   --rig RIG --track TRACK --clicks CLICKS [--mode precise|paper] [--latency-ms L]
+                    [--fuse [--method auto|ground|3d] [--road-sigma-m S]] --out OUT
     geoloc evaluate --estimates OUT.csv --truth TRUTH.csv [--out ERRORS.csv]
     geoloc rig      RIG
     geoloc estimate-latency --rig RIG --track TRACK --clicks CLICKS
@@ -24,7 +25,8 @@ from geoloc.vocab import DEFAULT_MODE, MODES
 # decimals written per column: lat/lon 1e-9 deg (0.1 mm), UTM to the millimetre
 _ROUND = {"lat": 9, "lon": 9, "e_utm33": 3, "n_utm33": 3, "distance_m": 3, "bearing_deg": 4, "sigma_m": 3,
           "range_m": 3, "speed_mps": 3, "sigma_major_m": 3, "sigma_minor_m": 3, "ellipse_azimuth_deg": 2,
-          "error_m": 3, "mean_range_m": 3, "chi2": 3, "u": 3, "v": 3}
+          "error_m": 3, "mean_range_m": 3, "chi2": 3, "u": 3, "v": 3, "height_m": 3, "height_above_road_m": 3,
+          "parallax_deg": 2, "sigma_height_m": 3, "ground_3d_sigmas": 2}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,6 +53,7 @@ def _number(low: float, high: float):
 
 _LATENCY_MS = _number(-60_000.0, 60_000.0)  # a GNSS latency beyond a minute is a typo
 _SIGMA = _number(0.0, 1e6)
+_POSITIVE = _number(1e-6, 1e6)
 
 
 def _rounded(df: pd.DataFrame) -> pd.DataFrame:
@@ -81,9 +84,29 @@ def _load_rig_track_clicks(args):
     return rig, track, clicks
 
 
+def _fused_table(rig, track, est, args, noise):
+    """`locate --fuse`: one row per object (ground-plane or 3D, `--method`) and the columns to write."""
+    from geoloc.locate import FUSED_COLUMNS
+    from geoloc.triangulate import EXTENDED_3D_COLUMNS, FUSED_3D_COLUMNS, fuse_3d
+
+    table = fuse_3d(rig, track, est, method=args.method, latency_ms=args.latency_ms, noise=noise,
+                    road_sigma_m=args.road_sigma_m)
+    counts = table["method"].value_counts()
+    fallback = table["note"].str.contains("ground plane", regex=False) & (table["method"] == "ground")
+    print(f"method {args.method}: {int(counts.get('3d', 0))} object(s) 3d, {int(counts.get('ground', 0))} ground"
+          + (f" ({int(fallback.sum())} for too little parallax or one observation, see column note)"
+             if args.method != "ground" and args.mode != "paper" and fallback.any() else "")
+          + ("" if track.has_height else "; the track has no height_m, so heights are relative to the rig's "
+             "ground plane"), file=sys.stderr)
+    cols = FUSED_COLUMNS + FUSED_3D_COLUMNS + (
+        ["n_outliers", "chi2", "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en", "cov_nn",
+         "mean_range_m"] + EXTENDED_3D_COLUMNS if args.extended else [])
+    return table, cols
+
+
 def cmd_locate(args) -> int:
     from geoloc.io import check_output_file, write_csv_atomic
-    from geoloc.locate import ESTIMATE_COLUMNS, FUSED_COLUMNS, Noise, fuse, locate
+    from geoloc.locate import ESTIMATE_COLUMNS, Noise, locate
 
     if args.out:
         check_output_file(args.out, [args.rig, args.track, args.clicks])
@@ -94,9 +117,7 @@ def cmd_locate(args) -> int:
     for note in getattr(track, "notes", []):
         print(f"note: {note}", file=sys.stderr)
     if args.fuse:
-        table = fuse(est)
-        cols = FUSED_COLUMNS + (["n_outliers", "chi2", "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg",
-                                 "cov_ee", "cov_en", "cov_nn", "mean_range_m"] if args.extended else [])
+        table, cols = _fused_table(rig, track, est, args, noise)
     else:
         table = est
         cols = ESTIMATE_COLUMNS + ([c for c in est.columns if c not in ESTIMATE_COLUMNS] if args.extended else [])
@@ -174,6 +195,9 @@ def cmd_rig(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from geoloc.triangulate import DEFAULT_METHOD, MIN_PARALLAX_DEG, ROAD_SIGMA_M
+    from geoloc.triangulate import METHODS as TRI_METHODS
+
     p = _Parser(prog="geoloc", description="Geo-locate road objects from car-camera clicks.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -184,6 +208,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--mode", choices=list(MODES), default=DEFAULT_MODE)
     q.add_argument("--latency-ms", type=_LATENCY_MS, default=0.0, help="GNSS latency added to frame times")
     q.add_argument("--fuse", action="store_true", help="one fused row per object")
+    q.add_argument("--method", choices=list(TRI_METHODS), default=DEFAULT_METHOD,
+                   help="with --fuse: ground plane, 3D point from all observations, or auto (3D from "
+                   f"{MIN_PARALLAX_DEG:g} deg of parallax; the default)")
+    q.add_argument("--road-sigma-m", type=_POSITIVE, default=ROAD_SIGMA_M,
+                   help=f"with --fuse: 1-sigma of the prior that a base lies on the road (default {ROAD_SIGMA_M:g} m)")
     q.add_argument("--out", help="output CSV (written atomically)")
     q.add_argument("--extended", action="store_true", help="also write covariance and diagnostic columns")
     q.add_argument("--pixel-sigma-px", type=_SIGMA, default=1.0, help="click noise, 1 sigma (default 1 px)")

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 from synth import RIG_8CAM, ROOT, synthetic_track
@@ -59,8 +60,44 @@ def test_locate_writes_estimates_and_fused(files, capsys):
                       "--mode", "paper"], capsys)
     assert code == 0
     f = pd.read_csv(fused)
-    assert list(f.columns) == ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status"]
+    assert list(f.columns) == ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status",
+                               "height_m", "height_above_road_m", "method", "parallax_deg"]
     assert f.set_index("object_id").loc["s1", "n_obs"] == 2
+    assert (f["method"] == "ground").all()  # paper mode stays on the ground plane
+
+
+def test_locate_fuse_method_3d_finds_a_base_below_the_road(tmp_path, capsys):
+    from geoloc import geodesy
+    from geoloc.project import world_to_pixel
+    from geoloc.rig import load_rig
+
+    rig = load_rig(RIG_8CAM)
+    track = synthetic_track(duration_s=10.0, speed_mps=10.0)
+    tp = tmp_path / "track.csv"
+    write_track(track, tp)
+    pose = track.pose_at([2_000_000])
+    h = np.radians(pose.heading_deg[0])
+    lat, lon = geodesy.latlon_from_enu(pose.lat_deg[0], pose.lon_deg[0], 20 * np.sin(h) + 4 * np.cos(h),
+                                       20 * np.cos(h) - 4 * np.sin(h))
+    t = np.arange(2_000_000, 3_500_000, 300_000)
+    uv, _, _ = world_to_pixel(rig, track, "C3_tricam120", t, np.full(5, lat), np.full(5, lon), -0.8)
+    cp = tmp_path / "clicks.csv"
+    pd.DataFrame({"object_id": "ditch", "camera": "C3_tricam120", "t_us": t, "u": uv[:, 0], "v": uv[:, 1]}).to_csv(
+        cp, index=False)
+    out = tmp_path / "fused.csv"
+    code, _, err = run(["locate", "--rig", RIG_8CAM, "--track", tp, "--clicks", cp, "--fuse", "--method", "3d",
+                        "--pixel-sigma-px", "0.01", "--latency-sigma-ms", "0", "--extended", "--out", out], capsys)
+    assert code == 0, err
+    assert "1 object(s) 3d" in err and "no height_m" in err
+    row = pd.read_csv(out).iloc[0]
+    assert row["method"] == "3d" and row["height_above_road_m"] == pytest.approx(-0.8, abs=0.02)
+    assert bool(row["ground_3d_flag"])
+    code, _, err = run(["locate", "--rig", RIG_8CAM, "--track", tp, "--clicks", cp, "--fuse", "--method", "3d",
+                        "--mode", "paper"], capsys)
+    one_line_error(code, err, "precise")
+    with pytest.raises(SystemExit) as exc:
+        run(["locate", "--rig", RIG_8CAM, "--track", tp, "--clicks", cp, "--fuse", "--method", "x"], capsys)
+    assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
 
 
 def test_evaluate_prints_summary(files, capsys):
