@@ -367,7 +367,7 @@ def _step(c: _Camera, seed: _Seed, prev_gray, gray, p, j: int, step: int):
         a_kj = _local_map(c, seed.frame, j)
         qa, fba = _anchor_step(seed, gray, q if q is not None else pu, a_kj, prm)
         if qa is not None:
-            q, fb = qa, max(fba, fb) if np.isfinite(fb) else fba
+            q, fb = qa, fba
     d_sigma = _mahalanobis(q - pu, cov) if q is not None else float("nan")
     status = _classify(c.cam, q, fb, d_sigma, prm)
     tmpl = _scaled_template(seed, c.range_m[j])
