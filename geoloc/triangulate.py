@@ -253,6 +253,7 @@ class _Problem:
         return a, g + prior[:, None] * self.q
 
 
+@np.errstate(invalid="ignore", divide="ignore")  # objects without a fit are NaN, and say so
 def _levenberg_marquardt(problem: _Problem, x0):
     """Minimise every object's cost from x0 (M, 3), each with its own damping. Returns (x, converged)."""
     x = x0.copy()
@@ -341,6 +342,7 @@ def _subset(obs: _Obs, keep) -> _Obs:
                 obs.lon0[idx], obs.m)
 
 
+@np.errstate(invalid="ignore", divide="ignore")
 def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, start_lon_deg,
                 latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
                 gnss_height_m: float | None = None) -> Triangulated:
