@@ -32,7 +32,7 @@ def cmd_simulate(args) -> int:
 
     summary = simulate(args.scenario, args.out, seed=args.seed, camera=args.camera, knobs=knobs,
                        render=not args.no_render, frame_step=args.frame_step, jpeg_quality=args.jpeg_quality,
-                       threads=args.threads, rig_path=args.rig, progress=progress)
+                       threads=args.threads, rig_path=args.rig, progress=progress, flat=args.flat)
     print(summary.line())
     return 0
 
@@ -63,6 +63,9 @@ def add_commands(subparsers) -> None:
     q.add_argument("--threads", type=int, default=2, help="frames rendered in parallel (default 2)")
     q.add_argument("--no-errors", action="store_true",
                    help="all error knobs at zero (knobs given explicitly still apply)")
+    q.add_argument("--flat", action="store_true",
+                   help="terrain: its flat twin (same road plan and objects, every height 0, no pitch or roll); "
+                   "the other scenarios are flat anyway")
     q.add_argument("--quiet", action="store_true", help="no progress lines")
     g = q.add_argument_group("error knobs (defaults are realistic; see docs/simulator.md)")
     for f in fields(Knobs):

@@ -76,6 +76,7 @@ from geoloc.simulate.sensors import (
     compute_clicks_truth,
     frame_times,
     make_track,
+    true_pose,
     true_rig,
 )
 from geoloc.simulate.writer import JPEG_QUALITY
@@ -84,7 +85,7 @@ from geoloc.track import Track, write_track
 __all__ = [
     "ANCHOR_LAT", "ANCHOR_LON", "DEFAULT_CAMERA", "FRAME_RATE_HZ", "FRONT_CAMERAS", "GROUND_H_M", "JPEG_QUALITY",
     "Knobs", "MAX_CLICK_RANGE_M", "SCENARIOS", "SimSummary", "Scenario", "T0_US", "add_click_noise",
-    "default_rig_path", "get_scenario", "scenario_names", "simulate", "true_rig",
+    "default_rig_path", "get_scenario", "scenario_names", "simulate", "true_pose", "true_rig",
 ]
 
 RIG_FILE = "naplab_ntnu_kia_niro_8cam_rig.json"
@@ -160,17 +161,20 @@ def simulate(
     threads: int = 2,
     rig_path=None,
     progress=None,
+    flat: bool = False,
 ) -> SimSummary:
     """Simulate `scenario` and write a recording to `out_dir` (replaced atomically if it exists).
 
     `camera` is the camera for the one-camera scenarios (urban, highway, demo); stationary and approach always
     use the three front cameras. `render=False` writes everything but the frames (cameras/ is left out; the
     benchmark needs only rig, track, truth and clicks_truth), and clicks_truth then covers every 30 fps frame.
-    `frame_step` renders every Nth 30 fps frame (renumbered 0, 1, 2 ... at 30/N fps); default 1.
+    `frame_step` renders every Nth 30 fps frame (renumbered 0, 1, 2 ... at 30/N fps); default the scenario's
+    (1; terrain: 6). `flat=True` simulates a terrain scenario's flat twin (same road plan and objects, every
+    height zero, no pitch or roll); the other scenarios are flat anyway.
     """
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
-    setup = _check(scenario, camera, knobs, frame_step, rig_path)
+    setup = _check(scenario, camera, knobs, frame_step, rig_path, flat)
     sc = setup.scenario
     out_dir = Path(out_dir)
     with replace_dir_atomically(out_dir) as tmp:
@@ -186,9 +190,9 @@ def simulate(
     )
 
 
-def _check(scenario: str, camera: str, knobs: Knobs, frame_step: int | None, rig_path) -> _Setup:
+def _check(scenario: str, camera: str, knobs: Knobs, frame_step: int | None, rig_path, flat: bool = False) -> _Setup:
     """Every check of a request, before anything is written (InputError names the bad input)."""
-    sc = get_scenario(scenario, camera)
+    sc = get_scenario(scenario, camera, flat=flat)
     rig_path = Path(rig_path) if rig_path is not None else default_rig_path()
     if not rig_path.is_file():
         raise InputError("rig file not found (set GEOLOC_SIM_RIG or pass rig_path)", str(rig_path))
@@ -211,8 +215,8 @@ def _write_drive(tmp: Path, setup: _Setup, knobs: Knobs, seed: int, render: bool
     shutil.copyfile(setup.rig_path, tmp / "rig.json")
     track = make_track(sc, setup.rig, knobs, seed)
     write_track(track, tmp / "track.csv")
-    truth = truth_table(sc.world)
-    write_csv_atomic(truth.round({"e_utm33": 4, "n_utm33": 4, "h": 4}), tmp / "truth.csv")
+    truth = truth_table(sc.world, sc.terrain)
+    write_csv_atomic(truth.round({"e_utm33": 4, "n_utm33": 4, "h": 4, "height_above_road_m": 4}), tmp / "truth.csv")
     t_frames = frame_times(sc, setup.frame_step if render else 1)
     clicks = pd.concat([compute_clicks_truth(sc, setup.rig_true, c, t_frames) for c in sc.cameras],
                        ignore_index=True)

@@ -64,7 +64,7 @@ def nvdb_set(sc: Scenario, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
             ce, cn, _ = road.path.point(s, 0.0)
             de, dn = ce - o.e + rng.normal(0, 0.05), cn - o.n + rng.normal(0, 0.05)
             egen = False
-        rows.append((pid, o.code, e + de, n + dn, egen))
+        rows.append((pid, o.code, e + de, n + dn, egen, o.base_z_m))
         labels.append({"object_id": o.object_id, "nvdb_id": pid, "label": kind,
                        "offset_m": round(math.hypot(de, dn), 3), "egengeometri": egen})
     for k in range(int(spec.get("extra", 0))):
@@ -75,7 +75,8 @@ def nvdb_set(sc: Scenario, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
         s = 0.5 * (s_vals[j] + s_vals[j + 1])
         e, n, _ = road.path.point(s, -(road.width_m / 2 + 1.0))
         pid = base_id + 900 + 10 * k
-        rows.append((pid, "362.50" if k % 2 == 0 else "372", e, n, True))
+        z = float(np.ravel(sc.terrain.z_at_en(e, n))[0]) if sc.terrain is not None else 0.0
+        rows.append((pid, "362.50" if k % 2 == 0 else "372", e, n, True, z))
         labels.append({"object_id": "", "nvdb_id": pid, "label": "extra", "offset_m": np.nan,
                        "egengeometri": True})
     lat, lon = geodesy.latlon_from_enu(ANCHOR_LAT, ANCHOR_LON, np.array([r[2] for r in rows]),
@@ -83,7 +84,7 @@ def nvdb_set(sc: Scenario, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     e33, n33 = geodesy.utm33_from_latlon(lat, lon)
     table = pd.DataFrame({
         "nvdb_id": [r[0] for r in rows], "skiltnummer": [r[1] for r in rows], "e_utm33": e33, "n_utm33": n33,
-        "h": GROUND_H_M - GEOID_N_M, "egengeometri": [r[4] for r in rows],
+        "h": GROUND_H_M - GEOID_N_M + np.array([r[5] for r in rows], float), "egengeometri": [r[4] for r in rows],
         "plate_ids": [str(r[0] + 1) for r in rows],
     })
     return table, pd.DataFrame(labels, columns=["object_id", "nvdb_id", "label", "offset_m", "egengeometri"])

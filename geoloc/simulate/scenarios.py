@@ -1,4 +1,5 @@
-"""The five scenarios (stationary, approach, urban, highway, demo): a world, a drive path, a speed profile, cameras.
+"""The scenarios (stationary, approach, urban, highway, demo, terrain): a world, a drive path, a speed profile,
+cameras; `terrain` also has ground heights (geoloc.simulate.terrain), the other five are flat.
 
 Each scenario is a small builder `name(camera) -> Scenario` reading like its description: road spec, object
 placements (arc length along the road, metres left of it), speed phases. `SCENARIOS` maps names to builders;
@@ -7,13 +8,14 @@ docs/simulator.md tables what each one mirrors in the paper.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from geoloc.errors import InputError
 from geoloc.simulate.paths import Path2D, SpeedProfile
 from geoloc.simulate.scene import Area, Road, SimObject, World
+from geoloc.simulate.terrain import BANK_TOP_U_M, DITCH_BOTTOM_U_M, GradeProfile, RoadsideZone, Terrain
 
 FRONT_CAMERAS = ("C1_front60Single", "C2_tricam60", "C3_tricam120")
 DEFAULT_CAMERA = "C3_tricam120"
@@ -47,6 +49,7 @@ class Scenario:
     runs: list = field(default_factory=list)
     nvdb: dict | None = None  # how many displaced / centre-line / missing / extra signs to simulate
     frame_step: int = 1  # default frame decimation for rendering (1 = every 30 fps frame)
+    terrain: Terrain | None = None  # ground heights around `path` (None: the flat world, no pitch or roll)
 
     @property
     def duration_s(self) -> float:
@@ -57,6 +60,14 @@ class Scenario:
         s, v, _ = self.profile.at(t_s)
         e, n, h = self.path.at(s)
         return e, n, h, v
+
+    def attitude(self, t_s):
+        """Rig origin height (m above GROUND_H_M), pitch_deg and roll_deg at drive time(s) t_s (zeros when flat)."""
+        s, _, _ = self.profile.at(t_s)
+        s = np.atleast_1d(s)
+        if self.terrain is None:
+            return np.zeros_like(s), np.zeros_like(s), np.zeros_like(s)
+        return self.terrain.attitude(np.mod(s, self.path.length) if self.path.closed else s)
 
 
 def _kmh_to_mps(speed_kmh):
@@ -295,14 +306,74 @@ def demo(camera: str = DEFAULT_CAMERA) -> Scenario:
     )
 
 
-SCENARIOS = {"stationary": stationary, "approach": approach, "urban": urban, "highway": highway, "demo": demo}
+TERRAIN_SIGNS = (  # (s along the car's path, side, where, amount_m, code); where: shoulder | ditch | bank
+    (45.0, "right", "shoulder", 0.0, "362.50"), (95.0, "right", "ditch", 0.8, "142"),
+    (145.0, "right", "bank", 0.6, "202"), (185.0, "left", "ditch", 0.5, "302"),
+    (225.0, "right", "ditch", 1.2, "516"), (270.0, "right", "shoulder", 0.0, "372"),
+    (315.0, "right", "bank", 1.0, "362.50"), (355.0, "left", "bank", 0.7, "142"),
+    (400.0, "right", "ditch", 1.0, "202"), (445.0, "right", "bank", 0.4, "302"),
+    (490.0, "left", "shoulder", 0.0, "516"), (535.0, "right", "ditch", 0.6, "372"),
+    (580.0, "right", "shoulder", 0.0, "362.50"), (625.0, "left", "ditch", 0.6, "142"),
+    (670.0, "right", "bank", 0.8, "202"), (715.0, "right", "ditch", 0.9, "302"),
+    (760.0, "left", "bank", 0.5, "516"), (805.0, "right", "shoulder", 0.0, "372"),
+)
+
+
+def terrain(camera: str = DEFAULT_CAMERA) -> Scenario:
+    """A hilly two-lane country road at 60 km/h: an 8 % climb, a crest and a sag, crossfall and banking, signs
+    on the shoulder, in ditches (0.5-1.2 m deep) and on embankments (0.4-1.0 m high)."""
+    lane = -1.75  # right lane of a 7 m road; the car's path is the reference of the terrain's (s, d)
+    car = Path2D.build(0.0, 0.0, 60.0, [("line", 250.0), ("turn", 200.0, -50, 40.0), ("line", 100.0),
+                                        ("turn", 150.0, 70, 40.0), ("line", 150.0)])
+    centre = car.offset(-lane)
+    half, shoulder = 3.5, 0.9
+    road = Road(centre, width_m=2 * half, style="highway", centre_line="dashed_yellow", dash_length_m=4.0,
+                dash_period_m=12.0)
+    profile = GradeProfile((0.0, 60.0, 140.0, 230.0, 390.0, 450.0, 560.0, 640.0, 700.0),
+                           (0.0, 0.0, 0.08, 0.08, -0.08, -0.08, 0.04, 0.04, 0.0))
+    zones = tuple(RoadsideZone(s - 14.0, s + 14.0, 1 if side == "left" else -1, where, amount)
+                  for s, side, where, amount, _ in TERRAIN_SIGNS if where != "shoulder")
+    ground = Terrain(car, -lane, half, shoulder, profile, zones)
+    objs = []
+    for i, (s, side, where, _, code) in enumerate(TERRAIN_SIGNS):
+        u = {"shoulder": 0.3, "ditch": DITCH_BOTTOM_U_M, "bank": BANK_TOP_U_M}[where]
+        lat = (half + shoulder + u) * (1 if side == "left" else -1)
+        sign = _sign(f"S{i + 1:02d}", centre, s, lat, code, "other" if side == "left" else "oncoming", size=0.7)
+        objs.append(replace(sign, base_z_m=float(np.ravel(ground.z_m(s, -lane + lat))[0])))
+    world = World([road], [], objs)
+    v = _kmh_to_mps(60.0)
+    prof = SpeedProfile(v, [("hold_to", car.length)])
+    return Scenario(
+        "terrain", "A hilly two-lane country road (7 m, gravel shoulders) driven at 60 km/h: an 8 % climb, a crest "
+        "and a sag (vertical curves of ~1000 m radius), 2 % crossfall banked to 3 % towards the inside of the two "
+        "bends; 18 signs on the shoulder, in ditches 0.5-1.2 m deep and on embankments 0.4-1.0 m high.",
+        "nothing in the paper (which assumes a flat road): issue 11's terrain drive",
+        world, car, prof, [camera], lead_s=0.6, tail_s=0.6,
+        runs=[Run("terrain 60 km/h", 0.6, prof.duration_s - 0.6, "one pass", [], "60")],
+        nvdb={"displaced": 3, "centreline": 2, "missing": 1, "extra": 1}, frame_step=6, terrain=ground,
+    )
+
+
+SCENARIOS = {"stationary": stationary, "approach": approach, "urban": urban, "highway": highway, "demo": demo,
+             "terrain": terrain}
 
 
 def scenario_names() -> list[str]:
     return list(SCENARIOS)
 
 
-def get_scenario(name: str, camera: str = DEFAULT_CAMERA) -> Scenario:
+def flat_twin(sc: Scenario) -> Scenario:
+    """The same scenario with every height zero: the same road plan and objects at the same horizontal
+    positions, no pitch or roll (a flat scenario is its own twin)."""
+    if sc.terrain is None:
+        return sc
+    flat = sc.terrain.flattened()
+    objs = [replace(o, base_z_m=0.0) for o in sc.world.objects]
+    return replace(sc, terrain=flat, world=replace(sc.world, objects=objs))
+
+
+def get_scenario(name: str, camera: str = DEFAULT_CAMERA, flat: bool = False) -> Scenario:
     if name not in SCENARIOS:
         raise InputError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})", where="scenario")
-    return SCENARIOS[name](camera)
+    sc = SCENARIOS[name](camera)
+    return flat_twin(sc) if flat else sc

@@ -1,8 +1,9 @@
 """The simulated world: its local frame, its roads, paved areas and objects, and the truth table of the objects.
 
-The world is a flat plane: a local ENU frame anchored at `ANCHOR_LAT, ANCHOR_LON` (near NTNU, Trondheim) at
-ellipsoidal height `GROUND_H_M`. Everything here is in that plane (metres east, north); `geoloc.render` draws a
-`World` and `geoloc.simulate.scenarios` builds one per scenario.
+The world is a plane: a local ENU frame anchored at `ANCHOR_LAT, ANCHOR_LON` (near NTNU, Trondheim) at
+ellipsoidal height `GROUND_H_M`. Everything here is in that plane (metres east, north); a terrain scenario adds
+heights above it (`geoloc.simulate.terrain`, and each object's `base_z_m`). `geoloc.render` draws a `World` and
+`geoloc.simulate.scenarios` builds one per scenario.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class SimObject:
     plate_center_h_m: float = 2.0
     plate_size_m: float = 0.6
     pole_radius_m: float = 0.03
+    base_z_m: float = 0.0  # the base's height above the base plane GROUND_H_M (terrain scenarios; else 0)
 
 
 @dataclass
@@ -75,12 +77,18 @@ def object_latlon(world: World):
     return geodesy.latlon_from_enu(ANCHOR_LAT, ANCHOR_LON, e, n)
 
 
-def truth_table(world: World) -> pd.DataFrame:
-    """truth.csv: object_id, kind, e_utm33, n_utm33, h (EPSG:25833, ellipsoidal height of the flat ground)."""
+def truth_table(world: World, terrain=None) -> pd.DataFrame:
+    """truth.csv: object_id, kind, e_utm33, n_utm33, h (EPSG:25833, ellipsoidal height of the base); with a
+    `terrain` (geoloc.simulate.terrain.Terrain) also height_above_road_m, the base's height above the paved road
+    surface at its nearest point."""
     lat, lon = object_latlon(world)
     e33, n33 = geodesy.utm33_from_latlon(lat, lon)
-    return pd.DataFrame({
+    table = pd.DataFrame({
         "object_id": [o.object_id for o in world.objects], "kind": [o.kind for o in world.objects],
-        "e_utm33": e33, "n_utm33": n33, "h": GROUND_H_M,
+        "e_utm33": e33, "n_utm33": n33, "h": GROUND_H_M + np.array([o.base_z_m for o in world.objects], float),
     })
+    if terrain is not None:
+        s, d = terrain.road_coords(np.array([o.e for o in world.objects]), np.array([o.n for o in world.objects]))
+        table["height_above_road_m"] = table["h"].to_numpy() - GROUND_H_M - terrain.road_z_m(s, d)
+    return table
 

@@ -27,7 +27,7 @@ from geoloc.project import pose_points_to_rig
 from geoloc.simulate.scenarios import Scenario
 from geoloc.simulate.scene import ANCHOR_LAT, ANCHOR_LON, GROUND_H_M, object_latlon
 from geoloc.track import Track
-from geoloc.world import level_to_enu
+from geoloc.world import level_to_enu, rig_to_level
 
 FRAME_RATE_HZ = 30.0
 MAX_CLICK_RANGE_M = 40.0
@@ -83,12 +83,16 @@ def true_rig(rig, knobs: Knobs):
     return replace(rig, cameras=cams)
 
 
-def _geo_pose(e, n, heading_deg, lever_rig):
-    """Local-plane rig pose -> the GNSS antenna's (lat, lon, true heading) arrays."""
+def _geo_pose(e, n, heading_deg, lever_rig, pitch_deg=None, roll_deg=None):
+    """Local-plane rig pose -> the GNSS antenna's (lat, lon, true heading) arrays (with pitch/roll: the lever
+    arm tilted into the level frame first)."""
     e = np.atleast_1d(np.asarray(e, float))
     n = np.atleast_1d(np.asarray(n, float))
     h = np.atleast_1d(np.asarray(heading_deg, float))
-    le, ln = level_to_enu(lever_rig[0], lever_rig[1], h)
+    lx, ly = lever_rig[0], lever_rig[1]
+    if pitch_deg is not None:
+        lx, ly, _ = rig_to_level(lever_rig[0], lever_rig[1], lever_rig[2], pitch_deg, roll_deg)
+    le, ln = level_to_enu(lx, ly, h)
     ae, an = e + le, n + ln
     lat, lon = geodesy.latlon_from_enu(ANCHOR_LAT, ANCHOR_LON, ae, an)
     hr = np.radians(h)
@@ -113,23 +117,37 @@ def _gauss_markov(rng, n, dt_s, corr_s, sigma, dims):
     return out * sigma
 
 
+def true_pose(sc: Scenario, rig, t_s) -> SimpleNamespace:
+    """The true pose at drive time(s) t_s: the GNSS antenna's lat_deg, lon_deg, height_m (ellipsoidal),
+    heading_deg (true north), the vehicle's pitch_deg, roll_deg, the rig origin's local position e_m, n_m,
+    z_m (above GROUND_H_M) and speed_mps. Flat scenarios: pitch, roll and z are 0."""
+    e, n, h, v = sc.pose_enu(t_s)
+    z, pitch, roll = sc.attitude(t_s)
+    lever = np.asarray(rig.gnss_lever_arm_rig_m, float)
+    tilted = sc.terrain is not None
+    lat, lon, hdg = _geo_pose(e, n, h, lever, pitch if tilted else None, roll if tilted else None)
+    lz = rig_to_level(lever[0], lever[1], lever[2], pitch, roll)[2] if tilted else lever[2]
+    return SimpleNamespace(lat_deg=lat, lon_deg=lon, heading_deg=hdg, pitch_deg=pitch, roll_deg=roll,
+                           height_m=GROUND_H_M + z + lz, e_m=e, n_m=n, z_m=z, local_heading_deg=h, speed_mps=v)
+
+
 def make_track(sc: Scenario, rig, knobs: Knobs, seed: int) -> Track:
     """The GNSS track the recording holds: fixes at the GNSS rate over the whole drive, noise added, stamped
-    `gnss_latency_ms` late."""
+    `gnss_latency_ms` late. Terrain scenarios add the vehicle's (exact) pitch_deg and roll_deg."""
     dt = 1.0 / knobs.gnss_rate_hz
     tm = np.arange(0.0, sc.duration_s + 1e-9, dt)
-    e, n, h, v = sc.pose_enu(tm)
-    lever = np.asarray(rig.gnss_lever_arm_rig_m, float)
-    lat, lon, hdg = _geo_pose(e, n, h, lever)
+    pose = true_pose(sc, rig, tm)
+    lat, lon, hdg, v = pose.lat_deg, pose.lon_deg, pose.heading_deg, pose.speed_mps
     rng = random_stream(seed, "gnss")
     pos = _gauss_markov(rng, len(tm), dt, knobs.gnss_corr_s, knobs.gnss_sigma_m, 3)
     hn = _gauss_markov(rng, len(tm), dt, knobs.gnss_corr_s, knobs.heading_sigma_deg, 1)[:, 0]
     lat, lon = geodesy.destination_local(lat, lon, pos[:, 0], pos[:, 1])
     t_us = T0_US + np.round(tm * 1e6).astype(np.int64) + int(round(knobs.gnss_latency_ms * 1000.0))
-    height = GROUND_H_M + lever[2] + 2.0 * pos[:, 2]
+    height = pose.height_m + 2.0 * pos[:, 2]
     sigma = np.full(len(tm), max(knobs.gnss_sigma_m, 0.01))
+    attitude = {"pitch_deg": pose.pitch_deg, "roll_deg": pose.roll_deg} if sc.terrain is not None else {}
     return Track.from_arrays(t_us, lat, lon, heading_deg=(hdg + hn) % 360.0, height_m=height,
-                             speed_mps=np.abs(v), sigma_m=sigma, source="track.csv")
+                             speed_mps=np.abs(v), sigma_m=sigma, source="track.csv", **attitude)
 
 
 def frame_times(sc: Scenario, frame_step: int = 1) -> np.ndarray:
@@ -148,10 +166,8 @@ def compute_clicks_truth(sc: Scenario, rig_true, camera: str, t_us: np.ndarray,
     if not objs or len(t_us) == 0:
         return pd.DataFrame(columns=["object_id", "camera", "frame", "t_us", "u", "v", "distance_m"])
     olat, olon = object_latlon(sc.world)
-    t_s = (t_us - T0_US) * 1e-6
-    e, n, h, _ = sc.pose_enu(t_s)
-    lever = np.asarray(rig_true.gnss_lever_arm_rig_m, float)
-    plat, plon, phdg = _geo_pose(e, n, h, lever)
+    pose = true_pose(sc, rig_true, (t_us - T0_US) * 1e-6)
+    e, n = pose.e_m, pose.n_m
     # cheap pre-filter in the local plane: objects within range + 5 m of the camera's rig position
     oe = np.array([o.e for o in objs])
     on_ = np.array([o.n for o in objs])
@@ -159,19 +175,37 @@ def compute_clicks_truth(sc: Scenario, rig_true, camera: str, t_us: np.ndarray,
     fi, oi = np.nonzero(near)
     if fi.size == 0:
         return pd.DataFrame(columns=["object_id", "camera", "frame", "t_us", "u", "v", "distance_m"])
-    pose = SimpleNamespace(lat_deg=plat[fi], lon_deg=plon[fi], heading_deg=phdg[fi],
-                           pitch_deg=np.zeros(fi.size), roll_deg=np.zeros(fi.size))
-    p_rig = pose_points_to_rig(rig_true, pose, olat[oi], olon[oi], 0.0)
+    pair = SimpleNamespace(lat_deg=pose.lat_deg[fi], lon_deg=pose.lon_deg[fi], heading_deg=pose.heading_deg[fi],
+                           pitch_deg=pose.pitch_deg[fi], roll_deg=pose.roll_deg[fi])
+    # the base's height relative to the rig's ground plane level with the rig origin (0 on flat ground)
+    dz = np.array([o.base_z_m for o in objs])[oi] - pose.z_m[fi] if sc.terrain is not None else 0.0
+    p_rig = pose_points_to_rig(rig_true, pair, olat[oi], olon[oi], dz)
     uv, status = rig_to_pixel(cam, p_rig)
     rng = np.hypot(p_rig[:, 0] - cam.t_rig_m[0], p_rig[:, 1] - cam.t_rig_m[1])
     ok = (status == st.OK) & (rng <= max_range_m)
     ok[ok] = ~on_car_mask(cam, uv[ok])
+    if sc.terrain is not None and not sc.terrain.is_flat:
+        ok[ok] = ~_hidden_by_terrain(sc, cam, pose, fi[ok], oe[oi[ok]], on_[oi[ok]], dz[ok] + pose.z_m[fi[ok]])
     ids = np.array([o.object_id for o in objs])
     df = pd.DataFrame({
         "object_id": ids[oi[ok]], "camera": camera, "frame": fi[ok].astype(np.int64),
         "t_us": t_us[fi[ok]], "u": uv[ok, 0], "v": uv[ok, 1], "distance_m": rng[ok],
     })
     return df.sort_values(["frame", "object_id"], kind="stable").reset_index(drop=True)
+
+
+def _hidden_by_terrain(sc: Scenario, cam, pose, fi, oe, on_, oz, margin_m: float = 0.01) -> np.ndarray:
+    """True where the line of sight from the camera (at pose index fi) to the base (oe, on_, oz; local ENU)
+    passes below the terrain (a ditch's near edge, a crest): nobody could click that base."""
+    p, r = pose.pitch_deg[fi], pose.roll_deg[fi]
+    t = np.asarray(cam.t_rig_m, float)
+    lx, ly, lz = rig_to_level(t[0], t[1], t[2], p, r)
+    ce, cn = level_to_enu(lx, ly, pose.local_heading_deg[fi])
+    ce, cn, cz = pose.e_m[fi] + ce, pose.n_m[fi] + cn, pose.z_m[fi] + lz
+    f = np.linspace(0.02, 0.95, 40)[None, :]
+    se, sn = ce[:, None] + f * (oe - ce)[:, None], cn[:, None] + f * (on_ - cn)[:, None]
+    sz = cz[:, None] + f * (oz - cz)[:, None]
+    return (sz < sc.terrain.z_at_en(se, sn) - margin_m).any(axis=1)
 
 
 def add_click_noise(clicks: pd.DataFrame, sigma_px: float, seed: int = 0) -> pd.DataFrame:

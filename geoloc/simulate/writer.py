@@ -121,4 +121,4 @@ def recording_meta(sc: Scenario, seed: int, camera: str, knobs: Knobs, render: b
                   "t_end_us": int(T0_US + round(r.t_end_s * 1e6)), "description": r.description,
                   "objects": r.objects, "speed_kmh": r.speed_kmh} for r in sc.runs],
         "nvdb": nvdb_meta,
-    }
+    } | ({"terrain": sc.terrain.describe()} if sc.terrain is not None else {})
