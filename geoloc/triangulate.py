@@ -47,9 +47,10 @@ from geoloc.errors import InputError
 from geoloc.ground import rig_to_pixel
 from geoloc.locate import Noise, ellipse_axes, fuse
 from geoloc.project import pose_points_to_rig
+from geoloc.vocab import FUSE_METHODS
 from geoloc.world import level_to_enu, level_to_rig, rig_to_level
 
-METHODS = ("auto", "ground", "3d")
+METHODS = FUSE_METHODS
 DEFAULT_METHOD = "auto"
 ROAD_SIGMA_M = 0.5  # 1-sigma of the prior "the base lies on the road surface under it"
 MIN_PARALLAX_DEG = 3.0  # `auto` uses the 3D estimate from this much parallax on

@@ -11,6 +11,9 @@ import math
 MODES = ("precise", "paper")
 DEFAULT_MODE = "precise"
 MAX_LATENCY_MS = 2000.0  # the GNSS latency a session accepts, either sign
+# how an object's clicks become one position (geoloc.triangulate): the 3D point where the clicks span enough
+# parallax ("auto"), always the ground-plane fusion ("ground"), or always the 3D point when it can be found ("3d")
+FUSE_METHODS = ("auto", "ground", "3d")
 
 # what analysts annotate (geoloc.session) and the one spelling the UI shows for each
 KINDS = ("sign", "marker")
