@@ -35,7 +35,8 @@ def _output(clicks: pd.DataFrame, props: pd.DataFrame, keep_all: bool) -> pd.Dat
     base = clicks.assign(source="click", score=1.0, status="clicked")
     if not keep_all:
         props = props[props["status"] == "proposed"]
-    cols = list(clicks.columns) + [c for c in ("source", "score", "status") if c not in clicks.columns]
+    cols = [c for c in clicks.columns if c != "frame"]
+    cols += [c for c in ("source", "score", "status") if c not in cols]
     cols += [c for c in _EXTRA if c not in cols]
     base = base.reindex(columns=cols)
     tracked = props.reindex(columns=cols)
