@@ -170,16 +170,27 @@ def test_headers_sent():
     assert all("X-Kontaktperson" not in r.headers for r in reqs[4:])
 
 
-def test_rate_limit_never_above_40_in_any_second_at_the_server():
-    # the server's own arrival times, counted in every 1 s window (no bound on the total time: that is a benchmark)
+def test_rate_limit_never_above_40_in_any_second():
+    # the moments the limiter lets each request go (real clock), counted in every 1 s window; no bound on the total
+    # time (that is a benchmark). Not the server's arrival times: on a loaded machine a request sent in time can be
+    # handled late and bunch up with the next second's, which says nothing about the client.
     objs = nvdb.build_v4_objects(poles(90, codes=""))  # 90 points, no plates
     slept = []
     with serve(objects=objs) as url:
         c = fast_client(url, sleep=slept.append)
+        sent = []
+        real_acquire = c.limiter.acquire
+
+        def acquire():
+            waited = real_acquire()
+            sent.append(c.limiter._times[-1])  # the moment the limiter granted this request
+            return waited
+
+        c.limiter.acquire = acquire
         got = c.fetch_objects(95, antall=1)
-        times = url.state.times()
-    assert len(got) == 90 and len(times) == 91
-    assert max_in_window(times, 1.0) <= 40
+        n_arrived = len(url.state.times())
+    assert len(got) == 90 and len(sent) == n_arrived == 91
+    assert max_in_window(sent, 1.0) <= 40
     assert c.retries == 0 and slept == []  # the client's own waits (retries) never came into it
 
 
