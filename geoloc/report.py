@@ -67,7 +67,8 @@ REVIEW_COLUMNS = [
     "analyst",
     "reviewed_by",
 ]
-REVIEW_EXTRA = ["object_id", "review_status", "sign_code", "bearing_deg", "limit_m", "note"]
+REVIEW_EXTRA = ["object_id", "review_status", "sign_code", "bearing_deg", "limit_m", "note", "method", "height_m",
+                "height_above_road_m"]
 NOT_SEEN_COLUMNS = [
     "nvdb_id",
     "type_id",
@@ -368,6 +369,17 @@ def _targets_for(row, signs: pd.DataFrame, by_id: dict[int, int]) -> list[tuple[
     return out
 
 
+def _height_text(row) -> str:
+    """The base's height for the comment, when the 3D estimate gave it (the geometry itself stays horizontal)."""
+    if str(row.get("method", "")) != "3d":
+        return ""
+    h, dz = _clean(row.get("height_m")), _clean(row.get("height_above_road_m"))
+    if h is None or dz is None:
+        return ""
+    where = "at road level" if abs(dz) < 0.05 else f"{abs(dz):.2f} m {'below' if dz < 0 else 'above'} the road"
+    return f"base height {h:.2f} m, {where} (3D from the observations)"
+
+
 def _add_correction(out: _Rows, row, tg: list[tuple[int, int, object]], centre: bool, ctx: _Ctx) -> None:
     """One Datafangst feature and one Skriv object per target of a matched row, with the comment saying why."""
     sig = _clean(row["sigma_m"])
@@ -378,6 +390,7 @@ def _add_correction(out: _Rows, row, tg: list[tuple[int, int, object]], centre: 
         f"(towards {_fmt(row['bearing_deg'], 0)} deg)",
         "NVDB position was road-network derived" if centre else "",
         f"measured from {'?' if n_obs is None else int(n_obs)} observations, sigma {_fmt(sig)} m",
+        _height_text(row),
         f"analyst {who}",
         f"reviewed by {row['reviewed_by']}" if _clean(row.get("reviewed_by")) else "",
     ]
@@ -455,6 +468,8 @@ def _review_table(m: pd.DataFrame, analyst: str) -> pd.DataFrame:
         ("limit_m", 3),
     ):
         rv[c] = rv[c].astype(float).round(nd)
+    for c in ("height_m", "height_above_road_m"):
+        rv[c] = pd.to_numeric(rv[c], errors="coerce").round(3)
     return rv
 
 

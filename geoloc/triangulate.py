@@ -56,6 +56,10 @@ ROAD_SIGMA_M = 0.5  # 1-sigma of the prior "the base lies on the road surface un
 MIN_PARALLAX_DEG = 3.0  # `auto` uses the 3D estimate from this much parallax on
 DEGENERATE_PARALLAX_DEG = 0.05  # below this even `3d` falls back to the ground plane: the rays do not cross
 DISAGREE_SIGMAS = 3.0  # ground-plane and 3D estimates further apart than this (in the 3D sigma) are flagged
+# `auto` keeps the road-plane assumption unless the clicks contradict it or do better without it: it takes the 3D
+# point where the two disagree (`ground_3d_flag`) or where the 3D point is at least as precise horizontally. Two
+# clicks a few frames apart span 3 deg yet leave the 3D point a metre uncertain along the ray, where the ground
+# plane is right on a flat road (and a base off the road shows up as the disagreement).
 GNSS_HEIGHT_FACTOR = 2.0  # GNSS height 1-sigma / horizontal 1-sigma (RTK), when not given
 _STEP_M = 1e-4  # forward-difference steps: position, camera angles, time
 _STEP_RAD = 1e-4
@@ -389,7 +393,8 @@ def _ground_heights(rig, track, fused_lat, fused_lon):
     return np.where(finite, plane.height_at(0.0, 0.0), np.nan)
 
 
-def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: float):
+def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: float, ground_sigma_m=None,
+            flag=None):
     """Per object: use the 3D estimate?, and the note saying why not."""
     m = len(n_obs)
     if tri is None:
@@ -402,6 +407,12 @@ def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: floa
                     np.where(~fitted, "3D fit failed: ground plane",
                              np.char.add(np.char.add("parallax ", np.char.mod("%.2f", par)),
                                          f" deg < {limit:g} deg: ground plane"))))
+    if method == "auto" and ground_sigma_m is not None:
+        better = np.nan_to_num(tri.sigma_m, nan=np.inf) <= np.nan_to_num(ground_sigma_m, nan=np.inf)
+        keep_ground = ~better if flag is None else ~better & ~np.asarray(flag, dtype=bool)
+        note = np.where(use & keep_ground, "the clicks agree with the road plane, which is more precise: ground "
+                        "plane", note)
+        use &= ~keep_ground
     return use, np.where(n_obs > 0, note, "")
 
 
@@ -475,11 +486,12 @@ def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, f
     tri = triangulate(rig, track, code, rows["camera"].astype(str).to_numpy(), rows["t_us"].to_numpy(np.int64),
                       rows[["u", "v"]].to_numpy(float), out["lat"].to_numpy(float), out["lon"].to_numpy(float),
                       latency_ms, noise, road_sigma_m, gnss_height_m)
-    use, note = _choose(method, tri, out["n_obs"].fillna(0).to_numpy(int), min_parallax_deg)
-    out["note"] = note
     out["parallax_deg"] = tri.parallax_deg
     out["ground_3d_sigmas"] = _disagreement_sigmas(tri, out["lat"].to_numpy(float), out["lon"].to_numpy(float))
     out["ground_3d_flag"] = out["ground_3d_sigmas"].to_numpy() > DISAGREE_SIGMAS
+    use, note = _choose(method, tri, out["n_obs"].fillna(0).to_numpy(int), min_parallax_deg,
+                        out["sigma_m"].to_numpy(float), out["ground_3d_flag"].to_numpy())
+    out["note"] = note
     if use.any():
         _put_3d(out, tri, use)
     return out

@@ -57,6 +57,7 @@ from geoloc.session import (
 )
 from geoloc.vocab import (
     ACTION_LABELS,
+    FUSE_METHODS,
     KINDS,
     MATCH_RADIUS_M,
     MATCH_THRESHOLD_M,
@@ -76,6 +77,7 @@ REFUSALS = {
     st.CAR_MASK: "Not stored: that is the car's bonnet (the rig's car-mask). Click on the road.",
     st.BEHIND_CAMERA: "Not stored: that point is behind the camera.",
 }
+DEFAULT_FUSE_METHOD = "auto"  # the 3D point where the clicks span enough parallax, else the ground plane
 PLOT_FILES = ("error_vs_distance.png", "error_vs_speed.png")  # what a report carries when the drive has truth
 FUSED_COLUMNS = ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status", "sigma_major_m",
                  "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en", "cov_nn", "mean_range_m"]
@@ -110,6 +112,19 @@ class Fused:
     truth_id: str = ""
     e_utm33: float = float("nan")
     n_utm33: float = float("nan")
+    method: str = "ground"  # "3d": the point that explains all clicks (geoloc.triangulate), with its height
+    height_m: float = float("nan")  # the base's height in the track's height system (3d only)
+    height_above_road_m: float = float("nan")  # below the road < 0 (3d only)
+    parallax_deg: float = float("nan")
+
+    def where_text(self) -> str:
+        """"base 0.80 m below the road (3D)" for a 3D estimate, "" for a ground-plane one."""
+        dz = self.height_above_road_m
+        if self.method != "3d" or not np.isfinite(dz):
+            return ""
+        if abs(dz) < 0.05:
+            return "base at road level (3D)"
+        return f"base {abs(dz):.2f} m {'below' if dz < 0 else 'above'} the road (3D)"
 
 
 def estimate_record(loc, k: int = 0) -> dict:
@@ -150,26 +165,36 @@ def locate_observations(rig, track, df: pd.DataFrame, mode: str, latency_ms: flo
     return out
 
 
-def fuse_objects(session: Session, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
-    """`geoloc.locate.fuse` of the live `ok` observations, per object (objects without any get no row)."""
+def fuse_objects(session: Session, object_ids: Iterable[int] | None = None, rig=None, track=None,
+                 method: str = "ground", latency_ms: float = 0.0) -> pd.DataFrame:
+    """One fused row per object of its live `ok` observations (objects without any get no row): the ground-plane
+    fusion (`geoloc.locate.fuse`), and with `rig`, `track` and `method` "auto" or "3d" the 3D point where the clicks
+    allow it (`geoloc.triangulate.fuse_3d`, adding `height_m, height_above_road_m, method, parallax_deg`)."""
     from geoloc.locate import fuse
 
     obs = session.observations_frame(object_ids)
-    obs = obs[obs["status"] == "ok"]
+    obs = obs[obs["status"] == "ok"].reset_index(drop=True)
     if obs.empty:
         return pd.DataFrame(columns=FUSED_COLUMNS)
-    return fuse(obs.reset_index(drop=True))
+    fused = fuse(obs)
+    if rig is None or method == "ground":
+        return fused
+    from geoloc.triangulate import fuse_3d
+
+    return fuse_3d(rig, track, obs, method, fused=fused, latency_ms=latency_ms)
 
 
-def session_estimates(session) -> pd.DataFrame:
+def session_estimates(session, rig=None, track=None, method: str = "ground", latency_ms: float = 0.0) -> pd.DataFrame:
     """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
-    reviewed_at, fuse_status). `session` is a Session, a session folder or a session.sqlite path (opened
-    read-only). Objects without a usable observation keep NaN positions and n_obs 0."""
+    reviewed_at, fuse_status, method, height_m, height_above_road_m, parallax_deg). `session` is a Session, a
+    session folder or a session.sqlite path (opened read-only). Objects without a usable observation keep NaN
+    positions and n_obs 0. `rig`, `track`, `method`, `latency_ms`: as `fuse_objects` (3D where it can be)."""
     own = not isinstance(session, Session)
     s = open_session(session, readonly=True) if own else session
     try:
         objs = s.live_objects()
-        fused = fuse_objects(s).set_index("object_id") if objs else pd.DataFrame()
+        fused = fuse_objects(s, None, rig, track, method, latency_ms).set_index("object_id") if objs \
+            else pd.DataFrame()
         rows = []
         for o in sorted(objs, key=lambda o: o.id):
             f = fused.loc[o.id] if o.id in fused.index else None
@@ -184,8 +209,14 @@ def session_estimates(session) -> pd.DataFrame:
                 "analyst": o.created_by, "reviewed_by": o.reviewed_by, "note": o.note,
                 "review_reason": o.review_reason, "reviewed_at": o.reviewed_at,
                 "fuse_status": str(f["status"]) if f is not None else "no_observations",
+                "method": str(f["method"]) if f is not None and "method" in f.index else "ground",
+                "height_m": g("height_m") if f is not None and "height_m" in f.index else float("nan"),
+                "height_above_road_m": g("height_above_road_m") if f is not None and "height_above_road_m" in f.index
+                else float("nan"),
+                "parallax_deg": g("parallax_deg") if f is not None and "parallax_deg" in f.index else float("nan"),
             })
-        cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status"]
+        cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status", "method",
+                                          "height_m", "height_above_road_m", "parallax_deg"]
         return pd.DataFrame(rows, columns=cols)
     finally:
         if own:
@@ -305,7 +336,11 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
 class SessionWorkflow:
     """One open session over its recording (see the module docstring)."""
 
-    def __init__(self, session_dir, recording, session: Session, settings: dict, default_analyst: str = ""):
+    def __init__(self, session_dir, recording, session: Session, settings: dict, default_analyst: str = "",
+                 fuse_method: str = DEFAULT_FUSE_METHOD):
+        if fuse_method not in FUSE_METHODS:
+            raise InputError(f"fuse method must be one of {', '.join(FUSE_METHODS)}", where="fuse_method")
+        self.fuse_method = fuse_method
         self.session_dir = Path(session_dir)
         self.recording = recording
         self.session = session
@@ -342,6 +377,13 @@ class SessionWorkflow:
     @property
     def session_name(self) -> str:
         return self.session_dir.resolve().name or "session"
+
+    @property
+    def fusion(self) -> dict:
+        """How objects are fused now: the 3D point where the clicks allow it, except in paper mode (the paper's
+        ground plane); the keyword arguments of `fuse_objects` / `session_estimates`."""
+        method = "ground" if self.mode == "paper" else self.fuse_method
+        return {"rig": self.rig, "track": self.track, "method": method, "latency_ms": self.latency_ms}
 
     def _key(self) -> str:
         p = Path(self.recording.path)
@@ -395,7 +437,7 @@ class SessionWorkflow:
     def refresh_fused(self, object_ids=None) -> None:
         with self.lock:
             ids = None if object_ids is None else [int(i) for i in object_ids]
-            df = fuse_objects(self.session, ids)
+            df = fuse_objects(self.session, ids, **self.fusion)
             if ids is None:
                 self.fused = {}
             else:
@@ -407,15 +449,21 @@ class SessionWorkflow:
             kinds = [self.session.objects[int(i)].kind for i in df["object_id"]]
             errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
                                        TRUTH_MATCH_M)
+            for c, default in (("method", "ground"), ("height_m", np.nan), ("height_above_road_m", np.nan),
+                               ("parallax_deg", np.nan)):
+                if c not in df.columns:
+                    df = df.assign(**{c: default})
             col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
-                                                  "cov_nn", "status", "e_utm33", "n_utm33")}
+                                                  "cov_nn", "status", "e_utm33", "n_utm33", "method", "height_m",
+                                                  "height_above_road_m", "parallax_deg")}
             for k in range(len(df)):
                 oid = int(col["object_id"][k])
                 self.fused[oid] = Fused(
                     oid, float(col["lat"][k]), float(col["lon"][k]), float(col["sigma_m"][k]), int(col["n_obs"][k]),
                     (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
                     str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
-                    float(col["n_utm33"][k]))
+                    float(col["n_utm33"][k]), str(col["method"][k]), float(col["height_m"][k]),
+                    float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]))
 
     # -- failed writes -----------------------------------------------------------------------------------------
     @contextmanager
@@ -679,7 +727,8 @@ class SessionWorkflow:
         """One row per live object with a fused position, in memory (the map's estimates): object fields, fused
         position and 1-sigma, review status, error against truth."""
         cols = ["object_id", "kind", "sign_code", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs",
-                "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by"]
+                "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by", "method",
+                "height_above_road_m"]
         with self.lock:
             fused = list(self.fused.values())
             objs = {o.id: o for o in self.session.live_objects()}
@@ -691,7 +740,8 @@ class SessionWorkflow:
             rows.append({"object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "lat": f.lat, "lon": f.lon,
                          "e_utm33": f.e_utm33, "n_utm33": f.n_utm33, "sigma_m": f.sigma_m, "n_obs": f.n_obs,
                          "review_status": o.review_status, "error_m": f.error_m, "truth_id": f.truth_id,
-                         "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by})
+                         "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by,
+                         "method": f.method, "height_above_road_m": f.height_above_road_m})
         df = pd.DataFrame(rows, columns=cols)
         return df.sort_values("object_id", kind="stable").reset_index(drop=True)
 
@@ -733,7 +783,7 @@ class SessionWorkflow:
     def estimates_frame(self) -> pd.DataFrame:
         """`session_estimates` of the committed store, with `error_m`, `truth_id` and `nvdb_offset_m`: what every
         export of the estimates starts from."""
-        df = session_estimates(self.session.path)
+        df = session_estimates(self.session.path, **self.fusion)
         with self.lock:
             fused = dict(self.fused)
         df["error_m"] = [fused[o].error_m if o in fused else np.nan for o in df["object_id"]]
@@ -761,7 +811,7 @@ class SessionWorkflow:
         seen = self.seen_mask()
         if progress and seen is not None:
             progress(f"report: {int(seen.sum())} of {len(seen)} NVDB objects were in a camera's view")
-        summary = nvdb_report(session_estimates(self.session.path), self.nvdb_data, out_dir,
+        summary = nvdb_report(session_estimates(self.session.path, **self.fusion), self.nvdb_data, out_dir,
                               session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,

@@ -218,3 +218,17 @@ def test_bad_method_and_paper_mode_3d_are_input_errors(rig8):
     with pytest.raises(InputError, match="road_sigma_m"):
         triangulate(rig8, track, [0], CAM, clicks["t_us"][:1], clicks[["u", "v"]].to_numpy()[:1], [lat], [lon],
                     road_sigma_m=0.0)
+
+
+def test_auto_keeps_the_road_plane_unless_the_clicks_contradict_it_or_beat_it(rig8):
+    """With parallax to spare, `auto` still takes the ground plane for a base on the road when two clicks leave the
+    3D point less precise, and takes the 3D point for a base 1 m down in a ditch (the disagreement flag)."""
+    track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
+    lat, lon = point_ahead(track, FRAMES_US[0], 20.0, -4.0)
+    two = FRAMES_US[[0, 2]]
+    on = fuse_3d(rig8, track, locate(rig8, track, clicks_of(rig8, track, lat, lon, 0.0, frames_us=two)),
+                 method="auto").iloc[0]
+    assert on["parallax_deg"] >= 3.0 and on["method"] == "ground" and "more precise" in on["note"]
+    ditch = fuse_3d(rig8, track, locate(rig8, track, clicks_of(rig8, track, lat, lon, -1.0)), method="auto").iloc[0]
+    assert ditch["method"] == "3d" and ditch["ground_3d_flag"]
+    assert ditch["height_above_road_m"] == pytest.approx(-1.0, abs=0.1)
