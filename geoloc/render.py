@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from geoloc.ground import rig_to_pixel
+from geoloc.world import level_to_rig
 
 N_LEVELS = 5  # pyramid levels of the ground texture
 PANO_PX_PER_DEG = 10.0  # panorama resolution (0.1 deg per texel)
@@ -372,11 +373,18 @@ class SceneTextures:
     pano_shape: tuple
     frame: GroundFrame
     faces: dict  # sign code -> list of BGRA pyramid levels
+    hmap: object = None  # HeightMap of a terrain world (None: flat)
 
 
-def build_textures(world, seed: int, res_m: float = 0.05) -> SceneTextures:
+def build_textures(world, seed: int, res_m: float = 0.05, terrain=None) -> SceneTextures:
+    """The ground atlas, panorama and sign faces of `world`; with a (not flat) `terrain` also its height map,
+    and the ground hill-shaded by it."""
     rng = np.random.default_rng([int(seed), 0x6E0])
     tex, frame = build_ground(world, rng, res_m)
+    hmap = None
+    if terrain is not None and not terrain.is_flat:
+        hmap = build_heightmap(terrain, frame)
+        shade_ground(tex, hmap)
     levels = [tex]
     for _ in range(1, N_LEVELS):
         levels.append(cv2.pyrDown(levels[-1]))
@@ -401,7 +409,7 @@ def build_textures(world, seed: int, res_m: float = 0.05) -> SceneTextures:
             while pyr[-1].shape[0] > 8:
                 pyr.append(cv2.pyrDown(pyr[-1]))
             faces[obj.code] = pyr
-    return SceneTextures(atlas, rows, y, pano.shape[:2], frame, faces)
+    return SceneTextures(atlas, rows, y, pano.shape[:2], frame, faces, hmap)
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -518,20 +526,26 @@ def _circle(center, r, n, z=0.0):
 class ObjectPainter:
     """Projects and paints the world's objects into a frame for one camera."""
 
-    def __init__(self, cam, tx: SceneTextures, world):
+    def __init__(self, cam, tx: SceneTextures, world, terrain=None):
         self.cam = cam
+        self.terrain = terrain
         self.tx = tx
         self.objects = list(world.objects)
         self.W, self.H = cam.model.width, cam.model.height
         self.R = np.asarray(cam.R_cam2rig, float)
         self.t = np.asarray(cam.t_rig_m, float)
 
-    def _to_rig(self, pts_enu, e, n, heading_deg):
+    def _to_rig(self, pts_enu, e, n, heading_deg, tilt=None, dz_m=0.0):
+        """Local ENU points (z above the object's base, `dz_m` the base's height) -> rig frame; `tilt` =
+        (z of the rig origin, pitch_deg, roll_deg) or None on flat ground."""
         h = math.radians(heading_deg)
         s, c = math.sin(h), math.cos(h)
         de = pts_enu[:, 0] - e
         dn = pts_enu[:, 1] - n
-        return np.stack([de * s + dn * c, -de * c + dn * s, pts_enu[:, 2]], axis=1)
+        if tilt is None:
+            return np.stack([de * s + dn * c, -de * c + dn * s, pts_enu[:, 2]], axis=1)
+        x, y, z = level_to_rig(de * s + dn * c, -de * c + dn * s, pts_enu[:, 2] + dz_m - tilt[0], tilt[1], tilt[2])
+        return np.stack([x, y, z], axis=1)
 
     def _project(self, pts_rig):
         """Pixels of rig points; NaN for points behind or too close to the camera plane / outside the field."""
@@ -566,7 +580,9 @@ class ObjectPainter:
         a = (m.astype(np.float32) * (alpha / 255.0))[:, :, None]
         roi[:] = np.clip(roi * (1 - a) + np.array(color, np.float32) * a, 0, 255).astype(np.uint8)
 
-    def paint(self, img, e, n, heading_deg, max_range_m=120.0):
+    def paint(self, img, e, n, heading_deg, max_range_m=120.0, tilt=None, depth=None):
+        """Paint the objects far to near; `tilt` (z0, pitch_deg, roll_deg) on terrain, where `depth` (per pixel
+        ray length to the ground, m) hides what the ground is in front of (a base behind a ditch's edge)."""
         cam_e = e + self.t[0] * math.sin(math.radians(heading_deg)) - self.t[1] * math.cos(math.radians(heading_deg))
         cam_n = n + self.t[0] * math.cos(math.radians(heading_deg)) + self.t[1] * math.sin(math.radians(heading_deg))
         order = []
@@ -575,30 +591,47 @@ class ObjectPainter:
             if d <= max_range_m:
                 order.append((d, obj))
         order.sort(key=lambda x: -x[0])
-        for _, obj in order:
+        for d, obj in order:
+            before = img.copy() if depth is not None and self._base_hidden(obj, e, n, heading_deg, tilt, depth, d) \
+                else None
             if obj.kind == "sign":
-                self._sign(img, obj, e, n, heading_deg, cam_e, cam_n)
+                self._sign(img, obj, e, n, heading_deg, tilt, cam_e, cam_n)
             else:
-                self._marker(img, obj, e, n, heading_deg)
+                self._marker(img, obj, e, n, heading_deg, tilt)
+            if before is not None:
+                np.copyto(img, before, where=(depth < d - 0.4)[:, :, None])
         return img
 
-    def _shadow(self, img, obj, e, n, hd, r):
-        ring = _circle((obj.e + 0.08, obj.n - 0.05), r, 24)
-        self._fill(img, self._project(self._to_rig(ring, e, n, hd)), (40, 42, 44), alpha=0.35)
+    def _base_hidden(self, obj, e, n, hd, tilt, depth, d) -> bool:
+        """Whether the ground in front hides the object's base (then what the ground hides is restored)."""
+        uv = self._project(self._to_rig(np.array([[obj.e, obj.n, 0.0]]), e, n, hd, tilt, obj.base_z_m))[0]
+        if not np.isfinite(uv).all():
+            return True
+        u, v = int(round(uv[0])), int(round(uv[1]))
+        if not (0 <= u < self.W and 0 <= v < self.H):
+            return True
+        return bool(depth[v, u] < d - 0.4)
 
-    def _marker(self, img, obj, e, n, hd):
-        self._shadow(img, obj, e, n, hd, 0.28)
+    def _shadow(self, img, obj, e, n, hd, tilt, r):
+        ring = _circle((obj.e + 0.08, obj.n - 0.05), r, 24)
+        if tilt is not None and self.terrain is not None:  # the shadow lies on the ground around the base
+            ring[:, 2] = self.terrain.z_at_en(ring[:, 0], ring[:, 1]) - obj.base_z_m + 0.01
+        self._fill(img, self._project(self._to_rig(ring, e, n, hd, tilt, obj.base_z_m)), (40, 42, 44), alpha=0.35)
+
+    def _marker(self, img, obj, e, n, hd, tilt):
+        self._shadow(img, obj, e, n, hd, tilt, 0.28)
         # the survey disc / base plate, then a small cone on it (convex pieces, drawn bottom-up)
         plate = _circle((obj.e, obj.n), 0.2, 32, 0.005)
-        self._fill(img, self._project(self._to_rig(plate, e, n, hd)), ORANGE_DARK)
-        self._fill(img, self._project(self._to_rig(_circle((obj.e, obj.n), 0.17, 32, 0.01), e, n, hd)), ORANGE)
+        self._fill(img, self._project(self._to_rig(plate, e, n, hd, tilt, obj.base_z_m)), ORANGE_DARK)
+        disc = _circle((obj.e, obj.n), 0.17, 32, 0.01)
+        self._fill(img, self._project(self._to_rig(disc, e, n, hd, tilt, obj.base_z_m)), ORANGE)
         ch = 0.30
 
         def ring(z):
             return _circle((obj.e, obj.n), 0.12 * (1 - z / ch) + 0.012, 24, z)
 
         def hull(a, b):
-            uv = self._project(self._to_rig(np.concatenate([a, b]), e, n, hd))
+            uv = self._project(self._to_rig(np.concatenate([a, b]), e, n, hd, tilt, obj.base_z_m))
             uv = uv[np.isfinite(uv).all(axis=1)]
             if len(uv) >= 3:
                 return cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
@@ -608,8 +641,8 @@ class ObjectPainter:
         self._fill(img, hull(ring(0.10), ring(0.17)), CONE_BAND)
         self._fill(img, hull(ring(0.16), ring(ch - 0.005)), ORANGE)
 
-    def _sign(self, img, obj, e, n, hd, cam_e, cam_n):
-        self._shadow(img, obj, e, n, hd, 0.22)
+    def _sign(self, img, obj, e, n, hd, tilt, cam_e, cam_n):
+        self._shadow(img, obj, e, n, hd, tilt, 0.22)
         top = obj.plate_center_h_m + obj.plate_size_m / 2
         # the pole as a vertical strip facing the camera
         to_cam = np.array([cam_e - obj.e, cam_n - obj.n])
@@ -621,7 +654,7 @@ class ObjectPainter:
         z = np.linspace(0.0, top, 14)
         left = np.stack([obj.e + side[0] * r + 0 * z, obj.n + side[1] * r + 0 * z, z], axis=1)
         right = np.stack([obj.e - side[0] * r + 0 * z, obj.n - side[1] * r + 0 * z, z], axis=1)
-        pole_uv = self._project(self._to_rig(np.concatenate([left, right[::-1]]), e, n, hd))
+        pole_uv = self._project(self._to_rig(np.concatenate([left, right[::-1]]), e, n, hd, tilt, obj.base_z_m))
         # the plate: centre in front of the pole along the face normal
         fh = math.radians(obj.face_heading_deg)
         normal = np.array([math.sin(fh), math.cos(fh)])
@@ -637,13 +670,13 @@ class ObjectPainter:
         corners = np.array(corners)
         if front:
             self._fill(img, pole_uv, POLE)
-            self._plate(img, obj, corners, e, n, hd, True)
+            self._plate(img, obj, corners, e, n, hd, tilt, True)
         else:
-            self._plate(img, obj, corners, e, n, hd, False)
+            self._plate(img, obj, corners, e, n, hd, tilt, False)
             self._fill(img, pole_uv, POLE_DARK)
 
-    def _plate(self, img, obj, corners, e, n, hd, front):
-        uv = self._project(self._to_rig(corners, e, n, hd))
+    def _plate(self, img, obj, corners, e, n, hd, tilt, front):
+        uv = self._project(self._to_rig(corners, e, n, hd, tilt, obj.base_z_m))
         if not np.isfinite(uv).all() or not _on_screen(uv, self.W, self.H):
             return
         size_px = max(np.linalg.norm(uv[1] - uv[0]), np.linalg.norm(uv[3] - uv[0]))
@@ -683,14 +716,213 @@ def _on_screen(uv, w, h, margin=50):
 
 
 class Renderer:
-    """Renders frames of `world` through one (true) rig camera: `render(e, n, heading_deg) -> BGR image`."""
+    """Renders frames of `world` through one (true) rig camera: `render(e, n, heading_deg) -> BGR image`; over
+    terrain (textures built with one) also the rig origin's height z and the vehicle's pitch and roll."""
 
-    def __init__(self, world, cam, textures: SceneTextures):
-        self.view = CameraView(cam, textures)
-        self.painter = ObjectPainter(cam, textures, world)
+    def __init__(self, world, cam, textures: SceneTextures, terrain=None):
         self.textures = textures
+        self.terrain_view = TerrainView(cam, textures, textures.hmap) if textures.hmap is not None else None
+        self.view = self.terrain_view.flat if self.terrain_view is not None else CameraView(cam, textures)
+        self.painter = ObjectPainter(cam, textures, world, terrain if self.terrain_view is not None else None)
 
-    def render(self, e: float, n: float, heading_deg: float) -> np.ndarray:
-        img = self.view.background(self.textures, e, n, heading_deg)
-        self.painter.paint(img, e, n, heading_deg)
+    def render(self, e: float, n: float, heading_deg: float, z: float = 0.0, pitch_deg: float = 0.0,
+               roll_deg: float = 0.0) -> np.ndarray:
+        if self.terrain_view is None:
+            img = self.view.background(self.textures, e, n, heading_deg)
+            self.painter.paint(img, e, n, heading_deg)
+            return self.view.finish(img)
+        img, depth = self.terrain_view.background(self.textures, e, n, z, heading_deg, pitch_deg, roll_deg)
+        self.painter.paint(img, e, n, heading_deg, tilt=(z, pitch_deg, roll_deg), depth=depth)
         return self.view.finish(img)
+
+
+# --------------------------------------------------------------------------------------------- terrain
+
+HEIGHT_RES_M = 0.25  # the height map's cell (renderer only; truth and clicks use the exact terrain)
+LOWRES = 8  # terrain rays are marched on every 8th pixel (blocks of 8 x 8) and their lengths interpolated
+SKY_T = 1.0e4
+
+
+@dataclass
+class HeightMap:
+    """Terrain heights on a grid aligned with the ground texture's frame: cell (i, j) is texture texel
+    (i * k, j * k), k = res_m / frame.res."""
+
+    z: np.ndarray  # float32 (rows, cols), metres above the base plane
+    res_m: float
+    k: float
+    z_max: float
+
+    def sample(self, col_tex, row_tex):
+        """Bilinear heights at texture coordinates (1-D arrays), through cv2.remap in rows of 4096."""
+        n = col_tex.size
+        m = -(-n // 4096) * 4096
+        c = np.zeros(m, np.float32)
+        r = np.zeros(m, np.float32)
+        c[:n], r[:n] = col_tex / self.k, row_tex / self.k
+        out = cv2.remap(self.z, c.reshape(-1, 4096), r.reshape(-1, 4096), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1)[:n]
+
+
+def build_heightmap(terrain, frame: GroundFrame) -> HeightMap:
+    """The terrain's heights (and its shading of the ground texture) on the texture frame's grid."""
+    res = max(HEIGHT_RES_M, frame.res)
+    k = res / frame.res
+    rows, cols = int(frame.height / k) + 2, int(frame.width / k) + 2
+    z = np.empty((rows, cols), np.float32)
+    ct, st = math.cos(frame.theta), math.sin(frame.theta)
+    a = frame.a_min + np.arange(cols) * res
+    for i0 in range(0, rows, 256):
+        b = frame.b_max - np.arange(i0, min(rows, i0 + 256)) * res
+        A, B = np.meshgrid(a, b)
+        z[i0 : i0 + len(b)] = terrain.z_at_en(frame.e0 + A * ct - B * st, frame.n0 + A * st + B * ct, exact=False)
+    return HeightMap(z, res, k, float(z.max()))
+
+
+def shade_ground(tex: np.ndarray, hmap: HeightMap) -> None:
+    """Hill-shade the ground texture in place from the height map (light from the upper left of the texture),
+    so ditches and embankments show."""
+    gy, gx = np.gradient(hmap.z, hmap.res_m)
+    nz = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)
+    shade = np.clip(1.0 + 1.6 * (-0.55 * gx + 0.45 * gy) * nz, 0.55, 1.3).astype(np.float32)
+    h, w = tex.shape[:2]
+    for r0 in range(0, h, 1024):
+        r1 = min(h, r0 + 1024)
+        rows = (np.arange(r0, r1, dtype=np.float32) / hmap.k)[:, None]
+        cols = (np.arange(w, dtype=np.float32) / hmap.k)[None, :]
+        s = cv2.remap(shade, np.broadcast_to(cols, (r1 - r0, w)).copy(), np.broadcast_to(rows, (r1 - r0, w)).copy(),
+                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        tex[r0:r1] = np.clip(tex[r0:r1] * s[:, :, None], 0, 255).astype(np.uint8)
+
+
+def _attitude_matrix(heading_deg, pitch_deg, roll_deg) -> np.ndarray:
+    """3x3: rig vector -> local ENU (level = Ry(pitch) Rx(roll) rig, then the heading)."""
+    p, r, h = math.radians(pitch_deg), math.radians(roll_deg), math.radians(heading_deg)
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+    rh = np.array([[math.sin(h), -math.cos(h), 0], [math.cos(h), math.sin(h), 0], [0, 0, 1]])
+    return rh @ ry @ rx
+
+
+class TerrainView:
+    """Per-camera arrays for frames over terrain: every pixel's rig ray (full resolution and every 4th), and
+    its panorama look-up. Per frame: rays marched against the height map (geometric steps, then regula falsi),
+    their lengths interpolated to full resolution, ground texture or panorama sampled with one remap."""
+
+    def __init__(self, cam, tx: SceneTextures, hmap: HeightMap):
+        self.cam, self.hmap = cam, hmap
+        W, H = cam.model.width, cam.model.height
+        self.width, self.height = W, H
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        d = self._rays(np.stack([uu, vv], axis=-1).reshape(-1, 2))
+        self.d = [d[:, i].astype(np.float32).reshape(H, W) for i in range(3)]
+        lu = np.arange(W // LOWRES) * LOWRES + (LOWRES - 1) / 2.0
+        lv = np.arange(H // LOWRES) * LOWRES + (LOWRES - 1) / 2.0
+        LU, LV = np.meshgrid(lu, lv)
+        self.low_shape = LU.shape
+        self.d_low = self._rays(np.stack([LU, LV], axis=-1).reshape(-1, 2))
+        self.px_rad = float(np.radians(cam.model.hfov_deg) / W) if hasattr(cam.model, "hfov_deg") else 1.0 / 1000
+        az = np.arctan2(d[:, 1], d[:, 0])
+        el = np.degrees(np.arcsin(np.clip(d[:, 2], -1, 1)))
+        ppd = PANO_PX_PER_DEG
+        self.az_col = (np.mod(-np.degrees(az), 360.0) * ppd).astype(np.float32).reshape(H, W)
+        self.pano_row = (tx.pano_y0 + (PANO_EL_TOP_DEG - el) * ppd).astype(np.float32).reshape(H, W)
+        self.cos_az = (np.cos(az) * ppd).astype(np.float32).reshape(H, W)  # pano rows per degree of pitch
+        self.sin_az = (np.sin(az) * ppd).astype(np.float32).reshape(H, W)
+        self.flat = CameraView(cam, tx)  # haze colour, car mask
+
+    def _rays(self, uv):
+        ray, _ = self.cam.model.unproject(uv)
+        d = ray @ np.asarray(self.cam.R_cam2rig).T
+        return np.nan_to_num(d / np.linalg.norm(d, axis=1, keepdims=True), nan=0.0)
+
+    def _march(self, tx: SceneTextures, c, D):
+        """Ray lengths to the first terrain hit (SKY_T where none within MAX_GROUND_M) of rays c + t D."""
+        f, hm = tx.frame, self.hmap
+        ct, st = math.cos(f.theta), math.sin(f.theta)
+
+        def height_minus(t, idx):
+            e = c[0] + t * D[idx, 0]
+            n = c[1] + t * D[idx, 1]
+            col = ((e - f.e0) * ct + (n - f.n0) * st - f.a_min) / f.res
+            row = (f.b_max - (-(e - f.e0) * st + (n - f.n0) * ct)) / f.res
+            return c[2] + t * D[idx, 2] - hm.sample(col, row)
+
+        out = np.full(len(D), SKY_T)
+        idx = np.flatnonzero(D[:, 2] < (hm.z_max + 1.0 - c[2]) / 5.0 + 0.2)  # the rest climb above every hill
+        t0 = np.full(idx.size, 0.3)
+        f0 = height_minus(t0, idx)
+        t = 0.3
+        while idx.size and t < MAX_GROUND_M:
+            t = min(t * 1.2 + 0.05, MAX_GROUND_M)
+            t1 = np.full(idx.size, t)
+            f1 = height_minus(t1, idx)
+            hit = f1 <= 0
+            if hit.any():
+                a, b, fa, fb, ih = t0[hit], t1[hit], f0[hit], f1[hit], idx[hit]
+                for _ in range(4):  # regula falsi on the bracket
+                    m = b - fb * (b - a) / np.where(fb - fa == 0, -1e-9, fb - fa)
+                    fm = height_minus(m, ih)
+                    left = fm > 0
+                    a, fa = np.where(left, m, a), np.where(left, fm, fa)
+                    b, fb = np.where(left, b, m), np.where(left, fb, fm)
+                out[ih] = np.where(np.abs(fa) < np.abs(fb), a, b)
+            keep = ~hit & (c[2] + t1 * D[idx, 2] > -50.0)
+            idx, t0, f0 = idx[keep], t1[keep], f1[keep]
+        return out
+
+    def background(self, tx: SceneTextures, e, n, z, heading_deg, pitch_deg, roll_deg):
+        """(BGR image, per-pixel ray length to the ground in m, inf for the sky)."""
+        R = _attitude_matrix(heading_deg, pitch_deg, roll_deg)
+        c = np.array([e, n, z]) + R @ np.asarray(self.cam.t_rig_m, float)
+        D = self.d_low @ R.T
+        t_low = self._march(tx, c, D).reshape(self.low_shape).astype(np.float32)
+        H, W = self.height, self.width
+        lo_w, lo_h = self.low_shape[1] * LOWRES, self.low_shape[0] * LOWRES
+        t_full = np.full((H, W), SKY_T, np.float32)
+        t_full[:lo_h, :lo_w] = cv2.resize(t_low, (lo_w, lo_h), interpolation=cv2.INTER_LINEAR)
+        sky = t_full > 0.5 * SKY_T
+        # pyramid level from the ground footprint (per low-res ray), nearest-upsampled
+        graze = np.maximum(np.abs(D[:, 2]), 0.03).reshape(self.low_shape)
+        g = t_low * (1.0 / 1000.0) / np.sqrt(graze)
+        lev_low = np.clip(np.floor(np.log2(np.maximum(g, 1e-9) / tx.frame.res) + 0.7), 0, N_LEVELS - 1)
+        lev = np.zeros((H, W), np.uint8)
+        lev[:lo_h, :lo_w] = cv2.resize(lev_low.astype(np.uint8), (lo_w, lo_h), interpolation=cv2.INTER_NEAREST)
+        col, row = self._ground_coords(tx, R, c, t_full, lev)
+        hshift = (heading_deg % 360.0) * PANO_PX_PER_DEG
+        scol = self.az_col + np.float32(hshift)
+        srow = self.pano_row + self.cos_az * np.float32(pitch_deg) - self.sin_az * np.float32(roll_deg)
+        np.clip(srow, tx.pano_y0, tx.pano_y0 + tx.pano_shape[0] - 1, out=srow)
+        np.copyto(col, scol, where=sky)
+        np.copyto(row, srow, where=sky)
+        img = cv2.remap(tx.atlas, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        hz = np.where(t_low > 0.5 * SKY_T, 0.0, 0.82 * (1.0 - np.exp(-t_low / 700.0))).astype(np.float32)
+        haze = np.zeros((H, W), np.float32)
+        haze[:lo_h, :lo_w] = cv2.resize(hz, (lo_w, lo_h))
+        img = cv2.blendLinear(img, self.flat.haze_img, 1.0 - haze, haze)
+        return img, np.where(sky, np.inf, t_full)
+
+    def _ground_coords(self, tx: SceneTextures, R, c, t_full, lev):
+        """Atlas (col, row) of each pixel's ground point c + t d at its pyramid level."""
+        f = tx.frame
+        ct, st = math.cos(f.theta), math.sin(f.theta)
+        # texture column / row are affine in (e, n): col = (A . (e, n) + a0) / res, row = (b_max - B . (e, n)) / res
+        A = np.array([ct, st]) / f.res
+        Bv = np.array([-st, ct]) / f.res
+        ca = A @ (c[:2] - [f.e0, f.n0]) - f.a_min / f.res
+        cb = f.b_max / f.res - Bv @ (c[:2] - [f.e0, f.n0])
+        ga = (A[0] * R[0] + A[1] * R[1]).astype(np.float32)  # d(col)/dt per rig direction component
+        gb = (Bv[0] * R[0] + Bv[1] * R[1]).astype(np.float32)
+        dcol = self.d[0] * ga[0] + self.d[1] * ga[1] + self.d[2] * ga[2]
+        drow = self.d[0] * gb[0] + self.d[1] * gb[1] + self.d[2] * gb[2]
+        scale = np.array([0.5**k for k in range(N_LEVELS)], np.float32)[lev]
+        y0 = np.array([r[0] for r in tx.level_rows], np.float32)[lev]
+        lh = np.array([r[1] for r in tx.level_rows], np.float32)[lev]
+        lw = np.array([r[2] for r in tx.level_rows], np.float32)[lev]
+        col = (np.float32(ca) + t_full * dcol) * scale
+        row = (np.float32(cb) - t_full * drow) * scale
+        np.clip(col, 0, lw - 1, out=col)
+        np.clip(row, 0, lh - 1, out=row)
+        row += y0
+        return col, row

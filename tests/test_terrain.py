@@ -167,3 +167,41 @@ def test_terrain_same_seed_same_files_nvdb_heights_follow_the_ground(terrain_run
 
     signs = pd.read_csv(hilly.out_dir / "nvdb" / "signs.csv")
     assert signs["h"].max() - signs["h"].min() > 10.0
+
+
+def test_rendered_terrain_frame_draws_the_pole_at_its_3d_base(tmp_path):
+    """A rendered terrain frame shows each near sign's pole just above its clicks_truth pixel (the 3D base,
+    in a ditch or on a bank) and not a pole's width beside it: the frame differs from the same view without
+    objects there."""
+    import cv2
+
+    from geoloc.render import Renderer, build_textures
+
+    s = sim.simulate("terrain", tmp_path / "r", seed=1, frame_step=45)
+    sc = sim.get_scenario("terrain")
+    rig_t = sim.true_rig(load_rig(RIG), s.knobs)
+    cam = rig_t.camera(sim.DEFAULT_CAMERA)
+    tx = build_textures(sc.world, 1, terrain=sc.terrain)
+    renderer = Renderer(sc.world, cam, tx, sc.terrain)
+    ct = s.clicks_truth[s.clicks_truth["distance_m"].between(6.0, 15.0)]
+    above = s.truth.set_index("object_id")["height_above_road_m"]
+    checked, off_road = 0, 0
+    for frame, rows in ct.groupby("frame"):
+        t_s = (int(rows["t_us"].iloc[0]) - sim.T0_US) * 1e-6
+        pose = sim.true_pose(sc, rig_t, t_s)
+        bg, _ = renderer.terrain_view.background(tx, float(pose.e_m[0]), float(pose.n_m[0]), float(pose.z_m[0]),
+                                                 float(pose.local_heading_deg[0]), float(pose.pitch_deg[0]),
+                                                 float(pose.roll_deg[0]))
+        img = cv2.imread(str(s.out_dir / "cameras" / cam.name / f"{frame:06d}.jpg")).astype(int)
+        bg = bg.astype(int)
+        for _, r in rows.iterrows():
+            u, v = int(round(r["u"])), int(round(r["v"]))
+            width = 0.06 * 1000.0 / r["distance_m"]
+            on = [np.abs(img[v - k, u] - bg[v - k, u]).sum() for k in range(3, 10)]
+            off = [np.abs(img[v - k, u + int(3 * width) + 6] - bg[v - k, u + int(3 * width) + 6]).sum()
+                   for k in range(3, 10)]
+            assert np.median(on) > 40, (frame, r["object_id"], on)
+            assert np.median(off) < 25, (frame, r["object_id"], off)
+            checked += 1
+            off_road += abs(above[r["object_id"]]) > 0.3
+    assert checked >= 4 and off_road >= 2

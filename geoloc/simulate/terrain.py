@@ -140,9 +140,12 @@ class Terrain:
         edge = self._edge_m()
         z = self.profile.z_m(s_m) + self.crossfall(s_m) * np.clip(dd, -edge, edge)
         u = np.abs(dd) - edge
-        for zone in self.zones:
-            on_side = (dd > 0) if zone.side > 0 else (dd < 0)
-            z = z + np.where(on_side, zone.dz_m(s_m, u), 0.0)
+        z, s_b, dd_b, u_b = np.broadcast_arrays(z, s_m, dd, u)
+        z = z.copy()
+        for zone in self.zones:  # each only where it is (a ditch or bank ends 8 m beyond the shoulder)
+            on_side = (dd_b > 0) if zone.side > 0 else (dd_b < 0)
+            at = on_side & (s_b > zone.s0_m) & (s_b < zone.s1_m) & (u_b < 8.0)
+            z[at] += zone.dz_m(s_b[at], u_b[at])
         return z + 0.0
 
     def height_above_road_m(self, s_m, d_m):
@@ -162,29 +165,44 @@ class Terrain:
 
     @cached_property
     def _tree(self):
-        s = np.linspace(0.0, self.ref.length, max(2, int(math.ceil(self.ref.length / 0.5)) + 1))
-        e, n, _ = self.ref.at(s)
-        return cKDTree(np.stack([e, n], axis=1)), s
-
-    def road_coords(self, e_m, n_m):
-        """(s, d) of local ENU points: the nearest point of the ref path (refined by projection onto its
-        tangent), and the signed distance to the left of it."""
-        e_m, n_m = np.asarray(e_m, float), np.asarray(n_m, float)
-        tree, s_grid = self._tree
-        _, i = tree.query(np.stack([e_m.ravel(), n_m.ravel()], axis=1))
-        s = s_grid[i]
-        for _ in range(3):
-            pe, pn, hd = self.ref.at(s)
-            hr = np.radians(hd)
-            s = np.clip(s + (e_m.ravel() - pe) * np.sin(hr) + (n_m.ravel() - pn) * np.cos(hr), 0.0, self.ref.length)
-        pe, pn, hd = self.ref.at(s)
+        s = np.linspace(0.0, self.ref.length, max(2, int(math.ceil(self.ref.length / 0.1)) + 1))
+        e, n, hd = self.ref.at(s)
         hr = np.radians(hd)
-        d = -(e_m.ravel() - pe) * np.cos(hr) + (n_m.ravel() - pn) * np.sin(hr)
+        return cKDTree(np.stack([e, n], axis=1)), s, e, n, np.sin(hr), np.cos(hr)
+
+    @cached_property
+    def _coarse_tree(self):
+        _, _, pe, pn, _, _ = self._tree
+        return cKDTree(np.stack([pe[::50], pn[::50]], axis=1))
+
+    def road_coords(self, e_m, n_m, exact: bool = True):
+        """(s, d) of local ENU points: the nearest point of the ref path and the signed distance to the left of
+        it. The nearest of samples 0.1 m apart, projected onto its tangent (good to ~0.1 mm), then (`exact`)
+        twice onto the path's own tangent at that s."""
+        e_m, n_m = np.asarray(e_m, float), np.asarray(n_m, float)
+        tree, s_grid, pe, pn, sh, ch = self._tree
+        de, dn = e_m.ravel(), n_m.ravel()
+        pts = np.stack([de, dn], axis=1)
+        step = 50  # first the nearest of every 50th sample (5 m; quick for far points), then the fine samples
+        dist, i = self._coarse_tree.query(pts)
+        i = i * step
+        near = dist < 40.0
+        if near.any():
+            i[near] = tree.query(pts[near])[1]
+        s = np.clip(s_grid[i] + (de - pe[i]) * sh[i] + (dn - pn[i]) * ch[i], 0.0, self.ref.length)
+        d = -(de - pe[i]) * ch[i] + (dn - pn[i]) * sh[i]
+        for _ in range(2 if exact else 0):
+            qe, qn, hd = self.ref.at(s)
+            hr = np.radians(hd)
+            s = np.clip(s + (de - qe) * np.sin(hr) + (dn - qn) * np.cos(hr), 0.0, self.ref.length)
+            qe, qn, hd = self.ref.at(s)
+            hr = np.radians(hd)
+            d = -(de - qe) * np.cos(hr) + (dn - qn) * np.sin(hr)
         return s.reshape(e_m.shape), d.reshape(e_m.shape)
 
-    def z_at_en(self, e_m, n_m):
+    def z_at_en(self, e_m, n_m, exact: bool = True):
         """Ground height at local ENU points."""
-        return self.z_m(*self.road_coords(e_m, n_m))
+        return self.z_m(*self.road_coords(e_m, n_m, exact))
 
     def describe(self) -> dict:
         """recording.json's summary of the terrain."""

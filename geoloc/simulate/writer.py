@@ -39,7 +39,7 @@ def write_frames(cameras_dir: Path, sc: Scenario, rig_true, t_us: np.ndarray, se
     from geoloc.render import build_textures
 
     say(f"{sc.name}: building textures")
-    textures = build_textures(sc.world, seed)
+    textures = build_textures(sc.world, seed, terrain=sc.terrain)
     n_frames = {}
     for c in sc.cameras:
         say(f"{sc.name}: rendering {len(t_us)} frames of {c}")
@@ -52,13 +52,14 @@ def _render_camera(sc: Scenario, cam, textures, t_us: np.ndarray, folder: Path, 
     from geoloc.render import Renderer
 
     folder.mkdir(parents=True, exist_ok=True)
-    renderer = Renderer(sc.world, cam, textures)
+    renderer = Renderer(sc.world, cam, textures, sc.terrain)
     t_s = (t_us - T0_US) * 1e-6
     e, n, h, _ = sc.pose_enu(t_s)
+    z, pitch, roll = sc.attitude(t_s)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
 
     def one(i):
-        img = renderer.render(float(e[i]), float(n[i]), float(h[i]))
+        img = renderer.render(float(e[i]), float(n[i]), float(h[i]), float(z[i]), float(pitch[i]), float(roll[i]))
         ok, buf = cv2.imencode(".jpg", img, params)
         if not ok:
             raise RuntimeError(f"JPEG encoding failed for frame {i}")
