@@ -19,6 +19,7 @@ from geoloc import geodesy
 from geoloc import status as st
 from geoloc.locate import ellipse_outline_enu
 from geoloc.project import ground_rings_latlon, world_to_pixel
+from geoloc.triangulate import z_ground_m_at
 
 NEAR_M = 30.0
 RINGS_M = (5.0, 10.0, 15.0)
@@ -67,15 +68,19 @@ class _Batch:
         self.ws, self.camera, self.t_us = ws, camera, t_us
         self._lat: list[np.ndarray] = []
         self._lon: list[np.ndarray] = []
+        self._h: list[np.ndarray] = []
         self._n = 0
         self.uv = self.status = self.rng = None
 
-    def add(self, lat, lon) -> slice:
+    def add(self, lat, lon, height_m=None) -> slice:
+        """Points on the ground plane, or at `height_m` in the track's height system (NaN: on the ground plane)."""
         lat = np.atleast_1d(np.asarray(lat, float))
         lon = np.atleast_1d(np.asarray(lon, float))
         sl = slice(self._n, self._n + lat.size)
         self._lat.append(lat)
         self._lon.append(lon)
+        self._h.append(np.full(lat.size, np.nan) if height_m is None else
+                       np.broadcast_to(np.asarray(height_m, float), lat.shape).astype(float))
         self._n += lat.size
         return sl
 
@@ -88,9 +93,11 @@ class _Batch:
         if self._n == 0:
             self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
             return
-        lat, lon = np.concatenate(self._lat), np.concatenate(self._lon)
+        lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
+        z = z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, h, self.ws.latency_ms) if np.isfinite(h).any() \
+            else 0.0
         self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
-                                                        0.0, self.ws.latency_ms)
+                                                        z, self.ws.latency_ms)
 
     def points(self, sl: slice, near=NEAR_M):
         """(uv, ok): ok = in the image, finite, within `near` metres of the camera."""
@@ -128,10 +135,12 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if on.get("rings") and have_pose:
         ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
         rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
-    truth_sl = B.add(ws.truth["lat"], ws.truth["lon"]) if on.get("truth") and ws.truth is not None else None
+    truth_sl = B.add(ws.truth["lat"], ws.truth["lon"], ws.truth.get("h")) if on.get("truth") and ws.truth is not None \
+        else None
     nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
     others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
-    others_sl = B.add([f.lat for f in others], [f.lon for f in others]) if others else None
+    others_sl = B.add([f.lat for f in others], [f.lon for f in others], [f.height_m for f in others]) if others \
+        else None
     other_ell = []
     if others and on.get("ellipse") and sel is None and have_pose:
         e, n = geodesy.enu_from_latlon(pose.lat_deg[0], pose.lon_deg[0], np.array([f.lat for f in others]),
@@ -149,7 +158,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
         if other_obs:
             other_sl = B.add([o.lat for o in other_obs], [o.lon for o in other_obs])
         if f_sel is not None:
-            fused_sl = B.add(f_sel.lat, f_sel.lon)
+            fused_sl = B.add(f_sel.lat, f_sel.lon, f_sel.height_m)  # the 3D point where there is one
     if sel is not None and on.get("ellipse") and f_sel is not None:
         ell_sl = B.add_offsets(f_sel.lat, f_sel.lon, *ellipse_outline_enu(*f_sel.cov))
     B.run()

@@ -24,8 +24,10 @@ T0_US = 1_700_000_000_000_000
 
 def make_recording(out_dir, n_frames: int = 40, fps: float = 10.0, camera: str = "C3_tricam120",
                    speed_mps: float = 8.0, heading_deg: float = 30.0, jpeg_quality: int = 80,
-                   broken_frames: tuple[int, ...] = ()) -> Path:
-    """Write the recording; frames listed in `broken_frames` are written as garbage bytes (unreadable)."""
+                   broken_frames: tuple[int, ...] = (), base_z_m: dict[str, float] | None = None) -> Path:
+    """Write the recording; frames listed in `broken_frames` are written as garbage bytes (unreadable).
+    `base_z_m`: object id -> its base's height above the road plane (e.g. {"S2": -1.0}: S2 stands in a 1 m ditch);
+    its clicks_truth pixels are then the projection of that 3D base, and its truth `h` says so."""
     from geoloc import geodesy
     from geoloc.io import write_csv_atomic
     from geoloc.project import world_to_pixel
@@ -58,8 +60,9 @@ def make_recording(out_dir, n_frames: int = 40, fps: float = 10.0, camera: str =
     pts = np.array([a * fwd + r * right for _, _, a, r in objs])
     olat, olon = geodesy.latlon_from_enu(LAT0, LON0, pts[:, 0], pts[:, 1])
     oe, on = geodesy.utm33_from_latlon(olat, olon)
+    oz = np.array([(base_z_m or {}).get(o[0], 0.0) for o in objs])
     truth = pd.DataFrame({"object_id": [o[0] for o in objs], "kind": [o[1] for o in objs], "e_utm33": oe,
-                          "n_utm33": on, "h": 40.0})
+                          "n_utm33": on, "h": 40.0 + oz})
     write_csv_atomic(truth, out / "truth.csv", float_format="%.4f")
 
     cam = rig.camera(camera)
@@ -76,7 +79,7 @@ def make_recording(out_dir, n_frames: int = 40, fps: float = 10.0, camera: str =
     rows, clicks = [], []
     for i, t in enumerate(ft):
         img = base.copy()
-        uv, status, rng_m = world_to_pixel(rig, track, camera, int(t), olat, olon)
+        uv, status, rng_m = world_to_pixel(rig, track, camera, int(t), olat, olon, oz)
         for k, (oid, kind, *_rest) in enumerate(objs):
             if status[k] != 0 or rng_m[k] > 60:
                 continue

@@ -54,7 +54,8 @@ ALWAYS = ["object_id", "lat", "lon", "e_utm33", "n_utm33"]
 # decimals per column (lat/lon 1e-9 deg = 0.1 mm; metres to the millimetre)
 DECIMALS = {"lat": 9, "lon": 9, "e_utm33": 3, "n_utm33": 3, "sigma_m": 3, "error_m": 3, "nvdb_offset_m": 3,
             "distance_m": 3, "range_m": 3, "mean_range_m": 3, "sigma_major_m": 3, "sigma_minor_m": 3,
-            "ellipse_azimuth_deg": 2, "chi2": 3, "bearing_deg": 2, "offset_m": 3}
+            "ellipse_azimuth_deg": 2, "chi2": 3, "bearing_deg": 2, "offset_m": 3, "height_m": 3,
+            "height_above_road_m": 3, "parallax_deg": 2}
 
 
 # ----------------------------------------------------------------------------------------------- positions

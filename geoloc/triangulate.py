@@ -136,6 +136,16 @@ def rig_origin_height_m(rig, pose, has_height: bool) -> np.ndarray:
     return pose.height_m - lz
 
 
+def z_ground_m_at(rig, track, t_us, height_m, latency_ms: float = 0.0) -> np.ndarray:
+    """What `geoloc.project.world_to_pixel` takes as `z_ground_m` (height above the rig's ground plane, level frame)
+    for points at `height_m` in the track's height system, seen at time `t_us`; NaN heights give 0 (on the ground
+    plane, as the ground-plane estimate assumes)."""
+    h = np.atleast_1d(np.asarray(height_m, dtype=np.float64))
+    pose = track.pose_at(np.atleast_1d(np.asarray(t_us, dtype=np.int64)), latency_ms)
+    origin = rig_origin_height_m(rig, pose, track.has_height)
+    return np.where(np.isfinite(h), h - origin, 0.0)
+
+
 def road_planes(rig, track, lat_deg, lon_deg) -> RoadPlane:
     """The rig's ground plane at the track fix nearest to each point, in the tangent plane at that point."""
     lat_deg = np.atleast_1d(np.asarray(lat_deg, dtype=np.float64))

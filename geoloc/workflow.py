@@ -232,8 +232,11 @@ def load_truth(recording) -> pd.DataFrame | None:
     if t is None or len(t) == 0:
         return None
     lat, lon = geodesy.latlon_from_utm33(t["e_utm33"].to_numpy(float), t["n_utm33"].to_numpy(float))
-    return pd.DataFrame({"object_id": t["object_id"].astype(str).to_numpy(), "kind": t["kind"].astype(str),
-                         "lat": lat, "lon": lon})
+    out = pd.DataFrame({"object_id": t["object_id"].astype(str).to_numpy(), "kind": t["kind"].astype(str),
+                        "lat": lat, "lon": lon})
+    if "h" in t.columns and recording.track.has_height:  # the base's height, in the track's height system
+        out["h"] = pd.to_numeric(t["h"], errors="coerce").to_numpy(float)
+    return out
 
 
 @dataclass

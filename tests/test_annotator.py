@@ -12,6 +12,7 @@ import sys
 import time
 
 import numpy as np
+import pandas as pd
 import pytest
 import viser
 import viser.transforms as vtf
@@ -475,4 +476,41 @@ def test_estimates_follow_a_calibration_change(recording, tmp_path):
         log = app.ws.session.audit_log()
         assert (log["what"] == "estimates.recompute").sum() == 2  # first open, then after the change
     finally:
+        app.stop()
+
+
+def test_a_base_in_a_ditch_gets_its_3d_point_shown_in_the_panel_and_on_the_frame(tmp_path):
+    """Clicks from several positions on a base 1 m below the road: the fused estimate is the 3D point, the panel
+    says where the base stands, and the projected estimate sits on the base in another frame (the analyst's check);
+    the ground-plane estimate of the same clicks would lie metres off along the ray."""
+    rec = make_recording(tmp_path / "ditch", n_frames=30, base_z_m={"S2": -1.0})
+    app = start(tmp_path / "session", rec, port=0, say=lambda m: None, with_map=False)
+    client = WsClient(app.url)
+    try:
+        client.ready()
+        cs = wait_session(app)
+        cs.set_analyst("kari", remember=False)
+        c = pd.read_csv(rec / "clicks_truth.csv")
+        c = c[(c["object_id"] == "S2") & (c["distance_m"] > 8)].sort_values("frame")
+        picks = c.iloc[np.linspace(0, len(c) - 2, 5).astype(int)]
+        for r in picks.itertuples():
+            goto(cs, int(r.frame))
+            cs.view.handle_click(click_event(cs, float(r.u), float(r.v)))
+        f = app.ws.fused[cs.state.selected]
+        assert f.n_obs == 5 and f.method == "3d"
+        assert f.height_above_road_m == pytest.approx(-1.0, abs=0.05)
+        assert f.where_text().endswith("m below the road (3D)")
+        assert f.error_m < 0.05 and f.truth_id == "S2"
+        cs.panel.refresh_objects()
+        assert "below the road (3D)" in cs.panel.editing.content
+        last = c.iloc[-1]  # a frame not clicked: the estimate is drawn on the base
+        goto(cs, int(last["frame"]))
+        layers = {L.name: L for L in ov.compute(app.ws, cs.state)}
+        assert np.hypot(*(layers["fused_sel"].points[0] - (last["u"], last["v"]))) < 2.0
+        from geoloc.project import world_to_pixel  # the same point drawn on the road plane would miss the base
+
+        flat, _, _ = world_to_pixel(app.ws.rig, app.ws.track, "C3_tricam120", int(last["t_us"]), f.lat, f.lon)
+        assert np.hypot(*(flat[0] - (last["u"], last["v"]))) > 20.0
+    finally:
+        client.close()
         app.stop()

@@ -32,6 +32,10 @@
       ["sigma_m", "sigma", function (v) { return num(v, 2, " m"); }],
       ["error_m", "error vs truth", function (v) { return num(v, 2, " m"); }],
       ["nvdb_offset_m", "NVDB offset", function (v) { return num(v, 2, " m"); }],
+      ["height_above_road_m", "base", function (v, p) {
+        if (p.method !== "3d" || !isFinite(v) || v === null) { return null; }
+        return Math.abs(v) < 0.05 ? "at road level (3D)" : num(Math.abs(v), 2, " m") + (v < 0 ? " below" : " above") + " the road (3D)";
+      }],
       ["note", "note"]],
     truth: [["kind", "kind"]],
     nvdb: [["sign_code", "sign code"], ["type_id", "type"],
@@ -59,7 +63,7 @@
     var table = el("table");
     (FIELDS[layer] || []).forEach(function (f) {
       var v = p[f[0]];
-      var text = f[2] ? f[2](v) : (v === null || v === undefined || v === "" ? null : v);
+      var text = f[2] ? f[2](v, p) : (v === null || v === undefined || v === "" ? null : v);
       if (text === null || text === undefined) return;
       var tr = el("tr");
       tr.appendChild(el("th", null, f[1]));
