@@ -96,6 +96,8 @@ class ReviewPanel:
             self.f_code = gui.add_text("Code is", "", hint=f"e.g. 362 (also matches 362.50); {NO_CODE} = none")
             self.f_error = gui.add_dropdown("Error above", ERROR_STEPS, initial_value=ANY)
             self.f_offset = gui.add_dropdown("NVDB offset above", OFFSET_STEPS, initial_value=ANY)
+            self.f_disagree = gui.add_checkbox("Only ground/3D disagreement", False,
+                                               hint="objects whose base is probably off the road plane")
             self.filter_md = gui.add_markdown("")
             self.goto = gui.add_dropdown("Go to object", [NO_PICK], initial_value=NO_PICK)
         gui.add_markdown("Keys: " + " · ".join(f"**{k[3]}** {md(k[0].lower())}" for k in REVIEW_KEYS)
@@ -112,7 +114,7 @@ class ReviewPanel:
         self.decide.on_click(from_client(lambda: self.act({"Confirm (C)": "confirm", "Reject (X)": "reject",
                                                            "Send back (B)": "send_back"}[self.decide.value])))
         self.other.on_click(from_client(lambda: self._other(self.other.value)))
-        for h in (self.f_status, self.f_kind, self.f_code, self.f_error, self.f_offset):
+        for h in (self.f_status, self.f_kind, self.f_code, self.f_error, self.f_offset, self.f_disagree):
             h.on_update(from_client(self.filter_changed))
         self.goto.on_update(from_client(self._goto))
 
@@ -243,7 +245,8 @@ class ReviewPanel:
         try:
             self.filter = ObjectFilter(frozenset(STATUS_FILTERS[self.f_status.value]),
                                        frozenset(KIND_FILTERS[self.f_kind.value]), self.f_code.value.strip(),
-                                       _metres(self.f_error.value), _metres(self.f_offset.value))
+                                       _metres(self.f_error.value), _metres(self.f_offset.value),
+                                       bool(self.f_disagree.value))
         except InputError as exc:
             self.cs.panel.set_message(exc.problem, "refused")
             return

@@ -176,13 +176,16 @@ class ObjectFilter:
 
     `sign_code`: "362" matches "362" and "362.50" (codes agree up to the main number, as in NVDB matching);
     `NO_CODE` matches objects without a code. `min_error_m`: only objects whose error against CPOS truth is
-    known and above it. `min_nvdb_offset_m`: only objects matched to an NVDB sign that is further than it."""
+    known and above it. `min_nvdb_offset_m`: only objects matched to an NVDB sign that is further than it.
+    `disagreeing`: only objects whose ground-plane and 3D estimates disagree by more than 3 sigma (the base is
+    probably off the road plane: check it)."""
 
     statuses: frozenset[str] = field(default_factory=frozenset)
     kinds: frozenset[str] = field(default_factory=frozenset)
     sign_code: str = ""
     min_error_m: float | None = None
     min_nvdb_offset_m: float | None = None
+    disagreeing: bool = False
 
     def __post_init__(self):
         bad = set(self.statuses) - set(STATUSES)
@@ -196,7 +199,7 @@ class ObjectFilter:
     @property
     def active(self) -> bool:
         return bool(self.statuses or self.kinds or self.sign_code.strip() or self.min_error_m is not None
-                    or self.min_nvdb_offset_m is not None)
+                    or self.min_nvdb_offset_m is not None or self.disagreeing)
 
     def matches(self, row: dict) -> bool:
         """`row`: `review` (or `review_status`), `kind`, `code` (or `sign_code`), `error_m`, `nvdb_offset_m`."""
@@ -221,6 +224,8 @@ class ObjectFilter:
             o = _finite(row.get("nvdb_offset_m"))
             if o is None or o <= self.min_nvdb_offset_m:
                 return False
+        if self.disagreeing and not row.get("disagrees", False):
+            return False
         return True
 
     def apply(self, rows: Iterable[dict]) -> list[dict]:
@@ -239,6 +244,8 @@ class ObjectFilter:
             parts.append(f"error > {self.min_error_m:.2f} m")
         if self.min_nvdb_offset_m is not None:
             parts.append(f"NVDB offset > {self.min_nvdb_offset_m:.2f} m")
+        if self.disagreeing:
+            parts.append("ground/3D disagreement")
         return " · ".join(parts) if parts else "all objects"
 
 

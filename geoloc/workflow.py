@@ -116,6 +116,7 @@ class Fused:
     height_m: float = float("nan")  # the base's height in the track's height system (3d only)
     height_above_road_m: float = float("nan")  # below the road < 0 (3d only)
     parallax_deg: float = float("nan")
+    disagrees: bool = False  # ground-plane and 3D estimates more than 3 sigma apart (geoloc.triangulate)
 
     def where_text(self) -> str:
         """"base 0.80 m below the road (3D)" for a 3D estimate, "" for a ground-plane one."""
@@ -453,12 +454,12 @@ class SessionWorkflow:
             errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
                                        TRUTH_MATCH_M)
             for c, default in (("method", "ground"), ("height_m", np.nan), ("height_above_road_m", np.nan),
-                               ("parallax_deg", np.nan)):
+                               ("parallax_deg", np.nan), ("ground_3d_flag", False)):
                 if c not in df.columns:
                     df = df.assign(**{c: default})
             col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
                                                   "cov_nn", "status", "e_utm33", "n_utm33", "method", "height_m",
-                                                  "height_above_road_m", "parallax_deg")}
+                                                  "height_above_road_m", "parallax_deg", "ground_3d_flag")}
             for k in range(len(df)):
                 oid = int(col["object_id"][k])
                 self.fused[oid] = Fused(
@@ -466,7 +467,8 @@ class SessionWorkflow:
                     (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
                     str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
                     float(col["n_utm33"][k]), str(col["method"][k]), float(col["height_m"][k]),
-                    float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]))
+                    float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]),
+                    bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1))
 
     # -- failed writes -----------------------------------------------------------------------------------------
     @contextmanager
@@ -683,7 +685,7 @@ class SessionWorkflow:
             out.append({"id": o.id, "kind": o.kind, "code": o.sign_code, "note": o.note,
                         "n_obs": f.n_obs if f else 0, "sigma_m": f.sigma_m if f else float("nan"),
                         "error_m": f.error_m if f else float("nan"), "truth_id": f.truth_id if f else "",
-                        "by": o.created_by, "review": o.review_status})
+                        "by": o.created_by, "review": o.review_status, "disagrees": bool(f and f.disagrees)})
         return out
 
     def fused_frame(self) -> pd.DataFrame:

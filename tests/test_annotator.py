@@ -27,6 +27,7 @@ from annotator.frame_view import FrameGeometry, pixel_from_ray
 from annotator.panel import NEW_OBJECT
 from annotator.testing import WsClient, make_recording
 from annotator.text import code_from_option, md, option_for_code
+from geoloc.review import ObjectFilter
 
 BROKEN = 7  # a frame whose JPEG is garbage
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
@@ -500,6 +501,7 @@ def test_a_base_in_a_ditch_gets_its_3d_point_shown_in_the_panel_and_on_the_frame
         assert f.n_obs == 5 and f.method == "3d"
         assert f.height_above_road_m == pytest.approx(-1.0, abs=0.05)
         assert f.where_text().endswith("m below the road (3D)")
+        assert f.disagrees and ObjectFilter(disagreeing=True).apply(app.ws.object_rows())[0]["id"] == f.object_id
         assert f.error_m < 0.05 and f.truth_id == "S2"
         cs.panel.refresh_objects()
         assert "below the road (3D)" in cs.panel.editing.content

@@ -140,3 +140,11 @@ def test_comment_thread_by_time_then_id():
     c = [{"id": 3, "at": "2024-05-02T10:00:01"}, {"id": 1, "at": "2024-05-02T10:00:02"},
          {"id": 2, "at": "2024-05-02T10:00:01"}]
     assert [x["id"] for x in comment_thread(c)] == [2, 3, 1]
+
+
+def test_the_disagreement_filter_keeps_only_flagged_objects():
+    f = ObjectFilter(disagreeing=True)
+    assert f.active and "ground/3D disagreement" in f.describe()
+    rows = [{"id": 1, "disagrees": True}, {"id": 2, "disagrees": False}, {"id": 3}]
+    assert [r["id"] for r in f.apply(rows)] == [1]
+    assert [r["id"] for r in ObjectFilter().apply(rows)] == [1, 2, 3]
