@@ -366,8 +366,9 @@ class SessionWorkflow:
         self._seen: np.ndarray | None = None
         self._seen_lock = threading.Lock()
         self._matches: tuple[tuple, pd.DataFrame] | None = None
+        self._refiner = _Refiner(self._refine_3d)
         self.ensure_estimates("system")
-        self.refresh_fused()
+        self.refresh_fused(wait_3d=True)
 
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
@@ -438,37 +439,65 @@ class SessionWorkflow:
         return msg
 
     # -- fused estimates ----------------------------------------------------------------------------------------
-    def refresh_fused(self, object_ids=None) -> None:
+    def refresh_fused(self, object_ids=None, wait_3d: bool = False) -> None:
+        """Re-fuse `object_ids` (None: every object). The ground-plane fusion is done at once (a click's answer
+        never waits for more); the 3D point of those objects (`fusion`) follows from a background worker, which
+        replaces their entries and tells the listeners. `wait_3d`: do the 3D step here instead (start-up, CLI)."""
+        ids = None if object_ids is None else [int(i) for i in object_ids]
         with self.lock:
-            ids = None if object_ids is None else [int(i) for i in object_ids]
-            df = fuse_objects(self.session, ids, **self.fusion)
-            if ids is None:
-                self.fused = {}
-            else:
-                for i in ids:
-                    self.fused.pop(i, None)
-            df = df[df["n_obs"] > 0]
-            if len(df) == 0:
+            self._put_fused(fuse_objects(self.session, ids), ids)
+        if self.fusion["method"] == "ground":
+            return
+        if wait_3d:
+            self._refine_3d(ids)
+        else:
+            self._refiner.queue(ids)
+
+    def _refine_3d(self, ids) -> None:
+        """The 3D step of `refresh_fused` for `ids` (None: all): computed from the store as it is now."""
+        with self.lock:
+            obs_version = self.session.version
+        df = fuse_objects(self.session, ids, **self.fusion)
+        with self.lock:
+            if self.session.version != obs_version:  # the store moved on meanwhile: fit these again from it
+                self._refiner.queue(ids)
                 return
-            kinds = [self.session.objects[int(i)].kind for i in df["object_id"]]
-            errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
-                                       TRUTH_MATCH_M)
-            for c, default in (("method", "ground"), ("height_m", np.nan), ("height_above_road_m", np.nan),
-                               ("parallax_deg", np.nan), ("ground_3d_flag", False)):
-                if c not in df.columns:
-                    df = df.assign(**{c: default})
-            col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
-                                                  "cov_nn", "status", "e_utm33", "n_utm33", "method", "height_m",
-                                                  "height_above_road_m", "parallax_deg", "ground_3d_flag")}
-            for k in range(len(df)):
-                oid = int(col["object_id"][k])
-                self.fused[oid] = Fused(
-                    oid, float(col["lat"][k]), float(col["lon"][k]), float(col["sigma_m"][k]), int(col["n_obs"][k]),
-                    (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
-                    str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
-                    float(col["n_utm33"][k]), str(col["method"][k]), float(col["height_m"][k]),
-                    float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]),
-                    bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1))
+            self._put_fused(df, ids)
+        self._notify(None, "3D estimates updated")
+
+    def _put_fused(self, df: pd.DataFrame, ids) -> None:
+        """Replace the fused entries of `ids` (None: all) with the rows of `df` (a `fuse_objects` table)."""
+        if ids is None:
+            self.fused = {}
+        else:
+            for i in ids:
+                self.fused.pop(i, None)
+        df = df[df["n_obs"] > 0]
+        if len(df) == 0:
+            return
+        kinds = [self.session.objects[int(i)].kind for i in df["object_id"]]
+        errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
+                                   TRUTH_MATCH_M)
+        for c, default in (("method", "ground"), ("height_m", np.nan), ("height_above_road_m", np.nan),
+                           ("parallax_deg", np.nan), ("ground_3d_flag", False)):
+            if c not in df.columns:
+                df = df.assign(**{c: default})
+        col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
+                                              "cov_nn", "status", "e_utm33", "n_utm33", "method", "height_m",
+                                              "height_above_road_m", "parallax_deg", "ground_3d_flag")}
+        for k in range(len(df)):
+            oid = int(col["object_id"][k])
+            self.fused[oid] = Fused(
+                oid, float(col["lat"][k]), float(col["lon"][k]), float(col["sigma_m"][k]), int(col["n_obs"][k]),
+                (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
+                str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
+                float(col["n_utm33"][k]), str(col["method"][k]), float(col["height_m"][k]),
+                float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]),
+                bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1))
+
+    def wait_3d(self, timeout_s: float = 30.0) -> bool:
+        """Block until every queued 3D step is done (tests, scripts); False on time-out."""
+        return self._refiner.wait_idle(timeout_s)
 
     # -- failed writes -----------------------------------------------------------------------------------------
     @contextmanager
@@ -829,7 +858,8 @@ class SessionWorkflow:
         return summary
 
     def close(self) -> None:
-        """Close the session store and the recording's frame sources."""
+        """Stop the 3D worker; close the session store and the recording's frame sources."""
+        self._refiner.stop()
         self.session.close()
         close = getattr(self.recording, "close", None)
         if close is not None:
@@ -839,6 +869,61 @@ class SessionWorkflow:
         if analyst and not self.session.readonly:
             with self.lock:
                 self.session.log_event(analyst, what, detail)
+
+
+class _Refiner:
+    """One background thread that runs `fn(object_ids)` for the objects queued since its last run (coalesced: a
+    burst of clicks on one object costs one 3D fit). Started on first use; `stop` ends it."""
+
+    def __init__(self, fn: Callable):
+        self._fn = fn
+        self._cond = threading.Condition()
+        self._pending: set[int] = set()
+        self._busy = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def queue(self, ids) -> None:
+        with self._cond:
+            if self._stopped:
+                return
+            if ids is None:
+                self._pending.add(-1)  # -1: everything
+            else:
+                self._pending.update(int(i) for i in ids)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="geoloc-3d-fusion", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._stopped:
+                    self._cond.wait()
+                if self._stopped:
+                    return
+                ids = None if -1 in self._pending else sorted(self._pending)
+                self._pending.clear()
+                self._busy = True
+            try:
+                self._fn(ids)
+            except Exception as exc:  # a failed 3D step leaves the ground-plane estimates in place
+                print(f"geoloc: 3D fusion failed: {exc}")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout=timeout_s)
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._pending.clear()
+            self._cond.notify_all()
 
 
 def report_line(summary: dict, out_dir) -> str:

@@ -497,6 +497,7 @@ def test_a_base_in_a_ditch_gets_its_3d_point_shown_in_the_panel_and_on_the_frame
         for r in picks.itertuples():
             goto(cs, int(r.frame))
             cs.view.handle_click(click_event(cs, float(r.u), float(r.v)))
+        assert app.ws.wait_3d()  # the clicks answered at once on the ground plane; the 3D point follows
         f = app.ws.fused[cs.state.selected]
         assert f.n_obs == 5 and f.method == "3d"
         assert f.height_above_road_m == pytest.approx(-1.0, abs=0.05)
