@@ -63,6 +63,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.nvdb
 	$(BIN)/python -m benchmarks.annotator
 	$(BIN)/python -m benchmarks.map
+	$(BIN)/python -m benchmarks.terrain
 
 clean:
 	rm -rf $(VENV) .venv-oldest .pytest_cache
