@@ -66,7 +66,7 @@ _STEP_RAD = 1e-4
 _STEP_MS = 1.0
 _MAX_ITER = 50
 DEFAULT_NOISE = Noise()
-_TOL_M = 1e-7
+_TOL_M = 1e-5  # 10 um: a smaller step is below the noise of the forward-difference Jacobian (fits "failed" at 1e-7)
 
 
 @dataclass(frozen=True)
