@@ -85,7 +85,8 @@ def _load_rig_track_clicks(args):
 
 
 def _fused_table(rig, track, est, args, noise):
-    """`locate --fuse`: one row per object (ground-plane or 3D, `--method`) and the columns to write."""
+    """`locate --fuse`: one row per object (ground-plane or 3D, `--method`), the columns to write, and what the
+    summary line says of the method."""
     from geoloc.locate import FUSED_COLUMNS
     from geoloc.triangulate import EXTENDED_3D_COLUMNS, FUSED_3D_COLUMNS, fuse_3d
 
@@ -93,15 +94,15 @@ def _fused_table(rig, track, est, args, noise):
                     road_sigma_m=args.road_sigma_m)
     counts = table["method"].value_counts()
     fallback = table["note"].str.contains("ground plane", regex=False) & (table["method"] == "ground")
-    print(f"method {args.method}: {int(counts.get('3d', 0))} object(s) 3d, {int(counts.get('ground', 0))} ground"
-          + (f" ({int(fallback.sum())} for too little parallax or one observation, see column note)"
-             if args.method != "ground" and args.mode != "paper" and fallback.any() else "")
-          + ("" if track.has_height else "; the track has no height_m, so heights are relative to the rig's "
-             "ground plane"), file=sys.stderr)
+    said = (f"method {args.method}: {int(counts.get('3d', 0))} 3d, {int(counts.get('ground', 0))} ground"
+            + (f" ({int(fallback.sum())} on the ground plane for a reason in column note)"
+               if args.method != "ground" and args.mode != "paper" and fallback.any() else "")
+            + ("" if track.has_height else "; the track has no height_m, so heights are relative to the rig's "
+               "ground plane"))
     cols = FUSED_COLUMNS + FUSED_3D_COLUMNS + (
         ["n_outliers", "chi2", "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en", "cov_nn",
          "mean_range_m"] + EXTENDED_3D_COLUMNS if args.extended else [])
-    return table, cols
+    return table, cols, said
 
 
 def cmd_locate(args) -> int:
@@ -116,8 +117,9 @@ def cmd_locate(args) -> int:
                  source=str(args.clicks))
     for note in getattr(track, "notes", []):
         print(f"note: {note}", file=sys.stderr)
+    said = ""
     if args.fuse:
-        table, cols = _fused_table(rig, track, est, args, noise)
+        table, cols, said = _fused_table(rig, track, est, args, noise)
     else:
         table = est
         cols = ESTIMATE_COLUMNS + ([c for c in est.columns if c not in ESTIMATE_COLUMNS] if args.extended else [])
@@ -127,8 +129,8 @@ def cmd_locate(args) -> int:
     if not args.quiet:
         _print_table(table[[c for c in cols if c not in ("cov_ee", "cov_en", "cov_nn")]])
     n_ok = int((table["status"] == "ok").sum())
-    print(f"{n_ok} of {len(table)} {'objects' if args.fuse else 'clicks'} located ({args.mode} mode)"
-          + (f"; wrote {args.out}" if args.out else ""), file=sys.stderr)
+    print(f"{n_ok} of {len(table)} {'objects' if args.fuse else 'clicks'} located ({args.mode} mode"
+          + (f"; {said}" if said else "") + ")" + (f"; wrote {args.out}" if args.out else ""), file=sys.stderr)
     return 0
 
 

@@ -88,7 +88,7 @@ def test_locate_fuse_method_3d_finds_a_base_below_the_road(tmp_path, capsys):
     code, _, err = run(["locate", "--rig", RIG_8CAM, "--track", tp, "--clicks", cp, "--fuse", "--method", "3d",
                         "--pixel-sigma-px", "0.01", "--latency-sigma-ms", "0", "--extended", "--out", out], capsys)
     assert code == 0, err
-    assert "1 object(s) 3d" in err and "no height_m" in err
+    assert "method 3d: 1 3d" in err and "no height_m" in err and len(err.strip().splitlines()) == 1
     row = pd.read_csv(out).iloc[0]
     assert row["method"] == "3d" and row["height_above_road_m"] == pytest.approx(-0.8, abs=0.02)
     assert bool(row["ground_3d_flag"])
