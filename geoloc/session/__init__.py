@@ -12,7 +12,9 @@ Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` 
   review_status (draft | needs_review | confirmed | rejected), review_reason, reviewed_by, reviewed_at.
 - `observations`: id, object_id, camera, frame, t_us, u, v (the stored pixel, DriveWorks convention), analyst,
   created, deleted, and the estimate derived from the pixel (status, lat, lon, distance_m, range_m, cov_ee,
-  cov_en, cov_nn). A trigger refuses any change of a stored pixel; estimates are recomputed from the pixels
+  cov_en, cov_nn), `source` (clicked | tracked: a proposal of `geoloc.assist` the analyst accepted, schema 4) and
+  its `score` (NULL for a click). Triggers refuse any change of a stored pixel, source or score; estimates are
+  recomputed from the pixels
   (`Session.recompute`) when the calibration, the track or the settings change.
 - `audit`: append-only (triggers refuse UPDATE and DELETE): who, when, what, entity, old and new values as JSON.
   Rows of one user action share an `action_id`; undo and redo are new rows (`undo_of` / `redo_of` name the

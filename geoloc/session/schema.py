@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 OBJECT_FIELDS = ("kind", "sign_code", "note")  # what analysts edit
 ESTIMATE_FIELDS = ("status", "lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn")
 
@@ -88,7 +88,16 @@ MIGRATIONS: dict[int, list[str]] = {
         """CREATE TRIGGER comments_append_only_delete BEFORE DELETE ON comments
             BEGIN SELECT RAISE(ABORT, 'comments are never deleted'); END""",
     ],
+    4: [  # proposals (issue 12): an observation is clicked by the analyst or tracked from a click and accepted
+        """ALTER TABLE observations ADD COLUMN source TEXT NOT NULL DEFAULT 'clicked'
+            CHECK (source IN ('clicked', 'tracked'))""",
+        """ALTER TABLE observations ADD COLUMN score REAL""",
+        """CREATE TRIGGER observations_source_fixed BEFORE UPDATE OF source, score ON observations
+            WHEN NEW.source IS NOT OLD.source OR NEW.score IS NOT OLD.score
+            BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
+    ],
 }
+OBSERVATION_SOURCES = ("clicked", "tracked")
 
 
 def now_iso() -> str:
@@ -137,6 +146,8 @@ class ObservationRow:
     cov_ee: float = float("nan")
     cov_en: float = float("nan")
     cov_nn: float = float("nan")
+    source: str = "clicked"  # "tracked": a proposal (geoloc.assist) the analyst accepted
+    score: float = float("nan")  # the proposal's image score (NaN for a click)
 
     @property
     def sigma_m(self) -> float:

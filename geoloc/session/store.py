@@ -28,6 +28,7 @@ from geoloc.session.schema import (
     OBJECT_COLUMNS,
     OBJECT_FIELDS,
     OBSERVATION_COLUMNS,
+    OBSERVATION_SOURCES,
     SCHEMA_VERSION,
     CommentRow,
     ObjectRow,
@@ -393,6 +394,41 @@ class Session:
         return list(self.comments.get(int(object_id), []))
 
     # -- observations ---------------------------------------------------------------------------------------
+    @staticmethod
+    def _clean_estimate(estimate: dict) -> dict:
+        est = {k: estimate.get(k) for k in ESTIMATE_FIELDS}
+        est = {k: (None if isinstance(x, float) and not np.isfinite(x) else x) for k, x in est.items()}
+        for k in ESTIMATE_FIELDS[1:]:
+            if est[k] is not None:
+                est[k] = float(est[k])
+        return est
+
+    def _insert_observation(self, ch: Change, at: str, analyst: str, oid: int, camera: str, frame: int, t_us: int,
+                            u: float, v: float, est: dict, source: str = "clicked", score=None) -> int:
+        """One observation row (and its audit row); the mirror follows (a rollback reloads it from the file)."""
+        score = None if score is None or not np.isfinite(float(score)) else float(score)
+        cur = self._db.execute(
+            "INSERT INTO observations (object_id, camera, frame, t_us, u, v, analyst, created, status, lat, "
+            "lon, distance_m, range_m, cov_ee, cov_en, cov_nn, source, score) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, "
+            "?, ?, ?, ?, ?, ?, ?, ?)",
+            (int(oid), str(camera), int(frame), int(t_us), float(u), float(v), analyst, at,
+             *[est[k] for k in ESTIMATE_FIELDS], source, score))
+        obs_id = int(cur.lastrowid)
+        nan = float("nan")
+        row = ObservationRow(obs_id, int(oid), str(camera), int(frame), int(t_us), float(u), float(v),
+                             analyst, at, 0, *[nan if est[k] is None else est[k] for k in ESTIMATE_FIELDS],
+                             source=source, score=nan if score is None else score)
+        audit = {**row.record(), **{k: est[k] for k in ("status", "lat", "lon")}}
+        if source != "clicked":
+            audit.update(source=source, score=score)
+        self._audit(ch, at, analyst, "observation.create", "observation", obs_id, None, audit)
+        self.observations[obs_id] = row
+        self._by_object.setdefault(int(oid), []).append(obs_id)
+        ch.objects.add(int(oid))
+        ch.observation_id = obs_id
+        ch.object_id = int(oid)
+        return obs_id
+
     def add_observation(self, analyst: str, object_id: int | None, camera: str, frame: int, t_us: int,
                         u: float, v: float, estimate: dict, new_object: dict | None = None) -> Change:
         """Store one click (and, when `object_id` is None, the new object it starts, from `new_object`'s kind /
@@ -400,11 +436,7 @@ class Session:
         analyst = self._analyst(analyst)
         if not (np.isfinite(u) and np.isfinite(v)):
             raise InputError("the pixel is not finite", where="u, v")
-        est = {k: estimate.get(k) for k in ESTIMATE_FIELDS}
-        est = {k: (None if isinstance(x, float) and not np.isfinite(x) else x) for k, x in est.items()}
-        for k in ESTIMATE_FIELDS[1:]:
-            if est[k] is not None:
-                est[k] = float(est[k])
+        est = self._clean_estimate(estimate)
 
         def fn(ch, at):
             oid = object_id
@@ -414,23 +446,34 @@ class Session:
                                           no.get("note", ""))
             else:
                 self._live_object(oid)
-            cur = self._db.execute(
-                "INSERT INTO observations (object_id, camera, frame, t_us, u, v, analyst, created, status, lat, "
-                "lon, distance_m, range_m, cov_ee, cov_en, cov_nn) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, "
-                "?, ?, ?)",
-                (int(oid), str(camera), int(frame), int(t_us), float(u), float(v), analyst, at,
-                 *[est[k] for k in ESTIMATE_FIELDS]))
-            obs_id = int(cur.lastrowid)
-            nan = float("nan")
-            row = ObservationRow(obs_id, int(oid), str(camera), int(frame), int(t_us), float(u), float(v),
-                                 analyst, at, 0, *[nan if x is None else x for x in est.values()])
-            self._audit(ch, at, analyst, "observation.create", "observation", obs_id, None,
-                        {**row.record(), **{k: est[k] for k in ("status", "lat", "lon")}})
-            self.observations[obs_id] = row
-            self._by_object.setdefault(int(oid), []).append(obs_id)
-            ch.objects.add(int(oid))
-            ch.observation_id = obs_id
-            ch.object_id = int(oid)
+            self._insert_observation(ch, at, analyst, oid, camera, frame, t_us, u, v, est)
+
+        return self._run(fn)
+
+    def add_observations(self, analyst: str, object_id: int, rows: Iterable[dict]) -> Change:
+        """Store several observations of live object `object_id` as ONE action (one undo takes them all back).
+        Each row: camera, frame, t_us, u, v, `estimate` (ESTIMATE_FIELDS), `source` ("clicked" or "tracked",
+        default "tracked") and `score` (NaN / None for none)."""
+        analyst = self._analyst(analyst)
+        rows = list(rows)
+        if not rows:
+            raise InputError("nothing to store", where="rows")
+        clean = []
+        for r in rows:
+            u, v = float(r["u"]), float(r["v"])
+            if not (np.isfinite(u) and np.isfinite(v)):
+                raise InputError("the pixel is not finite", where="u, v")
+            source = r.get("source", "tracked")
+            if source not in OBSERVATION_SOURCES:
+                raise InputError(f"source must be one of {', '.join(OBSERVATION_SOURCES)}", where="source")
+            clean.append((str(r["camera"]), int(r["frame"]), int(r["t_us"]), u, v,
+                          self._clean_estimate(r["estimate"]), source, r.get("score")))
+
+        def fn(ch, at):
+            self._live_object(object_id)
+            ids = [self._insert_observation(ch, at, analyst, object_id, *c) for c in clean]
+            ch.observation_id = ids[-1]
+            ch.message = f"{len(ids)} observation(s) of #{int(object_id)}"
 
         return self._run(fn)
 
@@ -563,7 +606,8 @@ class Session:
             "observation_id": [o.id for o in obs], "object_id": [o.object_id for o in obs],
             "camera": [o.camera for o in obs], "frame": [o.frame for o in obs], "t_us": [o.t_us for o in obs],
             "u": [o.u for o in obs], "v": [o.v for o in obs], "analyst": [o.analyst for o in obs],
-            "status": [o.status or "" for o in obs],
+            "status": [o.status or "" for o in obs], "source": [o.source for o in obs],
+            "score": np.array([o.score for o in obs], dtype=float),
         }
         for k in ESTIMATE_FIELDS[1:]:
             cols[k] = np.array([getattr(o, k) for o in obs], dtype=float)
