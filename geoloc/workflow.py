@@ -19,7 +19,10 @@ lives here, in data-path order:
    call returns; a confirmed object whose observations or fields change goes back to "needs review";
 4. NVDB: the recording's cache loaded once and joined once (`geoloc.matching.sign_points`), matched with the
    estimates (`nvdb_matches`), the seen-mask of the drive (`seen_mask`);
-5. outputs: `estimates_frame` (the fused table every export starts from) and `write_report` (the one NVDB report
+5. proposals (issue 12): after a click, one background worker (`propose`) finds the object's base in the other
+   frames (`geoloc.assist.propose`); `proposals_of` keeps them per object, `accept_proposals` stores them as
+   `tracked` observations in one action (one undo), `reject_proposal` drops one, `auto_accept` accepts as they come;
+6. outputs: `estimates_frame` (the fused table every export starts from) and `write_report` (the one NVDB report
    pipeline, `nvdb_report`).
 
 Thread-safe: every change holds `lock`; listeners (`listeners`, called as fn(change, text)) hear of every change.
@@ -367,6 +370,12 @@ class SessionWorkflow:
         self._seen_lock = threading.Lock()
         self._matches: tuple[tuple, pd.DataFrame] | None = None
         self._refiner = _Refiner(self._refine_3d)
+        # proposals (issue 12, `geoloc.assist`): object id -> the "proposed" rows of its last run, and the
+        # (camera, frame) pairs rejected per object; computed by one background worker
+        self._proposals: dict[int, pd.DataFrame] = {}
+        self._rejected: dict[int, set[tuple[str, int]]] = {}
+        self._proposer = _Proposer(self._propose_now)
+        self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
         self.refresh_fused(wait_3d=True)
 
@@ -617,6 +626,7 @@ class SessionWorkflow:
                f"({u:.1f}, {v:.1f}) px: {label}{fused_txt}.")
         seconds = time.perf_counter() - t0
         self._notify(change, f"{analyst} clicked #{change.object_id}")
+        self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
         return ClickResult(True, msg, change, label, u, v, seconds)
 
     @staticmethod
@@ -657,6 +667,122 @@ class SessionWorkflow:
             ch = self.session.redo(analyst) if redo else self.session.undo(analyst)
         self._after(ch, f"{analyst} {'redid' if redo else 'undid'} a change")
         return ch
+
+    # -- proposals (issue 12) ------------------------------------------------------------------------------------
+    def propose(self, object_id: int, analyst: str = "") -> None:
+        """Find `object_id`'s base in the other frames (`geoloc.assist.propose`) in the background: one worker; a
+        newer request for the same object cancels the run in flight. When done, the proposals are kept (see
+        `proposals_of`), the listeners hear of it, and with `auto_accept` they are accepted for `analyst`."""
+        self._proposer.queue(int(object_id), analyst)
+
+    def _propose_now(self, object_id: int, analyst: str, cancel: Callable[[], bool]) -> None:
+        """The worker's run for one object: from its clicks (not its tracked observations) and its fused estimate."""
+        from geoloc.assist import PROPOSED, Estimate, propose
+
+        with self.lock:
+            o = self.session.objects.get(object_id)
+            if o is None or o.deleted:
+                return
+            clicks = [b for b in self.session.observations_of(object_id)
+                      if b.source == "clicked" and b.status == "ok" and b.camera in self.cameras]
+            f = self.fused.get(object_id)
+        if not clicks:
+            return
+        obs = pd.DataFrame({"camera": [b.camera for b in clicks], "frame": [b.frame for b in clicks],
+                            "t_us": [b.t_us for b in clicks], "u": [b.u for b in clicks], "v": [b.v for b in clicks]})
+        est = None
+        if f is not None and np.isfinite(f.lat) and np.isfinite(f.lon):
+            dz = f.height_above_road_m if f.method == "3d" and np.isfinite(f.height_above_road_m) else 0.0
+            est = Estimate(f.lat, f.lon, *f.cov, z_ground_m=float(dz))
+        df = propose(self.recording, obs, est, latency_ms=self.latency_ms, mode=self.mode, cancel=cancel,
+                     object_id=object_id)
+        if cancel():
+            return  # a newer request for this object is queued: its run replaces this one
+        df = df[df["status"] == PROPOSED][["camera", "frame", "t_us", "u", "v", "score"]].reset_index(drop=True)
+        with self.lock:
+            self._proposals[object_id] = df
+        n = len(self.proposals_of(object_id))
+        self._notify(None, f"{n} proposals for #{object_id}")
+        if self.auto_accept and n and analyst:
+            try:
+                self.accept_proposals(analyst, object_id)
+            except (InputError, StoreError) as exc:
+                print(f"geoloc: accepting the proposals of #{object_id} failed: {exc}")
+
+    def proposals_of(self, object_id: int | None) -> pd.DataFrame:
+        """The kept proposals of `object_id`: `camera, frame, t_us, u, v, score`, without the frames that already
+        have a live observation of it and those rejected (empty when there are none)."""
+        cols = ["camera", "frame", "t_us", "u", "v", "score"]
+        with self.lock:
+            df = self._proposals.get(int(object_id)) if object_id is not None else None
+            if df is None or not len(df):
+                return pd.DataFrame(columns=cols)
+            taken = {(b.camera, b.frame) for b in self.session.observations_of(int(object_id))}
+            taken |= self._rejected.get(int(object_id), set())
+        keep = [(c, int(fr)) not in taken for c, fr in zip(df["camera"], df["frame"], strict=True)]
+        return df[keep].reset_index(drop=True)
+
+    def wait_proposals(self, timeout_s: float = 60.0) -> bool:
+        """Block until no proposal run is queued or running (tests, scripts); False on time-out."""
+        return self._proposer.wait_idle(timeout_s)
+
+    def accept_proposals(self, analyst: str, object_id: int, frames=None) -> Change:
+        """Store the kept proposals of `object_id` (`frames`: None for all, else (camera, frame) pairs) as
+        observations with `source = "tracked"` and their score, each located like a click, in ONE action (one undo
+        takes them back); a proposal whose pixel does not locate is left out. Raises InputError when none is left."""
+        self._need_analyst(analyst)
+        df = self.proposals_of(object_id)
+        if frames is not None:
+            want = {(str(c), int(fr)) for c, fr in frames}
+            df = df[[(c, int(fr)) in want for c, fr in zip(df["camera"], df["frame"], strict=True)]]
+        if not len(df):
+            raise InputError(f"#{object_id} has no proposals to accept here")
+        loc = locate_arrays(self.rig, self.track, df["camera"].astype(str).to_numpy(), df["t_us"].to_numpy(np.int64),
+                            df[["u", "v"]].to_numpy(float), self.mode, self.latency_ms)
+        rows = [{"camera": str(c), "frame": int(fr), "t_us": int(t), "u": float(u), "v": float(v),
+                 "estimate": estimate_record(loc, k), "source": "tracked", "score": float(sc)}
+                for k, (c, fr, t, u, v, sc) in enumerate(df[["camera", "frame", "t_us", "u", "v", "score"]]
+                                                         .itertuples(index=False, name=None))
+                if int(loc.status[k]) == st.OK]
+        if not rows:
+            raise InputError(f"none of #{object_id}'s proposals here locates on the ground")
+        with self.writing():
+            ch = self.session.add_observations(analyst, object_id, rows)
+            self._reopen_changed(ch, analyst)
+            self.refresh_fused(ch.objects)
+        f = self.fused.get(int(object_id))
+        ch.message = (f"Saved: {len(rows)} proposal(s) accepted as observations of #{object_id}"
+                      + (f"; #{object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else "") + ".")
+        self._notify(ch, f"{analyst} accepted {len(rows)} proposals of #{object_id}")
+        return ch
+
+    def reject_proposal(self, object_id: int, camera: str, frame: int, analyst: str = "") -> int:
+        """Drop the proposal of `object_id` at (camera, frame) (it does not come back in later runs); nothing is
+        stored but the audit log's note of it when `analyst` is given. Returns how many were dropped (0 or 1)."""
+        key = (str(camera), int(frame))
+        here = self.proposals_of(object_id)
+        n = int(((here["camera"] == key[0]) & (here["frame"] == key[1])).sum()) if len(here) else 0
+        if not n:
+            return 0
+        with self.lock:
+            self._rejected.setdefault(int(object_id), set()).add(key)
+        if analyst:
+            self.log_export(analyst, "proposal.reject", {"object_id": int(object_id), "camera": key[0],
+                                                         "frame": key[1]})
+        self._notify(None, f"a proposal of #{object_id} rejected")
+        return n
+
+    def set_auto_accept(self, analyst: str, on: bool) -> str:
+        """The option that accepts proposals as soon as they are found (for everyone; in the audit log)."""
+        self._need_analyst(analyst)
+        on = bool(on)
+        if on == self.auto_accept:
+            return ""
+        self.auto_accept = on
+        with self.lock:
+            self.session.log_settings(analyst, {"auto_accept": not on}, {"auto_accept": on})
+        self._notify(None, f"{analyst} turned automatic accepting of proposals {'on' if on else 'off'}")
+        return f"Proposals are {'now accepted automatically' if on else 'no longer accepted automatically'}."
 
     # -- review ------------------------------------------------------------------------------------------------
     def review_object(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
@@ -860,6 +986,7 @@ class SessionWorkflow:
     def close(self) -> None:
         """Stop the 3D worker; close the session store and the recording's frame sources."""
         self._refiner.stop()
+        self._proposer.stop()
         self.session.close()
         close = getattr(self.recording, "close", None)
         if close is not None:
@@ -910,6 +1037,67 @@ class _Refiner:
                 self._fn(ids)
             except Exception as exc:  # a failed 3D step leaves the ground-plane estimates in place
                 print(f"geoloc: 3D fusion failed: {exc}")
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout=timeout_s)
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._pending.clear()
+            self._cond.notify_all()
+
+
+class _Proposer:
+    """One background thread running `fn(object_id, analyst, cancel)` for queued objects, one at a time, oldest
+    request first; a newer request for an object whose run is in flight makes that run's `cancel()` True (the
+    newer one runs next). Started on first use; `stop` ends it (and cancels the run in flight)."""
+
+    def __init__(self, fn: Callable):
+        self._fn = fn
+        self._cond = threading.Condition()
+        self._pending: dict[int, str] = {}  # object id -> analyst (insertion order: oldest first)
+        self._gen: dict[int, int] = {}
+        self._busy = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def queue(self, object_id: int, analyst: str = "") -> None:
+        with self._cond:
+            if self._stopped:
+                return
+            self._pending.pop(object_id, None)
+            self._pending[object_id] = analyst
+            self._gen[object_id] = self._gen.get(object_id, 0) + 1
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="geoloc-proposals", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._stopped:
+                    self._cond.wait()
+                if self._stopped:
+                    return
+                oid = next(iter(self._pending))
+                analyst = self._pending.pop(oid)
+                gen = self._gen[oid]
+                self._busy = True
+
+            def cancel(oid=oid, gen=gen) -> bool:
+                return self._stopped or self._gen.get(oid) != gen
+
+            try:
+                self._fn(oid, analyst, cancel)
+            except Exception as exc:  # no proposals this time; the clicks and estimates are untouched
+                print(f"geoloc: proposals for #{oid} failed: {exc}")
             finally:
                 with self._cond:
                     self._busy = False

@@ -90,3 +90,117 @@ def test_add_observations_is_one_action_undone_at_once(store, tmp_path):
     with pytest.raises(InputError):
         store.add_observations("kari", oid, [])
     assert len(store.observations_of(oid)) == 6
+
+
+# ------------------------------------------------------------------------------------------------ the workflow
+
+CAM = "C3_tricam120"
+
+
+@pytest.fixture(scope="module")
+def stretch(tmp_path_factory):
+    """S04 approaching over 30 fps frames 380..417 of the demo (renumbered 0..37), rendered."""
+    from test_assist import _short_demo
+
+    rec = _short_demo(tmp_path_factory.mktemp("proposals") / "rec", 380, 417)
+    yield rec
+    rec.close()
+
+
+@pytest.fixture
+def flow(stretch, tmp_path):
+    from geoloc.session import DEFAULT_SETTINGS
+    from geoloc.workflow import SessionWorkflow
+
+    f = SessionWorkflow(tmp_path / "session", stretch, Session(tmp_path / "session" / "session.sqlite"),
+                        dict(DEFAULT_SETTINGS))
+    yield f
+    f.close()
+
+
+def _truth_click(rec, frame, oid="S04"):
+    c = rec.clicks_truth
+    return c[(c["object_id"] == oid) & (c["frame"] == frame)].iloc[0]
+
+
+def test_a_click_brings_proposals_accepting_them_is_one_undoable_action(flow, stretch):
+    r0 = _truth_click(stretch, 10)
+    r = flow.add_click("kari", CAM, 10, float(r0["u"]), float(r0["v"]))
+    assert r.ok
+    oid = r.change.object_id
+    assert flow.wait_proposals(120)
+    props = flow.proposals_of(oid)
+    assert len(props) >= 10 and 10 not in set(props["frame"])
+    assert props["score"].between(0, 1).all()
+    # each proposal is near the true base pixel of its frame
+    c = stretch.clicks_truth[stretch.clicks_truth["object_id"] == "S04"].set_index("frame")
+    err = np.hypot(props["u"].to_numpy() - c.loc[props["frame"], "u"].to_numpy(),
+                   props["v"].to_numpy() - c.loc[props["frame"], "v"].to_numpy())
+    assert np.median(err) < 2.0
+    n = len(props)
+    ch = flow.accept_proposals("kari", oid)
+    live = flow.session.observations_of(oid)
+    assert len(live) == 1 + n and sorted(o.source for o in live) == ["clicked"] + ["tracked"] * n
+    assert {o.score for o in live if o.source == "tracked"} <= set(props["score"])
+    assert flow.fused[oid].n_obs == 1 + n
+    log = flow.session.audit_log()
+    assert (log["action_id"] == ch.action_id).sum() == n
+    assert len(flow.proposals_of(oid)) == 0  # those frames have observations now
+    flow.undo_last("kari")  # one undo takes every accepted proposal back, and they are proposals again
+    assert [o.source for o in flow.session.observations_of(oid)] == ["clicked"]
+    assert flow.fused[oid].n_obs == 1 and len(flow.proposals_of(oid)) == n
+    with pytest.raises(InputError):
+        flow.accept_proposals("kari", oid, frames=[(CAM, 10)])  # the clicked frame has no proposal
+
+
+def test_accept_one_frame_and_reject_one_frame(flow, stretch):
+    r0 = _truth_click(stretch, 20)
+    oid = flow.add_click("kari", CAM, 20, float(r0["u"]), float(r0["v"])).change.object_id
+    assert flow.wait_proposals(120)
+    frames = list(flow.proposals_of(oid)["frame"])
+    a, b = int(frames[0]), int(frames[-1])
+    flow.accept_proposals("kari", oid, frames=[(CAM, a)])
+    assert sorted(o.frame for o in flow.session.observations_of(oid)) == sorted([20, a])
+    assert flow.reject_proposal(oid, CAM, b, analyst="kari") == 1
+    left = set(flow.proposals_of(oid)["frame"])
+    assert a not in left and b not in left and len(left) == len(frames) - 2
+    assert flow.reject_proposal(oid, CAM, b) == 0
+    log = flow.session.audit_log()
+    assert "proposal.reject" in set(log["what"])
+    flow.accept_proposals("kari", oid)
+    assert b not in {o.frame for o in flow.session.observations_of(oid)}  # rejected stays rejected
+
+
+def test_auto_accept_stores_the_proposals_for_the_clicking_analyst(flow, stretch):
+    flow.set_auto_accept("kari", True)
+    r0 = _truth_click(stretch, 15)
+    oid = flow.add_click("kari", CAM, 15, float(r0["u"]), float(r0["v"])).change.object_id
+    assert flow.wait_proposals(120)
+    live = flow.session.observations_of(oid)
+    assert len(live) >= 10 and {o.analyst for o in live} == {"kari"}
+    assert sum(o.source == "tracked" for o in live) == len(live) - 1
+    assert "settings.update" in set(flow.session.audit_log()["what"])
+
+
+def test_the_click_does_not_wait_for_proposals_and_a_newer_click_cancels_the_run(flow, stretch):
+    import threading
+
+    from waiting import wait_until
+
+    started, runs, cancelled = threading.Event(), [], []
+
+    def slow(object_id, analyst, cancel):  # stands in for geoloc.assist.propose: runs until cancelled
+        runs.append(object_id)
+        started.set()
+        if len(runs) == 1:
+            wait_until(cancel, "the newer click to cancel the run", timeout_s=60)
+            cancelled.append(object_id)
+
+    flow._proposer._fn = slow
+    r0, r1 = _truth_click(stretch, 10), _truth_click(stretch, 12)
+    oid = flow.add_click("kari", CAM, 10, float(r0["u"]), float(r0["v"])).change.object_id
+    wait_until(started.is_set, "the first proposal run to start")
+    r = flow.add_click("kari", CAM, 12, float(r1["u"]), float(r1["v"]), object_id=oid)  # returns while it runs
+    assert r.ok and flow.fused[oid].n_obs == 2
+    assert flow.wait_proposals(60)
+    assert cancelled == [oid] and runs == [oid, oid]
