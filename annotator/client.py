@@ -6,6 +6,7 @@ Every action that writes goes: status "Saving…" -> `Workspace` (which commits 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -54,7 +55,7 @@ class ClientSession:
         self.panel = Panel(self)
         self.pump = FramePump(self._render, name=f"frames-{client.client_id}")
         self.player = Player(ws.cameras[first_cam].t_us, self._play_frame, self._play_end)
-        client.camera.on_update(lambda cam: self.view.maybe_refit())
+        client.camera.on_update(lambda cam: self._camera_moved())
 
     # -- start-up ----------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -176,9 +177,18 @@ class ClientSession:
                                    "frame.", "error")
         self.ws.stats.add("frame_full" if full else "frame_reduced", time.perf_counter() - t0)
 
+    def _camera_moved(self) -> None:
+        self.view.maybe_refit()
+        scale = self.view.label_scale(self.state.label_scale)
+        if abs(math.log(scale / self.state.label_scale)) > 0.2:  # zoomed: labels need more / less image room
+            self.state.label_scale = scale
+            self.redraw_overlays()
+
     def redraw_overlays(self) -> None:
         t0 = time.perf_counter()
-        layers = overlays.compute(self.ws, self.state) if self.state.frame_readable else []
+        st = self.state
+        layers = overlays.compute(self.ws, st) if st.frame_readable and not st.overlays_hidden else []
+        overlays.place_labels(layers, st.label_scale, (self.geom.width, self.geom.height))
         self.view.draw(layers)
         self.ws.stats.add("overlays", time.perf_counter() - t0)
 
@@ -453,6 +463,15 @@ class ClientSession:
 
     def redo(self) -> None:
         self.undo(redo=True)
+
+    def toggle_overlays_hidden(self) -> None:
+        """H: hide every overlay (to see the base under the markers), H again shows them (viser 1.1.1 tells the
+        server of key presses only, not releases, so this is a toggle rather than hold-to-hide)."""
+        st = self.state
+        st.overlays_hidden = not st.overlays_hidden
+        self.redraw_overlays()
+        self.panel.set_message("Overlays hidden: press H to show them again." if st.overlays_hidden
+                               else "Overlays shown (H hides them).", "info")
 
     def set_overlay(self, key: str, on: bool) -> None:
         self.state.overlays[key] = bool(on)

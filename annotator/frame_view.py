@@ -188,6 +188,17 @@ class FrameView:
             return True
         return False
 
+    def label_scale(self, default: float = 2.5) -> float:
+        """Image pixels per screen pixel at the current zoom (the camera looks straight at the frame)."""
+        cam = self.client.camera
+        try:
+            d = abs(float(cam.position[2]))
+            h = float(cam.image_height)
+            s = 2 * d * math.tan(float(cam.fov) / 2) * SCALE / h
+        except (AssertionError, AttributeError, TypeError, ZeroDivisionError, ValueError):
+            return default
+        return s if math.isfinite(s) and s > 0 else default
+
     def fit(self) -> None:
         self.fitted_aspect = self.client.camera.aspect or 0.0
         self._moved_at = time.monotonic()
@@ -210,6 +221,15 @@ class FrameView:
             if len(segs):
                 out[f"{base}/lines"] = ("lines", g.local(segs.reshape(-1, 2)).reshape(-1, 2, 3).astype(np.float32),
                                         color)
+            if L.label_boxes is not None:  # placed by `overlays.place_labels`: beside the point, with a leader
+                for i, box in enumerate(L.label_boxes):
+                    if L.labels[i] and np.isfinite(box).all():
+                        out[f"{base}/label{i}"] = ("label", L.labels[i], g.local(box[:2])[0], "top-left")
+                lead = L.leaders[np.isfinite(L.leaders).all(axis=(1, 2))] if L.leaders is not None else []
+                if len(lead):
+                    out[f"{base}/leaders"] = ("lines", g.local(lead.reshape(-1, 2)).reshape(-1, 2, 3)
+                                              .astype(np.float32), color, 1.0)
+                continue
             sx, sy, anchor = LABEL_SIDES.get(L.label_side, LABEL_SIDES["upper-right"])
             for i, text in enumerate(L.labels[: len(pts)]):
                 if text:
@@ -239,10 +259,11 @@ class FrameView:
                             h.colors = color
                             h.points = pts
                 elif kind == "lines":
-                    segs, color = data
+                    segs, color, *thick = data
                     colors = np.broadcast_to(color, segs.shape).copy()
                     if h is None:
-                        h = self.scene.add_line_segments(name, segs, colors, thickness=2.0, thickness_units="screen")
+                        h = self.scene.add_line_segments(name, segs, colors, thickness=thick[0] if thick else 2.0,
+                                                         thickness_units="screen")
                     elif h.points.shape != segs.shape or not np.array_equal(h.points, segs):
                         h.points = segs
                         h.colors = colors

@@ -33,6 +33,7 @@ KEYS = [  # (label, hotkey, modifier, description, method)
     ("Undo my last change", "Z", "cmd/ctrl", "Ctrl/Cmd + Z", "undo"),
     ("Redo", "Y", "cmd/ctrl", "Ctrl/Cmd + Y", "redo"),
     ("Fit frame to view", "F", None, "F", "fit"),
+    ("Hide / show overlays", "H", None, "H", "toggle_overlays_hidden"),
 ]
 
 

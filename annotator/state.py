@@ -37,6 +37,8 @@ class ClientState:
     message: str = ""  # the last message shown to this analyst
     seen_version: int = -1  # workspace version last drawn
     frame_readable: bool = True
+    overlays_hidden: bool = False  # H: every overlay off until H again (the layer switches are kept)
+    label_scale: float = 2.5  # image pixels per screen pixel at the tab's zoom (sizes the overlay labels)
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 
 
