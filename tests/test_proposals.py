@@ -204,3 +204,23 @@ def test_the_click_does_not_wait_for_proposals_and_a_newer_click_cancels_the_run
     assert r.ok and flow.fused[oid].n_obs == 2
     assert flow.wait_proposals(60)
     assert cancelled == [oid] and runs == [oid, oid]
+
+
+# ------------------------------------------------------------------------------------------------ the app
+
+
+def test_proposals_layer_rings_the_proposed_pixels_of_the_selected_object(flow, stretch):
+    from annotator import overlays
+    from annotator.state import ClientState
+
+    r0 = _truth_click(stretch, 10)
+    oid = flow.add_click("kari", CAM, 10, float(r0["u"]), float(r0["v"])).change.object_id
+    assert flow.wait_proposals(120)
+    p = flow.proposals_of(oid).iloc[0]
+    st = ClientState(1, camera=CAM, frame=int(p["frame"]), selected=oid)
+    layer = {L.name: L for L in overlays.compute(flow, st)}["proposals"]
+    assert layer.marker == "ring" and np.allclose(layer.points, [[p["u"], p["v"]]])
+    st.frame = 10  # the clicked frame has an observation, not a proposal
+    assert "proposals" not in {L.name for L in overlays.compute(flow, st)}
+    st.frame, st.selected = int(p["frame"]), None  # only the selected object's proposals are drawn
+    assert "proposals" not in {L.name for L in overlays.compute(flow, st)}
