@@ -62,6 +62,10 @@ class Layer:
     marker: str = "dot"  # dot | cross | ring
     size_px: float = 10.0
     label_side: str = "upper-right"  # where labels go, so labels of different layers at one spot do not collide
+    # filled by `place_labels`: per label its box (x0, y0, x1, y1) in image pixels (NaN: not placed) and the leader
+    # line from the edge of its point's clear zone to the box (NaN: none, e.g. a ring label sitting on its ring)
+    label_boxes: np.ndarray | None = None
+    leaders: np.ndarray | None = None
 
 
 class _Batch:
@@ -220,4 +224,97 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             marker="ring", size_px=20, label_side="lower-right"))
     if ell_sl is not None:
         layers.append(Layer("ellipse", COLORS["ellipse"], segments=B.closed_polyline(ell_sl), marker="none"))
+    return layers
+
+
+# -- label placement: beside the point, with a leader line, never on a point someone wants to click ----------------
+# Labels are drawn at a fixed size on the screen; their size in image pixels is estimated with `scale` (image pixels
+# per screen pixel: about 2.5 with the whole 1920 px frame fitted to a 1600x900 window, less when zoomed in).
+LABEL_CHAR_PX = 6.5  # screen pixels per character (viser's label font at font_screen_scale 0.9), generous
+LABEL_PAD_PX = 10.0  # screen pixels: the label's background box beyond its text
+LABEL_LINE_PX = 17.0  # screen pixels: one line of label
+CLEAR_PX = 14.0  # screen pixels: no label within this radius of any drawn point (the base stays clickable)
+LEADER_PX = (22.0, 40.0, 62.0, 90.0, 125.0, 170.0, 230.0)  # screen pixels from the point to the label, nearest first
+# preferred direction of each layer's labels (image y grows downwards), so layers at one base start apart
+DIRECTIONS = {"upper-left": (-1, -1), "upper-right": (1, -1), "lower-left": (-1, 1), "lower-right": (1, 1),
+              "left": (-1, 0), "right": (1, 0), "up": (0, -1), "down": (0, 1)}
+LAYER_SIDE = {"obs_here": "right", "fused_sel": "lower-right", "truth": "upper-left", "nvdb": "left",
+              "estimates": "upper-right"}
+PLACE_ORDER = ("obs_here", "fused_sel", "truth", "nvdb", "estimates")  # first placed = nearest its point
+
+
+def label_size_px(text: str, scale: float) -> tuple[float, float]:
+    """Estimated (width, height) in image pixels of a label showing `text`."""
+    return (len(text) * LABEL_CHAR_PX + LABEL_PAD_PX) * scale, LABEL_LINE_PX * scale
+
+
+def _box_at(end, d, w, h) -> np.ndarray:
+    """The box of a label whose leader ends at `end`, going in direction `d`: the box lies beyond the end."""
+    x = end[0] if d[0] > 0 else end[0] - w if d[0] < 0 else end[0] - w / 2
+    y = end[1] if d[1] > 0 else end[1] - h if d[1] < 0 else end[1] - h / 2
+    return np.array([x, y, x + w, y + h])
+
+
+def _hits_circle(box, centres: np.ndarray, r: float) -> bool:
+    if not len(centres):
+        return False
+    cx = np.clip(centres[:, 0], box[0], box[2])
+    cy = np.clip(centres[:, 1], box[1], box[3])
+    return bool((np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < r).any())
+
+
+def _hits_boxes(box, boxes: list) -> bool:
+    return any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in boxes)
+
+
+def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] | None = None) -> list[Layer]:
+    """Give every label a box beside its point and a leader line to it (`Layer.label_boxes`, `Layer.leaders`).
+
+    No box comes within the clear radius of any drawn point of any layer (so the base under a marker stays
+    visible and clickable) nor overlaps another box; each label tries its layer's side first, then the other seven
+    directions, at three leader lengths, and keeps the first free place (inside the image of `size` (w, h) when
+    given). A label with no free place is not shown (NaN box): a hidden label beats one over a base. Ring labels
+    ("5 m") sit on their ring where that is free, else slide along it, else are left out."""
+    r = CLEAR_PX * scale
+    anchors = np.concatenate([np.asarray(L.points, float).reshape(-1, 2) for L in layers if L.marker != "none"]
+                             or [np.zeros((0, 2))])
+    placed: list[np.ndarray] = []
+    order = sorted(layers, key=lambda L: PLACE_ORDER.index(L.name) if L.name in PLACE_ORDER else len(PLACE_ORDER))
+
+    def free(box) -> bool:
+        inside = size is None or (box[0] >= 0 and box[1] >= 0 and box[2] <= size[0] and box[3] <= size[1])
+        return inside and not _hits_circle(box, anchors, r) and not _hits_boxes(box, placed)
+
+    for L in order:
+        pts = np.asarray(L.points, float).reshape(-1, 2)
+        n = min(len(L.labels), len(pts))
+        L.label_boxes = np.full((n, 4), np.nan)
+        L.leaders = np.full((n, 2, 2), np.nan)
+        first = LAYER_SIDE.get(L.name, L.label_side)
+        dirs = [first] + [k for k in DIRECTIONS if k != first]
+        for i in range(n):
+            text = L.labels[i]
+            if not text:
+                continue
+            w, h = label_size_px(text, scale)
+            p = pts[i]
+            if L.marker == "none":  # on its line: centred, else slid sideways along it
+                for dx in (0.0, 1.2, -1.2, 2.4, -2.4):
+                    box = np.array([p[0] - w / 2 + dx * w, p[1] - h / 2, p[0] + w / 2 + dx * w, p[1] + h / 2])
+                    if free(box):
+                        L.label_boxes[i] = box
+                        placed.append(box)
+                        break
+                continue
+            # the layer's own side at the three shorter lengths first, then every side, nearest first
+            for k, dist in [(first, x) for x in LEADER_PX[:3]] + [(k, x) for x in LEADER_PX for k in dirs]:
+                d = np.array(DIRECTIONS[k], float)
+                u = d / np.linalg.norm(d)
+                end = p + u * (r + dist * scale)
+                box = _box_at(end, d, w, h)
+                if free(box):
+                    L.label_boxes[i] = box
+                    L.leaders[i] = [p + u * max(L.size_px / 2 + 2, r * 0.6), end]
+                    placed.append(box)
+                    break
     return layers
