@@ -1,0 +1,71 @@
+"""In the browser: the overlay labels at a crowded base sit beside it, and H hides every overlay and shows it again."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from waiting import wait_until
+
+pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
+
+
+def _changed_px(a: bytes, b: bytes) -> int:
+    import cv2
+
+    ia, ib = (cv2.imdecode(np.frombuffer(x, np.uint8), cv2.IMREAD_COLOR).astype(int) for x in (a, b))
+    return int((np.abs(ia - ib).max(axis=2) > 40).sum())
+
+
+def _labels(cs) -> dict[str, str]:
+    """The tab's overlay label nodes (node name -> text) as the server keeps them."""
+    return {n: h.text for n, h in cs.view._nodes.items() if cs.view._kinds.get(n) == "label"}
+
+
+@pytest.mark.screenshot
+@pytest.mark.parametrize("viewport", [(1280, 720), (1600, 900)])
+def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo_recording, e2e, tmp_path, viewport):
+    tab = tab_factory("kari", viewport=viewport)
+    tab.text("All changes saved")
+    tab.wait_fitted()
+    c = e2e.clicks_truth(demo_recording, "S02")
+    row = c.iloc[int(np.argmin(np.abs(c["distance_m"].to_numpy() - 16.0)))]
+    u, v = float(row["u"]), float(row["v"])
+    tab.goto_frame(int(row["frame"]))
+    tab.wait_fitted()
+    tab.click_pixel(u, v)
+    tab.text("Saved: new object #1")
+    # the selected object's click and fused position, CPOS truth and the NVDB sign all at one base
+    wait_until(lambda: {"truth S02", "NVDB 142"} <= set(_labels(tab.cs).values()), "truth and NVDB labels")
+    cs = tab.cs
+    assert cs.state.label_scale == pytest.approx(cs.view.label_scale(), rel=0.25)  # sized for this window
+    tag = f"{viewport[0]}x{viewport[1]}"
+    shot = tmp_path / f"labels-selected-{tag}.png"
+    shot.write_bytes(tab.wait_screen_settled(clip_canvas=True))
+    e2e.copy_screenshot(shot, f"labels-selected-{tag}.png")
+
+    tab.page.keyboard.press("N")  # nothing selected: #1 is now an ordinary estimate beside truth and NVDB
+    wait_until(lambda: any(t.startswith("#1") for n, t in _labels(cs).items() if "ov_estimates" in n),
+               "the estimate's label")
+    shown = tab.wait_screen_settled(clip_canvas=True)
+    shot = tmp_path / f"labels-{tag}.png"
+    shot.write_bytes(shown)
+    e2e.copy_screenshot(shot, f"labels-{tag}.png")
+
+    n_before = len(cs.view._nodes)
+    assert n_before >= 6  # markers, labels, leader lines
+    tab.page.keyboard.press("H")
+    tab.text("Overlays hidden")
+    wait_until(lambda: len(cs.view._nodes) == 0, "every overlay node removed")
+    hidden = tab.wait_canvas_changed(shown, "the frame without overlays")
+    assert cs.state.overlays["truth"] and cs.state.overlays["nvdb"]  # the layer switches are kept
+    shot = tmp_path / f"labels-hidden-{tag}.png"
+    shot.write_bytes(hidden)
+    e2e.copy_screenshot(shot, f"labels-hidden-{tag}.png")
+
+    tab.page.keyboard.press("H")
+    tab.text("Overlays shown")
+    wait_until(lambda: len(cs.view._nodes) == n_before, "the overlays back")
+    back = tab.wait_canvas_changed(hidden, "the overlays drawn again")
+    changed = _changed_px(shown, hidden)
+    assert changed > 500, f"hiding the overlays changed only {changed} px"
+    assert _changed_px(shown, back) < changed / 4  # drawn as before (node order may differ by a few pixels)
