@@ -85,3 +85,15 @@ def ground_targets(lat_ant, lon_ant, heading_deg, n=50, seed=0):
     return geodesy.latlon_from_enu(lat_ant, lon_ant, e, nn)
 
 
+
+
+def one_line_error(code, err, *needles):
+    """A CLI failure as the rules want it: exit status 2, exactly one line on stderr naming `needles`, no
+    traceback. Returns that line."""
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-from synth import RIG_8CAM, ROOT, synthetic_track
+from synth import RIG_8CAM, ROOT, one_line_error, synthetic_track
 
 from geoloc.cli import main
 from geoloc.track import write_track
@@ -33,16 +33,6 @@ def run(argv, capsys):
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
-
-
-def one_line_error(code, err, *needles):
-    assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
 def test_locate_writes_estimates_and_fused(files, capsys):

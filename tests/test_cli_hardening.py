@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 import pandas as pd
 import pytest
-from synth import RIG_8CAM, synthetic_track
+from synth import RIG_8CAM, one_line_error, synthetic_track
 
 from geoloc.cli import main
 from geoloc.errors import InputError
@@ -48,16 +48,6 @@ def run(argv, capsys):
         code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
-
-
-def one_line_error(code, err, *needles):
-    assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
 def locate_argv(rp, tp, cp, out=None, *extra):
