@@ -464,6 +464,31 @@ class ClientSession:
     def redo(self) -> None:
         self.undo(redo=True)
 
+    # -- proposals (issue 12): where the workflow found the selected object's base in other frames ---------------
+    def accept_all_proposals(self) -> None:
+        """A: every proposal of the selected object becomes an observation (one action: one undo)."""
+        self.flush_text()
+        if self._write(lambda: self.ws.accept_all(self.state)) is not None:
+            self.refresh()
+
+    def accept_frame_proposals(self) -> None:
+        """Enter: this frame's proposal of the selected object becomes an observation."""
+        self.flush_text()
+        if self._write(lambda: self.ws.accept_here(self.state)) is not None:
+            self.refresh()
+
+    def delete_key(self) -> None:
+        """Del: reject this frame's proposal when there is one, else delete the chosen observation."""
+        if len(self.ws.proposals_here(self.state)):
+            if self._write(lambda: self.ws.reject_here(self.state), ok_kind="info") is not None:
+                self.refresh()
+        else:
+            self.delete_observation()
+
+    def set_auto_accept(self, on: bool) -> None:
+        if self._write(lambda: self.ws.auto_accept_to(self.state, on)) is None:
+            self.panel.set_auto_accept(self.ws.auto_accept)  # refused (no name yet): the box shows the truth
+
     def toggle_overlays_hidden(self) -> None:
         """H: hide every overlay (to see the base under the markers), H again shows them (viser 1.1.1 tells the
         server of key presses only, not releases, so this is a toggle rather than hold-to-hide)."""

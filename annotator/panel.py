@@ -29,7 +29,9 @@ KEYS = [  # (label, hotkey, modifier, description, method)
     ("Play / pause", "K", None, "K or Space", "toggle_play"),
     ("Play / pause (space)", "space", None, "", "toggle_play"),
     ("New object", "N", None, "N", "new_object"),
-    ("Delete observation", "delete", None, "Delete", "delete_observation"),
+    ("Delete observation (or reject this frame's proposal)", "delete", None, "Delete", "delete_key"),
+    ("Accept all proposals", "A", None, "A", "accept_all_proposals"),
+    ("Accept this frame's proposal", "enter", None, "Enter", "accept_frame_proposals"),
     ("Undo my last change", "Z", "cmd/ctrl", "Ctrl/Cmd + Z", "undo"),
     ("Redo", "Y", "cmd/ctrl", "Ctrl/Cmd + Y", "redo"),
     ("Fit frame to view", "F", None, "F", "fit"),
@@ -81,6 +83,9 @@ class Panel:
             self.note = gui.add_text("Note", "")
             self.new = gui.add_button("New object (N)")
             self.jump = gui.add_button("Jump to best frame")
+            self.proposals = gui.add_markdown("")  # "12 proposed in frames 31-58 (accept all: A ...)"
+            self.accept_all = gui.add_button("Accept all proposals (A)")
+            self.auto_accept = gui.add_checkbox("Accept proposals automatically", bool(ws.auto_accept))
             self.del_object = gui.add_button("Delete object", color="red")
 
         with gui.add_folder("Observations and undo"):
@@ -137,6 +142,8 @@ class Panel:
         self.note.on_update(from_client(lambda e: cs.edit_text("note", self.note.value)))
         self.new.on_click(from_client(lambda e: cs.new_object()))
         self.jump.on_click(from_client(lambda e: cs.jump_best()))
+        self.accept_all.on_click(from_client(lambda e: cs.accept_all_proposals()))
+        self.auto_accept.on_update(from_client(lambda e: cs.set_auto_accept(self.auto_accept.value)))
         self.del_object.on_click(from_client(lambda e: cs.delete_object()))
         self.obs.on_update(from_client(lambda e: cs.choose_observation(_id_from_option(self.obs.value))))
         self.del_obs.on_click(from_client(lambda e: cs.delete_observation()))
@@ -266,11 +273,26 @@ class Panel:
             self.code_text.value = code
         if self.note.value != note:
             self.note.value = note
+        self._refresh_proposals()
         if list(self.obs.options) != obs_opts:
             self.obs.options = obs_opts
         want = next((o for o in obs_opts if _id_from_option(o) == cs.state.selected_obs), obs_opts[0])
         if self.obs.value != want:
             self.obs.value = want
+
+    def set_auto_accept(self, on: bool) -> None:
+        if self.auto_accept.value != bool(on):
+            self.auto_accept.value = bool(on)
+
+    def _refresh_proposals(self) -> None:
+        """The selected object's proposals: how many, in which frames, and the keys (the rings are in the frame)."""
+        cs = self.cs
+        line = cs.ws.proposals_line(cs.state) if cs.state.selected is not None else ""
+        text = (f"**{md(line)}** (accept all: **A**; in a frame with a ring: accept it **Enter**, reject it "
+                "**Del**)") if line else ""
+        if self.proposals.content != text:
+            self.proposals.content = text
+        self.set_auto_accept(cs.ws.auto_accept)
 
     def set_modes(self, mode: str, latency: float) -> None:
         if self.mode.value != mode:

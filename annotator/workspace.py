@@ -155,6 +155,42 @@ class Workspace(SessionWorkflow):
             state.selected_obs = None
         return f"Saved: {'redone' if redo else 'undone'} ({ch.message.replace('undo:', '').replace('redo:', '')})."
 
+    # -- proposals (issue 12; the rules in geoloc.workflow) ---------------------------------------------------
+    def proposals_here(self, state: ClientState):
+        """The selected object's kept proposals in the tab's current frame (camera, frame, t_us, u, v, score)."""
+        with state.lock:
+            sel, cam, frame = state.selected, state.camera, state.frame
+        p = self.proposals_of(sel)
+        return p[(p["camera"] == cam) & (p["frame"] == frame)]
+
+    def proposals_line(self, state: ClientState) -> str:
+        """"12 proposed in frames 31-58" for the selected object ("" when it has none)."""
+        p = self.proposals_of(state.selected)
+        if not len(p):
+            return ""
+        return f"{len(p)} proposed in frames {int(p['frame'].min())}-{int(p['frame'].max())}"
+
+    def accept_all(self, state: ClientState) -> str:
+        if state.selected is None:
+            raise InputError("select an object first: its proposals are accepted")
+        return self.accept_proposals(state.analyst, state.selected).message
+
+    def accept_here(self, state: ClientState) -> str:
+        if state.selected is None:
+            raise InputError("select an object first: its proposals are accepted")
+        return self.accept_proposals(state.analyst, state.selected, frames=[(state.camera, state.frame)]).message
+
+    def reject_here(self, state: ClientState) -> str:
+        self._need_analyst(state.analyst)
+        n = 0 if state.selected is None else self.reject_proposal(state.selected, state.camera, state.frame,
+                                                                  analyst=state.analyst)
+        if not n:
+            raise InputError("no proposal in this frame to reject")
+        return f"Proposal of #{state.selected} in frame {state.frame} rejected (nothing was stored)."
+
+    def auto_accept_to(self, state: ClientState, on: bool) -> str:
+        return self.set_auto_accept(state.analyst, on)
+
     def review(self, state: ClientState, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
         return self.review_object(state.analyst, object_id, action, reason, comment)
 
