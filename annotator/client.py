@@ -46,10 +46,11 @@ class ClientSession:
         self._idle = threading.Condition()
         # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
         self.side: SidePanel | None = None
+        self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
         model = ws.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)
-        self.view = FrameView(client, self.geom, data, self.on_pixel)  # the frame goes out before the panel
+        self.view = FrameView(client, self.geom, data, self.on_pixel, self.on_probe)  # the frame before the panel
         self.view.fit()
         client.flush()
         self.panel = Panel(self)
@@ -320,6 +321,18 @@ class ClientSession:
             return
         try:
             self._on_pixel(u, v, t0)
+        finally:
+            self._leave()
+
+    def on_probe(self, u: float, v: float) -> None:
+        """Alt+click at DriveWorks pixel (u, v): its ground distance, from the workflow; nothing is stored."""
+        if not self._enter():
+            return
+        try:
+            st = self.state
+            info = self.ws.pixel_info(st.camera, st.frame, u, v)
+            self.probe = info
+            self.panel.set_message(f"Under the pointer {info['text']} (Alt+click: not stored).", "info")
         finally:
             self._leave()
 

@@ -91,11 +91,13 @@ def fit_view(client: viser.ClientHandle, geom: FrameGeometry) -> None:
 class FrameView:
     """One client's frame node and overlays. `on_pixel(u, v)` is called for clicks on the frame."""
 
-    def __init__(self, client: viser.ClientHandle, geom: FrameGeometry, first_jpeg: bytes, on_pixel):
+    def __init__(self, client: viser.ClientHandle, geom: FrameGeometry, first_jpeg: bytes, on_pixel,
+                 on_probe=None):
         self.client = client
         self.scene = client.scene
         self.geom = geom
         self.on_pixel = on_pixel
+        self.on_probe = on_probe  # Alt+click: on_probe(u, v) tells what is under the pixel, stores nothing
         self.lock = threading.RLock()
         self.mode = ""
         self._nodes: dict = {}  # overlay node name -> handle
@@ -106,6 +108,7 @@ class FrameView:
                                          receive_shadow=False)
         self.image.on_click(self.handle_click)
         self.image.on_click(modifier="shift")(self.handle_zoom)
+        self.image.on_click(modifier="alt")(self.handle_probe)
         self.image.on_drag("left")(self._no_orbit)
         self.backdrop: list = []
         self._make_backdrop()
@@ -127,6 +130,7 @@ class FrameView:
                                      cast_shadow=False, receive_shadow=False)
             b.on_click(self.handle_click)
             b.on_click(modifier="shift")(self.handle_zoom)
+            b.on_click(modifier="alt")(self.handle_probe)
             b.on_drag("left")(self._no_orbit)
             self.backdrop.append(b)
 
@@ -141,6 +145,13 @@ class FrameView:
         if px is None:
             return
         self.on_pixel(px[0], px[1], t0)
+
+    def handle_probe(self, event) -> None:
+        """Alt+click: the pixel and the ground distance under it (viser 1.1.1 sends no pointer-move events, so the
+        readout follows Alt+clicks, not the moving pointer)."""
+        px = pixel_from_ray(event.ray_origin, event.ray_direction, self.image.wxyz, self.image.position, self.geom)
+        if px is not None and self.on_probe is not None:
+            self.on_probe(px[0], px[1])
 
     def handle_zoom(self, event) -> None:
         """Shift+click: centre the view on that point and zoom in 2x (F fits the whole frame again)."""

@@ -629,6 +629,23 @@ class SessionWorkflow:
         self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
         return ClickResult(True, msg, change, label, u, v, seconds)
 
+    def pixel_info(self, camera: str, frame: int, u: float, v: float) -> dict:
+        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the ground distance from
+        the camera and its 1-sigma uncertainty (`distance_m`, `sigma_m`, NaN where the pixel meets no ground),
+        `status` (a `geoloc.status` code) and `text`, one line for the analyst."""
+        w, h = (m := self.rig.camera(camera).model).width, m.height
+        out = {"u": float(u), "v": float(v), "distance_m": float("nan"), "sigma_m": float("nan")}
+        if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+            return {**out, "status": st.OUTSIDE_IMAGE, "text": f"({u:.1f}, {v:.1f}) px: outside the image"}
+        loc = locate_arrays(self.rig, self.track, camera, np.array([self.frame_t_us(camera, frame)]),
+                            np.array([[u, v]]), self.mode, self.latency_ms)
+        code = int(loc.status[0])
+        if code != st.OK:
+            return {**out, "status": code, "text": f"({u:.1f}, {v:.1f}) px: {st.NAMES[code].replace('_', ' ')}"}
+        d, s = float(loc.distance_m[0]), float(loc.sigma_m[0])
+        return {**out, "status": code, "distance_m": d, "sigma_m": s,
+                "text": f"({u:.1f}, {v:.1f}) px: ground {d:.1f} m from the camera, ±{s:.2f} m"}
+
     @staticmethod
     def check_object_fields(fields: dict) -> dict:
         if "kind" in fields and fields["kind"] not in KINDS:

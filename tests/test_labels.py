@@ -92,3 +92,64 @@ def test_frame_view_draws_placed_labels_top_left_at_their_box_with_leaders():
     assert np.allclose(pos, view.geom.local(truth.label_boxes[0][:2])[0])
     kind, segs, _color, thickness = wanted["/frame/ov_truth/leaders"]
     assert kind == "lines" and segs.shape == (1, 2, 3) and thickness < 2
+
+
+# -- Alt+click: what is under the pointer, stored nowhere ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    from annotator.testing import make_recording
+
+    return make_recording(tmp_path_factory.mktemp("rec") / "recording", n_frames=12)
+
+
+def _ray(cs, u, v) -> tuple:
+    """The direction of the ray from the fitted camera at (0, 0, -2) through pixel (u, v) of the frame."""
+    p = cs.view.geom.local([[u, v]])[0]
+    p[2] = 0.0
+    d = p - np.array([0.0, 0.0, -2.0])
+    return tuple(d / np.linalg.norm(d))
+
+
+def test_alt_click_shows_the_pixel_and_its_ground_distance_and_stores_nothing(recording, tmp_path):
+    import pandas as pd
+    from viser._scene_handles import SceneNodePointerEvent
+    from waiting import wait_until
+
+    from annotator.app import start
+    from annotator.testing import WsClient
+
+    app = start(tmp_path / "session", recording, port=0, say=lambda m: None)
+    client = WsClient(app.url)
+    try:
+        client.ready()
+        cs = wait_until(lambda: [s for s in app.clients.all() if s.started.is_set()], "a started tab")[-1]
+        cs.set_analyst("kari", remember=False)
+        assert cs.pump.wait_idle(30)
+        row = pd.read_csv(recording / "clicks_truth.csv").iloc[0]
+        cs.pump.request(int(row["frame"]), full=True)
+        assert cs.pump.wait_idle(10)
+        n_audit = app.ws.session.counts()["audit"]
+        base = (float(row["u"]), float(row["v"]))
+        for (u, v), ground in [(base, True), ((960.0, 100.0), False), ((2500.0, 600.0), False)]:
+            ev = SceneNodePointerEvent(client=cs.client, client_id=cs.client.client_id, event="click",
+                                       target=cs.view.image, ray_origin=(0.0, 0.0, -2.0),
+                                       ray_direction=_ray(cs, u, v), screen_pos=(0.5, 0.5), instance_index=None,
+                                       modifier="alt")
+            cs.view.handle_probe(ev)
+            info = cs.probe
+            assert abs(info["u"] - u) < 1e-6 and abs(info["v"] - v) < 1e-6
+            msg = cs.panel.msg.content.replace("\\", "")
+            assert f"({u:.1f}, {v:.1f}) px" in msg and "not stored" in msg
+            if ground:
+                assert 3 < info["distance_m"] < 30 and f"ground {info['distance_m']:.1f} m" in msg
+                probed = info
+            else:
+                assert np.isnan(info["distance_m"]) and ("horizon" in msg or "outside the image" in msg)
+        assert app.ws.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
+        # a plain click on the same pixel stores the distance the probe showed
+        cs.view.handle_click(ev.__class__(**{**ev.__dict__, "ray_direction": _ray(cs, *base), "modifier": None}))
+        (obs,) = app.ws.session.live_observations()
+        assert abs(obs.distance_m - probed["distance_m"]) < 1e-9 and abs(obs.sigma_m - probed["sigma_m"]) < 1e-9
+    finally:
+        client.close()
+        app.stop()
