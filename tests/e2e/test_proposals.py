@@ -55,3 +55,23 @@ def test_one_click_then_A_accepts_the_proposals(tab_factory, app, demo_recording
     tab.text("Saved: undone")
     assert [o.source for o in app.ws.session.observations_of(1)] == ["clicked"]
     tab.text(f"{n} proposed in frames {a}-{b}")
+
+    # Del rejects the ring in this frame, Enter accepts the one in this frame
+    left = app.ws.proposals_of(1)
+    f0, f1 = int(left["frame"].iloc[0]), int(left["frame"].iloc[-1])
+    tab.goto_frame(f0)
+    tab.page.evaluate("document.activeElement.blur()")
+    tab.page.keyboard.press("Delete")
+    tab.text(f"Proposal of #1 in frame {f0} rejected")
+    tab.text(f"{n - 1} proposed in frames")
+    assert f0 not in set(app.ws.proposals_of(1)["frame"]) and len(app.ws.session.observations_of(1)) == 1
+    tab.goto_frame(f1)
+    tab.page.evaluate("document.activeElement.blur()")
+    tab.page.keyboard.press("Enter")
+    tab.text("Saved: 1 proposal(s) accepted as observations of #1")
+    assert sorted(o.frame for o in app.ws.session.observations_of(1)) == sorted([int(row["frame"]), f1])
+
+    # the option: on for the session, in the audit log
+    tab.page.get_by_text("Accept proposals automatically").click()
+    wait_until(lambda: app.ws.auto_accept, "automatic accepting on")
+    assert "settings.update" in set(app.ws.session.audit_log()["what"])
