@@ -1,4 +1,4 @@
-"""In the browser: the overlay labels at a crowded base sit beside it, and H hides every overlay and shows it again."""
+"""In the browser: the labels at a crowded base sit beside it, Alt+click reads the ground distance, H hides overlays."""
 
 from __future__ import annotations
 
@@ -43,6 +43,19 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     shot.write_bytes(tab.wait_screen_settled(clip_canvas=True))
     e2e.copy_screenshot(shot, f"labels-selected-{tag}.png")
 
+    # Alt+click on the base: the pixel and the ground distance there, and nothing stored
+    x, y = tab.screen_xy(u, v)
+    tab.page.keyboard.down("Alt")
+    tab.page.mouse.click(x, y)
+    tab.page.keyboard.up("Alt")
+    tab.text("Under the pointer (")
+    wait_until(lambda: cs.probe is not None, "the Alt+click's readout")
+    (obs,) = app.ws.session.live_observations()
+    assert abs(cs.probe["u"] - u) < 1.5 and abs(cs.probe["v"] - v) < 1.5  # one screen pixel is ~2-3.6 image px
+    assert abs(cs.probe["distance_m"] - obs.distance_m) < 0.3
+    assert f"ground {cs.probe['distance_m']:.1f} m from the camera" in tab.panel_text()
+    assert cs.wait_idle(30) and len(app.ws.session.live_observations()) == 1
+
     tab.page.keyboard.press("N")  # nothing selected: #1 is now an ordinary estimate beside truth and NVDB
     wait_until(lambda: any(t.startswith("#1") for n, t in _labels(cs).items() if "ov_estimates" in n),
                "the estimate's label")
@@ -58,9 +71,7 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     wait_until(lambda: len(cs.view._nodes) == 0, "every overlay node removed")
     hidden = tab.wait_canvas_changed(shown, "the frame without overlays")
     assert cs.state.overlays["truth"] and cs.state.overlays["nvdb"]  # the layer switches are kept
-    shot = tmp_path / f"labels-hidden-{tag}.png"
-    shot.write_bytes(hidden)
-    e2e.copy_screenshot(shot, f"labels-hidden-{tag}.png")
+    (tmp_path / f"labels-hidden-{tag}.png").write_bytes(hidden)  # looked at, not for the guide
 
     tab.page.keyboard.press("H")
     tab.text("Overlays shown")
