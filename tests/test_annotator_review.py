@@ -17,7 +17,7 @@ from annotator.app import start
 from annotator.testing import WsClient, make_recording
 from annotator.text import md as escaped
 from geoloc.errors import InputError
-from geoloc.session import SCHEMA_VERSION, Session
+from geoloc.session import MIGRATIONS, SCHEMA_VERSION, Session
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
 
@@ -103,17 +103,17 @@ def test_store_comments_reviews_and_migration(tmp_path):
     s.close()
     # a version-2 file (Annotator 1/2) gets the comments table, and keeps its objects
     db = tmp_path / "v2.sqlite"
-    s = Session(db)
-    s.create_object("kari", "sign", "302")
-    s.close()
     c = sqlite3.connect(db)
-    c.execute("DROP TRIGGER comments_append_only_delete")
-    c.execute("DROP TABLE comments")
+    for v in (1, 2):
+        for stmt in MIGRATIONS[v]:
+            c.execute(stmt)
     c.execute("PRAGMA user_version = 2")
+    c.execute("INSERT INTO objects (kind, sign_code, note, created, created_by) VALUES ('sign', '302', '', 't', "
+              "'kari')")
     c.commit()
     c.close()
     s = Session(db)
-    assert s.schema_version == SCHEMA_VERSION == 3 and len(s.live_objects()) == 1
+    assert s.schema_version == SCHEMA_VERSION == 4 and len(s.live_objects()) == 1
     s.add_comment("kari", 1, "fine")
     assert len(s.comments_of(1)) == 1
     s.close()
