@@ -233,9 +233,10 @@ class FrameView:
                 out[f"{base}/lines"] = ("lines", g.local(segs.reshape(-1, 2)).reshape(-1, 2, 3).astype(np.float32),
                                         color)
             if L.label_boxes is not None:  # placed by `overlays.place_labels`: beside the point, with a leader
-                for i, box in enumerate(L.label_boxes):
-                    if L.labels[i] and np.isfinite(box).all():
-                        out[f"{base}/label{i}"] = ("label", L.labels[i], g.local(box[:2])[0], "top-left")
+                for i, box in enumerate(L.label_boxes):  # hung at the leader's end (the label's real width
+                    if L.labels[i] and np.isfinite(box).all():  # is a little less than the box estimated)
+                        end = L.leaders[i][1] if np.isfinite(L.leaders[i]).all() else (box[:2] + box[2:]) / 2
+                        out[f"{base}/label{i}"] = ("label", L.labels[i], g.local(end)[0], L.label_anchors[i])
                 lead = L.leaders[np.isfinite(L.leaders).all(axis=(1, 2))] if L.leaders is not None else []
                 if len(lead):
                     out[f"{base}/leaders"] = ("lines", g.local(lead.reshape(-1, 2)).reshape(-1, 2, 3)
@@ -287,6 +288,8 @@ class FrameView:
                             h.text = text
                         if not np.allclose(h.position, pos):
                             h.position = pos
+                        if h.anchor != anchor:
+                            h.anchor = anchor
                 self._nodes[name] = h
                 self._kinds[name] = kind
             for name in list(self._kinds):

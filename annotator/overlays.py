@@ -66,6 +66,7 @@ class Layer:
     # line from the edge of its point's clear zone to the box (NaN: none, e.g. a ring label sitting on its ring)
     label_boxes: np.ndarray | None = None
     leaders: np.ndarray | None = None
+    label_anchors: list[str] = field(default_factory=list)  # the box's corner/edge at the leader's end (viser's)
 
 
 class _Batch:
@@ -240,6 +241,9 @@ DIRECTIONS = {"upper-left": (-1, -1), "upper-right": (1, -1), "lower-left": (-1,
               "left": (-1, 0), "right": (1, 0), "up": (0, -1), "down": (0, 1)}
 LAYER_SIDE = {"obs_here": "right", "fused_sel": "lower-right", "truth": "upper-left", "nvdb": "left",
               "estimates": "upper-right"}
+# the label's anchor (viser's names) at its leader's end, by direction: a label going up hangs by its bottom edge
+VERTICAL = {-1: "bottom", 0: "center", 1: "top"}
+HORIZONTAL = {-1: "right", 0: "center", 1: "left"}
 PLACE_ORDER = ("obs_here", "fused_sel", "truth", "nvdb", "estimates")  # first placed = nearest its point
 
 
@@ -290,6 +294,7 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
         n = min(len(L.labels), len(pts))
         L.label_boxes = np.full((n, 4), np.nan)
         L.leaders = np.full((n, 2, 2), np.nan)
+        L.label_anchors = ["center-center"] * n
         first = LAYER_SIDE.get(L.name, L.label_side)
         dirs = [first] + [k for k in DIRECTIONS if k != first]
         for i in range(n):
@@ -315,6 +320,7 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
                 if free(box):
                     L.label_boxes[i] = box
                     L.leaders[i] = [p + u * max(L.size_px / 2 + 2, r * 0.6), end]
+                    L.label_anchors[i] = f"{VERTICAL[int(d[1])]}-{HORIZONTAL[int(d[0])]}"
                     placed.append(box)
                     break
     return layers

@@ -88,8 +88,9 @@ def test_frame_view_draws_placed_labels_top_left_at_their_box_with_leaders():
     wanted = view._wanted(layers)
     truth = next(L for L in layers if L.name == "truth")
     kind, text, pos, anchor = wanted["/frame/ov_truth/label0"]
-    assert (kind, text, anchor) == ("label", "truth S02", "top-left")
-    assert np.allclose(pos, view.geom.local(truth.label_boxes[0][:2])[0])
+    assert (kind, text, anchor) == ("label", "truth S02", "bottom-right")  # up-left of its base, hung by its corner
+    end = truth.leaders[0][1]
+    assert np.allclose(pos, view.geom.local(end)[0]) and np.allclose(end, truth.label_boxes[0][2:])
     kind, segs, _color, thickness = wanted["/frame/ov_truth/leaders"]
     assert kind == "lines" and segs.shape == (1, 2, 3) and thickness < 2
 
