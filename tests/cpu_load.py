@@ -21,11 +21,23 @@ import time
 STRESS_NG = "/usr/bin/stress-ng"
 
 
-def _busy() -> None:
+def _busy(parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us; Ctrl+C must not leave a traceback here
     x = 0
     while True:
-        x = (x * 1103515245 + 12345) & 0xFFFFFFFF
+        for _ in range(2_000_000):
+            x = (x * 1103515245 + 12345) & 0xFFFFFFFF
+        if os.getppid() != parent_pid:  # the parent is gone (killed outright): do not load the machine forever
+            return
+
+
+def _stop_on_signals() -> None:
+    """SIGTERM / SIGHUP end the script like Ctrl+C does, so the `with Load(...)` block stops the load."""
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, handler)
 
 
 class Load:
@@ -43,7 +55,8 @@ class Load:
             what = f"stress-ng --cpu {self.n} (pid {self._stress.pid})"
         else:
             ctx = mp.get_context("spawn")
-            self._procs = [ctx.Process(target=_busy, daemon=True, name=f"cpu-load-{k}") for k in range(self.n)]
+            self._procs = [ctx.Process(target=_busy, args=(os.getpid(),), daemon=True, name=f"cpu-load-{k}")
+                           for k in range(self.n)]
             for p in self._procs:
                 p.start()
             what = f"{self.n} Python busy loops (pids {', '.join(str(p.pid) for p in self._procs)})"
@@ -87,11 +100,21 @@ def main(argv: list[str] | None = None) -> int:
     if not cmd:
         ap.error("give the command after --")
     results: list[tuple[int, float, int]] = []
+    _stop_on_signals()
     with Load(args.procs, use_stress_ng=not args.python_loops) as load:
         for k in range(1, args.runs + 1):
             print(f"cpu_load: run {k}/{args.runs} under load ({load.alive()} busy): {' '.join(cmd)}", flush=True)
             t0 = time.monotonic()
-            rc = subprocess.call(cmd)
+            proc = subprocess.Popen(cmd)
+            try:
+                rc = proc.wait()
+            except BaseException:  # stopped ourselves: stop the run too, then the load
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                raise
             wall = time.monotonic() - t0
             results.append((k, wall, rc))
             print(f"cpu_load: run {k}/{args.runs}: {wall:.1f} s, exit code {rc}", flush=True)
