@@ -111,6 +111,7 @@ def _ray(cs, u, v) -> tuple:
     return tuple(d / np.linalg.norm(d))
 
 
+@pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")  # the panel's last update at stop()
 def test_alt_click_shows_the_pixel_and_its_ground_distance_and_stores_nothing(recording, tmp_path):
     import pandas as pd
     from viser._scene_handles import SceneNodePointerEvent
