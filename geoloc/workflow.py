@@ -1072,14 +1072,18 @@ class _Refiner:
 
 class _Proposer:
     """One background thread running `fn(object_id, analyst, cancel)` for queued objects, one at a time, oldest
-    request first; a newer request for an object whose run is in flight makes that run's `cancel()` True (the
-    newer one runs next). Started on first use; `stop` ends it (and cancels the run in flight)."""
+    request first, once no request came for `settle_s` (while the analyst is clicking, clicks have the CPU). Any
+    newer request makes the run in flight's `cancel()` True: a newer one for the same object replaces it, a run
+    stopped for another object's click is queued again. Started on first use; `stop` ends it."""
 
-    def __init__(self, fn: Callable):
+    def __init__(self, fn: Callable, settle_s: float = 0.5):
         self._fn = fn
+        self.settle_s = settle_s
         self._cond = threading.Condition()
         self._pending: dict[int, str] = {}  # object id -> analyst (insertion order: oldest first)
         self._gen: dict[int, int] = {}
+        self._tick = 0  # requests so far
+        self._last = 0.0  # time.monotonic() of the last request
         self._busy = False
         self._stopped = False
         self._thread: threading.Thread | None = None
@@ -1091,25 +1095,37 @@ class _Proposer:
             self._pending.pop(object_id, None)
             self._pending[object_id] = analyst
             self._gen[object_id] = self._gen.get(object_id, 0) + 1
+            self._tick += 1
+            self._last = time.monotonic()
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="geoloc-proposals", daemon=True)
                 self._thread.start()
             self._cond.notify_all()
 
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._pending and not self._stopped:
-                    self._cond.wait()
+    def _next(self):
+        """(object id, analyst, generation, tick) of the next run once requests settled; None when stopped."""
+        with self._cond:
+            while True:
                 if self._stopped:
-                    return
-                oid = next(iter(self._pending))
-                analyst = self._pending.pop(oid)
-                gen = self._gen[oid]
-                self._busy = True
+                    return None
+                if self._pending:
+                    left = self._last + self.settle_s - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                else:
+                    self._cond.wait()
+            oid = next(iter(self._pending))
+            analyst = self._pending.pop(oid)
+            self._busy = True
+            return oid, analyst, self._gen[oid], self._tick
 
-            def cancel(oid=oid, gen=gen) -> bool:
-                return self._stopped or self._gen.get(oid) != gen
+    def _run(self) -> None:
+        while (job := self._next()) is not None:
+            oid, analyst, gen, tick = job
+
+            def cancel(oid=oid, gen=gen, tick=tick) -> bool:
+                return self._stopped or self._tick != tick or self._gen.get(oid) != gen
 
             try:
                 self._fn(oid, analyst, cancel)
@@ -1118,6 +1134,9 @@ class _Proposer:
             finally:
                 with self._cond:
                     self._busy = False
+                    if not self._stopped and self._tick != tick and self._gen.get(oid) == gen \
+                            and oid not in self._pending:
+                        self._pending[oid] = analyst  # stopped for someone else's click: again, later
                     self._cond.notify_all()
 
     def wait_idle(self, timeout_s: float) -> bool:

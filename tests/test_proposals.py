@@ -224,3 +224,27 @@ def test_proposals_layer_rings_the_proposed_pixels_of_the_selected_object(flow, 
     assert "proposals" not in {L.name for L in overlays.compute(flow, st)}
     st.frame, st.selected = int(p["frame"]), None  # only the selected object's proposals are drawn
     assert "proposals" not in {L.name for L in overlays.compute(flow, st)}
+
+
+def test_a_run_stopped_by_another_objects_click_runs_again_later():
+    import threading
+
+    from waiting import wait_until
+
+    from geoloc.workflow import _Proposer
+
+    calls, started = [], threading.Event()
+
+    def fn(object_id, analyst, cancel):
+        calls.append((object_id, analyst))
+        if len(calls) == 1:
+            started.set()
+            wait_until(cancel, "the other object's click to stop the run", timeout_s=60)
+
+    p = _Proposer(fn, settle_s=0.01)
+    p.queue(1, "kari")
+    wait_until(started.is_set, "the first run")
+    p.queue(2, "ola")  # someone clicks another object: the run in flight gives way, and comes back after
+    assert p.wait_idle(60)
+    assert calls == [(1, "kari"), (2, "ola"), (1, "kari")]
+    p.stop()
