@@ -271,6 +271,9 @@ def _hits_boxes(box, boxes: list) -> bool:
     return any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in boxes)
 
 
+MAX_LABELS_PER_LAYER = 24  # beyond this a layer's points keep their markers but no text (200 clicks in one frame)
+
+
 def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] | None = None) -> list[Layer]:
     """Give every label a box beside its point and a leader line to it (`Layer.label_boxes`, `Layer.leaders`).
 
@@ -299,7 +302,7 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
         dirs = [first] + [k for k in DIRECTIONS if k != first]
         for i in range(n):
             text = L.labels[i]
-            if not text:
+            if not text or i >= MAX_LABELS_PER_LAYER:  # a crowd of labels helps nobody and costs every redraw
                 continue
             w, h = label_size_px(text, scale)
             p = pts[i]

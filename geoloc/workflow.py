@@ -360,6 +360,7 @@ class SessionWorkflow:
         self.fused: dict[int, Fused] = {}
         self.listeners: list[Callable] = []
         self.version = 0
+        self.data_version = 0
         self.messages: list[str] = []  # problems worth showing everyone (recording warnings, NVDB)
         self.truth = load_truth(recording)
         self.nvdb_data = load_nvdb(recording.nvdb_dir)
@@ -532,8 +533,12 @@ class SessionWorkflow:
         return getattr(self.session, "write_problem", None)
 
     # -- notifications ----------------------------------------------------------------------------------------
-    def _notify(self, change: Change | None, text: str) -> None:
+    def _notify(self, change: Change | None, text: str, data: bool = True) -> None:
+        """Tell the listeners; `version` counts every notice (the app redraws), `data_version` those that may change
+        estimates, matches or the map (`state_key`): new proposals are not such a change."""
         self.version += 1
+        if data:
+            self.data_version += 1
         for fn in list(self.listeners):
             try:
                 fn(change, text)
@@ -719,7 +724,7 @@ class SessionWorkflow:
         with self.lock:
             self._proposals[object_id] = df
         n = len(self.proposals_of(object_id))
-        self._notify(None, f"{n} proposals for #{object_id}")
+        self._notify(None, f"{n} proposals for #{object_id}", data=False)
         if self.auto_accept and n and analyst:
             try:
                 self.accept_proposals(analyst, object_id)
@@ -786,7 +791,7 @@ class SessionWorkflow:
         if analyst:
             self.log_export(analyst, "proposal.reject", {"object_id": int(object_id), "camera": key[0],
                                                          "frame": key[1]})
-        self._notify(None, f"a proposal of #{object_id} rejected")
+        self._notify(None, f"a proposal of #{object_id} rejected", data=False)
         return n
 
     def set_auto_accept(self, analyst: str, on: bool) -> str:
@@ -798,7 +803,7 @@ class SessionWorkflow:
         self.auto_accept = on
         with self.lock:
             self.session.log_settings(analyst, {"auto_accept": not on}, {"auto_accept": on})
-        self._notify(None, f"{analyst} turned automatic accepting of proposals {'on' if on else 'off'}")
+        self._notify(None, f"{analyst} turned automatic accepting of proposals {'on' if on else 'off'}", data=False)
         return f"Proposals are {'now accepted automatically' if on else 'no longer accepted automatically'}."
 
     # -- review ------------------------------------------------------------------------------------------------
@@ -924,7 +929,7 @@ class SessionWorkflow:
 
     def state_key(self) -> tuple:
         """Changes whenever anything the estimates, the matches or the map show may have changed."""
-        return (self.version, self.session.version, self.mode, self.latency_ms)
+        return (self.data_version, self.session.version, self.mode, self.latency_ms)
 
     def nvdb_matches(self, estimates: pd.DataFrame | None = None) -> pd.DataFrame:
         """`geoloc.matching.match_estimates` of the signs not rejected against the NVDB sign points, with the
@@ -1019,9 +1024,12 @@ class _Refiner:
     """One background thread that runs `fn(object_ids)` for the objects queued since its last run (coalesced: a
     burst of clicks on one object costs one 3D fit). Started on first use; `stop` ends it."""
 
+    SETTLE_S = 0.3  # wait this long after the last request: a burst of clicks costs one fit, not one per click
+
     def __init__(self, fn: Callable):
         self._fn = fn
         self._cond = threading.Condition()
+        self._last_s = 0.0
         self._pending: set[int] = set()
         self._busy = False
         self._stopped = False
@@ -1035,6 +1043,7 @@ class _Refiner:
                 self._pending.add(-1)  # -1: everything
             else:
                 self._pending.update(int(i) for i in ids)
+            self._last_s = time.monotonic()
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="geoloc-3d-fusion", daemon=True)
                 self._thread.start()
@@ -1045,6 +1054,8 @@ class _Refiner:
             with self._cond:
                 while not self._pending and not self._stopped:
                     self._cond.wait()
+                while not self._stopped and (quiet := time.monotonic() - self._last_s) < self.SETTLE_S:
+                    self._cond.wait(self.SETTLE_S - quiet)
                 if self._stopped:
                     return
                 ids = None if -1 in self._pending else sorted(self._pending)
