@@ -35,6 +35,7 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from benchmarks.paper import _stats  # the same median / p95 / max as the paper benchmark
 from geoloc import simulate as sim
 from geoloc.evaluate import evaluate
 from geoloc.latency import estimate_latency
@@ -58,19 +59,6 @@ METHODS = [("paper_click", "paper (per click)", True), ("paper", "paper, fused",
            ("auto", "3D fused (method=auto)", False)]
 PLOTTED = {"paper": ("paper, fused", "s", PALETTE[3]), "ground": ("precise ground plane, fused", "o", PALETTE[1]),
            "3d": ("3D fused (method=3d)", "^", PALETTE[0]), "auto": ("3D fused (method=auto)", "x", PALETTE[2])}
-
-
-def _q(x, p):
-    x = np.asarray(x, float)
-    x = x[np.isfinite(x)]
-    return float(np.percentile(x, p)) if x.size else float("nan")
-
-
-def _stats(err) -> dict:
-    err = np.asarray(err, float)
-    err = err[np.isfinite(err)]
-    return {"n": int(err.size), "median": _q(err, 50), "p95": _q(err, 95),
-            "max": float(err.max()) if err.size else float("nan")}
 
 
 def _fmt(x, digits=3):
