@@ -682,11 +682,14 @@ class SessionWorkflow:
         self._after(ch, f"{analyst} deleted #{object_id}")
         return ch
 
-    def undo_last(self, analyst: str, redo: bool = False) -> Change:
-        """Undo (or redo) the analyst's last change; raises `geoloc.session.UndoError` when there is none."""
+    def undo_last(self, analyst: str, redo: bool = False, force: bool = False) -> Change:
+        """Undo (or redo) the analyst's last change; raises `geoloc.session.UndoError` when there is none, and
+        `geoloc.session.ReviewedUndo` when it would change a confirmed or rejected object (unless `force`: the
+        app asks the analyst first)."""
         self._need_analyst(analyst)
         with self.writing():
-            ch = self.session.redo(analyst) if redo else self.session.undo(analyst)
+            ch = (self.session.redo(analyst, force=force) if redo
+                  else self.session.undo(analyst, force=force))
         self._after(ch, f"{analyst} {'redid' if redo else 'undid'} a change")
         return ch
 

@@ -29,7 +29,7 @@ def _tracked(n, frame0=20, score=0.9):
              "estimate": est(), "source": "tracked", "score": score} for i in range(n)]
 
 
-def test_v3_file_migrates_to_4_and_keeps_every_row(tmp_path):
+def test_v3_file_migrates_to_the_newest_and_keeps_every_row(tmp_path):
     p = tmp_path / "v3.sqlite"
     c = sqlite3.connect(p)
     for v in (1, 2, 3):
@@ -43,7 +43,7 @@ def test_v3_file_migrates_to_4_and_keeps_every_row(tmp_path):
     c.commit()
     c.close()
     s = Session(p)
-    assert s.schema_version == SCHEMA_VERSION == 4
+    assert s.schema_version == SCHEMA_VERSION >= 4
     assert len(s.observations) == 3
     assert {o.source for o in s.observations.values()} == {"clicked"}
     assert all(np.isnan(o.score) for o in s.observations.values())

@@ -21,6 +21,9 @@ Tables (schema version `SCHEMA_VERSION`, in `PRAGMA user_version`; `MIGRATIONS` 
   action they revert or repeat), so history is never rewritten.
 - `comments`: append-only (triggers refuse UPDATE and DELETE): id, object_id, at, author, kind (`comment`, or the
   review action it came with: `reject`, `send_back`, ...), text. The thread of an object is its comments by time.
+- `nvdb_marks` (schema 5): what the NVDB worklist said of an NVDB sign that no object is linked to: id, nvdb_id,
+  mark (not_present | skipped | '' after an undo), marked_by, marked_at, note. Objects gain `nvdb_id` (the NVDB
+  sign the analyst linked them to from the worklist; '' when not linked).
 - `meta`: key/value (created, estimates_key, ...).
 
 Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
@@ -36,7 +39,8 @@ Where each part lives (every name is re-exported here, so `from geoloc.session i
 
     config.py   session.json: read_config, write_config, recording_path, sqlite_path, DEFAULT_SETTINGS
     lock.py     session.lock: SessionLock, SessionBusy
-    schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow)
+    schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow,
+                NvdbMarkRow)
     store.py    Session (the store and its writes), Change, open_session
     undo.py     undo/redo replay from the audit log
     errors.py   StoreError (store_error, store_problem), UndoError
@@ -50,14 +54,16 @@ from geoloc.session.config import (
     sqlite_path,
     write_config,
 )
-from geoloc.session.errors import StoreError, UndoError, store_error, store_problem
+from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error, store_problem
 from geoloc.session.lock import LOCK_HEARTBEAT_S, LOCK_STALE_S, SessionBusy, SessionLock
 from geoloc.session.schema import (
     ESTIMATE_FIELDS,
     MIGRATIONS,
+    NVDB_MARKS,
     OBJECT_FIELDS,
     SCHEMA_VERSION,
     CommentRow,
+    NvdbMarkRow,
     ObjectRow,
     ObservationRow,
     now_iso,
@@ -70,13 +76,16 @@ __all__ = [
     "LOCK_HEARTBEAT_S",
     "LOCK_STALE_S",
     "MIGRATIONS",
+    "NVDB_MARKS",
     "OBJECT_FIELDS",
     "SCHEMA_VERSION",
     "SESSION_FORMAT",
     "Change",
     "CommentRow",
+    "NvdbMarkRow",
     "ObjectRow",
     "ObservationRow",
+    "ReviewedUndo",
     "Session",
     "SessionBusy",
     "SessionLock",

@@ -67,3 +67,12 @@ def store_problem(exc: BaseException) -> str:
 
 class UndoError(InputError):
     """Nothing to undo/redo, or the change was overtaken by someone else's."""
+
+
+class ReviewedUndo(UndoError):
+    """The undo (or redo) would change an object a reviewer confirmed or rejected: it is not done unless asked
+    again with `force=True` (the app asks the analyst first). `objects` lists (object id, review status)."""
+
+    def __init__(self, message: str, objects: list[tuple[int, str]]):
+        super().__init__(message)
+        self.objects = objects

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SCHEMA_VERSION = 4
-OBJECT_FIELDS = ("kind", "sign_code", "note")  # what analysts edit
+SCHEMA_VERSION = 5
+OBJECT_FIELDS = ("kind", "sign_code", "note", "nvdb_id")  # what analysts edit
 ESTIMATE_FIELDS = ("status", "lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn")
 
 # version -> statements bringing a file from version-1 to version. Never edit a released step: add one.
@@ -96,8 +96,20 @@ MIGRATIONS: dict[int, list[str]] = {
             WHEN NEW.source IS NOT OLD.source OR NEW.score IS NOT OLD.score
             BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
     ],
+    5: [  # the NVDB worklist (issue 12): an object linked to the NVDB sign it is, and NVDB signs marked
+        # "not present" (looked for in the frames, not there) or "skipped"; '' is no mark (a mark undone)
+        """ALTER TABLE objects ADD COLUMN nvdb_id TEXT NOT NULL DEFAULT ''""",
+        """CREATE TABLE nvdb_marks (
+            id INTEGER PRIMARY KEY,
+            nvdb_id TEXT NOT NULL UNIQUE,
+            mark TEXT NOT NULL DEFAULT '' CHECK (mark IN ('', 'not_present', 'skipped')),
+            marked_by TEXT NOT NULL DEFAULT '',
+            marked_at TEXT NOT NULL DEFAULT '',
+            note TEXT NOT NULL DEFAULT '')""",
+    ],
 }
 OBSERVATION_SOURCES = ("clicked", "tracked")
+NVDB_MARKS = ("not_present", "skipped")  # what the worklist can say of an NVDB sign besides linking an object
 
 
 def now_iso() -> str:
@@ -121,6 +133,7 @@ class ObjectRow:
     review_reason: str = ""
     reviewed_by: str = ""
     reviewed_at: str = ""
+    nvdb_id: str = ""  # the NVDB sign this object is (set from the worklist); '' when not linked
 
     def public(self) -> dict:
         return {k: getattr(self, k) for k in OBJECT_FIELDS}
@@ -168,5 +181,18 @@ class CommentRow:
     text: str
 
 
+@dataclass
+class NvdbMarkRow:
+    """What the worklist said of one NVDB sign: `mark` in NVDB_MARKS, or '' (none, e.g. after undo)."""
+
+    id: int
+    nvdb_id: str
+    mark: str
+    marked_by: str
+    marked_at: str
+    note: str = ""
+
+
 OBJECT_COLUMNS = [f.name for f in ObjectRow.__dataclass_fields__.values()]
 OBSERVATION_COLUMNS = [f.name for f in ObservationRow.__dataclass_fields__.values()]
+NVDB_MARK_COLUMNS = [f.name for f in NvdbMarkRow.__dataclass_fields__.values()]

@@ -21,21 +21,24 @@ import pandas as pd
 
 from geoloc.errors import InputError
 from geoloc.session.config import sqlite_path
-from geoloc.session.errors import StoreError, UndoError, store_error, store_problem
+from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error, store_problem
 from geoloc.session.schema import (
     ESTIMATE_FIELDS,
     MIGRATIONS,
+    NVDB_MARK_COLUMNS,
+    NVDB_MARKS,
     OBJECT_COLUMNS,
     OBJECT_FIELDS,
     OBSERVATION_COLUMNS,
     OBSERVATION_SOURCES,
     SCHEMA_VERSION,
     CommentRow,
+    NvdbMarkRow,
     ObjectRow,
     ObservationRow,
     now_iso,
 )
-from geoloc.session.undo import plan_replay, undo_stacks
+from geoloc.session.undo import plan_replay, reviewed_in_plan, undo_stacks
 from geoloc.vocab import KINDS, REVIEW_STATUSES
 
 
@@ -150,6 +153,9 @@ class Session:
         self.comments: dict[int, list[CommentRow]] = {}
         for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments ORDER BY at, id"):
             self.comments.setdefault(int(r[1]), []).append(CommentRow(*r))
+        self.nvdb_marks: dict[int, NvdbMarkRow] = {}
+        for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks"):
+            self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
 
     def close(self) -> None:
         with self._lock:
@@ -248,28 +254,36 @@ class Session:
             v = "" if v is None else str(v)
             if k == "kind" and v not in KINDS:
                 raise InputError(f"kind must be one of {', '.join(KINDS)}, not {v!r}", where="kind")
+            if k == "nvdb_id":
+                v = v.strip()
+                if v and not v.isdigit():
+                    raise InputError(f"an NVDB id is a number, not {v!r}", where="nvdb_id")
             out[k] = v[:2000] if k == "note" else v[:40]
         return out
 
     # -- objects ------------------------------------------------------------------------------------------
-    def _insert_object(self, ch: Change, at: str, analyst: str, kind: str, sign_code: str, note: str) -> int:
-        f = self._check_object_fields({"kind": kind, "sign_code": sign_code, "note": note})
+    def _insert_object(self, ch: Change, at: str, analyst: str, kind: str, sign_code: str, note: str,
+                       nvdb_id: str = "") -> int:
+        f = self._check_object_fields({"kind": kind, "sign_code": sign_code, "note": note, "nvdb_id": nvdb_id})
         cur = self._db.execute(
-            "INSERT INTO objects (kind, sign_code, note, created, created_by) VALUES (?, ?, ?, ?, ?)",
-            (f["kind"], f["sign_code"], f["note"], at, analyst))
+            "INSERT INTO objects (kind, sign_code, note, created, created_by, nvdb_id) VALUES (?, ?, ?, ?, ?, ?)",
+            (f["kind"], f["sign_code"], f["note"], at, analyst, f["nvdb_id"]))
         oid = int(cur.lastrowid)
-        row = ObjectRow(oid, f["kind"], f["sign_code"], f["note"], at, analyst)
-        self._audit(ch, at, analyst, "object.create", "object", oid, None,
-                    {**row.public(), "created": at, "created_by": analyst})
+        row = ObjectRow(oid, f["kind"], f["sign_code"], f["note"], at, analyst, nvdb_id=f["nvdb_id"])
+        new = {**row.public(), "created": at, "created_by": analyst}
+        if not new["nvdb_id"]:
+            del new["nvdb_id"]  # the audit rows of unlinked objects read as before schema 5
+        self._audit(ch, at, analyst, "object.create", "object", oid, None, new)
         self.objects[oid] = row
         self._by_object.setdefault(oid, [])
         ch.objects.add(oid)
         ch.object_id = oid
         return oid
 
-    def create_object(self, analyst: str, kind: str = "sign", sign_code: str = "", note: str = "") -> Change:
+    def create_object(self, analyst: str, kind: str = "sign", sign_code: str = "", note: str = "",
+                      nvdb_id: str = "") -> Change:
         analyst = self._analyst(analyst)
-        return self._run(lambda ch, at: self._insert_object(ch, at, analyst, kind, sign_code, note))
+        return self._run(lambda ch, at: self._insert_object(ch, at, analyst, kind, sign_code, note, nvdb_id))
 
     def _live_object(self, object_id: int) -> ObjectRow:
         obj = self.objects.get(int(object_id))
@@ -432,7 +446,7 @@ class Session:
     def add_observation(self, analyst: str, object_id: int | None, camera: str, frame: int, t_us: int,
                         u: float, v: float, estimate: dict, new_object: dict | None = None) -> Change:
         """Store one click (and, when `object_id` is None, the new object it starts, from `new_object`'s kind /
-        sign_code / note) as one action. `estimate` holds ESTIMATE_FIELDS for the pixel."""
+        sign_code / note / nvdb_id) as one action. `estimate` holds ESTIMATE_FIELDS for the pixel."""
         analyst = self._analyst(analyst)
         if not (np.isfinite(u) and np.isfinite(v)):
             raise InputError("the pixel is not finite", where="u, v")
@@ -443,7 +457,7 @@ class Session:
             if oid is None:
                 no = new_object or {}
                 oid = self._insert_object(ch, at, analyst, no.get("kind", "sign"), no.get("sign_code", ""),
-                                          no.get("note", ""))
+                                          no.get("note", ""), no.get("nvdb_id", ""))
             else:
                 self._live_object(oid)
             self._insert_observation(ch, at, analyst, oid, camera, frame, t_us, u, v, est)
@@ -493,6 +507,58 @@ class Session:
 
             return self._run(fn)
 
+    # -- the NVDB worklist's marks ----------------------------------------------------------------------------
+    def mark_of(self, nvdb_id) -> NvdbMarkRow | None:
+        """The mark row of NVDB sign `nvdb_id` (None when it was never marked; `mark` '' when undone)."""
+        key = str(nvdb_id).strip()
+        return next((m for m in self.nvdb_marks.values() if m.nvdb_id == key), None)
+
+    def nvdb_mark_map(self) -> dict[str, str]:
+        """NVDB id -> mark, of the signs that carry one now."""
+        return {m.nvdb_id: m.mark for m in self.nvdb_marks.values() if m.mark}
+
+    def set_nvdb_mark(self, analyst: str, nvdb_id, mark: str, note: str = "") -> Change:
+        """Mark NVDB sign `nvdb_id` as `not_present` (looked for, not there) or `skipped`, or clear the mark
+        (`mark=''`). One undoable action (`nvdb_mark.update`); a no-op writes nothing."""
+        analyst = self._analyst(analyst)
+        key = str(nvdb_id).strip()
+        if not key.isdigit():
+            raise InputError(f"an NVDB id is a number, not {key!r}", where="nvdb_id")
+        if mark not in ("", *NVDB_MARKS):
+            raise InputError(f"mark must be one of {', '.join(NVDB_MARKS)} (or empty), not {mark!r}", where="mark")
+        with self._lock:
+            row = self.mark_of(key)
+            if row is not None and row.mark == mark:
+                return Change(0)
+            if row is None and not mark:
+                return Change(0)
+
+            def fn(ch, at):
+                nonlocal row
+                if row is None:
+                    cur = self._db.execute("INSERT INTO nvdb_marks (nvdb_id) VALUES (?)", (key,))
+                    row = NvdbMarkRow(int(cur.lastrowid), key, "", "", "")
+                    self.nvdb_marks[row.id] = row
+                old = {"mark": row.mark, "marked_by": row.marked_by, "marked_at": row.marked_at,
+                       "note": row.note}
+                new = {"mark": mark, "marked_by": analyst, "marked_at": at, "note": (note or "")[:2000]}
+                self._set_mark(row, new)
+                self._audit(ch, at, analyst, "nvdb_mark.update", "nvdb_mark", row.id, old,
+                            {**new, "nvdb_id": key})
+                ch.message = f"NVDB {key}: {mark or 'mark cleared'}"
+
+            return self._run(fn)
+
+    def _set_mark(self, row: NvdbMarkRow, values: dict) -> None:
+        values = {k: v for k, v in values.items() if k in NVDB_MARK_COLUMNS}
+        cols = ", ".join(f"{k} = ?" for k in values)
+        self._db.execute(f"UPDATE nvdb_marks SET {cols} WHERE id = ?", (*values.values(), row.id))
+        for k, v in values.items():
+            setattr(row, k, v)
+
+    def _set_row(self, entity: str, row, values: dict) -> None:
+        {"object": self._set_object, "observation": self._set_obs, "nvdb_mark": self._set_mark}[entity](row, values)
+
     def _set_obs(self, obs: ObservationRow, values: dict) -> None:
         cols = ", ".join(f"{k} = ?" for k in values)
         self._db.execute(f"UPDATE observations SET {cols} WHERE id = ?", (*values.values(), obs.id))
@@ -500,38 +566,52 @@ class Session:
             setattr(obs, k, v)
 
     # -- undo / redo (the rules in geoloc.session.undo) ------------------------------------------------------
-    def _replay(self, analyst: str, action_id: int, forward: bool) -> Change:
+    def _replay(self, analyst: str, action_id: int, forward: bool, force: bool = False) -> Change:
         """Revert (forward=False) or repeat (forward=True) action `action_id` as a new action (see
-        `geoloc.session.undo.plan_replay` for what it changes and when it refuses)."""
+        `geoloc.session.undo.plan_replay` for what it changes and when it refuses). A plan that touches an object
+        a reviewer confirmed or rejected raises `ReviewedUndo` unless `force`; forced, the audit log gets a
+        `review.overridden` row per such object in the same action."""
         plan, kept = plan_replay(self, action_id, forward)
+        reviewed = reviewed_in_plan(self, plan)
+        tag = "redo" if forward else "undo"
+        if reviewed and not force:
+            names = ", ".join(f"#{oid} is {status}" for oid, status in reviewed)
+            raise ReviewedUndo(f"{tag} would change reviewed work ({names}): reopen it first, or {tag} anyway",
+                               reviewed)
+        links = {"undo_of": None if forward else action_id, "redo_of": action_id if forward else None}
 
         def fn(ch, at):
+            for oid, status in reviewed:
+                self._audit(ch, at, analyst, "review.overridden", "object", oid, {"review_status": status},
+                            {"by": tag}, **links)
             for what, entity, row, before, values in plan:
-                (self._set_object if entity == "object" else self._set_obs)(row, values)
-                tag = "redo" if forward else "undo"
-                self._audit(ch, at, analyst, f"{tag}:{what}", entity, row.id, before, values,
-                            undo_of=None if forward else action_id, redo_of=action_id if forward else None)
-                ch.objects.add(row.id if entity == "object" else row.object_id)
+                self._set_row(entity, row, values)
+                self._audit(ch, at, analyst, f"{tag}:{what}", entity, row.id, before, values, **links)
+                if entity == "object":
+                    ch.objects.add(row.id)
+                elif entity == "observation":
+                    ch.objects.add(row.object_id)
             ch.message = "; ".join([", ".join(sorted({w for w, *_ in plan}))] + kept)
 
         return self._run(fn)
 
-    def undo(self, analyst: str) -> Change:
-        """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change."""
+    def undo(self, analyst: str, force: bool = False) -> Change:
+        """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change. Raises
+        `ReviewedUndo` when that would change a confirmed or rejected object, unless `force`."""
         analyst = self._analyst(analyst)
         with self._lock:
             done, _ = undo_stacks(self._db, analyst)
             if not done:
                 raise UndoError("nothing of yours to undo")
-            return self._replay(analyst, done[-1], forward=False)
+            return self._replay(analyst, done[-1], forward=False, force=force)
 
-    def redo(self, analyst: str) -> Change:
+    def redo(self, analyst: str, force: bool = False) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
             _, undone = undo_stacks(self._db, analyst)
             if not undone:
                 raise UndoError("nothing of yours to redo")
-            return self._replay(analyst, undone[-1], forward=True)
+            return self._replay(analyst, undone[-1], forward=True, force=force)
 
     # -- estimates -------------------------------------------------------------------------------------------
     def recompute(self, analyst: str, locate_fn: Callable[[pd.DataFrame], dict], key: str,

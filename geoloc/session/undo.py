@@ -18,7 +18,9 @@ from geoloc.session.errors import UndoError
 if TYPE_CHECKING:
     from geoloc.session.store import Session
 
-UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete")
+UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete",
+            "nvdb_mark.update")
+REVIEWED = ("confirmed", "rejected")  # an undo that would change such an object asks first (ReviewedUndo)
 
 
 def undo_stacks(db: sqlite3.Connection, analyst: str) -> tuple[list[int], list[int]]:
@@ -60,7 +62,7 @@ def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[t
     for what, entity, eid, old, new in (rows if forward else reversed(rows)):
         old = json.loads(old) if old else None
         new = json.loads(new) if new else None
-        row = (session.objects if entity == "object" else session.observations).get(int(eid))
+        row = _mirror(session, entity).get(int(eid))
         if row is None:
             raise UndoError(f"{entity} {eid} no longer exists")
         if what.endswith(".create"):
@@ -80,10 +82,27 @@ def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[t
             who = db.execute(
                 "SELECT analyst FROM audit WHERE entity = ? AND entity_id = ? ORDER BY id DESC LIMIT 1",
                 (entity, eid)).fetchone()
-            label = f"#{eid}" if entity == "object" else f"observation {eid}"
+            label = {"object": f"#{eid}", "observation": f"observation {eid}"}.get(entity, f"NVDB mark {eid}")
             raise UndoError(f"cannot {'redo' if forward else 'undo'}: {label} was changed since"
                             f"{' by ' + who[0] if who else ''}")
         plan.append((what, entity, row, want_before, values))
     if not plan:
         raise UndoError(f"nothing left to {'redo' if forward else 'undo'} in that change")
     return plan, kept
+
+
+def _mirror(session: Session, entity: str) -> dict:
+    return {"object": session.objects, "observation": session.observations, "nvdb_mark": session.nvdb_marks}[entity]
+
+
+def reviewed_in_plan(session: Session, plan: list[tuple]) -> list[tuple[int, str]]:
+    """(object id, review status) of the confirmed or rejected objects a replay plan would change (directly, or
+    through one of their observations), in id order."""
+    ids = set()
+    for _what, entity, row, _before, _values in plan:
+        if entity == "object":
+            ids.add(row.id)
+        elif entity == "observation":
+            ids.add(row.object_id)
+    return [(i, session.objects[i].review_status) for i in sorted(ids)
+            if i in session.objects and session.objects[i].review_status in REVIEWED]
