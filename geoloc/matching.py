@@ -9,6 +9,8 @@ point that carries their set of codes (type_id 96: the plates themselves are wha
 (Hungarian, `scipy.optimize.linear_sum_assignment`, per connected group of candidates): first as many pairs as
 possible, then the least total cost, where cost = distance + `code_penalty_m` when both sides know their sign
 codes and none agree. Codes agree when equal or when one is the other's main number ("362" ~ "362.50").
+An estimate with an `nvdb_link` (the NVDB id the analyst linked it to in the worklist, `geoloc.worklist`) is paired
+with that sign point before anything else, whatever the distance; `linked` is True on such rows.
 Outcomes, one row each:
 * `matched`: `offset_m` (geodesic, metres) and `bearing_deg` (clockwise from true north, from the NVDB
   position to the measured one); `exceeds` = offset > `limit_m` = max(`threshold_m`, 3 sigma).
@@ -262,6 +264,8 @@ def _pair(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, radius_m: float
     agree_of_est: dict[int, bool | None] = {}
     extended = np.zeros(len(est), dtype=bool)
     used = np.zeros(len(pts), dtype=bool)
+    for i, j in _linked_pairs(est, pts, ok_est):  # pass 0: what the analyst linked in the worklist
+        pair_of_est[i], agree_of_est[i], used[j] = j, codes_agree(est_codes[i], pt_codes[j]), True
     passes = [(radius_m, False)]
     if extended_radius_m is not None and extended_radius_m > radius_m:
         passes.append((float(extended_radius_m), True))
@@ -275,6 +279,21 @@ def _pair(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, radius_m: float
             used[j] = True
             extended[i] = k > 0
     return _Pairing(pair_of_est, agree_of_est, extended, used)
+
+
+def _linked_pairs(est: pd.DataFrame, pts: pd.DataFrame, ok_est: np.ndarray) -> list[tuple[int, int]]:
+    """(estimate row, point row) of the estimates whose `nvdb_link` names a sign point (first link per point)."""
+    if "nvdb_link" not in est.columns:
+        return []
+    row_of = {int(v): j for j, v in enumerate(pts["nvdb_id"].to_numpy())}
+    out, taken = [], set()
+    for i, link in enumerate(est["nvdb_link"].to_numpy(object)):
+        key = "" if link is None or (isinstance(link, float) and not np.isfinite(link)) else str(link).strip()
+        j = row_of.get(int(key)) if key.isdigit() else None
+        if j is not None and ok_est[i] and j not in taken:
+            out.append((i, j))
+            taken.add(j)
+    return out
 
 
 def _match_records(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, seen, threshold_m: float,
@@ -342,6 +361,8 @@ def _match_records(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, seen, 
             "code_match": agree_of_est.get(int(i)),
             "extended": bool(extended[i]),
         }
+        if "nvdb_link" in est.columns:
+            r["linked"] = str(r.get("nvdb_link", "")).strip() == str(r["nvdb_id"])
         records.append(r)
     for i in np.flatnonzero(pair_of_est < 0):
         records.append({"outcome": "missing_in_nvdb" if ok_est[i] else "no_position", **est_part(i)})
@@ -349,7 +370,7 @@ def _match_records(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, seen, 
         oc = "not_seen" if seen is None or seen[j] else "out_of_view"
         records.append({"outcome": oc, **pt_part(j)})
 
-    return records, [rename.get(c, c) for c in extra]
+    return records, [rename.get(c, c) for c in extra] + (["linked"] if "nvdb_link" in est.columns else [])
 
 
 MATCH_COLUMNS = [

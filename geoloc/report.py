@@ -13,7 +13,8 @@ sign points (`geoloc.matching`) and writes, each file atomically:
   3 sigma), or whose NVDB position is derived from the road network (`egengeometri` false).
 * `nvdb_review.csv`: one row per matched, missing and not-seen sign for people to check.
 * `missing_in_nvdb.geojson`: measured signs with no NVDB sign nearby (RFC 7946: WGS84 lon, lat; no crs).
-* `not_seen.csv`: NVDB signs that were in view of a camera but not measured.
+* `not_seen.csv`: NVDB signs that were in view of a camera but not measured, with the NVDB worklist's mark
+  (`worklist_mark`: `not_present` when the analyst looked for it in the frames and it is not there, `skipped`).
 * with `skriv=True`, `nvdb_endringssett_UNVALIDATED.json`: an NVDB API Skriv endringssett with
   `delvisKorriger` operations on the geometry property (4794 point / 4795 plate). It has NOT been checked by
   Skriv's validator; `lestFraNvdb` holds the cache's fetch time (client clock), not the NVDB time Skriv asks
@@ -81,6 +82,7 @@ NOT_SEEN_COLUMNS = [
     "egengeometri",
     "plate_ids",
     "view_checked",
+    "worklist_mark",
 ]
 REVIEW_VALUES = {"confirmed", "rejected", "unreviewed", "draft", "pending", "needs_review"}
 DATA_CATALOG_VERSION = "2.36"
@@ -201,6 +203,7 @@ def write_report(
     data_catalog_version: str = DATA_CATALOG_VERSION,
     measurement_method: str = MEASUREMENT_METHOD,
     read_time: str | None = None,
+    nvdb_marks: dict[str, str] | None = None,
 ) -> dict:
     """Match and write the report files into `out_dir` (see the module docstring); returns a summary dict.
 
@@ -208,6 +211,8 @@ def write_report(
     review_status, analyst, reviewed_by`). `nvdb_signs`: the parsed NVDB table (`geoloc.nvdb`). `seen_mask`:
     booleans per NVDB row, True where a camera had the sign in view (see `geoloc.matching`).
     `capture_date`: the drive's date (default today). `read_time`: when the NVDB data was read (query.json).
+    `nvdb_marks`: NVDB id -> the worklist's mark (`not_present` / `skipped`) of signs no estimate is linked to;
+    an estimate's `nvdb_link` column pairs it with that NVDB sign first (`geoloc.matching`).
 
     The steps: the arguments (`_report_args`), the matching (`_match_for_report`), a status and note per row with
     the corrections (`_classify`), the tables of the other files (`_review_table`, `_missing_features`,
@@ -217,6 +222,9 @@ def write_report(
     ctx = _report_args(session_name, analyst, capture_date, include_unreviewed, radius_m, data_catalog_version,
                        measurement_method, read_time)
     est, rejected, signs, points, m = _match_for_report(estimates, nvdb_signs, seen_mask, radius_m, threshold_m)
+    marks = {str(k): str(v) for k, v in (nvdb_marks or {}).items() if v}
+    m["worklist_mark"] = ["" if pd.isna(i) else marks.get(str(int(i)), "") for i in m["nvdb_id"]]
+    m.loc[m["outcome"] == "matched", "worklist_mark"] = ""  # measured after all: the mark no longer holds
     out = _classify(m, signs, ctx)
     m["status"] = out.statuses
     m["note"] = out.notes
@@ -313,7 +321,8 @@ def _classify(m: pd.DataFrame, signs: pd.DataFrame, ctx: _Ctx) -> _Rows:
         if oc == "matched":
             centre = _is(row["egengeometri"], False)
             if not (bool(row["exceeds"]) or centre):
-                out.add("ok", f"offset {_fmt(row['offset_m'])} m within {_fmt(row['limit_m'])} m")
+                linked = "; linked by the analyst" if _is(row.get("linked"), True) else ""
+                out.add("ok", f"offset {_fmt(row['offset_m'])} m within {_fmt(row['limit_m'])} m{linked}")
                 continue
             why = []
             if bool(row["exceeds"]):
@@ -322,6 +331,8 @@ def _classify(m: pd.DataFrame, signs: pd.DataFrame, ctx: _Ctx) -> _Rows:
                 why.append("NVDB position from the road network (egengeometri false)")
             if _is(row.get("extended"), True):
                 why.append(f"matched beyond {radius_m:g} m by its sign code")
+            if _is(row.get("linked"), True):
+                why.append("linked to this NVDB sign by the analyst")
             reason = "; ".join(why)
             if row["review_status"] != "confirmed" and not ctx.include_unreviewed:
                 out.add("left_out_not_confirmed", f"{reason}; left out: review status {row['review_status']}")
@@ -338,9 +349,13 @@ def _classify(m: pd.DataFrame, signs: pd.DataFrame, ctx: _Ctx) -> _Rows:
             _add_correction(out, row, tg, centre, ctx)
         elif oc == "missing_in_nvdb":
             out.add("missing_in_nvdb", f"no NVDB sign within {radius_m:g} m" + _far_same_code(row, unmatched, radius_m))
+        elif oc == "not_seen" and row["worklist_mark"] == "not_present":
+            out.add("not_present", "looked for in the frames (NVDB worklist): not there; removed, or NVDB's "
+                    "position is far off")
         elif oc == "not_seen":
-            out.add("not_seen", "in view of a camera but not measured" if row["view_checked"] is True
-                    else "not measured (camera view not checked)")
+            out.add("not_seen", ("in view of a camera but not measured" if row["view_checked"] is True
+                                 else "not measured (camera view not checked)")
+                    + ("; skipped in the NVDB worklist" if row["worklist_mark"] == "skipped" else ""))
         else:
             out.add(oc, "")
     return out
@@ -532,6 +547,8 @@ def _summary(m: pd.DataFrame, est: pd.DataFrame, rejected: pd.Series, signs: pd.
         "nvdb_objects": int(len(signs)),
         "nvdb_sign_points": int(len(points)),
         **counts,
+        "not_present": int(((m["outcome"] == "not_seen") & (m["worklist_mark"] == "not_present")).sum()),
+        "skipped": int(((m["outcome"] == "not_seen") & (m["worklist_mark"] == "skipped")).sum()),
         "exceeding": int(((m["outcome"] == "matched") & (m["exceeds"] == True)).sum()),  # noqa: E712
         "road_network_positions": int(((m["outcome"] == "matched") & (m["egengeometri"] == False)).sum()),  # noqa: E712
         "to_correct": int(m["status"].isin(["correction", "left_out_not_confirmed", "left_out_version_unknown"]).sum()),
@@ -600,7 +617,9 @@ def readme_text(s: dict, radius_m: float, threshold_m: float, skriv: bool) -> st
     lines += [
         f"Measured but not in NVDB ({MISSING}): {s['missing_in_nvdb']}.",
         f"In NVDB, in a camera's view, not measured ({NOT_SEEN}): {s['not_seen']}"
-        + ("." if s["view_checked"] else " (camera view NOT checked: every unmatched NVDB sign is listed)."),
+        + ("." if s["view_checked"] else " (camera view NOT checked: every unmatched NVDB sign is listed).")
+        + (f" Of these, looked for in the frames and not there (worklist_mark not_present): {s['not_present']}; "
+           f"skipped in the worklist: {s['skipped']}." if s.get("not_present") or s.get("skipped") else ""),
         f"In NVDB, never in a camera's view (not reported): {s['out_of_view']}.",
         "",
         "Conventions: corrected geometries are EPSG:25833 (ETRS89 / UTM 33N, the horizontal part of",

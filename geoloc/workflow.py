@@ -190,7 +190,8 @@ def fuse_objects(session: Session, object_ids: Iterable[int] | None = None, rig=
 
 def session_estimates(session, rig=None, track=None, method: str = "ground", latency_ms: float = 0.0) -> pd.DataFrame:
     """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
-    reviewed_at, fuse_status, method, height_m, height_above_road_m, parallax_deg). `session` is a Session, a
+    reviewed_at, fuse_status, method, height_m, height_above_road_m, parallax_deg, and nvdb_link: the NVDB id the
+    object was linked to in the worklist, '' when none). `session` is a Session, a
     session folder or a session.sqlite path (opened read-only). Objects without a usable observation keep NaN
     positions and n_obs 0. `rig`, `track`, `method`, `latency_ms`: as `fuse_objects` (3D where it can be)."""
     own = not isinstance(session, Session)
@@ -218,9 +219,10 @@ def session_estimates(session, rig=None, track=None, method: str = "ground", lat
                 "height_above_road_m": g("height_above_road_m") if f is not None and "height_above_road_m" in f.index
                 else float("nan"),
                 "parallax_deg": g("parallax_deg") if f is not None and "parallax_deg" in f.index else float("nan"),
+                "nvdb_link": o.nvdb_id,
             })
         cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status", "method",
-                                          "height_m", "height_above_road_m", "parallax_deg"]
+                                          "height_m", "height_above_road_m", "parallax_deg", "nvdb_link"]
         return pd.DataFrame(rows, columns=cols)
     finally:
         if own:
@@ -315,10 +317,12 @@ def signs_only(estimates: pd.DataFrame, progress: Callable[[str], None] | None =
 def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: str, analyst: str, *,
                 seen: np.ndarray | None = None, capture_date: str | None = None, include_unreviewed: bool = False,
                 skriv: bool = False, radius_m: float = MATCH_RADIUS_M, threshold_m: float = MATCH_THRESHOLD_M,
-                plots: dict[str, bytes] | None = None, progress: Callable[[str], None] | None = None) -> dict:
+                plots: dict[str, bytes] | None = None, progress: Callable[[str], None] | None = None,
+                marks: dict[str, str] | None = None) -> dict:
     """THE report pipeline (the app's download and `geoloc report` both end here): signs only, matched with the
     NVDB sign points, written by `geoloc.report.write_report` into `out_dir`, plus the error plots `plots`
-    ({file name: PNG bytes}). Returns the summary (`plots` lists the plot files written)."""
+    ({file name: PNG bytes}); `marks`: the NVDB worklist's marks (`Session.nvdb_mark_map`). Returns the summary
+    (`plots` lists the plot files written)."""
     from geoloc.io import atomic_write_bytes
     from geoloc.report import write_report
 
@@ -327,7 +331,7 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
     summary = write_report(signs_only(estimates, progress), nvdb.signs, out_dir, session_name, analyst,
                            include_unreviewed=include_unreviewed, seen_mask=seen, skriv=skriv,
                            capture_date=capture_date, radius_m=radius_m, threshold_m=threshold_m,
-                           read_time=(nvdb.query or {}).get("fetched_at"))
+                           read_time=(nvdb.query or {}).get("fetched_at"), nvdb_marks=marks)
     written = []
     for name in PLOT_FILES:
         if plots and name in plots:
@@ -369,6 +373,7 @@ class SessionWorkflow:
         self.nvdb = self.nvdb_data.overlay()  # sign points to draw (None without NVDB)
         self._seen: np.ndarray | None = None
         self._seen_lock = threading.Lock()
+        self._worklist_plan: tuple[float, pd.DataFrame] | None = None  # (latency_ms, geoloc.worklist plan)
         self._matches: tuple[tuple, pd.DataFrame] | None = None
         self._refiner = _Refiner(self._refine_3d)
         # proposals (issue 12, `geoloc.assist`): object id -> the "proposed" rows of its last run, and the
@@ -913,7 +918,7 @@ class SessionWorkflow:
         position and 1-sigma, review status, error against truth."""
         cols = ["object_id", "kind", "sign_code", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs",
                 "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by", "method",
-                "height_above_road_m"]
+                "height_above_road_m", "nvdb_link"]
         with self.lock:
             fused = list(self.fused.values())
             objs = {o.id: o for o in self.session.live_objects()}
@@ -926,7 +931,7 @@ class SessionWorkflow:
                          "e_utm33": f.e_utm33, "n_utm33": f.n_utm33, "sigma_m": f.sigma_m, "n_obs": f.n_obs,
                          "review_status": o.review_status, "error_m": f.error_m, "truth_id": f.truth_id,
                          "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by,
-                         "method": f.method, "height_above_road_m": f.height_above_road_m})
+                         "method": f.method, "height_above_road_m": f.height_above_road_m, "nvdb_link": o.nvdb_id})
         df = pd.DataFrame(rows, columns=cols)
         return df.sort_values("object_id", kind="stable").reset_index(drop=True)
 
@@ -949,7 +954,7 @@ class SessionWorkflow:
         if self.nvdb_data.available and len(est):
             use = est[(est["kind"] == "sign") & (est["review_status"] != "rejected")]
             if len(use):
-                use = use[["object_id", "e_utm33", "n_utm33", "sigma_m", "n_obs", "sign_code"]]
+                use = use[["object_id", "e_utm33", "n_utm33", "sigma_m", "n_obs", "sign_code", "nvdb_link"]]
                 m = match_estimates(use, self.nvdb_data.points, radius_m=MATCH_RADIUS_M,
                                     threshold_m=MATCH_THRESHOLD_M)
                 m = m[m["outcome"].isin(["matched", "missing_in_nvdb"])].reset_index(drop=True)
@@ -977,6 +982,55 @@ class SessionWorkflow:
         df["nvdb_offset_m"] = [offsets.get(int(o), np.nan) for o in df["object_id"]]
         return df
 
+    # -- the NVDB worklist (issue 12, `geoloc.worklist`) --------------------------------------------------------
+    def worklist(self) -> pd.DataFrame:
+        """The NVDB sign points seen along the drive in driving order with the frame where each is best seen
+        (`geoloc.worklist.plan_worklist`, computed once per latency setting), and each one's `status` and linked
+        `object_id` from the session (`worklist_status`). Empty without NVDB data."""
+        from geoloc.worklist import WORKLIST_COLUMNS, plan_worklist, worklist_status
+
+        if not self.nvdb_data.available:
+            return worklist_status(pd.DataFrame(columns=WORKLIST_COLUMNS), {}, {})
+        with self._seen_lock:
+            lat_ms = self.latency_ms
+            if self._worklist_plan is None or self._worklist_plan[0] != lat_ms:
+                self._worklist_plan = (lat_ms, plan_worklist(self.rig, self.track, self.cameras,
+                                                             self.nvdb_data.points, lat_ms))
+            plan = self._worklist_plan[1]
+        with self.lock:
+            links = {o.nvdb_id: o.id for o in sorted(self.session.live_objects(), key=lambda o: o.id) if o.nvdb_id}
+            marks = self.session.nvdb_mark_map()
+        return worklist_status(plan, links, marks)
+
+    def worklist_item(self, nvdb_id) -> dict:
+        """One row of `worklist()` as a dict; InputError when the NVDB sign is not on it."""
+        items = self.worklist()
+        row = items[items["nvdb_id"] == str(nvdb_id).strip()]
+        if not len(row):
+            raise InputError(f"NVDB sign {nvdb_id} is not on this drive's worklist (never in a camera's view)",
+                             where="nvdb_id")
+        return row.iloc[0].to_dict()
+
+    def worklist_click(self, analyst: str, nvdb_id, camera: str, frame: int, u: float, v: float) -> ClickResult:
+        """A click on the real base of NVDB sign `nvdb_id`: an observation of the object linked to it, or of a new
+        sign object linked to it whose sign code starts as NVDB's (the analyst corrects it if the sign differs)."""
+        item = self.worklist_item(nvdb_id)
+        oid = item["object_id"]
+        if pd.notna(oid):
+            return self.add_click(analyst, camera, frame, u, v, object_id=int(oid))
+        return self.add_click(analyst, camera, frame, u, v, new_object={
+            "kind": "sign", "sign_code": str(item["sign_codes"] or "")[:40], "nvdb_id": str(item["nvdb_id"])})
+
+    def mark_nvdb(self, analyst: str, nvdb_id, mark: str, note: str = "") -> Change:
+        """Mark NVDB sign `nvdb_id` `not_present` or `skipped` (or clear it with ''): undoable, in the audit log,
+        and used by the report (`not_seen.csv`'s worklist_mark, status not_present in nvdb_review.csv)."""
+        self._need_analyst(analyst)
+        self.worklist_item(nvdb_id)
+        with self.writing():
+            ch = self.session.set_nvdb_mark(analyst, nvdb_id, mark, note)
+        self._notify(ch, f"{analyst} marked NVDB {nvdb_id} {mark or 'unmarked'}")
+        return ch
+
     # -- the NVDB report --------------------------------------------------------------------------------------
     def seen_mask(self) -> np.ndarray | None:
         """Which NVDB rows a camera had in view during the drive (computed once, thread-safe)."""
@@ -1000,7 +1054,8 @@ class SessionWorkflow:
                               session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,
-                              threshold_m=threshold_m, plots=self.analysis_pngs() if self.truth is not None else None)
+                              threshold_m=threshold_m, plots=self.analysis_pngs() if self.truth is not None else None,
+                              marks=self.session.nvdb_mark_map())
         self.log_export(analyst, "export.report", {
             k: summary.get(k) for k in ("matched", "to_correct", "corrections_written", "missing_in_nvdb",
                                         "not_seen", "plots")})

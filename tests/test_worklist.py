@@ -1,0 +1,144 @@
+"""The NVDB worklist (issue 12): NVDB signs in driving order with their best frame, clicks linked to an NVDB id,
+"not present" / "skipped" marks, and what the report makes of them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from annotator.testing import make_recording
+from geoloc.errors import InputError
+from geoloc.project import world_to_pixel
+from geoloc.recording import open_recording
+from geoloc.session import DEFAULT_SETTINGS, Session
+from geoloc.workflow import SessionWorkflow
+from geoloc.worklist import next_item, plan_worklist, progress_text, worklist_status
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    r = open_recording(make_recording(tmp_path_factory.mktemp("wl") / "rec", n_frames=40))
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def flow(rec, tmp_path):
+    f = SessionWorkflow(tmp_path / "session", rec, Session(tmp_path / "session" / "session.sqlite"),
+                        dict(DEFAULT_SETTINGS))
+    yield f
+    f.close()
+
+
+def test_plan_lists_seen_signs_in_driving_order_with_a_frame_that_shows_them(rec, flow):
+    plan = flow.worklist()
+    pts = flow.nvdb_data.points
+    assert list(plan["nvdb_id"]) == ["1000", "1001", "1002"]  # the signs lie 21, 34 and 45 m along the drive
+    assert (np.diff(plan["t_us"].to_numpy()) > 0).all()
+    assert set(plan["status"]) == {"todo"} and plan["object_id"].isna().all()
+    cam = rec.rig.camera("C3_tricam120")
+    for _, r in plan.iterrows():
+        assert r["camera"] == "C3_tricam120"
+        assert rec.cameras[r["camera"]].t_us[r["frame"]] == r["t_us"]
+        assert 0 <= r["u"] < cam.model.width and 0 <= r["v"] < cam.model.height
+        assert 4.0 <= r["range_m"] <= 30.0
+        # the pixel is the NVDB position projected at that frame
+        p = pts[pts["nvdb_id"] == int(r["nvdb_id"])].iloc[0]
+        uv, status, _ = world_to_pixel(rec.rig, rec.track, r["camera"], int(r["t_us"]), r["lat"], r["lon"])
+        assert status[0] == 0 and np.allclose(uv[0], [r["u"], r["v"]], atol=1e-6)
+        assert np.isclose(p["e_utm33"], r["e_utm33"])
+    # the best frame is not at the edge of the visible span: closer to 12 m than the first frame seeing it
+    assert (abs(plan["range_m"] - 12.0) < 6.0).all()
+
+
+def test_sign_out_of_every_view_is_not_on_the_plan(rec):
+    pts = pd.DataFrame({"nvdb_id": [7], "e_utm33": [0.0], "n_utm33": [0.0], "sign_codes": ["302"]})
+    assert len(plan_worklist(rec.rig, rec.track, rec.cameras, pts)) == 0
+    assert "No NVDB sign" in progress_text(plan_worklist(rec.rig, rec.track, rec.cameras, pts))
+
+
+def test_next_item_walks_todo_then_skipped_wrapping_around():
+    items = pd.DataFrame({"nvdb_id": list("abcd"), "t_us": [10, 20, 30, 40],
+                          "status": ["linked", "todo", "skipped", "todo"]})
+    assert next_item(items) == 1
+    assert next_item(items, after_t_us=20) == 3
+    assert next_item(items, after_t_us=40) == 1  # wraps
+    items.loc[[1, 3], "status"] = "not_present"
+    assert next_item(items, after_t_us=0) == 2  # only the skipped one is left
+    items.loc[2, "status"] = "linked"
+    assert next_item(items) is None
+    assert progress_text(items) == "4 NVDB signs: 2 found, 2 not present, 0 skipped, 0 to do"
+
+
+def test_status_joins_links_and_marks_and_a_link_wins():
+    plan = pd.DataFrame({"nvdb_id": ["1", "2", "3"], "t_us": [1, 2, 3]})
+    s = worklist_status(plan, {"1": 5, "3": 9}, {"2": "not_present", "3": "skipped"})
+    assert list(s["status"]) == ["linked", "not_present", "linked"]
+    assert list(s["object_id"].astype("float").fillna(-1)) == [5, -1, 9]
+    assert progress_text(s) == "3 NVDB signs: 2 found, 1 not present, 0 skipped, 0 to do"
+
+
+def test_worklist_click_links_the_object_and_the_report_pairs_it_first(rec, flow, tmp_path):
+    plan = flow.worklist()
+    first = plan.iloc[0]  # NVDB 1000 is 3 m off the real sign S1: a click on the real base links them anyway
+    c = rec.clicks_truth
+    truth_px = c[(c["object_id"] == "S1") & (c["frame"] == int(first["frame"]))].iloc[0]
+    res = flow.worklist_click("kari", "1000", first["camera"], int(first["frame"]), truth_px["u"], truth_px["v"])
+    assert res.ok, res.message
+    obj = flow.session.objects[res.change.object_id]
+    assert obj.nvdb_id == "1000" and obj.sign_code == "302"  # the code starts as NVDB's
+    w = flow.worklist()
+    assert w.iloc[0]["status"] == "linked" and int(w.iloc[0]["object_id"]) == obj.id
+    # a second click from the worklist adds to the same object
+    res2 = flow.worklist_click("kari", "1000", first["camera"], int(first["frame"]) + 1,
+                               *c[(c["object_id"] == "S1") & (c["frame"] == int(first["frame"]) + 1)]
+                               .iloc[0][["u", "v"]])
+    assert res2.change.object_id == obj.id and flow.fused[obj.id].n_obs == 2
+    flow.mark_nvdb("kari", "1001", "not_present", note="no pole here")
+    flow.mark_nvdb("kari", "1002", "skipped")
+    assert list(flow.worklist()["status"]) == ["linked", "not_present", "skipped"]
+    flow.session.review("rita", obj.id, "confirm")
+    out = tmp_path / "report"
+    summary = flow.write_report(out, "rita")
+    assert summary["matched"] == 1 and summary["not_present"] == 1 and summary["skipped"] == 1
+    rv = pd.read_csv(out / "nvdb_review.csv", dtype={"nvdb_id": str})
+    row = rv[rv["nvdb_id"] == "1000"].iloc[0]
+    assert "linked" in row["note"]
+    assert rv[rv["nvdb_id"] == "1001"].iloc[0]["status"] == "not_present"
+    assert "skipped in the NVDB worklist" in rv[rv["nvdb_id"] == "1002"].iloc[0]["note"]
+    ns = pd.read_csv(out / "not_seen.csv", dtype={"nvdb_id": str}, keep_default_na=False)
+    assert dict(zip(ns["nvdb_id"], ns["worklist_mark"], strict=True)) == {"1001": "not_present", "1002": "skipped"}
+    assert "not there (worklist_mark not_present): 1" in (out / "README.txt").read_text()
+    fc = json.loads((out / "nvdb_corrections.geojson").read_text())
+    assert [f["properties"]["nvdb_id"] if "nvdb_id" in f["properties"] else f["properties"]["nvdbId"]
+            for f in fc["features"]][:1] == [1000]  # 3 m off: corrected
+    # undo takes the last mark back, and the report follows
+    flow.undo_last("kari")
+    assert list(flow.worklist()["status"]) == ["linked", "not_present", "todo"]
+
+
+def test_worklist_refuses_unknown_signs_and_bad_marks(flow):
+    with pytest.raises(InputError, match="not on this drive's worklist"):
+        flow.mark_nvdb("kari", "424242", "skipped")
+    with pytest.raises(InputError, match="mark must be"):
+        flow.mark_nvdb("kari", "1001", "gone")
+    with pytest.raises(InputError, match="name"):
+        flow.mark_nvdb("", "1001", "skipped")
+    assert flow.session.nvdb_marks == {}
+
+
+def test_link_without_the_worklist_still_pairs_across_a_large_offset():
+    from geoloc.matching import match_estimates
+
+    est = pd.DataFrame({"object_id": [1, 2], "e_utm33": [100.0, 300.0], "n_utm33": [0.0, 0.0],
+                        "sign_code": ["302", "302"], "nvdb_link": ["", "11"]})
+    pts = pd.DataFrame({"nvdb_id": [10, 11], "type_id": 95, "e_utm33": [101.0, 100.5], "n_utm33": [0.0, 0.0],
+                        "skiltnummer": "", "versjon": 1})
+    m = match_estimates(est, pts, radius_m=5.0)
+    pairs = {int(r.object_id): int(r.nvdb_id) for r in m[m["outcome"] == "matched"].itertuples()}
+    # object 2 is 200 m from NVDB 11 but linked to it; object 1 gets the other point
+    assert pairs == {2: 11, 1: 10}
+    assert bool(m[m["object_id"] == 2]["linked"].iloc[0])
