@@ -424,6 +424,7 @@ class ClientSession:
         self.flush_text()
         self.state.selected = None
         self.state.selected_obs = None
+        self.state.worklist_nvdb = None  # a new object of one's own, not the worklist's NVDB sign
         self.panel.set_message("The next click starts a new object (set its kind and sign code first if you like).")
         self.refresh()
 

@@ -33,6 +33,7 @@ COLORS = {
     "ellipse": (255, 60, 200),
     "rings": (230, 230, 230),
     "proposals": (0, 235, 255),  # where geoloc.assist found the selected object's base in this frame
+    "worklist": (255, 255, 255),  # the NVDB sign the tab's worklist is on (drawn whatever the NVDB switch says)
 }
 LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: distance, ±1σ)"),
           ("obs_other", "●", "its clicks in other frames, projected here"),
@@ -40,7 +41,8 @@ LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label:
           ("estimates", "●", "other objects' fused positions"), ("truth", "+", "CPOS truth"),
           ("nvdb", "●", "NVDB sign point"), ("rings", "—", "ground distance 5 / 10 / 15 m"),
           ("proposals", "◯", "proposed base of the selected object in this frame (A: accept all, Enter: accept, "
-                             "Del: reject)")]
+                             "Del: reject)"),
+          ("worklist", "◯", "the NVDB sign the worklist is on (G next, P not present, O skip)")]
 
 
 def legend_markdown() -> str:
@@ -146,6 +148,8 @@ def compute(ws, state: ClientState) -> list[Layer]:
     truth_sl = B.add(ws.truth["lat"], ws.truth["lon"], ws.truth.get("h")) if on.get("truth") and ws.truth is not None \
         else None
     nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
+    work = ws.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
+    work_sl = B.add(work[0], work[1]) if work is not None else None
     others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
     others_sl = B.add([f.lat for f in others], [f.lon for f in others], [f.height_m for f in others]) if others \
         else None
@@ -196,6 +200,11 @@ def compute(ws, state: ClientState) -> list[Layer]:
                   for c, g in zip(ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok], strict=True)]
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
+    if work_sl is not None:
+        uv, ok = B.points(work_sl, near=200.0)
+        layers.append(Layer("worklist", COLORS["worklist"], uv[ok],
+                            [f"NVDB {plain(state.worklist_nvdb, 12)} {plain(work[2], 16)}".strip()] if ok.any() else [],
+                            marker="ring", size_px=30, label_side="upper-right"))
     if others_sl is not None:
         uv, ok = B.points(others_sl)
         labels = [f"#{f.object_id} {plain(ws.session.objects[f.object_id].sign_code, 12)}".strip()
@@ -244,7 +253,7 @@ LAYER_SIDE = {"obs_here": "right", "fused_sel": "lower-right", "truth": "upper-l
 # the label's anchor (viser's names) at its leader's end, by direction: a label going up hangs by its bottom edge
 VERTICAL = {-1: "bottom", 0: "center", 1: "top"}
 HORIZONTAL = {-1: "right", 0: "center", 1: "left"}
-PLACE_ORDER = ("obs_here", "fused_sel", "truth", "nvdb", "estimates")  # first placed = nearest its point
+PLACE_ORDER = ("obs_here", "fused_sel", "worklist", "truth", "nvdb", "estimates")  # first placed = nearest its point
 
 
 def label_size_px(text: str, scale: float) -> tuple[float, float]:

@@ -5,6 +5,7 @@ minimise it to a rail, float it or dock it elsewhere like any viser panel.
 * Map: the live map of `annotator.map_server` in an `<iframe src=...>` (this analyst's `?client=` so the vehicle,
   the selection and map clicks are theirs) and a link opening it full size in a new browser tab (second monitor).
 * Review: `annotator.review_panel.ReviewPanel` (status, comments, reviewer mode, filters).
+* Worklist: `annotator.worklist_panel.WorklistPanel` (the NVDB signs along the drive: found, not present, skipped).
 * Analysis: `annotator.analysis_panel.AnalysisPanel` (error plots, spread, latency).
 * Export: links to the map server's `/download/...` routes (plain HTTP downloads, see `annotator.exports`).
 
@@ -20,6 +21,7 @@ import time
 from annotator.analysis_panel import AnalysisPanel
 from annotator.exports import DOWNLOADS
 from annotator.review_panel import ReviewPanel
+from annotator.worklist_panel import WorklistPanel
 
 MAP_HEIGHT_PX = 320
 PANEL_WIDTH_PX = 360
@@ -78,6 +80,8 @@ class SidePanel:
             self.tabs = gui.add_tab_group()
             with self.tabs.add_tab("Review"):
                 self.review = ReviewPanel(cs, map_data, map_server)
+            with self.tabs.add_tab("Worklist"):
+                self.worklist = WorklistPanel(cs, map_server)
             with self.tabs.add_tab("Analysis"):
                 self.analysis = AnalysisPanel(cs)
             with self.tabs.add_tab("Export"):
@@ -116,6 +120,7 @@ class SidePanel:
             self._dirty.clear()
             try:
                 self.review.refresh()
+                self.worklist.refresh()
             except Exception as exc:  # a failed redraw must not stop the next ones
                 if not self.cs.closed:
                     print(f"annotator: side panel refresh failed: {exc!r}")

@@ -38,6 +38,7 @@ class ClientState:
     seen_version: int = -1  # workspace version last drawn
     frame_readable: bool = True
     overlays_hidden: bool = False  # H: every overlay off until H again (the layer switches are kept)
+    worklist_nvdb: str | None = None  # the NVDB sign this tab's worklist is on (a click starts an object linked to it)
     label_scale: float = 2.5  # image pixels per screen pixel at the tab's zoom (sizes the overlay labels)
     lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 

@@ -12,6 +12,7 @@ import threading
 from collections import defaultdict, deque
 
 import numpy as np
+import pandas as pd
 
 from annotator.state import ClientState
 from annotator.text import plain
@@ -97,7 +98,11 @@ class Workspace(SessionWorkflow):
         with state.lock:
             target = state.selected
             new_object = {"kind": state.new_kind, "sign_code": state.new_code, "note": state.new_note}
-        r = self.add_click(state.analyst, state.camera, state.frame, u, v, target, new_object)
+            nvdb_id = state.worklist_nvdb
+        if nvdb_id is not None and target is None:  # on a worklist sign, nothing selected: the click is its base
+            r = self.worklist_click(state.analyst, nvdb_id, state.camera, state.frame, u, v)
+        else:
+            r = self.add_click(state.analyst, state.camera, state.frame, u, v, target, new_object)
         if r.ok:
             with state.lock:
                 state.selected = r.change.object_id
@@ -154,6 +159,46 @@ class Workspace(SessionWorkflow):
                 state.selected = None
             state.selected_obs = None
         return f"Saved: {'redone' if redo else 'undone'} ({ch.message.replace('undo:', '').replace('redo:', '')})."
+
+    # -- the NVDB worklist (issue 12; the plan and the rules in geoloc.worklist / geoloc.workflow) ---------------
+    def worklist_position(self, nvdb_id: str) -> tuple[float, float, str] | None:
+        """(lat, lon, code) of a worklist sign, for the overlay (None when it is not on the worklist)."""
+        items = self.worklist()
+        row = items[items["nvdb_id"] == str(nvdb_id)]
+        if not len(row):
+            return None
+        r = row.iloc[0]
+        return float(r["lat"]), float(r["lon"]), str(r["code"])
+
+    def worklist_go(self, state: ClientState, nvdb_id: str | None = None) -> dict | None:
+        """Put the tab on worklist sign `nvdb_id` (default: the next one to do after the tab's current time, in
+        driving order): its row, and the tab's selection set to its linked object (or none: the next click starts
+        the linked object). None when nothing is left to do."""
+        from geoloc.worklist import next_item
+
+        items = self.worklist()
+        if nvdb_id is None:
+            with state.lock:
+                after = self.frame_t_us(state.camera, state.frame) if state.worklist_nvdb is not None else None
+            k = next_item(items, after)
+            if k is None:
+                return None
+            row = items.iloc[k].to_dict()
+        else:
+            row = self.worklist_item(nvdb_id)
+        with state.lock:
+            state.worklist_nvdb = str(row["nvdb_id"])
+            state.selected = None if pd.isna(row["object_id"]) else int(row["object_id"])
+            state.selected_obs = None
+        return row
+
+    def worklist_mark(self, state: ClientState, mark: str) -> str:
+        """Mark the tab's worklist sign (`not_present` / `skipped`)."""
+        if state.worklist_nvdb is None:
+            raise InputError("no NVDB sign on the worklist yet: press G for the next one")
+        self.mark_nvdb(state.analyst, state.worklist_nvdb, mark)
+        label = {"not_present": "not present", "skipped": "skipped"}[mark]
+        return f"Saved: NVDB {state.worklist_nvdb} marked {label} (undo takes it back)."
 
     # -- proposals (issue 12; the rules in geoloc.workflow) ---------------------------------------------------
     def proposals_here(self, state: ClientState):
