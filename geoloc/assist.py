@@ -17,7 +17,12 @@ After a rejected step the chain is re-seeded by normalised cross-correlation (`c
 `TM_CCOEFF_NORMED`) of the clicked patch, scaled by the range ratio, inside the prediction's gate; the next step is
 tracked (and checked) from there. A chain stops where the object leaves the view or the range (one row with
 `out_of_range`), after `max_lost` frames in a row without a point, at the half-way frame to another click of the
-same camera, or after `max_frames`. Only cameras with a click are tracked (the patch comes from the click).
+same camera, or after `max_frames`.
+
+Cameras without a click that see the estimate within range get proposals too: in the frame nearest the click's
+time, the clicked patch is warped into that camera's view (the local map of the pole and the ground across the
+line of sight, through both cameras' models and poses), matched by NCC inside the prediction's gate and refined by
+LK from the warped click; that point is checked like any step and, kept, seeds chains in that camera.
 
 `score` is the normalised cross-correlation (clipped to 0..1) of the clicked patch (scaled) with the patch at the
 proposal. Everything here is pure apart from reading frames through the recording; `cancel` (a callable) lets a
@@ -27,7 +32,8 @@ background thread stop early (the app calls `propose` off the click path).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -47,6 +53,9 @@ STATUSES = (PROPOSED, "fb_error", "leaves_image", "car_mask", "far_from_predicti
 PROPOSAL_COLUMNS = ["object_id", "camera", "frame", "t_us", "u", "v", "u_pred", "v_pred", "score", "fb_err_px",
                     "pred_dist_sigma", "source", "status"]
 _JAC_STEP_M = 0.05  # finite-difference step of the projection Jacobian
+CROSS_TRIES = 5  # frames of a camera without a click tried for its first point (nearest the click's time first)
+PREFETCH = 3  # frames decoded ahead of a chain, in a pool of DECODE_THREADS
+DECODE_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -163,11 +172,24 @@ def _read_gray(src, j: int, shape: tuple[int, int]) -> np.ndarray | None:
     stored = not isinstance(src, VideoSource) or src.cached  # a video without its cache would re-encode
     data = src.jpeg_bytes(j) if stored and hasattr(src, "jpeg_bytes") else None
     if data is not None:
-        g = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-        if g is not None and g.shape == tuple(shape):
+        g = _decode_gray(data, shape)
+        if g is not None:
             return g
     img = src.image(j)
     return None if img is None or img.shape[:2] != tuple(shape) else _gray(img)
+
+
+def _decode_gray(data: bytes, shape: tuple[int, int]) -> np.ndarray | None:
+    g = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    return g if g is not None and g.shape == tuple(shape) else None
+
+
+def _stored_jpeg(src, j: int) -> bytes | None:
+    """Frame j's stored JPEG bytes when the source keeps them (image folders, cached video), else None."""
+    from geoloc.frames import VideoSource
+
+    stored = not isinstance(src, VideoSource) or src.cached
+    return src.jpeg_bytes(j) if stored and hasattr(src, "jpeg_bytes") else None
 
 
 def _roi(shape, pts: np.ndarray, margin: int) -> tuple[int, int, int, int]:
@@ -265,7 +287,11 @@ def _subpixel(r: np.ndarray, i: int, j: int) -> tuple[float, float]:
 
 def _ncc_reseed(gray, seed: _Seed, pred_uv, cov_px, range_m: float, params: TrackParams):
     """The scaled clicked patch's best match inside the prediction's gate, or None (weak peak, outside)."""
-    tmpl = _scaled_template(seed, range_m)
+    return _ncc_search(gray, _scaled_template(seed, range_m), pred_uv, cov_px, params)
+
+
+def _ncc_search(gray, tmpl: np.ndarray, pred_uv, cov_px, params: TrackParams):
+    """`tmpl`'s best match (sub-pixel centre) inside the prediction's gate, or None (weak peak, outside)."""
     n = tmpl.shape[0]
     half = np.minimum(params.gate_sigma * np.sqrt(np.diag(cov_px)), params.max_search_px) + n // 2 + 1
     h, w = gray.shape
@@ -329,13 +355,36 @@ class _Camera:
     params: TrackParams
     cancel: Callable[[], bool]
     _gray_cache: dict
+    seeds: list = None  # the _Seed of every click of this camera (by `_camera_rows`)
+    pool: object = None  # a concurrent.futures executor decoding frames ahead of the chain (None: decode in line)
+    _ahead: dict = None  # frame -> Future of its gray image
 
     def gray(self, j: int) -> np.ndarray | None:
         if j not in self._gray_cache:
-            if len(self._gray_cache) > 4:
+            while len(self._gray_cache) > 8:
                 self._gray_cache.pop(next(iter(self._gray_cache)))
-            self._gray_cache[j] = _read_gray(self.src, int(j), (self.cam.model.height, self.cam.model.width))
+            fut = (self._ahead or {}).pop(j, None)
+            shape = (self.cam.model.height, self.cam.model.width)
+            g = fut.result() if fut is not None else None
+            self._gray_cache[j] = g if g is not None else _read_gray(self.src, int(j), shape)
         return self._gray_cache[j]
+
+    def prefetch(self, frames) -> None:
+        """Start decoding these frames in the pool (cv2.imdecode releases the GIL: JPEG decoding, most of a
+        chain's time, runs on the other core while this one tracks)."""
+        if self.pool is None:
+            return
+        if self._ahead is None:
+            self._ahead = {}
+        shape = (self.cam.model.height, self.cam.model.width)
+        for j in frames:
+            j = int(j)
+            if not 0 <= j < self.src.n_frames or j in self._gray_cache or j in self._ahead:
+                continue
+            data = _stored_jpeg(self.src, j)
+            if data is None:
+                return  # not stored as JPEG: read in line
+            self._ahead[j] = self.pool.submit(_decode_gray, data, shape)
 
 
 def _row(c: _Camera, j: int, uv, status: str, score=np.nan, fb=np.nan, d_sigma=np.nan) -> dict:
@@ -346,12 +395,18 @@ def _row(c: _Camera, j: int, uv, status: str, score=np.nan, fb=np.nan, d_sigma=n
 
 
 def _local_map(c: _Camera, k: int, j: int) -> np.ndarray:
-    """The 2x2 map of small image offsets around the base from frame k to frame j, exact for the vertical pole
-    through the base and for the ground direction across the line of sight in frame j."""
-    view = np.linalg.solve(c.jac[j], np.array([0.0, 1.0]))  # ground direction that moves v: along the sight line
+    """The 2x2 map of small image offsets around the base from frame k to frame j of one camera."""
+    return _map_between(c.jac[k], c.jac_z[k], c.jac[j], c.jac_z[j])
+
+
+def _map_between(jac_k, jac_z_k, jac_j, jac_z_j) -> np.ndarray:
+    """The 2x2 map of small image offsets around the base from one view (k) to another (j, the same camera at
+    another time or another camera), exact for the vertical pole through the base and for the ground direction
+    across the line of sight in view j."""
+    view = np.linalg.solve(jac_j, np.array([0.0, 1.0]))  # ground direction that moves v: along the sight line
     across = np.array([-view[1], view[0]]) / max(np.hypot(*view), 1e-12)
-    src = np.column_stack([c.jac[k] @ across, c.jac_z[k]])
-    dst = np.column_stack([c.jac[j] @ across, c.jac_z[j]])
+    src = np.column_stack([jac_k @ across, jac_z_k])
+    dst = np.column_stack([jac_j @ across, jac_z_j])
     return dst @ np.linalg.pinv(src)
 
 
@@ -394,6 +449,8 @@ def _chain(c: _Camera, seed: _Seed, k: int, uv_click, stop: int, step: int) -> l
         if not c.pred_ok[j]:
             rows.append(_row(c, j, None, "out_of_range"))
             break
+        c.prefetch(f for f in range(j + step, j + step * (PREFETCH + 1), step)
+                   if (f - stop) * step <= 0 and 0 <= f < len(c.pred_ok) and c.pred_ok[f])
         gray = c.gray(j)
         if gray is None:  # unreadable frame: skip it, the chain goes on from the last point
             rows.append(_row(c, j, None, "lost"))
@@ -460,6 +517,7 @@ def _camera_rows(c: _Camera, clicks: pd.DataFrame) -> list[dict]:
             continue
         tmpl = cv2.getRectSubPix(gray, (c.params.patch_px, c.params.patch_px), (float(p[0]), float(p[1])))
         seed = _Seed(tmpl, float(c.range_m[k]) if np.isfinite(c.range_m[k]) else 10.0, int(k), np.asarray(p), gray)
+        c.seeds = (c.seeds or []) + [seed]
         hi = (int(frames[i + 1]) + int(k)) // 2 if i + 1 < len(frames) else n - 1
         lo = (int(frames[i - 1]) + int(k)) // 2 + 1 if i > 0 else 0
         rows += _chain(c, seed, int(k), p, hi, +1)
@@ -467,14 +525,93 @@ def _camera_rows(c: _Camera, clicks: pd.DataFrame) -> list[dict]:
     return rows
 
 
+def _warped_patch(seed: _Seed, a_kj: np.ndarray, n: int) -> np.ndarray | None:
+    """The clicked frame around the click, warped by a_kj into another view's geometry: an n x n template."""
+    try:
+        a_inv = np.linalg.inv(a_kj)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(a_inv)):
+        return None
+    c = (n - 1) / 2.0
+    m = np.hstack([a_inv, (seed.uv - a_inv @ np.array([c, c])).reshape(2, 1)])
+    return cv2.warpAffine(seed.gray, m, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _cross_seed(c0: _Camera, seed0: _Seed, c1: _Camera, m: int):
+    """Frame m of camera c1 (no click): the clicked patch warped into its view, matched by NCC inside the
+    prediction's gate, refined by LK from the warped click, checked like a step: (row, point or None)."""
+    prm = c1.params
+    gray = c1.gray(m)
+    if gray is None:
+        return _row(c1, m, None, "lost"), None
+    a = _map_between(c0.jac[seed0.frame], c0.jac_z[seed0.frame], c1.jac[m], c1.jac_z[m])
+    tmpl = _warped_patch(seed0, a, prm.patch_px)
+    pu, cov = c1.pred_uv[m], c1.pred_cov[m]
+    start = _ncc_search(gray, tmpl, pu, cov, prm) if tmpl is not None else None
+    q, fb = _anchor_step(seed0, gray, start if start is not None else pu, a, prm)
+    if q is None and start is not None:  # LK found nothing (e.g. its window near the border): NCC, checked back
+        q, fb = start, _ncc_back_error(seed0, gray, start, a, c0.params)
+    d_sigma = _mahalanobis(q - pu, cov) if q is not None else float("nan")
+    status = _classify(c1.cam, q, fb, d_sigma, prm)
+    score = _score(gray, q, tmpl) if q is not None and tmpl is not None else float("nan")
+    return _row(c1, m, q, status, score, fb, d_sigma), q
+
+
+def _ncc_back_error(seed0: _Seed, gray1, q, a_kj: np.ndarray, params: TrackParams) -> float:
+    """The forward-backward check of an NCC match across cameras: the matched patch warped back into the clicked
+    view and found there again by NCC near the click; its distance from the click in pixels (inf: not found)."""
+    try:
+        back = _warped_patch(_Seed(None, 0.0, 0, np.asarray(q, np.float64), gray1), np.linalg.inv(a_kj),
+                             params.patch_px)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    if back is None:
+        return float("inf")
+    found = _ncc_search(seed0.gray, back, seed0.uv, np.eye(2) * 4.0**2, params)
+    return float("inf") if found is None else float(np.linalg.norm(found - seed0.uv))
+
+
+def _cross_camera_rows(c0: _Camera, seed0: _Seed, c1: _Camera) -> list[dict]:
+    """Proposals in a camera without a click: find the base in its frame nearest the click's time where the
+    estimate is in view (the clicked patch warped into that camera's view, matched by NCC inside the prediction's
+    gate, refined by LK from the warped click), then chain from there in both directions as from a click."""
+    # across cameras the views differ most (another lens, another scale): twice the patch and the LK window, here
+    # and along the chains in that camera (on the approach drive's markers, C3 -> C1: 0.2 px from truth for the
+    # first point instead of 1.6 px, and chains that hold instead of losing the point in textureless ground)
+    prm = c1.params = replace(c1.params, patch_px=2 * c1.params.patch_px - 1, win_px=2 * c1.params.win_px - 1)
+    ok = np.flatnonzero(c1.pred_ok)
+    if not len(ok):
+        return []
+    t_click = int(c0.src.t_us[seed0.frame])
+    order = ok[np.argsort(np.abs(c1.src.t_us[ok].astype(np.int64) - t_click), kind="stable")]
+    rows: list[dict] = []
+    for m in order[:CROSS_TRIES]:  # the frames nearest the click's time, until one finds the base
+        m = int(m)
+        row, q = _cross_seed(c0, seed0, c1, m)
+        rows.append(row)
+        if row["status"] == PROPOSED:
+            break
+    else:
+        return rows
+    gray = c1.gray(m)
+    seed1 = _Seed(cv2.getRectSubPix(gray, (prm.patch_px, prm.patch_px), (float(q[0]), float(q[1]))),
+                  float(c1.range_m[m]), m, np.asarray(q, dtype=np.float64), gray)
+    rows += _chain(c1, seed1, m, q, c1.src.n_frames - 1, +1)
+    rows += _chain(c1, seed1, m, q, 0, -1)
+    return rows
+
+
 def propose(recording, observations: pd.DataFrame, estimate: Estimate | None = None, latency_ms: float = 0.0,
             mode: str = "precise", max_range_m: float = 20.0, params: TrackParams = TrackParams(),
-            cancel: Callable[[], bool] | None = None, object_id=None) -> pd.DataFrame:
+            cancel: Callable[[], bool] | None = None, object_id=None, other_cameras: bool = True) -> pd.DataFrame:
     """Proposals for ONE object from its observations (`camera, t_us, u, v` [, `frame`, `object_id`]).
 
     `estimate` is the object's current estimate (a 3D estimator passes its point as `Estimate(..., z_ground_m=h,
     sigma_z_m=s)`); without it the observations are located (`mode`, `latency_ms`) and fused on the ground plane.
-    Returns PROPOSAL_COLUMNS, one row per examined frame of every clicked camera (clicked frames excluded), sorted
+    Returns PROPOSAL_COLUMNS, one row per examined frame of every clicked camera (clicked frames excluded) and, with
+    `other_cameras`, of the other cameras that see the estimate within range (`_cross_camera_rows`), sorted
     by camera and frame; `status` is "proposed" or the rejection reason (STATUSES). `cancel()` returning True
     stops the work early (what is found so far is returned). Reads frames through `recording.camera(name).image`.
     """
@@ -486,12 +623,30 @@ def propose(recording, observations: pd.DataFrame, estimate: Estimate | None = N
     est = estimate or estimate_from_observations(recording.rig, recording.track, obs, latency_ms, mode)
     cancel = cancel or (lambda: False)
     rows: list[dict] = []
-    for name, clicks in obs.groupby("camera", sort=True):
-        c = _camera_context(recording, str(name), est, latency_ms, max_range_m, params, cancel)
-        rows += _camera_rows(c, clicks)
+    with ThreadPoolExecutor(DECODE_THREADS, thread_name_prefix="propose-decode") as pool:
+        try:
+            first = None  # (camera context, seed) of the first click, for the cameras without one
+            for name, clicks in obs.groupby("camera", sort=True):
+                c = _camera_context(recording, str(name), est, latency_ms, max_range_m, params, cancel)
+                c.pool = pool
+                rows += _camera_rows(c, clicks)
+                if first is None and c.seeds:
+                    first = (c, c.seeds[0])
+            for name in ([] if first is None or not other_cameras else recording.cameras):
+                if name in set(obs["camera"]) or cancel():
+                    continue
+                c1 = _camera_context(recording, str(name), est, latency_ms, max_range_m, params, cancel)
+                c1.pool = pool
+                rows += _cross_camera_rows(first[0], first[1], c1)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
     out = pd.DataFrame(rows, columns=PROPOSAL_COLUMNS[1:])
     out.insert(0, "object_id", object_id if object_id is not None else "")
-    return out.sort_values(["camera", "frame"], kind="stable").reset_index(drop=True)
+    # one row per (camera, frame): a frame tried for a camera's first point and reached again by its chain keeps
+    # its proposal
+    out = out.assign(_keep=(out["status"] == PROPOSED).astype(int)).sort_values(
+        ["camera", "frame", "_keep"], kind="stable").drop_duplicates(["camera", "frame"], keep="last")
+    return out.drop(columns="_keep").reset_index(drop=True)
 
 
 def propose_all(recording, clicks: pd.DataFrame, latency_ms: float = 0.0, mode: str = "precise",

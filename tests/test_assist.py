@@ -19,15 +19,16 @@ from geoloc.recording import open_recording
 CAM = "C3_tricam120"
 
 
-def _short_demo(out, first: int, last: int):
-    """The demo drive with only 30 fps frames first..last rendered (renumbered from 0), as a recording."""
+def _short_demo(out, first: int, last: int, scenario: str = "demo"):
+    """The demo drive (or `scenario`) with only 30 fps frames first..last rendered (renumbered from 0), as a
+    recording."""
     from geoloc.rig import load_rig
     from geoloc.simulate import get_scenario, simulate, true_rig
     from geoloc.simulate.sensors import frame_times
     from geoloc.simulate.writer import write_frames
 
-    s = simulate("demo", out, seed=0, render=False)
-    sc = get_scenario("demo")
+    s = simulate(scenario, out, seed=0, render=False)
+    sc = get_scenario(scenario)
     t = frame_times(sc, 1)[first:last + 1]
     write_frames(out / "cameras", sc, true_rig(load_rig(out / "rig.json"), s.knobs), t, 0, 85, 1, lambda m: None)
     ct = s.clicks_truth
@@ -165,3 +166,32 @@ def test_cli_track_one_line_errors(near_edge, tmp_path, capsys):
                  "--out", str(tmp_path / "o.csv")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
     assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.fixture(scope="module")
+def three_cameras(tmp_path_factory):
+    """The approach drive's M02 from about 11 m to 8 m, in all three front cameras (30 fps frames 575..600)."""
+    rec = _short_demo(tmp_path_factory.mktemp("assist") / "approach", 575, 600, scenario="approach")
+    yield rec
+    rec.close()
+
+
+def test_one_click_in_one_camera_brings_proposals_in_the_cameras_that_see_it_too(three_cameras):
+    rec = three_cameras
+    ct = rec.clicks_truth
+    r = ct[(ct["object_id"] == "M02") & (ct["camera"] == CAM) & (ct["frame"] == 12)].iloc[0]
+    click = pd.DataFrame([{"object_id": "M02", "camera": CAM, "t_us": int(r["t_us"]), "u": r["u"], "v": r["v"]}])
+    lat = float(rec.meta["gnss_latency_ms"])
+    props = propose(rec, click, latency_ms=lat)
+    assert set(props["camera"]) == {"C1_front60Single", "C2_tricam60", CAM}
+    assert not props.duplicated(["camera", "frame"]).any()
+    m = props.merge(ct[ct["object_id"] == "M02"][["camera", "frame", "u", "v"]], on=["camera", "frame"],
+                    suffixes=("", "_true"))
+    m["err_px"] = np.hypot(m["u"] - m["u_true"], m["v"] - m["v_true"])
+    for cam in ("C1_front60Single", "C2_tricam60"):
+        kept = m[(m["camera"] == cam) & (m["status"] == "proposed")]
+        assert len(kept) >= 15, (cam, props[props["camera"] == cam]["status"].value_counts().to_dict())
+        assert kept["err_px"].median() < 1.0 and kept["err_px"].max() < 3.0, (cam, kept["err_px"].describe())
+    # only the clicked camera when asked
+    only = propose(rec, click, latency_ms=lat, other_cameras=False)
+    assert set(only["camera"]) == {CAM}
