@@ -6,8 +6,9 @@
     geoloc rig      RIG
     geoloc estimate-latency --rig RIG --track TRACK --clicks CLICKS
 
-plus the commands registered by `geoloc.cli_recording`, `cli_sim`, `cli_nvdb` and `cli_export`. Bad input exits
-with status 2 and one line on stderr naming the file, the row or key, and what is wrong; never a traceback.
+plus the commands registered by `geoloc.cli_recording`, `cli_sim`, `cli_nvdb`, `cli_export` and `cli_campaign`.
+Bad input exits with status 2 and one line on stderr naming the file, the row or key, and what is wrong; never a
+traceback.
 """
 
 from __future__ import annotations
@@ -242,9 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("rig")
     q.set_defaults(func=cmd_rig)
 
-    from geoloc import cli_export, cli_nvdb, cli_recording, cli_sim, cli_track
+    from geoloc import cli_campaign, cli_export, cli_nvdb, cli_recording, cli_sim, cli_track
 
-    for mod in (cli_recording, cli_sim, cli_nvdb, cli_export, cli_track):
+    for mod in (cli_recording, cli_sim, cli_nvdb, cli_export, cli_track, cli_campaign):
         mod.add_commands(sub)
     return p
 
