@@ -33,20 +33,24 @@ Drive d's estimate of sign s is x_ds = x_s + b_ds + e_ds, per horizontal axis, w
 * b_ds ~ N(0, tau^2): the drive's between-drive error, shared by all clicks of that drive (its GNSS latency and
   calibration error, its GNSS bias at the time), which averaging the drive's own clicks does not remove; it is
   independent between drives.
-tau^2 is one number for the campaign, the DerSimonian-Laird moment estimate pooled over every sign seen on at
-least two drives: tau^2 = max(0, sum_s (Q_s - 2(k_s - 1)) / (2 sum_s C_s)), where for sign s with k_s drives,
-weights w = 1/v, Q_s = sum w |x - xbar_w|^2 (both axes) and C_s = sum w - sum w^2 / sum w. A drive's weight is
-then w* = 1 / (v_ds + tau^2): the fused position is the w*-weighted mean of the drives' positions and its sigma
+tau^2 is estimated by the DerSimonian-Laird moment estimator: for sign s with k_s drives, weights w = 1/v,
+Q_s = sum w |x - xbar_w|^2 (both axes), C_s = sum w - sum w^2 / sum w, and tau_s^2 = (Q_s - 2(k_s - 1)) / (2 C_s).
+The campaign's tau^2 pools every sign seen on at least two drives, max(0, sum_s (Q_s - 2(k_s - 1)) / (2 sum_s
+C_s)); a sign seen on at least `OWN_TAU_DRIVES` drives uses its own tau_s^2 where that is larger (signs far from
+the road scatter more between drives: a pitch error moves them by D^2/h per radian). A drive's weight is then
+w* = 1 / (v_ds + tau^2): the fused position is the w*-weighted mean of the drives' positions and its sigma
 sqrt(2 / sum w*) (the same total horizontal 1-sigma as `sigma_m` everywhere). With many drives the fused sigma
 falls like tau / sqrt(k) instead of the overconfident sigma / sqrt(k) of independent clicks; a sign seen once
-keeps its drive's sigma inflated by tau.
+keeps its drive's sigma inflated by tau. What the model cannot see is an error common to all drives (the fleet's
+mean latency or calibration error): that stays in the fused position.
 
 Conflicts go to review (`status` "review", one row per conflict in review.csv):
 * `codes_disagree`: two members know their sign codes and none agree (`geoloc.vocab.codes_agree`);
-* `spread_beyond_3_sigma`: a member is farther from the fused position than 3 sigma of what it should scatter by,
-  3 * sqrt(sigma_ds^2 + 2 tau^2) (its role in members.csv is then `outlier`; it stays in the fusion, for the
-  reviewer to decide). tau^2 is estimated again without the outliers (once), so one bad drive does not hide
-  itself by inflating tau.
+* `spread_beyond_3_sigma`: a member is farther from the fused position of the sign's OTHER drives than
+  `conflict_sigmas` (3) sigma of what that distance should be, sqrt(sigma_ds^2 + 2 tau^2 + 2 var(others' mean))
+  (leave-one-out, so an outlier cannot hide by inflating tau). Its role in members.csv is then `outlier`, and
+  the test is made once more with tau^2 and the others' means free of the outliers. Outliers are left out of the
+  fused position (unless nothing else is left: two drives that disagree are both outliers).
 Otherwise a sign is `ok` (two drives or more) or `single_drive`.
 
 The review status of a fused sign (what `geoloc.report` takes): `needs_review` when in review, `confirmed` when
@@ -81,17 +85,19 @@ GATE_SIGMAS = 5.0  # ... nor beyond this many combined sigmas (wider than the 3-
 MIN_GATE_M = 1.0  # ... but always within this (a drive's own sigma can be a few cm: its latency error is not in it)
 CONFLICT_SIGMAS = 3.0
 MIN_SIGMA_M = 0.01  # a drive's sigma is never taken below 1 cm (weights stay finite)
+OWN_TAU_DRIVES = 3  # a sign seen on this many drives may use its own between-drive variance when larger
 
 STATUSES = ("ok", "single_drive", "review")
 CONFLICTS = ("codes_disagree", "spread_beyond_3_sigma")
 ROLES = ("member", "outlier", "rejected", "no_position")
 SIGN_COLUMNS = ["sign_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_drives", "drives",
-                "spread_m", "max_offset_m", "n_obs", "status", "conflicts", "review_status"]
+                "spread_m", "between_drive_sigma_m", "max_offset_m", "n_obs", "status", "conflicts", "review_status"]
 MEMBER_COLUMNS = ["session", "object_id", "sign_id", "role", "kind", "sign_code", "e_utm33", "n_utm33", "sigma_m",
                   "n_obs", "offset_m", "offset_sigmas", "review_status", "analyst"]
 REVIEW_COLUMNS = ["sign_id", "conflict", "kind", "sign_code", "codes_seen", "n_drives", "drives", "spread_m",
                   "max_offset_m", "e_utm33", "n_utm33", "lat", "lon", "detail"]
 _ROUND = {"e_utm33": 3, "n_utm33": 3, "lat": 9, "lon": 9, "sigma_m": 3, "spread_m": 3, "max_offset_m": 3,
+          "between_drive_sigma_m": 3,
           "offset_m": 3, "offset_sigmas": 2}
 
 
@@ -262,53 +268,86 @@ def group_drives(obj: _Obj, n_drives: int, radius_m: float = RADIUS_M, gate_sigm
 # ------------------------------------------------------------------------------------------------ fusion
 
 
+def _q_c(m: np.ndarray, obj: _Obj) -> tuple[float, float]:
+    """The DerSimonian-Laird terms of one sign's members `m`: Q - 2(k - 1) and 2 C (both axes)."""
+    w = 2.0 / obj.sigma[m] ** 2  # per axis: v = sigma^2 / 2
+    e = np.sum(w * obj.e[m]) / w.sum()
+    n = np.sum(w * obj.n[m]) / w.sum()
+    q = float(np.sum(w * ((obj.e[m] - e) ** 2 + (obj.n[m] - n) ** 2)))
+    return q - 2.0 * (len(m) - 1), 2.0 * float(w.sum() - np.sum(w**2) / w.sum())
+
+
 def _between_drive_var(obj: _Obj, label: np.ndarray, use: np.ndarray) -> float:
     """tau^2 (per axis, m^2): the pooled DerSimonian-Laird estimate over signs with two members or more."""
     num, den = 0.0, 0.0
     for s in np.unique(label):
         m = np.flatnonzero((label == s) & use)
-        if len(m) < 2:
-            continue
-        w = 2.0 / obj.sigma[m] ** 2  # per axis: v = sigma^2 / 2
-        e = np.sum(w * obj.e[m]) / w.sum()
-        n = np.sum(w * obj.n[m]) / w.sum()
-        q = float(np.sum(w * ((obj.e[m] - e) ** 2 + (obj.n[m] - n) ** 2)))
-        num += q - 2.0 * (len(m) - 1)
-        den += 2.0 * float(w.sum() - np.sum(w**2) / w.sum())
+        if len(m) >= 2:
+            a, b = _q_c(m, obj)
+            num, den = num + a, den + b
     return max(0.0, num / den) if den > 0 else 0.0
 
 
-def _fuse_one(m: np.ndarray, obj: _Obj, tau2: float) -> tuple[float, float, float, np.ndarray, np.ndarray]:
-    """Fused e, n, sigma_m of the members `m`, and each member's offset from it and that in its own sigmas."""
-    v = obj.sigma[m] ** 2 / 2.0 + tau2
-    w = 1.0 / v
-    e = float(np.sum(w * obj.e[m]) / w.sum())
-    n = float(np.sum(w * obj.n[m]) / w.sum())
-    off = np.hypot(obj.e[m] - e, obj.n[m] - n)
-    return e, n, float(np.sqrt(2.0 / w.sum())), off, off / np.sqrt(obj.sigma[m] ** 2 + 2.0 * tau2)
+def _sign_tau2(m: np.ndarray, obj: _Obj, pooled: float) -> float:
+    """The between-drive variance used for one sign: the pooled one, or the sign's own DL estimate when it has
+    at least `OWN_TAU_DRIVES` drives and that is larger (signs far from the road scatter more, e.g. by pitch)."""
+    if len(m) < OWN_TAU_DRIVES:
+        return pooled
+    a, b = _q_c(m, obj)
+    return max(pooled, a / b if b > 0 else 0.0)
+
+
+def _mean(m: np.ndarray, obj: _Obj, tau2: float) -> tuple[float, float, float]:
+    """The random-effects mean of members `m` and its variance per axis."""
+    w = 1.0 / (obj.sigma[m] ** 2 / 2.0 + tau2)
+    return float(np.sum(w * obj.e[m]) / w.sum()), float(np.sum(w * obj.n[m]) / w.sum()), float(1.0 / w.sum())
+
+
+def _leave_one_out(m: np.ndarray, obj: _Obj, pooled: float, skip: np.ndarray) -> np.ndarray:
+    """Per member of a sign: its distance from the fused position of the sign's OTHER members (those not in
+    `skip`), in sigmas of what that distance should be, sqrt(sigma_d^2 + 2 tau^2 + 2 var(others' mean))."""
+    out = np.zeros(len(m))
+    for k, i in enumerate(m):
+        rest = m[(m != i) & ~skip[m]]
+        if len(rest) == 0:
+            rest = m[m != i]
+        if len(rest) == 0:
+            continue
+        t2 = _sign_tau2(rest, obj, pooled)
+        e, n, var = _mean(rest, obj, t2)
+        out[k] = np.hypot(obj.e[i] - e, obj.n[i] - n) / np.sqrt(obj.sigma[i] ** 2 + 2.0 * t2 + 2.0 * var)
+    return out
 
 
 def fuse_signs(obj: _Obj, label: np.ndarray, conflict_sigmas: float = CONFLICT_SIGMAS) -> dict:
-    """The random-effects fusion of every sign (see the module docstring): tau^2, and per object its sign's fused
-    position with its offset, offset in sigmas and whether it is an outlier."""
-    use = np.ones(len(label), dtype=bool)
-    tau2 = _between_drive_var(obj, label, use)
-    outlier = np.zeros(len(label), dtype=bool)
+    """The random-effects fusion of every sign (see the module docstring): the pooled tau^2, per sign its fused
+    position, sigma and tau^2, and per object its offset from the fused sign, its leave-one-out offset in sigmas
+    and whether it is an outlier."""
+    n_obj = len(label)
+    outlier = np.zeros(n_obj, dtype=bool)
+    pooled = _between_drive_var(obj, label, ~outlier)
+    groups = [np.flatnonzero(label == s) for s in range(int(label.max()) + 1)] if n_obj else []
+    nsig = np.zeros(n_obj)
     for rnd in range(2):
-        offs = np.zeros(len(label))
-        nsig = np.zeros(len(label))
-        fused = {}
-        for s in np.unique(label):
-            m = np.flatnonzero(label == s)
-            e, n, sig, off, ns = _fuse_one(m, obj, tau2)
-            fused[int(s)] = (e, n, sig)
-            offs[m], nsig[m] = off, ns
-        outlier = (nsig > conflict_sigmas) & (np.bincount(label, minlength=label.max() + 1)[label] > 1)
-        if rnd == 0 and outlier.any():
-            tau2 = _between_drive_var(obj, label, ~outlier)
-        else:
-            break
-    return {"tau2": tau2, "fused": fused, "offset_m": offs, "offset_sigmas": nsig, "outlier": outlier}
+        for m in groups:
+            if len(m) > 1:
+                nsig[m] = _leave_one_out(m, obj, pooled, outlier)
+        flagged = nsig > conflict_sigmas
+        if rnd == 0 and flagged.any():  # again, with tau^2 and the others' means free of the outliers
+            outlier = flagged
+            pooled = _between_drive_var(obj, label, ~outlier)
+            continue
+        outlier = flagged
+        break
+    fused, offs = {}, np.zeros(n_obj)
+    for s, m in enumerate(groups):
+        good = m[~outlier[m]]
+        good = good if len(good) else m
+        t2 = _sign_tau2(good, obj, pooled)
+        e, n, var = _mean(good, obj, t2)
+        fused[s] = (e, n, float(np.sqrt(2.0 * var)), t2)
+        offs[m] = np.hypot(obj.e[m] - e, obj.n[m] - n)
+    return {"tau2": pooled, "fused": fused, "offset_m": offs, "offset_sigmas": nsig, "outlier": outlier}
 
 
 # ------------------------------------------------------------------------------------------------ the campaign
@@ -395,7 +434,7 @@ def _sign_tables(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], co
     order = sorted(first_member, key=lambda s: (obj.drive[first_member[s]], obj.row[first_member[s]]))
     for k, s in enumerate(order):
         m = np.flatnonzero(label == s)
-        e, n, sig = fz["fused"][s]
+        e, n, sig, t2 = fz["fused"][s]
         lat, lon = geodesy.latlon_from_utm33(np.array([e]), np.array([n]))
         est = [drives[obj.drive[i]].estimates.iloc[obj.row[i]] for i in m]
         raw = [str(r["sign_code"]) if pd.notna(r["sign_code"]) else "" for r in est]
@@ -416,7 +455,8 @@ def _sign_tables(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], co
         names = [drives[obj.drive[i]].name for i in m]
         row = {"sign_id": _sign_id(k), "kind": obj.kind[m[0]], "sign_code": _code_text(codes, raw),
                "e_utm33": e, "n_utm33": n, "lat": float(lat[0]), "lon": float(lon[0]), "sigma_m": sig,
-               "n_drives": len(m), "drives": ";".join(names), "spread_m": spread, "max_offset_m": float(off.max()),
+               "n_drives": len(m), "drives": ";".join(names), "spread_m": spread,
+               "between_drive_sigma_m": float(np.sqrt(t2)), "max_offset_m": float(off.max()),
                "n_obs": int(sum(int(r["n_obs"]) for r in est)), "status": status, "conflicts": ";".join(conflicts),
                "review_status": rstat}
         rows.append(row)
@@ -426,8 +466,8 @@ def _sign_tables(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], co
                                    for nm, r, rc in zip(names, est, raw, strict=True))
             else:
                 bad = [j for j, i in enumerate(m) if fz["outlier"][i]]
-                detail = "; ".join(f"{names[j]}#{int(est[j]['object_id'])} {off[j]:.2f} m = "
-                                   f"{fz['offset_sigmas'][m[j]]:.1f} sigma" for j in bad)
+                detail = "; ".join(f"{names[j]}#{int(est[j]['object_id'])} {off[j]:.2f} m from the sign, "
+                                   f"{fz['offset_sigmas'][m[j]]:.1f} sigma from the other drives" for j in bad)
                 detail += f" (limit {conflict_sigmas:g} sigma)"
             review.append({**{c2: row[c2] for c2 in REVIEW_COLUMNS if c2 in row}, "conflict": c,
                            "codes_seen": ";".join(sorted({x for x in raw if x})), "detail": detail})
