@@ -123,11 +123,13 @@ class Drive:
 
 
 def load_drive(session, name: str | None = None) -> Drive:
-    """A session (a folder, its session.sqlite, or what else `geoloc.session.open_session` takes) read read-only."""
+    """A session read read-only: a folder, its session.sqlite, what else `geoloc.session.open_session` takes, or
+    an open store with the `Session` interface (used as is, left open)."""
     from geoloc.session import open_session, read_config, recording_path
     from geoloc.workflow import session_estimates
 
-    text = str(session)
+    own = not hasattr(session, "live_objects")
+    text = str(session) if own else str(getattr(session, "path", "session"))
     recording, settings = "", {}
     if "://" not in text:  # a file or folder (a database URL has no session.json)
         p = Path(text)
@@ -139,24 +141,28 @@ def load_drive(session, name: str | None = None) -> Drive:
             recording = str(recording_path(folder, cfg).resolve())
             settings = dict(cfg["settings"])
         name = name or (folder.resolve().name or text)
-    s = open_session(session, readonly=True)
+    s = open_session(session, readonly=True) if own else session
     try:
         est = session_estimates(s)
         analysts = sorted({o.created_by for o in s.live_objects()} | {o.analyst for o in s.live_observations()}
                           - {""})
     finally:
-        s.close()
+        if own:
+            s.close()
     return Drive(name or text, text, recording, settings, analysts, est)
 
 
-def _unique_names(sessions) -> list[str | None]:
+def _source(session) -> str:
+    return str(getattr(session, "path", session)) if hasattr(session, "live_objects") else str(session)
+
+
+def _unique_names(sessions) -> list[str]:
     """Each session's name: its folder's name, or the path as given where two folders share a name."""
     names = []
-    for s in sessions:
-        t = str(s)
-        names.append(None if "://" in t else (Path(t) if Path(t).is_dir() else Path(t).parent).resolve().name)
+    for s in map(_source, sessions):
+        names.append(None if "://" in s else (Path(s) if Path(s).is_dir() else Path(s).parent).resolve().name)
     count = Counter(names)
-    return [str(s) if n is None or count[n] > 1 else n for s, n in zip(sessions, names, strict=True)]
+    return [_source(s) if n is None or count[n] > 1 else n for s, n in zip(sessions, names, strict=True)]
 
 
 # ------------------------------------------------------------------------------------------------ grouping
@@ -379,11 +385,11 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
     if len(sessions) < 2:
         raise InputError("a campaign merges at least two sessions", "campaign merge")
     seen: dict[str, str] = {}
-    for s in sessions:
-        key = str(s) if "://" in str(s) else str(Path(s).resolve())
+    for s in map(_source, sessions):
+        key = s if "://" in s else str(Path(s).resolve())
         if key in seen:
-            raise InputError("given twice", str(s))
-        seen[key] = str(s)
+            raise InputError("given twice", s)
+        seen[key] = s
     drives = [load_drive(s, n) for s, n in zip(sessions, _unique_names(sessions), strict=True)]
     obj, other = _objects(drives)
     for d, dr in enumerate(drives):

@@ -136,6 +136,7 @@ def test_conflicts_go_to_review(tmp_path):
     assert a["sign_code"] == "516"  # the majority's code
     b = s[(s["e_utm33"] > E0 + 7) & (s["e_utm33"] < E0 + 9)].iloc[0]
     assert "spread_beyond_3_sigma" in b["conflicts"] and b["n_drives"] == 8
+    assert abs(b["e_utm33"] - (E0 + 8.02)) < 0.05  # the outlier is left out of the fused position
     cc = s[s["sign_code"] == "362.50"].iloc[0]
     assert cc["status"] == "ok"  # "362" and "362.50" agree
     r = c.review.set_index("conflict")
@@ -145,6 +146,19 @@ def test_conflicts_go_to_review(tmp_path):
     out = c.members[(c.members["session"] == "off") & (c.members["sign_code"] == "516")].iloc[0]
     assert out["role"] == "outlier" and out["offset_sigmas"] > 3
     assert (c.members.loc[c.members["session"] != "off", "role"] == "member").all()
+
+
+def test_open_stores_are_used_as_they_are(tmp_path):
+    """Any store with the Session interface can be merged (the campaign reads only through it)."""
+    ds = [drive(tmp_path, f"d{k}", (0.01 * k, 0.0)) for k in range(2)]
+    stores = [Session(d / "session.sqlite", readonly=True) for d in ds]
+    try:
+        c = cp.merge(stores)
+        assert len(c.signs) == 4 and [m["name"] for m in c.meta["sessions"]] == ["d0", "d1"]
+        assert stores[0].counts()["objects"] == 4  # still open
+    finally:
+        for s in stores:
+            s.close()
 
 
 def test_grouping_does_not_depend_much_on_the_order_given(tmp_path):
