@@ -12,7 +12,8 @@ that interface works.
 Grouping (`group_drives`)
 -------------------------
 Each drive contributes its live objects with a position that no reviewer rejected (one row each from
-`session_estimates`: the drive's own fusion of its clicks, `sigma_m` = sqrt(cov_ee + cov_nn)). Drives are taken
+`session_estimates`: the drive's own fusion of its clicks, on the ground plane from the stored click estimates, or
+with `method` "auto" the 3D point where the clicks allow it; `sigma_m` = sqrt(cov_ee + cov_nn)). Drives are taken
 one at a time (the one with the most objects first, then in the order given); the first drive's objects are the
 first signs. Every later drive's objects are assigned one-to-one to the signs so far with the Hungarian assignment
 of `geoloc.matching` (its `_candidates` and `_assign`: as many pairs as possible, then the least total cost, per
@@ -122,11 +123,20 @@ class Drive:
                 "analysts": self.analysts, "n_objects": len(self.estimates), "n_located": n_pos}
 
 
-def load_drive(session, name: str | None = None) -> Drive:
+def load_drive(session, name: str | None = None, method: str = "ground") -> Drive:
     """A session read read-only: a folder, its session.sqlite, what else `geoloc.session.open_session` takes, or
-    an open store with the `Session` interface (used as is, left open)."""
+    an open store with the `Session` interface (used as is, left open).
+
+    `method` "ground" (the default) fuses each object from its stored click estimates alone (no recording needed);
+    "auto" or "3d" also uses the 3D point where the clicks allow it (`geoloc.triangulate`, as the app does), which
+    needs the rig.json and track.csv of the session's recording (session.json; InputError without them). A
+    paper-mode session stays on the ground plane, as in the app."""
     from geoloc.session import open_session, read_config, recording_path
+    from geoloc.vocab import FUSE_METHODS
     from geoloc.workflow import session_estimates
+
+    if method not in FUSE_METHODS:
+        raise InputError(f"fuse method must be one of {', '.join(FUSE_METHODS)}", "--method")
 
     own = not hasattr(session, "live_objects")
     text = str(session) if own else str(getattr(session, "path", "session"))
@@ -141,15 +151,35 @@ def load_drive(session, name: str | None = None) -> Drive:
             recording = str(recording_path(folder, cfg).resolve())
             settings = dict(cfg["settings"])
         name = name or (folder.resolve().name or text)
+    fusion = {}
+    if method != "ground" and settings.get("mode") != "paper":
+        fusion = _fusion_inputs(text, recording, settings, method)
     s = open_session(session, readonly=True) if own else session
     try:
-        est = session_estimates(s)
+        est = session_estimates(s, **fusion)
         analysts = sorted({o.created_by for o in s.live_objects()} | {o.analyst for o in s.live_observations()}
                           - {""})
     finally:
         if own:
             s.close()
     return Drive(name or text, text, recording, settings, analysts, est)
+
+
+def _fusion_inputs(source: str, recording: str, settings: dict, method: str) -> dict:
+    """The rig and track of a session's recording, for a 3D fusion (`session_estimates` keyword arguments)."""
+    from geoloc.rig import load_rig
+    from geoloc.track import load_track
+
+    if not recording:
+        raise InputError(f"--method {method} needs the session's recording (no session.json here); "
+                         "use --method ground", source)
+    rec = Path(recording)
+    for f in ("rig.json", "track.csv"):
+        if not (rec / f).is_file():
+            raise InputError(f"--method {method} needs the recording's {f}, which is not there; use --method "
+                             "ground", str(rec / f))
+    return {"rig": load_rig(rec / "rig.json"), "track": load_track(rec / "track.csv"), "method": method,
+            "latency_ms": float(settings.get("latency_ms", 0.0))}
 
 
 def _source(session) -> str:
@@ -378,9 +408,10 @@ class Campaign:
 
 
 def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS, min_gate_m: float = MIN_GATE_M,
-          conflict_sigmas: float = CONFLICT_SIGMAS, name: str = "") -> Campaign:
-    """Group and fuse the objects of `sessions` (at least two; see the module docstring). InputError for a session
-    that is missing or unreadable, given twice, has no located object, or shares no sign with the others."""
+          conflict_sigmas: float = CONFLICT_SIGMAS, name: str = "", method: str = "ground") -> Campaign:
+    """Group and fuse the objects of `sessions` (at least two; see the module docstring; `method`: how each drive
+    fuses its own clicks, see `load_drive`). InputError for a session that is missing or unreadable, given twice,
+    has no located object, or shares no sign with the others."""
     sessions = list(sessions)
     if len(sessions) < 2:
         raise InputError("a campaign merges at least two sessions", "campaign merge")
@@ -390,7 +421,7 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
         if key in seen:
             raise InputError("given twice", s)
         seen[key] = s
-    drives = [load_drive(s, n) for s, n in zip(sessions, _unique_names(sessions), strict=True)]
+    drives = [load_drive(s, n, method) for s, n in zip(sessions, _unique_names(sessions), strict=True)]
     obj, other = _objects(drives)
     for d, dr in enumerate(drives):
         if not (obj.drive == d).any():
@@ -407,7 +438,8 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
     tau = float(np.sqrt(fz["tau2"]))
     meta = {"format": CAMPAIGN_FORMAT, "version": 1, "name": name, "created": _now(),
             "sessions": [dr.meta() for dr in drives],
-            "parameters": {"radius_m": radius_m, "gate_sigmas": gate_sigmas, "min_gate_m": min_gate_m,
+            "parameters": {"method": method, "radius_m": radius_m, "gate_sigmas": gate_sigmas,
+                           "min_gate_m": min_gate_m,
                            "conflict_sigmas": conflict_sigmas, "fusion": "random effects (DerSimonian-Laird "
                            "between-drive variance, pooled over the campaign), see geoloc/campaign.py"},
             "between_drive_sigma_m": tau,

@@ -1,7 +1,7 @@
 """`geoloc campaign merge` and `geoloc campaign report`: many drives' sessions -> one fused answer per sign.
 
-    geoloc campaign merge SESSION SESSION... --out CAMPAIGN [--name N] [--radius-m R] [--gate-sigmas K]
-                          [--min-gate-m G] [--conflict-sigmas S]
+    geoloc campaign merge SESSION SESSION... --out CAMPAIGN [--name N] [--method ground|auto|3d] [--radius-m R]
+                          [--gate-sigmas K] [--min-gate-m G] [--conflict-sigmas S]
     geoloc campaign report CAMPAIGN --out DIR [--nvdb DIR] [--analyst A] [--include-unreviewed] [--skriv]
                            [--capture-date YYYY-MM-DD]
 
@@ -34,7 +34,7 @@ def cmd_merge(args) -> int:
     check_output_dir(args.out, inputs, replaces=True)
     c = campaign.merge(args.sessions, radius_m=args.radius_m, gate_sigmas=args.gate_sigmas,
                        min_gate_m=args.min_gate_m, conflict_sigmas=args.conflict_sigmas,
-                       name=args.name or Path(args.out).resolve().name)
+                       name=args.name or Path(args.out).resolve().name, method=args.method)
     campaign.write_campaign(c, args.out)
     _progress(f"campaign: {c.line()}; wrote {args.out}")
     return 0
@@ -65,6 +65,7 @@ def cmd_report(args) -> int:
 def add_commands(subparsers) -> None:
     from geoloc import campaign
     from geoloc.cli import _POSITIVE, _SIGMA
+    from geoloc.vocab import FUSE_METHODS
 
     q = subparsers.add_parser("campaign", help="merge several drives' sessions into one fused answer per sign",
                               description="Campaigns: the same signs seen on several drives (docs/campaign-format.md).")
@@ -78,6 +79,10 @@ def add_commands(subparsers) -> None:
     m.add_argument("sessions", nargs="+", metavar="SESSION", help="session folders (two or more)")
     m.add_argument("--out", required=True, help="campaign folder to write (replaced atomically)")
     m.add_argument("--name", default="", help="campaign name (default: the --out folder's name)")
+    m.add_argument("--method", choices=list(FUSE_METHODS), default="ground",
+                   help="how each drive fuses its own clicks: ground (the stored click estimates; no recording "
+                   "needed; the default), or auto/3d: the 3D point where the clicks allow it, as the app does "
+                   "(needs each session's recording)")
     m.add_argument("--radius-m", type=_POSITIVE, default=campaign.RADIUS_M,
                    help=f"never group objects farther apart (default {campaign.RADIUS_M:g} m)")
     m.add_argument("--gate-sigmas", type=_POSITIVE, default=campaign.GATE_SIGMAS,

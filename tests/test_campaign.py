@@ -270,3 +270,48 @@ def test_nvdb_report_from_a_campaign(tmp_path, capsys):
     assert all(f["properties"]["comment"].startswith("geoloc session camp:") and "from 3 observations" in
                f["properties"]["comment"] for f in corr["features"])
     assert set(review.loc[review["object_id"].notna(), "review_status"]) == {"confirmed"}
+
+
+def clicked_session(folder, rec, codes, step, offset, latency_ms=0.0):
+    """A session of real located clicks: every `step`-th clicks_truth frame of each sign between 8 and 25 m."""
+    from geoloc.rig import load_rig
+    from geoloc.track import load_track
+    from geoloc.workflow import locate_observations
+
+    ct = pd.read_csv(rec / "clicks_truth.csv")
+    ct = ct[ct["object_id"].isin(codes) & ct["distance_m"].between(8, 25)]
+    ct = ct[(ct["frame"] + offset) % step == 0].reset_index(drop=True)
+    loc = locate_observations(load_rig(rec / "rig.json"), load_track(rec / "track.csv"), ct, "precise", latency_ms)
+    write_config(folder, rec, {"latency_ms": latency_ms})
+    s = Session(folder / "session.sqlite")
+    for oid, g in ct.groupby("object_id"):
+        rows = [{"camera": ct.at[i, "camera"], "frame": int(ct.at[i, "frame"]), "t_us": int(ct.at[i, "t_us"]),
+                 "u": float(ct.at[i, "u"]), "v": float(ct.at[i, "v"]), "source": "clicked",
+                 "estimate": {k: loc[k][i] for k in loc}} for i in g.index]
+        ch = s.create_object("ana", "sign", codes[oid])
+        s.add_observations("ana", ch.object_id, rows)
+    s.close()
+    return folder
+
+
+def test_real_clicks_on_two_drives_ground_and_3d(tmp_path, capsys):
+    from geoloc.simulate import Knobs, get_scenario, simulate
+
+    rec = tmp_path / "rec"
+    simulate("demo", rec, seed=2, render=False, knobs=Knobs.zero())
+    codes = {o.object_id: o.code for o in get_scenario("demo").world.objects if o.kind == "sign"}
+    ds = [clicked_session(tmp_path / f"d{k}", rec, codes, 15, k * 7) for k in range(2)]
+    truth = pd.read_csv(rec / "truth.csv").set_index("object_id")
+    for method in ("ground", "auto"):
+        c = cp.merge(ds, method=method)
+        assert len(c.signs) == len(codes) and (c.signs["n_drives"] == 2).all() and c.meta["parameters"]["method"] \
+            == method
+        t = truth.loc[list(codes)]
+        for _, r in c.signs.iterrows():  # without errors, every fused sign is within a few cm of a truth sign
+            assert np.hypot(t["e_utm33"] - r["e_utm33"], t["n_utm33"] - r["n_utm33"]).min() < 0.1
+    # auto made the 3D pass (its parallax is known; on this flat road it keeps the ground-plane points)
+    assert np.isfinite(cp.load_drive(ds[0], method="auto").estimates["parallax_deg"]).all()
+    assert np.isnan(cp.load_drive(ds[0]).estimates["parallax_deg"]).all()
+    bare = make_session(tmp_path / "bare", [("516", E0, N0, 0.05)])[0]
+    assert "needs the session's recording" in one_error(
+        capsys, ["campaign", "merge", str(ds[0]), str(bare), "--method", "auto", "--out", str(tmp_path / "c")])
