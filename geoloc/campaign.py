@@ -98,8 +98,7 @@ MEMBER_COLUMNS = ["session", "object_id", "sign_id", "role", "kind", "sign_code"
 REVIEW_COLUMNS = ["sign_id", "conflict", "kind", "sign_code", "codes_seen", "n_drives", "drives", "spread_m",
                   "max_offset_m", "e_utm33", "n_utm33", "lat", "lon", "detail"]
 _ROUND = {"e_utm33": 3, "n_utm33": 3, "lat": 9, "lon": 9, "sigma_m": 3, "spread_m": 3, "max_offset_m": 3,
-          "between_drive_sigma_m": 3,
-          "offset_m": 3, "offset_sigmas": 2}
+          "between_drive_sigma_m": 3, "offset_m": 3, "offset_sigmas": 2}
 
 
 # ------------------------------------------------------------------------------------------------ inputs
@@ -439,9 +438,9 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
     meta = {"format": CAMPAIGN_FORMAT, "version": 1, "name": name, "created": _now(),
             "sessions": [dr.meta() for dr in drives],
             "parameters": {"method": method, "radius_m": radius_m, "gate_sigmas": gate_sigmas,
-                           "min_gate_m": min_gate_m,
-                           "conflict_sigmas": conflict_sigmas, "fusion": "random effects (DerSimonian-Laird "
-                           "between-drive variance, pooled over the campaign), see geoloc/campaign.py"},
+                           "min_gate_m": min_gate_m, "conflict_sigmas": conflict_sigmas,
+                           "fusion": "random effects: DerSimonian-Laird between-drive variance pooled over the "
+                           "campaign (a sign's own where larger, from 3 drives); see geoloc/campaign.py"},
             "between_drive_sigma_m": tau,
             "counts": {"signs": len(signs), **{s: int((signs["status"] == s).sum()) for s in STATUSES},
                        "review_rows": len(review), "objects": len(members)}}
@@ -458,6 +457,13 @@ def _sign_id(k: int) -> str:
     return f"C{k + 1:04d}"
 
 
+def _sign_order(obj: _Obj, label: np.ndarray) -> list[int]:
+    """The signs in the order of their ids: by the first session (in the order given) that has them, then by
+    that session's object order."""
+    first = {int(s): int(np.flatnonzero(label == s).min()) for s in np.unique(label)}
+    return sorted(first, key=lambda s: (obj.drive[first[s]], obj.row[first[s]]))
+
+
 def _code_text(codes_list: list[frozenset], raw: list[str]) -> str:
     """The sign's code: the most common non-empty code among its members (as the analyst typed it)."""
     known = [r for c, r in zip(codes_list, raw, strict=True) if c]
@@ -467,10 +473,7 @@ def _code_text(codes_list: list[frozenset], raw: list[str]) -> str:
 def _sign_tables(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], conflict_sigmas: float
                  ) -> tuple[pd.DataFrame, pd.DataFrame]:
     rows, review = [], []
-    # signs numbered along the road's order of first sight: by their position in the first drive, then the rest
-    first_member = {int(s): int(np.flatnonzero(label == s).min()) for s in np.unique(label)}
-    order = sorted(first_member, key=lambda s: (obj.drive[first_member[s]], obj.row[first_member[s]]))
-    for k, s in enumerate(order):
+    for k, s in enumerate(_sign_order(obj, label)):
         m = np.flatnonzero(label == s)
         e, n, sig, t2 = fz["fused"][s]
         lat, lon = geodesy.latlon_from_utm33(np.array([e]), np.array([n]))
@@ -513,9 +516,7 @@ def _sign_tables(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], co
 
 
 def _member_table(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], other) -> pd.DataFrame:
-    first_member = {int(s): int(np.flatnonzero(label == s).min()) for s in np.unique(label)}
-    order = sorted(first_member, key=lambda s: (obj.drive[first_member[s]], obj.row[first_member[s]]))
-    sid = {s: _sign_id(k) for k, s in enumerate(order)}
+    sid = {s: _sign_id(k) for k, s in enumerate(_sign_order(obj, label))}
     rows = []
 
     def base(d, r):
