@@ -69,7 +69,7 @@ def add_commands(subparsers) -> None:
 
     q = subparsers.add_parser("campaign", help="merge several drives' sessions into one fused answer per sign",
                               description="Campaigns: the same signs seen on several drives (docs/campaign-format.md).")
-    sub = q.add_subparsers(dest="campaign_command", required=True, parser_class=type(q))
+    sub = q.add_subparsers(dest="campaign_command", required=True, metavar="merge|report", parser_class=type(q))
 
     m = sub.add_parser("merge", help="group the sessions' objects that are the same sign, fuse them across drives",
                        description="Objects of different sessions within their combined uncertainty and with "
