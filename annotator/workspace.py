@@ -209,11 +209,18 @@ class Workspace(SessionWorkflow):
         return p[(p["camera"] == cam) & (p["frame"] == frame)]
 
     def proposals_line(self, state: ClientState) -> str:
-        """"12 proposed in frames 31-58" for the selected object ("" when it has none)."""
+        """"12 proposed in frames 31-58" for the selected object ("" when it has none); with proposals in several
+        cameras one such part per camera, the tab's camera first ("... of C3_tricam120; 9 proposed ... of C1...")."""
         p = self.proposals_of(state.selected)
         if not len(p):
             return ""
-        return f"{len(p)} proposed in frames {int(p['frame'].min())}-{int(p['frame'].max())}"
+        cams = p.groupby("camera", sort=False)
+        if len(cams) == 1:
+            return f"{len(p)} proposed in frames {int(p['frame'].min())}-{int(p['frame'].max())}"
+        here = [state.camera] if state.camera in set(p["camera"]) else []
+        order = here + sorted(set(p["camera"]) - set(here))
+        return "; ".join(f"{len(g)} proposed in frames {int(g['frame'].min())}-{int(g['frame'].max())} of {c}"
+                         for c in order for g in [p[p["camera"] == c]])
 
     def accept_all(self, state: ClientState) -> str:
         if state.selected is None:

@@ -10,7 +10,10 @@ frames spread over the span, 1 px noise), and the server-side time of `propose` 
 the time to decode the same 60 frames (BGR, what the app does to show them) in the same run.
 
 Targets: median tracked error < 1 px and p95 < 2.5 px out to 30 frames; 1 click + accept no worse than five hand
-clicks; 60 frames within 300 ms. Missing recordings are simulated into benchmarks/out/assist_sim/. Report:
+clicks; 60 frames within 300 ms. The targets with 1 px click noise sit at that noise's own floor (a point
+chained from a click keeps the click's offset: 1 px per axis alone has a median of 1.18 px and a p95 of 2.45 px);
+the run without click noise measures the tracker itself. Also reported: two clicks + accept against five hand
+clicks. Missing recordings are simulated into benchmarks/out/assist_sim/. Report:
 benchmarks/out/assist.md.
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import cv2
@@ -66,11 +70,21 @@ def _one_object(rec, oid: str, vis: pd.DataFrame, rng, latency_ms: float, noise_
     kept = m[m["status"] == "proposed"]
     truth_row = rec.truth.set_index("object_id").loc[oid]
     acc = pd.concat([click, kept[["camera", "t_us", "u", "v"]].assign(object_id=oid)], ignore_index=True)
+    # a second click where the first is farthest from (the other end of the span), and its proposals
+    r2 = vis.iloc[int(np.argmax(np.abs(vis["frame"].to_numpy() - int(r["frame"]))))]
+    nz2 = np.random.default_rng(zlib.crc32(str(oid).encode())).normal(0.0, 1.0, 2) * noise_px  # own stream: the
+    # other draws stay those of the runs before the second click was measured
+    two = pd.concat([click, pd.DataFrame([{"object_id": oid, "camera": r2["camera"], "t_us": int(r2["t_us"]),
+                                           "u": r2["u"] + nz2[0], "v": r2["v"] + nz2[1]}])], ignore_index=True)
+    p2 = propose(rec, two, latency_ms=latency_ms, max_range_m=MAX_RANGE_M)
+    acc2 = pd.concat([two, p2[p2["status"] == "proposed"][["camera", "t_us", "u", "v"]].assign(object_id=oid)],
+                     ignore_index=True)
     pick = vis.iloc[np.linspace(0, len(vis) - 1, 5).round().astype(int)]
     hand = pick[["object_id", "camera", "t_us", "u", "v"]].copy()
     hand[["u", "v"]] += rng.normal(0.0, 1.0, (len(hand), 2))
     return {"rows": m, "n_vis": len(vis) - 1, "n_examined": len(props), "seconds": dt_s,
             "fused_1click_m": _fused_error_m(rec, acc, latency_ms, truth_row),
+            "fused_2click_m": _fused_error_m(rec, acc2, latency_ms, truth_row),
             "fused_5hand_m": _fused_error_m(rec, hand, latency_ms, truth_row),
             "frames": props["frame"].to_numpy(), "camera": r["camera"]}
 
@@ -116,13 +130,22 @@ def _summary(s: dict, rec) -> list[str]:
     false = int((kept["err_px"] > 3.0).sum())
     f1 = np.array([r["fused_1click_m"] for r in s["results"]])
     f5 = np.array([r["fused_5hand_m"] for r in s["results"]])
+    f2 = np.array([r["fused_2click_m"] for r in s["results"]])
     status = rows["status"].value_counts().to_dict()
     lines += ["", f"- visible frames proposed (within {MAX_RANGE_M:g} m, click excluded): {n_prop_vis}/{n_vis} = "
               f"{n_prop_vis / max(n_vis, 1):.0%}; rows by status: {status}",
               f"- false proposals (error > 3 px): {false} of {len(kept)} ({false / max(len(kept), 1):.1%})",
               f"- fused ground error, 1 click + accepted proposals: median {np.median(f1):.3f} m, max "
               f"{f1.max():.3f} m; five hand clicks: median {np.median(f5):.3f} m, max {f5.max():.3f} m; "
-              f"1 click + accept no worse in {int((f1 <= f5).sum())}/{len(f1)} objects"]
+              f"1 click + accept no worse in {int((f1 <= f5).sum())}/{len(f1)} objects",
+              f"- two clicks (the second at the other end of the span) + accepted proposals: median "
+              f"{np.median(f2):.3f} m, max {f2.max():.3f} m; no worse than five hand clicks in "
+              f"{int((f2 <= f5).sum())}/{len(f2)} objects"]
+    if s["noise_px"]:
+        floor = s["noise_px"] * np.sqrt(-2.0 * np.log(0.05))
+        lines.append(f"- the click's own noise ({s['noise_px']:g} px per axis) is in every proposal chained from it: "
+                     f"alone its p95 is {floor:.2f} px and its median {s['noise_px'] * np.sqrt(2 * np.log(2)):.2f} px "
+                     "(the zero-noise run below measures the tracker)")
     return lines
 
 

@@ -650,12 +650,13 @@ def propose(recording, observations: pd.DataFrame, estimate: Estimate | None = N
 
 
 def propose_all(recording, clicks: pd.DataFrame, latency_ms: float = 0.0, mode: str = "precise",
-                max_range_m: float = 20.0, params: TrackParams = TrackParams()) -> pd.DataFrame:
+                max_range_m: float = 20.0, params: TrackParams = TrackParams(),
+                other_cameras: bool = True) -> pd.DataFrame:
     """`propose` for every object of a clicks table (`object_id, camera, t_us, u, v`), concatenated."""
     if "object_id" not in clicks.columns:
         raise InputError("clicks lack column object_id", "clicks")
     parts = [propose(recording, g, latency_ms=latency_ms, mode=mode, max_range_m=max_range_m, params=params,
-                     object_id=oid) for oid, g in clicks.groupby("object_id", sort=False)]
+                     object_id=oid, other_cameras=other_cameras) for oid, g in clicks.groupby("object_id", sort=False)]
     if not parts:
         return pd.DataFrame(columns=PROPOSAL_COLUMNS)
     return pd.concat(parts, ignore_index=True)

@@ -70,7 +70,7 @@ def cmd_track(args) -> int:
         for cam, idx in clicks.groupby("camera").groups.items():
             frames[clicks.index.get_indexer(idx)] = rec.camera(cam).frame_at_time(clicks.loc[idx, "t_us"].to_numpy())
         props = propose_all(rec, clicks, latency_ms=_latency(args, rec), mode=args.mode,
-                            max_range_m=args.max_range)
+                            max_range_m=args.max_range, other_cameras=not args.clicked_cameras_only)
     finally:
         rec.close()
     out = _output(clicks.assign(frame=frames), props, args.all)
@@ -97,4 +97,7 @@ def add_commands(subparsers) -> None:
                    help="GNSS latency (default: the recording's gnss_latency_ms, else 0)")
     q.add_argument("--mode", choices=MODES, default=DEFAULT_MODE, help="how the clicks are located")
     q.add_argument("--all", action="store_true", help="also write the rejected frames with their reason")
+    q.add_argument("--clicked-cameras-only", action="store_true",
+                   help="propose only in the cameras that were clicked (default: also in the other cameras that see "
+                        "the object)")
     q.set_defaults(func=cmd_track)
