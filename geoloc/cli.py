@@ -215,7 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --fuse: ground plane, 3D point from all observations, or auto (3D from "
                    f"{MIN_PARALLAX_DEG:g} deg of parallax; the default)")
     q.add_argument("--road-sigma-m", type=_POSITIVE, default=ROAD_SIGMA_M,
-                   help=f"with --fuse: 1-sigma of the prior that a base lies on the road (default {ROAD_SIGMA_M:g} m)")
+                   help=f"with --fuse: 1-sigma of the prior's off-the-road component (ditches, embankments; default "
+                        f"{ROAD_SIGMA_M:g} m; the on-road component is 1 cm)")
     q.add_argument("--out", help="output CSV (written atomically)")
     q.add_argument("--extended", action="store_true", help="also write covariance and diagnostic columns")
     q.add_argument("--pixel-sigma-px", type=_SIGMA, default=1.0, help="click noise, 1 sigma (default 1 px)")

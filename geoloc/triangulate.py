@@ -19,12 +19,24 @@ The estimate of one object is the point X = (e, n, u) that minimises
   with track heights), timing (`Noise.latency_ms`), camera pitch and yaw): the same sources as
   `geoloc.locate.Noise`, each observation independent as in `locate.fuse`.
 - road_u(e, n): the road surface under the point, the rig's ground plane (z = 0, tilted by the track's pitch and
-  roll) at the track fix nearest to the starting point. A soft prior, 1-sigma `road_sigma_m` (0.5 m).
+  roll) at the track fix nearest to the starting point.
+- The prior has two components (`on_road_sigma_m`, `road_sigma_m`): the base is ON the road surface (1-sigma
+  1 cm: shoulders and the crossfall of the road model) or OFF it (1-sigma 1 m: ditches 0.5-1.2 m down,
+  embankments up to 1 m). The point is first fitted with the off-road component; from that fit the clicks' own
+  height above the road h_d and its variance s_d^2 are recovered (a Gaussian prior shrinks the data's estimate by
+  s_d^2 / (s_d^2 + s_r^2)), and the component with the larger marginal likelihood N(h_d; 0, s_d^2 + s_c^2) (equal
+  prior odds) is fitted again (`_road_component`). Where the on-road component wins and the ground-plane estimate
+  agrees (within AGREE_SIGMAS), `fuse_3d` keeps the ground-plane estimate: there the road-plane model holds, and
+  the ground plane applies it per click where the fit has the road under the point from one fix.
+  `on_road_sigma_m=None` gives a single soft prior of 1-sigma `road_sigma_m` instead (the first design: with
+  0.5 m, bases 0.5-0.9 m off the road seen over 9-15 deg of parallax were pulled 0.5-0.8 m along the ray on the
+  `terrain` drive, and road bases came out 20 % less precise than on the ground plane on its flat twin).
 
-With one click the two pixel residuals and the prior are solved exactly: the ray meets the road plane, i.e.
-today's ground-plane estimate on a flat road. With clicks from several positions the rays cross and the height
-follows; the prior pulls it toward the road by sigma_u^2 / (sigma_u^2 + road_sigma^2) of the offset, where
-sigma_u is the height uncertainty from the clicks alone (about 1 % at 3 cm and 0.5 m).
+With one click the pixel residuals and the prior are solved exactly: the clicks carry no height, the on-road
+component wins, and the ray meets the road plane, i.e. today's ground-plane estimate. With clicks from several
+positions the rays cross and the height follows; a base off the road is pulled toward it by
+sigma_u^2 / (sigma_u^2 + road_sigma^2) of the offset, where sigma_u is the height uncertainty from the clicks alone
+(under 1 % at 3 cm and 1 m).
 
 The solver is Levenberg-Marquardt, batched over all objects at once (each object's 3x3 normal equations from
 bincounts, its own damping; the Jacobian by forward differences of the whole batch, 3 extra projections per
@@ -52,7 +64,9 @@ from geoloc.world import level_to_enu, level_to_rig, rig_to_level
 
 METHODS = FUSE_METHODS
 DEFAULT_METHOD = "auto"
-ROAD_SIGMA_M = 0.5  # 1-sigma of the prior "the base lies on the road surface under it"
+ROAD_SIGMA_M = 1.0  # 1-sigma of the prior's "off the road surface" component (ditches, embankments: see above)
+ON_ROAD_SIGMA_M = 0.01  # 1-sigma of the "on the road surface" component (None: a single prior of ROAD_SIGMA_M)
+AGREE_SIGMAS = 2.0  # on the road and within this many sigmas of the ground-plane estimate: that estimate is kept
 MIN_PARALLAX_DEG = 3.0  # `auto` uses the 3D estimate from this much parallax on
 DEGENERATE_PARALLAX_DEG = 0.05  # below this even `3d` falls back to the ground plane: the rays do not cross
 DISAGREE_SIGMAS = 3.0  # ground-plane and 3D estimates further apart than this (in the 3D sigma) are flagged
@@ -82,6 +96,7 @@ class Triangulated:
     n_obs: np.ndarray  # observations used (those that project at the start point)
     chi2: np.ndarray  # the minimised cost (pixel and prior terms)
     converged: np.ndarray
+    on_road: np.ndarray = None  # (M,) bool: the two-component prior chose "on the road surface"
 
     @property
     def height_above_road_m(self) -> np.ndarray:
@@ -242,9 +257,9 @@ class _Problem:
 
     def __init__(self, rig, obs: _Obs, plane: RoadPlane, road_sigma_m: float, chol):
         self.rig, self.obs, self.plane, self.chol = rig, obs, plane, chol
-        self.sigma = float(road_sigma_m)
+        self.sigma = np.broadcast_to(np.asarray(road_sigma_m, dtype=np.float64), (obs.m,))  # one per object
         # d prior / d (e, n, u): the plane is linear in (e, n)
-        self.q = np.stack([-plane.slope_e, -plane.slope_n, np.ones(obs.m)], axis=1) / self.sigma
+        self.q = np.stack([-plane.slope_e, -plane.slope_n, np.ones(obs.m)], axis=1) / self.sigma[:, None]
 
     def residuals(self, x):
         """Whitened pixel residuals (N, 2), the prior residual (M,) and the cost (M,) at points x (M, 3)."""
@@ -360,7 +375,7 @@ def _subset(obs: _Obs, keep) -> _Obs:
 @np.errstate(invalid="ignore", divide="ignore")
 def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, start_lon_deg,
                 latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
-                gnss_height_m: float | None = None) -> Triangulated:
+                gnss_height_m: float | None = None, on_road_sigma_m: float | None = ON_ROAD_SIGMA_M) -> Triangulated:
     """The 3D point of each of M objects from its N observations (see the module docstring).
 
     `object_index` (N,) in 0..M-1 names each observation's object, `camera` one name or (N,) names, `t_us` (N,)
@@ -386,13 +401,41 @@ def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, st
     x, converged = _levenberg_marquardt(problem, np.where(np.isfinite(x), x, x0))
     w, prior, cost = problem.residuals(x)
     a, _ = problem.normal(x, w, prior)
+    on_road = np.zeros(obs.m, dtype=bool)
+    if on_road_sigma_m is not None:  # the two-component prior: on the road surface, or off it (see above)
+        sig = _road_component(x[:, 2] - plane.height_at(x[:, 0], x[:, 1]), a, road_sigma_m, on_road_sigma_m)
+        on_road = sig == on_road_sigma_m
+        problem = _Problem(rig, obs, plane, sig, chol)
+        x, converged = _levenberg_marquardt(problem, np.where(np.isfinite(x), x, x0))
+        w, prior, cost = problem.residuals(x)
+        a, _ = problem.normal(x, w, prior)
     cov = np.full((obs.m, 3, 3), np.nan)
     good = fit & np.isfinite(a).all(axis=(1, 2))
     cov[good] = np.linalg.inv(a[good])
     lat, lon = geodesy.latlon_from_enu(lat_s, lon_s, x[:, 0], x[:, 1])
     return Triangulated(lat_deg=lat, lon_deg=lon, height_m=x[:, 2], road_height_m=plane.height_at(x[:, 0], x[:, 1]),
                         cov_enu_m2=cov, parallax_deg=np.where(fit, _parallax_deg(rig, obs, x[obs.code]), np.nan),
-                        n_obs=n_obs, chi2=cost, converged=converged & fit)
+                        n_obs=n_obs, chi2=cost, converged=converged & fit, on_road=on_road & fit)
+
+
+def _road_component(h_post, a, off_sigma_m: float, on_sigma_m: float) -> np.ndarray:
+    """Per object, the prior sigma of the more likely component given a fit with prior sigma `off_sigma_m`
+    (height above road `h_post`, normal matrix `a`): the data-only height and its variance are recovered from the
+    posterior (a Gaussian prior shrinks the data's estimate by s_d^2 / (s_d^2 + s_r^2)), and the component whose
+    marginal likelihood N(h_d; 0, s_d^2 + s_c^2) is larger wins (equal prior odds). One observation carries no
+    height: the on-road component, i.e. the ground plane."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var_post = np.linalg.inv(np.where(np.isfinite(a), a, np.eye(3)))[:, 2, 2]
+        prec_d = 1.0 / var_post - 1.0 / off_sigma_m**2
+        var_d = np.where(prec_d > 1e-9, 1.0 / prec_d, np.inf)
+        h_d = h_post * (var_d + off_sigma_m**2) / off_sigma_m**2
+
+        def loglik(s2):
+            v = var_d + s2
+            return -0.5 * (h_d**2 / v + np.log(v))
+
+        off = np.isfinite(var_d) & np.isfinite(h_d) & (loglik(off_sigma_m**2) > loglik(on_sigma_m**2))
+    return np.where(off, off_sigma_m, on_sigma_m)
 
 
 def _ground_heights(rig, track, fused_lat, fused_lon):
@@ -404,7 +447,7 @@ def _ground_heights(rig, track, fused_lat, fused_lon):
 
 
 def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: float, ground_sigma_m=None,
-            flag=None):
+            flag=None, ground_sigmas=None):
     """Per object: use the 3D estimate?, and the note saying why not."""
     m = len(n_obs)
     if tri is None:
@@ -417,7 +460,14 @@ def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: floa
                     np.where(~fitted, "3D fit failed: ground plane",
                              np.char.add(np.char.add("parallax ", np.char.mod("%.2f", par)),
                                          f" deg < {limit:g} deg: ground plane"))))
-    if method == "auto" and ground_sigma_m is not None:
+    if tri.on_road is not None and ground_sigmas is not None:
+        # on the road surface, and the ground-plane estimate agrees: the road-plane model holds, and the ground
+        # plane uses it exactly (per click), where the 3D fit only has the road under the point from one fix
+        exact = use & tri.on_road & (np.nan_to_num(np.asarray(ground_sigmas, dtype=float), nan=np.inf)
+                                     <= AGREE_SIGMAS)
+        note = np.where(exact, "on the road surface, and the ground plane agrees: ground plane", note)
+        use &= ~exact
+    if method == "auto" and ground_sigma_m is not None and tri.on_road is None:  # the single prior only
         better = np.nan_to_num(tri.sigma_m, nan=np.inf) <= np.nan_to_num(ground_sigma_m, nan=np.inf)
         keep_ground = ~better if flag is None else ~better & ~np.asarray(flag, dtype=bool)
         note = np.where(use & keep_ground, "the clicks agree with the road plane, which is more precise: ground "
@@ -470,7 +520,8 @@ def _observation_rows(estimates: pd.DataFrame, fused: pd.DataFrame):
 
 def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, fused: pd.DataFrame | None = None,
             latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
-            min_parallax_deg: float = MIN_PARALLAX_DEG, gnss_height_m: float | None = None) -> pd.DataFrame:
+            min_parallax_deg: float = MIN_PARALLAX_DEG, gnss_height_m: float | None = None,
+            on_road_sigma_m: float | None = ON_ROAD_SIGMA_M) -> pd.DataFrame:
     """`locate.fuse`'s table (`fused`, computed when None) with the 3D estimate where `method` asks for it.
 
     `method`: `ground` (the ground-plane fusion), `3d` (the 3D point wherever the rays cross: two observations
@@ -495,12 +546,13 @@ def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, f
     rows, code = _observation_rows(estimates, fused)
     tri = triangulate(rig, track, code, rows["camera"].astype(str).to_numpy(), rows["t_us"].to_numpy(np.int64),
                       rows[["u", "v"]].to_numpy(float), out["lat"].to_numpy(float), out["lon"].to_numpy(float),
-                      latency_ms, noise, road_sigma_m, gnss_height_m)
+                      latency_ms, noise, road_sigma_m, gnss_height_m, on_road_sigma_m)
     out["parallax_deg"] = tri.parallax_deg
     out["ground_3d_sigmas"] = _disagreement_sigmas(tri, out["lat"].to_numpy(float), out["lon"].to_numpy(float))
     out["ground_3d_flag"] = out["ground_3d_sigmas"].to_numpy() > DISAGREE_SIGMAS
     use, note = _choose(method, tri, out["n_obs"].fillna(0).to_numpy(int), min_parallax_deg,
-                        out["sigma_m"].to_numpy(float), out["ground_3d_flag"].to_numpy())
+                        out["sigma_m"].to_numpy(float), out["ground_3d_flag"].to_numpy(),
+                        out["ground_3d_sigmas"].to_numpy(float))
     out["note"] = note
     if use.any():
         _put_3d(out, tri, use)

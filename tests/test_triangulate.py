@@ -13,7 +13,7 @@ from synth import LAT0, LON0, synthetic_track
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.locate import Noise, locate, locate_arrays
+from geoloc.locate import Noise, fuse, locate, locate_arrays
 from geoloc.project import world_to_pixel
 from geoloc.track import Track
 from geoloc.triangulate import fuse_3d, rig_origin_height_m, triangulate
@@ -111,12 +111,17 @@ def test_auto_takes_3d_only_from_3_degrees_of_parallax(rig8):
     row = fuse_3d(rig8, track, locate(rig8, track, clicks), method="auto").iloc[0]
     assert 0.05 < row["parallax_deg"] < 3.0
     assert row["method"] == "ground" and "< 3 deg" in row["note"]
-    assert fuse_3d(rig8, track, locate(rig8, track, clicks), method="3d").iloc[0]["method"] == "3d"
+    row3d = fuse_3d(rig8, track, locate(rig8, track, clicks), method="3d").iloc[0]
+    assert "deg" not in row3d["note"]  # `3d` has no parallax threshold (beyond degenerate rays) ...
+    # ... but at 60 m with 2 clicks the rays cannot tell 0.5 m of height: the road surface is the likelier
+    # component of the prior and the ground plane agrees, so the ground plane's estimate is kept, saying why
+    assert row3d["method"] == "3d" or "ground plane agrees" in row3d["note"]
 
 
 def test_covariance_matches_the_spread_of_500_noisy_repetitions(rig8):
-    """500 objects, each a point whose height above the road is drawn from the prior, clicked with 1 px noise:
-    the spread of the errors is the posterior covariance the fit reports."""
+    """500 objects, each a point whose height above the road is drawn from a single 0.5 m soft prior (the
+    estimator with one prior component, `on_road_sigma_m=None`), clicked with 1 px noise: the spread of the errors
+    is the posterior covariance the fit reports."""
     rng = np.random.default_rng(7)
     track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
     lat, lon = point_ahead(track, FRAMES_US[0], 18.0, -4.0)
@@ -129,7 +134,8 @@ def test_covariance_matches_the_spread_of_500_noisy_repetitions(rig8):
         c[["u", "v"]] += rng.normal(0.0, 1.0, (len(c), 2))
         tables.append(c)
     clicks = pd.concat(tables, ignore_index=True)
-    fused = fuse_3d(rig8, track, locate(rig8, track, clicks, noise=PIXELS_ONLY), method="3d", noise=PIXELS_ONLY)
+    fused = fuse_3d(rig8, track, locate(rig8, track, clicks, noise=PIXELS_ONLY), method="3d", noise=PIXELS_ONLY,
+                    road_sigma_m=0.5, on_road_sigma_m=None)
     assert (fused["method"] == "3d").all()
     e, n = geodesy.enu_from_latlon(lat, lon, fused["lat"].to_numpy(), fused["lon"].to_numpy())
     err = np.column_stack([e, n, fused["height_m"].to_numpy() - dz])
@@ -221,14 +227,35 @@ def test_bad_method_and_paper_mode_3d_are_input_errors(rig8):
 
 
 def test_auto_keeps_the_road_plane_unless_the_clicks_contradict_it_or_beat_it(rig8):
-    """With parallax to spare, `auto` still takes the ground plane for a base on the road when two clicks leave the
-    3D point less precise, and takes the 3D point for a base 1 m down in a ditch (the disagreement flag)."""
+    """With parallax to spare, `auto` still takes the ground plane for a base on the road (the likelier prior
+    component, and the ground plane agrees), and takes the 3D point for a base 1 m down in a ditch (the
+    disagreement flag)."""
     track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
     lat, lon = point_ahead(track, FRAMES_US[0], 20.0, -4.0)
     two = FRAMES_US[[0, 2]]
     on = fuse_3d(rig8, track, locate(rig8, track, clicks_of(rig8, track, lat, lon, 0.0, frames_us=two)),
                  method="auto").iloc[0]
-    assert on["parallax_deg"] >= 3.0 and on["method"] == "ground" and "more precise" in on["note"]
+    assert on["parallax_deg"] >= 3.0 and on["method"] == "ground" and "ground plane agrees" in on["note"]
     ditch = fuse_3d(rig8, track, locate(rig8, track, clicks_of(rig8, track, lat, lon, -1.0)), method="auto").iloc[0]
     assert ditch["method"] == "3d" and ditch["ground_3d_flag"]
     assert ditch["height_above_road_m"] == pytest.approx(-1.0, abs=0.1)
+
+
+def test_the_two_component_prior_keeps_road_bases_on_the_ground_plane_and_frees_the_others(rig8):
+    """The default prior has two components: on the road surface (1 cm) or off it (1 m). A base on the road comes
+    out as the ground-plane estimate itself; one 0.8 m down a ditch is not pulled towards the road (the single
+    0.5 m prior of the same clicks pulls it by about s_d^2 / (s_d^2 + 0.25))."""
+    track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
+    lat, lon = point_ahead(track, FRAMES_US[0], 20.0, -4.0)
+    on = clicks_of(rig8, track, lat, lon, 0.0, frames_us=FRAMES_US[:4])
+    est = locate(rig8, track, on)
+    row = fuse_3d(rig8, track, est, method="3d").iloc[0]
+    ground = fuse(est[est["status"] == "ok"]).iloc[0]
+    assert row["method"] == "ground" and (row["lat"], row["lon"]) == (ground["lat"], ground["lon"])
+    ditch = locate(rig8, track, clicks_of(rig8, track, lat, lon, -0.8, frames_us=FRAMES_US[:4]))
+    mix = fuse_3d(rig8, track, ditch, method="3d").iloc[0]
+    single = fuse_3d(rig8, track, ditch, method="3d", road_sigma_m=0.5, on_road_sigma_m=None).iloc[0]
+    assert mix["method"] == "3d" and mix["height_above_road_m"] == pytest.approx(-0.8, abs=0.005)
+    e_mix = np.hypot(*geodesy.enu_from_latlon(lat, lon, mix["lat"], mix["lon"]))
+    e_single = np.hypot(*geodesy.enu_from_latlon(lat, lon, single["lat"], single["lon"]))
+    assert e_mix < 0.05 and e_mix < e_single
