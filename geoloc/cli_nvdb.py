@@ -237,6 +237,37 @@ def cmd_report(args) -> int:
     return 0
 
 
+WORKLIST_OUT = ["nvdb_id", "code", "status", "object_id", "camera", "frame", "t_us", "u", "v", "range_m", "lat",
+                "lon", "e_utm33", "n_utm33"]
+
+
+def cmd_nvdb_worklist(args) -> int:
+    """`geoloc nvdb worklist --session S [--out CSV]`: the app's NVDB worklist, read-only."""
+    from geoloc import workflow
+    from geoloc.io import check_output_file, write_csv_atomic
+    from geoloc.worklist import progress_text
+
+    session = Path(args.session)
+    if not session.exists():
+        raise InputError("no such session folder", str(session))
+    if args.out:
+        check_output_file(args.out, [args.session])
+    flow = workflow.open_workflow(session, readonly=True)
+    try:
+        if not flow.nvdb_data.available:
+            raise InputError(flow.nvdb_data.problem or "no NVDB data", str(session))
+        items = flow.worklist()[WORKLIST_OUT]
+    finally:
+        flow.close()
+    _progress(f"worklist: {progress_text(items)}")
+    if args.out:
+        write_csv_atomic(items, args.out, float_format="%.3f")
+        _progress(f"worklist: wrote {args.out}")
+    else:
+        print(items.drop(columns=["lat", "lon", "e_utm33", "n_utm33"]).to_string(index=False))
+    return 0
+
+
 def _user() -> str:
     try:
         return getpass.getuser()
@@ -316,6 +347,15 @@ def add_commands(subparsers) -> None:
     )
     f.add_argument("--page-size", type=int, default=None, help="objects per page (antall; server default)")
     f.set_defaults(func=cmd_nvdb_fetch)
+    w = sub.add_parser(
+        "worklist",
+        help="the NVDB signs along a session's drive: best frame, and what the analysts found (the app's Worklist)",
+        description="One row per NVDB sign point a camera had in view, in driving order: the frame where it is best "
+        "seen, its pixel there, and its status in the session (todo, linked to an object, not_present, skipped).",
+    )
+    w.add_argument("--session", metavar="S", required=True, help="an annotator session folder")
+    w.add_argument("--out", metavar="CSV", help="write the worklist here (default: print it)")
+    w.set_defaults(func=cmd_nvdb_worklist)
 
     r = subparsers.add_parser(
         "report",

@@ -142,3 +142,27 @@ def test_link_without_the_worklist_still_pairs_across_a_large_offset():
     # object 2 is 200 m from NVDB 11 but linked to it; object 1 gets the other point
     assert pairs == {2: 11, 1: 10}
     assert bool(m[m["object_id"] == 2]["linked"].iloc[0])
+
+
+def test_cli_prints_and_writes_the_worklist_with_the_session_marks(rec, tmp_path):
+    import subprocess
+    import sys
+
+    from annotator.app import open_workspace
+
+    ws, lock = open_workspace(tmp_path / "s", rec.path, say=lambda m: None)
+    try:
+        ws.mark_nvdb("kari", "1001", "not_present")
+    finally:
+        ws.close()
+        lock.release()
+    out = tmp_path / "wl.csv"
+    run = subprocess.run([sys.executable, "-m", "geoloc.cli", "nvdb", "worklist", "--session", str(tmp_path / "s"),
+                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "3 NVDB signs: 0 found, 1 not present, 0 skipped, 2 to do" in run.stderr
+    wl = pd.read_csv(out, dtype={"nvdb_id": str}, keep_default_na=False)
+    assert list(wl["nvdb_id"]) == ["1000", "1001", "1002"] and list(wl["status"]) == ["todo", "not_present", "todo"]
+    bad = subprocess.run([sys.executable, "-m", "geoloc.cli", "nvdb", "worklist", "--session", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no such session" in bad.stderr
