@@ -490,11 +490,24 @@ class VideoSource(_SourceBase):
         self.n_video_frames: int | None = None  # None: not known yet (raw stream, no cache)
         self._size_reported = False
 
+        # raw Annex-B H.264/H.265: pictures counted from the NAL headers (geoloc.annexb); the decoder skips the
+        # `lead` pictures before the first keyframe, so decoder output k is picture k + lead
+        self.stream = None
+        self.lead = 0
+        self._pic: np.ndarray | None = None  # timestamps line -> picture (display order); None: line i is picture i
+        self._truncated: int | None = None  # picture cut short by the end of the file (found by the cache build)
         _remove_stale_builds(self.cache_dir)
         manifest = self._read_manifest()
+        if not self.container:
+            self.stream = self._stream_from(manifest)
+        if self.stream is not None:
+            first = self.stream.first_key
+            self.lead = self.stream.n_pictures if first is None else int(first)
+            self.n_video_frames = self.stream.n_pictures
         if manifest is not None:
             self._cache_ready = True
-            self.n_video_frames = int(manifest["n_frames"])
+            self.n_video_frames = int(manifest["n_frames"]) + self.lead
+            self._truncated = manifest.get("truncated_picture")
         open_problem = None
         if manifest is None and self.container:
             cap = cv2.VideoCapture(str(self.video))
@@ -506,14 +519,19 @@ class VideoSource(_SourceBase):
                 open_problem = f"{label}: OpenCV cannot open this video (damaged or unfinished file?)"
             cap.release()
         n_ts = int(t.size)
-        n = n_ts if self.n_video_frames is None else min(n_ts, self.n_video_frames)
+        mismatch = self.n_video_frames is not None and self.n_video_frames != n_ts and not open_problem
+        if mismatch:
+            self._pic = self._pictures_by_index(self.frame_index, self.n_video_frames)
+        n = n_ts if self.n_video_frames is None or self._pic is not None else min(n_ts, self.n_video_frames)
         super().__init__(camera, t[:n], label, lru_size, expected_size)
         self.frame_index = self.frame_index[:n]
         self.problems += warnings
         if open_problem:
             self.problems.append(open_problem)
-        elif self.n_video_frames is not None and self.n_video_frames != n_ts:
-            self.problems.append(self._count_message(self.n_video_frames, n_ts))
+        elif mismatch:
+            self.problems.append(self._index_message(self.n_video_frames, n_ts) if self._pic is not None
+                                 else self._count_message(self.n_video_frames, n_ts))
+        self._report_stream()
         if manifest is not None:
             for i in manifest.get("unreadable", []):
                 if i < self.n_frames:
@@ -521,12 +539,84 @@ class VideoSource(_SourceBase):
         if cache == "build":
             self.build_cache()
 
+    def _stream_from(self, manifest: dict | None):
+        """The stream index: from the cache manifest when it has one, else scanned now (headers only)."""
+        from geoloc.annexb import StreamIndex, scan_stream
+
+        m = (manifest or {}).get("stream")
+        if isinstance(m, dict):
+            try:
+                return StreamIndex(m["codec"], int(m["n_pictures"]), m["first_key"], int(m["last_start"]),
+                                   int(m["size"]))
+            except (KeyError, TypeError, ValueError):
+                pass
+        try:
+            return scan_stream(self.video)
+        except OSError:
+            return None
+
+    @staticmethod
+    def _pictures_by_index(frame_index: np.ndarray, n_video: int) -> np.ndarray | None:
+        """Line -> video frame by the timestamps' index column, when the column is usable for that: strictly
+        increasing, within the video, and not simply 0, 1, 2, ... (then line order is the same thing)."""
+        idx = np.asarray(frame_index, dtype=np.int64) - int(frame_index[0])
+        if idx.size == 0 or np.any(np.diff(idx) <= 0) or idx[-1] >= n_video:
+            return None
+        if np.array_equal(idx, np.arange(idx.size)):
+            return None
+        return idx
+
+    def _index_message(self, n_video: int, n_ts: int) -> str:
+        missing = np.setdiff1d(np.arange(n_video), self._pic)
+        where = ", ".join(f"{a}" if a == b else f"{a}..{b}" for a, b in runs(missing)[:MAX_LISTED])
+        return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: its index "
+                f"column skips {missing.size} video frame(s) ({where}), which have no timestamp and are left "
+                "out; every line keeps the frame its index names")
+
+    def _report_stream(self) -> None:
+        """Frames before the stream's first keyframe and a truncated last picture: unreadable, said once."""
+        if self.stream is None:
+            return
+        lost = [i for i in range(self.n_frames) if self._picture(i) < self.lead]
+        if lost:
+            self.unreadable.update(lost)
+            if self.stream.first_key is None:
+                why = "the stream has no keyframe (IDR), so no frame can be decoded"
+            else:
+                why = (f"the stream starts without a keyframe: its first {self.lead} frame(s) come before the "
+                       "first IDR and cannot be decoded")
+            self.problems.append(f"{self.label}: {why}: frames {lost[0]}..{lost[-1]} (timestamps lines "
+                                 f"{lost[0] + 1}..{lost[-1] + 1}) are unreadable; the others keep their lines")
+        self._report_truncated()
+
+    def _report_truncated(self) -> None:
+        if self._truncated is None or self.stream is None:
+            return
+        p = int(self._truncated)
+        if p == self.stream.n_pictures - 1:
+            self.problems.append(f"{self.label}: the file ends inside its last frame (video frame {p}): that "
+                                 "frame is dropped")
+        else:
+            self.problems.append(f"{self.label}: the file ends inside the last coded picture, shown as video "
+                                 f"frame {p} (B-frames reorder): that frame is unreadable")
+        self.unreadable.update(i for i in range(self.n_frames) if self._picture(i) == p)
+
+    def _picture(self, i: int) -> int:
+        """Video frame (display order) of timestamps line i (0-based)."""
+        return int(i) if self._pic is None else int(self._pic[i])
+
+    def _k(self, i: int) -> int:
+        """Decoder output number (cache file number) of frame i; negative before the first keyframe."""
+        return self._picture(i) - self.lead
+
     def _count_message(self, n_video: int, n_ts: int) -> str:
         if n_video < n_ts:
             return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: "
-                    f"using the first {n_video} (timestamps of lines {n_video + 1}..{n_ts} have no frame)")
+                    f"using the first {n_video} ({n_ts - n_video} timestamp(s), lines {n_video + 1}..{n_ts}, "
+                    "have no frame)")
         return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: "
-                f"using the first {n_ts} (video frames {n_ts}..{n_video - 1} have no timestamp)")
+                f"using the first {n_ts} ({n_video - n_ts} video frame(s), {n_ts}..{n_video - 1}, have no "
+                "timestamp)")
 
     # -- cache -----------------------------------------------------------------------------------------
     @property
@@ -548,6 +638,9 @@ class VideoSource(_SourceBase):
 
     def _cached_bytes(self, i: int) -> bytes | None:
         """JPEG bytes of frame i from the complete or the partial cache, else None."""
+        i = self._k(i)
+        if i < 0:
+            return None
         for _ in range(2):  # the partial folder may be renamed to the final one between check and read
             with self._lock:
                 if self._cache_ready:
@@ -603,6 +696,7 @@ class VideoSource(_SourceBase):
         decodes, leaves no folder behind."""
         entered = False
         built = None  # (frames, (width, height)) once the new cache is in place
+        truncated = None
         try:
             with replace_dir_atomically(self.cache_dir, keep_existing=lambda _d: self._read_manifest() is not None
                                         ) as tmp:
@@ -611,6 +705,17 @@ class VideoSource(_SourceBase):
                     self._partial_dir = tmp
                     self._built = 0
                 k, size, ok_all = self._decode_into(tmp, progress)
+                truncated = None
+                if self.stream is not None and k > 0 and not self._stop.is_set():
+                    from geoloc.annexb import truncated_last_picture
+
+                    truncated = truncated_last_picture(self.video, self.stream, tmp)
+                    if truncated is not None and truncated == self.stream.n_pictures - 1 \
+                            and truncated - self.lead == k - 1:
+                        self._cache_file(tmp, k - 1).unlink(missing_ok=True)  # dropped: the file ends in it
+                        k -= 1
+                        with self._lock:
+                            self._built = min(self._built, k)
                 if self._stop.is_set() or not ok_all or k == 0:
                     if not ok_all or k == 0:
                         with self._lock:
@@ -623,6 +728,9 @@ class VideoSource(_SourceBase):
                             "jpeg_quality": self.jpeg_quality,
                             "width": size[0] if size else None, "height": size[1] if size else None,
                             "unreadable": [], "created_unix": int(time.time())}
+                if self.stream is not None:
+                    manifest["stream"] = self.stream.to_dict()
+                    manifest["truncated_picture"] = truncated
                 atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1) + "\n")
                 built = (k, size)
         except _NoCache:
@@ -643,7 +751,10 @@ class VideoSource(_SourceBase):
                     self._built = 0
                 else:
                     self._cache_ready = True
-                    self._after_count(built[0])
+                    if truncated is not None:
+                        self._truncated = truncated
+                        self._report_truncated()
+                    self._after_count(built[0] + self.lead)
         if built is not None and progress:
             progress(built[0], built[0])
 
@@ -702,8 +813,7 @@ class VideoSource(_SourceBase):
         n_ts = int(self.frame_index.size)
         if n_video != n_ts:
             self.problems.append(self._count_message(n_video, n_ts))
-        if n_video < self.n_frames:
-            self.unreadable.update(range(n_video, self.n_frames))
+        self.unreadable.update(i for i in range(self.n_frames) if self._picture(i) >= n_video)
 
     def _check_size(self, i: int, img: np.ndarray) -> np.ndarray | None:
         if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
@@ -749,8 +859,8 @@ class VideoSource(_SourceBase):
         self._cap.release()
         self._cap = None
         with self._lock:
-            if self.n_video_frames is None or self.n_video_frames > first_missing:
-                self._after_count(first_missing)
+            if self.n_video_frames is None or self.n_video_frames > first_missing + self.lead:
+                self._after_count(first_missing + self.lead)
         return None
 
     def _decode(self, i: int) -> np.ndarray | None:
@@ -761,7 +871,11 @@ class VideoSource(_SourceBase):
                 return img
         if self._cache_mode == "auto":
             self.start_cache()
-        return self._decode_direct(i)
+        k = self._k(i)
+        if k < 0:
+            self._mark_unreadable(i, "comes before the stream's first keyframe")
+            return None
+        return self._decode_direct(k)
 
     def jpeg_bytes(self, i: int) -> bytes | None:
         """JPEG bytes of frame `i`: the cached file as it is, or (before the cache) the frame encoded now."""
