@@ -615,8 +615,8 @@ class VideoSource(_SourceBase):
                     f"using the first {n_video} ({n_ts - n_video} timestamp(s), lines {n_video + 1}..{n_ts}, "
                     "have no frame)")
         return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: "
-                f"using the first {n_ts} ({n_video - n_ts} video frame(s), {n_ts}..{n_video - 1}, have no "
-                "timestamp)")
+                f"using the first {n_ts} ({n_video - n_ts} frame(s) left out: video frames {n_ts}..{n_video - 1} "
+                "have no timestamp)")
 
     # -- cache -----------------------------------------------------------------------------------------
     @property

@@ -273,7 +273,7 @@ def test_container_with_more_timestamps_than_frames_uses_common_prefix(tmp_path)
     src = VideoSource(video, label="cameras/C1.h264", cache="off")
     assert src.n_frames == 10
     assert src.problems == ["cameras/C1.h264: the video has 10 frames but cameras/C1.h264.timestamps lists 13: "
-                            "using the first 10 (timestamps of lines 11..13 have no frame)"]
+                            "using the first 10 (3 timestamp(s), lines 11..13, have no frame)"]
 
 
 def test_container_with_fewer_timestamps_than_frames(tmp_path):
