@@ -1,0 +1,69 @@
+"""`geoloc import-drive` on a trip whose videos are true H.264 Annex-B streams written by ffmpeg (libx264).
+
+C1 has B-frames and a GOP of 30; C2 starts without a keyframe (the recorder started mid-GOP: its first 12
+pictures precede the first IDR) and its file ends inside its last picture. The frames carry their number as
+blocks (tests/test_importer.py's coded_frame), so every frame is checked against its timestamps line.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+from test_frames_h264 import drop_leading_pictures, pictures
+from test_importer import C1, C2, DT, RIG, T0, H, W, coded_frame, drive_fixes, read_code, write_gnss_log
+
+from geoloc.annexb import write_stream
+from geoloc.importer import import_drive
+from geoloc.recording import open_recording
+
+N = 60
+
+
+def make_h264_trip(trip):
+    trip.mkdir(parents=True)
+    shutil.copyfile(RIG, trip / "rig.json")
+    write_stream(trip / f"{C1}.h264", (coded_frame(i) for i in range(N)), W, H, bframes=3, gop=30)
+    (trip / f"{C1}.h264.timestamps").write_text("".join(f"{i} {T0 + i * DT}\n" for i in range(N)))
+    v2 = trip / f"{C2}.h264"
+    write_stream(v2, (coded_frame(i) for i in range(N + 12)), W, H, bframes=0, gop=30)
+    drop_leading_pictures(v2, 18)  # frames 18..71 remain; the first IDR is old frame 30 = picture 12
+    data = v2.read_bytes()
+    last = pictures(data)[-1][0]
+    v2.write_bytes(data[: last + (len(data) - last) // 3])  # and the file ends inside its last picture
+    (trip / f"{C2}.h264.timestamps").write_text("".join(f"{i} {T0 + (i - 18) * DT}\n" for i in range(18, N + 12)))
+    t, _, lat, lon = drive_fixes()
+    write_gnss_log(trip / "gnss50_vehicle.txt", 0, t, lat, lon, junk=False)
+    return trip
+
+
+def test_import_of_true_h264_maps_every_frame_to_its_line_and_reports_the_damage(tmp_path):
+    trip = make_h264_trip(tmp_path / "trip")
+    rep = import_drive(trip, tmp_path / "rec")
+    assert rep.cache_built
+    text = "\n".join(rep.lines())
+    assert f"camera {C1}: {N} frames" in text
+    c2 = [p for p in rep.problems if C2 in p]
+    assert any("starts without a keyframe" in p and "frames 0..11" in p for p in c2), rep.problems
+    assert any("ends inside its last frame" in p for p in c2), rep.problems
+    assert not [p for p in rep.problems if C1 in p]
+    with open_recording(tmp_path / "rec", cache="off") as rec:
+        a, b = rec.cameras[C1], rec.cameras[C2]
+        assert a.cached and a.n_frames == N
+        for i in (0, 29, 30, 31, 58, 59, 17):
+            assert read_code(a.image(i)) == i
+        # 72 frames written, 18 cut off the front, the truncated last one gone after the import: 53
+        assert b.cached and b.n_frames == N + 12 - 18 - 1
+        assert set(range(12)) <= b.unreadable and b.image(3) is None
+        for i in (12, 13, 40, 52):
+            assert read_code(b.image(i)) == i + 18  # line i was stamped for the recorder's frame i + 18
+            assert b.t_us[i] == T0 + i * DT
+
+
+def test_cli_import_drive_prints_the_problems(tmp_path):
+    trip = make_h264_trip(tmp_path / "trip")
+    r = subprocess.run([sys.executable, "-m", "geoloc.cli", "import-drive", str(trip), "--out", str(tmp_path / "rec")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "starts without a keyframe" in r.stdout and "ends inside its last frame" in r.stdout
