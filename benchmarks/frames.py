@@ -1,8 +1,9 @@
 """Frame access benchmark: `python -m benchmarks.frames [--frames 300]`.
 
 Builds a 1920x1208 recording in a temporary folder (the real NAPLab rig): the same frames as a JPEG folder
-(C1_front60Single/), as an mp4v video (C2_tricam60.mp4, what this OpenCV build can encode) and, when PyAV is
-importable, as a raw H.264 stream like DriveWorks writes (C4_rearCam.h264, libx264). Then it measures, for each
+(C1_front60Single/), as an mp4v video (C2_tricam60.mp4, what this OpenCV build can encode) and, when ffmpeg is
+installed (.ci/run installs it), as a true raw H.264 Annex-B stream like DriveWorks writes (C4_rearCam.h264,
+libx264, GOP 30, B-frames on; geoloc.annexb.write_stream). Then it measures, for each
 source through geoloc.frames, random access (`image(i)` at random indices, p50/p95 ms), `jpeg_bytes(i)` and
 sequential reading (fps); for videos before the JPEG frame cache exists (decoding the video directly), how long
 the cache takes to build, and after. Reference in the same run: cv2.imdecode of the same JPEG bytes from memory
@@ -25,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from geoloc.annexb import ffmpeg_path, write_stream
 from geoloc.frames import JpegFolderSource, VideoSource
 from geoloc.recording import open_recording, write_frames_csv
 
@@ -97,32 +99,19 @@ def build(root: Path, n: int) -> dict:
     jdir = cams / "C1_front60Single"
     jdir.mkdir(parents=True)
     vw = cv2.VideoWriter(str(cams / "C2_tricam60.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30, (W, H))
-    try:
-        import av  # optional: only to make a real raw H.264 stream
-
-        out = av.open(str(cams / "C4_rearCam.h264"), "w", format="h264")
-        st = out.add_stream("libx264", rate=30)
-        st.width, st.height, st.pix_fmt = W, H, "yuv420p"
-        st.options = {"g": "30", "preset": "veryfast", "crf": "23"}
-    except Exception as exc:  # noqa: BLE001 - any failure just skips the H.264 rows
-        out = None
-        h264_note = f"raw H.264 skipped ({type(exc).__name__}: PyAV with libx264 not available)"
-    else:
-        h264_note = "raw H.264 by PyAV/libx264, GOP 30"
     sizes = []
     for i, img in enumerate(scene(n)):
         buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
         sizes.append(len(buf))
         (jdir / f"{i:06d}.jpg").write_bytes(buf)
         vw.write(img)
-        if out is not None:
-            for p in st.encode(av.VideoFrame.from_ndarray(img, format="bgr24")):
-                out.mux(p)
     vw.release()
-    if out is not None:
-        for p in st.encode():
-            out.mux(p)
-        out.close()
+    if ffmpeg_path() is None:
+        h264_note = "raw H.264 skipped (no ffmpeg: apt-get install ffmpeg)"
+    else:
+        write_stream(cams / "C4_rearCam.h264", scene(n), W, H, bframes=3, gop=30)
+        mb = (cams / "C4_rearCam.h264").stat().st_size / n / 1024
+        h264_note = f"raw H.264 by ffmpeg/libx264, GOP 30, B-frames, {mb:.0f} KB/frame"
     write_frames_csv(jdir, T0 + np.arange(n) * DT, [f"{i:06d}.jpg" for i in range(n)])
     ts = "".join(f"{i} {T0 + i * DT}\n" for i in range(n))
     for v in cams.glob("*.*"):
