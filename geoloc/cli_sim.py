@@ -32,7 +32,8 @@ def cmd_simulate(args) -> int:
 
     summary = simulate(args.scenario, args.out, seed=args.seed, camera=args.camera, knobs=knobs,
                        render=not args.no_render, frame_step=args.frame_step, jpeg_quality=args.jpeg_quality,
-                       threads=args.threads, rig_path=args.rig, progress=progress, flat=args.flat)
+                       threads=args.threads, rig_path=args.rig, progress=progress, flat=args.flat,
+                       video=args.video)
     print(summary.line())
     return 0
 
@@ -66,6 +67,9 @@ def add_commands(subparsers) -> None:
     q.add_argument("--flat", action="store_true",
                    help="terrain: its flat twin (same road plan and objects, every height 0, no pitch or roll); "
                    "the other scenarios are flat anyway")
+    q.add_argument("--video", choices=["h264"], default=None,
+                   help="write each camera as a true H.264 stream <name>.h264 + .timestamps (as a NAPLab car "
+                   "records; needs ffmpeg) instead of a JPEG folder")
     q.add_argument("--quiet", action="store_true", help="no progress lines")
     g = q.add_argument_group("error knobs (defaults are realistic; see docs/simulator.md)")
     for f in fields(Knobs):

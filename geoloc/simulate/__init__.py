@@ -6,6 +6,7 @@ a complete recording folder (see docs/recording-format.md and docs/simulator.md)
     rig.json            byte-for-byte copy of the NAPLab rig (the NOMINAL calibration)
     track.csv           5 Hz GNSS fixes of the rig's GNSS sensor, with noise, stamped late by the GNSS latency
     cameras/<name>/     frames.csv + JPEG frames (1920x1208, 30 fps) rendered through the TRUE camera
+                        (or, video="h264", cameras/<name>.h264 + .timestamps: a true H.264 stream via ffmpeg)
     truth.csv           object_id, kind (marker|sign), e_utm33, n_utm33, h (EPSG:25833, ellipsoidal height)
     clicks_truth.csv    object_id, camera, frame, t_us, u, v, distance_m: the exact pixel of each object's base
                         in every frame where it is inside the image, off the car mask, in front and <= 40 m
@@ -162,6 +163,7 @@ def simulate(
     rig_path=None,
     progress=None,
     flat: bool = False,
+    video: str | None = None,
 ) -> SimSummary:
     """Simulate `scenario` and write a recording to `out_dir` (replaced atomically if it exists).
 
@@ -170,17 +172,28 @@ def simulate(
     benchmark needs only rig, track, truth and clicks_truth), and clicks_truth then covers every 30 fps frame.
     `frame_step` renders every Nth 30 fps frame (renumbered 0, 1, 2 ... at 30/N fps); default the scenario's
     (1; terrain: 6). `flat=True` simulates a terrain scenario's flat twin (same road plan and objects, every
-    height zero, no pitch or roll); the other scenarios are flat anyway.
+    height zero, no pitch or roll); the other scenarios are flat anyway. `video="h264"` writes each camera as a
+    true H.264 elementary stream cameras/<name>.h264 + .timestamps (ffmpeg/libx264, GOP 30, B-frames) instead
+    of a JPEG folder; it needs ffmpeg (InputError before anything is written if it is missing).
     """
     t_start = time.perf_counter()
     say = progress or (lambda msg: None)
     setup = _check(scenario, camera, knobs, frame_step, rig_path, flat)
+    if video is not None:
+        from geoloc.annexb import ffmpeg_path
+
+        if video not in writer.VIDEO_FORMATS:
+            raise InputError(f"unknown video format {video!r} (use {', '.join(writer.VIDEO_FORMATS)})", where="video")
+        if render and ffmpeg_path() is None:
+            raise InputError("writing H.264 needs ffmpeg (Debian: apt-get install ffmpeg); without --video the "
+                             "frames are written as JPEG", "ffmpeg")
     sc = setup.scenario
     out_dir = Path(out_dir)
     with replace_dir_atomically(out_dir) as tmp:
-        drive = _write_drive(tmp, setup, knobs, seed, render, jpeg_quality, threads, say)
+        drive = _write_drive(tmp, setup, knobs, seed, render, jpeg_quality, threads, say, video)
         meta = writer.recording_meta(sc, seed, setup.camera, knobs, render, setup.frame_step, jpeg_quality,
-                                     drive.nvdb_meta, _lab_latency(setup.rig, drive.track, drive.clicks, knobs, seed))
+                                     drive.nvdb_meta, _lab_latency(setup.rig, drive.track, drive.clicks, knobs, seed),
+                                     video)
         atomic_write_text(tmp / "recording.json", json.dumps(meta, indent=2) + "\n")
     return SimSummary(
         scenario=scenario, out_dir=out_dir, seed=int(seed), cameras=list(sc.cameras), n_frames=drive.n_frames,
@@ -209,7 +222,7 @@ def _check(scenario: str, camera: str, knobs: Knobs, frame_step: int | None, rig
 
 
 def _write_drive(tmp: Path, setup: _Setup, knobs: Knobs, seed: int, render: bool, jpeg_quality: int,
-                 threads: int, say) -> _Drive:
+                 threads: int, say, video: str | None = None) -> _Drive:
     """Simulate the drive and write everything but recording.json into `tmp`."""
     sc = setup.scenario
     shutil.copyfile(setup.rig_path, tmp / "rig.json")
@@ -225,7 +238,7 @@ def _write_drive(tmp: Path, setup: _Setup, knobs: Knobs, seed: int, render: bool
     n_frames = {c: 0 for c in sc.cameras}
     if render:
         n_frames = writer.write_frames(tmp / "cameras", sc, setup.rig_true, t_frames, seed, jpeg_quality,
-                                       threads, say)
+                                       threads, say, video, FRAME_RATE_HZ / setup.frame_step)
     nvdb_meta = None
     if sc.nvdb and any(o.kind == "sign" for o in sc.world.objects):
         table, labels = nvdb_set(sc, seed)

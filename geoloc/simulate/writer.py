@@ -2,7 +2,10 @@
 
 The driver (`geoloc.simulate.simulate`) computes the drive, builds the folder aside and swaps it in
 (`geoloc.io.replace_dir_atomically`), and calls these: `format_clicks` (clicks_truth.csv's rounding), `write_frames`
-(cameras/<name>/: JPEG frames through `geoloc.render` and frames.csv) and `recording_meta` (recording.json).
+(cameras/<name>/: JPEG frames through `geoloc.render` and frames.csv; or, with `video="h264"`, a true H.264 Annex-B
+stream cameras/<name>.h264 written by ffmpeg/libx264 with its DriveWorks .timestamps, as a NAPLab car records)
+and `recording_meta` (recording.json). The JPEG folder stays the default: it needs no ffmpeg (`make run` on a
+machine without it), and the pinned simulator outputs (tests/test_simulate.py) are JPEG drives.
 The NVDB set is written by `geoloc.simulate.nvdb_out`.
 """
 
@@ -33,18 +36,62 @@ def format_clicks(df: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+VIDEO_FORMATS = ("h264",)
+VIDEO_GOP = 30
+VIDEO_BFRAMES = 2
+
+
 def write_frames(cameras_dir: Path, sc: Scenario, rig_true, t_us: np.ndarray, seed: int, quality: int,
-                 threads: int, say) -> dict:
-    """Render every camera of `sc` at the frame times `t_us` into cameras_dir/<name>/; {camera: frames written}."""
+                 threads: int, say, video: str | None = None, fps: float = 30.0) -> dict:
+    """Render every camera of `sc` at the frame times `t_us` into cameras_dir/<name>/ (JPEG), or into
+    cameras_dir/<name>.h264 + .timestamps (`video="h264"`); {camera: frames written}."""
     from geoloc.render import build_textures
 
     say(f"{sc.name}: building textures")
     textures = build_textures(sc.world, seed, terrain=sc.terrain)
     n_frames = {}
     for c in sc.cameras:
-        say(f"{sc.name}: rendering {len(t_us)} frames of {c}")
-        n_frames[c] = _render_camera(sc, rig_true.camera(c), textures, t_us, cameras_dir / c, quality, threads)
+        say(f"{sc.name}: rendering {len(t_us)} frames of {c}" + (f" into {c}.h264" if video else ""))
+        if video:
+            n_frames[c] = _render_video(sc, rig_true.camera(c), textures, t_us, cameras_dir, c, threads, fps)
+        else:
+            n_frames[c] = _render_camera(sc, rig_true.camera(c), textures, t_us, cameras_dir / c, quality, threads)
     return n_frames
+
+
+def _rendered(sc: Scenario, cam, textures, t_us: np.ndarray, threads: int):
+    """The camera's frames as BGR arrays, in order (rendered `threads` at a time)."""
+    from geoloc.render import Renderer
+
+    renderer = Renderer(sc.world, cam, textures, sc.terrain)
+    t_s = (t_us - T0_US) * 1e-6
+    e, n, h, _ = sc.pose_enu(t_s)
+    z, pitch, roll = sc.attitude(t_s)
+
+    def one(i):
+        return renderer.render(float(e[i]), float(n[i]), float(h[i]), float(z[i]), float(pitch[i]), float(roll[i]))
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        pending = deque()
+        for i in range(len(t_us)):
+            pending.append(pool.submit(one, i))
+            if len(pending) > 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def _render_video(sc: Scenario, cam, textures, t_us: np.ndarray, cameras_dir: Path, name: str, threads: int,
+                  fps: float) -> int:
+    """One camera as a true H.264 elementary stream (GOP 30, B-frames) and its DriveWorks timestamps."""
+    from geoloc.annexb import write_stream
+
+    cameras_dir.mkdir(parents=True, exist_ok=True)
+    video = cameras_dir / f"{name}.h264"
+    write_stream(video, _rendered(sc, cam, textures, t_us, threads), cam.model.width, cam.model.height, fps=fps,
+                 bframes=VIDEO_BFRAMES, gop=VIDEO_GOP)
+    (cameras_dir / f"{name}.h264.timestamps").write_text("".join(f"{i} {int(t)}\n" for i, t in enumerate(t_us)))
+    return len(t_us)
 
 
 def _render_camera(sc: Scenario, cam, textures, t_us: np.ndarray, folder: Path, quality: int, threads: int) -> int:
@@ -85,7 +132,7 @@ def _render_camera(sc: Scenario, cam, textures, t_us: np.ndarray, folder: Path, 
 
 
 def recording_meta(sc: Scenario, seed: int, camera: str, knobs: Knobs, render: bool, frame_step: int,
-                   jpeg_quality: int, nvdb_meta: dict | None, latency_cal) -> dict:
+                   jpeg_quality: int, nvdb_meta: dict | None, latency_cal, video: str | None = None) -> dict:
     """recording.json: what was simulated, the knobs, the truth the files do not say, the runs, the NVDB counts.
 
     `latency_cal` is the `geoloc.latency` estimate from this drive's clicks (the GNSS latency as a lab would
@@ -122,4 +169,6 @@ def recording_meta(sc: Scenario, seed: int, camera: str, knobs: Knobs, render: b
                   "t_end_us": int(T0_US + round(r.t_end_s * 1e6)), "description": r.description,
                   "objects": r.objects, "speed_kmh": r.speed_kmh} for r in sc.runs],
         "nvdb": nvdb_meta,
-    } | ({"terrain": sc.terrain.describe()} if sc.terrain is not None else {})
+    } | ({"terrain": sc.terrain.describe()} if sc.terrain is not None else {}) | (
+        {"video": {"format": video, "encoder": "ffmpeg libx264", "gop": VIDEO_GOP, "bframes": VIDEO_BFRAMES},
+         "jpeg_quality": None} if video and render else {})
