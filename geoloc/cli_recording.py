@@ -1,7 +1,8 @@
-"""CLI commands for recordings: `geoloc import-drive` and `geoloc check-recording`.
+"""CLI commands for recordings: `geoloc import-drive`, `geoloc import-vegbilder` and `geoloc check-recording`.
 
     geoloc import-drive TRIP_DIR --out RECORDING_DIR [--gnss LOG] [--copy] [--no-cache] [--force]
                         [--heading-deg DEG]
+    geoloc import-vegbilder FOLDER --out RECORDING_DIR [--position gnss|centreline] [--copy] [--force]
     geoloc check-recording DIR [--build-cache] [--decode-all]
 
 `add_commands(subparsers)` registers both; each handler returns the exit status. Bad input raises InputError,
@@ -13,7 +14,7 @@ from __future__ import annotations
 import sys
 import time
 
-__all__ = ["add_commands", "cmd_import_drive", "cmd_check_recording"]
+__all__ = ["add_commands", "cmd_import_drive", "cmd_import_vegbilder", "cmd_check_recording"]
 
 
 def _progress(msg: str) -> None:
@@ -33,6 +34,16 @@ def cmd_import_drive(args) -> int:
         print(file=sys.stderr)
     print("\n".join(rep.lines()))
     print(f"  took {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def cmd_import_vegbilder(args) -> int:
+    from geoloc.io import check_output_dir
+    from geoloc.vegbilder import import_vegbilder
+
+    check_output_dir(args.out, [args.folder], replaces=True)
+    rep = import_vegbilder(args.folder, args.out, position=args.position, copy=args.copy, force=args.force)
+    print("\n".join(rep.lines()))
     return 0
 
 
@@ -75,6 +86,16 @@ def add_commands(subparsers) -> None:
     q.add_argument("--heading-deg", type=float, default=None,
                    help="constant heading for a trip in which the vehicle never moves")
     q.set_defaults(func=cmd_import_drive)
+
+    q = subparsers.add_parser("import-vegbilder", help="import road images (Vegbilder, ViaPhoto/ViaPPS) as a recording")
+    q.add_argument("folder", metavar="FOLDER", help="folder of Vegbilder JPEGs (and their JSON records, if any)")
+    q.add_argument("--out", required=True, metavar="RECORDING_DIR", help="recording folder to create")
+    q.add_argument("--position", choices=["gnss", "centreline"], default="gnss",
+                   help="gnss (default): the images' EXIF GPS; centreline: the JSON record's senterlinjeposisjon "
+                   "moved into the lane (feltkode), a road-reference position, not GNSS")
+    q.add_argument("--copy", action="store_true", help="copy the images instead of hard-linking them")
+    q.add_argument("--force", action="store_true", help="replace RECORDING_DIR if it exists")
+    q.set_defaults(func=cmd_import_vegbilder)
 
     q = subparsers.add_parser("check-recording", help="validate a recording and print a summary")
     q.add_argument("dir", metavar="DIR")

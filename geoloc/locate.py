@@ -64,6 +64,16 @@ class Noise:
     gnss_m: float | None = None
     latency_ms: float = 20.0
 
+    @classmethod
+    def for_rig(cls, rig) -> Noise:
+        """The defaults, with the camera terms a rig declares for its own calibration (rig.json top-level
+        `"geoloc": {"noise": {"cam_pitch_deg": .., "cam_yaw_deg": ..}}`, as geoloc.vegbilder writes)."""
+        raw = getattr(rig, "raw", None)
+        given = ((raw or {}).get("geoloc") or {}).get("noise") or {} if isinstance(raw, dict) else {}
+        keys = ("pixel_px", "cam_pitch_deg", "cam_yaw_deg")
+        vals = {k: float(given[k]) for k in keys if isinstance(given.get(k), (int, float))}
+        return cls(**vals)
+
 
 @dataclass(frozen=True)
 class Located:
@@ -279,10 +289,12 @@ def locate_arrays(
     uv_px: np.ndarray,
     mode: str = "precise",
     latency_ms: float = 0.0,
-    noise: Noise = Noise(),
+    noise: Noise | None = None,
     max_range_m: float = DEFAULT_MAX_RANGE_M,
 ) -> Located:
-    """Vectorised core: N clicks -> `Located`. `camera` is one name or an array of N names."""
+    """Vectorised core: N clicks -> `Located`. `camera` is one name or an array of N names. `noise` None: the
+    defaults with the rig's own calibration terms (`Noise.for_rig`)."""
+    noise = Noise.for_rig(rig) if noise is None else noise
     if mode not in MODES:
         raise InputError(f"unknown mode {mode!r} (use one of {', '.join(MODES)})", where="mode")
     t_us = np.asarray(t_us, dtype=np.int64).reshape(-1)
@@ -340,7 +352,7 @@ def locate(
     clicks: pd.DataFrame,
     mode: str = "precise",
     latency_ms: float = 0.0,
-    noise: Noise = Noise(),
+    noise: Noise | None = None,
     max_range_m: float = DEFAULT_MAX_RANGE_M,
     source: str = "clicks",
 ) -> pd.DataFrame:

@@ -130,11 +130,11 @@ def _load_rig(path: Path):
         raise _relabel(exc, path, "rig.json") from None
 
 
-def _load_track(path: Path):
+def _load_track(path: Path, max_gap_s: float = 1.0):
     from geoloc.track import load_track
 
     try:
-        return load_track(path)
+        return load_track(path, max_gap_s=max_gap_s)
     except InputError as exc:
         raise _relabel(exc, path, "track.csv") from None
 
@@ -286,9 +286,6 @@ def open_recording(path, cache: str = "auto") -> Recording:
     if not (root / "track.csv").is_file():
         raise InputError("no track.csv: a recording needs its GNSS track", str(root))
     rig = _load_rig(root / "rig.json")
-    track = _load_track(root / "track.csv")
-    problems += [n.replace(str(root / "track.csv"), "track.csv") for n in getattr(track, "notes", []) if "gap" in n]
-
     meta: dict = {}
     if (root / "recording.json").is_file():
         try:
@@ -297,6 +294,12 @@ def open_recording(path, cache: str = "auto") -> Recording:
             raise InputError(f"not valid JSON ({exc})", "recording.json") from None
         if not isinstance(meta, dict):
             raise InputError("must be a JSON object", "recording.json")
+    # a track of sparse fixes (road images every ~20 m, geoloc.vegbilder) says how far apart its fixes may be
+    gap = meta.get("track_max_gap_s", 1.0)
+    if not isinstance(gap, (int, float)) or isinstance(gap, bool) or not gap > 0:
+        raise InputError(f"must be a positive number of seconds, not {gap!r}", "recording.json", "track_max_gap_s")
+    track = _load_track(root / "track.csv", float(gap))
+    problems += [n.replace(str(root / "track.csv"), "track.csv") for n in getattr(track, "notes", []) if "gap" in n]
 
     rig_cams = dict(rig.cameras)
     found, cam_problems = _find_cameras(root, list(rig_cams))
