@@ -525,6 +525,8 @@ class VideoSource(_SourceBase):
         n = n_ts if self.n_video_frames is None or self._pic is not None else min(n_ts, self.n_video_frames)
         super().__init__(camera, t[:n], label, lru_size, expected_size)
         self.frame_index = self.frame_index[:n]
+        if self._pic is not None:  # the index column is followed, not "taken in line order": say only that
+            warnings = [w for w in warnings if "taken in line order" not in w]
         self.problems += warnings
         if open_problem:
             self.problems.append(open_problem)

@@ -18,7 +18,8 @@ The camera (a DriveWorks pinhole in the written rig.json, camera frame level, at
     cx = TiltPoint                                          the straight-ahead column (959)
 Checked on Fy06_Fv286_hp01_F2_m4478.jpg (tests/test_vegbilder.py): the lane lines' vanishing point is at
 (938, 359) by hand, 21 px left of TiltPoint and 24 px above the calibration's horizon; the lane lines come out
-parallel (3.9 and 3.8 m apart at 10.6 and 5.9 m) and the centre line's dashes 10.6 m + 2.9 m gap (the
+parallel (within 1.5 deg; their inner edges 3.9 and 3.7 m apart at ~10.8 and ~6.2 m, where ~3.5 m was expected
+for this road) and the centre line's dashes 10.6 m + 2.9 m gap (the
 Norwegian warning line is 9 + 3 m: the calibration's horizon makes distances ~12 % long in this image). So the
 calibration is good to about 0.7 deg in pitch and yaw: that is the camera uncertainty the recording declares
 (rig.json `geoloc.noise`, used by `geoloc.locate`). `Tilt` (-0.0315) is kept but not used: a roll of 1.8 deg is

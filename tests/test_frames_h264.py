@@ -155,7 +155,7 @@ def test_timestamps_missing_a_frame_keep_each_line_on_its_indexed_frame(tmp_path
     src = VideoSource(video, camera="C1", cache="off")
     assert src.n_frames == 49
     msg = [p for p in src.problems if "skips 1 video frame(s) (17)" in p]
-    assert msg, src.problems
+    assert msg and len(src.problems) == 1, src.problems  # not also "taken in line order"
     assert read_code(src.image(16)) == 16 and read_code(src.image(17)) == 18 and read_code(src.image(48)) == 49
     assert src.t_us[17] == T0 + 18 * DT
     src.build_cache()
