@@ -579,7 +579,7 @@ class VideoSource(_SourceBase):
         """Frames before the stream's first keyframe and a truncated last picture: unreadable, said once."""
         if self.stream is None:
             return
-        lost = [i for i in range(self.n_frames) if self._picture(i) < self.lead]
+        lost = np.flatnonzero(self._pictures() < self.lead).tolist()
         if lost:
             self.unreadable.update(lost)
             if self.stream.first_key is None:
@@ -601,7 +601,11 @@ class VideoSource(_SourceBase):
         else:
             self.problems.append(f"{self.label}: the file ends inside the last coded picture, shown as video "
                                  f"frame {p} (B-frames reorder): that frame is unreadable")
-        self.unreadable.update(i for i in range(self.n_frames) if self._picture(i) == p)
+        self.unreadable.update(np.flatnonzero(self._pictures() == p).tolist())
+
+    def _pictures(self) -> np.ndarray:
+        """Video frame (display order) of every timestamps line."""
+        return np.arange(self.n_frames) if self._pic is None else self._pic[: self.n_frames]
 
     def _picture(self, i: int) -> int:
         """Video frame (display order) of timestamps line i (0-based)."""
@@ -815,7 +819,7 @@ class VideoSource(_SourceBase):
         n_ts = int(self.frame_index.size)
         if n_video != n_ts:
             self.problems.append(self._count_message(n_video, n_ts))
-        self.unreadable.update(i for i in range(self.n_frames) if self._picture(i) >= n_video)
+        self.unreadable.update(np.flatnonzero(self._pictures() >= n_video).tolist())
 
     def _check_size(self, i: int, img: np.ndarray) -> np.ndarray | None:
         if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
