@@ -29,7 +29,8 @@ one reading, not checked. The JPEG (2692x1032) is two camera images side by side
 Positions
 ---------
 `position="gnss"` (default): EXIF GPS per image, heading from the XML, pitch/roll from the ViaPPS GNSS block
-where given, sigma_m from its North/East RMS (else 2 m, an assumed consumer-GNSS figure). If two or more
+where given, sigma_m from its North/East RMS (else 2 m, an assumed consumer-GNSS figure) and its heading / pitch RMS
+added to the declared camera yaw / pitch sigma. If two or more
 images share one identical position (the archive's sanitised test set does), the import is refused with an
 InputError naming them. `position="centreline"`: the image's `senterlinjeposisjon`, moved to the middle of
 lane `feltkode` (odd lanes right of the centre line in the metering direction, even ones left; 3.5 m lanes),
@@ -188,6 +189,7 @@ class VegbildeImage:
     roll_deg: float | None = None
     gnss_sigma_m: float | None = None  # per-axis 1-sigma from the ViaPPS RMS fields
     heading_sigma_deg: float | None = None
+    pitch_sigma_deg: float | None = None
     centreline: tuple[float, float, float] | None = None  # (lat, lon, height) of senterlinjeposisjon
     centreline_crs: str | None = None
     lane: int | None = None
@@ -290,6 +292,7 @@ def read_image(path) -> VegbildeImage:
         if n_rms is not None and e_rms is not None:
             img.gnss_sigma_m = math.sqrt((n_rms * n_rms + e_rms * e_rms) / 2.0)
         img.heading_sigma_deg = _num(g, "HeadingRmsError", label, False)
+        img.pitch_sigma_deg = _num(g, "PitchRmsError", label, False)
         sep = _num(g, "GeoidalSeparation", label, False)
         if sep is not None and img.alt_m is not None:
             img.alt_m += sep  # MSL altitude + geoid separation = ellipsoidal height (what track.csv holds)
@@ -323,9 +326,12 @@ def camera_properties(cal: dict, width: int, height: int) -> dict:
             "cy": f"{cy:.3f}", "fx": f"{f:.3f}", "fy": f"{f:.3f}", "distortion": "0 0 0"}
 
 
-def _rig_json(cal: dict, width: int, height: int) -> dict:
-    """One level camera at CameraHeight above the rig origin (on the ground under the GNSS position)."""
+def _rig_json(cal: dict, width: int, height: int, heading_rms_deg: float = 0.0, pitch_rms_deg: float = 0.0) -> dict:
+    """One level camera at CameraHeight above the rig origin (on the ground under the GNSS position). Its declared
+    pitch / yaw sigma: the calibration's, with the ViaPPS attitude RMS (largest over the images) added."""
     h = float(cal["CameraHeight"])
+    pitch = math.hypot(CAL_PITCH_SIGMA_DEG, pitch_rms_deg)
+    yaw = math.hypot(CAL_YAW_SIGMA_DEG, heading_rms_deg)
     return {
         "rig": {
             "sensors": [
@@ -341,7 +347,7 @@ def _rig_json(cal: dict, width: int, height: int) -> dict:
         "version": 7,
         "geoloc": {"source": "ViaPhoto ImageProperties ground calibration (geoloc.vegbilder)",
                    "calibration": dict(cal),
-                   "noise": {"cam_pitch_deg": CAL_PITCH_SIGMA_DEG, "cam_yaw_deg": CAL_YAW_SIGMA_DEG}},
+                   "noise": {"cam_pitch_deg": round(pitch, 4), "cam_yaw_deg": round(yaw, 4)}},
     }
 
 
@@ -511,7 +517,8 @@ def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False
     cal = images[0].calibration
     w, h = images[0].width, images[0].height
     with replace_dir_atomically(out) as tmp:
-        atomic_write_text(tmp / "rig.json", json.dumps(_rig_json(cal, w, h), indent=1) + "\n")
+        att = (max((im.heading_sigma_deg or 0.0) for im in images), max((im.pitch_sigma_deg or 0.0) for im in images))
+        atomic_write_text(tmp / "rig.json", json.dumps(_rig_json(cal, w, h, *att), indent=1) + "\n")
         write_track(track, tmp / "track.csv")
         cam_dir = tmp / "cameras" / CAMERA
         cam_dir.mkdir(parents=True)

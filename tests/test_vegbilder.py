@@ -216,6 +216,9 @@ def test_gnss_positions_with_viapps_rms_give_the_track_its_sigma(tmp_path):
         assert np.allclose(tr.pitch_deg, 1.596333137040062) and np.allclose(tr.roll_deg, 0.29638936011912509)
         assert np.allclose(tr.height_m, 51.72 + 45.455001831054688)  # MSL + geoid separation = ellipsoidal
         assert np.allclose(tr.heading_deg, 281.71)
+        declared = Noise.for_rig(rec.rig)  # the calibration's 0.65 / 0.75 deg with the heading / pitch RMS added
+        assert declared.cam_yaw_deg == pytest.approx(np.hypot(0.65, 0.034934956580400467), abs=1e-4)
+        assert declared.cam_pitch_deg == pytest.approx(np.hypot(0.75, 0.015766566619277), abs=1e-4)
         e, n = utm33_from_latlon(tr.lat_deg, tr.lon_deg)
         assert 7.0 < np.hypot(e[1] - e[0], n[1] - n[0]) < 8.5
     lat, lon = latlon_from_utm33(np.array([e[0]]), np.array([n[0]]))
