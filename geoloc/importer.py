@@ -404,7 +404,7 @@ def _check_clocks(videos: dict[str, tuple[Path, Path, int]], track, notes: list[
 def _write_recording(tmp: Path, trip: Path, track, videos: dict[str, tuple[Path, Path, int]], meta: dict,
                      copy: bool) -> tuple[dict[str, Path], bool]:
     """Fill the recording folder `tmp`: rig.json (byte for byte), track.csv, the videos linked (or copied) as
-    cameras/<name>.h264|.mp4 with their timestamps copied, recording.json. Returns (camera -> video in `tmp`,
+    cameras/<name>.h264|.h265|.mp4 with their timestamps copied, recording.json. Returns (camera -> video in `tmp`,
     whether every video was hard-linked)."""
     from geoloc.track import write_track
 
@@ -413,7 +413,7 @@ def _write_recording(tmp: Path, trip: Path, track, videos: dict[str, tuple[Path,
     dsts: dict[str, Path] = {}
     linked_all = True
     for name, (vp, tp, _) in videos.items():
-        suffix = ".mp4" if vp.suffix.lower() == ".mp4" else ".h264"
+        suffix = vp.suffix.lower() if vp.suffix.lower() in (".mp4", ".h265") else ".h264"
         dst = dsts[name] = tmp / "cameras" / f"{name}{suffix}"
         linked_all &= _link_or_copy(vp, dst, copy)
         _link_or_copy(tp, Path(str(dst) + ".timestamps"), copy=True)  # small; never shared

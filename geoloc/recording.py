@@ -3,7 +3,7 @@
     rig.json                      DriveWorks rig, unchanged
     track.csv                     GNSS track (geoloc.track)
     cameras/<sensor>/frames.csv   frame, t_us, file  (+ the JPEG files)      } one of the two per camera
-    cameras/<sensor>.h264|.mp4    video + <video>.timestamps (DriveWorks)    }
+    cameras/<sensor>.h264|.h265|.mp4  video + <video>.timestamps (DriveWorks)}
     truth.csv                     optional: object_id, kind (marker|sign), e_utm33, n_utm33, h (EPSG:25833)
     clicks_truth.csv              optional (simulator): object_id, camera, frame, t_us, u, v, distance_m
     nvdb/                         optional: cached NVDB pages and signs.csv
@@ -34,7 +34,7 @@ from geoloc.io import read_csv_checked
 __all__ = ["Recording", "open_recording", "summary", "write_frames_csv", "VIDEO_SUFFIXES", "TRUTH_KINDS",
            "CLICKS_TRUTH_COLUMNS"]
 
-VIDEO_SUFFIXES = (".h264", ".mp4")
+VIDEO_SUFFIXES = (".h264", ".h265", ".mp4")
 TRUTH_COLUMNS = ("object_id", "kind", "e_utm33", "n_utm33", "h")
 TRUTH_KINDS = ("marker", "sign")
 CLICKS_TRUTH_COLUMNS = ("object_id", "camera", "frame", "t_us", "u", "v", "distance_m")

@@ -67,3 +67,27 @@ def test_cli_import_drive_prints_the_problems(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "starts without a keyframe" in r.stdout and "ends inside its last frame" in r.stdout
+
+
+def test_import_of_an_h265_camera_keeps_its_name_and_frames(tmp_path):
+    import json
+
+    trip = tmp_path / "trip"
+    trip.mkdir()
+    rig = json.loads(RIG.read_text())
+    for s in rig["rig"]["sensors"]:
+        if s["name"] == C1:
+            s["parameter"] = f"video={C1}.h265,timestamp={C1}.h265.timestamps"
+    (trip / "rig.json").write_text(json.dumps(rig))
+    write_stream(trip / f"{C1}.h265", (coded_frame(i) for i in range(40)), W, H, codec="h265", bframes=2, gop=30)
+    (trip / f"{C1}.h265.timestamps").write_text("".join(f"{i} {T0 + i * DT}\n" for i in range(40)))
+    t, _, lat, lon = drive_fixes()
+    write_gnss_log(trip / "gnss50_vehicle.txt", 0, t, lat, lon, junk=False)
+    rep = import_drive(trip, tmp_path / "rec")
+    assert rep.cameras == {C1: 40} and rep.problems == []
+    assert (tmp_path / "rec" / "cameras" / f"{C1}.h265").is_file()
+    with open_recording(tmp_path / "rec", cache="off") as rec:
+        src = rec.cameras[C1]
+        assert src.stream.codec == "h265" and src.cached
+        for i in (0, 39, 30, 17):
+            assert read_code(src.image(i)) == i

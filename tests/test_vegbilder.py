@@ -228,3 +228,21 @@ def test_gnss_positions_with_viapps_rms_give_the_track_its_sigma(tmp_path):
 def test_a_folder_without_images_is_refused(tmp_path):
     with pytest.raises(InputError, match="no .jpg images"):
         import_vegbilder(VEG / "viapps_2020", tmp_path / "rec")
+
+
+def test_recording_json_track_max_gap_is_checked(fv286, tmp_path):
+    import shutil
+
+    rec_dir = tmp_path / "rec"
+    shutil.copytree(fv286, rec_dir)
+    meta = json.loads((rec_dir / "recording.json").read_text())
+    assert meta["track_max_gap_s"] == 10.0
+    meta["track_max_gap_s"] = -1
+    (rec_dir / "recording.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError) as e:
+        open_recording(rec_dir)
+    assert e.value.where == "track_max_gap_s" and "positive" in str(e.value)
+    del meta["track_max_gap_s"]  # without it the 1.5 s image spacing is a gap: the frames have no pose
+    (rec_dir / "recording.json").write_text(json.dumps(meta))
+    with open_recording(rec_dir) as rec:
+        assert any("gap" in p for p in rec.problems)
