@@ -77,10 +77,11 @@ def test_every_frame_maps_to_its_timestamps_line(tmp_path, bframes):
     assert read_code(again.image(74)) == 74
 
 
-def test_stream_starting_without_a_keyframe_keeps_every_line_on_its_frame(tmp_path):
+@pytest.mark.parametrize("bframes", [0, 3], ids=["no-bframes", "bframes"])
+def test_stream_starting_without_a_keyframe_keeps_every_line_on_its_frame(tmp_path, bframes):
     video = tmp_path / "C1.h264"
-    write_h264(video, 90, bframes=0)
-    drop_leading_pictures(video, 10)  # now frames 10..89; the first keyframe is old frame 30, picture 20
+    write_h264(video, 90, bframes=bframes)
+    drop_leading_pictures(video, 10)  # now frames 10..89 (decode order); the first keyframe is old frame 30
     ts = video.parent / (video.name + ".timestamps")
     ts.write_text("".join(f"{k} {T0 + k * DT}\n" for k in range(10, 90)))  # the recorder's lines for them
     idx = scan_stream(video)
