@@ -25,6 +25,7 @@ on or off. OpenCV here can decode H.264 and H.265 but encode neither, hence ffmp
 
 from __future__ import annotations
 
+import io
 import mmap
 import os
 import shutil
@@ -37,7 +38,8 @@ import numpy as np
 
 from geoloc.errors import InputError
 
-__all__ = ["StreamIndex", "ffmpeg_path", "scan_stream", "split_nals", "truncated_last_picture", "write_stream"]
+__all__ = ["StreamIndex", "StreamView", "ffmpeg_path", "parameter_sets", "scan_stream", "split_nals",
+           "truncated_last_picture", "write_stream"]
 
 _SC = b"\x00\x00\x01"
 
@@ -282,3 +284,63 @@ def write_stream(path, frames: Iterable[np.ndarray], width: int, height: int, fp
                          str(path))
     os.replace(tmp, path)
     return path
+
+
+def parameter_sets(path, codec: str) -> bytes:
+    """The stream's first parameter-set NAL units (SPS/PPS, H.265 also VPS), each with a 4-byte start code."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 20)
+    out = b""
+    for s, e in split_nals(head):
+        if _is_param_set(head[s:e], codec):
+            out += b"\x00\x00\x00\x01" + head[s:e]
+        elif _is_vcl(head[s:e], codec):
+            break
+    return out
+
+
+class StreamView(io.RawIOBase):
+    """A read-only file-like view of `prefix` followed by the file's bytes from `offset` on: what OpenCV decodes
+    to start at a keyframe (cv2.VideoCapture accepts a buffered stream) without copying the file."""
+
+    def __init__(self, path, offset: int, prefix: bytes = b""):
+        super().__init__()
+        self._f = open(path, "rb")  # noqa: SIM115 - closed by close()
+        self._offset = int(offset)
+        self._prefix = bytes(prefix)
+        self._size = os.fstat(self._f.fileno()).st_size - self._offset + len(self._prefix)
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        base = {0: 0, 1: self._pos, 2: self._size}[whence]
+        self._pos = max(0, base + int(pos))
+        return self._pos
+
+    def readinto(self, b) -> int:
+        n = len(b)
+        done = 0
+        if self._pos < len(self._prefix):
+            chunk = self._prefix[self._pos : self._pos + n]
+            b[: len(chunk)] = chunk
+            done = len(chunk)
+            self._pos += done
+        if done < n:
+            self._f.seek(self._offset + self._pos - len(self._prefix))
+            got = self._f.readinto(memoryview(b)[done:])
+            done += got or 0
+            self._pos += got or 0
+        return done
+
+    def close(self) -> None:
+        if not self.closed:
+            self._f.close()
+        super().close()

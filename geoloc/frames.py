@@ -19,6 +19,7 @@ straight from the video (fast when reading forwards, slow for jumps). See docs/r
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import operator
 import os
@@ -485,6 +486,8 @@ class VideoSource(_SourceBase):
         self._builder: threading.Thread | None = None
         self._stop = threading.Event()
         self._cap = None
+        self._cap_view = None
+        self._ps: bytes | None = None  # the stream's first parameter sets (for decoding from a later IDR)
         self._cap_pos = 0
         self._cap_lock = threading.Lock()
         self.n_video_frames: int | None = None  # None: not known yet (raw stream, no cache)
@@ -835,19 +838,54 @@ class VideoSource(_SourceBase):
         return img
 
     # -- direct decoding (no cache yet) ----------------------------------------------------------------
+    def _seek_point(self, k: int) -> tuple[int, int] | None:
+        """(byte offset, decoder output number) of the last H.264 IDR at or before output k, or None. An IDR is a
+        clean start in display order too (no picture after it is shown before it), so decoding from there gives
+        outputs k0, k0 + 1, ...; H.265 CRA/RADL leading pictures are not, so H.265 is read from the start."""
+        st = self.stream
+        if st is None or st.codec != "h264" or not st.key_offsets:
+            return None
+        outs = np.asarray(st.key_pictures, dtype=np.int64) - self.lead
+        g = int(np.searchsorted(outs, k, side="right")) - 1
+        if g < 0 or outs[g] < 0:
+            return None
+        return int(st.key_offsets[g]), int(outs[g])
+
+    def _open_capture(self, k: int) -> bool:
+        """(Re)open the decoder for output k: at the IDR before it when the stream index allows (an OpenCV
+        capture on a view of the file from that byte, the stream's parameter sets in front), else at the start."""
+        self._release_capture()
+        seek = None if self.container else self._seek_point(k)
+        if seek is None:
+            self._cap = cv2.VideoCapture(str(self.video))
+            self._cap_pos = 0
+        else:
+            from geoloc.annexb import StreamView, parameter_sets
+
+            if self._ps is None:
+                self._ps = parameter_sets(self.video, self.stream.codec)
+            view = io.BufferedReader(StreamView(self.video, seek[0], self._ps), buffer_size=1 << 20)
+            self._cap = cv2.VideoCapture(view, cv2.CAP_FFMPEG, [])
+            self._cap_view = view  # the capture reads from it: keep it alive
+            self._cap_pos = seek[1]
+        if not self._cap.isOpened():
+            self._cap = None
+            return False
+        return True
+
     def _decode_direct(self, i: int) -> np.ndarray | None:
         with self._cap_lock:
-            jump = i < self._cap_pos or i - self._cap_pos > 30
-            if self._cap is None or (jump and not self.container):
-                if self._cap is not None:
-                    self._cap.release()
-                self._cap = cv2.VideoCapture(str(self.video))
-                self._cap_pos = 0
-                if not self._cap.isOpened():
-                    self._cap = None
+            back = i < self._cap_pos
+            far = i - self._cap_pos > 30
+            reopen = self._cap is None or back
+            if not reopen and far and not self.container:
+                seek = self._seek_point(i)
+                reopen = (seek[1] > self._cap_pos) if seek is not None else self.stream is None
+            if reopen:
+                if not self._open_capture(i):
                     self._mark_unreadable(i, "cannot be decoded: OpenCV cannot open the video")
                     return None
-            if self.container and jump:
+            if self.container and (back or far):
                 # mp4 seeking is frame-exact in OpenCV (from the previous keyframe); raw H.264 seeking is not
                 self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
                 self._cap_pos = i
@@ -861,9 +899,16 @@ class VideoSource(_SourceBase):
             self._cap_pos += 1
             return img
 
-    def _past_end(self, first_missing: int) -> None:
-        self._cap.release()
+    def _release_capture(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
         self._cap = None
+        if self._cap_view is not None:
+            self._cap_view.close()
+        self._cap_view = None
+
+    def _past_end(self, first_missing: int) -> None:
+        self._release_capture()
         with self._lock:
             if self.n_video_frames is None or self.n_video_frames > first_missing + self.lead:
                 self._after_count(first_missing + self.lead)
@@ -906,7 +951,5 @@ class VideoSource(_SourceBase):
             t.join()
         self._stop.clear()
         with self._cap_lock:
-            if self._cap is not None:
-                self._cap.release()
-                self._cap = None
+            self._release_capture()
         super().close()

@@ -68,6 +68,8 @@ def test_every_frame_maps_to_its_timestamps_line(tmp_path, bframes):
     assert src.n_frames == 75 and src.n_video_frames == 75 and src.problems == []
     for i in (40, 3, 74, 0, 31, 29, 30, 59, 60):  # jumps back and forth across GOPs
         assert read_code(src.image(i)) == i, i
+        # before the cache, a jump decodes from the IDR before the frame (a view of the file from there)
+        assert src._cap_pos == i + 1 and src._cap_view is not None
     assert src.build_cache()
     for i in range(75):
         assert read_code(src.image(i)) == i
