@@ -13,7 +13,11 @@ unchanged. `VideoSource` reads an OpenCV-readable video (raw H.264 `.h264` as Dr
 wrong frames) and seeks slowly in an mp4 (decode from the previous keyframe), so a video is decoded once,
 sequentially, into a JPEG cache folder beside it (`cameras/.cache/<name>/`, built in a temporary folder
 and renamed when complete, reused while the video is unchanged). Until that cache exists frames are decoded
-straight from the video (fast when reading forwards, slow for jumps). See docs/recording-format.md.
+straight from the video: fast forwards; a jump in a raw H.264 stream decodes from the IDR before the frame
+(geoloc.annexb's picture index gives its byte offset; OpenCV reads a view of the file from there), in an mp4 by
+OpenCV's own seek. Raw Annex-B streams are counted from their NAL headers (geoloc.annexb) so that every frame
+keeps its timestamps line (a stream starting without a keyframe, an index column that skips a frame, a
+truncated last picture). See docs/recording-format.md.
 """
 
 from __future__ import annotations
