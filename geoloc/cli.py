@@ -106,13 +106,16 @@ def _fused_table(rig, track, est, args, noise):
 
 
 def cmd_locate(args) -> int:
+    from dataclasses import replace
+
     from geoloc.io import check_output_file, write_csv_atomic
     from geoloc.locate import ESTIMATE_COLUMNS, Noise, locate
 
     if args.out:
         check_output_file(args.out, [args.rig, args.track, args.clicks])
     rig, track, clicks = _load_rig_track_clicks(args)
-    noise = Noise(pixel_px=args.pixel_sigma_px, latency_ms=args.latency_sigma_ms)
+    # the rig's own calibration sigma (rig.json "geoloc.noise", e.g. import-vegbilder's) with the flags' terms
+    noise = replace(Noise.for_rig(rig), pixel_px=args.pixel_sigma_px, latency_ms=args.latency_sigma_ms)
     est = locate(rig, track, clicks, mode=args.mode, latency_ms=args.latency_ms, noise=noise,
                  source=str(args.clicks))
     for note in getattr(track, "notes", []):
