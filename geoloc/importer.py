@@ -13,7 +13,10 @@ is impossible or `copy=True`) as cameras/<sensor name>.h264 (+ .timestamps). The
 JPEG folders: the originals stay the only copy of the pixels, and a JPEG frame cache (cameras/.cache/<name>/) is
 built at import so random access is fast (skip it with `build_cache=False`; it is then built on first use).
 Everything is written into a temporary folder beside the output and renamed into place at the end
-(`geoloc.io.replace_dir_atomically`).
+(`geoloc.io.replace_dir_atomically`). The videos are read by `geoloc.frames.VideoSource`: a raw H.264/H.265
+Annex-B stream is counted from its NAL headers, so the report lists frames before the stream's first keyframe,
+frame-count mismatches with the timestamps file (how many, where) and a last frame cut off by the end of the
+file (found while the cache is built, then dropped).
 """
 
 from __future__ import annotations
