@@ -165,6 +165,7 @@ while True:
     small = cv2.resize(img, (16, 16), interpolation=cv2.INTER_AREA)
     print(small.tobytes().hex(), flush=True)
 """
+MAX_TAIL_BYTES = 256 << 20  # the truncation check decodes the last GOP twice: only when it is this small
 _DECODE_ERRORS = ("error while decoding", "concealing", "bytestream", "Invalid NAL", "invalid data",
                   "Error splitting", "decode_slice_header error", "out of range")
 
@@ -185,11 +186,13 @@ def truncated_last_picture(path, index: StreamIndex, workdir) -> int | None:
     The last GOP (parameter sets + the bytes from the last keyframe) is decoded twice in a child process, with
     and without the last picture: a decoder error only with it means the picture is cut short. Its display
     position is where the two decodes first differ (with B-frames the last picture in decode order need not be
-    the last one shown)."""
+    the last one shown). Not checked (None) when the last keyframe is more than MAX_TAIL_BYTES from the end."""
     path = Path(path)
     if not index.key_offsets or index.n_pictures < 2:
         return None
     k0 = index.key_offsets[-1]
+    if index.size - k0 > MAX_TAIL_BYTES:  # no keyframe near the end (e.g. intra refresh): not checked
+        return None
     with open(path, "rb") as f:
         head = f.read(1 << 20)
         f.seek(k0)
