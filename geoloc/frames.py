@@ -13,12 +13,17 @@ unchanged. `VideoSource` reads an OpenCV-readable video (raw H.264 `.h264` as Dr
 wrong frames) and seeks slowly in an mp4 (decode from the previous keyframe), so a video is decoded once,
 sequentially, into a JPEG cache folder beside it (`cameras/.cache/<name>/`, built in a temporary folder
 and renamed when complete, reused while the video is unchanged). Until that cache exists frames are decoded
-straight from the video (fast when reading forwards, slow for jumps). See docs/recording-format.md.
+straight from the video: fast forwards; a jump in a raw H.264 stream decodes from the IDR before the frame
+(geoloc.annexb's picture index gives its byte offset; OpenCV reads a view of the file from there), in an mp4 by
+OpenCV's own seek. Raw Annex-B streams are counted from their NAL headers (geoloc.annexb) so that every frame
+keeps its timestamps line (a stream starting without a keyframe, an index column that skips a frame, a
+truncated last picture). See docs/recording-format.md.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import operator
 import os
@@ -485,16 +490,31 @@ class VideoSource(_SourceBase):
         self._builder: threading.Thread | None = None
         self._stop = threading.Event()
         self._cap = None
+        self._cap_view = None
+        self._ps: bytes | None = None  # the stream's first parameter sets (for decoding from a later IDR)
         self._cap_pos = 0
         self._cap_lock = threading.Lock()
         self.n_video_frames: int | None = None  # None: not known yet (raw stream, no cache)
         self._size_reported = False
 
+        # raw Annex-B H.264/H.265: pictures counted from the NAL headers (geoloc.annexb); the decoder skips the
+        # `lead` pictures before the first keyframe, so decoder output k is picture k + lead
+        self.stream = None
+        self.lead = 0
+        self._pic: np.ndarray | None = None  # timestamps line -> picture (display order); None: line i is picture i
+        self._truncated: int | None = None  # picture cut short by the end of the file (found by the cache build)
         _remove_stale_builds(self.cache_dir)
         manifest = self._read_manifest()
+        if not self.container:
+            self.stream = self._stream_from(manifest)
+        if self.stream is not None:
+            first = self.stream.first_key
+            self.lead = self.stream.n_pictures if first is None else int(first)
+            self.n_video_frames = self.stream.n_pictures
         if manifest is not None:
             self._cache_ready = True
-            self.n_video_frames = int(manifest["n_frames"])
+            self.n_video_frames = int(manifest["n_frames"]) + self.lead
+            self._truncated = manifest.get("truncated_picture")
         open_problem = None
         if manifest is None and self.container:
             cap = cv2.VideoCapture(str(self.video))
@@ -506,14 +526,21 @@ class VideoSource(_SourceBase):
                 open_problem = f"{label}: OpenCV cannot open this video (damaged or unfinished file?)"
             cap.release()
         n_ts = int(t.size)
-        n = n_ts if self.n_video_frames is None else min(n_ts, self.n_video_frames)
+        mismatch = self.n_video_frames is not None and self.n_video_frames != n_ts and not open_problem
+        if mismatch:
+            self._pic = self._pictures_by_index(self.frame_index, self.n_video_frames)
+        n = n_ts if self.n_video_frames is None or self._pic is not None else min(n_ts, self.n_video_frames)
         super().__init__(camera, t[:n], label, lru_size, expected_size)
         self.frame_index = self.frame_index[:n]
+        if self._pic is not None:  # the index column is followed, not "taken in line order": say only that
+            warnings = [w for w in warnings if "taken in line order" not in w]
         self.problems += warnings
         if open_problem:
             self.problems.append(open_problem)
-        elif self.n_video_frames is not None and self.n_video_frames != n_ts:
-            self.problems.append(self._count_message(self.n_video_frames, n_ts))
+        elif mismatch:
+            self.problems.append(self._index_message(self.n_video_frames, n_ts) if self._pic is not None
+                                 else self._count_message(self.n_video_frames, n_ts))
+        self._report_stream()
         if manifest is not None:
             for i in manifest.get("unreadable", []):
                 if i < self.n_frames:
@@ -521,12 +548,88 @@ class VideoSource(_SourceBase):
         if cache == "build":
             self.build_cache()
 
+    def _stream_from(self, manifest: dict | None):
+        """The stream index: from the cache manifest when it has one, else scanned now (headers only)."""
+        from geoloc.annexb import StreamIndex, scan_stream
+
+        m = (manifest or {}).get("stream")
+        if isinstance(m, dict):
+            try:
+                return StreamIndex(m["codec"], int(m["n_pictures"]), m["first_key"], int(m["last_start"]),
+                                   int(m["size"]))
+            except (KeyError, TypeError, ValueError):
+                pass
+        try:
+            return scan_stream(self.video)
+        except OSError:
+            return None
+
+    @staticmethod
+    def _pictures_by_index(frame_index: np.ndarray, n_video: int) -> np.ndarray | None:
+        """Line -> video frame by the timestamps' index column, when the column is usable for that: strictly
+        increasing, within the video, and not simply 0, 1, 2, ... (then line order is the same thing)."""
+        idx = np.asarray(frame_index, dtype=np.int64) - int(frame_index[0])
+        if idx.size == 0 or np.any(np.diff(idx) <= 0) or idx[-1] >= n_video:
+            return None
+        if np.array_equal(idx, np.arange(idx.size)):
+            return None
+        return idx
+
+    def _index_message(self, n_video: int, n_ts: int) -> str:
+        missing = np.setdiff1d(np.arange(n_video), self._pic)
+        where = ", ".join(f"{a}" if a == b else f"{a}..{b}" for a, b in runs(missing)[:MAX_LISTED])
+        return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: its index "
+                f"column skips {missing.size} video frame(s) ({where}), which have no timestamp and are left "
+                "out; every line keeps the frame its index names")
+
+    def _report_stream(self) -> None:
+        """Frames before the stream's first keyframe and a truncated last picture: unreadable, said once."""
+        if self.stream is None:
+            return
+        lost = np.flatnonzero(self._pictures() < self.lead).tolist()
+        if lost:
+            self.unreadable.update(lost)
+            if self.stream.first_key is None:
+                why = "the stream has no keyframe (IDR), so no frame can be decoded"
+            else:
+                why = (f"the stream starts without a keyframe: its first {self.lead} frame(s) come before the "
+                       "first IDR and cannot be decoded")
+            self.problems.append(f"{self.label}: {why}: frames {lost[0]}..{lost[-1]} (timestamps lines "
+                                 f"{lost[0] + 1}..{lost[-1] + 1}) are unreadable; the others keep their lines")
+        self._report_truncated()
+
+    def _report_truncated(self) -> None:
+        if self._truncated is None or self.stream is None:
+            return
+        p = int(self._truncated)
+        if p == self.stream.n_pictures - 1:
+            self.problems.append(f"{self.label}: the file ends inside its last frame (video frame {p}): that "
+                                 "frame is dropped")
+        else:
+            self.problems.append(f"{self.label}: the file ends inside the last coded picture, shown as video "
+                                 f"frame {p} (B-frames reorder): that frame is unreadable")
+        self.unreadable.update(np.flatnonzero(self._pictures() == p).tolist())
+
+    def _pictures(self) -> np.ndarray:
+        """Video frame (display order) of every timestamps line."""
+        return np.arange(self.n_frames) if self._pic is None else self._pic[: self.n_frames]
+
+    def _picture(self, i: int) -> int:
+        """Video frame (display order) of timestamps line i (0-based)."""
+        return int(i) if self._pic is None else int(self._pic[i])
+
+    def _k(self, i: int) -> int:
+        """Decoder output number (cache file number) of frame i; negative before the first keyframe."""
+        return self._picture(i) - self.lead
+
     def _count_message(self, n_video: int, n_ts: int) -> str:
         if n_video < n_ts:
             return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: "
-                    f"using the first {n_video} (timestamps of lines {n_video + 1}..{n_ts} have no frame)")
+                    f"using the first {n_video} ({n_ts - n_video} timestamp(s), lines {n_video + 1}..{n_ts}, "
+                    "have no frame)")
         return (f"{self.label}: the video has {n_video} frames but {self.ts_label} lists {n_ts}: "
-                f"using the first {n_ts} (video frames {n_ts}..{n_video - 1} have no timestamp)")
+                f"using the first {n_ts} ({n_video - n_ts} frame(s) left out: video frames {n_ts}..{n_video - 1} "
+                "have no timestamp)")
 
     # -- cache -----------------------------------------------------------------------------------------
     @property
@@ -548,6 +651,9 @@ class VideoSource(_SourceBase):
 
     def _cached_bytes(self, i: int) -> bytes | None:
         """JPEG bytes of frame i from the complete or the partial cache, else None."""
+        i = self._k(i)
+        if i < 0:
+            return None
         for _ in range(2):  # the partial folder may be renamed to the final one between check and read
             with self._lock:
                 if self._cache_ready:
@@ -603,6 +709,7 @@ class VideoSource(_SourceBase):
         decodes, leaves no folder behind."""
         entered = False
         built = None  # (frames, (width, height)) once the new cache is in place
+        truncated = None
         try:
             with replace_dir_atomically(self.cache_dir, keep_existing=lambda _d: self._read_manifest() is not None
                                         ) as tmp:
@@ -611,6 +718,17 @@ class VideoSource(_SourceBase):
                     self._partial_dir = tmp
                     self._built = 0
                 k, size, ok_all = self._decode_into(tmp, progress)
+                truncated = None
+                if self.stream is not None and k > 0 and not self._stop.is_set():
+                    from geoloc.annexb import truncated_last_picture
+
+                    truncated = truncated_last_picture(self.video, self.stream, tmp)
+                    if truncated is not None and truncated == self.stream.n_pictures - 1 \
+                            and truncated - self.lead == k - 1:
+                        self._cache_file(tmp, k - 1).unlink(missing_ok=True)  # dropped: the file ends in it
+                        k -= 1
+                        with self._lock:
+                            self._built = min(self._built, k)
                 if self._stop.is_set() or not ok_all or k == 0:
                     if not ok_all or k == 0:
                         with self._lock:
@@ -623,6 +741,9 @@ class VideoSource(_SourceBase):
                             "jpeg_quality": self.jpeg_quality,
                             "width": size[0] if size else None, "height": size[1] if size else None,
                             "unreadable": [], "created_unix": int(time.time())}
+                if self.stream is not None:
+                    manifest["stream"] = self.stream.to_dict()
+                    manifest["truncated_picture"] = truncated
                 atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1) + "\n")
                 built = (k, size)
         except _NoCache:
@@ -643,7 +764,10 @@ class VideoSource(_SourceBase):
                     self._built = 0
                 else:
                     self._cache_ready = True
-                    self._after_count(built[0])
+                    if truncated is not None:
+                        self._truncated = truncated
+                        self._report_truncated()
+                    self._after_count(built[0] + self.lead)
         if built is not None and progress:
             progress(built[0], built[0])
 
@@ -702,8 +826,7 @@ class VideoSource(_SourceBase):
         n_ts = int(self.frame_index.size)
         if n_video != n_ts:
             self.problems.append(self._count_message(n_video, n_ts))
-        if n_video < self.n_frames:
-            self.unreadable.update(range(n_video, self.n_frames))
+        self.unreadable.update(np.flatnonzero(self._pictures() >= n_video).tolist())
 
     def _check_size(self, i: int, img: np.ndarray) -> np.ndarray | None:
         if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
@@ -719,19 +842,54 @@ class VideoSource(_SourceBase):
         return img
 
     # -- direct decoding (no cache yet) ----------------------------------------------------------------
+    def _seek_point(self, k: int) -> tuple[int, int] | None:
+        """(byte offset, decoder output number) of the last H.264 IDR at or before output k, or None. An IDR is a
+        clean start in display order too (no picture after it is shown before it), so decoding from there gives
+        outputs k0, k0 + 1, ...; H.265 CRA/RADL leading pictures are not, so H.265 is read from the start."""
+        st = self.stream
+        if st is None or st.codec != "h264" or not st.key_offsets:
+            return None
+        outs = np.asarray(st.key_pictures, dtype=np.int64) - self.lead
+        g = int(np.searchsorted(outs, k, side="right")) - 1
+        if g < 0 or outs[g] < 0:
+            return None
+        return int(st.key_offsets[g]), int(outs[g])
+
+    def _open_capture(self, k: int) -> bool:
+        """(Re)open the decoder for output k: at the IDR before it when the stream index allows (an OpenCV
+        capture on a view of the file from that byte, the stream's parameter sets in front), else at the start."""
+        self._release_capture()
+        seek = None if self.container else self._seek_point(k)
+        if seek is None:
+            self._cap = cv2.VideoCapture(str(self.video))
+            self._cap_pos = 0
+        else:
+            from geoloc.annexb import StreamView, parameter_sets
+
+            if self._ps is None:
+                self._ps = parameter_sets(self.video, self.stream.codec)
+            view = io.BufferedReader(StreamView(self.video, seek[0], self._ps), buffer_size=1 << 20)
+            self._cap = cv2.VideoCapture(view, cv2.CAP_FFMPEG, [])
+            self._cap_view = view  # the capture reads from it: keep it alive
+            self._cap_pos = seek[1]
+        if not self._cap.isOpened():
+            self._cap = None
+            return False
+        return True
+
     def _decode_direct(self, i: int) -> np.ndarray | None:
         with self._cap_lock:
-            jump = i < self._cap_pos or i - self._cap_pos > 30
-            if self._cap is None or (jump and not self.container):
-                if self._cap is not None:
-                    self._cap.release()
-                self._cap = cv2.VideoCapture(str(self.video))
-                self._cap_pos = 0
-                if not self._cap.isOpened():
-                    self._cap = None
+            back = i < self._cap_pos
+            far = i - self._cap_pos > 30
+            reopen = self._cap is None or back
+            if not reopen and far and not self.container:
+                seek = self._seek_point(i)
+                reopen = (seek[1] > self._cap_pos) if seek is not None else self.stream is None
+            if reopen:
+                if not self._open_capture(i):
                     self._mark_unreadable(i, "cannot be decoded: OpenCV cannot open the video")
                     return None
-            if self.container and jump:
+            if self.container and (back or far):
                 # mp4 seeking is frame-exact in OpenCV (from the previous keyframe); raw H.264 seeking is not
                 self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
                 self._cap_pos = i
@@ -745,12 +903,19 @@ class VideoSource(_SourceBase):
             self._cap_pos += 1
             return img
 
-    def _past_end(self, first_missing: int) -> None:
-        self._cap.release()
+    def _release_capture(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
         self._cap = None
+        if self._cap_view is not None:
+            self._cap_view.close()
+        self._cap_view = None
+
+    def _past_end(self, first_missing: int) -> None:
+        self._release_capture()
         with self._lock:
-            if self.n_video_frames is None or self.n_video_frames > first_missing:
-                self._after_count(first_missing)
+            if self.n_video_frames is None or self.n_video_frames > first_missing + self.lead:
+                self._after_count(first_missing + self.lead)
         return None
 
     def _decode(self, i: int) -> np.ndarray | None:
@@ -761,7 +926,11 @@ class VideoSource(_SourceBase):
                 return img
         if self._cache_mode == "auto":
             self.start_cache()
-        return self._decode_direct(i)
+        k = self._k(i)
+        if k < 0:
+            self._mark_unreadable(i, "comes before the stream's first keyframe")
+            return None
+        return self._decode_direct(k)
 
     def jpeg_bytes(self, i: int) -> bytes | None:
         """JPEG bytes of frame `i`: the cached file as it is, or (before the cache) the frame encoded now."""
@@ -786,7 +955,5 @@ class VideoSource(_SourceBase):
             t.join()
         self._stop.clear()
         with self._cap_lock:
-            if self._cap is not None:
-                self._cap.release()
-                self._cap = None
+            self._release_capture()
         super().close()
