@@ -51,3 +51,31 @@ def rig8():
     from geoloc.rig import load_rig
 
     return load_rig(RIG_8CAM)
+
+
+# -- the PostgreSQL store: one throwaway cluster for the run (tests/pgcluster.py), a fresh database per test ----
+
+
+@pytest.fixture(scope="session")
+def pg_cluster():
+    from pgcluster import Cluster
+
+    c = Cluster()
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+@pytest.fixture
+def pg_url(pg_cluster):
+    """The URL of a fresh, empty database in the test cluster."""
+    return pg_cluster.new_database()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def store_location(request, tmp_path):
+    """Where a session store goes, once per store: a session.sqlite path, then a PostgreSQL database URL."""
+    if request.param == "sqlite":
+        return tmp_path / "session.sqlite"
+    return request.getfixturevalue("pg_url")

@@ -1,4 +1,7 @@
-"""geoloc.session: the SQLite session store (schema, migrations, audit log, undo/redo, recompute, lock, report)."""
+"""geoloc.session: the session store (schema, migrations, audit log, undo/redo, recompute, lock, report).
+
+The tests on the `store` fixture run twice: on SQLite and on a PostgreSQL database of the test cluster
+(tests/pgcluster.py); those that open files by path are SQLite's (PostgreSQL's own are in test_session_pg.py)."""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import time
 
 import numpy as np
 import pandas as pd
+import psycopg
 import pytest
 from smallfs import read_only, small_fs
 
@@ -37,17 +41,31 @@ def est(lat=63.43, lon=10.39, sigma=0.1):
 
 
 @pytest.fixture
-def store(tmp_path):
+def store(store_location):
+    s = Session(store_location)
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def sqlite_store(tmp_path):
     s = Session(tmp_path / "session.sqlite")
     yield s
     s.close()
 
 
+DB_ERRORS = (sqlite3.DatabaseError, psycopg.Error)
+
+
 def raw(path):
+    """A second connection to the store (what another process would see): sqlite3, or psycopg in autocommit."""
+    if isinstance(path, str) and path.startswith("postgresql://"):
+        return psycopg.connect(path, autocommit=True)
     return sqlite3.connect(path)
 
 
-def test_new_store_is_wal_with_current_schema(store):
+def test_new_store_is_wal_with_current_schema(sqlite_store):
+    store = sqlite_store
     c = raw(store.path)
     assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
@@ -76,7 +94,7 @@ def test_history_cannot_be_rewritten(store):
     c = raw(store.path)
     for sql in ("UPDATE audit SET analyst = 'x'", "DELETE FROM audit", "UPDATE observations SET u = 11",
                 "DELETE FROM observations"):
-        with pytest.raises(sqlite3.DatabaseError):
+        with pytest.raises(DB_ERRORS):
             c.execute(sql)
     # estimates (derived from the pixels) may be rewritten
     c.execute("UPDATE observations SET lat = 1.0")

@@ -15,8 +15,8 @@ def est(lat=63.43, lon=10.39, sigma=0.1):
 
 
 @pytest.fixture
-def store(tmp_path):
-    s = Session(tmp_path / "session.sqlite")
+def store(store_location):  # SQLite, then PostgreSQL (tests/conftest.py)
+    s = Session(store_location)
     yield s
     s.close()
 

@@ -12,7 +12,8 @@ from geoloc.errors import InputError
 class StoreError(Exception):
     """A write the session store (or session folder) could not make: nothing of it was saved, and the in-memory
     mirror was reloaded from the file. `kind` is "full" (SQLITE_FULL, ENOSPC, EDQUOT), "readonly" (SQLITE_READONLY,
-    EROFS, EACCES, EPERM) or "io" (anything else); str() is the line to show: "disk full: not saved", "read-only:
+    EROFS, EACCES, EPERM), "offline" (the PostgreSQL server cannot be reached: the store is reconnecting) or "io"
+    (anything else); str() is the line to show: "disk full: not saved", "read-only:
     not saved", or "not saved: <the error>". Not an `InputError`: nothing the analyst typed was wrong, and the
     same write works again once the disk has room (or the folder is writable) again."""
 
@@ -26,6 +27,8 @@ class StoreError(Exception):
             return "disk full: not saved (free space where the session is stored; saving resumes by itself)"
         if self.kind == "readonly":
             return "read-only: not saved (the session folder cannot be written)"
+        if self.kind == "offline":
+            return f"database unreachable: not saved; reconnecting (saving resumes by itself): {self.detail}"
         return f"not saved: {self.detail}"
 
 
@@ -37,6 +40,10 @@ def store_error(exc: BaseException) -> StoreError:
     """The `StoreError` for an sqlite3 or OS error of a write (the real cause, not a failed rollback's)."""
     if isinstance(exc, StoreError):
         return exc
+    if type(exc).__module__.startswith("psycopg"):  # the PostgreSQL store (psycopg is loaded only for it)
+        from geoloc.session.pg import store_error_kind
+
+        return StoreError(*store_error_kind(exc))
     if isinstance(exc, sqlite3.Error):
         code = (getattr(exc, "sqlite_errorcode", None) or 0) & 0xFF
         text = str(exc)

@@ -8,6 +8,7 @@ rows; `Change` says what a write did. The tables are in `geoloc.session.schema`.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sqlite3
@@ -39,11 +40,36 @@ from geoloc.session.schema import (
     now_iso,
 )
 from geoloc.session.undo import plan_replay, reviewed_in_plan, undo_stacks
+from geoloc.session.url import is_db_url
 from geoloc.vocab import KINDS, REVIEW_STATUSES
 
 
 def _json(d) -> str | None:
     return None if d is None else json.dumps(d, ensure_ascii=False, sort_keys=True, allow_nan=True)
+
+
+def _writer(method):
+    """A write whose checks read the mirror before `_run` (update_object, undo, ...). In a PostgreSQL store other
+    processes write too, so the transaction (with the session's advisory lock, and the mirror brought up to date)
+    starts before those checks, and `_run` inside goes on in it; a method that then writes nothing (a no-op, a
+    refused input) ends it. In a SQLite store (this process is the only writer) it changes nothing."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if not self._pg or self.readonly or self._tx_open:
+            return method(self, *args, **kwargs)
+        with self._lock:
+            try:
+                self._begin()
+            except BaseException as exc:
+                self._failed(exc)
+            try:
+                return method(self, *args, **kwargs)
+            finally:
+                if self._tx_open:
+                    self._end_read()
+
+    return wrapper
 
 
 @dataclass
@@ -62,7 +88,6 @@ class Session:
     """An open session store. All writes are serialised and committed before they return."""
 
     def __init__(self, db_path, readonly: bool = False):
-        self.path = Path(db_path)
         self.readonly = readonly
         self._lock = threading.RLock()
         self.version = 0  # bumped on every change (for UIs that poll)
@@ -71,6 +96,23 @@ class Session:
         self._last_action: int | None = None
         self.write_problem: StoreError | None = None  # the last write failed (until one succeeds again)
         self._stale = False  # the mirror could not be reloaded after a failed write
+        # called with the ids of the objects another process changed (PostgreSQL; never for SQLite)
+        self.external_listeners: list[Callable[[set[int]], None]] = []
+        self.connection_state = ""  # PostgreSQL: "connected" or "reconnecting"; SQLite: ""
+        self.gis_problem = ""  # PostgreSQL: why the PostGIS views could not be made ('' when they were)
+        self._pg = is_db_url(db_path)
+        self._tx_open = False  # PostgreSQL: a write transaction is open (see _writer)
+        self._errors: tuple = (sqlite3.Error, OSError)
+        if self._pg:
+            from geoloc.session import pg
+
+            self._pgmod = pg
+            self._errors = (pg.psycopg.Error, OSError)
+            self.url = str(db_path)
+            self.path = pg.redact(self.url)
+            self._open_pg()
+            return
+        self.path = Path(db_path)
         if readonly:
             if not self.path.is_file():
                 raise InputError("no session store here", str(self.path))
@@ -93,6 +135,29 @@ class Session:
             self._db.close()
             raise self._open_error(exc) from None
 
+    def _open_pg(self) -> None:
+        pg = self._pgmod
+        try:
+            self._db = pg.PgConnection(self.url, self.readonly)
+        except pg.psycopg.Error as exc:
+            raise InputError(f"cannot connect to the session database ({pg.first_line(exc)})", self.path) from None
+        try:
+            self._migrate()
+            self._load()
+            if not self.readonly:
+                self.gis_problem = pg.create_gis_views(self._db)
+        except pg.psycopg.Error as exc:
+            self._db.close()
+            raise InputError(f"not a usable session database ({pg.first_line(exc)})", self.path) from None
+        self.connection_state = "connected"
+        self._token = f"{os.getpid()}.{id(self)}"
+        self._listener = None
+        if not self.readonly:
+            self._listener = pg.Listener(self.url, self._db.schema, self._token, self._on_notice, self._on_lost,
+                                         self._on_back)
+            self._listener.start()
+            self._listener.listening.wait(10)
+
     def _open_error(self, exc: BaseException) -> InputError:
         """Opening for writing failed: say why in one line (disk full, read-only folder, not a store)."""
         if not self.readonly and store_error(exc).kind in ("full", "readonly"):
@@ -106,6 +171,8 @@ class Session:
 
     # -- schema ---------------------------------------------------------------------------------------
     def _migrate(self) -> None:
+        if self._pg:
+            return self._migrate_pg()
         have = self._db.execute("PRAGMA user_version").fetchone()[0]
         if have > SCHEMA_VERSION:
             raise InputError(f"written by a newer program (schema {have}, this one knows up to "
@@ -124,17 +191,66 @@ class Session:
                     self._db.execute(f"PRAGMA user_version = {v}")
                 if have == 0:
                     self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
-                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+                self._put_meta("schema_version", str(SCHEMA_VERSION))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
 
+    def _pg_have(self) -> int:
+        """PostgreSQL: the schema version in `geoloc_schema` (0: a database without the session's tables)."""
+        t = self._db.execute("SELECT to_regclass(quote_ident(current_schema()) || '.geoloc_schema')").fetchone()[0]
+        if t is None:
+            return 0
+        return int(self._db.execute("SELECT COALESCE(MAX(version), 0) FROM geoloc_schema").fetchone()[0])
+
+    def _migrate_pg(self) -> None:
+        pg = self._pgmod
+        have = self._pg_have()
+        if have > SCHEMA_VERSION:
+            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
+                             f"{SCHEMA_VERSION}); update geoloc", self.path)
+        if have == SCHEMA_VERSION:
+            return
+        if self.readonly:
+            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
+                             "upgrade it", self.path)
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                self._db.execute(pg.LOCK_SQL)  # two processes opening a new database at once: one migrates
+                self._db.execute(pg.SCHEMA_TABLE)
+                have = self._pg_have()
+                for v in range(have + 1, SCHEMA_VERSION + 1):
+                    for stmt in pg.PG_MIGRATIONS[v]:
+                        self._db.execute(stmt)
+                if have < SCHEMA_VERSION:
+                    self._db.execute("DELETE FROM geoloc_schema")
+                    self._db.execute("INSERT INTO geoloc_schema VALUES (?)", (SCHEMA_VERSION,))
+                    if have == 0:
+                        self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
+                    self._put_meta("schema_version", str(SCHEMA_VERSION))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def _put_meta(self, key: str, value: str) -> None:
+        if self._pg:
+            self._db.execute("INSERT INTO meta VALUES (?, ?) ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value",
+                             (key, value))
+        else:
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
     @property
     def schema_version(self) -> int:
+        if self._pg:
+            return self._pg_have()
         return int(self._db.execute("PRAGMA user_version").fetchone()[0])
 
     def _load(self) -> None:
+        if self._pg:  # first: rows changed while reading below are read again by the next _sync (idempotent)
+            self._seen_audit = int(self._db.execute("SELECT COALESCE(MAX(id), 0) FROM audit").fetchone()[0])
         self._counts = None
         self._last_action = None
         self.objects: dict[int, ObjectRow] = {}
@@ -158,6 +274,8 @@ class Session:
             self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
 
     def close(self) -> None:
+        if self._pg and self._listener is not None:
+            self._listener.stop()
         with self._lock:
             self._db.close()
 
@@ -176,9 +294,13 @@ class Session:
     def _begin(self) -> None:
         if self.readonly:
             raise InputError("the session is open read-only", str(self.path))
+        if self._pg:
+            return self._begin_pg()
         self._db.execute("BEGIN IMMEDIATE")
 
     def _next_action(self) -> int:
+        if self._pg:  # several processes write: the database hands out action ids
+            return int(self._db.execute("SELECT nextval('action_ids')").fetchone()[0])
         if self._last_action is None:  # one scan per open; we are the only writer (SessionLock)
             self._last_action = int(self._db.execute("SELECT COALESCE(MAX(action_id), 0) FROM audit").fetchone()[0])
         return self._last_action + 1
@@ -191,8 +313,11 @@ class Session:
             (ch.action_id, at, analyst, what, entity, entity_id, _json(old), _json(new), undo_of, redo_of))
         ch.audit_ids.append(int(cur.lastrowid))
 
-    def _commit(self) -> None:
-        self._db.execute("COMMIT")
+    def _commit(self, ch: Change | None = None) -> None:
+        if self._pg:
+            self._commit_pg(ch)
+        else:
+            self._db.execute("COMMIT")
         self.version += 1
         self.last_saved = now_iso()
 
@@ -206,26 +331,37 @@ class Session:
                 if self._stale:
                     self._recover()
                     if self._stale:
+                        if self._pg:
+                            raise StoreError("offline", "the session database cannot be read now")
                         raise StoreError("io", "the session store could not be re-read after a failed write")
                 self._begin()
                 ch = Change(self._next_action())
                 fn(ch, now_iso())
-                self._commit()
+                self._commit(ch)
             except BaseException as exc:
-                self._recover()
-                if isinstance(exc, StoreError):
-                    self.write_problem = exc
-                    raise
-                if isinstance(exc, (sqlite3.Error, OSError)):
-                    self.write_problem = store_error(exc)
-                    raise self.write_problem from exc
-                raise
+                self._failed(exc)
             self._last_action = ch.action_id
             self.write_problem = None
             return ch
 
+    def _failed(self, exc: BaseException):
+        """A write failed: recover (roll back, reload the mirror) and raise; a failure of the store itself as the
+        `StoreError` naming the real cause, kept in `write_problem` until a write succeeds again."""
+        self._recover()
+        if isinstance(exc, StoreError):
+            self.write_problem = exc
+            raise exc
+        if isinstance(exc, self._errors):
+            self.write_problem = store_error(exc)
+            if self.write_problem.kind == "offline":
+                self.connection_state = "reconnecting"
+            raise self.write_problem from exc
+        raise exc
+
     def _recover(self) -> None:
         """After a failed write: end the transaction if SQLite has not, and make the mirror what the file holds."""
+        if self._pg:
+            return self._recover_pg()
         try:
             if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
@@ -237,6 +373,179 @@ class Session:
         except (sqlite3.Error, OSError):
             self._stale = True  # reloaded before the next write
         self.version += 1  # the mirror changed back: UIs that poll redraw
+
+    # -- PostgreSQL: several writers, the mirror following the others, reconnecting -------------------------------
+    def _begin_pg(self) -> None:
+        """BEGIN, the session's advisory lock (writes of every process in turn), and the mirror brought up to
+        date with what others committed. A connection found dead is reopened once (nothing was sent yet)."""
+        pg = self._pgmod
+        if self._tx_open:
+            return
+        for attempt in (0, 1):
+            try:
+                if self._db.broken:
+                    self._reconnect()
+                self._db.execute("BEGIN")
+                self._db.execute(pg.LOCK_SQL)
+                break
+            except pg.psycopg.Error as exc:
+                if attempt or not pg.is_connection_error(exc):
+                    raise
+                self._reconnect()
+        self._tx_open = True
+        changed = self._sync()
+        if changed:
+            self._tell(changed)
+
+    def _commit_pg(self, ch: Change | None) -> None:
+        pg = self._pgmod
+        if ch is not None and ch.audit_ids:  # delivered to the other processes' listeners at COMMIT
+            self._db.execute("SELECT pg_notify(?, ?)", (pg.NOTIFY_CHANNEL, f"{self._db.schema} {self._token}"))
+        try:
+            self._db.execute("COMMIT")
+        except pg.psycopg.Error as exc:
+            self._tx_open = False
+            if ch is None or not pg.is_connection_error(exc):
+                raise
+            # the answer to COMMIT was lost: it may have been saved. Look, once connected again.
+            self._reconnect()
+            r = self._db.execute("SELECT 1 FROM audit WHERE action_id = ? LIMIT 1", (ch.action_id,)).fetchone()
+            if r is None:
+                raise
+        self._tx_open = False
+        if ch is not None and ch.audit_ids:
+            self._seen_audit = max(self._seen_audit, max(ch.audit_ids))
+
+    def _end_read(self) -> None:
+        """End a write transaction in which nothing was written (a no-op or a refused input)."""
+        self._tx_open = False
+        try:
+            self._db.execute("ROLLBACK")
+        except self._pgmod.psycopg.Error:
+            pass
+
+    def _recover_pg(self) -> None:
+        pg = self._pgmod
+        self._tx_open = False
+        try:
+            if self._db.in_transaction and not self._db.broken:
+                self._db.execute("ROLLBACK")
+        except pg.psycopg.Error:
+            pass
+        try:
+            if self._db.broken:
+                self._reconnect()
+            self._load()
+            self._stale = False
+        except (pg.psycopg.Error, StoreError):
+            self._stale = True
+        self.version += 1
+
+    def _reconnect(self) -> None:
+        """A new connection for the writes, or StoreError("offline") while the server cannot be reached."""
+        pg = self._pgmod
+        self._db.close()
+        self._tx_open = False
+        try:
+            self._db = pg.PgConnection(self.url, self.readonly)
+        except pg.psycopg.Error as exc:
+            self.connection_state = "reconnecting"
+            raise StoreError("offline", pg.first_line(exc)) from None
+
+    def _sync(self) -> set[int]:
+        """Bring the mirror up to date with what was committed since the last audit row it knows (by this process
+        or another): reload the rows those audit rows name. Returns the ids of the objects concerned."""
+        rows = self._db.execute("SELECT id, what, entity, entity_id FROM audit WHERE id > ? ORDER BY id",
+                                (self._seen_audit,)).fetchall()
+        if not rows:
+            return set()
+        if any(r[1] == "estimates.recompute" for r in rows):
+            self._load()
+            self.version += 1
+            return set(self.objects)
+        ids: dict[str, set[int]] = {"object": set(), "observation": set(), "comment": set(), "nvdb_mark": set()}
+        for _id, _what, entity, eid in rows:
+            if entity in ids and eid is not None:
+                ids[entity].add(int(eid))
+        changed: set[int] = set()
+        if ids["object"]:
+            for r in self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE id = ANY(?)",
+                                      (sorted(ids["object"]),)):
+                row = ObjectRow(*r)
+                have = self.objects.get(row.id)
+                if have is None:
+                    self.objects[row.id] = row
+                    self._by_object.setdefault(row.id, [])
+                else:
+                    have.__dict__.update(row.__dict__)
+                changed.add(row.id)
+        if ids["observation"]:
+            nan = float("nan")
+            for r in self._db.execute(
+                    f"SELECT {', '.join(OBSERVATION_COLUMNS)} FROM observations WHERE id = ANY(?)",
+                    (sorted(ids["observation"]),)):
+                row = ObservationRow(*[nan if (x is None and i >= 11) else x for i, x in enumerate(r)])
+                have = self.observations.get(row.id)
+                if have is None:
+                    self.observations[row.id] = row
+                    self._by_object.setdefault(row.object_id, []).append(row.id)
+                else:
+                    have.__dict__.update(row.__dict__)
+                changed.add(row.object_id)
+        if ids["comment"]:
+            for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments WHERE id = ANY(?)",
+                                      (sorted(ids["comment"]),)):
+                thread = self.comments.setdefault(int(r[1]), [])
+                if all(c.id != r[0] for c in thread):
+                    thread.append(CommentRow(*r))
+                    thread.sort(key=lambda c: (c.at, c.id))
+                changed.add(int(r[1]))
+        if ids["nvdb_mark"]:
+            for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks WHERE id = ANY(?)",
+                                      (sorted(ids["nvdb_mark"]),)):
+                self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
+        self._seen_audit = int(rows[-1][0])
+        self._counts = None
+        self.version += 1
+        return changed
+
+    def _tell(self, changed: set[int]) -> None:
+        for fn in list(self.external_listeners):
+            try:
+                fn(changed)
+            except Exception as exc:  # a broken listener must not break the store
+                print(f"geoloc: session listener failed: {exc!r}")
+
+    def _on_notice(self) -> None:
+        """The listener heard another process commit: follow it now (a write under way syncs by itself)."""
+        with self._lock:
+            if self._tx_open or self._db.broken:
+                return
+            try:
+                changed = self._sync()
+            except self._pgmod.psycopg.Error:
+                return
+        if changed:
+            self._tell(changed)
+
+    def _on_lost(self) -> None:
+        self.connection_state = "reconnecting"
+        self.write_problem = StoreError("offline", "the connection to the session database was lost")
+        self.version += 1
+        self._tell(set())
+
+    def _on_back(self) -> None:
+        with self._lock:
+            try:
+                self._reconnect()
+                self._load()
+                self._stale = False
+            except (StoreError, self._pgmod.psycopg.Error):
+                return
+            self.connection_state = "connected"
+            self.write_problem = None
+            self.version += 1
+        self._tell(set(self.objects))
 
     @staticmethod
     def _analyst(analyst: str) -> str:
@@ -291,6 +600,7 @@ class Session:
             raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
         return obj
 
+    @_writer
     def update_object(self, analyst: str, object_id: int, **fields) -> Change:
         """Edit kind / sign_code / note. A no-op edit writes nothing (and returns a Change without audit rows)."""
         analyst = self._analyst(analyst)
@@ -315,6 +625,7 @@ class Session:
         for k, v in values.items():
             setattr(obj, k, v)
 
+    @_writer
     def delete_object(self, analyst: str, object_id: int) -> Change:
         """Flag an object (and so its observations) deleted."""
         analyst = self._analyst(analyst)
@@ -328,6 +639,7 @@ class Session:
 
             return self._run(fn)
 
+    @_writer
     def set_review(self, analyst: str, object_id: int, status: str, reason: str = "") -> Change:
         """Review status of an object (draft / needs_review / confirmed / rejected with a reason)."""
         analyst = self._analyst(analyst)
@@ -349,6 +661,7 @@ class Session:
 
             return self._run(fn)
 
+    @_writer
     def review(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> Change:
         """One review action (`geoloc.review.ACTIONS`: submit, confirm, reject, send_back, reopen) checked by
         `geoloc.review.transition`: the new status, who and when, and its comment (the reason of a rejection, what
@@ -391,6 +704,7 @@ class Session:
         self.comments.setdefault(int(object_id), []).append(CommentRow(cid, int(object_id), at, analyst, kind, text))
         return cid
 
+    @_writer
     def add_comment(self, analyst: str, object_id: int, text: str) -> Change:
         """A comment on an object, by `analyst`, now (append-only; in the audit log as `comment.create`)."""
         analyst = self._analyst(analyst)
@@ -491,6 +805,7 @@ class Session:
 
         return self._run(fn)
 
+    @_writer
     def delete_observation(self, analyst: str, observation_id: int) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
@@ -517,6 +832,7 @@ class Session:
         """NVDB id -> mark, of the signs that carry one now."""
         return {m.nvdb_id: m.mark for m in self.nvdb_marks.values() if m.mark}
 
+    @_writer
     def set_nvdb_mark(self, analyst: str, nvdb_id, mark: str, note: str = "") -> Change:
         """Mark NVDB sign `nvdb_id` as `not_present` (looked for, not there) or `skipped`, or clear the mark
         (`mark=''`). One undoable action (`nvdb_mark.update`); a no-op writes nothing."""
@@ -595,6 +911,7 @@ class Session:
 
         return self._run(fn)
 
+    @_writer
     def undo(self, analyst: str, force: bool = False) -> Change:
         """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change. Raises
         `ReviewedUndo` when that would change a confirmed or rejected object, unless `force`."""
@@ -605,6 +922,7 @@ class Session:
                 raise UndoError("nothing of yours to undo")
             return self._replay(analyst, done[-1], forward=False, force=force)
 
+    @_writer
     def redo(self, analyst: str, force: bool = False) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
@@ -614,6 +932,7 @@ class Session:
             return self._replay(analyst, undone[-1], forward=True, force=force)
 
     # -- estimates -------------------------------------------------------------------------------------------
+    @_writer
     def recompute(self, analyst: str, locate_fn: Callable[[pd.DataFrame], dict], key: str,
                   reason: str = "") -> Change | None:
         """Recompute every observation's estimate from its stored pixel with `locate_fn(df)` (df columns id,
@@ -641,7 +960,7 @@ class Session:
             def fn(ch, at):
                 self._db.executemany(
                     f"UPDATE observations SET {', '.join(f'{k} = ?' for k in ESTIMATE_FIELDS)} WHERE id = ?", rows)
-                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('estimates_key', ?)", (key,))
+                self._put_meta("estimates_key", key)
                 self._audit(ch, at, analyst or "system", "estimates.recompute", "session", None,
                             {"key": old_key}, {"key": key, "reason": reason, "n_observations": len(rows)})
                 nan = float("nan")
@@ -700,6 +1019,10 @@ class Session:
         return None if r is None else str(r[0])
 
     def audit_log(self) -> pd.DataFrame:
+        if self._pg:  # pandas reads only sqlite3 and SQLAlchemy connections
+            cur = self._db.execute("SELECT * FROM audit ORDER BY id")
+            return pd.DataFrame.from_records(cur.fetchall(), columns=[d.name for d in cur.description],
+                                             coerce_float=True)
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
 
     def counts(self) -> dict:
@@ -715,10 +1038,15 @@ class Session:
 # ------------------------------------------------------------------------------------------------ opening
 
 
-def open_session(session, readonly: bool = False) -> Session:
-    """A Session from a session folder, a session.sqlite path, or a Session (returned as is)."""
+def open_session(session, readonly: bool = False, db: str | None = None) -> Session:
+    """A Session from a session folder, a session.sqlite path, a postgresql:// URL, or a Session (returned as
+    is); `db` (a postgresql:// URL) keeps the store there instead of the folder's session.sqlite."""
     if isinstance(session, Session):
         return session
+    if db:
+        return Session(db, readonly=readonly)
+    if is_db_url(session):
+        return Session(session, readonly=readonly)
     p = Path(session)
     if p.is_dir() or p.suffix != ".sqlite":
         p = sqlite_path(p)
