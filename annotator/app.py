@@ -31,6 +31,7 @@ from geoloc.session import (
     Session,
     SessionLock,
     StoreError,
+    check_db_url,
     read_config,
     recording_path,
     sqlite_path,
@@ -137,9 +138,23 @@ class App:
             self.lock.release()
 
 
+class SharedStore:
+    """In place of the session lock when the store is a PostgreSQL database (`--db`): several annotators, on
+    this machine or others, serve one session, each from a session folder of its own (recording and settings)."""
+
+    took_over = None
+
+    def set_url(self, url: str) -> None:
+        pass
+
+    def release(self) -> None:
+        pass
+
+
 def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo: bool = True,
-                   default_analyst: str = "") -> tuple[Workspace, SessionLock]:
-    """Resolve and open the recording, lock the session, open the store. Raises InputError (SessionBusy)."""
+                   default_analyst: str = "", db: str | None = None) -> tuple[Workspace, SessionLock]:
+    """Resolve and open the recording, lock the session, open the store (session.sqlite, or the PostgreSQL
+    database `db`, which several annotators share: no lock then). Raises InputError (SessionBusy)."""
     from geoloc.recording import open_recording
 
     session_dir = Path(session_dir)
@@ -159,7 +174,9 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
                 raise InputError("no recording: pass --recording DIR (a recording folder, see "
                                  "docs/recording-format.md)", str(session_dir))
     rec = open_recording(rec_dir)
-    lock = SessionLock(session_dir).acquire()
+    if db:
+        check_db_url(db)
+    lock = SharedStore() if db else SessionLock(session_dir).acquire()
     try:
         if lock.took_over:
             h = lock.took_over
@@ -168,7 +185,10 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
             latency, why = _initial_latency(rec.meta)
             cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency})
             say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
-        session = Session(sqlite_path(session_dir))
+        session = Session(db or sqlite_path(session_dir))
+        if db:
+            say(f"annotator: store {session.path} (PostgreSQL, shared"
+                + (f"; no PostGIS views: {session.gis_problem})" if session.gis_problem else "; PostGIS views)"))
         t0 = time.perf_counter()
         ws = Workspace(session_dir, rec, session, dict(cfg["settings"]), default_analyst=default_analyst)
         ws.stats.add("open_workspace", time.perf_counter() - t0)
@@ -181,7 +201,7 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
 def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080, analyst: str = "",
           say=print, ask_name: bool = True, simulate_missing_demo: bool = True, with_map: bool = True,
           map_port: int | None = None, tiles_url: str | None = None, tiles_attribution: str | None = None,
-          allow_origins: tuple[str, ...] = ()) -> App:
+          allow_origins: tuple[str, ...] = (), db: str | None = None) -> App:
     """Open everything and start serving (the app, and beside it the live map server on the same host, its own
     port); returns the running App (call .stop()). Both refuse foreign `Host` and `Origin` headers
     (`annotator.origins`); `allow_origins` adds origins such as a reverse proxy's `https://annotate.example.org`."""
@@ -189,7 +209,7 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
         policy = AllowedOrigins(host, allow_origins)
     except ValueError as exc:
         raise InputError(str(exc), where="--allow-origin") from None
-    ws, lock = open_workspace(session_dir, recording, say, simulate_missing_demo, analyst)
+    ws, lock = open_workspace(session_dir, recording, say, simulate_missing_demo, analyst, db)
     try:
         server = start_viser(policy, host=host, port=port, label="geoloc annotator", verbose=False)
     except OSError as exc:
@@ -226,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("session", nargs="?", default=DEFAULT_SESSION,
                    help=f"session folder (created if missing; default {DEFAULT_SESSION})")
     p.add_argument("--recording", help="recording folder (only when creating the session)")
+    p.add_argument("--db", default=None, metavar="postgresql://...",
+                   help="keep the store in this PostgreSQL database instead of SESSION/session.sqlite; several "
+                        "annotators (each with a session folder of its own) can serve one database")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; the next free one if busy)")
     p.add_argument("--analyst", default="", help="analyst name for every browser (otherwise each one is asked)")
@@ -251,7 +274,7 @@ def main(argv=None) -> int:
     try:
         app = start(args.session, args.recording, args.host, args.port, args.analyst.strip(), map_port=args.map_port,
                     tiles_url=args.tiles, tiles_attribution=args.tiles_attribution,
-                    allow_origins=tuple(args.allow_origin))
+                    allow_origins=tuple(args.allow_origin), db=args.db)
     except InputError as exc:
         print(f"annotator: error: {exc}", file=sys.stderr)
         return 2

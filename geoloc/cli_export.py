@@ -43,7 +43,8 @@ def _load_estimates(args) -> tuple[pd.DataFrame, str]:
         return df, src
     from geoloc.workflow import open_workflow
 
-    flow = open_workflow(Path(args.session), readonly=True)  # the same table as the app's estimates download
+    # the same table as the app's estimates download
+    flow = open_workflow(Path(args.session), readonly=True, db=args.db)
     try:
         for m in flow.messages:
             _progress(f"export-estimates: note: {m}")
@@ -106,6 +107,9 @@ def cmd_backup(args) -> int:
     from geoloc.export import SESSION_CONFIG, SESSION_DB, backup_session
     from geoloc.io import check_output_dir, check_output_file
 
+    if args.db:
+        raise InputError("a PostgreSQL session is backed up by the database's own tools (pg_dump DATABASE), not "
+                         "by geoloc backup", "--db")
     s = Path(args.session)
     inputs = [s, s / SESSION_DB, s / SESSION_CONFIG] if s.is_dir() else [s]
     if Path(args.out).suffix.lower() == ".zip":
@@ -123,6 +127,8 @@ def add_commands(subparsers) -> None:
     q = subparsers.add_parser("export-estimates", help="a session's estimates as GeoJSON (WGS84) and CSV (WGS84+UTM33)")
     q.add_argument("--estimates", help="fused estimates CSV (geoloc locate --fuse)")
     q.add_argument("--session", help="an annotator session folder (instead of --estimates)")
+    q.add_argument("--db", metavar="postgresql://...", help="the session's store is this PostgreSQL database (as "
+                   "`annotator --db`) instead of the folder's session.sqlite")
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--name", default="estimates", help="file name stem (default: estimates)")
     q.add_argument("--truth", help="CPOS truth CSV: adds error_m and an error-vs-distance PNG")
@@ -131,4 +137,5 @@ def add_commands(subparsers) -> None:
     q = subparsers.add_parser("backup", help="consistent copy of a session (SQLite backup API) with a manifest")
     q.add_argument("--session", required=True, help="session folder (or its session.sqlite)")
     q.add_argument("--out", required=True, help="FILE.zip, or a new folder")
+    q.add_argument("--db", metavar="postgresql://...", help="refused: back a PostgreSQL session up with pg_dump")
     q.set_defaults(func=cmd_backup)

@@ -194,7 +194,7 @@ def report_session(args, analyst: str) -> dict:
     session = Path(args.session)
     if not session.exists():
         raise InputError("no such session folder", str(session))
-    flow = workflow.open_workflow(session, readonly=True)
+    flow = workflow.open_workflow(session, readonly=True, db=args.db)
     try:
         if args.recording is not None and Path(args.recording).resolve() != Path(flow.recording.path).resolve():
             raise InputError("a session's report uses the session's own recording; leave --recording out",
@@ -333,6 +333,8 @@ def add_commands(subparsers) -> None:
     src.add_argument(
         "--session", metavar="S", help="an annotator session folder (its recording is the default --recording)"
     )
+    r.add_argument("--db", metavar="postgresql://...", help="with --session: the session's store is this "
+                   "PostgreSQL database (as `annotator --db`) instead of the folder's session.sqlite")
     r.add_argument("--nvdb", metavar="DIR", help="the `geoloc nvdb fetch` folder (default R/nvdb with --recording)")
     r.add_argument("--out", metavar="DIR", required=True, help="report folder")
     r.add_argument(

@@ -52,6 +52,7 @@ from geoloc.session import (
     Change,
     Session,
     StoreError,
+    check_db_url,
     open_session,
     read_config,
     recording_path,
@@ -379,6 +380,16 @@ class SessionWorkflow:
         self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
         self.refresh_fused(wait_3d=True)
+        # a PostgreSQL store shared with other annotators tells what they changed (never called for SQLite)
+        session.external_listeners.append(self._changed_elsewhere)
+
+    def _changed_elsewhere(self, object_ids: set[int]) -> None:
+        """Another process changed these objects in the shared store (or the connection was lost or is back,
+        with no or all ids): re-fuse them and tell everyone, so every client shows it."""
+        if object_ids:
+            self.refresh_fused(object_ids)
+        problem = self.write_problem
+        self._notify(None, f"NOT SAVED: {problem}" if problem else "changed in another annotator")
 
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
@@ -1176,8 +1187,10 @@ def report_line(summary: dict, out_dir) -> str:
             + f"; wrote {out_dir}")
 
 
-def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "") -> SessionWorkflow:
-    """The workflow of an existing session folder (its recording from session.json), for the CLI."""
+def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "",
+                  db: str | None = None) -> SessionWorkflow:
+    """The workflow of an existing session folder (its recording from session.json), for the CLI; `db`: the
+    session's store is this PostgreSQL database (postgresql://...) instead of the folder's session.sqlite."""
     from geoloc.recording import open_recording
 
     session_dir = Path(session_dir)
@@ -1185,5 +1198,5 @@ def open_workflow(session_dir, readonly: bool = False, default_analyst: str = ""
     if cfg is None:
         raise InputError("not an annotator session (no session.json)", str(session_dir))
     rec = open_recording(recording_path(session_dir, cfg), cache="off")
-    session = Session(sqlite_path(session_dir), readonly=readonly)
+    session = Session(check_db_url(db) if db else sqlite_path(session_dir), readonly=readonly)
     return SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]), default_analyst)

@@ -69,8 +69,8 @@ def pg_cluster():
 
 @pytest.fixture
 def pg_url(pg_cluster):
-    """The URL of a fresh, empty database in the test cluster."""
-    return pg_cluster.new_database()
+    """The URL of a fresh, empty session in the test cluster (a schema of its own in a shared database)."""
+    return pg_cluster.new_session_url()
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

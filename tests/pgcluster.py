@@ -117,6 +117,19 @@ class Cluster:
         self.databases.append(name)
         return self.url(name)
 
+    def new_session_url(self) -> str:
+        """A fresh schema in one shared database (PostGIS in `public`), as a URL whose search_path is that schema:
+        how one database holds several sessions, and much cheaper than a database per test."""
+        if "geoloc_sessions" not in self.databases:
+            url = self.new_database()
+            with psycopg.connect(self.url(), autocommit=True) as c:
+                c.execute(f"ALTER DATABASE {url.rsplit('/', 1)[1]} RENAME TO geoloc_sessions")
+            self.databases[-1] = "geoloc_sessions"
+        name = "s_" + uuid.uuid4().hex[:12]
+        with psycopg.connect(self.url("geoloc_sessions"), autocommit=True) as c:
+            c.execute(f"CREATE SCHEMA {name}")
+        return self.url("geoloc_sessions", options=f"-csearch_path%3D{name}%2Cpublic")
+
     def has_postgis(self) -> bool:
         with psycopg.connect(self.url(), autocommit=True) as c:
             return c.execute("SELECT 1 FROM pg_available_extensions WHERE name = 'postgis'").fetchone() is not None

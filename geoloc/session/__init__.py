@@ -69,6 +69,7 @@ from geoloc.session.schema import (
     now_iso,
 )
 from geoloc.session.store import Change, Session, open_session
+from geoloc.session.url import check_db_url, is_db_url, redact
 
 __all__ = [
     "DEFAULT_SETTINGS",
@@ -91,6 +92,9 @@ __all__ = [
     "SessionLock",
     "StoreError",
     "UndoError",
+    "check_db_url",
+    "is_db_url",
+    "redact",
     "now_iso",
     "open_session",
     "read_config",

@@ -102,6 +102,7 @@ class Session:
         self.gis_problem = ""  # PostgreSQL: why the PostGIS views could not be made ('' when they were)
         self._pg = is_db_url(db_path)
         self._tx_open = False  # PostgreSQL: a write transaction is open (see _writer)
+        self._untold: set[int] = set()  # PostgreSQL: objects others changed, not yet told to external_listeners
         self._errors: tuple = (sqlite3.Error, OSError)
         if self._pg:
             from geoloc.session import pg
@@ -393,9 +394,7 @@ class Session:
                     raise
                 self._reconnect()
         self._tx_open = True
-        changed = self._sync()
-        if changed:
-            self._tell(changed)
+        self._sync()  # what it brings in is told by the listener (it hears the NOTIFY of those changes too)
 
     def _commit_pg(self, ch: Change | None) -> None:
         pg = self._pgmod
@@ -462,6 +461,7 @@ class Session:
         if any(r[1] == "estimates.recompute" for r in rows):
             self._load()
             self.version += 1
+            self._untold |= set(self.objects)
             return set(self.objects)
         ids: dict[str, set[int]] = {"object": set(), "observation": set(), "comment": set(), "nvdb_mark": set()}
         for _id, _what, entity, eid in rows:
@@ -507,6 +507,7 @@ class Session:
         self._seen_audit = int(rows[-1][0])
         self._counts = None
         self.version += 1
+        self._untold |= changed
         return changed
 
     def _tell(self, changed: set[int]) -> None:
@@ -519,14 +520,14 @@ class Session:
     def _on_notice(self) -> None:
         """The listener heard another process commit: follow it now (a write under way syncs by itself)."""
         with self._lock:
-            if self._tx_open or self._db.broken:
-                return
-            try:
-                changed = self._sync()
-            except self._pgmod.psycopg.Error:
-                return
-        if changed:
-            self._tell(changed)
+            if not self._tx_open and not self._db.broken:
+                try:
+                    self._sync()
+                except self._pgmod.psycopg.Error:
+                    pass
+            told, self._untold = self._untold, set()
+        if told:
+            self._tell(told)
 
     def _on_lost(self) -> None:
         self.connection_state = "reconnecting"

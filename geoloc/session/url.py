@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from urllib.parse import urlsplit, urlunsplit
 
+from geoloc.errors import InputError
+
 
 def is_db_url(x) -> bool:
     """True for a `postgresql://` (or `postgres://`) URL."""
@@ -23,3 +25,10 @@ def redact(url: str) -> str:
         return url
     netloc = p.netloc.replace(f":{password}@", ":***@")
     return urlunsplit((p.scheme, netloc, p.path, p.query, p.fragment))
+
+
+def check_db_url(db: str) -> str:
+    """`db` when it is a postgresql:// URL, else the InputError for `--db`."""
+    if not is_db_url(db):
+        raise InputError(f"--db takes a postgresql://user@host/database URL, not {db!r}", where="--db")
+    return db
