@@ -1,0 +1,86 @@
+"""Two annotators (`annotator SESSION --db postgresql://...`) serving one PostgreSQL session: a click in one reaches
+the other's browser client (LISTEN/NOTIFY, no reload), an edit in the second reaches the first, and the server
+going away shows as "reconnecting" in the app's status line until it is back. Real viser servers and websocket
+clients as in test_annotator.py, on a throwaway cluster (tests/pgcluster.py)."""
+
+from __future__ import annotations
+
+import pytest
+from test_annotator import base_pixel, click_event, goto, wait_session
+from waiting import wait_until
+
+from annotator.app import start
+from annotator.testing import WsClient, make_recording
+from geoloc.errors import InputError
+
+pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return make_recording(tmp_path_factory.mktemp("rec") / "recording", n_frames=30)
+
+
+@pytest.fixture
+def two(recording, tmp_path, pg_url):
+    apps, clients = [], []
+    try:
+        for name in ("kari", "ola"):
+            app = start(tmp_path / f"session-{name}", recording, port=0, say=lambda m: None, db=pg_url,
+                        with_map=False)
+            client = WsClient(app.url)
+            client.ready()
+            cs = wait_session(app)
+            cs.set_analyst(name, remember=False)
+            apps.append(app)
+            clients.append((cs, client))
+        yield apps, clients
+    finally:
+        for _cs, client in clients:
+            client.close()
+        for app in apps:
+            app.stop()
+
+
+def test_a_click_in_one_annotator_reaches_the_other_ones_browser(two, recording):
+    (a, b), ((csa, _ca), (csb, cb)) = two
+    frame, u, v = base_pixel(recording, "S1")
+    goto(csa, frame)
+    goto(csb, frame)
+    csa.view.handle_click(click_event(csa, u, v))
+    o = a.ws.session.live_observations()[0]
+    # the other annotator's store, fused estimates and browser follow, without anyone clicking there
+    wait_until(lambda: o.object_id in b.ws.fused and b.ws.fused[o.object_id].n_obs == 1,
+               "the click in the other annotator's fused estimates")
+    assert b.ws.session.observations[o.id].analyst == "kari"
+    wait_until(lambda: "1 observations" in csb.panel.status.content, "the other annotator's status line")
+    cb.wait_for(lambda: cb.saw_markdown("1 observations"), 10)  # in its browser
+    # and back: an edit in the second reaches the first
+    b.ws.session.update_object("ola", o.object_id, sign_code="362")
+    wait_until(lambda: a.ws.session.objects[o.object_id].sign_code == "362", "the edit in the first annotator")
+    log = a.ws.session.audit_log()
+    assert list(log["analyst"]) == ["system", "kari", "kari", "ola"]  # one estimates key for both annotators
+
+
+def test_the_store_going_away_shows_reconnecting_and_comes_back(two, recording, pg_cluster):
+    (a, _b), ((csa, ca), _) = two
+    pg_cluster.stop()
+    try:
+        wait_until(lambda: a.ws.session.connection_state == "reconnecting", "the reconnecting state")
+        wait_until(lambda: "reconnecting" in csa.panel.status.content, "reconnecting in the status line")
+        frame, u, v = base_pixel(recording, "S1")
+        goto(csa, frame)
+        csa.view.handle_click(click_event(csa, u, v))  # refused, said so, nothing shown
+        assert a.ws.session.live_observations() == []
+        assert "NOT saved" in csa.panel.msg.content and "reconnecting" in csa.panel.msg.content
+    finally:
+        pg_cluster.start()
+    wait_until(lambda: a.ws.session.connection_state == "connected", "the store back")
+    csa.view.handle_click(click_event(csa, u, v))
+    assert len(a.ws.session.live_observations()) == 1
+    wait_until(lambda: "All changes saved" in csa.panel.status.content, "saved in the status line")
+
+
+def test_db_must_be_a_postgresql_url(recording, tmp_path):
+    with pytest.raises(InputError, match="postgresql://"):
+        start(tmp_path / "s", recording, port=0, say=lambda m: None, db="session.sqlite", with_map=False)
