@@ -31,6 +31,7 @@ import threading
 import time
 
 import psycopg
+import psycopg.sql
 from psycopg import pq
 
 from geoloc.errors import InputError
@@ -38,6 +39,7 @@ from geoloc.session.url import is_db_url, redact  # noqa: F401 (re-exported)
 
 RECONNECT_S = 0.25
 PING_S = 0.5
+DEBOUNCE_S = 0.05  # a change reaches the other processes within this (plus the sync)
 NOTIFY_CHANNEL = "geoloc"
 CONNECT_TIMEOUT_S = 3
 
@@ -166,6 +168,7 @@ PG_MIGRATIONS: dict[int, list[str]] = {
 
 SCHEMA_TABLE = "CREATE TABLE IF NOT EXISTS geoloc_schema (version INTEGER NOT NULL)"
 LOCK_SQL = "SELECT pg_advisory_xact_lock(hashtext('geoloc:' || current_schema()))"
+BEGIN_SQL = f"BEGIN; {LOCK_SQL}; SELECT nextval('action_ids')"  # a write's first round trip
 _ID_TABLES = ("objects", "observations", "audit", "comments", "nvdb_marks")
 _INSERT = re.compile(r"^\s*INSERT INTO (\w+)", re.I)
 
@@ -214,6 +217,7 @@ class PgConnection:
         if readonly:
             self._conn.execute("SET default_transaction_read_only = on")
         self.schema = self._conn.execute("SELECT current_schema()").fetchone()[0]
+        self._notify_sql: tuple[str, str] | None = None
         if self.schema is None:
             raise InputError("the connection has no current schema (search_path names no existing schema)",
                              redact(url))
@@ -221,11 +225,20 @@ class PgConnection:
     def execute(self, sql: str, params=None) -> _Cursor:
         cur = self._conn.cursor()
         if params is None and "?" not in sql:
-            cur.execute(sql)  # DDL (plpgsql bodies hold '%')
+            cur.execute(sql)  # DDL (plpgsql bodies hold '%'), or several statements in one round trip
+            while cur.nextset():  # the result of the last one
+                pass
             return _Cursor(cur, False)
         q, returning = _translate(sql)
         cur.execute(q, tuple(params or ()))
         return _Cursor(cur, returning)
+
+    def notify_commit(self, token: str) -> str:
+        """NOTIFY the other processes (payload: schema and this store's token) and COMMIT, in one round trip."""
+        if self._notify_sql is None or self._notify_sql[0] != token:
+            payload = psycopg.sql.Literal(f"{self.schema} {token}").as_string(self._conn)
+            self._notify_sql = (token, f"SELECT pg_notify('{NOTIFY_CHANNEL}', {payload}); COMMIT")
+        return self._notify_sql[1]
 
     def executemany(self, sql: str, rows) -> None:
         q, _ = _translate(sql)
@@ -296,8 +309,12 @@ class Listener(threading.Thread):
                             mine = True
                         if not mine or self.stopping.is_set():
                             continue
-                        break  # sync once for a burst of notices
+                        break
                     if mine:
+                        # one sync for a burst of notices: with many busy processes, every commit would otherwise
+                        # make every other process read the audit log at once
+                        for _n in self._conn.notifies(timeout=DEBOUNCE_S):
+                            pass
                         self.on_notice()
                     elif time.monotonic() - last_ping > PING_S:
                         # a dead server is not always noticed while waiting: ask it something now and then

@@ -300,8 +300,8 @@ class Session:
         self._db.execute("BEGIN IMMEDIATE")
 
     def _next_action(self) -> int:
-        if self._pg:  # several processes write: the database hands out action ids
-            return int(self._db.execute("SELECT nextval('action_ids')").fetchone()[0])
+        if self._pg:  # several processes write: the database hands out action ids (taken at BEGIN)
+            return self._next_action_id
         if self._last_action is None:  # one scan per open; we are the only writer (SessionLock)
             self._last_action = int(self._db.execute("SELECT COALESCE(MAX(action_id), 0) FROM audit").fetchone()[0])
         return self._last_action + 1
@@ -386,8 +386,8 @@ class Session:
             try:
                 if self._db.broken:
                     self._reconnect()
-                self._db.execute("BEGIN")
-                self._db.execute(pg.LOCK_SQL)
+                # one round trip: BEGIN, the lock, and the action id this write will use
+                self._next_action_id = int(self._db.execute(pg.BEGIN_SQL).fetchone()[0])
                 break
             except pg.psycopg.Error as exc:
                 if attempt or not pg.is_connection_error(exc):
@@ -398,10 +398,11 @@ class Session:
 
     def _commit_pg(self, ch: Change | None) -> None:
         pg = self._pgmod
-        if ch is not None and ch.audit_ids:  # delivered to the other processes' listeners at COMMIT
-            self._db.execute("SELECT pg_notify(?, ?)", (pg.NOTIFY_CHANNEL, f"{self._db.schema} {self._token}"))
         try:
-            self._db.execute("COMMIT")
+            if ch is not None and ch.audit_ids:  # the NOTIFY reaches the other processes' listeners at COMMIT
+                self._db.execute(self._db.notify_commit(self._token))
+            else:
+                self._db.execute("COMMIT")
         except pg.psycopg.Error as exc:
             self._tx_open = False
             if ch is None or not pg.is_connection_error(exc):
