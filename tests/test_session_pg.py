@@ -186,14 +186,11 @@ def test_two_processes_write_at_once_and_nothing_is_lost_or_doubled(pg, pg_url):
         assert sorted(r["obs"] for r in acks) == sorted(i for (i,) in db)
         actions = [r["action"] for r in acks]
         assert len(set(actions)) == 80  # one action each, no id handed out twice
-        # every action's audit rows are in one block: the writes were serialised, not interleaved
-        rows = sql(pg_url, "SELECT action_id FROM audit ORDER BY id")
-        seen, last = set(), None
-        for (aid,) in rows:
-            if aid != last:
-                assert aid not in seen, f"action {aid} interleaved with another"
-                seen.add(aid)
-                last = aid
+        # clicks run side by side (no lock), and each stays one whole action: its object and its observation
+        rows = sql(pg_url, "SELECT action_id, array_agg(what ORDER BY what), array_agg(DISTINCT analyst) "
+                           "FROM audit GROUP BY action_id")
+        assert len(rows) == 80
+        assert all(w == ["object.create", "observation.create"] and len(who) == 1 for _a, w, who in rows)
         wait_until(lambda: len(pg.live_observations()) == 80, "both processes' clicks in this mirror")
     finally:
         a.close()

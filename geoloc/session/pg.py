@@ -90,8 +90,10 @@ PG_MIGRATIONS: dict[int, list[str]] = {
             old TEXT,
             new TEXT,
             undo_of BIGINT,
-            redo_of BIGINT)""",
+            redo_of BIGINT,
+            xid xid8 NOT NULL DEFAULT pg_current_xact_id())""",  # the writing transaction (Session._sync)
         """CREATE INDEX audit_analyst ON audit(analyst, action_id)""",
+        """CREATE INDEX audit_xid ON audit(xid)""",
         """CREATE INDEX audit_action ON audit(action_id)""",
         """CREATE INDEX audit_entity ON audit(entity, entity_id)""",
         """CREATE SEQUENCE action_ids""",
@@ -168,7 +170,8 @@ PG_MIGRATIONS: dict[int, list[str]] = {
 
 SCHEMA_TABLE = "CREATE TABLE IF NOT EXISTS geoloc_schema (version INTEGER NOT NULL)"
 LOCK_SQL = "SELECT pg_advisory_xact_lock(hashtext('geoloc:' || current_schema()))"
-BEGIN_SQL = f"BEGIN; {LOCK_SQL}; SELECT nextval('action_ids')"  # a write's first round trip
+BEGIN_SQL = "BEGIN; SELECT nextval('action_ids')"  # a write's first round trip (the action id comes with it)
+BEGIN_LOCKED_SQL = f"BEGIN; {LOCK_SQL}; SELECT nextval('action_ids')"
 _ID_TABLES = ("objects", "observations", "audit", "comments", "nvdb_marks")
 _INSERT = re.compile(r"^\s*INSERT INTO (\w+)", re.I)
 
@@ -181,7 +184,7 @@ def _translate(sql: str) -> tuple[str, bool]:
     m = _INSERT.match(sql)
     returning = bool(m and m.group(1).lower() in _ID_TABLES and "RETURNING" not in sql.upper())
     if returning:
-        out += " RETURNING id"
+        out += " RETURNING id, xid::text" if m.group(1).lower() == "audit" else " RETURNING id"
     return out, returning
 
 
@@ -190,7 +193,12 @@ class _Cursor:
 
     def __init__(self, cur: psycopg.Cursor, returning: bool):
         self._cur = cur
-        self.lastrowid = cur.fetchone()[0] if returning else None
+        self.lastrowid = None
+        self.xid = None  # of an audit row: its transaction
+        if returning:
+            r = cur.fetchone()
+            self.lastrowid = r[0]
+            self.xid = int(r[1]) if len(r) > 1 else None
         self.description = cur.description
 
     def fetchone(self):
@@ -218,6 +226,7 @@ class PgConnection:
             self._conn.execute("SET default_transaction_read_only = on")
         self.schema = self._conn.execute("SELECT current_schema()").fetchone()[0]
         self._notify_sql: tuple[str, str] | None = None
+        self.last_xid: int | None = None  # the transaction of the last audit row written
         if self.schema is None:
             raise InputError("the connection has no current schema (search_path names no existing schema)",
                              redact(url))
@@ -231,7 +240,10 @@ class PgConnection:
             return _Cursor(cur, False)
         q, returning = _translate(sql)
         cur.execute(q, tuple(params or ()))
-        return _Cursor(cur, returning)
+        out = _Cursor(cur, returning)
+        if out.xid is not None:
+            self.last_xid = out.xid
+        return out
 
     def notify_commit(self, token: str) -> str:
         """NOTIFY the other processes (payload: schema and this store's token) and COMMIT, in one round trip."""

@@ -50,9 +50,11 @@ def _json(d) -> str | None:
 
 def _writer(method):
     """A write whose checks read the mirror before `_run` (update_object, undo, ...). In a PostgreSQL store other
-    processes write too, so the transaction (with the session's advisory lock, and the mirror brought up to date)
-    starts before those checks, and `_run` inside goes on in it; a method that then writes nothing (a no-op, a
-    refused input) ends it. In a SQLite store (this process is the only writer) it changes nothing."""
+    processes write too, so the transaction (with the session's advisory lock: such writes go one at a time over
+    all processes, and the mirror brought up to date) starts before those checks, and `_run` inside goes on in it;
+    a method that then writes nothing (a no-op, a refused input) ends it. Writes that only add rows (clicks, new
+    objects) take no lock: they run side by side. In a SQLite store (the only writer is this process) it changes
+    nothing."""
 
     @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
@@ -60,7 +62,7 @@ def _writer(method):
             return method(self, *args, **kwargs)
         with self._lock:
             try:
-                self._begin()
+                self._begin_pg(locked=True)
             except BaseException as exc:
                 self._failed(exc)
             try:
@@ -251,7 +253,8 @@ class Session:
 
     def _load(self) -> None:
         if self._pg:  # first: rows changed while reading below are read again by the next _sync (idempotent)
-            self._seen_audit = int(self._db.execute("SELECT COALESCE(MAX(id), 0) FROM audit").fetchone()[0])
+            self._sync_xmin = self._db.execute("SELECT pg_snapshot_xmin(pg_current_snapshot())::text").fetchone()[0]
+            self._seen_ids: dict[int, int] = {}
         self._counts = None
         self._last_action = None
         self.objects: dict[int, ObjectRow] = {}
@@ -296,7 +299,7 @@ class Session:
         if self.readonly:
             raise InputError("the session is open read-only", str(self.path))
         if self._pg:
-            return self._begin_pg()
+            return self._begin_pg(locked=False)
         self._db.execute("BEGIN IMMEDIATE")
 
     def _next_action(self) -> int:
@@ -376,9 +379,10 @@ class Session:
         self.version += 1  # the mirror changed back: UIs that poll redraw
 
     # -- PostgreSQL: several writers, the mirror following the others, reconnecting -------------------------------
-    def _begin_pg(self) -> None:
-        """BEGIN, the session's advisory lock (writes of every process in turn), and the mirror brought up to
-        date with what others committed. A connection found dead is reopened once (nothing was sent yet)."""
+    def _begin_pg(self, locked: bool) -> None:
+        """BEGIN and the action id this write will use, in one round trip; `locked` (writes that check the mirror
+        first, see `_writer`): with the session's advisory lock, and the mirror brought up to date with what others
+        committed. A connection found dead is reopened once (nothing was sent yet)."""
         pg = self._pgmod
         if self._tx_open:
             return
@@ -386,15 +390,16 @@ class Session:
             try:
                 if self._db.broken:
                     self._reconnect()
-                # one round trip: BEGIN, the lock, and the action id this write will use
-                self._next_action_id = int(self._db.execute(pg.BEGIN_SQL).fetchone()[0])
+                self._next_action_id = int(self._db.execute(pg.BEGIN_LOCKED_SQL if locked else pg.BEGIN_SQL)
+                                           .fetchone()[0])
                 break
             except pg.psycopg.Error as exc:
                 if attempt or not pg.is_connection_error(exc):
                     raise
                 self._reconnect()
         self._tx_open = True
-        self._sync()  # what it brings in is told by the listener (it hears the NOTIFY of those changes too)
+        if locked:
+            self._sync()  # what it brings in is told by the listener (it hears the NOTIFY of those changes too)
 
     def _commit_pg(self, ch: Change | None) -> None:
         pg = self._pgmod
@@ -413,8 +418,16 @@ class Session:
             if r is None:
                 raise
         self._tx_open = False
-        if ch is not None and ch.audit_ids:
-            self._seen_audit = max(self._seen_audit, max(ch.audit_ids))
+        if ch is not None and ch.audit_ids and self._db.last_xid is not None:  # not to be read back by _sync
+            for aid in ch.audit_ids:
+                self._seen_ids[aid] = self._db.last_xid
+
+    def _hold_object(self, object_id: int) -> None:
+        """PostgreSQL, a click on an existing object (no advisory lock): the object row is held FOR SHARE until
+        COMMIT, so a delete in another process waits for the click, or came first and the click is refused."""
+        r = self._db.execute("SELECT deleted FROM objects WHERE id = ? FOR SHARE", (int(object_id),)).fetchone()
+        if r is None or r[0]:
+            raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
 
     def _end_read(self) -> None:
         """End a write transaction in which nothing was written (a no-op or a refused input)."""
@@ -453,10 +466,25 @@ class Session:
             raise StoreError("offline", pg.first_line(exc)) from None
 
     def _sync(self) -> set[int]:
-        """Bring the mirror up to date with what was committed since the last audit row it knows (by this process
-        or another): reload the rows those audit rows name. Returns the ids of the objects concerned."""
-        rows = self._db.execute("SELECT id, what, entity, entity_id FROM audit WHERE id > ? ORDER BY id",
-                                (self._seen_audit,)).fetchall()
+        """Bring the mirror up to date with what others committed since the last look: reload the rows their audit
+        rows name. Returns the ids of the objects concerned.
+
+        Writers run side by side, so audit ids do not arrive in order; each audit row carries the id of the
+        transaction that wrote it (`xid`), and every transaction older than a snapshot's xmin has ended: rows of
+        such transactions that were not there at the last look never come. So: read the rows with xid >= the last
+        look's xmin, skip those already seen, and remember the new xmin."""
+        got = self._db.execute(
+            "WITH s AS (SELECT pg_snapshot_xmin(pg_current_snapshot()) AS xmin) "
+            "SELECT s.xmin::text, a.id, a.what, a.entity, a.entity_id, a.xid::text "
+            "FROM s LEFT JOIN audit a ON a.xid >= ?::xid8 ORDER BY a.id", (self._sync_xmin,)).fetchall()
+        xmin = int(got[0][0])
+        seen = self._seen_ids
+        rows = [r[1:5] for r in got if r[1] is not None and r[1] not in seen]
+        for r in got:
+            if r[1] is not None:
+                seen[r[1]] = int(r[5])
+        self._seen_ids = {i: x for i, x in seen.items() if x >= xmin}
+        self._sync_xmin = str(xmin)
         if not rows:
             return set()
         if any(r[1] == "estimates.recompute" for r in rows):
@@ -505,7 +533,6 @@ class Session:
             for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks WHERE id = ANY(?)",
                                       (sorted(ids["nvdb_mark"]),)):
                 self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
-        self._seen_audit = int(rows[-1][0])
         self._counts = None
         self.version += 1
         self._untold |= changed
@@ -598,6 +625,9 @@ class Session:
 
     def _live_object(self, object_id: int) -> ObjectRow:
         obj = self.objects.get(int(object_id))
+        if self._pg and obj is None and self._tx_open:  # made by another process a moment ago
+            self._sync()
+            obj = self.objects.get(int(object_id))
         if obj is None or obj.deleted:
             raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
         return obj
@@ -776,6 +806,8 @@ class Session:
                                           no.get("note", ""), no.get("nvdb_id", ""))
             else:
                 self._live_object(oid)
+                if self._pg:
+                    self._hold_object(oid)
             self._insert_observation(ch, at, analyst, oid, camera, frame, t_us, u, v, est)
 
         return self._run(fn)
@@ -801,6 +833,8 @@ class Session:
 
         def fn(ch, at):
             self._live_object(object_id)
+            if self._pg:
+                self._hold_object(object_id)
             ids = [self._insert_observation(ch, at, analyst, object_id, *c) for c in clean]
             ch.observation_id = ids[-1]
             ch.message = f"{len(ids)} observation(s) of #{int(object_id)}"
@@ -1021,8 +1055,9 @@ class Session:
         return None if r is None else str(r[0])
 
     def audit_log(self) -> pd.DataFrame:
-        if self._pg:  # pandas reads only sqlite3 and SQLAlchemy connections
-            cur = self._db.execute("SELECT * FROM audit ORDER BY id")
+        if self._pg:  # pandas reads only sqlite3 and SQLAlchemy connections; the columns of SQLite's audit table
+            cur = self._db.execute("SELECT id, action_id, at, analyst, what, entity, entity_id, old, new, undo_of, "
+                                   "redo_of FROM audit ORDER BY id")
             return pd.DataFrame.from_records(cur.fetchall(), columns=[d.name for d in cur.description],
                                              coerce_float=True)
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
