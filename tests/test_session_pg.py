@@ -311,3 +311,28 @@ def test_postgis_views_hold_fused_objects_and_observations_in_25833_and_4326(pg,
                                                    "FROM geometry_columns")}
     assert {("gis_objects", "geom_25833", 25833), ("gis_objects", "geom_4326", 4326),
             ("gis_observations", "geom_25833", 25833)} <= layers
+
+
+def test_an_analyst_role_that_owns_nothing_works_and_cannot_bypass_the_rules(pg, pg_url, pg_cluster):
+    """What the README tells a team to do: the owner makes the session once, analysts connect as a role with
+    SELECT, INSERT, UPDATE on the tables and USAGE on the sequences."""
+    role = "analyst_" + pg._db.schema[-6:]
+    schema = pg._db.schema
+    for q in (f"CREATE ROLE {role} LOGIN", f"GRANT USAGE ON SCHEMA {schema} TO {role}",
+              f"GRANT SELECT, INSERT, UPDATE ON ALL TABLES IN SCHEMA {schema} TO {role}",
+              f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}"):
+        sql(pg_url, q)
+    url = pg_url.replace("postgresql://geoloc@", f"postgresql://{role}@")
+    s = Session(url)
+    try:
+        assert s.gis_problem == ""  # the views are there already; it does not try to replace them
+        oid = s.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est()).object_id
+        s.update_object("ana", oid, sign_code="362")
+        s.undo("ana")
+        assert s.objects[oid].sign_code == ""
+        for q in ("UPDATE audit SET analyst = 'x'", "DELETE FROM audit", "ALTER TABLE audit DISABLE TRIGGER ALL",
+                  "DROP TRIGGER audit_append_only ON audit", "UPDATE observations SET u = 0"):
+            with pytest.raises(psycopg.Error):
+                sql(url, q)
+    finally:
+        s.close()

@@ -413,6 +413,11 @@ GIS_VIEWS = [
 def create_gis_views(conn: PgConnection) -> str:
     """Make the PostGIS views (idempotent). Returns '' when done, else why not (no PostGIS on the server, or no
     right to create the extension): the store works without them."""
+    names = [re.search(r"VIEW (\w+)", v).group(1) for v in GIS_VIEWS]
+    have = conn.execute("SELECT count(*) FROM pg_views WHERE schemaname = current_schema() AND viewname = ANY(?)",
+                        (names,)).fetchone()[0]
+    if have == len(names):
+        return ""  # made before (perhaps by the tables' owner: a role that owns nothing may not replace them)
     try:
         conn.execute("BEGIN")
         conn.execute(LOCK_SQL)  # two processes opening at once: one makes them
