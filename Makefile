@@ -64,6 +64,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.annotator
 	$(BIN)/python -m benchmarks.map
 	$(BIN)/python -m benchmarks.terrain
+	$(BIN)/python -m benchmarks.store
 
 clean:
 	rm -rf $(VENV) .venv-oldest .pytest_cache
