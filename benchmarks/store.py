@@ -5,9 +5,10 @@ concurrent analysts, how fast a change reaches another process (NOTIFY), and ope
 
 - A click is `Session.add_observation` (the audit row with it, one transaction, committed when it returns: what
   the app waits for before it says "saved"); its latency is measured around that call.
-- SQLite: one annotator process (the only writer a session.sqlite has), the analysts are threads in it.
-  PostgreSQL: every analyst is an annotator process of its own with its own connection (the worst case for the
-  store: each process also follows every other one's commits through LISTEN/NOTIFY).
+- SQLite: one annotator process (the only writer a session.sqlite has), the analysts are threads in it (browser
+  tabs). PostgreSQL: every analyst is an annotator process of its own with its own connection (the worst case for
+  the store: each process also follows every other one's commits through LISTEN/NOTIFY); and, with 16, the
+  analysts in 4 annotator processes of 4 each.
 - "flat out": every analyst clicks again as soon as the last click returned (throughput); "paced": every analyst
   clicks every 0.25 s (each at its own phase), four times faster than anyone clicks the base of a sign (latency
   at a busy, real load).
@@ -69,24 +70,34 @@ def _clicks(s, analyst: str, start_at: float, seconds: float, pace_s: float) -> 
     return lat
 
 
-def _pg_worker(url: str, analyst: str, seconds: float, pace_s: float, ready, go, out) -> None:
-    """One analyst in an annotator process of its own: open the store, say ready, click from the start time."""
+def _pg_worker(url: str, analysts: list[str], seconds: float, pace_s: float, ready, go, out) -> None:
+    """An annotator process of its own (one store, one connection) with `analysts` clicking in it (threads, as
+    browser tabs): open the store, say ready, click from the start time."""
     from geoloc.session import Session
 
     s = Session(url)
     try:
-        ready.put(analyst)
+        ready.put(analysts)
         start_at = go.get(timeout=300)
-        out.put(_clicks(s, analyst, start_at, seconds, pace_s))
+        results: list[list[float]] = []
+        threads = [threading.Thread(target=lambda a=a: results.append(_clicks(s, a, start_at, seconds, pace_s)))
+                   for a in analysts]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        out.put([x for r in results for x in r])
     finally:
         s.close()
 
 
-def run_pg(url: str, n: int, seconds: float, pace_s: float) -> tuple[list[float], float]:
+def run_pg(url: str, n: int, seconds: float, pace_s: float, processes: int | None = None) -> tuple[list[float], float]:
+    """`n` analysts in `processes` annotator processes (default: one each)."""
+    processes = processes or n
     ctx = mp.get_context("spawn")
     ready, go, out = ctx.Queue(), ctx.Queue(), ctx.Queue()
-    procs = [ctx.Process(target=_pg_worker, args=(url, f"a{i}", seconds, pace_s, ready, go, out))
-             for i in range(n)]
+    groups = [[f"a{i}" for i in range(n) if i % processes == k] for k in range(processes)]
+    procs = [ctx.Process(target=_pg_worker, args=(url, g, seconds, pace_s, ready, go, out)) for g in groups]
     for p in procs:
         p.start()
     for _ in procs:
@@ -254,15 +265,19 @@ def main(argv=None) -> int:
     try:
         for pace in (0.0, PACE_S):
             for n in ANALYSTS:
-                for store in ("sqlite", "postgresql"):
+                for store in ("sqlite", "postgresql", "postgresql, 4 processes"):
                     if store == "sqlite":
                         p = tmp / f"s-{n}-{pace}.sqlite"
                         lat, secs = run_sqlite(p, n, a.seconds, pace)
-                    else:
+                    elif store == "postgresql":
                         lat, secs = run_pg(fresh_pg(), n, a.seconds, pace)
+                    elif n > 4:
+                        lat, secs = run_pg(fresh_pg(), n, a.seconds, pace, processes=4)
+                    else:
+                        continue
                     rows.append((("flat out" if not pace else f"paced {PACE_S:g} s"), n, store, len(lat) / secs,
                                  pct(lat, 50), pct(lat, 95), max(lat) if lat else float("nan")))
-                    print(f"  {rows[-1][0]:>12} {n:>2} analysts {store:>10}: {rows[-1][3]:7.0f} clicks/s, "
+                    print(f"  {rows[-1][0]:>12} {n:>2} analysts {store:>24}: {rows[-1][3]:7.0f} clicks/s, "
                           f"p50 {rows[-1][4] * 1e3:6.1f} ms, p95 {rows[-1][5] * 1e3:6.1f} ms", flush=True)
         notify = bench_notify(fresh_pg())
         opened = bench_open(tmp / "big.sqlite", fresh_pg(), a.observations)
@@ -276,9 +291,9 @@ def main(argv=None) -> int:
     for load, n, store, cps, p50, p95, mx in rows:
         print(f"| {load} | {n} | {store} | {cps:.0f} | {p50 * 1e3:.1f} ms | {p95 * 1e3:.1f} ms | {mx * 1e3:.0f} ms |")
     print()
-    pg16 = [r for r in rows if r[1] == 16 and r[2] == "postgresql"]
+    pg16 = [r for r in rows if r[1] == 16 and r[2].startswith("postgresql")]
     for load, _n, _s, _c, _p50, p95, _mx in pg16:
-        print(f"target p95 < 20 ms with 16 analysts on PostgreSQL ({load}): {p95 * 1e3:.1f} ms "
+        print(f"target p95 < 20 ms with 16 analysts on {_s} ({load}): {p95 * 1e3:.1f} ms "
               f"{'MET' if p95 < 0.020 else 'NOT MET'}")
     print(f"a change reaching another process (NOTIFY -> its mirror): p50 {pct(notify, 50) * 1e3:.1f} ms, "
           f"p95 {pct(notify, 95) * 1e3:.1f} ms, max {max(notify) * 1e3:.1f} ms "
