@@ -1,4 +1,4 @@
-"""The annotation session store: analysts' objects and clicks on one recording, in SQLite, never lost.
+"""The annotation session store: analysts' objects and clicks on one recording, in SQLite (or PostgreSQL), never lost.
 
 A session is a folder:
 
@@ -33,7 +33,12 @@ Concurrency: one process writes (the annotator server; a second one is refused b
 writes are serialised by a lock, and readers (the CLI) may read at any time thanks to WAL.
 `Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL.
 
-Pure data: stdlib sqlite3 plus numpy/pandas for the estimate tables; no UI.
+PostgreSQL (`Session("postgresql://...")`, `annotator --db`, `pg.py`): the same tables, rules (plpgsql triggers)
+and migration steps, for a team: several processes write one session (no session.lock); action ids come from a
+sequence, clicks run side by side, edits go one at a time (an advisory lock), and each process's mirror follows
+the others' commits (LISTEN/NOTIFY); a lost server is "reconnecting" until it is back. PostGIS views for QGIS.
+
+Pure data: stdlib sqlite3 (psycopg for PostgreSQL) plus numpy/pandas for the estimate tables; no UI.
 
 Where each part lives (every name is re-exported here, so `from geoloc.session import X` is the way in):
 
@@ -43,6 +48,8 @@ Where each part lives (every name is re-exported here, so `from geoloc.session i
                 NvdbMarkRow)
     store.py    Session (the store and its writes), Change, open_session
     undo.py     undo/redo replay from the audit log
+    pg.py       the PostgreSQL dialect: PG_MIGRATIONS, PgConnection, the NOTIFY Listener, the PostGIS views
+    url.py      is_db_url, check_db_url, redact (no psycopg import: SQLite never loads it)
     errors.py   StoreError (store_error, store_problem), UndoError
 """
 
