@@ -5,6 +5,14 @@ clients as in test_annotator.py, on a throwaway cluster (tests/pgcluster.py)."""
 
 from __future__ import annotations
 
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import psycopg
 import pytest
 from test_annotator import base_pixel, click_event, goto, wait_session
 from waiting import wait_until
@@ -84,3 +92,57 @@ def test_the_store_going_away_shows_reconnecting_and_comes_back(two, recording, 
 def test_db_must_be_a_postgresql_url(recording, tmp_path):
     with pytest.raises(InputError, match="postgresql://"):
         start(tmp_path / "s", recording, port=0, say=lambda m: None, db="session.sqlite", with_map=False)
+
+
+def serve(session, recording, db):
+    """`annotator SESSION --db DB` as a real process; returns (process, url)."""
+    args = [sys.executable, "-m", "annotator.app", str(session), "--port", "0", "--analyst", "tester",
+            "--recording", str(recording), "--db", db]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        line = p.stdout.readline()
+        m = re.search(r"open (http://\S+) in a browser", line)
+        if m:
+            return p, m.group(1)
+        if p.poll() is not None:
+            raise RuntimeError(f"annotator exited: {p.stderr.read()}")
+    p.kill()
+    raise TimeoutError("annotator did not print its URL")
+
+
+def test_kill_9_of_one_of_two_annotator_processes_loses_nothing_acknowledged(recording, tmp_path, pg_url):
+    n, m = 12, 8
+    procs, clients = [], []
+    try:
+        for name in ("a", "b"):
+            p, url = serve(tmp_path / f"session-{name}", recording, pg_url)
+            procs.append(p)
+            c = WsClient(url)
+            c.ready()
+            c.set("Frame", 4)
+            c.wait_for(lambda c=c: c.markdown("Frame **4**"), 30)
+            clients.append(c)
+        ca, cb = clients
+        for i in range(n):  # "saved" is shown only after the commit: each click acknowledged before the next
+            ca.click(700.0 + 20 * i, 760.0 + 3 * i)
+            ca.wait_for(lambda i=i: ca.markdown(f"{i + 1} observations") and ca.markdown("All changes saved"), 30)
+        for i in range(m):  # the other process counts the first one's clicks too (NOTIFY)
+            cb.click(720.0 + 20 * i, 790.0 + 3 * i)
+            cb.wait_for(lambda i=i: cb.markdown(f"{n + i + 1} observations") and cb.markdown("All changes saved"),
+                        30)
+        os.kill(procs[0].pid, signal.SIGKILL)
+        procs[0].wait()
+        cb.click(1000.0, 800.0)  # the survivor goes on
+        cb.wait_for(lambda: cb.markdown(f"{n + m + 1} observations") and cb.markdown("All changes saved"), 30)
+    finally:
+        for c in clients:
+            c.close()
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(20)
+    with psycopg.connect(pg_url) as c:
+        assert c.execute("SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0] == n + m + 1
+        assert c.execute("SELECT count(*) FROM audit WHERE what = 'observation.create'").fetchone()[0] == n + m + 1
+        assert c.execute("SELECT count(DISTINCT (u, v)) FROM observations").fetchone()[0] == n + m + 1
