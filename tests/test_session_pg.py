@@ -336,3 +336,33 @@ def test_an_analyst_role_that_owns_nothing_works_and_cannot_bypass_the_rules(pg,
                 sql(url, q)
     finally:
         s.close()
+
+
+@pytest.mark.parametrize("committed", [True, False])
+def test_a_commit_whose_answer_is_lost_is_looked_up_so_a_click_is_neither_lost_nor_doubled(pg, pg_url, committed):
+    """The connection dies around COMMIT (the server restarted, the network went): the store cannot know whether
+    it committed, so it reconnects and looks for the action. Simulated at the driver: COMMIT is sent (or not),
+    then the connection is closed and the error a dead connection gives is raised."""
+    db = pg._db
+    real = db.execute
+
+    def dying(sql, params=None):
+        if "COMMIT" in sql:
+            if committed:
+                real(sql, params)
+            db._conn.close()
+            raise psycopg.OperationalError("server closed the connection unexpectedly")
+        return real(sql, params)
+
+    db.execute = dying
+    if committed:
+        ch = pg.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())  # acknowledged: it is stored
+        assert ch.observation_id in pg.observations
+    else:
+        with pytest.raises(StoreError, match="not saved"):
+            pg.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())
+        assert pg.observations == {}
+        pg.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())  # the analyst clicks again
+    assert pg._db is not db and pg.connection_state == "connected"  # a new connection
+    assert sql(pg_url, "SELECT count(*) FROM observations") == [(1,)]
+    assert len(pg.live_observations()) == 1

@@ -346,6 +346,8 @@ class Session:
                 self._failed(exc)
             self._last_action = ch.action_id
             self.write_problem = None
+            if self._pg:
+                self.connection_state = "connected"
             return ch
 
     def _failed(self, exc: BaseException):
