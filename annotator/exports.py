@@ -90,6 +90,8 @@ class Exports:
     def backup(self, client_id=None):
         from geoloc.export import backup_filename, backup_zip_bytes
 
+        if self.ws.session.shared:
+            raise InputError("this session is kept in PostgreSQL: back the database up with pg_dump")
         data, manifest = backup_zip_bytes(self.ws.session_dir)
         self.ws.log_export(self.analyst(client_id, required=False), "export.backup",
                            {"bytes": len(data), "tables": manifest.get("tables", {})})

@@ -979,7 +979,7 @@ class SessionWorkflow:
     def estimates_frame(self) -> pd.DataFrame:
         """`session_estimates` of the committed store, with `error_m`, `truth_id` and `nvdb_offset_m`: what every
         export of the estimates starts from."""
-        df = session_estimates(self.session.path, **self.fusion)
+        df = session_estimates(self.session.location, **self.fusion)
         with self.lock:
             fused = dict(self.fused)
         df["error_m"] = [fused[o].error_m if o in fused else np.nan for o in df["object_id"]]
@@ -1007,7 +1007,7 @@ class SessionWorkflow:
         seen = self.seen_mask()
         if progress and seen is not None:
             progress(f"report: {int(seen.sum())} of {len(seen)} NVDB objects were in a camera's view")
-        summary = nvdb_report(session_estimates(self.session.path, **self.fusion), self.nvdb_data, out_dir,
+        summary = nvdb_report(session_estimates(self.session.location, **self.fusion), self.nvdb_data, out_dir,
                               session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,

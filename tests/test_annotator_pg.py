@@ -68,6 +68,14 @@ def test_a_click_in_one_annotator_reaches_the_other_ones_browser(two, recording)
     wait_until(lambda: a.ws.session.objects[o.object_id].sign_code == "362", "the edit in the first annotator")
     log = a.ws.session.audit_log()
     assert list(log["analyst"]) == ["system", "kari", "kari", "ola"]  # one estimates key for both annotators
+    # the Export tab: estimates from the shared store; the SQLite backup says what to use instead
+    from annotator.exports import Exports
+
+    ex = Exports(b.ws, b.clients)
+    name, data, _mime = ex.estimates_csv()
+    assert b"362" in data and len(data.splitlines()) == 2
+    with pytest.raises(InputError, match="pg_dump"):
+        ex.backup()
 
 
 def test_the_store_going_away_shows_reconnecting_and_comes_back(two, recording, pg_cluster):

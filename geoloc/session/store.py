@@ -138,6 +138,17 @@ class Session:
             self._db.close()
             raise self._open_error(exc) from None
 
+    @property
+    def location(self):
+        """What to open this store again with: the session.sqlite path, or the PostgreSQL URL (with its password;
+        `path` is the URL without it, for messages)."""
+        return self.url if self._pg else self.path
+
+    @property
+    def shared(self) -> bool:
+        """A PostgreSQL store (several processes write it), not a session.sqlite file."""
+        return self._pg
+
     def _open_pg(self) -> None:
         pg = self._pgmod
         try:
