@@ -382,6 +382,17 @@ class SessionWorkflow:
         self.refresh_fused(wait_3d=True)
         # a PostgreSQL store shared with other annotators tells what they changed (never called for SQLite)
         session.external_listeners.append(self._changed_elsewhere)
+        # ... and with PostGIS it shows the NVDB matches to QGIS (gis_nvdb_matches), published after each change
+        self._publisher: _Publisher | None = None
+        if getattr(session, "shared", False) and not session.readonly and not session.gis_problem \
+                and self.nvdb_data.available:
+            self._publisher = _Publisher(self._publish_matches)
+            self._publisher.queue(None)
+
+    def _publish_matches(self, _ids=None) -> None:
+        with self.lock:
+            m = self.nvdb_matches().copy()
+        self.session.publish_nvdb_matches(m)
 
     def _changed_elsewhere(self, object_ids: set[int]) -> None:
         """Another process changed these objects in the shared store (or the connection was lost or is back,
@@ -550,6 +561,8 @@ class SessionWorkflow:
         self.version += 1
         if data:
             self.data_version += 1
+            if getattr(self, "_publisher", None) is not None:
+                self._publisher.queue(None)
         for fn in list(self.listeners):
             try:
                 fn(change, text)
@@ -1023,6 +1036,8 @@ class SessionWorkflow:
         """Stop the 3D worker; close the session store and the recording's frame sources."""
         self._refiner.stop()
         self._proposer.stop()
+        if self._publisher is not None:
+            self._publisher.stop()
         self.session.close()
         close = getattr(self.recording, "close", None)
         if close is not None:
@@ -1121,6 +1136,16 @@ class _Refiner(_Worker):
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+class _Publisher(_Refiner):
+    """One background thread publishing the NVDB matches to a PostgreSQL store's GIS table, once changes settle."""
+
+    SETTLE_S = 1.0
+
+    def __init__(self, fn: Callable):
+        super().__init__(fn)
+        self._name = "geoloc-gis-publish"
+
 
 class _Proposer(_Worker):
     """One background thread running `fn(object_id, analyst, cancel)` for queued objects, one at a time, oldest

@@ -68,6 +68,19 @@ def test_a_click_in_one_annotator_reaches_the_other_ones_browser(two, recording)
     wait_until(lambda: a.ws.session.objects[o.object_id].sign_code == "362", "the edit in the first annotator")
     log = a.ws.session.audit_log()
     assert list(log["analyst"]) == ["system", "kari", "kari", "ola"]  # one estimates key for both annotators
+    # QGIS: the annotators publish their NVDB matches (the report's matching of their fused estimates)
+    def published():
+        with psycopg.connect(a.ws.session.location) as c:
+            return c.execute("SELECT outcome, nvdb_id, offset_m, ST_SRID(geom_25833), ST_SRID(nvdb_geom_25833), "
+                             "ST_NPoints(link_25833) FROM gis_nvdb_matches WHERE object_id = %s",
+                             (o.object_id,)).fetchall()
+
+    rows = wait_until(published, "the object's NVDB match in gis_nvdb_matches")
+    want = a.ws.nvdb_matches().set_index("object_id").loc[o.object_id]
+    (outcome, nvdb_id, offset_m, srid, nvdb_srid, n_points), = rows
+    assert outcome == want["outcome"] == "matched" and nvdb_id == str(want["nvdb_id"])
+    assert offset_m == pytest.approx(float(want["offset_m"]), abs=1e-6) and (srid, nvdb_srid, n_points) == (
+        25833, 25833, 2)
     # the Export tab: estimates from the shared store; the SQLite backup says what to use instead
     from annotator.exports import Exports
 

@@ -370,6 +370,16 @@ def wait_for_server(url: str, timeout_s: float = 30.0) -> None:
 
 # ------------------------------------------------------------------------------------- PostGIS views for QGIS
 
+# the annotators' current NVDB matches (geoloc.matching.match_estimates of their fused estimates, as the report's):
+# derived data, replaced as a whole by `Session.publish_nvdb_matches` a moment after every change; not audited
+MATCH_TABLE = """CREATE TABLE IF NOT EXISTS gis_nvdb_match_rows (
+    object_id BIGINT PRIMARY KEY, outcome TEXT NOT NULL, nvdb_id TEXT, sign_code TEXT, nvdb_codes TEXT,
+    code_match BOOLEAN, offset_m DOUBLE PRECISION, sigma_m DOUBLE PRECISION, n_obs INTEGER,
+    measured_e DOUBLE PRECISION NOT NULL, measured_n DOUBLE PRECISION NOT NULL,
+    nvdb_e DOUBLE PRECISION, nvdb_n DOUBLE PRECISION, published_at TEXT NOT NULL)"""
+MATCH_COLUMNS = ("object_id", "outcome", "nvdb_id", "sign_code", "nvdb_codes", "code_match", "offset_m", "sigma_m",
+                 "n_obs", "measured_e", "measured_n", "nvdb_e", "nvdb_n", "published_at")
+
 GIS_VIEWS = [
     # every live observation (a click or an accepted proposal) with its estimated ground point
     """CREATE OR REPLACE VIEW gis_observations AS
@@ -405,6 +415,17 @@ GIS_VIEWS = [
     """CREATE OR REPLACE VIEW gis_nvdb_links AS
         SELECT id AS object_id, nvdb_id, sign_code, review_status, n_obs, sigma_m, geom_4326, geom_25833
         FROM gis_objects WHERE nvdb_id <> ''""",
+    # the matches (matched: the object, its NVDB sign and the line between; missing_in_nvdb: the object alone)
+    """CREATE OR REPLACE VIEW gis_nvdb_matches AS
+        SELECT m.object_id, m.outcome, m.nvdb_id, m.sign_code, m.nvdb_codes, m.code_match, m.offset_m, m.sigma_m,
+               m.n_obs, m.published_at,
+               ST_SetSRID(ST_MakePoint(m.measured_e, m.measured_n), 25833)::geometry(Point, 25833) AS geom_25833,
+               ST_Transform(ST_SetSRID(ST_MakePoint(m.measured_e, m.measured_n), 25833), 4326)::geometry(Point, 4326)
+                   AS geom_4326,
+               ST_SetSRID(ST_MakePoint(m.nvdb_e, m.nvdb_n), 25833)::geometry(Point, 25833) AS nvdb_geom_25833,
+               ST_SetSRID(ST_MakeLine(ST_MakePoint(m.measured_e, m.measured_n), ST_MakePoint(m.nvdb_e, m.nvdb_n)),
+                          25833)::geometry(LineString, 25833) AS link_25833
+        FROM gis_nvdb_match_rows m JOIN objects b ON b.id = m.object_id WHERE b.deleted = 0""",
     """CREATE OR REPLACE VIEW gis_nvdb_marks AS
         SELECT nvdb_id, mark, marked_by, marked_at, note FROM nvdb_marks WHERE mark <> ''""",
 ]
@@ -424,6 +445,7 @@ def create_gis_views(conn: PgConnection) -> str:
         have = conn.execute("SELECT 1 FROM pg_extension WHERE extname = 'postgis'").fetchone()
         if have is None:
             conn.execute("CREATE EXTENSION IF NOT EXISTS postgis")
+        conn.execute(MATCH_TABLE)
         for stmt in GIS_VIEWS:
             conn.execute(stmt)
         conn.execute("COMMIT")

@@ -1031,6 +1031,49 @@ class Session:
         return self._run(lambda ch, at: self._audit(ch, at, analyst, "settings.update", "session", None, old,
                                                     new))
 
+    # -- derived data for GIS (PostgreSQL) ------------------------------------------------------------------------
+    def publish_nvdb_matches(self, matches: pd.DataFrame) -> bool:
+        """PostgreSQL with PostGIS views: replace the table behind `gis_nvdb_matches` with `matches` (the
+        `matched` and `missing_in_nvdb` rows of `geoloc.matching.match_estimates`). Derived data, not audited; a
+        failure is left for the next publish. False when there is nowhere to publish."""
+        if not self._pg or self.readonly or self.gis_problem:
+            return False
+        pg = self._pgmod
+        at = now_iso()
+
+        def val(r, k):
+            x = r.get(k)
+            if x is None or (isinstance(x, float) and not np.isfinite(x)) or x is pd.NA:
+                return None
+            if k == "nvdb_codes" and not isinstance(x, str):
+                return " + ".join(sorted(str(c) for c in x)) if hasattr(x, "__iter__") else str(x)
+            if k in ("nvdb_id", "sign_code"):
+                return str(x)
+            if k == "code_match":
+                return bool(x)
+            if k in ("object_id", "n_obs"):
+                return int(x)
+            return float(x) if k not in ("outcome",) else str(x)
+
+        rows = []
+        for r in matches.to_dict("records"):
+            if val(r, "object_id") is None or val(r, "measured_e") is None or val(r, "measured_n") is None:
+                continue
+            rows.append(tuple(val(r, k) for k in pg.MATCH_COLUMNS[:-1]) + (at,))
+        cols = ", ".join(pg.MATCH_COLUMNS)
+        with self._lock:
+            try:
+                self._db.execute("BEGIN; LOCK TABLE gis_nvdb_match_rows IN EXCLUSIVE MODE; "
+                                 "DELETE FROM gis_nvdb_match_rows")
+                if rows:
+                    self._db.executemany(f"INSERT INTO gis_nvdb_match_rows ({cols}) VALUES "
+                                         f"({', '.join('?' * len(pg.MATCH_COLUMNS))})", rows)
+                self._db.execute("COMMIT")
+                return True
+            except pg.psycopg.Error:
+                self._end_read()
+                return False
+
     # -- queries ----------------------------------------------------------------------------------------------
     def live_objects(self) -> list[ObjectRow]:
         return [o for o in self.objects.values() if not o.deleted]
