@@ -96,6 +96,23 @@ def test_new_session_gets_the_schema_version_sequence_and_views(pg, pg_url):
     assert pg.create_object("ana").action_id == a + 2
 
 
+def test_both_stores_have_the_same_migration_steps_and_columns(pg, pg_url, tmp_path):
+    from geoloc.session import MIGRATIONS
+
+    assert sorted(PG_MIGRATIONS) == sorted(MIGRATIONS) == list(range(1, SCHEMA_VERSION + 1))
+    lite = Session(tmp_path / "session.sqlite")
+    try:
+        for table in ("objects", "observations", "audit", "comments", "nvdb_marks", "meta"):
+            want = [r[1] for r in lite._db.execute(f"PRAGMA table_info({table})")]
+            have = [r[0] for r in sql(pg_url, "SELECT column_name FROM information_schema.columns WHERE "
+                                              f"table_schema = current_schema() AND table_name = '{table}' "
+                                              "ORDER BY ordinal_position")]
+            extra = ["xid"] if table == "audit" else []  # PostgreSQL's: which transaction wrote the row
+            assert have == want + extra, table
+    finally:
+        lite.close()
+
+
 def test_append_only_and_immutable_clicks_are_enforced_by_the_server(pg, pg_url):
     oid = pg.add_observation("kari", None, "C3", 1, 1, 10.0, 20.0, est()).object_id
     pg.add_comment("rita", oid, "check the code")

@@ -2,6 +2,8 @@
 
 Schema version `SCHEMA_VERSION` is kept in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date
 (see the package docstring, `geoloc.session`, for what each table holds). Every stored time is `now_iso()`.
+The PostgreSQL store has the same steps in its dialect (`geoloc.session.pg.PG_MIGRATIONS`): a new step goes into
+both (tests/test_session_pg.py checks that they match).
 """
 
 from __future__ import annotations
