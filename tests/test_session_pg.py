@@ -87,6 +87,7 @@ def test_new_session_gets_the_schema_version_sequence_and_views(pg, pg_url):
     assert sql(pg_url, "SELECT version FROM geoloc_schema") == [(SCHEMA_VERSION,)]
     assert pg.meta("schema_version") == str(SCHEMA_VERSION) and pg.meta("created")
     assert pg.connection_state == "connected"
+    assert pg._db.execute("SHOW synchronous_commit").fetchone()[0] == "on"
     cols = {r[0] for r in sql(pg_url, "SELECT column_name FROM information_schema.columns "
                                       "WHERE table_name = 'observations'")}
     assert {"u", "v", "source", "score", "cov_nn"} <= cols

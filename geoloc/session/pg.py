@@ -222,6 +222,9 @@ class PgConnection:
         self.readonly = readonly
         self.row_factory = None  # sqlite3 compatibility; rows are tuples
         self._conn = psycopg.connect(url, autocommit=True, connect_timeout=CONNECT_TIMEOUT_S)
+        # COMMIT returns once the commit is on the server's disk, whatever the server's default: that is what
+        # "saved" means to the analyst
+        self._conn.execute("SET synchronous_commit = on")
         if readonly:
             self._conn.execute("SET default_transaction_read_only = on")
         self.schema = self._conn.execute("SELECT current_schema()").fetchone()[0]
