@@ -88,6 +88,14 @@ def test_new_session_gets_the_schema_version_sequence_and_views(pg, pg_url):
     assert pg.meta("schema_version") == str(SCHEMA_VERSION) and pg.meta("created")
     assert pg.connection_state == "connected"
     assert pg._db.execute("SHOW synchronous_commit").fetchone()[0] == "on"
+    lax = pg_url.replace("options=", "options=-csynchronous_commit%3Doff%20")  # a server (or role) that says off
+    assert sql(lax, "SHOW synchronous_commit") == [("off",)]
+    s = Session(lax)
+    try:
+        assert s._db.execute("SHOW synchronous_commit").fetchone()[0] == "on"
+        assert s.create_object("ana").object_id  # and the same session (the search_path still applies)
+    finally:
+        s.close()
     cols = {r[0] for r in sql(pg_url, "SELECT column_name FROM information_schema.columns "
                                       "WHERE table_name = 'observations'")}
     assert {"u", "v", "source", "score", "cov_nn"} <= cols
