@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -44,16 +45,34 @@ class Writer:
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         self.p = subprocess.Popen([sys.executable, str(HERE / "pg_writer.py"), url, analyst], stdin=subprocess.PIPE,
                                   stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        self.lines: queue.Queue = queue.Queue()
+        threading.Thread(target=self._pump, daemon=True).start()
         assert self.read()["ready"]
 
     def send(self, line: str) -> None:
         self.p.stdin.write(line + "\n")
         self.p.stdin.flush()
 
-    def read(self) -> dict:
-        line = self.p.stdout.readline()
+    def _pump(self) -> None:
+        for line in self.p.stdout:
+            self.lines.put(line)
+        self.lines.put(None)  # EOF: the process ended
+
+    def read(self, timeout_s: float = 60.0) -> dict:
+        try:
+            line = self.lines.get(timeout=timeout_s)
+        except queue.Empty:
+            raise AssertionError(f"the writer process said nothing for {timeout_s:.0f} s") from None
         assert line, f"the writer process ended (exit {self.p.poll()})"
         return json.loads(line)
+
+    def rest(self) -> list[dict]:
+        """After it died: the answers it wrote before (a line cut by kill -9 is no answer)."""
+        out = []
+        while (line := self.lines.get(timeout=60)) is not None:
+            if line.endswith("\n"):
+                out.append(json.loads(line))
+        return out
 
     def ask(self, line: str) -> dict:
         self.send(line)
@@ -231,12 +250,11 @@ def test_kill_9_of_one_writer_loses_nothing_it_acknowledged(pg_url):
         acked_a = [a.read() for _ in range(30)]
         os.kill(a.p.pid, signal.SIGKILL)
         a.p.wait()
-        for line in a.p.stdout:  # answers written before the kill are acknowledgements too
-            acked_a.append(json.loads(line))
+        acked_a += a.rest()  # answers written before the kill are acknowledgements too
         acked_b = [b.read() for _ in range(30)]  # the other one goes on
         os.kill(b.p.pid, signal.SIGKILL)
         b.p.wait()
-        acked_b += [json.loads(line) for line in b.p.stdout]
+        acked_b += b.rest()
     finally:
         a.close()
         b.close()
