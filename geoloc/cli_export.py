@@ -1,6 +1,7 @@
 """`geoloc export-estimates` and `geoloc backup`: a session's estimates as GeoJSON + CSV, and a consistent backup.
 
-    geoloc export-estimates (--estimates FUSED.csv | --session S) --out DIR [--name STEM] [--truth TRUTH.csv]
+    geoloc export-estimates (--estimates FUSED.csv | --session S [--db postgresql://...]) --out DIR [--name STEM]
+                            [--truth TRUTH.csv]
     geoloc backup --session S --out FILE.zip|DIR
 
 `add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`

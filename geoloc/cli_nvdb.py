@@ -2,7 +2,8 @@
 
     geoloc nvdb fetch (--recording R | --bbox minE,minN,maxE,maxN) [--types 95,96] [--base-url URL] [--refresh]
                       [--out DIR] [--margin M] [--contact EMAIL] [--x-client NAME]
-    geoloc report (--estimates FUSED.csv | --session S) --nvdb DIR --out DIR [--include-unreviewed] [--skriv]
+    geoloc report (--estimates FUSED.csv | --session S [--db postgresql://...]) --nvdb DIR --out DIR
+                  [--include-unreviewed] [--skriv]
                   [--session-name N] [--analyst A] [--recording R] [--capture-date YYYY-MM-DD]
 
 `add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
