@@ -15,6 +15,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import psycopg
 import pytest
 from waiting import wait_until
@@ -364,6 +365,7 @@ def test_an_analyst_role_that_owns_nothing_works_and_cannot_bypass_the_rules(pg,
     schema = pg._db.schema
     for q in (f"CREATE ROLE {role} LOGIN", f"GRANT USAGE ON SCHEMA {schema} TO {role}",
               f"GRANT SELECT, INSERT, UPDATE ON ALL TABLES IN SCHEMA {schema} TO {role}",
+              f"GRANT DELETE ON {schema}.gis_nvdb_match_rows TO {role}",
               f"GRANT USAGE ON ALL SEQUENCES IN SCHEMA {schema} TO {role}"):
         sql(pg_url, q)
     url = pg_url.replace("postgresql://geoloc@", f"postgresql://{role}@")
@@ -374,6 +376,9 @@ def test_an_analyst_role_that_owns_nothing_works_and_cannot_bypass_the_rules(pg,
         s.update_object("ana", oid, sign_code="362")
         s.undo("ana")
         assert s.objects[oid].sign_code == ""
+        assert s.publish_nvdb_matches(pd.DataFrame([{"object_id": oid, "outcome": "missing_in_nvdb",
+                                                     "measured_e": 270000.0, "measured_n": 7040000.0}]))
+        assert sql(url, "SELECT object_id, outcome FROM gis_nvdb_matches") == [(oid, "missing_in_nvdb")]
         for q in ("UPDATE audit SET analyst = 'x'", "DELETE FROM audit", "ALTER TABLE audit DISABLE TRIGGER ALL",
                   "DROP TRIGGER audit_append_only ON audit", "UPDATE observations SET u = 0"):
             with pytest.raises(psycopg.Error):
