@@ -2,7 +2,8 @@
 
     geoloc nvdb fetch (--recording R | --bbox minE,minN,maxE,maxN) [--types 95,96] [--base-url URL] [--refresh]
                       [--out DIR] [--margin M] [--contact EMAIL] [--x-client NAME]
-    geoloc report (--estimates FUSED.csv | --session S) --nvdb DIR --out DIR [--include-unreviewed] [--skriv]
+    geoloc report (--estimates FUSED.csv | --session S [--db postgresql://...]) --nvdb DIR --out DIR
+                  [--include-unreviewed] [--skriv]
                   [--session-name N] [--analyst A] [--recording R] [--capture-date YYYY-MM-DD]
 
 `add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
@@ -194,7 +195,7 @@ def report_session(args, analyst: str) -> dict:
     session = Path(args.session)
     if not session.exists():
         raise InputError("no such session folder", str(session))
-    flow = workflow.open_workflow(session, readonly=True)
+    flow = workflow.open_workflow(session, readonly=True, db=args.db)
     try:
         if args.recording is not None and Path(args.recording).resolve() != Path(flow.recording.path).resolve():
             raise InputError("a session's report uses the session's own recording; leave --recording out",
@@ -373,6 +374,8 @@ def add_commands(subparsers) -> None:
     src.add_argument(
         "--session", metavar="S", help="an annotator session folder (its recording is the default --recording)"
     )
+    r.add_argument("--db", metavar="postgresql://...", help="with --session: the session's store is this "
+                   "PostgreSQL database (as `annotator --db`) instead of the folder's session.sqlite")
     r.add_argument("--nvdb", metavar="DIR", help="the `geoloc nvdb fetch` folder (default R/nvdb with --recording)")
     r.add_argument("--out", metavar="DIR", required=True, help="report folder")
     r.add_argument(

@@ -52,6 +52,7 @@ from geoloc.session import (
     Change,
     Session,
     StoreError,
+    check_db_url,
     open_session,
     read_config,
     recording_path,
@@ -384,6 +385,27 @@ class SessionWorkflow:
         self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
         self.refresh_fused(wait_3d=True)
+        # a PostgreSQL store shared with other annotators tells what they changed (never called for SQLite)
+        session.external_listeners.append(self._changed_elsewhere)
+        # ... and with PostGIS it shows the NVDB matches to QGIS (gis_nvdb_matches), published after each change
+        self._publisher: _Publisher | None = None
+        if getattr(session, "shared", False) and not session.readonly and not session.gis_problem \
+                and self.nvdb_data.available:
+            self._publisher = _Publisher(self._publish_matches)
+            self._publisher.queue(None)
+
+    def _publish_matches(self, _ids=None) -> None:
+        with self.lock:
+            m = self.nvdb_matches().copy()
+        self.session.publish_nvdb_matches(m)
+
+    def _changed_elsewhere(self, object_ids: set[int]) -> None:
+        """Another process changed these objects in the shared store (or the connection was lost or is back,
+        with no or all ids): re-fuse them and tell everyone, so every client shows it."""
+        if object_ids:
+            self.refresh_fused(object_ids)
+        problem = self.write_problem
+        self._notify(None, f"NOT SAVED: {problem}" if problem else "changed in another annotator")
 
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
@@ -544,6 +566,8 @@ class SessionWorkflow:
         self.version += 1
         if data:
             self.data_version += 1
+            if getattr(self, "_publisher", None) is not None:
+                self._publisher.queue(None)
         for fn in list(self.listeners):
             try:
                 fn(change, text)
@@ -973,7 +997,7 @@ class SessionWorkflow:
     def estimates_frame(self) -> pd.DataFrame:
         """`session_estimates` of the committed store, with `error_m`, `truth_id` and `nvdb_offset_m`: what every
         export of the estimates starts from."""
-        df = session_estimates(self.session.path, **self.fusion)
+        df = session_estimates(self.session.location, **self.fusion)
         with self.lock:
             fused = dict(self.fused)
         df["error_m"] = [fused[o].error_m if o in fused else np.nan for o in df["object_id"]]
@@ -1050,7 +1074,7 @@ class SessionWorkflow:
         seen = self.seen_mask()
         if progress and seen is not None:
             progress(f"report: {int(seen.sum())} of {len(seen)} NVDB objects were in a camera's view")
-        summary = nvdb_report(session_estimates(self.session.path, **self.fusion), self.nvdb_data, out_dir,
+        summary = nvdb_report(session_estimates(self.session.location, **self.fusion), self.nvdb_data, out_dir,
                               session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,
@@ -1067,6 +1091,8 @@ class SessionWorkflow:
         """Stop the 3D worker; close the session store and the recording's frame sources."""
         self._refiner.stop()
         self._proposer.stop()
+        if self._publisher is not None:
+            self._publisher.stop()
         self.session.close()
         close = getattr(self.recording, "close", None)
         if close is not None:
@@ -1166,6 +1192,16 @@ class _Refiner(_Worker):
                     self._busy = False
                     self._cond.notify_all()
 
+class _Publisher(_Refiner):
+    """One background thread publishing the NVDB matches to a PostgreSQL store's GIS table, once changes settle."""
+
+    SETTLE_S = 1.0
+
+    def __init__(self, fn: Callable):
+        super().__init__(fn)
+        self._name = "geoloc-gis-publish"
+
+
 class _Proposer(_Worker):
     """One background thread running `fn(object_id, analyst, cancel)` for queued objects, one at a time, oldest
     request first, once no request came for `settle_s` (while the analyst is clicking, clicks have the CPU). Any
@@ -1231,8 +1267,10 @@ def report_line(summary: dict, out_dir) -> str:
             + f"; wrote {out_dir}")
 
 
-def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "") -> SessionWorkflow:
-    """The workflow of an existing session folder (its recording from session.json), for the CLI."""
+def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "",
+                  db: str | None = None) -> SessionWorkflow:
+    """The workflow of an existing session folder (its recording from session.json), for the CLI; `db`: the
+    session's store is this PostgreSQL database (postgresql://...) instead of the folder's session.sqlite."""
     from geoloc.recording import open_recording
 
     session_dir = Path(session_dir)
@@ -1240,5 +1278,5 @@ def open_workflow(session_dir, readonly: bool = False, default_analyst: str = ""
     if cfg is None:
         raise InputError("not an annotator session (no session.json)", str(session_dir))
     rec = open_recording(recording_path(session_dir, cfg), cache="off")
-    session = Session(sqlite_path(session_dir), readonly=readonly)
+    session = Session(check_db_url(db) if db else sqlite_path(session_dir), readonly=readonly)
     return SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]), default_analyst)

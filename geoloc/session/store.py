@@ -8,6 +8,7 @@ rows; `Change` says what a write did. The tables are in `geoloc.session.schema`.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sqlite3
@@ -39,11 +40,38 @@ from geoloc.session.schema import (
     now_iso,
 )
 from geoloc.session.undo import plan_replay, reviewed_in_plan, undo_stacks
+from geoloc.session.url import is_db_url
 from geoloc.vocab import KINDS, REVIEW_STATUSES
 
 
 def _json(d) -> str | None:
     return None if d is None else json.dumps(d, ensure_ascii=False, sort_keys=True, allow_nan=True)
+
+
+def _writer(method):
+    """A write whose checks read the mirror before `_run` (update_object, undo, ...). In a PostgreSQL store other
+    processes write too, so the transaction (with the session's advisory lock: such writes go one at a time over
+    all processes, and the mirror brought up to date) starts before those checks, and `_run` inside goes on in it;
+    a method that then writes nothing (a no-op, a refused input) ends it. Writes that only add rows (clicks, new
+    objects) take no lock: they run side by side. In a SQLite store (the only writer is this process) it changes
+    nothing."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        if not self._pg or self.readonly or self._tx_open:
+            return method(self, *args, **kwargs)
+        with self._lock:
+            try:
+                self._begin_pg(locked=True)
+            except BaseException as exc:
+                self._failed(exc)
+            try:
+                return method(self, *args, **kwargs)
+            finally:
+                if self._tx_open:
+                    self._end_read()
+
+    return wrapper
 
 
 @dataclass
@@ -62,7 +90,6 @@ class Session:
     """An open session store. All writes are serialised and committed before they return."""
 
     def __init__(self, db_path, readonly: bool = False):
-        self.path = Path(db_path)
         self.readonly = readonly
         self._lock = threading.RLock()
         self.version = 0  # bumped on every change (for UIs that poll)
@@ -71,6 +98,24 @@ class Session:
         self._last_action: int | None = None
         self.write_problem: StoreError | None = None  # the last write failed (until one succeeds again)
         self._stale = False  # the mirror could not be reloaded after a failed write
+        # called with the ids of the objects another process changed (PostgreSQL; never for SQLite)
+        self.external_listeners: list[Callable[[set[int]], None]] = []
+        self.connection_state = ""  # PostgreSQL: "connected" or "reconnecting"; SQLite: ""
+        self.gis_problem = ""  # PostgreSQL: why the PostGIS views could not be made ('' when they were)
+        self._pg = is_db_url(db_path)
+        self._tx_open = False  # PostgreSQL: a write transaction is open (see _writer)
+        self._untold: set[int] = set()  # PostgreSQL: objects others changed, not yet told to external_listeners
+        self._errors: tuple = (sqlite3.Error, OSError)
+        if self._pg:
+            from geoloc.session import pg
+
+            self._pgmod = pg
+            self._errors = (pg.psycopg.Error, OSError)
+            self.url = str(db_path)
+            self.path = pg.redact(self.url)
+            self._open_pg()
+            return
+        self.path = Path(db_path)
         if readonly:
             if not self.path.is_file():
                 raise InputError("no session store here", str(self.path))
@@ -93,6 +138,40 @@ class Session:
             self._db.close()
             raise self._open_error(exc) from None
 
+    @property
+    def location(self):
+        """What to open this store again with: the session.sqlite path, or the PostgreSQL URL (with its password;
+        `path` is the URL without it, for messages)."""
+        return self.url if self._pg else self.path
+
+    @property
+    def shared(self) -> bool:
+        """A PostgreSQL store (several processes write it), not a session.sqlite file."""
+        return self._pg
+
+    def _open_pg(self) -> None:
+        pg = self._pgmod
+        try:
+            self._db = pg.PgConnection(self.url, self.readonly)
+        except pg.psycopg.Error as exc:
+            raise InputError(f"cannot connect to the session database ({pg.first_line(exc)})", self.path) from None
+        try:
+            self._migrate()
+            self._load()
+            if not self.readonly:
+                self.gis_problem = pg.create_gis_views(self._db)
+        except pg.psycopg.Error as exc:
+            self._db.close()
+            raise InputError(f"not a usable session database ({pg.first_line(exc)})", self.path) from None
+        self.connection_state = "connected"
+        self._token = f"{os.getpid()}.{id(self)}"
+        self._listener = None
+        if not self.readonly:
+            self._listener = pg.Listener(self.url, self._db.schema, self._token, self._on_notice, self._on_lost,
+                                         self._on_back)
+            self._listener.start()
+            self._listener.listening.wait(10)
+
     def _open_error(self, exc: BaseException) -> InputError:
         """Opening for writing failed: say why in one line (disk full, read-only folder, not a store)."""
         if not self.readonly and store_error(exc).kind in ("full", "readonly"):
@@ -106,6 +185,8 @@ class Session:
 
     # -- schema ---------------------------------------------------------------------------------------
     def _migrate(self) -> None:
+        if self._pg:
+            return self._migrate_pg()
         have = self._db.execute("PRAGMA user_version").fetchone()[0]
         if have > SCHEMA_VERSION:
             raise InputError(f"written by a newer program (schema {have}, this one knows up to "
@@ -124,17 +205,67 @@ class Session:
                     self._db.execute(f"PRAGMA user_version = {v}")
                 if have == 0:
                     self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
-                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+                self._put_meta("schema_version", str(SCHEMA_VERSION))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
 
+    def _pg_have(self) -> int:
+        """PostgreSQL: the schema version in `geoloc_schema` (0: a database without the session's tables)."""
+        t = self._db.execute("SELECT to_regclass(quote_ident(current_schema()) || '.geoloc_schema')").fetchone()[0]
+        if t is None:
+            return 0
+        return int(self._db.execute("SELECT COALESCE(MAX(version), 0) FROM geoloc_schema").fetchone()[0])
+
+    def _migrate_pg(self) -> None:
+        pg = self._pgmod
+        have = self._pg_have()
+        if have > SCHEMA_VERSION:
+            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
+                             f"{SCHEMA_VERSION}); update geoloc", self.path)
+        if have == SCHEMA_VERSION:
+            return
+        if self.readonly:
+            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
+                             "upgrade it", self.path)
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                self._db.execute(pg.LOCK_SQL)  # two processes opening a new database at once: one migrates
+                self._db.execute(pg.SCHEMA_TABLE)
+                have = self._pg_have()
+                for v in range(have + 1, SCHEMA_VERSION + 1):
+                    for stmt in pg.PG_MIGRATIONS[v]:
+                        self._db.execute(stmt)
+                if have < SCHEMA_VERSION:
+                    self._db.execute("DELETE FROM geoloc_schema")
+                    self._db.execute("INSERT INTO geoloc_schema VALUES (?)", (SCHEMA_VERSION,))
+                    if have == 0:
+                        self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
+                    self._put_meta("schema_version", str(SCHEMA_VERSION))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def _put_meta(self, key: str, value: str) -> None:
+        if self._pg:
+            self._db.execute("INSERT INTO meta VALUES (?, ?) ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value",
+                             (key, value))
+        else:
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
+
     @property
     def schema_version(self) -> int:
+        if self._pg:
+            return self._pg_have()
         return int(self._db.execute("PRAGMA user_version").fetchone()[0])
 
     def _load(self) -> None:
+        if self._pg:  # first: rows changed while reading below are read again by the next _sync (idempotent)
+            self._sync_xmin = self._db.execute("SELECT pg_snapshot_xmin(pg_current_snapshot())::text").fetchone()[0]
+            self._seen_ids: dict[int, int] = {}
         self._counts = None
         self._last_action = None
         self.objects: dict[int, ObjectRow] = {}
@@ -158,6 +289,8 @@ class Session:
             self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
 
     def close(self) -> None:
+        if self._pg and self._listener is not None:
+            self._listener.stop()
         with self._lock:
             self._db.close()
 
@@ -176,9 +309,13 @@ class Session:
     def _begin(self) -> None:
         if self.readonly:
             raise InputError("the session is open read-only", str(self.path))
+        if self._pg:
+            return self._begin_pg(locked=False)
         self._db.execute("BEGIN IMMEDIATE")
 
     def _next_action(self) -> int:
+        if self._pg:  # several processes write: the database hands out action ids (taken at BEGIN)
+            return self._next_action_id
         if self._last_action is None:  # one scan per open; we are the only writer (SessionLock)
             self._last_action = int(self._db.execute("SELECT COALESCE(MAX(action_id), 0) FROM audit").fetchone()[0])
         return self._last_action + 1
@@ -191,8 +328,11 @@ class Session:
             (ch.action_id, at, analyst, what, entity, entity_id, _json(old), _json(new), undo_of, redo_of))
         ch.audit_ids.append(int(cur.lastrowid))
 
-    def _commit(self) -> None:
-        self._db.execute("COMMIT")
+    def _commit(self, ch: Change | None = None) -> None:
+        if self._pg:
+            self._commit_pg(ch)
+        else:
+            self._db.execute("COMMIT")
         self.version += 1
         self.last_saved = now_iso()
 
@@ -206,26 +346,39 @@ class Session:
                 if self._stale:
                     self._recover()
                     if self._stale:
+                        if self._pg:
+                            raise StoreError("offline", "the session database cannot be read now")
                         raise StoreError("io", "the session store could not be re-read after a failed write")
                 self._begin()
                 ch = Change(self._next_action())
                 fn(ch, now_iso())
-                self._commit()
+                self._commit(ch)
             except BaseException as exc:
-                self._recover()
-                if isinstance(exc, StoreError):
-                    self.write_problem = exc
-                    raise
-                if isinstance(exc, (sqlite3.Error, OSError)):
-                    self.write_problem = store_error(exc)
-                    raise self.write_problem from exc
-                raise
+                self._failed(exc)
             self._last_action = ch.action_id
             self.write_problem = None
+            if self._pg:
+                self.connection_state = "connected"
             return ch
+
+    def _failed(self, exc: BaseException):
+        """A write failed: recover (roll back, reload the mirror) and raise; a failure of the store itself as the
+        `StoreError` naming the real cause, kept in `write_problem` until a write succeeds again."""
+        self._recover()
+        if isinstance(exc, StoreError):
+            self.write_problem = exc
+            raise exc
+        if isinstance(exc, self._errors):
+            self.write_problem = store_error(exc)
+            if self.write_problem.kind == "offline":
+                self.connection_state = "reconnecting"
+            raise self.write_problem from exc
+        raise exc
 
     def _recover(self) -> None:
         """After a failed write: end the transaction if SQLite has not, and make the mirror what the file holds."""
+        if self._pg:
+            return self._recover_pg()
         try:
             if self._db.in_transaction:
                 self._db.execute("ROLLBACK")
@@ -237,6 +390,204 @@ class Session:
         except (sqlite3.Error, OSError):
             self._stale = True  # reloaded before the next write
         self.version += 1  # the mirror changed back: UIs that poll redraw
+
+    # -- PostgreSQL: several writers, the mirror following the others, reconnecting -------------------------------
+    def _begin_pg(self, locked: bool) -> None:
+        """BEGIN and the action id this write will use, in one round trip; `locked` (writes that check the mirror
+        first, see `_writer`): with the session's advisory lock, and the mirror brought up to date with what others
+        committed. A connection found dead is reopened once (nothing was sent yet)."""
+        pg = self._pgmod
+        if self._tx_open:
+            return
+        for attempt in (0, 1):
+            try:
+                if self._db.broken:
+                    self._reconnect()
+                self._next_action_id = int(self._db.execute(pg.BEGIN_LOCKED_SQL if locked else pg.BEGIN_SQL)
+                                           .fetchone()[0])
+                break
+            except pg.psycopg.Error as exc:
+                if attempt or not pg.is_connection_error(exc):
+                    raise
+                self._reconnect()
+        self._tx_open = True
+        if locked:
+            self._sync()  # what it brings in is told by the listener (it hears the NOTIFY of those changes too)
+
+    def _commit_pg(self, ch: Change | None) -> None:
+        pg = self._pgmod
+        try:
+            if ch is not None and ch.audit_ids:  # the NOTIFY reaches the other processes' listeners at COMMIT
+                self._db.execute(self._db.notify_commit(self._token))
+            else:
+                self._db.execute("COMMIT")
+        except pg.psycopg.Error as exc:
+            self._tx_open = False
+            if ch is None or not pg.is_connection_error(exc):
+                raise
+            # the answer to COMMIT was lost: it may have been saved. Look, once connected again.
+            self._reconnect()
+            r = self._db.execute("SELECT 1 FROM audit WHERE action_id = ? LIMIT 1", (ch.action_id,)).fetchone()
+            if r is None:
+                raise
+        self._tx_open = False
+        if ch is not None and ch.audit_ids and self._db.last_xid is not None:  # not to be read back by _sync
+            for aid in ch.audit_ids:
+                self._seen_ids[aid] = self._db.last_xid
+
+    def _hold_object(self, object_id: int) -> None:
+        """PostgreSQL, a click on an existing object (no advisory lock): the object row is held FOR SHARE until
+        COMMIT, so a delete in another process waits for the click, or came first and the click is refused."""
+        r = self._db.execute("SELECT deleted FROM objects WHERE id = ? FOR SHARE", (int(object_id),)).fetchone()
+        if r is None or r[0]:
+            raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
+
+    def _end_read(self) -> None:
+        """End a write transaction in which nothing was written (a no-op or a refused input)."""
+        self._tx_open = False
+        try:
+            self._db.execute("ROLLBACK")
+        except self._pgmod.psycopg.Error:
+            pass
+
+    def _recover_pg(self) -> None:
+        pg = self._pgmod
+        self._tx_open = False
+        try:
+            if self._db.in_transaction and not self._db.broken:
+                self._db.execute("ROLLBACK")
+        except pg.psycopg.Error:
+            pass
+        try:
+            if self._db.broken:
+                self._reconnect()
+            self._load()
+            self._stale = False
+        except (pg.psycopg.Error, StoreError):
+            self._stale = True
+        self.version += 1
+
+    def _reconnect(self) -> None:
+        """A new connection for the writes, or StoreError("offline") while the server cannot be reached."""
+        pg = self._pgmod
+        self._db.close()
+        self._tx_open = False
+        try:
+            self._db = pg.PgConnection(self.url, self.readonly)
+        except pg.psycopg.Error as exc:
+            self.connection_state = "reconnecting"
+            raise StoreError("offline", pg.first_line(exc)) from None
+
+    def _sync(self) -> set[int]:
+        """Bring the mirror up to date with what others committed since the last look: reload the rows their audit
+        rows name. Returns the ids of the objects concerned.
+
+        Writers run side by side, so audit ids do not arrive in order; each audit row carries the id of the
+        transaction that wrote it (`xid`), and every transaction older than a snapshot's xmin has ended: rows of
+        such transactions that were not there at the last look never come. So: read the rows with xid >= the last
+        look's xmin, skip those already seen, and remember the new xmin."""
+        got = self._db.execute(
+            "WITH s AS (SELECT pg_snapshot_xmin(pg_current_snapshot()) AS xmin) "
+            "SELECT s.xmin::text, a.id, a.what, a.entity, a.entity_id, a.xid::text "
+            "FROM s LEFT JOIN audit a ON a.xid >= ?::xid8 ORDER BY a.id", (self._sync_xmin,)).fetchall()
+        xmin = int(got[0][0])
+        seen = self._seen_ids
+        rows = [r[1:5] for r in got if r[1] is not None and r[1] not in seen]
+        for r in got:
+            if r[1] is not None:
+                seen[r[1]] = int(r[5])
+        self._seen_ids = {i: x for i, x in seen.items() if x >= xmin}
+        self._sync_xmin = str(xmin)
+        if not rows:
+            return set()
+        if any(r[1] == "estimates.recompute" for r in rows):
+            self._load()
+            self.version += 1
+            self._untold |= set(self.objects)
+            return set(self.objects)
+        ids: dict[str, set[int]] = {"object": set(), "observation": set(), "comment": set(), "nvdb_mark": set()}
+        for _id, _what, entity, eid in rows:
+            if entity in ids and eid is not None:
+                ids[entity].add(int(eid))
+        changed: set[int] = set()
+        if ids["object"]:
+            for r in self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE id = ANY(?)",
+                                      (sorted(ids["object"]),)):
+                row = ObjectRow(*r)
+                have = self.objects.get(row.id)
+                if have is None:
+                    self.objects[row.id] = row
+                    self._by_object.setdefault(row.id, [])
+                else:
+                    have.__dict__.update(row.__dict__)
+                changed.add(row.id)
+        if ids["observation"]:
+            nan = float("nan")
+            for r in self._db.execute(
+                    f"SELECT {', '.join(OBSERVATION_COLUMNS)} FROM observations WHERE id = ANY(?)",
+                    (sorted(ids["observation"]),)):
+                row = ObservationRow(*[nan if (x is None and i >= 11) else x for i, x in enumerate(r)])
+                have = self.observations.get(row.id)
+                if have is None:
+                    self.observations[row.id] = row
+                    self._by_object.setdefault(row.object_id, []).append(row.id)
+                else:
+                    have.__dict__.update(row.__dict__)
+                changed.add(row.object_id)
+        if ids["comment"]:
+            for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments WHERE id = ANY(?)",
+                                      (sorted(ids["comment"]),)):
+                thread = self.comments.setdefault(int(r[1]), [])
+                if all(c.id != r[0] for c in thread):
+                    thread.append(CommentRow(*r))
+                    thread.sort(key=lambda c: (c.at, c.id))
+                changed.add(int(r[1]))
+        if ids["nvdb_mark"]:
+            for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks WHERE id = ANY(?)",
+                                      (sorted(ids["nvdb_mark"]),)):
+                self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
+        self._counts = None
+        self.version += 1
+        self._untold |= changed
+        return changed
+
+    def _tell(self, changed: set[int]) -> None:
+        for fn in list(self.external_listeners):
+            try:
+                fn(changed)
+            except Exception as exc:  # a broken listener must not break the store
+                print(f"geoloc: session listener failed: {exc!r}")
+
+    def _on_notice(self) -> None:
+        """The listener heard another process commit: follow it now (a write under way syncs by itself)."""
+        with self._lock:
+            if not self._tx_open and not self._db.broken:
+                try:
+                    self._sync()
+                except self._pgmod.psycopg.Error:
+                    pass
+            told, self._untold = self._untold, set()
+        if told:
+            self._tell(told)
+
+    def _on_lost(self) -> None:
+        self.connection_state = "reconnecting"
+        self.write_problem = StoreError("offline", "the connection to the session database was lost")
+        self.version += 1
+        self._tell(set())
+
+    def _on_back(self) -> None:
+        with self._lock:
+            try:
+                self._reconnect()
+                self._load()
+                self._stale = False
+            except (StoreError, self._pgmod.psycopg.Error):
+                return
+            self.connection_state = "connected"
+            self.write_problem = None
+            self.version += 1
+        self._tell(set(self.objects))
 
     @staticmethod
     def _analyst(analyst: str) -> str:
@@ -287,10 +638,14 @@ class Session:
 
     def _live_object(self, object_id: int) -> ObjectRow:
         obj = self.objects.get(int(object_id))
+        if self._pg and obj is None and self._tx_open:  # made by another process a moment ago
+            self._sync()
+            obj = self.objects.get(int(object_id))
         if obj is None or obj.deleted:
             raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
         return obj
 
+    @_writer
     def update_object(self, analyst: str, object_id: int, **fields) -> Change:
         """Edit kind / sign_code / note. A no-op edit writes nothing (and returns a Change without audit rows)."""
         analyst = self._analyst(analyst)
@@ -315,6 +670,7 @@ class Session:
         for k, v in values.items():
             setattr(obj, k, v)
 
+    @_writer
     def delete_object(self, analyst: str, object_id: int) -> Change:
         """Flag an object (and so its observations) deleted."""
         analyst = self._analyst(analyst)
@@ -328,6 +684,7 @@ class Session:
 
             return self._run(fn)
 
+    @_writer
     def set_review(self, analyst: str, object_id: int, status: str, reason: str = "") -> Change:
         """Review status of an object (draft / needs_review / confirmed / rejected with a reason)."""
         analyst = self._analyst(analyst)
@@ -349,6 +706,7 @@ class Session:
 
             return self._run(fn)
 
+    @_writer
     def review(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> Change:
         """One review action (`geoloc.review.ACTIONS`: submit, confirm, reject, send_back, reopen) checked by
         `geoloc.review.transition`: the new status, who and when, and its comment (the reason of a rejection, what
@@ -391,6 +749,7 @@ class Session:
         self.comments.setdefault(int(object_id), []).append(CommentRow(cid, int(object_id), at, analyst, kind, text))
         return cid
 
+    @_writer
     def add_comment(self, analyst: str, object_id: int, text: str) -> Change:
         """A comment on an object, by `analyst`, now (append-only; in the audit log as `comment.create`)."""
         analyst = self._analyst(analyst)
@@ -460,6 +819,8 @@ class Session:
                                           no.get("note", ""), no.get("nvdb_id", ""))
             else:
                 self._live_object(oid)
+                if self._pg:
+                    self._hold_object(oid)
             self._insert_observation(ch, at, analyst, oid, camera, frame, t_us, u, v, est)
 
         return self._run(fn)
@@ -485,12 +846,15 @@ class Session:
 
         def fn(ch, at):
             self._live_object(object_id)
+            if self._pg:
+                self._hold_object(object_id)
             ids = [self._insert_observation(ch, at, analyst, object_id, *c) for c in clean]
             ch.observation_id = ids[-1]
             ch.message = f"{len(ids)} observation(s) of #{int(object_id)}"
 
         return self._run(fn)
 
+    @_writer
     def delete_observation(self, analyst: str, observation_id: int) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
@@ -517,6 +881,7 @@ class Session:
         """NVDB id -> mark, of the signs that carry one now."""
         return {m.nvdb_id: m.mark for m in self.nvdb_marks.values() if m.mark}
 
+    @_writer
     def set_nvdb_mark(self, analyst: str, nvdb_id, mark: str, note: str = "") -> Change:
         """Mark NVDB sign `nvdb_id` as `not_present` (looked for, not there) or `skipped`, or clear the mark
         (`mark=''`). One undoable action (`nvdb_mark.update`); a no-op writes nothing."""
@@ -595,6 +960,7 @@ class Session:
 
         return self._run(fn)
 
+    @_writer
     def undo(self, analyst: str, force: bool = False) -> Change:
         """Revert `analyst`'s last action (that is not undone yet) by writing the inverse change. Raises
         `ReviewedUndo` when that would change a confirmed or rejected object, unless `force`."""
@@ -605,6 +971,7 @@ class Session:
                 raise UndoError("nothing of yours to undo")
             return self._replay(analyst, done[-1], forward=False, force=force)
 
+    @_writer
     def redo(self, analyst: str, force: bool = False) -> Change:
         analyst = self._analyst(analyst)
         with self._lock:
@@ -614,6 +981,7 @@ class Session:
             return self._replay(analyst, undone[-1], forward=True, force=force)
 
     # -- estimates -------------------------------------------------------------------------------------------
+    @_writer
     def recompute(self, analyst: str, locate_fn: Callable[[pd.DataFrame], dict], key: str,
                   reason: str = "") -> Change | None:
         """Recompute every observation's estimate from its stored pixel with `locate_fn(df)` (df columns id,
@@ -641,7 +1009,7 @@ class Session:
             def fn(ch, at):
                 self._db.executemany(
                     f"UPDATE observations SET {', '.join(f'{k} = ?' for k in ESTIMATE_FIELDS)} WHERE id = ?", rows)
-                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('estimates_key', ?)", (key,))
+                self._put_meta("estimates_key", key)
                 self._audit(ch, at, analyst or "system", "estimates.recompute", "session", None,
                             {"key": old_key}, {"key": key, "reason": reason, "n_observations": len(rows)})
                 nan = float("nan")
@@ -662,6 +1030,49 @@ class Session:
         analyst = self._analyst(analyst)
         return self._run(lambda ch, at: self._audit(ch, at, analyst, "settings.update", "session", None, old,
                                                     new))
+
+    # -- derived data for GIS (PostgreSQL) ------------------------------------------------------------------------
+    def publish_nvdb_matches(self, matches: pd.DataFrame) -> bool:
+        """PostgreSQL with PostGIS views: replace the table behind `gis_nvdb_matches` with `matches` (the
+        `matched` and `missing_in_nvdb` rows of `geoloc.matching.match_estimates`). Derived data, not audited; a
+        failure is left for the next publish. False when there is nowhere to publish."""
+        if not self._pg or self.readonly or self.gis_problem:
+            return False
+        pg = self._pgmod
+        at = now_iso()
+
+        def val(r, k):
+            x = r.get(k)
+            if x is None or (isinstance(x, float) and not np.isfinite(x)) or x is pd.NA:
+                return None
+            if k == "nvdb_codes" and not isinstance(x, str):
+                return " + ".join(sorted(str(c) for c in x)) if hasattr(x, "__iter__") else str(x)
+            if k in ("nvdb_id", "sign_code"):
+                return str(x)
+            if k == "code_match":
+                return bool(x)
+            if k in ("object_id", "n_obs"):
+                return int(x)
+            return float(x) if k not in ("outcome",) else str(x)
+
+        rows = []
+        for r in matches.to_dict("records"):
+            if val(r, "object_id") is None or val(r, "measured_e") is None or val(r, "measured_n") is None:
+                continue
+            rows.append(tuple(val(r, k) for k in pg.MATCH_COLUMNS[:-1]) + (at,))
+        cols = ", ".join(pg.MATCH_COLUMNS)
+        with self._lock:
+            try:
+                self._db.execute("BEGIN; LOCK TABLE gis_nvdb_match_rows IN EXCLUSIVE MODE; "
+                                 "DELETE FROM gis_nvdb_match_rows")
+                if rows:
+                    self._db.executemany(f"INSERT INTO gis_nvdb_match_rows ({cols}) VALUES "
+                                         f"({', '.join('?' * len(pg.MATCH_COLUMNS))})", rows)
+                self._db.execute("COMMIT")
+                return True
+            except pg.psycopg.Error:
+                self._end_read()
+                return False
 
     # -- queries ----------------------------------------------------------------------------------------------
     def live_objects(self) -> list[ObjectRow]:
@@ -700,6 +1111,11 @@ class Session:
         return None if r is None else str(r[0])
 
     def audit_log(self) -> pd.DataFrame:
+        if self._pg:  # pandas reads only sqlite3 and SQLAlchemy connections; the columns of SQLite's audit table
+            cur = self._db.execute("SELECT id, action_id, at, analyst, what, entity, entity_id, old, new, undo_of, "
+                                   "redo_of FROM audit ORDER BY id")
+            return pd.DataFrame.from_records(cur.fetchall(), columns=[d.name for d in cur.description],
+                                             coerce_float=True)
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
 
     def counts(self) -> dict:
@@ -715,10 +1131,15 @@ class Session:
 # ------------------------------------------------------------------------------------------------ opening
 
 
-def open_session(session, readonly: bool = False) -> Session:
-    """A Session from a session folder, a session.sqlite path, or a Session (returned as is)."""
+def open_session(session, readonly: bool = False, db: str | None = None) -> Session:
+    """A Session from a session folder, a session.sqlite path, a postgresql:// URL, or a Session (returned as
+    is); `db` (a postgresql:// URL) keeps the store there instead of the folder's session.sqlite."""
     if isinstance(session, Session):
         return session
+    if db:
+        return Session(db, readonly=readonly)
+    if is_db_url(session):
+        return Session(session, readonly=readonly)
     p = Path(session)
     if p.is_dir() or p.suffix != ".sqlite":
         p = sqlite_path(p)
