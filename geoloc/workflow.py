@@ -1147,11 +1147,18 @@ class _Worker:
         with self._cond:
             return self._cond.wait_for(lambda: not self._pending and not self._busy, timeout=timeout_s)
 
-    def stop(self) -> None:
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """End the thread: nothing new starts, a proposals run in flight sees `cancel()` and returns, a 3D fit in
+        flight finishes; waits up to `timeout_s` for it, so that no worker is inside OpenCV or the store when the
+        caller closes the store or the interpreter exits (a native thread still running at exit can abort the
+        process: "terminate called without an active exception")."""
         with self._cond:
             self._stopped = True
             self._pending.clear()
             self._cond.notify_all()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
 
 
 class _Refiner(_Worker):
