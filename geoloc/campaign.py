@@ -161,6 +161,10 @@ def load_drive(session, name: str | None = None, method: str = "ground") -> Driv
     finally:
         if own:
             s.close()
+    if "://" in text:  # a database URL: never its password in campaign.json or a message
+        from geoloc.session.url import redact
+
+        text = redact(text)
     return Drive(name or text, text, recording, settings, analysts, est)
 
 

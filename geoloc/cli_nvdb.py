@@ -253,7 +253,7 @@ def cmd_nvdb_worklist(args) -> int:
         raise InputError("no such session folder", str(session))
     if args.out:
         check_output_file(args.out, [args.session])
-    flow = workflow.open_workflow(session, readonly=True)
+    flow = workflow.open_workflow(session, readonly=True, db=args.db)
     try:
         if not flow.nvdb_data.available:
             raise InputError(flow.nvdb_data.problem or "no NVDB data", str(session))
@@ -356,6 +356,8 @@ def add_commands(subparsers) -> None:
     )
     w.add_argument("--session", metavar="S", required=True, help="an annotator session folder")
     w.add_argument("--out", metavar="CSV", help="write the worklist here (default: print it)")
+    w.add_argument("--db", metavar="postgresql://...", help="the session's store is this PostgreSQL database (as "
+                   "`annotator --db`) instead of the folder's session.sqlite")
     w.set_defaults(func=cmd_nvdb_worklist)
 
     r = subparsers.add_parser(

@@ -60,3 +60,17 @@ def test_bad_db_urls_and_backup_are_one_line_errors(session, tmp_path, capsys, p
         assert main([str(a) for a in argv]) == 2
         err = capsys.readouterr().err
         assert says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_nvdb_worklist_reads_the_postgresql_store(session, tmp_path, capsys):
+    folder, url = session
+    flow = open_workflow(folder, db=url)
+    try:
+        flow.mark_nvdb("kari", "1002", "skipped")
+    finally:
+        flow.close()
+    out = tmp_path / "wl.csv"
+    assert main(["nvdb", "worklist", "--session", str(folder), "--db", url, "--out", str(out)]) == 0
+    assert "1 skipped" in capsys.readouterr().err
+    wl = pd.read_csv(out, dtype={"nvdb_id": str}, keep_default_na=False)
+    assert dict(zip(wl["nvdb_id"], wl["status"], strict=True))["1002"] == "skipped"
