@@ -6,6 +6,7 @@ Every action that writes goes: status "Saving…" -> `Workspace` (which commits 
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -18,14 +19,16 @@ from annotator.frame_view import FrameGeometry, FrameView
 from annotator.panel import Panel
 from annotator.player import FramePump, Player
 from annotator.state import ClientState
+from annotator.text import md
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
-from geoloc.session import StoreError
+from geoloc.session import ReviewedUndo, StoreError
 
 if TYPE_CHECKING:
     from annotator.side_panel import SidePanel
 
 LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
+PLACE_KEY = "geoloc-annotator-place"  # {"session", "camera", "frame", "selected"}: a reload comes back there
 
 
 class ClientSession:
@@ -63,9 +66,14 @@ class ClientSession:
         self.view.fit()
         self.panel.set_status("saved")
         self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
+        place = self._stored_place() if self._ask_name and not self._navigated else None
+        if place is not None:  # a reload: the frame and the selection it had
+            if place["camera"] != self.state.camera:
+                self.set_camera(place["camera"])
+            self.state.selected = place["selected"]
         self.refresh()
         if not self._navigated:  # frame info and overlays (the same JPEG bytes are not sent twice)
-            self.pump.request(0, full=True)
+            self.pump.request(place["frame"] if place is not None else 0, full=True)
         name = self.ws.default_analyst
         if not name and self._ask_name:
             try:
@@ -79,6 +87,37 @@ class ClientSession:
             if self._ask_name:
                 self.ask_name()
         self.started.set()
+
+    def _stored_place(self) -> dict | None:
+        """Where this browser was in this session before the reload (camera, frame, selection), if still valid."""
+        try:
+            raw = self.client.local_storage.get_item(PLACE_KEY, timeout=3.0)
+            p = json.loads(raw) if raw else None
+        except (RuntimeError, TimeoutError, AttributeError, ValueError):
+            return None
+        if not isinstance(p, dict) or p.get("session") != str(self.ws.session_dir.resolve()):
+            return None
+        cam = p.get("camera")
+        if cam not in self.ws.cameras or not isinstance(p.get("frame"), int):
+            return None
+        frame = max(0, min(p["frame"], self.ws.cameras[cam].n_frames - 1))
+        sel = p.get("selected")
+        o = self.ws.session.objects.get(sel) if isinstance(sel, int) else None
+        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None}
+
+    def remember_place(self) -> None:
+        """Keep the tab's camera, frame and selection in the browser (localStorage) for a reload; sent only when
+        they changed."""
+        st = self.state
+        value = json.dumps({"session": str(self.ws.session_dir.resolve()), "camera": st.camera, "frame": st.frame,
+                            "selected": st.selected})
+        if value == getattr(self, "_place_sent", None) or self._closed:
+            return
+        self._place_sent = value
+        try:
+            self.client.local_storage.set_item(PLACE_KEY, value)
+        except AttributeError:
+            pass
 
     def ask_name(self) -> None:
         gui = self.client.gui
@@ -177,6 +216,8 @@ class ClientSession:
             self.panel.set_message(f"Frame {frame} cannot be read ({why}); the app works on, step to another "
                                    "frame.", "error")
         self.ws.stats.add("frame_full" if full else "frame_reduced", time.perf_counter() - t0)
+        if full and self.started.is_set():
+            self.remember_place()
 
     def _camera_moved(self) -> None:
         self.view.maybe_refit()
@@ -299,6 +340,8 @@ class ClientSession:
         self.panel.set_status("saving")
         try:
             out = fn()
+        except ReviewedUndo:  # the caller asks the analyst (`undo`)
+            raise
         except InputError as exc:
             self._settled()
             self.panel.set_message(exc.problem if exc.problem else str(exc), "refused")
@@ -378,6 +421,7 @@ class ClientSession:
             self.panel.refresh_objects()
         self.state.seen_version = self.ws.version
         self.ws.stats.add("click", time.perf_counter() - t0)
+        self.remember_place()
         if self.side is not None:  # the Review tab (after the click is shown: not on its latency path)
             self.side.refresh()
 
@@ -469,10 +513,40 @@ class ClientSession:
         if self._write(lambda: self.ws.delete_object(self.state)) is not None:
             self.refresh()
 
-    def undo(self, redo: bool = False) -> None:
+    def undo(self, redo: bool = False, force: bool = False) -> None:
+        """Ctrl+Z / Ctrl+Y. An undo that would change a confirmed or rejected object is not done: the tab says so
+        and asks (`ask_reviewed_undo`); "Undo anyway" calls this again with `force=True`."""
         self.flush_text()
-        if self._write(lambda: self.ws.undo(self.state, redo=redo)) is not None:
+        try:
+            out = self._write(lambda: self.ws.undo(self.state, redo=redo, force=force))
+        except ReviewedUndo as exc:
+            self._settled()
+            self.ask_reviewed_undo(exc, redo)
+            return
+        if out is not None:
             self.refresh()
+
+    def ask_reviewed_undo(self, exc: ReviewedUndo, redo: bool) -> None:
+        what = "Redo" if redo else "Undo"
+        objs = ", ".join(f"#{oid} ({status})" for oid, status in exc.objects) or "a reviewed object"
+        self.panel.set_message(f"{what} not done: it would change reviewed work, {objs}. Choose in the dialog.",
+                               "refused")
+        gui = self.client.gui
+        with gui.add_modal(f"{what} a reviewed change?") as modal:
+            gui.add_markdown(md(f"{what} would change {objs}, which a reviewer already decided on. "
+                                f"Doing it anyway is recorded in the audit log (review.overridden)."))
+            anyway = gui.add_button(f"{what} anyway", color="red")
+            keep = gui.add_button("Keep it as reviewed")
+
+            @anyway.on_click
+            def _(event) -> None:
+                modal.close()
+                self.undo(redo=redo, force=True)
+
+            @keep.on_click
+            def _(event) -> None:
+                modal.close()
+                self.panel.set_message(f"{what} cancelled: the reviewed work is kept.", "info")
 
     def redo(self) -> None:
         self.undo(redo=True)
@@ -535,3 +609,5 @@ class ClientSession:
             self.redraw_overlays()
             if self.side is not None:
                 self.side.refresh()
+        if self.started.is_set():
+            self.remember_place()

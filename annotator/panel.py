@@ -249,7 +249,10 @@ class Panel:
         obj = ws.session.objects.get(sel) if sel is not None else None
         if obj is None or obj.deleted:
             kind, code, note = cs.state.new_kind, cs.state.new_code, cs.state.new_note
-            self.editing.content = "*Nothing selected: the next click starts a **new object** with these values.*"
+            last = cs.state.last_code
+            self.editing.content = ("*Nothing selected: the next click starts a **new object** with these values.*"
+                                    + (f" The last new object had sign code **{md(last, 20)}**: pick it again in "
+                                       "*Sign code* to reuse it." if last and not code else ""))
             obs_opts = [NO_OBS]
         else:
             kind, code, note = obj.kind, obj.sign_code, obj.note

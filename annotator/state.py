@@ -34,6 +34,7 @@ class ClientState:
     new_kind: str = "sign"
     new_code: str = ""
     new_note: str = ""
+    last_code: str = ""  # the sign code of the last new object: offered for the next one, never set by itself
     message: str = ""  # the last message shown to this analyst
     seen_version: int = -1  # workspace version last drawn
     frame_readable: bool = True

@@ -16,7 +16,7 @@ import numpy as np
 from annotator.state import ClientState
 from annotator.text import plain
 from geoloc.errors import InputError
-from geoloc.session import UndoError
+from geoloc.session import ReviewedUndo, UndoError
 from geoloc.workflow import ClickResult, SessionWorkflow
 
 
@@ -100,6 +100,9 @@ class Workspace(SessionWorkflow):
         r = self.add_click(state.analyst, state.camera, state.frame, u, v, target, new_object)
         if r.ok:
             with state.lock:
+                if target is None:  # the next new object starts empty (issue 13): this code is only offered
+                    state.last_code = state.new_code or state.last_code
+                    state.new_code = state.new_note = ""
                 state.selected = r.change.object_id
                 state.selected_obs = r.change.observation_id
             self.stats.add("click_store", r.seconds)
@@ -143,9 +146,13 @@ class Workspace(SessionWorkflow):
             state.selected_obs = None
         return f"Saved: object #{oid} deleted (undo brings it back)."
 
-    def undo(self, state: ClientState, redo: bool = False) -> str:
+    def undo(self, state: ClientState, redo: bool = False, force: bool = False) -> str:
+        """Undo (redo) the analyst's last change. Raises `geoloc.session.ReviewedUndo` when it would change a
+        confirmed or rejected object (the tab asks; `force=True` does it, audited as `review.overridden`)."""
         try:
-            ch = self.undo_last(state.analyst, redo)
+            ch = self.undo_last(state.analyst, redo, force=force)
+        except ReviewedUndo:
+            raise
         except UndoError as exc:
             return f"{'Redo' if redo else 'Undo'}: {exc.problem}."
         with state.lock:
