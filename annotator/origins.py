@@ -133,6 +133,8 @@ def start_viser(policy: AllowedOrigins, **viser_kwargs):
     import viser
     import websockets.asyncio.server as ws_server
 
+    from annotator import viser_page
+
     original = ws_server.serve
     wrapped: list[bool] = []
 
@@ -151,7 +153,9 @@ def start_viser(policy: AllowedOrigins, **viser_kwargs):
                 why = policy.refusal(hosts[0], origins[0] if origins else None, port)
             if why is not None:
                 return connection.respond(http.HTTPStatus.FORBIDDEN, why + "\n")
-            return process_request(connection, request) if process_request is not None else None
+            if process_request is None:
+                return None
+            return viser_page.respond(request) or process_request(connection, request)
 
         return original(handler, *args, process_request=check, **kwargs)
 

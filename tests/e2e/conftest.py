@@ -75,17 +75,30 @@ class Tab:
         self.app = app
         self.context = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
         self.page = self.context.new_page()
-        self.errors: list[str] = []
+        self.errors: list[str] = []  # the tab_factory fixture fails the test on any of these (issue 13 point 9)
         self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.on("console", self._console)
+        self.page.on("requestfailed", lambda r: self.errors.append(
+            f"request failed: {r.method} {r.url}: {r.failure}"))
         self.t_load = time.perf_counter()
         self.load(lambda: self.page.goto(app.url))
         if name:
             self.enter_name(name)
 
+    def _console(self, msg) -> None:
+        """Console errors, and Chromium's interventions (such as "Unable to preventDefault inside passive event
+        listener"), which it prints as errors or warnings."""
+        if msg.type == "error" or "[Intervention]" in msg.text or "preventDefault" in msg.text:
+            self.errors.append(f"console {msg.type}: {msg.text}")
+
     def load(self, action) -> None:
         """Run `action` (goto / reload) and attach to the viser client it creates."""
         known = {cs.state.client_id for cs in self.app.clients.all()}
+        n_errors = len(self.errors)
         action()
+        # a reload aborts the old page's requests in flight (the map's poll): that is the navigation, not an error
+        self.errors[n_errors:] = [e for e in self.errors[n_errors:]
+                                  if not (e.startswith("request failed:") and "ERR_ABORTED" in e)]
         self.page.add_style_tag(content=HIDE_NOTIFICATIONS)
         self._cs = wait_until(lambda: [cs for cs in self.app.clients.all() if cs.state.client_id not in known],
                               "the tab's viser client to connect")[-1]
