@@ -38,6 +38,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from annotator.text import fmt_m
 from geoloc import geodesy
 from geoloc.export import estimates_geojson, jsonable, positions, simplify_track
 from geoloc.project import fov_wedge_latlon
@@ -113,13 +114,35 @@ def estimates_layer(fused: pd.DataFrame, matches: pd.DataFrame | None = None, se
     df = fused
     if matches is not None and len(matches) and "offset_m" in matches.columns:
         m = matches[matches["outcome"] == "matched"] if "outcome" in matches.columns else matches
-        off = dict(zip(m["object_id"].astype(str), m["offset_m"].astype(float), strict=True))
-        df = fused.assign(nvdb_offset_m=[off.get(str(o), np.nan) for o in fused["object_id"]])
+        # by the id as text of an integer: a match table with unmatched rows holds its ids as floats (3.0)
+        off = dict(zip(map(_id_key, m["object_id"]), m["offset_m"].astype(float), strict=True))
+        df = fused.assign(nvdb_offset_m=[off.get(_id_key(o), np.nan) for o in fused["object_id"]])
     fc = estimates_geojson(df)
+    # the popup shows these texts, made from the unrounded values by the panel's own `fmt_m` (the GeoJSON's
+    # values are rounded to mm: formatting those again would say 0.09 where the panel says 0.08)
+    texts = {}
+    for r in df.to_dict("records"):
+        texts[_id_key(r.get("object_id"))] = {c: _m_text(r.get(c)) for c in ("sigma_m", "error_m", "nvdb_offset_m")}
     for f in fc["features"]:
-        f["properties"]["selected"] = selected_id is not None and str(f["properties"]["object_id"]) == str(
-            selected_id)
+        p = f["properties"]
+        key = _id_key(p["object_id"])
+        p["selected"] = selected_id is not None and key == _id_key(selected_id)
+        p["texts"] = {**texts.get(key, {}),
+                      "review_status": STATUS_LABELS.get(p.get("review_status"), p.get("review_status"))}
     return fc
+
+
+def _id_key(v) -> str:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return str(int(f)) if f.is_integer() else str(v)
+
+
+def _m_text(v) -> str | None:
+    s = fmt_m(v)
+    return None if s == "–" else s + " m"
 
 
 def truth_layer(truth: pd.DataFrame) -> dict:

@@ -257,8 +257,9 @@ class Panel:
         else:
             kind, code, note = obj.kind, obj.sign_code, obj.note
             f = ws.fused.get(obj.id)
-            fused = (f"fused ±{f.sigma_m:.2f} m from {f.n_obs} obs" + (f", {f.where_text()}" if f.where_text() else "")
-                     + (f", {f.error_m:.2f} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
+            fused = (f"fused ±{fmt_m(f.sigma_m)} m from {f.n_obs} obs"
+                     + (f", {f.where_text()}" if f.where_text() else "")
+                     + (f", {fmt_m(f.error_m)} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
                      ) if f else "no usable observation"
             where = (f"  \nPosition: lat **{f.lat:.7f}**, lon **{f.lon:.7f}** · UTM33 E **{f.e_utm33:.2f}** "
                      f"N **{f.n_utm33:.2f}**") if f else ""

@@ -305,8 +305,8 @@ class ReviewPanel:
         who = f" by {md(obj.reviewed_by)} at {md(obj.reviewed_at[:19].replace('T', ' '))} UTC" if obj.reviewed_by \
             else ""
         reason = f" · reason: *{md(obj.review_reason)}*" if s == "rejected" and obj.review_reason else ""
-        pos = (f"±{f.sigma_m:.2f} m from {f.n_obs} obs" + (f", {f.where_text()}" if f.where_text() else "")
-               + (f", {f.error_m:.2f} m from truth" if np.isfinite(f.error_m) else "")
+        pos = (f"±{fmt_m(f.sigma_m)} m from {f.n_obs} obs" + (f", {f.where_text()}" if f.where_text() else "")
+               + (f", {fmt_m(f.error_m)} m from truth" if np.isfinite(f.error_m) else "")
                ) if f else "no usable observation"
         off = self.map_data.offsets().get(obj.id) if self.map_data is not None else None
         nv = f" · NVDB offset {off:.2f} m" if off is not None else ""

@@ -442,6 +442,17 @@ def _add_correction(out: _Rows, row, tg: list[tuple[int, int, object]], centre: 
         )
 
 
+def _object_id(v):
+    """An object id as written: 3 (not 3.0, which a column with missing ids turns it into), a text id as it is,
+    None when missing."""
+    if isinstance(v, str):
+        return v
+    c = _clean(v)
+    if isinstance(c, float) and c.is_integer():
+        return int(c)
+    return c
+
+
 def _review_table(m: pd.DataFrame, analyst: str) -> pd.DataFrame:
     """nvdb_review.csv: the matched, missing and not-seen rows in REVIEW_COLUMNS + REVIEW_EXTRA, rounded."""
     rv = m[m["outcome"].isin(["matched", "missing_in_nvdb", "not_seen"])].copy()
@@ -456,6 +467,7 @@ def _review_table(m: pd.DataFrame, analyst: str) -> pd.DataFrame:
         if c not in rv.columns:
             rv[c] = ""
     rv = rv[REVIEW_COLUMNS + REVIEW_EXTRA]
+    rv["object_id"] = pd.Series([_object_id(v) for v in rv["object_id"]], index=rv.index, dtype=object)
     rv["n_obs"] = pd.array([None if _clean(v) is None else int(round(float(v))) for v in rv["n_obs"]], dtype="Int64")
     for c, nd in (
         ("nvdb_e", 3),
@@ -487,9 +499,7 @@ def _missing_features(m: pd.DataFrame, session_name: str, analyst: str) -> list[
                     "coordinates": [round(float(lon[k]), 8), round(float(lat[k]), 8)],
                 },
                 "properties": {
-                    "object_id": _clean(row["object_id"])
-                    if not isinstance(row["object_id"], str)
-                    else row["object_id"],
+                    "object_id": _object_id(row["object_id"]),
                     "sign_code": _clean(row["sign_code"]) or None,
                     "e_utm33": round(float(row["measured_e"]), 3),
                     "n_utm33": round(float(row["measured_n"]), 3),

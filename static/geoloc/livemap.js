@@ -63,7 +63,9 @@
     var table = el("table");
     (FIELDS[layer] || []).forEach(function (f) {
       var v = p[f[0]];
-      var text = f[2] ? f[2](v, p) : (v === null || v === undefined || v === "" ? null : v);
+      // texts the server formatted (the panel's own formatting: the same figures in both places)
+      var text = (p.texts && p.texts[f[0]] !== undefined) ? p.texts[f[0]]
+        : (f[2] ? f[2](v, p) : (v === null || v === undefined || v === "" ? null : v));
       if (text === null || text === undefined) return;
       var tr = el("tr");
       tr.appendChild(el("th", null, f[1]));
@@ -74,7 +76,25 @@
     return box;
   }
 
-  var POPUP = { maxWidth: 340, minWidth: 120 };
+  // kept clear of the zoom buttons (top left) and inside a small panel iframe: Leaflet pans the map to show it
+  var POPUP = {
+    maxWidth: Math.max(160, Math.min(300, window.innerWidth - 90)), minWidth: 120,
+    autoPan: true, autoPanPaddingTopLeft: [48, 12], autoPanPaddingBottomRight: [12, 12]
+  };
+
+  /* the layer holding a feature's popup (an estimate's dot inside its group) */
+  function popupOf(lyr) {
+    if (!lyr) return null;
+    if (lyr.geolocDot) return lyr.geolocDot;
+    return lyr.getPopup && lyr.getPopup() ? lyr : null;
+  }
+
+  /* A feature was redrawn (its data changed, e.g. selecting it on the first click): its open popup stays open. */
+  function replaced(oldLyr, newLyr) {
+    var a = popupOf(oldLyr);
+    var open = !!(a && a.isPopupOpen && a.isPopupOpen());
+    return function () { var b = popupOf(newLyr); if (open && b) b.openPopup(); };
+  }
 
   function LiveMap(map, groups, cfg) {
     this.map = map;
@@ -248,9 +268,10 @@
       var json = JSON.stringify(f);
       var prev = old[key];
       if (prev && prev.json === json) { next[key] = prev; delete old[key]; continue; }
-      if (prev) { group.removeLayer(prev.layer); delete old[key]; }
       var lyr = this._make(name, f, manyLabels);
-      if (lyr) { group.addLayer(lyr); next[key] = { json: json, layer: lyr }; }
+      var after = replaced(prev && prev.layer, lyr);
+      if (prev) { group.removeLayer(prev.layer); delete old[key]; }
+      if (lyr) { group.addLayer(lyr); next[key] = { json: json, layer: lyr }; after(); }
     }
     Object.keys(old).forEach(function (k) { group.removeLayer(old[k].layer); });
     this.items[name] = next;
@@ -274,9 +295,10 @@
       var json = JSON.stringify(f);
       var prev = items[key];
       if (prev && prev.json === json) continue;
-      if (prev) { group.removeLayer(prev.layer); delete items[key]; }
       var lyr = this._make(name, f, many);
-      if (lyr) { group.addLayer(lyr); items[key] = { json: json, layer: lyr }; }
+      var after = replaced(prev && prev.layer, lyr);
+      if (prev) { group.removeLayer(prev.layer); delete items[key]; }
+      if (lyr) { group.addLayer(lyr); items[key] = { json: json, layer: lyr }; after(); }
     }
   };
 
@@ -326,6 +348,7 @@
       dot.on("click", function () { self._select(p); });
       parts.push(dot);
       lyr = L.layerGroup(parts);
+      lyr.geolocDot = dot;
     } else if (name === "truth" && latlng) {
       lyr = L.circleMarker(latlng, { radius: 7, color: C.truth, weight: 2.5, fill: true, fillOpacity: 0, className: "geoloc-truth", pane: pane });
       lyr.bindPopup(popupContent(name, p), POPUP);

@@ -85,3 +85,83 @@ def test_reload_comes_back_to_the_frame_and_the_selection(tab_factory, app, demo
     wait_until(lambda: cs.state.frame == frame and cs.state.selected == 1, "the frame and the selection back")
     tab.text("Editing #1")
     wait_until(lambda: tab.row_input("Selected").input_value().startswith("#1"), "#1 in Selected")
+
+
+def _map_frame(tab):
+    def drawn():
+        for f in tab.page.frames:
+            if "/map?client=" in f.url:
+                try:
+                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
+                        return f
+                except Exception:  # still loading
+                    pass
+        return None
+
+    return wait_until(drawn, "the live map in the app", 30, interval_s=0.1)
+
+
+def _annotate(cs, recording, e2e, object_id, distances=(9.0, 14.0)):
+    cs.new_object()
+    for d in distances:
+        r = _pick(e2e, recording, object_id, d)
+        cs.pump.request(int(r["frame"]), full=True)
+        assert cs.pump.wait_idle(10)
+        cs.on_pixel(float(r["u"]), float(r["v"]))
+    return cs.state.selected
+
+
+def test_first_map_click_opens_a_whole_popup_with_the_panels_figures(tab_factory, app, demo_recording, e2e):
+    """Point 5: one click on an estimate selects it AND opens its popup, clear of the zoom buttons and inside the
+    map; the popup has the NVDB offset, says "needs review" and shows sigma as the panel does. Point 9: clicks in
+    the frame and on the map leave the console clean (the fixture fails the test on any console error)."""
+    from annotator.text import fmt_m
+
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    cs = tab.cs
+    for k in range(3):  # clicks in the frame through the page (each logged a console error before)
+        _click_base(tab, e2e, demo_recording, "S05", near_m=10.0 + 2 * k)
+    oid = _annotate(cs, demo_recording, e2e, "S02")
+    app.ws.review(cs.state, oid, "submit")
+    cs.select(None)
+    offsets = app.ws.nvdb_offsets()
+    assert oid in offsets
+    fr = _map_frame(tab)
+    fr.wait_for_function(f"() => Object.values(geolocLiveMap.items.estimates).some(i => "
+                         f"JSON.parse(i.json).properties.object_id === {oid})", timeout=30000)
+    x, y = fr.evaluate(f"""() => {{ const it = Object.values(geolocLiveMap.items.estimates).find(
+        i => JSON.parse(i.json).properties.object_id === {oid});
+        const dot = it.layer.getLayers().find(l => l.options.className === "geoloc-estimate");
+        const p = geolocLiveMap.map.latLngToContainerPoint(dot.getLatLng());
+        const r = geolocLiveMap.map.getContainer().getBoundingClientRect(); return [r.left + p.x, r.top + p.y]; }}""")
+    box = tab.page.locator("iframe.geoloc-map-frame").bounding_box()
+    tab.page.mouse.click(box["x"] + x, box["y"] + y)
+    wait_until(lambda: cs.state.selected == oid, "the map click's selection")
+    tab.text(f"Editing #{oid}")
+    popup = fr.locator(".leaflet-popup-content")
+    popup.wait_for(timeout=30000)
+    # it stays open after the selection redrew the estimate
+    fr.wait_for_function(f"() => Object.values(geolocLiveMap.items.estimates).some(i => "
+                         f"JSON.parse(i.json).properties.object_id === {oid} && "
+                         "JSON.parse(i.json).properties.selected)",
+                         timeout=30000)
+    fr.wait_for_function("() => new Promise(r => setTimeout(() => r(true), 600))")
+    assert popup.count() == 1 and popup.is_visible()
+    text = popup.inner_text()
+    assert f"Object {oid}" in text
+    assert "needs review" in text and "needs_review" not in text
+    assert f"NVDB offset\t{fmt_m(offsets[oid])} m" in text, text
+    f = app.ws.fused[oid]
+    assert f"sigma\t{fmt_m(f.sigma_m)} m" in text
+    assert f"±{fmt_m(f.sigma_m)} m from {f.n_obs} obs" in tab.panel_text()
+    # the whole popup is inside the map and clear of the zoom buttons
+    pb = fr.locator(".leaflet-popup").bounding_box()
+    mb = fr.locator(".leaflet-container").bounding_box()
+    zb = fr.locator(".leaflet-control-zoom").bounding_box()
+    assert pb["x"] >= mb["x"] and pb["y"] >= mb["y"], (pb, mb)
+    assert pb["x"] + pb["width"] <= mb["x"] + mb["width"] and pb["y"] + pb["height"] <= mb["y"] + mb["height"]
+    overlap_x = min(pb["x"] + pb["width"], zb["x"] + zb["width"]) - max(pb["x"], zb["x"])
+    overlap_y = min(pb["y"] + pb["height"], zb["y"] + zb["height"]) - max(pb["y"], zb["y"])
+    assert overlap_x <= 0 or overlap_y <= 0, (pb, zb)
+    assert not tab.errors, tab.errors
