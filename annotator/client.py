@@ -126,11 +126,13 @@ class ClientSession:
                              "(remembered in this browser).")
             box = gui.add_text("Your name", self.state.analyst)
             ok = gui.add_button("Start annotating")
+            why = gui.add_markdown("")
 
             @ok.on_click
             def _(event) -> None:
                 name = box.value.strip()
                 if not name:
+                    why.content = "**✖ Type your name first**: it goes with every click you make."
                     return
                 self.set_analyst(name)
                 modal.close()
@@ -236,8 +238,15 @@ class ClientSession:
 
     def goto(self, frame: int, full: bool = True, from_slider: bool = False) -> None:
         """Show `frame`: reduced size first when the slider is being dragged (the full frame follows when it
-        stops), full size otherwise."""
+        stops), full size otherwise. A frame beyond either end shows the end, and says so."""
         self._navigated = True
+        cam = self.state.camera
+        n = self.ws.cameras[cam].n_frames
+        if not 0 <= frame < n:
+            shown = max(0, min(frame, n - 1))
+            self.panel.set_message(f"There is no frame {frame}: {cam} has frames 0-{n - 1}. Showing frame {shown}.",
+                                   "refused")
+            frame, full = shown, True
         self.pump.request(frame, full=full and not from_slider)
 
     def step(self, frames: int = 0, seconds: float = 0.0) -> None:

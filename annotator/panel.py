@@ -13,8 +13,19 @@ import numpy as np
 from annotator import overlays as ov
 from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
-from annotator.text import NO_CODE, OTHER_CODE, code_from_option, code_options, fmt_m, md, option_for_code, plain
-from geoloc.vocab import KINDS, MODES
+from annotator.text import (
+    NO_CODE,
+    OTHER_CODE,
+    code_from_option,
+    code_options,
+    fmt_m,
+    kind_from_label,
+    kind_label,
+    md,
+    option_for_code,
+    plain,
+)
+from geoloc.vocab import KINDS, MODES, STATUS_LABELS
 
 NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
@@ -77,7 +88,7 @@ class Panel:
         with gui.add_folder("Selected object"):
             self.select = gui.add_dropdown("Selected", [NEW_OBJECT], initial_value=NEW_OBJECT)
             self.editing = gui.add_markdown("")
-            self.kind = gui.add_dropdown("Kind", list(KINDS), initial_value="sign")
+            self.kind = gui.add_dropdown("Kind", [kind_label(k) for k in KINDS], initial_value=kind_label("sign"))
             self.code = gui.add_dropdown("Sign code", code_options(), initial_value=NO_CODE)
             self.code_text = gui.add_text("Code (free text)", "")
             self.note = gui.add_text("Note", "")
@@ -136,7 +147,7 @@ class Panel:
         self.play.on_click(from_client(lambda e: cs.toggle_play()))
         self.fit.on_click(from_client(lambda e: cs.fit()))
         self.select.on_update(from_client(lambda e: cs.select(_id_from_option(self.select.value), jump=True)))
-        self.kind.on_update(from_client(lambda e: cs.edit(kind=self.kind.value)))
+        self.kind.on_update(from_client(lambda e: cs.edit(kind=kind_from_label(self.kind.value))))
         self.code.on_update(from_client(self._code_chosen))
         self.code_text.on_update(from_client(lambda e: cs.edit_text("sign_code", self.code_text.value.strip())))
         self.note.on_update(from_client(lambda e: cs.edit_text("note", self.note.value)))
@@ -219,8 +230,8 @@ class Panel:
         if self.select.value != want:
             self.select.value = want
         has_truth = ws.truth is not None
-        head = "| | # | kind | code | obs | σ m |" + (" err m |" if has_truth else "") + " by |"
-        sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"
+        head = "| | # | kind | code | obs | σ m |" + (" err m |" if has_truth else "") + " review | by |"
+        sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|---|"
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
                  + ")", "", head, sep]
         side = cs.side  # the Review tab's filter (annotator.review_panel)
@@ -233,7 +244,8 @@ class Panel:
             mark = "▶" if r["id"] == sel else ""
             err = f" {fmt_m(r['error_m'])} |" if has_truth else ""
             lines.append(f"| {mark} | {r['id']} | {r['kind']} | {md(r['code'], 20)} | {r['n_obs']} | "
-                         f"{fmt_m(r['sigma_m'])} |{err} {md(r['by'], 24)} |")
+                         f"{fmt_m(r['sigma_m'])} |{err} {STATUS_LABELS.get(r['review'], md(r['review']))} | "
+                         f"{md(r['by'], 12)} |")
         if len(rows) > MAX_LIST:
             lines.append(f"\n… and {len(rows) - MAX_LIST} more (pick them in *Selected*).")
         if not rows:
@@ -268,8 +280,8 @@ class Panel:
             obs = sorted(ws.session.observations_of(obj.id), key=lambda o: -o.id)
             obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
-        if self.kind.value != kind:
-            self.kind.value = kind
+        if self.kind.value != kind_label(kind):
+            self.kind.value = kind_label(kind)
         opt = option_for_code(code)
         if self.code.value != opt:
             self.code.value = opt

@@ -66,6 +66,25 @@ def _id_from_option(text: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def nothing_left(items, include_drafts: bool) -> str:
+    """What the reviewer is told when the queue is empty: true about the drafts that remain (a draft sent back is
+    with its annotator, not in the queue; drafts may be left out of the queue)."""
+    drafts = [i for i in items if i.status == "draft"]
+    if not drafts:
+        return "Nothing left to review: every object is confirmed or rejected."
+    returned = sum(1 for i in drafts if i.returned)
+    parts = []
+    if returned:
+        parts.append(f"{returned} sent back to its annotator" if returned == 1
+                     else f"{returned} sent back to their annotators")
+    rest = len(drafts) - returned
+    if rest:
+        parts.append(f"{rest} not in the queue" + (" (drafts not included)" if not include_drafts else
+                                                    " (no usable observation)"))
+    return (f"Nothing left to review now; {len(drafts)} draft{'s' if len(drafts) != 1 else ''} remain"
+            f"{'s' if len(drafts) == 1 else ''}: " + ", ".join(parts) + ".")
+
+
 class ReviewPanel:
     """Built inside the caller's current GUI container (a tab of the side panel)."""
 
@@ -206,8 +225,7 @@ class ReviewPanel:
             after = cs.state.selected
         oid = next_for_review(items, after, include_drafts=bool(self.drafts.value))
         if oid is None:
-            cs.panel.set_message((said + " " if said else "") + "Nothing left to review: every object is confirmed "
-                                 "or rejected" + ("" if self.drafts.value else " (drafts not included)") + ".", "ok")
+            cs.panel.set_message((said + " " if said else "") + nothing_left(items, bool(self.drafts.value)), "ok")
             cs.refresh()
             return
         self.show(oid, items, said)

@@ -28,6 +28,16 @@ SIGN_CODES: list[tuple[str, str]] = [
     ("701.1", "Tabellorienteringstavle"), ("802", "Avstand (underskilt)"),
 ]
 OTHER_CODE = "(other: type below)"
+# what the Kind dropdown shows for each stored kind (geoloc.vocab.KINDS), the words of the user guide
+KIND_LABELS = {"sign": "sign", "marker": "control marker"}
+
+
+def kind_label(kind: str) -> str:
+    return KIND_LABELS.get(kind, kind)
+
+
+def kind_from_label(label: str) -> str:
+    return next((k for k, v in KIND_LABELS.items() if v == label), label)
 
 
 def code_options() -> list[str]:

@@ -221,6 +221,11 @@ def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app
                 "README.txt", "error_vs_distance.png"} <= set(names)
         corr = json.loads(z.read(names["nvdb_corrections.geojson"]))
         review = pd.read_csv(io.BytesIO(z.read(names["nvdb_review.csv"])))
+        raw_ids = pd.read_csv(io.BytesIO(z.read(names["nvdb_review.csv"])), dtype=str)["object_id"].dropna()
+        missing = json.loads(z.read(names["missing_in_nvdb.geojson"]))
+    # object ids as written: 3, not 3.0 (issue 13 point 10)
+    assert len(raw_ids) >= 3 and raw_ids.str.fullmatch(r"\d+").all(), list(raw_ids)
+    assert all(isinstance(f["properties"]["object_id"], int) for f in missing["features"])
     assert corr["type"] == "FeatureCollection" and corr["crs"]["properties"]["name"].endswith("25833")
     assert len(review) >= 3 and (review["analyst"] == "per").any()
     for f in corr["features"]:

@@ -3,6 +3,8 @@ sign code, the place after a reload, the small things), each checked through the
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -165,3 +167,63 @@ def test_first_map_click_opens_a_whole_popup_with_the_panels_figures(tab_factory
     overlap_y = min(pb["y"] + pb["height"], zb["y"] + zb["height"]) - max(pb["y"], zb["y"])
     assert overlap_x <= 0 or overlap_y <= 0, (pb, zb)
     assert not tab.errors, tab.errors
+
+
+def _choose(tab, label: str, option: str) -> None:
+    """Pick `option` in the dropdown labelled `label`, as an analyst does (open it, click the option)."""
+    tab.row_input(label).click()
+    tab.page.get_by_role("option", name=option, exact=True).click()
+
+
+def test_small_things(browser, app, demo_recording, e2e):
+    """Point 10: the name dialog says why it stays open; Kind says "control marker" as the user guide does; the
+    object list has a review column; a frame number beyond the end says so; a typed frame right after changing
+    Kind is obeyed; after "send back" the reviewer is not told every object is confirmed."""
+    from pathlib import Path
+
+    tab = e2e.Tab(browser, app, None)
+    try:
+        dialog = tab.page.get_by_role("dialog")
+        dialog.get_by_role("button", name="Start annotating").click()
+        dialog.get_by_text("Type your name first").wait_for(timeout=30000)
+        tab.enter_name("kari")
+        tab.text("All changes saved")
+        cs = tab.cs
+
+        guide = (Path(__file__).resolve().parents[2] / "docs" / "user-guide.md").read_text()
+        assert "control marker" in guide
+        _choose(tab, "Kind", "control marker")
+        box = tab.row_input("Frame")  # straight after changing Kind
+        box.fill("40")
+        box.press("Enter")
+        tab.text("Frame 40 /")
+        wait_until(lambda: cs.state.new_kind == "marker" and cs.state.frame == 40, "the kind and the frame")
+
+        r = _click_base(tab, e2e, demo_recording, "M01", want="Saved: new object #1")
+        assert app.ws.session.objects[1].kind == "marker"
+        table = tab.page.locator("table").filter(has_text="review").first
+        table.wait_for(timeout=30000)
+        assert "draft" in table.inner_text()
+
+        n = app.ws.cameras[cs.state.camera].n_frames
+        box.fill("99999")
+        box.press("Enter")
+        tab.text(f"There is no frame 99999: {cs.state.camera} has frames 0-{n - 1}. Showing frame {n - 1}.")
+        tab.text(f"Frame {n - 1} /")
+
+        app.ws.review(cs.state, 1, "submit")
+        tab.page.get_by_role("tab", name="Review").click()
+        tab.page.get_by_role("button", name=re.compile("^Start reviewer mode")).click()
+        tab.text("Reviewing #1")
+        tab.page.locator("xpath=//label[normalize-space()='Comment']/ancestor::div[.//textarea][1]//textarea"
+                         ).first.fill("the base is the other pole")
+        wait_until(lambda: cs.side.review.comment.value == "the base is the other pole", "the comment typed")
+        tab.page.evaluate("() => document.activeElement && document.activeElement.blur()")
+        tab.page.keyboard.press("b")
+        wait_until(lambda: app.ws.session.objects[1].review_status == "draft", "the send back")
+        tab.text("1 draft remains: 1 sent back to its annotator")
+        assert "every object is confirmed" not in tab.panel_text()
+        assert int(r["frame"]) >= 0
+        assert not tab.errors, tab.errors
+    finally:
+        tab.close()
