@@ -10,10 +10,12 @@ LOCK := requirements.lock
 .PHONY: run example test bench lock screenshots load-test test-oldest clean
 
 # pip installs exactly the locked files (--require-hashes), then this project itself without touching them
-# (--no-deps, and --no-build-isolation so the build uses the locked setuptools instead of fetching one)
+# (--no-deps, and --no-build-isolation so the build uses the locked setuptools instead of fetching one).
+# --no-compile: byte-compiling every installed module took half the install (~30 s of ~60 s on a 2-core machine);
+# Python compiles the modules it imports on first use instead
 $(STAMP): $(LOCK) pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --require-hashes --no-deps -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-compile --require-hashes --no-deps -r $(LOCK)
 	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
 	$(BIN)/python -m pip check
 	touch $(STAMP)

@@ -108,6 +108,7 @@
     this.updates = 0;
     this.polls = 0;    // completed polls (version checked, new data and focus applied): tests wait on it
     this.lastApplyMs = null;
+    this.liveAt = null;  // wall-clock ms when the first data was drawn
     this.failures = 0;
     this.labels = [];  // permanent offset tooltips, shown from labelMinZoom on
     var self = this;
@@ -176,6 +177,7 @@
       .then(function () {
         self.failures = 0;
         self.polls += 1;
+        if (self.liveAt === null && self.count("track") > 0) self.liveAt = Date.now();  // the benchmark's "map live"
         self._setStatus("live" + (self.lastApplyMs !== null ? " \u00b7 update " + self.lastApplyMs.toFixed(0) + " ms" : ""));
       })
       .catch(function (e) {
