@@ -3,7 +3,7 @@
 
 Opens (or creates) a session folder, checks the recording, takes the session's lock, and serves the annotator
 with viser. On first use of a session called `demo` without a recording, the simulator writes the `demo` drive
-into SESSION_DIR/recording/ (7.5 fps, about 20 s). Exit status 2 with one line on stderr for a missing or broken
+into SESSION_DIR/recording/ (5 fps, about 15 s). Exit status 2 with one line on stderr for a missing or broken
 recording, a session that another annotator has open, or bad arguments.
 
 Beside viser, on the same host, the live map server (`annotator.map_features`: map, review, analysis and
@@ -39,9 +39,9 @@ from geoloc.session import (
 )
 
 DEFAULT_SESSION = "sessions/demo"
-# `make run`'s demo drive at 7.5 fps (every 4th 30 fps frame): the same drive, signs, markers and clicks, 0.6-1.2 m
-# between frames, simulated in about a quarter of the time (`make run` from a fresh clone under a minute)
-DEMO_FRAME_STEP = 4
+# `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
+# markers and clicks, 0.7-1.8 m between frames, a sixth of the rendering (`make run` from a fresh clone in a minute)
+DEMO_FRAME_STEP = 6
 BROADCAST_DEBOUNCE_S = 0.15
 
 
@@ -56,7 +56,7 @@ def _initial_latency(meta: dict) -> tuple[float, str]:
 def simulate_demo(dest: Path, say=print) -> None:
     from geoloc.simulate import simulate
 
-    say(f"annotator: no recording in {dest} yet: simulating the demo drive there (about 20 s) ...")
+    say(f"annotator: no recording in {dest} yet: simulating the demo drive there (about 15 s) ...")
     t0 = time.perf_counter()
     s = simulate("demo", dest, seed=0, frame_step=DEMO_FRAME_STEP, progress=lambda m: say(f"annotator:   {m}"))
     say(f"annotator: demo recording written ({sum(s.n_frames.values())} frames, {time.perf_counter() - t0:.0f} s)")
