@@ -50,6 +50,9 @@ class AnalysisPanel:
         # their own x values plus binned median/p95 lines can only be faked with NaN-padded line series. The PNG
         # is the same figure the reviewer gets in the report zip, and it is tested without a browser.
         self.image = gui.add_image(np.full((60, 100, 3), 255, np.uint8), label=None, format="png")
+        # in a docked side panel of 260-400 px the plot is too small to read: widen the panel, and back
+        self.enlarge_btn = gui.add_button("Enlarge the panel to read the plot")
+        self.enlarged = False
         gui.add_markdown("**GNSS latency** (from the spread of repeated observations: the latency at which each "
                          "object's clicks agree best)")
         self.lat_md = gui.add_markdown(f"Session latency now: **{self.ws.latency_ms:g} ms**.")
@@ -57,6 +60,7 @@ class AnalysisPanel:
         self.apply_btn = gui.add_button("Apply the estimated latency to the session", disabled=True)
 
         self.refresh_btn.on_click(from_client(self.refresh_plots))
+        self.enlarge_btn.on_click(from_client(self.toggle_enlarged))
         self.which.on_update(from_client(self.show))
         self.estimate_btn.on_click(from_client(self.estimate))
         self.apply_btn.on_click(from_client(self.apply))
@@ -94,6 +98,15 @@ class AnalysisPanel:
                 self.summary.content += f"\n\n*No data for “{md(self.which.value)}” yet.*"
             return
         self.image.image = png_to_rgb(png)
+
+    def toggle_enlarged(self) -> None:
+        """Widen the side panel over most of the window (the plot readable), or back to its width."""
+        side = self.cs.side
+        if side is None:
+            return
+        self.enlarged = not self.enlarged
+        side.enlarge(self.enlarged)
+        self.enlarge_btn.label = ("Narrow the panel again" if self.enlarged else "Enlarge the panel to read the plot")
 
     # -- latency ----------------------------------------------------------------------------------------------
     def estimate(self) -> None:

@@ -16,6 +16,7 @@ import viser
 
 from annotator import jpeg, overlays
 from annotator.frame_view import FrameGeometry, FrameView
+from annotator.layout import layout_for
 from annotator.panel import Panel
 from annotator.player import FramePump, Player
 from annotator.state import ClientState
@@ -50,6 +51,9 @@ class ClientSession:
         # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
         self.side: SidePanel | None = None
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
+        # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
+        cam = client.camera
+        self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
         model = ws.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)

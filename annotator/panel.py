@@ -6,6 +6,7 @@ events without a client: viser fires `on_update` with `client=None` when the ser
 
 from __future__ import annotations
 
+import html
 import re
 
 import numpy as np
@@ -50,6 +51,19 @@ KEYS = [  # (label, hotkey, modifier, description, method)
 ]
 
 
+def _html_table(head: list[str], rows: list[list[str]], numeric: set[str]) -> str:
+    """A compact HTML table (escaped cells, figures right-aligned, every cell padded)."""
+    def cell(tag, text, col):
+        align = "right" if col in numeric else "left"
+        return (f'<{tag} style="padding:1px 5px;text-align:{align};white-space:nowrap">'
+                f"{html.escape(text)}</{tag}>")
+
+    out = ['<table class="geoloc-objects" style="border-collapse:collapse;font-size:0.92em">',
+           "<tr>" + "".join(cell("th", h, h) for h in head) + "</tr>"]
+    out += ["<tr>" + "".join(cell("td", c, h) for c, h in zip(r, head, strict=True)) + "</tr>" for r in rows]
+    return "".join(out) + "</table>"
+
+
 def _id_from_option(text: str) -> int | None:
     m = re.match(r"#(\d+)\b", text or "")
     return int(m.group(1)) if m else None
@@ -61,9 +75,12 @@ class Panel:
         gui = cs.client.gui
         ws = cs.ws
         self.gui = gui
-        gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
+        lay = cs.layout  # annotator.layout: sized from the window
+        gui.configure_theme(control_width="medium" if lay.narrow else "large", show_logo=False,
+                            show_share_button=False)
         try:
             gui.main_panel.dock_right()
+            gui.main_panel.set_width(lay.controls_px)
         except AttributeError:  # older viser: the panel floats
             pass
         gui.set_panel_label("geoloc annotator")
@@ -230,22 +247,25 @@ class Panel:
         if self.select.value != want:
             self.select.value = want
         has_truth = ws.truth is not None
-        head = "| | # | kind | code | obs | σ m |" + (" err m |" if has_truth else "") + " review | by |"
-        sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|---|"
+        # an HTML table with padded, right-aligned figures: a markdown table ran narrow columns together
+        # ("0.230.09") in a 1280 px window
+        head = ["", "#", "kind", "code", "obs", "σ m"] + (["err m"] if has_truth else []) + ["review", "by"]
+        numeric = {"#", "obs", "σ m", "err m"}
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
-                 + ")", "", head, sep]
+                 + ")", ""]
         side = cs.side  # the Review tab's filter (annotator.review_panel)
         if side is not None and side.review.filter.active:
             every = len(rows)
             rows = side.filter_rows(rows)
             lines[0] = (f"**{len(rows)} of {every} objects** (filter: {md(side.review.filter.describe(), 200)}; "
                         "change it in Review → Filter)")
+        body = []
         for r in rows[:MAX_LIST]:
-            mark = "▶" if r["id"] == sel else ""
-            err = f" {fmt_m(r['error_m'])} |" if has_truth else ""
-            lines.append(f"| {mark} | {r['id']} | {r['kind']} | {md(r['code'], 20)} | {r['n_obs']} | "
-                         f"{fmt_m(r['sigma_m'])} |{err} {STATUS_LABELS.get(r['review'], md(r['review']))} | "
-                         f"{md(r['by'], 12)} |")
+            cells = ["▶" if r["id"] == sel else "", str(r["id"]), kind_label(r["kind"]), plain(r["code"], 20),
+                     str(r["n_obs"]), fmt_m(r["sigma_m"])] + ([fmt_m(r["error_m"])] if has_truth else []) + [
+                STATUS_LABELS.get(r["review"], plain(r["review"], 20)), plain(r["by"], 12)]
+            body.append(cells)
+        lines.append(_html_table(head, body, numeric))
         if len(rows) > MAX_LIST:
             lines.append(f"\n… and {len(rows) - MAX_LIST} more (pick them in *Selected*).")
         if not rows:

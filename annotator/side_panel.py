@@ -64,11 +64,16 @@ class SidePanel:
         self.gui = gui
         cid = str(cs.state.client_id)
         self.panel = gui.add_panel()
+        try:  # placed before it has content: moving a panel later remounts it, and the map iframe loaded twice
+            self.panel.dock_left()
+            self.panel.set_width(cs.layout.side_px)  # annotator.layout: from the window's width
+        except (AttributeError, ValueError):
+            pass
         self.map_html = None
         with self.panel.add_tab("Live map"):
             if map_server is not None:
                 self.map_url = map_server.map_url(cid)
-                self.map_html = gui.add_html(iframe_html(self.map_url))
+                self.map_html = gui.add_html(iframe_html(self.map_url, cs.layout.map_px))
                 gui.add_html('<div style="font-size:0.85em;margin:0.25em 0.6em 0.4em">'
                              + link_html(self.map_url, "Open the map in a new browser tab ↗", "geoloc-map-link",
                                          new_tab=True)
@@ -82,11 +87,6 @@ class SidePanel:
                 self.analysis = AnalysisPanel(cs)
             with self.tabs.add_tab("Export"):
                 self._exports(gui, map_server, cid)
-        try:
-            self.panel.dock_left()
-            self.panel.set_width(PANEL_WIDTH_PX)
-        except (AttributeError, ValueError):
-            pass
         self._dirty = threading.Event()
         self._worker = threading.Thread(target=self._refresher, name=f"side-panel-{cid}", daemon=True)
         self._worker.start()
@@ -103,6 +103,14 @@ class SidePanel:
         gui.add_markdown("The same from the command line: `geoloc report --session SESSION`, "
                          "`geoloc export-estimates --session SESSION --out DIR`, "
                          "`geoloc backup --session SESSION --out FILE.zip`.")
+
+    def enlarge(self, on: bool) -> None:
+        """Widen this panel over most of the window (Analysis: a plot to read), or back to its width."""
+        lay = self.cs.layout
+        try:
+            self.panel.set_width(max(lay.side_px, int(lay.window_w * 0.62)) if on else lay.side_px)
+        except (AttributeError, ValueError):
+            pass
 
     def refresh(self) -> None:
         """Redraw the Review tab soon, off the caller's thread (latest wins): the click, select and frame paths of

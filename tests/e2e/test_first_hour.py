@@ -227,3 +227,71 @@ def test_small_things(browser, app, demo_recording, e2e):
         assert not tab.errors, tab.errors
     finally:
         tab.close()
+
+
+@pytest.mark.screenshot
+@pytest.mark.parametrize("viewport", [(1280, 720), (1600, 900), (1920, 1080)])
+def test_layout_leaves_the_frame_room_and_the_table_readable(tab_factory, app, demo_recording, e2e, tmp_path,
+                                                              viewport):
+    """Point 6: with both panels open the frame gets well over half the window at 1280x720 (it had 528 px), the
+    object list keeps its columns apart with a long analyst name, and the Analysis plot can be read (the panel
+    floats wide on request). Point 3: the labels in this default view sit beside the base, not on it."""
+    name = "Kari Nordmann-Øvrebø Johansen"
+    tab = tab_factory(name, viewport=viewport)
+    tab.text("All changes saved")
+    cs = tab.cs
+    for k in ("S01", "S03"):
+        _annotate(cs, demo_recording, e2e, k)
+    r = _pick(e2e, demo_recording, "S02", 14.0)
+    cs.select(None)
+    tab.goto_frame(int(r["frame"]))
+    tab.wait_fitted()
+    tab.click_pixel(float(r["u"]), float(r["v"]))
+    tab.text("Saved: new object #3")
+    tab.wait_fitted()
+    canvas = tab.canvas_box()
+    assert canvas["width"] >= 0.55 * viewport[0], canvas  # 528 of 1280 px before
+    # the object list: every cell padded, the figures right-aligned, no cell wider than its text needs
+    gaps = tab.page.evaluate("""() => { const t = document.querySelector("table.geoloc-objects");
+        const out = []; for (const tr of t.querySelectorAll("tr")) { const c = [...tr.children];
+          for (let i = 1; i < c.length; i++) { const a = document.createRange(); a.selectNodeContents(c[i - 1]);
+            const b = document.createRange(); b.selectNodeContents(c[i]);
+            const ra = a.getBoundingClientRect(), rb = b.getBoundingClientRect();
+            if (ra.width && rb.width) out.push(rb.left - ra.right); } } return out; }""")
+    assert gaps and min(gaps) >= 6, gaps  # "0.230.09" was two cells' texts touching
+    assert "Kari Nordma…" in tab.panel_text()
+    # point 3: no label box of the default view within the clear radius of the clicked base
+    from annotator import overlays as ov
+
+    st = cs.state
+    layers = ov.compute(app.ws, st)
+    ov.place_labels(layers, st.label_scale, (cs.geom.width, cs.geom.height))
+    base = np.array([float(r["u"]), float(r["v"])])
+    clear = ov.CLEAR_PX * st.label_scale
+    for L in layers:
+        for box in getattr(L, "label_boxes", np.zeros((0, 4))):
+            if np.isfinite(box).all():
+                nearest = np.clip(base, box[:2], box[2:])
+                assert np.linalg.norm(nearest - base) >= clear - 1e-6, (L.name, box, base)
+    tag = f"{viewport[0]}x{viewport[1]}"
+    shot = tmp_path / f"layout-{tag}.png"
+    shot.write_bytes(tab.wait_screen_settled())
+    e2e.copy_screenshot(shot, f"layout-{tag}.png")
+
+    tab.page.get_by_role("tab", name="Analysis").click()
+    tab.page.get_by_role("button", name="Refresh plots").click()
+    tab.text("Error per observation: n =")
+    tab.page.get_by_role("button", name="Enlarge the panel to read the plot").click()
+    tab.page.get_by_role("button", name="Narrow the panel again").wait_for(timeout=30000)
+
+    def plot_width():
+        imgs = [i.bounding_box() for i in tab.page.locator("img").all() if i.is_visible()]
+        return max((b["width"] for b in imgs if b), default=0)
+
+    wait_until(lambda: plot_width() >= min(700, 0.55 * viewport[0]), "the plot shown wide")
+    shot = tmp_path / f"analysis-{tag}.png"
+    shot.write_bytes(tab.wait_screen_settled())
+    e2e.copy_screenshot(shot, f"analysis-{tag}.png")
+    tab.page.get_by_role("button", name="Narrow the panel again").click()
+    tab.page.get_by_role("button", name="Enlarge the panel to read the plot").wait_for(timeout=30000)
+    wait_until(lambda: tab.canvas_box()["width"] >= 0.55 * viewport[0], "the panel narrow again")
