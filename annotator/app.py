@@ -96,11 +96,20 @@ class App:
         cs = ClientSession(self.ws, client, ask_name=self.ask_name)
         self.clients.add(client.client_id, cs)
         cs.start()
-        if self.features is not None:
-            try:
-                self.features.attach(cs)
-            except Exception as exc:  # the frame and the controls work without the side panel
-                print(f"annotator: the map panel of client {client.client_id} failed: {exc!r}")
+        if self.features is not None:  # after the first frame is on the screen (issue 13 point 1)
+            threading.Thread(target=self._attach_side_panel, args=(cs,), name=f"side-panel-{client.client_id}",
+                             daemon=True).start()
+
+    def _attach_side_panel(self, cs) -> None:
+        """The map, review, analysis and export panel of a tab, once the tab has drawn its first frame: built
+        together with the frame it kept the browser busy until the frame showed 2-3 s late."""
+        cs.wait_first_frame()
+        if cs.closed:
+            return
+        try:
+            self.features.attach(cs)
+        except Exception as exc:  # the frame and the controls work without the side panel
+            print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
 
     def _disconnect(self, client) -> None:
         cs = self.clients.remove(client.client_id)

@@ -92,6 +92,17 @@ class ClientSession:
                 self.ask_name()
         self.started.set()
 
+    FIRST_FRAME_SETTLE_S = 0.3
+
+    def wait_first_frame(self, timeout_s: float = 5.0) -> None:
+        """Return once the browser has handled every message sent so far, the first frame among them (a
+        localStorage round trip: the browser answers in order), and had a moment to decode and draw it."""
+        try:
+            self.client.local_storage.get_item(PLACE_KEY, timeout=timeout_s)
+        except (RuntimeError, TimeoutError, AttributeError):
+            return  # no browser behind this client (a test double): nothing to wait for
+        time.sleep(self.FIRST_FRAME_SETTLE_S)
+
     def _stored_place(self) -> dict | None:
         """Where this browser was in this session before the reload (camera, frame, selection), if still valid."""
         try:
