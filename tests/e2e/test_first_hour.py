@@ -141,14 +141,16 @@ def test_first_map_click_opens_a_whole_popup_with_the_panels_figures(tab_factory
     tab.page.mouse.click(box["x"] + x, box["y"] + y)
     wait_until(lambda: cs.state.selected == oid, "the map click's selection")
     tab.text(f"Editing #{oid}")
+    fr.wait_for_function("() => document.querySelectorAll('.leaflet-popup-content').length > 0", timeout=30000)
     popup = fr.locator(".leaflet-popup-content")
-    popup.wait_for(timeout=30000)
     # it stays open after the selection redrew the estimate
     fr.wait_for_function(f"() => Object.values(geolocLiveMap.items.estimates).some(i => "
                          f"JSON.parse(i.json).properties.object_id === {oid} && "
                          "JSON.parse(i.json).properties.selected)",
                          timeout=30000)
+    # the redrawn estimate's popup replaces the first (Leaflet fades the old one out for 0.2 s): one stays
     fr.wait_for_function("() => new Promise(r => setTimeout(() => r(true), 600))")
+    fr.wait_for_function("() => document.querySelectorAll('.leaflet-popup-content').length === 1", timeout=30000)
     assert popup.count() == 1 and popup.is_visible()
     text = popup.inner_text()
     assert f"Object {oid}" in text
