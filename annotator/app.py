@@ -3,7 +3,7 @@
 
 Opens (or creates) a session folder, checks the recording, takes the session's lock, and serves the annotator
 with viser. On first use of a session called `demo` without a recording, the simulator writes the `demo` drive
-into SESSION_DIR/recording/ (about a minute). Exit status 2 with one line on stderr for a missing or broken
+into SESSION_DIR/recording/ (5 fps, about 15 s). Exit status 2 with one line on stderr for a missing or broken
 recording, a session that another annotator has open, or bad arguments.
 
 Beside viser, on the same host, the live map server (`annotator.map_features`: map, review, analysis and
@@ -40,6 +40,9 @@ from geoloc.session import (
 )
 
 DEFAULT_SESSION = "sessions/demo"
+# `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
+# markers and clicks, 0.7-1.8 m between frames, a sixth of the rendering (`make run` from a fresh clone in a minute)
+DEMO_FRAME_STEP = 6
 BROADCAST_DEBOUNCE_S = 0.15
 
 
@@ -54,9 +57,9 @@ def _initial_latency(meta: dict) -> tuple[float, str]:
 def simulate_demo(dest: Path, say=print) -> None:
     from geoloc.simulate import simulate
 
-    say(f"annotator: no recording in {dest} yet: simulating the demo drive there (takes about a minute) ...")
+    say(f"annotator: no recording in {dest} yet: simulating the demo drive there (about 15 s) ...")
     t0 = time.perf_counter()
-    s = simulate("demo", dest, seed=0, progress=lambda m: say(f"annotator:   {m}"))
+    s = simulate("demo", dest, seed=0, frame_step=DEMO_FRAME_STEP, progress=lambda m: say(f"annotator:   {m}"))
     say(f"annotator: demo recording written ({sum(s.n_frames.values())} frames, {time.perf_counter() - t0:.0f} s)")
 
 
@@ -94,11 +97,20 @@ class App:
         cs = ClientSession(self.ws, client, ask_name=self.ask_name)
         self.clients.add(client.client_id, cs)
         cs.start()
-        if self.features is not None:
-            try:
-                self.features.attach(cs)
-            except Exception as exc:  # the frame and the controls work without the side panel
-                print(f"annotator: the map panel of client {client.client_id} failed: {exc!r}")
+        if self.features is not None:  # after the first frame is on the screen (issue 13 point 1)
+            threading.Thread(target=self._attach_side_panel, args=(cs,), name=f"side-panel-{client.client_id}",
+                             daemon=True).start()
+
+    def _attach_side_panel(self, cs) -> None:
+        """The map, review, analysis and export panel of a tab, once the tab has drawn its first frame: built
+        together with the frame it kept the browser busy until the frame showed 2-3 s late."""
+        cs.wait_first_frame()
+        if cs.closed:
+            return
+        try:
+            self.features.attach(cs)
+        except Exception as exc:  # the frame and the controls work without the side panel
+            print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
 
     def _disconnect(self, client) -> None:
         cs = self.clients.remove(client.client_id)

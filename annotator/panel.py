@@ -6,6 +6,7 @@ events without a client: viser fires `on_update` with `client=None` when the ser
 
 from __future__ import annotations
 
+import html
 import re
 
 import numpy as np
@@ -13,8 +14,19 @@ import numpy as np
 from annotator import overlays as ov
 from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
-from annotator.text import NO_CODE, OTHER_CODE, code_from_option, code_options, fmt_m, md, option_for_code, plain
-from geoloc.vocab import KINDS, MODES
+from annotator.text import (
+    NO_CODE,
+    OTHER_CODE,
+    code_from_option,
+    code_options,
+    fmt_m,
+    kind_from_label,
+    kind_label,
+    md,
+    option_for_code,
+    plain,
+)
+from geoloc.vocab import KINDS, MODES, STATUS_LABELS
 
 NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
@@ -39,6 +51,19 @@ KEYS = [  # (label, hotkey, modifier, description, method)
 ]
 
 
+def _html_table(head: list[str], rows: list[list[str]], numeric: set[str]) -> str:
+    """A compact HTML table (escaped cells, figures right-aligned, every cell padded)."""
+    def cell(tag, text, col):
+        align = "right" if col in numeric else "left"
+        return (f'<{tag} style="padding:1px 5px;text-align:{align};white-space:nowrap">'
+                f"{html.escape(text)}</{tag}>")
+
+    out = ['<table class="geoloc-objects" style="border-collapse:collapse;font-size:0.92em">',
+           "<tr>" + "".join(cell("th", h, h) for h in head) + "</tr>"]
+    out += ["<tr>" + "".join(cell("td", c, h) for c, h in zip(r, head, strict=True)) + "</tr>" for r in rows]
+    return "".join(out) + "</table>"
+
+
 def _id_from_option(text: str) -> int | None:
     m = re.match(r"#(\d+)\b", text or "")
     return int(m.group(1)) if m else None
@@ -50,9 +75,12 @@ class Panel:
         gui = cs.client.gui
         ws = cs.ws
         self.gui = gui
-        gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
+        lay = cs.layout  # annotator.layout: sized from the window
+        gui.configure_theme(control_width="medium" if lay.narrow else "large", show_logo=False,
+                            show_share_button=False)
         try:
             gui.main_panel.dock_right()
+            gui.main_panel.set_width(lay.controls_px)
         except AttributeError:  # older viser: the panel floats
             pass
         gui.set_panel_label("geoloc annotator")
@@ -77,7 +105,7 @@ class Panel:
         with gui.add_folder("Selected object"):
             self.select = gui.add_dropdown("Selected", [NEW_OBJECT], initial_value=NEW_OBJECT)
             self.editing = gui.add_markdown("")
-            self.kind = gui.add_dropdown("Kind", list(KINDS), initial_value="sign")
+            self.kind = gui.add_dropdown("Kind", [kind_label(k) for k in KINDS], initial_value=kind_label("sign"))
             self.code = gui.add_dropdown("Sign code", code_options(), initial_value=NO_CODE)
             self.code_text = gui.add_text("Code (free text)", "")
             self.note = gui.add_text("Note", "")
@@ -136,7 +164,7 @@ class Panel:
         self.play.on_click(from_client(lambda e: cs.toggle_play()))
         self.fit.on_click(from_client(lambda e: cs.fit()))
         self.select.on_update(from_client(lambda e: cs.select(_id_from_option(self.select.value), jump=True)))
-        self.kind.on_update(from_client(lambda e: cs.edit(kind=self.kind.value)))
+        self.kind.on_update(from_client(lambda e: cs.edit(kind=kind_from_label(self.kind.value))))
         self.code.on_update(from_client(self._code_chosen))
         self.code_text.on_update(from_client(lambda e: cs.edit_text("sign_code", self.code_text.value.strip())))
         self.note.on_update(from_client(lambda e: cs.edit_text("note", self.note.value)))
@@ -219,21 +247,25 @@ class Panel:
         if self.select.value != want:
             self.select.value = want
         has_truth = ws.truth is not None
-        head = "| | # | kind | code | obs | σ m |" + (" err m |" if has_truth else "") + " by |"
-        sep = "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"
+        # an HTML table with padded, right-aligned figures: a markdown table ran narrow columns together
+        # ("0.230.09") in a 1280 px window
+        head = ["", "#", "kind", "code", "obs", "σ m"] + (["err m"] if has_truth else []) + ["review", "by"]
+        numeric = {"#", "obs", "σ m", "err m"}
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
-                 + ")", "", head, sep]
+                 + ")", ""]
         side = cs.side  # the Review tab's filter (annotator.review_panel)
         if side is not None and side.review.filter.active:
             every = len(rows)
             rows = side.filter_rows(rows)
             lines[0] = (f"**{len(rows)} of {every} objects** (filter: {md(side.review.filter.describe(), 200)}; "
                         "change it in Review → Filter)")
+        body = []
         for r in rows[:MAX_LIST]:
-            mark = "▶" if r["id"] == sel else ""
-            err = f" {fmt_m(r['error_m'])} |" if has_truth else ""
-            lines.append(f"| {mark} | {r['id']} | {r['kind']} | {md(r['code'], 20)} | {r['n_obs']} | "
-                         f"{fmt_m(r['sigma_m'])} |{err} {md(r['by'], 24)} |")
+            cells = ["▶" if r["id"] == sel else "", str(r["id"]), kind_label(r["kind"]), plain(r["code"], 20),
+                     str(r["n_obs"]), fmt_m(r["sigma_m"])] + ([fmt_m(r["error_m"])] if has_truth else []) + [
+                STATUS_LABELS.get(r["review"], plain(r["review"], 20)), plain(r["by"], 12)]
+            body.append(cells)
+        lines.append(_html_table(head, body, numeric))
         if len(rows) > MAX_LIST:
             lines.append(f"\n… and {len(rows) - MAX_LIST} more (pick them in *Selected*).")
         if not rows:
@@ -249,13 +281,17 @@ class Panel:
         obj = ws.session.objects.get(sel) if sel is not None else None
         if obj is None or obj.deleted:
             kind, code, note = cs.state.new_kind, cs.state.new_code, cs.state.new_note
-            self.editing.content = "*Nothing selected: the next click starts a **new object** with these values.*"
+            last = cs.state.last_code
+            self.editing.content = ("*Nothing selected: the next click starts a **new object** with these values.*"
+                                    + (f" The last new object had sign code **{md(last, 20)}**: pick it again in "
+                                       "*Sign code* to reuse it." if last and not code else ""))
             obs_opts = [NO_OBS]
         else:
             kind, code, note = obj.kind, obj.sign_code, obj.note
             f = ws.fused.get(obj.id)
-            fused = (f"fused ±{f.sigma_m:.2f} m from {f.n_obs} obs" + (f", {f.where_text()}" if f.where_text() else "")
-                     + (f", {f.error_m:.2f} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
+            fused = (f"fused ±{fmt_m(f.sigma_m)} m from {f.n_obs} obs"
+                     + (f", {f.where_text()}" if f.where_text() else "")
+                     + (f", {fmt_m(f.error_m)} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
                      ) if f else "no usable observation"
             where = (f"  \nPosition: lat **{f.lat:.7f}**, lon **{f.lon:.7f}** · UTM33 E **{f.e_utm33:.2f}** "
                      f"N **{f.n_utm33:.2f}**") if f else ""
@@ -264,8 +300,8 @@ class Panel:
             obs = sorted(ws.session.observations_of(obj.id), key=lambda o: -o.id)
             obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
-        if self.kind.value != kind:
-            self.kind.value = kind
+        if self.kind.value != kind_label(kind):
+            self.kind.value = kind_label(kind)
         opt = option_for_code(code)
         if self.code.value != opt:
             self.code.value = opt
