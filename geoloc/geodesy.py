@@ -278,7 +278,11 @@ def geodesic_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
 def _transform(src: str, dst: str, x, y):
     x, y = _f64(x, y)
     shape = x.shape
-    xx, yy = _transformer(src, dst).transform(x.ravel(), y.ravel())
+    if x.size == 1:  # pyproj < 3.7.1 takes one point as a scalar and numpy >= 1.25 warns on (1,) arrays there
+        xx, yy = _transformer(src, dst).transform(float(x.reshape(-1)[0]), float(y.reshape(-1)[0]))
+        xx, yy = np.array([xx]), np.array([yy])
+    else:
+        xx, yy = _transformer(src, dst).transform(x.ravel(), y.ravel())
     return _out(np.reshape(xx, shape)), _out(np.reshape(yy, shape))
 
 

@@ -107,14 +107,14 @@ def test_missed_and_extra_signs_rejected_and_unlocated_objects(tmp_path):
                       ("202", float("nan"), float("nan"), 0.05)])
     d2 = drive(tmp_path, "d2", (0.0, 0.05), skip=("C", "D"))
     c = cp.merge([d0, d1, d2])
-    s = c.signs.set_index("sign_code")
+    s = c.signs.set_index("sign_code").sort_index()  # unsorted and non-unique, pandas 2.2 returns Series
     assert s.loc["516", "n_drives"].tolist() == [3, 3]
     assert s.loc["362.50", "n_drives"] == 1 and s.loc["362.50", "status"] == "single_drive"
     assert s.loc["808", "n_drives"] == 2 and s.loc["808", "drives"] == "d0;d1"
     assert s.loc["142", "status"] == "single_drive" and np.isnan(s.loc["142", "spread_m"])
-    m = c.members.set_index(["session", "sign_code"])
-    assert m.loc[("d1", "302"), "role"] == "rejected" and m.loc[("d1", "302"), "sign_id"] == ""
-    assert m.loc[("d1", "202"), "role"] == "no_position"
+    m = c.members.set_index(["session", "sign_code"]).sort_index()  # unsorted, pandas 2.2 returns a Series
+    assert m.loc[[("d1", "302")], "role"].iloc[0] == "rejected" and m.loc[[("d1", "302")], "sign_id"].iloc[0] == ""
+    assert m.loc[[("d1", "202")], "role"].iloc[0] == "no_position"
     assert "302" not in set(c.signs["sign_code"]) and len(c.members) == 4 + 6 + 2
     # a sign seen once keeps its drive's sigma inflated by the between-drive term
     tau = c.meta["between_drive_sigma_m"]
