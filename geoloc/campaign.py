@@ -546,11 +546,9 @@ def _member_table(obj: _Obj, label: np.ndarray, fz: dict, drives: list[Drive], o
 
 
 def _rounded(df: pd.DataFrame) -> pd.DataFrame:
-    out = df.copy()
-    for c, d in _ROUND.items():
-        if c in out.columns and pd.api.types.is_float_dtype(out[c]):
-            out[c] = out[c].round(d)
-    return out
+    from geoloc.io import round_columns
+
+    return round_columns(df, _ROUND)
 
 
 def write_campaign(campaign: Campaign, out_dir) -> Path:

@@ -58,11 +58,9 @@ _POSITIVE = _number(1e-6, 1e6)
 
 
 def _rounded(df: pd.DataFrame) -> pd.DataFrame:
-    out = df.copy()
-    for c, d in _ROUND.items():
-        if c in out.columns and pd.api.types.is_float_dtype(out[c]):
-            out[c] = out[c].round(d)
-    return out
+    from geoloc.io import round_columns
+
+    return round_columns(df, _ROUND)
 
 
 def _print_table(df: pd.DataFrame, max_rows: int = 60) -> None:

@@ -344,3 +344,12 @@ def read_csv_checked(
                              "are exact only below)", src, f"row {i + 2}")
         df[c] = vals.astype(np.int64)
     return df
+
+
+def round_columns(df: pd.DataFrame, digits: dict[str, int]) -> pd.DataFrame:
+    """A copy of `df` with each float column named in `digits` rounded to that many decimals (for output files)."""
+    out = df.copy()
+    for c, d in digits.items():
+        if c in out.columns and pd.api.types.is_float_dtype(out[c]):
+            out[c] = out[c].round(d)
+    return out

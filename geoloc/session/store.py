@@ -188,14 +188,8 @@ class Session:
         if self._pg:
             return self._migrate_pg()
         have = self._db.execute("PRAGMA user_version").fetchone()[0]
-        if have > SCHEMA_VERSION:
-            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
-                             f"{SCHEMA_VERSION}); update geoloc", str(self.path))
-        if have == SCHEMA_VERSION:
+        if not self._needs_migration(have):
             return
-        if self.readonly:
-            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
-                             "upgrade it", str(self.path))
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
@@ -211,6 +205,19 @@ class Session:
                 self._db.execute("ROLLBACK")
                 raise
 
+    def _needs_migration(self, have: int) -> bool:
+        """Whether a store at schema `have` must be brought up to date (both stores): refused when it is newer
+        than this program, or older and open read-only."""
+        if have > SCHEMA_VERSION:
+            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
+                             f"{SCHEMA_VERSION}); update geoloc", str(self.path))
+        if have == SCHEMA_VERSION:
+            return False
+        if self.readonly:
+            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
+                             "upgrade it", str(self.path))
+        return True
+
     def _pg_have(self) -> int:
         """PostgreSQL: the schema version in `geoloc_schema` (0: a database without the session's tables)."""
         t = self._db.execute("SELECT to_regclass(quote_ident(current_schema()) || '.geoloc_schema')").fetchone()[0]
@@ -221,14 +228,8 @@ class Session:
     def _migrate_pg(self) -> None:
         pg = self._pgmod
         have = self._pg_have()
-        if have > SCHEMA_VERSION:
-            raise InputError(f"written by a newer program (schema {have}, this one knows up to "
-                             f"{SCHEMA_VERSION}); update geoloc", self.path)
-        if have == SCHEMA_VERSION:
+        if not self._needs_migration(have):
             return
-        if self.readonly:
-            raise InputError(f"schema {have} is older than {SCHEMA_VERSION}: open it once in the annotator to "
-                             "upgrade it", self.path)
         with self._lock:
             self._db.execute("BEGIN")
             try:
