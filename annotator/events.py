@@ -16,3 +16,17 @@ def from_client(fn, pass_event: bool = False):
         return fn(event) if pass_event else fn()
 
     return cb
+
+
+def add_key_commands(gui, keys, target) -> list:
+    """Register `keys` (rows of label, hotkey, modifier, shown key, method name) as viser commands calling
+    `getattr(target, method)()`; a key this viser refuses is left out. Returns the command handles."""
+    handles = []
+    for label, key, mod, _shown, method in keys:
+        try:
+            h = gui.add_command(label, hotkey=key, modifier=mod)
+        except (ValueError, TypeError, AttributeError):
+            continue
+        h.on_trigger(lambda e, method=method: getattr(target, method)())
+        handles.append(h)
+    return handles

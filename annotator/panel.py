@@ -12,6 +12,7 @@ import re
 import numpy as np
 
 from annotator import overlays as ov
+from annotator.events import add_key_commands
 from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
 from annotator.text import (
@@ -189,14 +190,7 @@ class Panel:
         self.cs.edit(sign_code=code)
 
     def _commands(self) -> None:
-        self.commands = []
-        for label, key, mod, _desc, method in KEYS:
-            try:
-                h = self.gui.add_command(label, hotkey=key, modifier=mod)
-            except (ValueError, TypeError, AttributeError):
-                continue
-            h.on_trigger(lambda e, method=method: getattr(self.cs, method)())
-            self.commands.append(h)
+        self.commands = add_key_commands(self.gui, KEYS, self.cs)
 
     # -- updates ------------------------------------------------------------------------------------------
     def set_status(self, state: str, detail: str = "") -> None:

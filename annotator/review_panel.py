@@ -18,7 +18,7 @@ import re
 
 import numpy as np
 
-from annotator.events import from_client
+from annotator.events import add_key_commands, from_client
 from annotator.state import OVERLAYS
 from annotator.text import fmt_m, md, plain
 from geoloc.errors import InputError
@@ -138,14 +138,7 @@ class ReviewPanel:
         self.goto.on_update(from_client(self._goto))
 
     def _commands(self) -> None:
-        self.commands = []
-        for label, key, mod, _shown, method in REVIEW_KEYS:
-            try:
-                h = self.gui.add_command(label, hotkey=key, modifier=mod)
-            except (ValueError, TypeError, AttributeError):
-                continue
-            h.on_trigger(lambda e, method=method: getattr(self, method)())
-            self.commands.append(h)
+        self.commands = add_key_commands(self.gui, REVIEW_KEYS, self)
 
     def _other(self, value: str) -> None:
         if value.startswith("For review"):

@@ -13,7 +13,7 @@ The report uses all three: linked objects are matched to their NVDB sign first, 
 
 from __future__ import annotations
 
-from annotator.events import from_client
+from annotator.events import add_key_commands, from_client
 from annotator.text import md, plain
 
 # (label, hotkey, modifier, shown key, method)
@@ -51,14 +51,7 @@ class WorklistPanel:
                                                    "Skip (O)": self.skip}[self.buttons.value]()))
         self.leave.on_click(from_client(self.leave_worklist))
         self.goto.on_update(from_client(self._goto))
-        self.commands = []
-        for label, key, mod, _shown, method in WORKLIST_KEYS:
-            try:
-                h = gui.add_command(label, hotkey=key, modifier=mod)
-            except (ValueError, TypeError, AttributeError):
-                continue
-            h.on_trigger(lambda e, method=method: getattr(self, method)())
-            self.commands.append(h)
+        self.commands = add_key_commands(gui, WORKLIST_KEYS, self)
 
     # -- actions ----------------------------------------------------------------------------------------------
     def next(self) -> None:
