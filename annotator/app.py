@@ -92,20 +92,20 @@ class App:
         return f"http://{shown}:{self.server.get_port()}"
 
     def _connect(self, client) -> None:
+        """A new tab: its frame at once (`ClientSession`), the rest in a thread of its own, after the browser has
+        drawn that frame (a callback thread of viser's small pool must not wait for a browser)."""
         from annotator.client import ClientSession
 
         cs = ClientSession(self.ws, client, ask_name=self.ask_name)
         self.clients.add(client.client_id, cs)
-        cs.start()
-        if self.features is not None:  # after the first frame is on the screen (issue 13 point 1)
-            threading.Thread(target=self._attach_side_panel, args=(cs,), name=f"side-panel-{client.client_id}",
-                             daemon=True).start()
+        threading.Thread(target=self._start_client, args=(cs,), name=f"start-{client.client_id}",
+                         daemon=True).start()
 
-    def _attach_side_panel(self, cs) -> None:
-        """The map, review, analysis and export panel of a tab, once the tab has drawn its first frame: built
-        together with the frame it kept the browser busy until the frame showed 2-3 s late."""
-        cs.wait_first_frame()
-        if cs.closed:
+    def _start_client(self, cs) -> None:
+        """The controls once the frame is drawn (`ClientSession.start`), then the map, review, analysis and export
+        panel: built together with the frame, they kept the browser busy until it showed 2-3 s late (issue 13)."""
+        cs.start()
+        if self.features is None or cs.closed:
             return
         try:
             self.features.attach(cs)
@@ -235,6 +235,10 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
     server.initial_camera.position = (0.0, 0.0, -VIEW_DISTANCE)
     server.initial_camera.look_at = (0.0, 0.0, 0.0)
     server.initial_camera.fov = fit_fov(FrameGeometry(cam.width, cam.height), 16 / 9)
+    # Nothing in the scene is lit (the frame, points, lines, labels), so no environment map: with one, viser keeps
+    # the canvas at 5 % opacity until the map's HDR image has loaded and fades it in over 5 frames, which hid the
+    # frame for 0.5-1.5 s after it was drawn (issue 13 point 1, measured with the screencast).
+    server.scene.configure_environment_map(None)
     app = App(ws, server, lock, ask_name=ask_name)
     if with_map:
         from annotator.map_features import MapFeatures

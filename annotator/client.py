@@ -21,6 +21,7 @@ from annotator.panel import Panel
 from annotator.player import FramePump, Player
 from annotator.state import ClientState
 from annotator.text import md
+from annotator.viser_page import FIRST_FRAME_KEY
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
 from geoloc.session import ReviewedUndo, StoreError
@@ -39,7 +40,7 @@ class ClientSession:
         first_cam = next(iter(ws.cameras))
         self.state = ClientState(client.client_id, camera=first_cam)
         self._ask_name = ask_name
-        self.started = threading.Event()  # set when start() is done (the first frame queued, the name asked)
+        self.started = threading.Event()  # set when start() is done (the frame drawn, the panel built, name asked)
         self._navigated = False  # the analyst moved before start() was done: keep that frame
         self._closed = False
         self._lock = threading.RLock()
@@ -60,13 +61,24 @@ class ClientSession:
         self.view = FrameView(client, self.geom, data, self.on_pixel, self.on_probe)  # the frame before the panel
         self.view.fit()
         client.flush()
-        self.panel = Panel(self)
+        self.panel: Panel | None = None  # built by start(), once the browser has drawn the frame
         self.pump = FramePump(self._render, name=f"frames-{client.client_id}")
         self.player = Player(ws.cameras[first_cam].t_us, self._play_frame, self._play_end)
         client.camera.on_update(lambda cam: self._camera_moved())
 
     # -- start-up ----------------------------------------------------------------------------------------
     def start(self) -> None:
+        """The controls, the stored place and the analyst's name, once the browser has drawn the first frame:
+        built together with it, the panel kept the browser's main thread busy and the frame showed a second
+        late (issue 13 point 1). Clicks on the frame meanwhile wait for this (`_enter`)."""
+        try:
+            self._start()
+        finally:
+            self.started.set()  # also when it failed: waiting callbacks go on (and say what is wrong)
+
+    def _start(self) -> None:
+        self.wait_first_frame()
+        self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")
         self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
@@ -90,18 +102,28 @@ class ClientSession:
             self.panel.set_analyst("")
             if self._ask_name:
                 self.ask_name()
-        self.started.set()
 
-    FIRST_FRAME_SETTLE_S = 0.3
+    FIRST_FRAME_TIMEOUT_S = 8.0  # a browser that never reports the frame drawn gets its panel after this anyway
+    FIRST_FRAME_POLL_S = 0.05
 
-    def wait_first_frame(self, timeout_s: float = 5.0) -> None:
-        """Return once the browser has handled every message sent so far, the first frame among them (a
-        localStorage round trip: the browser answers in order), and had a moment to decode and draw it."""
-        try:
-            self.client.local_storage.get_item(PLACE_KEY, timeout=timeout_s)
-        except (RuntimeError, TimeoutError, AttributeError):
-            return  # no browser behind this client (a test double): nothing to wait for
-        time.sleep(self.FIRST_FRAME_SETTLE_S)
+    def wait_first_frame(self, timeout_s: float | None = None) -> bool:
+        """Wait until the browser has drawn the first frame (the page's `viser_page.FIRST_FRAME_KEY`, asked as a
+        localStorage item); False after `timeout_s` or when there is no browser behind this client (a test
+        double). Each ask is a round trip the browser answers between its animation frames."""
+        end = time.monotonic() + (self.FIRST_FRAME_TIMEOUT_S if timeout_s is None else timeout_s)
+        while not self._closed:
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                if self.client.local_storage.get_item(FIRST_FRAME_KEY, timeout=left):
+                    return True
+            except TimeoutError:
+                return False
+            except (RuntimeError, AttributeError):
+                return False  # no browser behind this client: nothing to wait for
+            time.sleep(self.FIRST_FRAME_POLL_S)
+        return False
 
     def _stored_place(self) -> dict | None:
         """Where this browser was in this session before the reload (camera, frame, selection), if still valid."""
@@ -176,6 +198,10 @@ class ClientSession:
         self.pump.stop()
 
     def _enter(self) -> bool:
+        """A callback may run (False once the tab is closed); one arriving before `start` has built the panel (a
+        click on the frame in the first second) waits for it."""
+        if not self.started.is_set():
+            self.started.wait(self.FIRST_FRAME_TIMEOUT_S + 10.0)
         with self._idle:
             if self._closed:
                 return False
@@ -624,7 +650,7 @@ class ClientSession:
     # -- refresh ------------------------------------------------------------------------------------------
     def refresh(self) -> None:
         """Lists, fields, status and overlays from the shared state (after anyone's change)."""
-        if self._closed:
+        if self._closed or self.panel is None:
             return
         with self.client.atomic():
             self.state.seen_version = self.ws.version

@@ -1,16 +1,20 @@
 """The live map page (folium, offline) and the GeoJSON layers it shows.
 
 The page is built with folium following the verified offline recipe (`../shared/notes/viser.md`): `tiles=None`,
-folium's CDN `default_js` / `default_css` cleared, and the vendored Leaflet 1.9.4 and jQuery 3.7.1 from `static/`
-loaded instead. folium lays out the map, one `FeatureGroup` per layer (so Leaflet's layer control toggles them), the
-optional tile layer (`tiles_url`, a `{z}/{x}/{y}` template, with attribution) and the legend; the data arrives as
-GeoJSON from the side server (`annotator.map_server`) and is drawn by our small script `static/geoloc/livemap.js`,
-which polls `/api/version`, fetches only the layers whose content changed and swaps the changed features in place,
-so the analyst's zoom and pan are never touched. Clicking an estimate POSTs `/api/select`.
+folium's CDN `default_js` / `default_css` cleared, and the vendored Leaflet 1.9.4 from `static/` loaded instead
+(no jQuery: only folium's own popups use it, and this page makes its own). folium lays out the map, one
+`FeatureGroup` per layer (so Leaflet's layer control toggles them), the optional tile layer (`tiles_url`, a
+`{z}/{x}/{y}` template, with attribution) and the legend; the data arrives as GeoJSON from the side server
+(`annotator.map_server`) and is drawn by our small script `static/geoloc/livemap.js`. The layers as they were when
+the page was asked for come inside it (`initial_json`, a `<script type="application/json" id="geoloc-initial">`),
+so the map is drawn as soon as the scripts have run; then the script polls `/api/version`, fetches only the layers
+whose content changed and swaps the changed features in place, so the analyst's zoom and pan are never touched.
+Clicking an estimate POSTs `/api/select`.
 
-Nothing a person or a file wrote is put into the page's HTML: every text reaches the browser as JSON data and the
-script shows it with `textContent` (popups, tooltips, the legend, the downloads box), so `<script>` in a sign code or
-note shows as text.
+Nothing a person or a file wrote is put into the page's HTML: every text reaches the browser as JSON data (the first
+layers in the page, too, in a non-executable JSON script element with `<`, `>` and `&` escaped) and the script
+shows it with `textContent` (popups, tooltips, the legend, the downloads box), so `<script>` in a sign code or note
+shows as text.
 
 Layers (`LAYERS`, drawn bottom to top), and the builders the app calls to make them:
 
@@ -56,6 +60,9 @@ DEFAULT_CENTER = (63.4305, 10.3951)  # Trondheim
 MAX_ZOOM = 22
 POLL_MS = 400
 LABEL_MIN_ZOOM = 17  # offset labels show from this zoom on
+INITIAL_ID = "geoloc-initial"
+TOKEN_SLOT = "geoloc-client-token-slot"  # where the map server puts a client's token into a page it keeps
+INITIAL_SLOT = "geoloc-initial-data-slot"  # where it puts the client's first layers
 
 
 def _fc(features: list) -> dict:
@@ -273,6 +280,12 @@ def _script_json(obj) -> str:
     return s.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
+def script_json_bytes(data: bytes) -> bytes:
+    """JSON text (bytes) made safe inside a <script> element: `<`, `>` and `&` can only stand inside its strings,
+    where the escapes mean the same characters."""
+    return data.replace(b"<", b"\\u003c").replace(b">", b"\\u003e").replace(b"&", b"\\u0026")
+
+
 def check_tiles_url(url: str | None) -> str | None:
     """A tile URL template must be http(s) with {z}, {x} and {y} (and no quotes or angle brackets)."""
     if url is None or url == "":
@@ -286,10 +299,12 @@ def build_map_page(client_id: str | None = None, *, static_prefix: str = "/stati
                    download_prefix: str = "/download", tiles_url: str | None = None,
                    tiles_attribution: str | None = None, tiles_max_native_zoom: int = 18,
                    bounds=None, downloads: Sequence[tuple[str, str]] = (), poll_ms: int = POLL_MS,
-                   title: str = "geoloc map") -> str:
+                   title: str = "geoloc map", initial_json: str | None = None) -> str:
     """The map page's HTML. `client_id` (checked against `CLIENT_ID_RE`) goes with every API call so selections
     reach the right analyst; `bounds` ((south, west), (north, east)) is the first view (else the first data);
-    `downloads` [(name, label)] are listed as links to `download_prefix/<name>`."""
+    `downloads` [(name, label)] are listed as links to `download_prefix/<name>`; `initial_json` (made safe with
+    `script_json_bytes`, or a slot the caller fills so) is {"focus": ..., "layers": /api/layers.geojson's answer},
+    drawn at once."""
     import folium
     from branca.element import CssLink, Element, JavascriptLink
 
@@ -313,9 +328,11 @@ def build_map_page(client_id: str | None = None, *, static_prefix: str = "/stati
     head.add_child(Element('<link rel="icon" href="data:,">'), name="geoloc_icon")
     head.add_child(CssLink(f"{static_prefix}/leaflet/leaflet.css"), name="leaflet_css")
     head.add_child(CssLink(f"{static_prefix}/geoloc/livemap.css"), name="geoloc_css")
-    head.add_child(JavascriptLink(f"{static_prefix}/jquery/jquery.min.js"), name="jquery")
     head.add_child(JavascriptLink(f"{static_prefix}/leaflet/leaflet.js"), name="leaflet")
     head.add_child(JavascriptLink(f"{static_prefix}/geoloc/livemap.js"), name="geoloc_js")
+    if initial_json is not None:
+        head.add_child(Element(f'<script type="application/json" id="{INITIAL_ID}">{initial_json}</script>'),
+                       name="geoloc_initial")
     if tiles_url:
         attribution = html.escape(tiles_attribution or "map tiles")
         folium.TileLayer(tiles=tiles_url, attr=attribution, name="background", max_zoom=MAX_ZOOM,

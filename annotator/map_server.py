@@ -328,6 +328,7 @@ class MapServer:
         self._lock = threading.Lock()
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._history: dict[str, collections.OrderedDict] = {}
+        self._pages: dict[tuple, str] = {}  # rendered map pages, see _page_html
         self._httpd: _HTTPServer | None = None
         self._thread: threading.Thread | None = None
 
@@ -483,6 +484,25 @@ class MapServer:
                 while len(hist) > HISTORY_PER_LAYER:
                     hist.popitem(last=False)
         return entry
+
+    def _page_html(self, token: str | None, bounds) -> str:
+        """The folium page for a client token: rendered once per first view, downloads and tiles (folium takes
+        0.2 s a page), with the token put into that copy."""
+        key = (None if bounds is None else tuple(round(v, 6) for corner in bounds for v in corner),
+               tuple(self.downloads()))
+        with self._lock:
+            tpl = self._pages.get(key)
+        if tpl is None:
+            tpl = map_page.build_map_page(
+                map_page.TOKEN_SLOT, tiles_url=self.tiles_url, tiles_attribution=self.tiles_attribution,
+                bounds=bounds, downloads=list(key[1]), poll_ms=self.poll_ms, title=self.title,
+                initial_json=map_page.INITIAL_SLOT)
+            with self._lock:
+                self._pages[key] = tpl
+                while len(self._pages) > 8:
+                    self._pages.pop(next(iter(self._pages)))
+        # the slot is a JSON string in the page's config: a page without a token gets null there
+        return tpl.replace(f'"{map_page.TOKEN_SLOT}"', "null" if token is None else f'"{token}"')
 
     def _previous(self, name: str, h: str) -> dict | None:
         with self._lock:
@@ -663,13 +683,15 @@ class _Handler(BaseHTTPRequestHandler):
                 f"img-src {img}; connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'none'")
 
     def _page(self, params):
+        """The map page, with this client's current layers in it (`map_page.INITIAL_ID`): the page draws them as
+        soon as its scripts have run, without waiting for two API round trips first."""
         client = self._client(params)
         _, _, fcs = self.ms._layers(client)
-        page = map_page.build_map_page(
-            params.get("client") or None, tiles_url=self.ms.tiles_url, tiles_attribution=self.ms.tiles_attribution,
-            bounds=map_page.layer_bounds(fcs), downloads=self.ms.downloads(), poll_ms=self.ms.poll_ms,
-            title=self.ms.title)
-        self._send(200, page.encode("utf-8"), "text/html; charset=utf-8",
+        page = self.ms._page_html(params.get("client") or None, map_page.layer_bounds(fcs))
+        focus = json.dumps(self.ms._focus_for(client)).encode()
+        initial = b'{"focus":' + focus + b',"layers":' + self._layers_body(client, {}) + b"}"
+        body = page.encode("utf-8").replace(map_page.INITIAL_SLOT.encode(), map_page.script_json_bytes(initial), 1)
+        self._send(200, body, "text/html; charset=utf-8",
                    {"Cache-Control": "no-store", "Content-Security-Policy": self._csp()})
 
     def _layers(self, params):
@@ -679,6 +701,10 @@ class _Handler(BaseHTTPRequestHandler):
             name, _, h = part.partition(":")
             if name and h:
                 known[name] = h
+        self._send(200, self._layers_body(client, known), "application/json", {"Cache-Control": "no-store"})
+
+    def _layers_body(self, client, known: dict[str, str]) -> bytes:
+        """The `/api/layers.geojson` answer for a client that has the layer contents `known` {name: hash}."""
         version, ser, _ = self.ms._layers(client)
         chunks = [b'{"version":', json.dumps(version).encode(), b',"layers":{']
         for i, (name, lay) in enumerate(ser.items()):
@@ -697,7 +723,7 @@ class _Handler(BaseHTTPRequestHandler):
             else:
                 chunks += [b',"data":', lay.body, b"}"]
         chunks.append(b"}}")
-        self._send(200, b"".join(chunks), "application/json", {"Cache-Control": "no-store"})
+        return b"".join(chunks)
 
     def _download(self, d: _Download, params):
         client = self._client(params)

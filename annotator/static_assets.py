@@ -1,4 +1,4 @@
-"""The vendored browser files under `static/` (Leaflet 1.9.4, jQuery 3.7.1, our live-map script), as a whitelist.
+"""The vendored browser files under `static/` (Leaflet 1.9.4 and our live-map script), as a whitelist.
 
 `load_assets(root)` reads every servable file once, at start-up, into memory and returns {url path below /static/ ->
 Asset}. The side server answers `/static/<key>` only for an exact key of that dict: a request path is looked up,
@@ -64,8 +64,7 @@ def load_assets(root: str | Path | None = None) -> dict[str, Asset]:
     return assets
 
 
-REQUIRED = ("leaflet/leaflet.js", "leaflet/leaflet.css", "jquery/jquery.min.js", "geoloc/livemap.js",
-            "geoloc/livemap.css")
+REQUIRED = ("leaflet/leaflet.js", "leaflet/leaflet.css", "geoloc/livemap.js", "geoloc/livemap.css")
 
 
 def check_assets(assets: dict[str, Asset]) -> None:

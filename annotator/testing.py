@@ -222,7 +222,13 @@ class WsClient:
         elif t == "LocalStorageGetItemRequestMessage":
             import threading
 
-            reply = self.m.LocalStorageGetItemResponseMessage(value=self.local_storage.get(msg["key"]), error=None,
+            from annotator.viser_page import FIRST_FRAME_KEY
+
+            if msg["key"].endswith(FIRST_FRAME_KEY):  # answered by the page: this client "draws" what it receives
+                value = "1" if "/frame" in self.scene else None
+            else:
+                value = self.local_storage.get(msg["key"])
+            reply = self.m.LocalStorageGetItemResponseMessage(value=value, error=None,
                                                                 request_uuid=msg["request_uuid"])
             threading.Thread(target=self.send, args=(reply,), daemon=True).start()
 

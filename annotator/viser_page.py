@@ -7,25 +7,55 @@ invocation" as a console error on every click in the frame (issue 13 point 9). I
 does nothing anyway, so the script makes it do nothing silently: passive `pointerdown` listeners get an event whose
 `preventDefault` is a no-op while they run (focus and everything else behave exactly as before); the rest of the
 page is viser's, byte for byte. If viser's page has no `<head>` the page is served unchanged.
+
+The same script tells the server when the first frame is on the screen (issue 13 point 1: the frame first, the
+controls and the map after it, not competing with it for the browser's one main thread). WebGL uploads the frame's
+image as a texture in the animation frame that draws it; the script notes the first upload of an image of at least
+`MIN_FRAME_PX` (the frame, not the 2x2 surround or a 1x1 placeholder) and, `FRAMES_AFTER_UPLOAD` animation frames
+later (that frame composited), the time. The server asks for it as the localStorage item `FIRST_FRAME_KEY` (viser
+puts a prefix of its own before the key), which the script answers from the page itself (null until then), so
+every tab answers for its own page, never for another tab's.
 """
 
 from __future__ import annotations
 
 import gzip
 import http
+import json
 import threading
 from pathlib import Path
 
-SCRIPT = ("<script>(function(){var P=EventTarget.prototype,add=P.addEventListener,rm=P.removeEventListener,"
-          "wrapped=new WeakMap();function passive(o){return !!(o&&typeof o==='object'&&o.passive);}"
-          "P.addEventListener=function(t,fn,o){if(t==='pointerdown'&&passive(o)&&typeof fn==='function'){"
-          "var w=wrapped.get(fn);if(!w){w=wrap(fn);wrapped.set(fn,w);}return add.call(this,t,w,o);}"
-          "return add.call(this,t,fn,o);};"
-          "function wrap(f){return function(e){e.preventDefault=function(){};"
-          "try{return f.call(this,e);}finally{delete e.preventDefault;}};}"
-          "P.removeEventListener=function(t,fn,o){"
-          "return rm.call(this,t,(typeof fn==='function'&&wrapped.get(fn))||fn,o);};"
-          "})();</script>")
+FIRST_FRAME_KEY = "geoloc-annotator-first-frame-drawn"  # the page answers it: ms since 1970 when it drew the frame
+MIN_FRAME_PX = 200  # an uploaded image at least this wide and high is the frame
+FRAMES_AFTER_UPLOAD = 2  # the animation frame that uploads the texture draws it; the next one starts once it is out
+
+_PASSIVE_POINTERDOWN = (
+    "(function(){var P=EventTarget.prototype,add=P.addEventListener,rm=P.removeEventListener,"
+    "wrapped=new WeakMap();function passive(o){return !!(o&&typeof o==='object'&&o.passive);}"
+    "P.addEventListener=function(t,fn,o){if(t==='pointerdown'&&passive(o)&&typeof fn==='function'){"
+    "var w=wrapped.get(fn);if(!w){w=wrap(fn);wrapped.set(fn,w);}return add.call(this,t,w,o);}"
+    "return add.call(this,t,fn,o);};"
+    "function wrap(f){return function(e){e.preventDefault=function(){};"
+    "try{return f.call(this,e);}finally{delete e.preventDefault;}};}"
+    "P.removeEventListener=function(t,fn,o){"
+    "return rm.call(this,t,(typeof fn==='function'&&wrapped.get(fn))||fn,o);};"
+    "})();")
+_FIRST_FRAME = (  # the WebGL hooks are removed once the frame's upload is seen
+    "(function(){var KEY=" + json.dumps(FIRST_FRAME_KEY) + ",MIN=" + str(MIN_FRAME_PX)
+    + ",AFTER=" + str(FRAMES_AFTER_UPLOAD) + ",drawnAt=null,hooked=[];"
+    "function big(s){return !!s&&(s instanceof HTMLImageElement||(window.ImageBitmap&&s instanceof ImageBitmap))"
+    "&&(s.naturalWidth||s.width)>=MIN&&(s.naturalHeight||s.height)>=MIN;}"
+    "function seen(){hooked.forEach(function(h){h[0][h[1]]=h[2];});hooked=[];"
+    "var n=0;(function tick(){if(++n>AFTER)drawnAt=Date.now();else requestAnimationFrame(tick);})();}"
+    "[window.WebGLRenderingContext,window.WebGL2RenderingContext].forEach(function(C){if(!C)return;"
+    "['texImage2D','texSubImage2D'].forEach(function(n){var P=C.prototype,f=P[n];if(!f)return;"
+    "hooked.push([P,n,f]);P[n]=function(){if(big(arguments[arguments.length-1]))seen();"
+    "return f.apply(this,arguments);};});});"
+    "var get=Storage.prototype.getItem;Storage.prototype.getItem=function(k){"
+    "if(typeof k==='string'&&k.slice(-KEY.length)===KEY)return drawnAt===null?null:String(drawnAt);"
+    "return get.call(this,k);};"
+    "})();")
+SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + "</script>"
 PATHS = ("/", "/index.html")
 
 _lock = threading.Lock()

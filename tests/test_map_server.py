@@ -156,17 +156,17 @@ def test_static_whitelist_is_the_vendored_files_and_ours():
     files = {p.relative_to(static_dir()).as_posix() for p in static_dir().rglob("*") if p.is_file()}
     assert keys == files - {"README.md"}
     assert {"leaflet/leaflet.js", "leaflet/leaflet.css", "leaflet/LICENSE", "leaflet/images/layers.png",
-            "jquery/jquery.min.js", "jquery/LICENSE.txt", "geoloc/livemap.js", "geoloc/livemap.css"} <= keys
+            "geoloc/livemap.js", "geoloc/livemap.css"} <= keys
+    assert not any(k.startswith("jquery/") for k in keys)  # nothing on the page uses it (issue 13: load time)
 
 
 def test_vendored_files_match_the_npm_packages():
     readme = (static_dir() / "README.md").read_text()
     sums = dict((name, h) for h, name in re.findall(r"^([0-9a-f]{64})  (\S+)$", readme, re.M))
-    assert len(sums) == 10
+    assert len(sums) == 8
     for name, h in sums.items():
         assert hashlib.sha256((static_dir() / name).read_bytes()).hexdigest() == h, name
     assert b"Leaflet 1.9.4" in (static_dir() / "leaflet/leaflet.js").read_bytes()[:200]
-    assert b"jQuery v3.7.1" in (static_dir() / "jquery/jquery.min.js").read_bytes()[:200]
 
 
 def test_static_symlink_outside_is_not_served(tmp_path):
@@ -424,7 +424,7 @@ def test_page_and_our_scripts_have_no_remote_url(server):
     # the vendored files only mention URLs in comments, the SVG namespace and Leaflet's attribution link
     allowed = {b"http://www.w3.org/2000/svg", b"https://leafletjs.com", b"https://bugs.chromium.org/p/chromium/issues/detail?id=600120",
                b"https://bugzilla.mozilla.org/show_bug.cgi?id=888319"}
-    for key in ("leaflet/leaflet.js", "leaflet/leaflet.css", "jquery/jquery.min.js"):
+    for key in ("leaflet/leaflet.js", "leaflet/leaflet.css"):
         assert set(URL_RE.findall(get(server, "/static/" + key)[2])) <= allowed, key
     csp = headers["Content-Security-Policy"]
     assert "default-src 'self'" in csp and "connect-src 'self'" in csp and "http" not in csp
@@ -456,7 +456,13 @@ def test_text_from_data_never_reaches_the_html(server, data):
                           "lat": [63.42], "lon": [10.41], "sigma_m": [0.2], "n_obs": [3], "review_status": ["draft"]})
     data.set_layer("estimates", map_page.estimates_layer(fused))
     page = get(server, f"/map?client={tok(server, 1)}")[2]
-    assert b"__xss" not in page and b"<script>window" not in page
+    assert b"<script>window" not in page and b"</script>window" not in page
+    # the text is in the page only as data: inside the JSON of the first layers, with < > & escaped
+    outside = re.sub(rb'<script type="application/json" id="geoloc-initial">[^<]*</script>', b"", page)
+    assert b"__xss" in page and b"__xss" not in outside
+    initial = re.search(rb'id="geoloc-initial">([^<]*)</script>', page).group(1)
+    first = json.loads(initial)["layers"]["layers"]["estimates"]["data"]["features"][0]["properties"]
+    assert first["sign_code"] == evil and first["note"] == evil
     status, headers, body = get(server, f"/api/layers.geojson?client={tok(server, 1)}")
     assert headers["Content-Type"] == "application/json" and headers["X-Content-Type-Options"] == "nosniff"
     props = json.loads(body)["layers"]["estimates"]["data"]["features"][0]["properties"]

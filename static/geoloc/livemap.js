@@ -128,8 +128,26 @@
     this._zoomClass();
     map.on("zoomend", function () { self._zoomClass(); });
     window.geolocLiveMap = this;  // for tests and the benchmark
-    this._tick();
+    if (!this._initial()) this._tick();
   }
+
+  /* The layers the page came with (map_page.INITIAL_ID): drawn now, the polling starts after one interval. */
+  LiveMap.prototype._initial = function () {
+    var box = document.getElementById("geoloc-initial");
+    var data = null;
+    try { data = box ? JSON.parse(box.textContent) : null; } catch (e) { data = null; }
+    if (!data || !data.layers) return false;
+    var self = this;
+    if (this.apply(data.layers)) this.updates += 1;
+    this.version = data.layers.version;
+    if (!this.fitted) this._fit();
+    this._focus(data.focus);
+    this.polls += 1;
+    if (this.count("track") > 0) this.liveAt = Date.now();  // the benchmark's "map live"
+    this._setStatus("live");
+    setTimeout(function () { self._tick(); }, this.cfg.pollMs);
+    return true;
+  };
 
   LiveMap.prototype._zoomClass = function () {
     var c = this.map.getContainer();
