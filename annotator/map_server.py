@@ -381,6 +381,24 @@ class MapServer:
         analyst's browser uses to `map_url(host=...)`)."""
         return self.base_url()
 
+    @property
+    def frame_host(self) -> str:
+        """The host name for the map in the app's page (`iframe_url`): for a loopback server, the other loopback
+        name than the app's own address (`localhost` beside `127.0.0.1`). A page from another site gets a
+        browser process of its own (Chromium's site isolation), so the map's scripts and layout run beside the
+        frame's canvas instead of taking turns with it on one main thread: on 2 cores with software WebGL the
+        map was live 0.5-1 s sooner (issue 13 point 1). Any other server keeps its own name."""
+        h = self.host.strip("[]").lower()
+        other = {"": "localhost", "0.0.0.0": "localhost", "127.0.0.1": "localhost",  # the app shows 127.0.0.1
+                 "localhost": "127.0.0.1", "::": "127.0.0.1", "::1": "127.0.0.1"}.get(h)
+        if other is None or not ({other, "*"} & self.allowed_hosts):
+            return self.host
+        return other
+
+    def iframe_url(self, client_id) -> str:
+        """The map page for the app's side panel (`frame_host`); `map_url` is the same page on the app's host."""
+        return self.map_url(client_id, host=self.frame_host)
+
     def base_url(self, host: str | None = None) -> str:
         h = host or self.host
         if h in ("", "0.0.0.0"):

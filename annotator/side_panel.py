@@ -3,7 +3,8 @@ map, and under it the Review, Analysis and Export tabs, so the map stays in view
 minimise it to a rail, float it or dock it elsewhere like any viser panel.
 
 * Map: the live map of `annotator.map_server` in an `<iframe src=...>` (this analyst's `?client=` so the vehicle,
-  the selection and map clicks are theirs) and a link opening it full size in a new browser tab (second monitor).
+  the selection and map clicks are theirs; on the server's other loopback name, so the browser runs it in a
+  process of its own: `MapServer.frame_host`) and a link opening it full size in a new browser tab (second monitor).
 * Review: `annotator.review_panel.ReviewPanel` (status, comments, reviewer mode, filters).
 * Worklist: `annotator.worklist_panel.WorklistPanel` (the NVDB signs along the drive: found, not present, skipped).
 * Analysis: `annotator.analysis_panel.AnalysisPanel` (error plots, spread, latency).
@@ -75,7 +76,7 @@ class SidePanel:
         with self.panel.add_tab("Live map"):
             if map_server is not None:
                 self.map_url = map_server.map_url(cid)
-                self.map_html = gui.add_html(iframe_html(self.map_url, cs.layout.map_px))
+                self.map_html = gui.add_html(iframe_html(map_server.iframe_url(cid), cs.layout.map_px))
                 gui.add_html('<div style="font-size:0.85em;margin:0.25em 0.6em 0.4em">'
                              + link_html(self.map_url, "Open the map in a new browser tab ↗", "geoloc-map-link",
                                          new_tab=True)

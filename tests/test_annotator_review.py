@@ -197,7 +197,8 @@ def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
     until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.best_frame(s1))
     # the map page of this tab is in the side panel, and the exports carry the tab's token
     cid = tok
-    assert f'src="{srv.url}/map?client={cid}"' in cs.side.map_html.content
+    # on the server's other loopback name (a browser process of its own, MapServer.frame_host)
+    assert f'src="http://localhost:{srv.port}/map?client={cid}"' in cs.side.map_html.content
     assert f"{srv.url}/download/nvdb-report?client={cid}" in cs.side.exports.content
     layers = json.loads(urllib.request.urlopen(srv.url + f"/api/layers.geojson?client={cid}", timeout=5).read())
     est = layers["layers"]["estimates"]["data"]["features"]

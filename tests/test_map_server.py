@@ -218,6 +218,43 @@ def test_host_check_follows_the_apps_loopback_rule(data):
         srv.stop()
 
 
+def test_the_apps_iframe_gets_the_other_loopback_name(data):
+    """The map in the app's page is another site than the app (a browser process of its own), when the server
+    answers to that name; the page is the same on both names."""
+    assert MapServer(data, host="127.0.0.1").frame_host == "localhost"
+    assert MapServer(data, host="0.0.0.0").frame_host == "localhost"
+    assert MapServer(data, host="localhost").frame_host == "127.0.0.1"
+    assert MapServer(data, host="::1").frame_host == "127.0.0.1"
+    assert MapServer(data, host="10.1.2.3").frame_host == "10.1.2.3"
+    assert MapServer(data, host="127.0.0.1", allowed_hosts=["127.0.0.1"]).frame_host == "127.0.0.1"
+    srv = MapServer(data, host="127.0.0.1", port=0).start()
+    try:
+        url = srv.iframe_url("7")
+        assert url == f"http://localhost:{srv.port}/map?client={srv.client_token('7')}"
+        page = get(srv, url.split(str(srv.port), 1)[1], headers={"Host": f"localhost:{srv.port}"})
+        assert page[0] == 200 and srv.client_token("7").encode() in page[2]
+    finally:
+        srv.stop()
+
+
+def test_page_comes_with_the_first_layers_and_a_cached_rendering(server, data):
+    """The page carries /api/layers.geojson's answer (drawn before any request of its own); folium renders it
+    once per first view, and each page gets its own client's token."""
+    t1, t2 = tok(server, 1), tok(server, 2)
+    page1 = get(server, f"/map?client={t1}")[2]
+    initial = json.loads(re.search(rb'id="geoloc-initial">([^<]*)</script>', page1).group(1))
+    api = json.loads(get(server, f"/api/layers.geojson?client={t1}")[2])
+    assert initial["layers"] == api and initial["focus"] is None
+    page2 = get(server, f"/map?client={t2}")[2]
+    assert len(server._pages) == 1
+    assert t2.encode() in page2 and t1.encode() not in page2 and map_page.TOKEN_SLOT.encode() not in page2
+    assert map_page.INITIAL_SLOT.encode() not in page1
+    server.set_focus("2", 63.43, 10.39, zoom=18)
+    focus = json.loads(re.search(rb'id="geoloc-initial">([^<]*)</script>', get(server, f"/map?client={t2}")[2])
+                       .group(1))["focus"]
+    assert (focus["lat"], focus["lon"], focus["zoom"]) == (63.43, 10.39, 18.0)
+
+
 def test_stop_is_clean_and_start_is_idempotent(data):
     srv = MapServer(data).start()
     assert srv.start() is srv

@@ -297,3 +297,52 @@ def test_layout_leaves_the_frame_room_and_the_table_readable(tab_factory, app, d
     tab.page.get_by_role("button", name="Narrow the panel again").click()
     tab.page.get_by_role("button", name="Enlarge the panel to read the plot").wait_for(timeout=30000)
     wait_until(lambda: tab.canvas_box()["width"] >= 0.55 * viewport[0], "the panel narrow again")
+
+
+LOAD_PROBE = """(() => {
+  window.__probe = {fadedAt: null, panelAt: null};
+  const seen = () => {
+    for (const c of document.getElementsByTagName('canvas')) {
+      if (parseFloat(c.style.opacity || '1') < 1) window.__probe.fadedAt = Date.now();
+    }
+    if (window.__probe.panelAt === null && document.body && document.body.textContent.includes('All changes saved'))
+      window.__probe.panelAt = Date.now();
+  };
+  new MutationObserver(seen).observe(document, {subtree: true, childList: true, characterData: true,
+                                                attributes: true, attributeFilter: ['style']});
+})();"""
+
+
+def test_page_load_draws_the_frame_first_then_the_panel_then_the_map(browser, app):
+    """Point 1, the order (the times are the benchmark's, `benchmarks.annotator --page-load-only`): the canvas is
+    never held back (viser's environment map kept it at 5 % opacity until its HDR image had loaded), the browser
+    has drawn the frame before the first control of the panel arrives, and the map runs in a browser process of
+    its own (another site: its layout and scripts do not take turns with the frame's canvas)."""
+    from annotator.viser_page import FIRST_FRAME_KEY
+
+    ctx = browser.new_context(viewport={"width": 1600, "height": 900})
+    try:
+        page = ctx.new_page()
+        page.add_init_script(LOAD_PROBE)
+        page.goto(app.url)
+        page.get_by_text("All changes saved").first.wait_for(timeout=30000)
+        # when the page drew the frame: answered by our script in the page (annotator.viser_page)
+        drawn = wait_until(lambda: page.evaluate(f"localStorage.getItem({FIRST_FRAME_KEY!r})"), "the frame drawn")
+        probe = page.evaluate("window.__probe")
+        assert int(drawn) <= probe["panelAt"], "the panel arrived before the frame was drawn"
+        # viser fades the canvas while its default environment map is on, i.e. until our "none" arrives
+        assert probe["fadedAt"] is None or probe["fadedAt"] <= int(drawn), "the canvas was faded after the frame"
+        frame = wait_until(lambda: next((f for f in page.frames if "/map?client=" in f.url), None), "the map frame")
+        assert frame.url.startswith(f"http://localhost:{app.features.server.port}/map?client=")
+        cdp = browser.new_browser_cdp_session()
+        try:
+            targets = wait_until(lambda: [t for t in cdp.send("Target.getTargets")["targetInfos"]
+                                          if t["type"] == "iframe" and "/map?client=" in t["url"]] or None,
+                                 "the map as an out-of-process frame")
+        finally:
+            cdp.detach()
+        assert len(targets) == 1
+        wait_until(lambda: frame.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.liveAt)"), "the map live",
+                   30, interval_s=0.1)
+    finally:
+        ctx.close()
