@@ -102,14 +102,25 @@ class App:
                          daemon=True).start()
 
     def _start_client(self, cs) -> None:
-        """The controls once the frame is drawn (`ClientSession.start`), then the map, review, analysis and export
-        panel: built together with the frame, they kept the browser busy until it showed 2-3 s late (issue 13)."""
-        cs.start()
+        """Once the frame is drawn: the side panel with its map (the map page loads meanwhile, in a browser
+        process of its own), the controls (`ClientSession.start`), then the side panel's tabs. Built together
+        with the frame, they kept the browser busy until it showed 2-3 s late (issue 13 point 1)."""
+        side = None
+
+        def map_first() -> None:
+            nonlocal side
+            if self.features is not None and not cs.closed:
+                try:
+                    side = self.features.map_panel(cs)
+                except Exception as exc:  # the frame and the controls work without the side panel
+                    print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
+
+        cs.start(after_frame=map_first)
         if self.features is None or cs.closed:
             return
         try:
-            self.features.attach(cs)
-        except Exception as exc:  # the frame and the controls work without the side panel
+            self.features.attach(cs, side)
+        except Exception as exc:
             print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
 
     def _disconnect(self, client) -> None:

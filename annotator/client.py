@@ -67,17 +67,20 @@ class ClientSession:
         client.camera.on_update(lambda cam: self._camera_moved())
 
     # -- start-up ----------------------------------------------------------------------------------------
-    def start(self) -> None:
+    def start(self, after_frame=None) -> None:
         """The controls, the stored place and the analyst's name, once the browser has drawn the first frame:
         built together with it, the panel kept the browser's main thread busy and the frame showed a second
-        late (issue 13 point 1). Clicks on the frame meanwhile wait for this (`_enter`)."""
+        late (issue 13 point 1). `after_frame()` runs once the frame is drawn, before the panel is built (the app
+        puts the live map there). Clicks on the frame meanwhile wait for this (`_enter`)."""
         try:
-            self._start()
+            self._start(after_frame)
         finally:
             self.started.set()  # also when it failed: waiting callbacks go on (and say what is wrong)
 
-    def _start(self) -> None:
+    def _start(self, after_frame) -> None:
         self.wait_first_frame()
+        if after_frame is not None:
+            after_frame()
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")

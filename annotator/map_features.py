@@ -1,7 +1,8 @@
 """The map, review, analysis and export features of a running app, in one place for `annotator.app` to wire.
 
     features = MapFeatures(app, host, port=None, tiles_url=None, tiles_attribution=None).start()
-    features.attach(client_session)   # per browser tab: the side panel (Map / Review / Analysis / Export)
+    side = features.map_panel(cs)      # per browser tab: the side panel with its live map first,
+    features.attach(cs, side)          # then its Review / Worklist / Analysis / Export tabs
     features.stop()
 
 It owns the map side server (`annotator.map_server.MapServer`, same host as viser, its own port: by default the
@@ -65,11 +66,18 @@ class MapFeatures:
     def url(self) -> str:
         return self.server.map_url() if self.server is not None else ""
 
-    def attach(self, cs):
-        """Give a browser tab its side panel (and so its map, review, analysis and export tabs)."""
+    def map_panel(self, cs):
+        """A browser tab's side panel with only its live map (`attach` adds the rest): the map page starts
+        loading while the tab's controls are built."""
         from annotator.side_panel import SidePanel
 
-        side = SidePanel(cs, self.server, self.data)
+        return SidePanel(cs, self.server, self.data)
+
+    def attach(self, cs, side=None):
+        """Give a browser tab its side panel (and so its map, review, analysis and export tabs); `side` is the one
+        `map_panel` made for it, if any."""
+        side = side if side is not None else self.map_panel(cs)
+        side.add_tabs()
         cs.side = side
         side.refresh()
         return side

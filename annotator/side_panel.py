@@ -61,10 +61,16 @@ def exports_html(map_server, client_id: str, unavailable: dict[str, str] | None 
 
 
 class SidePanel:
+    """Made in two steps (issue 13 point 1): the panel with its live map as soon as the tab has drawn its first
+    frame, so the map page loads while the controls are built; `add_tabs` (Review, Worklist, Analysis, Export)
+    after the controls."""
+
     def __init__(self, cs, map_server=None, map_data=None):
         self.cs = cs
         gui = cs.client.gui
         self.gui = gui
+        self.map_server = map_server
+        self.map_data = map_data
         cid = str(cs.state.client_id)
         self.panel = gui.add_panel()
         try:  # placed before it has content: moving a panel later remounts it, and the map iframe loaded twice
@@ -73,7 +79,8 @@ class SidePanel:
         except (AttributeError, ValueError):
             pass
         self.map_html = None
-        with self.panel.add_tab("Live map"):
+        self.map_tab = self.panel.add_tab("Live map")
+        with self.map_tab:
             if map_server is not None:
                 self.map_url = map_server.map_url(cid)
                 self.map_html = gui.add_html(iframe_html(map_server.iframe_url(cid), cs.layout.map_px))
@@ -83,16 +90,24 @@ class SidePanel:
                              + " · click an estimate on the map to select it here</div>")
             else:
                 gui.add_markdown("*The map is not available (no map server).*")
+        self.tabs = None
+        self._dirty = threading.Event()
+
+    def add_tabs(self) -> None:
+        """The Review, Worklist, Analysis and Export tabs under the map, and the worker that redraws them."""
+        if self.tabs is not None:
+            return
+        gui, cid = self.gui, str(self.cs.state.client_id)
+        with self.map_tab:
             self.tabs = gui.add_tab_group()
             with self.tabs.add_tab("Review"):
-                self.review = ReviewPanel(cs, map_data, map_server)
+                self.review = ReviewPanel(self.cs, self.map_data, self.map_server)
             with self.tabs.add_tab("Worklist"):
-                self.worklist = WorklistPanel(cs, map_server)
+                self.worklist = WorklistPanel(self.cs, self.map_server)
             with self.tabs.add_tab("Analysis"):
-                self.analysis = AnalysisPanel(cs)
+                self.analysis = AnalysisPanel(self.cs)
             with self.tabs.add_tab("Export"):
-                self._exports(gui, map_server, cid)
-        self._dirty = threading.Event()
+                self._exports(gui, self.map_server, cid)
         self._worker = threading.Thread(target=self._refresher, name=f"side-panel-{cid}", daemon=True)
         self._worker.start()
 

@@ -9,7 +9,9 @@
 - frame change, server side (stored JPEG bytes -> image node, overlays, frame info): p95 < 33 ms for 1920x1208
   frames; while the slider is dragged reduced-size frames ("latest wins"), then the full frame when it stops.
 - a session with 10,000 observations opens in < 2 s (store + fusion + warm-up, then the first tab's panel).
-- headless Chromium (software rendering): page load to first frame < 3 s; click to label visible < 500 ms.
+- headless Chromium (software rendering): page load to first frame < 3 s median (issue 13: beside a bare viser
+  page with one image, loaded in turn in the same run), the side panel's map drawn < 4 s; click to label
+  visible < 500 ms.
 
 The recording is the `demo` drive: --recording, else sessions/demo/recording, else simulated once into
 benchmarks/out/demo-recording. Figures are printed as a table for the README.
@@ -210,14 +212,15 @@ class Screencast:
 
         return cv2.imdecode(np.frombuffer(base64.b64decode(self.frames[k][1]), np.uint8), cv2.IMREAD_COLOR)
 
-    def first(self, page, since_k: int, pred, timeout_s: float = 10.0) -> tuple[float | None, int]:
-        """(timestamp, index) of the first frame from index `since_k` on for which `pred(image)` holds."""
+    def first(self, page, since_k: int, pred, timeout_s: float = 10.0, after: float = 0.0) -> tuple[float | None, int]:
+        """(timestamp, index) of the first frame from index `since_k` on, captured at or after the wall-clock time
+        `after`, for which `pred(image)` holds."""
         end = time.time() + timeout_s
         k = since_k
         while time.time() < end:
             page.wait_for_timeout(30)
             while k < len(self.frames):
-                if pred(self.image(k)):
+                if self.frames[k][0] >= after and pred(self.image(k)):
                     return self.frames[k][0], k
                 k += 1
         return None, k
@@ -226,9 +229,9 @@ class Screencast:
         self.cdp.send("Page.stopScreencast")
 
 
-def bare_viser(rec: Path):
+def bare_viser(rec: Path, environment_map: bool = True):
     """The reference for page load: a bare viser server showing one frame of the recording (the same JPEG bytes,
-    node and camera fit as the app), nothing else."""
+    node and camera fit as the app), nothing else; viser's default environment map on, or off as in the app."""
     import viser
 
     from annotator import jpeg
@@ -246,14 +249,19 @@ def bare_viser(rec: Path):
     server.initial_camera.position = (0.0, 0.0, -VIEW_DISTANCE)
     server.initial_camera.look_at = (0.0, 0.0, 0.0)
     server.initial_camera.fov = fit_fov(geom, 16 / 9)
+    if not environment_map:
+        server.scene.configure_environment_map(None)
     jpeg.add_jpeg_image(server.scene, "/frame", data, geom.rw, geom.rh, cast_shadow=False, receive_shadow=False)
     return server
 
 
 def _shows_frame(img) -> bool:
-    """The middle of the canvas (left 3/4 of the page) is no longer empty white."""
+    """The middle of the canvas (left 3/4 of the page) shows a picture: no longer empty white (a canvas still
+    faded in is nearly white), and not one flat colour either (under load the screencast's very first frame can be
+    a black page before anything was drawn)."""
     h, w = img.shape[:2]
-    return img[int(h * 0.4):int(h * 0.6), int(w * 0.3):int(w * 0.45)].mean() < 235
+    mid = img[int(h * 0.4):int(h * 0.6), int(w * 0.3):int(w * 0.45)]
+    return mid.mean() < 235 and mid.std() > 8
 
 
 def _map_live_at(page, timeout_s: float = 20.0) -> float | None:
@@ -272,9 +280,10 @@ def _map_live_at(page, timeout_s: float = 20.0) -> float | None:
     return None
 
 
-def bench_page_load(rec: Path, n: int = 3) -> dict:
-    """Navigation to first frame, app against a bare viser page with one image (loaded alternately, same browser,
-    same run), and navigation to the side panel's live map drawn."""
+def bench_page_load(rec: Path, n: int = 5) -> dict:
+    """Navigation to first frame, app against a bare viser page with one image (loaded in turn, same browser,
+    same run; the bare page as viser makes it, and with its environment map off as the app has it), and
+    navigation to the side panel's live map drawn."""
     from playwright.sync_api import sync_playwright
 
     from annotator.app import start
@@ -284,34 +293,43 @@ def bench_page_load(rec: Path, n: int = 3) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-load-"))
     app = start(tmp / "session", rec, port=0, analyst="bench", say=lambda m: None)
     bare = bare_viser(rec)
-    out = {"app": [], "bare": [], "map": []}
+    bare_flat = bare_viser(rec, environment_map=False)
+    out = {"app": [], "bare": [], "bare_flat": [], "map": []}
+    pages = (("app", app.url), ("bare", f"http://127.0.0.1:{bare.get_port()}"),
+             ("bare_flat", f"http://127.0.0.1:{bare_flat.get_port()}"))
     try:
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
-            for _ in range(n):
-                for which, url in (("app", app.url), ("bare", f"http://127.0.0.1:{bare.get_port()}")):
+            for k in range(n + 1):  # the first round warms the browser and the servers up, and is not counted
+                for which, url in pages:
                     ctx = b.new_context(viewport={"width": 1600, "height": 900})
                     page = ctx.new_page()
                     cast = Screencast(ctx, page, 1600)
                     t0 = time.time()
-                    page.goto(url)
-                    ts, _ = cast.first(page, 0, _shows_frame, 20)
-                    out[which].append(ts - t0 if ts else float("nan"))
+                    page.goto(url)  # returns at the page's load event: nothing of it can be drawn before that
+                    ts, _ = cast.first(page, 0, _shows_frame, 20, after=time.time())
+                    if k:
+                        out[which].append(ts - t0 if ts else float("nan"))
                     if which == "app":
                         at = _map_live_at(page)
-                        out["map"].append(at - t0 if at else float("nan"))
+                        if k:
+                            out["map"].append(at - t0 if at else float("nan"))
                     cast.stop()
                     ctx.close()
             b.close()
     finally:
+        bare_flat.stop()
         bare.stop()
         app.stop()
         shutil.rmtree(tmp, ignore_errors=True)
-    a, r, m = (np.array(out[k], float) for k in ("app", "bare", "map"))
-    return {"load_app_s": a.tolist(), "load_bare_s": r.tolist(), "load_map_s": m.tolist(),
+    a, r, f, m = (np.array(out[k], float) for k in ("app", "bare", "bare_flat", "map"))
+    return {"load_app_s": a.round(2).tolist(), "load_bare_s": r.round(2).tolist(),
+            "load_bare_flat_s": f.round(2).tolist(), "load_map_s": m.round(2).tolist(), "n_loads": n,
             "page_to_first_frame_s": float(np.median(a)), "page_to_first_frame_max_s": float(np.max(a)),
-            "bare_first_frame_s": float(np.median(r)), "map_live_s": float(np.median(m)),
-            "map_live_max_s": float(np.max(m)), "load_ratio": float(np.median(a) / np.median(r))}
+            "bare_first_frame_s": float(np.median(r)), "bare_flat_first_frame_s": float(np.median(f)),
+            "map_live_s": float(np.median(m)), "map_live_max_s": float(np.max(m)),
+            "load_ratio": float(np.median(a) / np.median(r)), "load_ratio_flat": float(np.median(a) / np.median(f)),
+            "map_ratio": float(np.median(m) / np.median(r))}
 
 
 def bench_browser(rec: Path, n_clicks: int = 10) -> dict:
@@ -406,7 +424,8 @@ def main(argv=None) -> int:
     print(f"recording: {rec}")
     if a.page_load_only:
         r = bench_page_load(rec)
-        print(f"app loads {r['load_app_s']}, bare viser {r['load_bare_s']}, map live {r['load_map_s']}")
+        print(f"app loads {r['load_app_s']}, bare viser {r['load_bare_s']}, bare viser without environment "
+              f"map {r['load_bare_flat_s']}, map live {r['load_map_s']}")
         _print_rows(_load_rows(r))
         return 0
     r = bench_clicks_and_frames(rec, a.clicks, a.frames)
@@ -445,15 +464,20 @@ def main(argv=None) -> int:
 
 
 def _load_rows(r: dict) -> list:
+    n = r["n_loads"]
     return [
-        ("Chromium: page load to first frame (median / max of 3)",
+        (f"Chromium: page load to first frame (median / max of {n})",
          f"{r['page_to_first_frame_s']:.2f} s / {r['page_to_first_frame_max_s']:.2f} s", "median < 3 s",
          r["page_to_first_frame_s"] < 3.0),
         ("  bare viser page with the same one frame, same run (median)", f"{r['bare_first_frame_s']:.2f} s", "",
          None),
-        ("  ratio app / bare viser (medians)", f"{r['load_ratio']:.2f}", "", None),
-        ("Chromium: page load to the side panel's map drawn (median / max of 3)",
+        ("  the same without its environment map, as the app (median)", f"{r['bare_flat_first_frame_s']:.2f} s", "",
+         None),
+        ("  ratio app / bare viser; app / bare viser without environment map (medians)",
+         f"{r['load_ratio']:.2f}; {r['load_ratio_flat']:.2f}", "", None),
+        (f"Chromium: page load to the side panel's map drawn (median / max of {n})",
          f"{r['map_live_s']:.2f} s / {r['map_live_max_s']:.2f} s", "median < 4 s", r["map_live_s"] < 4.0),
+        ("  ratio map drawn / bare viser's first frame (medians)", f"{r['map_ratio']:.2f}", "", None),
     ]
 
 
