@@ -79,8 +79,7 @@ class SidePanel:
         except (AttributeError, ValueError):
             pass
         self.map_html = None
-        self.map_tab = self.panel.add_tab("Live map")
-        with self.map_tab:
+        with self.panel.add_tab("Live map"):
             if map_server is not None:
                 self.map_url = map_server.map_url(cid)
                 self.map_html = gui.add_html(iframe_html(map_server.iframe_url(cid), cs.layout.map_px))
@@ -90,24 +89,26 @@ class SidePanel:
                              + " · click an estimate on the map to select it here</div>")
             else:
                 gui.add_markdown("*The map is not available (no map server).*")
-        self.tabs = None
+            # the tabs now, their contents in add_tabs: a tab group added to this tab later remounted the map
+            self.tabs = gui.add_tab_group()
+            self._tab = {name: self.tabs.add_tab(name) for name in ("Review", "Worklist", "Analysis", "Export")}
+        self._filled = False
         self._dirty = threading.Event()
 
     def add_tabs(self) -> None:
-        """The Review, Worklist, Analysis and Export tabs under the map, and the worker that redraws them."""
-        if self.tabs is not None:
+        """The contents of the Review, Worklist, Analysis and Export tabs, and the worker that redraws them."""
+        if self._filled:
             return
+        self._filled = True
         gui, cid = self.gui, str(self.cs.state.client_id)
-        with self.map_tab:
-            self.tabs = gui.add_tab_group()
-            with self.tabs.add_tab("Review"):
-                self.review = ReviewPanel(self.cs, self.map_data, self.map_server)
-            with self.tabs.add_tab("Worklist"):
-                self.worklist = WorklistPanel(self.cs, self.map_server)
-            with self.tabs.add_tab("Analysis"):
-                self.analysis = AnalysisPanel(self.cs)
-            with self.tabs.add_tab("Export"):
-                self._exports(gui, self.map_server, cid)
+        with self._tab["Review"]:
+            self.review = ReviewPanel(self.cs, self.map_data, self.map_server)
+        with self._tab["Worklist"]:
+            self.worklist = WorklistPanel(self.cs, self.map_server)
+        with self._tab["Analysis"]:
+            self.analysis = AnalysisPanel(self.cs)
+        with self._tab["Export"]:
+            self._exports(gui, self.map_server, cid)
         self._worker = threading.Thread(target=self._refresher, name=f"side-panel-{cid}", daemon=True)
         self._worker.start()
 

@@ -324,6 +324,8 @@ def test_page_load_draws_the_frame_first_then_the_panel_then_the_map(browser, ap
     try:
         page = ctx.new_page()
         page.add_init_script(LOAD_PROBE)
+        map_loads = []
+        page.on("request", lambda r: "/map?client=" in r.url and map_loads.append(r.url))
         page.goto(app.url)
         page.get_by_text("All changes saved").first.wait_for(timeout=30000)
         # when the page drew the frame: answered by our script in the page (annotator.viser_page)
@@ -344,5 +346,10 @@ def test_page_load_draws_the_frame_first_then_the_panel_then_the_map(browser, ap
         assert len(targets) == 1
         wait_until(lambda: frame.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.liveAt)"), "the map live",
                    30, interval_s=0.1)
+        # the side panel's tabs come after the controls, into the tabs made with the map: the map is loaded once
+        # (a tab group added beside it later remounted it, and the page loaded twice)
+        page.get_by_text("Start reviewer mode").first.wait_for(timeout=30000)
+        page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        assert len(map_loads) == 1, map_loads
     finally:
         ctx.close()
