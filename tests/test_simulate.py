@@ -85,7 +85,7 @@ DEMO_SEED0_SHA256 = {
     "nvdb/signs.csv": "de0345ebbda70f5f7d43ce65ca72c666a8b7ba837fbcc7ef6e02977bad746252",
     "nvdb/truth_labels.csv": "5060f7b6174e75598d36da00ba3d8a293863943d1f6d0ade60866859a2f33f58",
     "recording.json": "2c57497c71e871a1c4616759f498d4ad2b19f098cfa6c796eff7d4a88665d142",
-    "track.csv": "0ceefffa6419d4222d24974bc423a38e36d59ed7447658c778d6f11cd06bee51",
+    "track.csv": "8a2ce01d560b5570f16c3ef104e53b9e3158bb45f751bfb15c684a5977941f07",
     "truth.csv": "b0efa51fa08cb535fb48227e3d26d4899fd42bd47ec23e6f97fb4c66aeefa175",
 }
 

@@ -14,6 +14,7 @@ from geoloc import simulate as sim
 from geoloc.ground import rig_to_pixel
 from geoloc.rig import load_rig
 from geoloc.simulate.scenarios import TERRAIN_SIGNS
+from geoloc.simulate.sensors import FIX_DECIMALS
 from geoloc.simulate.terrain import GradeProfile
 from geoloc.world import level_to_enu, rig_to_level
 
@@ -87,12 +88,15 @@ def test_track_pitch_roll_and_height_follow_the_road(tmp_path):
     sc = sim.get_scenario("terrain")
     t_s = (s.track.t_us - sim.T0_US) * 1e-6
     z, pitch, roll = sc.attitude(t_s)
-    assert np.allclose(s.track.pitch_deg, pitch, atol=1e-9) and np.allclose(s.track.roll_deg, roll, atol=1e-9)
+    # exact up to the resolution the fixes are written with (geoloc.simulate.sensors.FIX_DECIMALS)
+    res = {k: 0.5 * 10.0 ** -d + 1e-12 for k, d in FIX_DECIMALS.items()}
+    assert np.allclose(s.track.pitch_deg, pitch, rtol=0, atol=res["pitch_deg"])
+    assert np.allclose(s.track.roll_deg, roll, rtol=0, atol=res["roll_deg"])
     assert s.track.pitch_deg.min() < -4.5 and s.track.pitch_deg.max() > 4.5  # up 8 %, down 8 %
     assert s.track.roll_deg.min() < -1.6 and s.track.roll_deg.max() > 1.6  # banked both ways
     lever = load_rig(RIG).gnss_lever_arm_rig_m
     lz = rig_to_level(lever[0], lever[1], lever[2], pitch, roll)[2]
-    assert np.allclose(s.track.height_m, sim.GROUND_H_M + z + lz, atol=1e-9)
+    assert np.allclose(s.track.height_m, sim.GROUND_H_M + z + lz, rtol=0, atol=res["height_m"])
     assert s.track.height_m.max() - s.track.height_m.min() > 12.0
 
 

@@ -131,6 +131,10 @@ def true_pose(sc: Scenario, rig, t_s) -> SimpleNamespace:
                            height_m=GROUND_H_M + z + lz, e_m=e, n_m=n, z_m=z, local_heading_deg=h, speed_mps=v)
 
 
+FIX_DECIMALS = {"lat": 10, "lon": 10, "heading_deg": 6, "height_m": 4, "speed_mps": 4, "pitch_deg": 6,
+                "roll_deg": 6}
+
+
 def make_track(sc: Scenario, rig, knobs: Knobs, seed: int) -> Track:
     """The GNSS track the recording holds: fixes at the GNSS rate over the whole drive, noise added, stamped
     `gnss_latency_ms` late. Terrain scenarios add the vehicle's (exact) pitch_deg and roll_deg."""
@@ -146,8 +150,15 @@ def make_track(sc: Scenario, rig, knobs: Knobs, seed: int) -> Track:
     height = pose.height_m + 2.0 * pos[:, 2]
     sigma = np.full(len(tm), max(knobs.gnss_sigma_m, 0.01))
     attitude = {"pitch_deg": pose.pitch_deg, "roll_deg": pose.roll_deg} if sc.terrain is not None else {}
-    return Track.from_arrays(t_us, lat, lon, heading_deg=(hdg + hn) % 360.0, height_m=height,
-                             speed_mps=np.abs(v), sigma_m=sigma, source="track.csv", **attitude)
+    # written as a receiver would, to a fixed resolution far below the noise (1e-10 deg is 11 um, 0.1 mm in
+    # height): the files are then the same bytes with every numpy the project supports (the last digit of a sine
+    # differs between numpy 1.26 and 2.x)
+    rnd = {k: np.round(a, FIX_DECIMALS[k]) for k, a in attitude.items()}
+    return Track.from_arrays(t_us, np.round(lat, FIX_DECIMALS["lat"]), np.round(lon, FIX_DECIMALS["lon"]),
+                             heading_deg=np.round((hdg + hn) % 360.0, FIX_DECIMALS["heading_deg"]),
+                             height_m=np.round(height, FIX_DECIMALS["height_m"]),
+                             speed_mps=np.round(np.abs(v), FIX_DECIMALS["speed_mps"]), sigma_m=sigma,
+                             source="track.csv", **rnd)
 
 
 def frame_times(sc: Scenario, frame_step: int = 1) -> np.ndarray:
