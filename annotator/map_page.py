@@ -274,16 +274,16 @@ def _legend_html() -> str:
             + "".join(rows) + "</ul></details>")
 
 
-def _script_json(obj) -> str:
-    """JSON safe inside a <script> element."""
-    s = json.dumps(obj, ensure_ascii=True, allow_nan=False, separators=(",", ":"))
-    return s.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
-
-
 def script_json_bytes(data: bytes) -> bytes:
     """JSON text (bytes) made safe inside a <script> element: `<`, `>` and `&` can only stand inside its strings,
     where the escapes mean the same characters."""
     return data.replace(b"<", b"\\u003c").replace(b">", b"\\u003e").replace(b"&", b"\\u0026")
+
+
+def _script_json(obj) -> str:
+    """JSON safe inside a <script> element."""
+    s = json.dumps(obj, ensure_ascii=True, allow_nan=False, separators=(",", ":"))
+    return script_json_bytes(s.encode("ascii")).decode("ascii")
 
 
 def check_tiles_url(url: str | None) -> str | None:
