@@ -138,13 +138,9 @@
     try { data = box ? JSON.parse(box.textContent) : null; } catch (e) { data = null; }
     if (!data || !data.layers) return false;
     var self = this;
-    if (this.apply(data.layers)) this.updates += 1;
-    this.version = data.layers.version;
-    if (!this.fitted) this._fit();
+    this._take(data.layers);
     this._focus(data.focus);
-    this.polls += 1;
-    if (this.count("track") > 0) this.liveAt = Date.now();  // the benchmark's "map live"
-    this._setStatus("live");
+    this._polled();
     setTimeout(function () { self._tick(); }, this.cfg.pollMs);
     return true;
   };
@@ -192,12 +188,7 @@
         var work = (v.version !== self.version) ? self.refresh() : Promise.resolve();
         return work.then(function () { self._focus(v.focus); });
       })
-      .then(function () {
-        self.failures = 0;
-        self.polls += 1;
-        if (self.liveAt === null && self.count("track") > 0) self.liveAt = Date.now();  // the benchmark's "map live"
-        self._setStatus("live" + (self.lastApplyMs !== null ? " \u00b7 update " + self.lastApplyMs.toFixed(0) + " ms" : ""));
-      })
+      .then(function () { self._polled(); })
       .catch(function (e) {
         self.failures += 1;
         self._setStatus("server not reachable, retrying (" + e.message + ")", true);
@@ -205,6 +196,14 @@
       .then(function () {
         setTimeout(function () { self._tick(); }, self.failures ? Math.min(5000, cfg.pollMs * (1 + self.failures)) : cfg.pollMs);
       });
+  };
+
+  /* A poll (or the page's own first layers) is done: version checked, new data and focus applied. */
+  LiveMap.prototype._polled = function () {
+    this.failures = 0;
+    this.polls += 1;
+    if (this.liveAt === null && this.count("track") > 0) this.liveAt = Date.now();  // the benchmark's "map live"
+    this._setStatus("live" + (this.lastApplyMs !== null ? " \u00b7 update " + this.lastApplyMs.toFixed(0) + " ms" : ""));
   };
 
   LiveMap.prototype._focus = function (f) {
@@ -225,16 +224,19 @@
     url += (url.indexOf("?") < 0 ? "?" : "&") + "known=" + encodeURIComponent(known);
     return fetch(url, { cache: "no-store" })
       .then(function (r) { if (!r.ok) throw new Error("HTTP " + r.status); return r.json(); })
-      .then(function (res) {
-        var t0 = performance.now();
-        var changed = self.apply(res);
-        self.version = res.version;
-        if (changed) {
-          self.updates += 1;
-          self.lastApplyMs = performance.now() - t0;
-        }
-        if (!self.fitted) self._fit();
-      });
+      .then(function (res) { self._take(res); });
+  };
+
+  /* An /api/layers.geojson answer (or the page's first layers): applied, timed, and the first view fitted. */
+  LiveMap.prototype._take = function (res) {
+    var t0 = performance.now();
+    var changed = this.apply(res);
+    this.version = res.version;
+    if (changed) {
+      this.updates += 1;
+      this.lastApplyMs = performance.now() - t0;
+    }
+    if (!this.fitted) this._fit();
   };
 
   LiveMap.prototype._fit = function () {
