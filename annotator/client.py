@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import viser
 
 from annotator import jpeg, overlays
+from annotator.events import SerialQueue
 from annotator.frame_view import FrameGeometry, FrameView
 from annotator.layout import layout_for
 from annotator.panel import Panel
@@ -52,13 +53,15 @@ class ClientSession:
         # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
         self.side: SidePanel | None = None
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
+        self.clicks = SerialQueue(f"clicks-{client.client_id}")  # this tab's clicks, one at a time, in order
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
         cam = client.camera
         self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
         model = ws.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)
-        self.view = FrameView(client, self.geom, data, self.on_pixel, self.on_probe)  # the frame before the panel
+        self.view = FrameView(client, self.geom, data, self.on_pixel, self.on_probe,  # the frame before the panel
+                              queue_pixel=self.queue_pixel)
         self.view.fit()
         client.flush()
         self.panel: Panel | None = None  # built by start(), once the browser has drawn the frame
@@ -197,6 +200,7 @@ class ClientSession:
     def close(self) -> None:
         self.flush_text()  # typed text is saved, not lost
         self._closed = True
+        self.clicks.stop()
         self.player.stop()
         self.pump.stop()
 
@@ -217,8 +221,10 @@ class ClientSession:
             self._idle.notify_all()
 
     def wait_idle(self, timeout: float = 5.0) -> bool:
-        """Wait until no callback of this tab is running (and the frame pump is idle)."""
+        """Wait until no callback of this tab is running, no click is queued and the frame pump is idle."""
         end = time.monotonic() + timeout
+        if not self.clicks.wait_idle(timeout):
+            return False
         with self._idle:
             while self._busy:
                 left = end - time.monotonic()
@@ -411,12 +417,26 @@ class ClientSession:
             self.panel.set_message(out, ok_kind)
         return out
 
-    def on_pixel(self, u: float, v: float, t0: float | None = None) -> None:
-        """A click on the frame at DriveWorks pixel (u, v)."""
+    def queue_pixel(self, u: float, v: float, t0: float | None = None) -> None:
+        """A browser's click at DriveWorks pixel (u, v), from viser's event loop (must not block): queued behind the
+        tab's earlier clicks, on the camera and frame the tab shows now (the analyst may step on meanwhile)."""
+        with self.state.lock:
+            where = (self.state.camera, self.state.frame)
+        if not self.clicks.put(lambda: self.on_pixel(u, v, t0, where)) and not self._closed:
+            threading.Thread(target=self._flooded, daemon=True).start()
+
+    def _flooded(self) -> None:
+        if self.panel is not None:
+            self.panel.set_message(f"Not stored: {self.clicks.pending} clicks are still waiting to be saved; this "
+                                   "one was dropped. Wait for them, then click again.", "refused")
+
+    def on_pixel(self, u: float, v: float, t0: float | None = None, where: tuple[str, int] | None = None) -> None:
+        """A click on the frame at DriveWorks pixel (u, v) (of `where`, the camera and frame it was made on; default
+        the tab's current ones)."""
         if not self._enter():
             return
         try:
-            self._on_pixel(u, v, t0)
+            self._on_pixel(u, v, t0, where)
         finally:
             self._leave()
 
@@ -432,7 +452,7 @@ class ClientSession:
         finally:
             self._leave()
 
-    def _on_pixel(self, u: float, v: float, t0: float | None) -> None:
+    def _on_pixel(self, u: float, v: float, t0: float | None, where: tuple[str, int] | None = None) -> None:
         t0 = time.perf_counter() if t0 is None else t0
         if self._pending:
             self.flush_text()
@@ -440,7 +460,7 @@ class ClientSession:
 
         def fn():
             nonlocal res
-            res = self.ws.click(self.state, u, v)
+            res = self.ws.click(self.state, u, v, where)
             return None
 
         self.panel.set_status("saving")

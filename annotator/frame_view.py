@@ -92,11 +92,14 @@ class FrameView:
     """One client's frame node and overlays. `on_pixel(u, v)` is called for clicks on the frame."""
 
     def __init__(self, client: viser.ClientHandle, geom: FrameGeometry, first_jpeg: bytes, on_pixel,
-                 on_probe=None):
+                 on_probe=None, queue_pixel=None):
         self.client = client
         self.scene = client.scene
         self.geom = geom
         self.on_pixel = on_pixel
+        # queue_pixel(u, v, t0): a browser's click, queued to run after the tab's earlier ones (from viser's event
+        # loop, see `clicked`; it must not block); `handle_click` runs on_pixel at once (tests)
+        self.queue_pixel = queue_pixel if queue_pixel is not None else on_pixel
         self.on_probe = on_probe  # Alt+click: on_probe(u, v) tells what is under the pixel, stores nothing
         self.lock = threading.RLock()
         self.mode = ""
@@ -106,7 +109,7 @@ class FrameView:
         self._moved_at = 0.0
         self.image = jpeg.add_jpeg_image(self.scene, NODE, first_jpeg, geom.rw, geom.rh, cast_shadow=False,
                                          receive_shadow=False)
-        self.image.on_click(self.handle_click)
+        self.image.on_click(self.clicked)
         self.image.on_click(modifier="shift")(self.handle_zoom)
         self.image.on_click(modifier="alt")(self.handle_probe)
         self.image.on_drag("left")(self._no_orbit)
@@ -128,7 +131,7 @@ class FrameView:
         for side, ((x, y), (w, h)) in strips.items():
             b = self.scene.add_image(f"{BACKDROP}_{side}", dark, w, h, format="png", position=(x, y, 0.0),
                                      cast_shadow=False, receive_shadow=False)
-            b.on_click(self.handle_click)
+            b.on_click(self.clicked)
             b.on_click(modifier="shift")(self.handle_zoom)
             b.on_click(modifier="alt")(self.handle_probe)
             b.on_drag("left")(self._no_orbit)
@@ -137,6 +140,15 @@ class FrameView:
     @staticmethod
     def _no_orbit(event) -> None:
         """Dragging on the frame does nothing (so it never orbits the view away from the frame)."""
+
+    async def clicked(self, event) -> None:
+        """viser's click callback. A coroutine without an `await`: viser runs it on its event loop, to the end, in
+        the order the browser's messages came (a plain callback would go to viser's thread pool, where two quick
+        clicks run at once in either order). It only finds the pixel and queues the click (`queue_pixel`)."""
+        t0 = time.perf_counter()
+        px = pixel_from_ray(event.ray_origin, event.ray_direction, self.image.wxyz, self.image.position, self.geom)
+        if px is not None:
+            self.queue_pixel(px[0], px[1], t0)
 
     def handle_click(self, event) -> None:
         """A click on the frame (or beside it, on the backdrop): the pixel where the ray meets the frame's plane."""

@@ -91,18 +91,21 @@ class Workspace(SessionWorkflow):
         return "the file is missing or not a JPEG"
 
     # -- a tab's actions -------------------------------------------------------------------------------------
-    def click(self, state: ClientState, u: float, v: float) -> ClickResult:
-        """A click at DriveWorks pixel (u, v) in the tab's current frame, on its selected object (or a new one)."""
-        if not state.frame_readable and state.analyst:
-            return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
+    def click(self, state: ClientState, u: float, v: float, where: tuple[str, int] | None = None) -> ClickResult:
+        """A click at DriveWorks pixel (u, v) in the tab's current frame (or `where`, the (camera, frame) it was
+        made on), on its selected object (or a new one)."""
         with state.lock:
+            camera, frame = where if where is not None else (state.camera, state.frame)
+            here = (camera, frame) == (state.camera, state.frame)
             target = state.selected
             new_object = {"kind": state.new_kind, "sign_code": state.new_code, "note": state.new_note}
             nvdb_id = state.worklist_nvdb
+        if here and not state.frame_readable and state.analyst:
+            return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
         if nvdb_id is not None and target is None:  # on a worklist sign, nothing selected: the click is its base
-            r = self.worklist_click(state.analyst, nvdb_id, state.camera, state.frame, u, v)
+            r = self.worklist_click(state.analyst, nvdb_id, camera, frame, u, v)
         else:
-            r = self.add_click(state.analyst, state.camera, state.frame, u, v, target, new_object)
+            r = self.add_click(state.analyst, camera, frame, u, v, target, new_object)
         if r.ok:
             with state.lock:
                 if target is None:  # the next new object starts empty (issue 13): this code is only offered

@@ -194,3 +194,86 @@ def test_start_on_a_read_only_or_full_session_folder_is_one_line_exit_2(tmp_path
         rc, err = _start_fails(disk.path, recording)
     assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert "disk is full" in err
+
+
+def _status_counts(c) -> list[int]:
+    """Every observation count the tab's status line said was saved, in order ("✔ All changes saved ... N
+    observations": sent only after the commit)."""
+    out = []
+    with c.cv:
+        for _, msg in c.log:
+            p = msg.get("props") or msg.get("updates") or {}
+            text = p.get("_markdown") if isinstance(p, dict) else None
+            m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations", text or "")
+            if m:
+                out.append(int(m.group(1)))
+    return out
+
+
+def test_rapid_clicks_of_one_tab_under_load_make_one_object_in_click_order(tmp_path, recording):
+    """Seven clicks 30 ms apart with nothing selected (a double click, a slow machine catching up) are one object
+    with seven observations, stored in the order they were clicked: viser runs callbacks in a thread pool, so the
+    tab's clicks go through a queue of its own. With both cores kept busy (tests/cpu_load.py)."""
+    from cpu_load import Load
+
+    app = start(tmp_path / "session", recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
+    try:
+        c = WsClient(app.url)
+        c.ready()
+        c.set("Frame", 4)
+        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+        with Load(2, use_stress_ng=False):
+            for k in range(3):  # three bursts, each a new object
+                if k:
+                    c.command("New object")
+                    wait_until(lambda: app.clients.all()[0].state.selected is None, "nothing selected")
+                for i in range(7):
+                    c.click(650.0 + 40 * i, 760.0 + 2 * i + 20 * k)
+                    time.sleep(0.03)
+                c.wait_for(lambda k=k: 7 * (k + 1) in _status_counts(c), 60)
+        s = app.ws.session
+        objs = sorted(s.live_objects(), key=lambda o: o.id)
+        assert [len(s.observations_of(o.id)) for o in objs] == [7, 7, 7]
+        for o in objs:
+            us = [ob.u for ob in sorted(s.observations_of(o.id), key=lambda ob: ob.id)]
+            assert us == sorted(us) and abs(us[0] - 650.0) < 0.5, us  # in the order clicked
+        c.close()
+    finally:
+        app.stop()
+
+
+def test_two_tabs_clicking_at_once_stay_concurrent(tmp_path, recording):
+    """Each tab has a queue of its own: a tab whose click is still running does not hold up another tab's."""
+    held, release = threading.Event(), threading.Event()
+    app = start(tmp_path / "session", recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
+    try:
+        ca = WsClient(app.url)
+        ca.ready()
+        first = wait_until(lambda: app.clients.all(), "tab A connected")[0]
+        cb = WsClient(app.url)
+        cb.ready()
+        wait_until(lambda: len(app.clients) == 2 and all(cs.started.is_set() for cs in app.clients.all()),
+                   "both tabs started")
+        plain = first.on_pixel
+
+        def slow(*args, **kw):  # tab A's first click is held mid-way until tab B's was stored
+            held.set()
+            release.wait(60)
+            return plain(*args, **kw)
+
+        first.on_pixel = slow
+        ca.click(700.0, 760.0)
+        ca.click(720.0, 760.0)  # queued behind the held one
+        wait_until(held.is_set, "tab A's click running")
+        cb.click(900.0, 780.0)
+        cb.wait_for(lambda: 1 in _status_counts(cb), 60)
+        assert len(app.ws.session.live_observations()) == 1  # B's, while A's are still waiting
+        release.set()
+        ca.wait_for(lambda: 3 in _status_counts(ca), 60)
+        us = [o.u for o in sorted(app.ws.session.live_observations(), key=lambda o: o.id)]
+        assert abs(us[0] - 900) < 1 and abs(us[1] - 700) < 1 and abs(us[2] - 720) < 1, us
+        for c in (ca, cb):
+            c.close()
+    finally:
+        release.set()
+        app.stop()
