@@ -487,6 +487,9 @@ class ClientSession:
                 pass
             self.ws.stats.add("click_refused", time.perf_counter() - t0)
             return
+        if self.clicks.pending > 1:  # more of this tab's clicks wait: the last of them draws (and says) it all,
+            self.ws.stats.add("click", time.perf_counter() - t0)  # so a burst costs one redraw, not one per click
+            return
         with self.client.atomic():
             self.redraw_overlays()
             self.panel.set_status("saved")

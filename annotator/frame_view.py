@@ -313,10 +313,10 @@ class FrameView:
         g = self.geom
         r = L.size_px / 2
         if L.marker == "cross":
-            offs = [((-r, 0), (r, 0)), ((0, -r), (0, r))]
+            offs = np.array([((-r, 0), (r, 0)), ((0, -r), (0, r))], float)
         else:  # ring: 16-gon
             a = np.linspace(0, 2 * np.pi, 17)
-            offs = [((r * np.cos(a[i]), r * np.sin(a[i])), (r * np.cos(a[i + 1]), r * np.sin(a[i + 1])))
-                    for i in range(16)]
-        segs = np.array([[p + np.array(s0), p + np.array(s1)] for p in pts for s0, s1 in offs])
+            ring = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+            offs = np.stack([ring[:-1], ring[1:]], axis=1)
+        segs = pts[:, None, None, :] + offs[None]  # (points, segments per marker, 2 ends, 2)
         return g.local(segs.reshape(-1, 2)).reshape(-1, 2, 3)

@@ -22,6 +22,8 @@ from geoloc.project import ground_rings_latlon, world_to_pixel
 from geoloc.triangulate import z_ground_m_at
 
 NEAR_M = 30.0
+MAX_OTHER_DOTS = 400  # the selected object's clicks in other frames drawn at most (evenly chosen beyond)
+MAX_HERE_MARKERS = 200  # its clicks in this frame drawn at most (the newest)
 RINGS_M = (5.0, 10.0, 15.0)
 COLORS = {
     "obs_here": (255, 220, 0),  # this frame's clicks of the selected object
@@ -161,14 +163,18 @@ def compute(ws, state: ClientState) -> list[Layer]:
             if d <= NEAR_M + 5:
                 other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_outline_enu(*f.cov)))
     f_sel = ws.fused.get(sel) if sel is not None else None
-    here, other_obs = [], []
+    here = None
     other_sl = fused_sl = ell_sl = None
     if sel is not None and on.get("observations"):
-        obs = ws.session.observations_of(sel)
-        here = [o for o in obs if o.camera == cam and o.frame == frame]
-        other_obs = [o for o in obs if not (o.camera == cam and o.frame == frame) and o.status == "ok"]
-        if other_obs:
-            other_sl = B.add([o.lat for o in other_obs], [o.lon for o in other_obs])
+        obs = ws.session.observation_columns(sel)  # numpy columns: no loop over the object's observations
+        at = (obs["camera"] == cam) & (obs["frame"] == frame)
+        here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
+        here = {k: obs[k][here_i] for k in ("u", "v", "status", "distance_m", "cov_ee", "cov_nn")}
+        elsewhere = np.flatnonzero(~at & (obs["status"] == "ok"))
+        if len(elsewhere) > MAX_OTHER_DOTS:  # evenly thinned: they sit on one base, and each costs every redraw
+            elsewhere = elsewhere[np.linspace(0, len(elsewhere) - 1, MAX_OTHER_DOTS).round().astype(int)]
+        if len(elsewhere):
+            other_sl = B.add(obs["lat"][elsewhere], obs["lon"][elsewhere])
         if f_sel is not None:
             fused_sl = B.add(f_sel.lat, f_sel.lon, f_sel.height_m)  # the 3D point where there is one
     if sel is not None and on.get("ellipse") and f_sel is not None:
@@ -213,11 +219,12 @@ def compute(ws, state: ClientState) -> list[Layer]:
         if other_ell:
             segs = [B.closed_polyline(sl) for sl in other_ell]
             layers.append(Layer("ellipses", COLORS["ellipse"], segments=np.concatenate(segs), marker="none"))
-    if here:
-        layers.append(Layer(
-            "obs_here", COLORS["obs_here"], np.array([[o.u, o.v] for o in here]),
-            [f"{o.distance_m:.1f} m, ±{o.sigma_m:.2f} m" if o.status == "ok" else "?" for o in here],
-            marker="cross", size_px=16))
+    if here is not None and len(here["u"]):
+        sigma = np.sqrt(here["cov_ee"] + here["cov_nn"])
+        labels = [(f"{here['distance_m'][i]:.1f} m, ±{sigma[i]:.2f} m" if here["status"][i] == "ok" else "?")
+                  if i < MAX_LABELS_PER_LAYER else "" for i in range(len(here["u"]))]
+        layers.append(Layer("obs_here", COLORS["obs_here"], np.stack([here["u"], here["v"]], axis=1), labels,
+                            marker="cross", size_px=16))
     if sel is not None and on.get("observations"):
         props = ws.proposals_of(sel)
         props = props[(props["camera"] == cam) & (props["frame"] == frame)]
@@ -261,26 +268,34 @@ def label_size_px(text: str, scale: float) -> tuple[float, float]:
     return (len(text) * LABEL_CHAR_PX + LABEL_PAD_PX) * scale, LABEL_LINE_PX * scale
 
 
-def _box_at(end, d, w, h) -> np.ndarray:
-    """The box of a label whose leader ends at `end`, going in direction `d`: the box lies beyond the end."""
-    x = end[0] if d[0] > 0 else end[0] - w if d[0] < 0 else end[0] - w / 2
-    y = end[1] if d[1] > 0 else end[1] - h if d[1] < 0 else end[1] - h / 2
-    return np.array([x, y, x + w, y + h])
+def _boxes_at(ends: np.ndarray, d: np.ndarray, w: float, h: float) -> np.ndarray:
+    """The boxes (N, 4) of labels whose leaders end at `ends` (N, 2), going in directions `d` (N, 2): each box lies
+    beyond its end."""
+    x = np.where(d[:, 0] > 0, ends[:, 0], np.where(d[:, 0] < 0, ends[:, 0] - w, ends[:, 0] - w / 2))
+    y = np.where(d[:, 1] > 0, ends[:, 1], np.where(d[:, 1] < 0, ends[:, 1] - h, ends[:, 1] - h / 2))
+    return np.stack([x, y, x + w, y + h], axis=1)
 
 
-def _hits_circle(box, centres: np.ndarray, r: float) -> bool:
-    if not len(centres):
-        return False
-    cx = np.clip(centres[:, 0], box[0], box[2])
-    cy = np.clip(centres[:, 1], box[1], box[3])
-    return bool((np.hypot(centres[:, 0] - cx, centres[:, 1] - cy) < r).any())
-
-
-def _hits_boxes(box, boxes: list) -> bool:
-    return any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in boxes)
-
-
+MAX_EXACT_ANCHORS = 256  # more drawn points than this: their clear zones are checked on a coarser grid
 MAX_LABELS_PER_LAYER = 24  # beyond this a layer's points keep their markers but no text (200 clicks in one frame)
+
+
+def _free_boxes(boxes: np.ndarray, anchors: np.ndarray, r: float, placed: list, size) -> np.ndarray:
+    """For candidate label boxes (C, 4): which lie inside the image (of `size`, when given), keep the clear
+    radius `r` from every anchor point and overlap no placed box. One array operation for all candidates, so a
+    frame crowded with points costs no Python loop over them per candidate."""
+    ok = np.ones(len(boxes), dtype=bool)
+    if size is not None:
+        ok &= (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0) & (boxes[:, 2] <= size[0]) & (boxes[:, 3] <= size[1])
+    if len(anchors):
+        cx = np.clip(anchors[None, :, 0], boxes[:, None, 0], boxes[:, None, 2])
+        cy = np.clip(anchors[None, :, 1], boxes[:, None, 1], boxes[:, None, 3])
+        ok &= ~(np.hypot(anchors[None, :, 0] - cx, anchors[None, :, 1] - cy) < r).any(axis=1)
+    if placed:
+        p = np.asarray(placed)
+        ok &= ~((boxes[:, None, 0] < p[None, :, 2]) & (p[None, :, 0] < boxes[:, None, 2])
+                & (boxes[:, None, 1] < p[None, :, 3]) & (p[None, :, 1] < boxes[:, None, 3])).any(axis=1)
+    return ok
 
 
 def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] | None = None) -> list[Layer]:
@@ -291,15 +306,16 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
     directions, at three leader lengths, and keeps the first free place (inside the image of `size` (w, h) when
     given). A label with no free place is not shown (NaN box): a hidden label beats one over a base. Ring labels
     ("5 m") sit on their ring where that is free, else slide along it, else are left out."""
-    r = CLEAR_PX * scale
+    r = r_hit = CLEAR_PX * scale
     anchors = np.concatenate([np.asarray(L.points, float).reshape(-1, 2) for L in layers if L.marker != "none"]
                              or [np.zeros((0, 2))])
+    anchors = anchors[np.isfinite(anchors).all(axis=1)]
+    if len(anchors) > MAX_EXACT_ANCHORS:  # hundreds of clicks at one base: one anchor per cell of a grid a quarter
+        g = r / 4  # of the clear radius, which grows by the rounding (no label comes nearer than asked)
+        anchors = np.unique(np.round(anchors / g), axis=0) * g
+        r_hit = r + g * np.sqrt(2) / 2
     placed: list[np.ndarray] = []
     order = sorted(layers, key=lambda L: PLACE_ORDER.index(L.name) if L.name in PLACE_ORDER else len(PLACE_ORDER))
-
-    def free(box) -> bool:
-        inside = size is None or (box[0] >= 0 and box[1] >= 0 and box[2] <= size[0] and box[3] <= size[1])
-        return inside and not _hits_circle(box, anchors, r) and not _hits_boxes(box, placed)
 
     for L in order:
         pts = np.asarray(L.points, float).reshape(-1, 2)
@@ -307,8 +323,13 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
         L.label_boxes = np.full((n, 4), np.nan)
         L.leaders = np.full((n, 2, 2), np.nan)
         L.label_anchors = ["center-center"] * n
-        first = LAYER_SIDE.get(L.name, L.label_side)
-        dirs = [first] + [k for k in DIRECTIONS if k != first]
+        if L.marker != "none":  # the layer's own side at the three shorter lengths first, then every side
+            first = LAYER_SIDE.get(L.name, L.label_side)
+            dirs = [first] + [k for k in DIRECTIONS if k != first]
+            tries = [(first, x) for x in LEADER_PX[:3]] + [(k, x) for x in LEADER_PX for k in dirs]
+            d = np.array([DIRECTIONS[k] for k, _ in tries], float)
+            unit = d / np.linalg.norm(d, axis=1, keepdims=True)
+            reach = np.array([x for _, x in tries])[:, None]
         for i in range(n):
             text = L.labels[i]
             if not text or i >= MAX_LABELS_PER_LAYER:  # a crowd of labels helps nobody and costs every redraw
@@ -316,23 +337,25 @@ def place_labels(layers: list[Layer], scale: float = 2.5, size: tuple[int, int] 
             w, h = label_size_px(text, scale)
             p = pts[i]
             if L.marker == "none":  # on its line: centred, else slid sideways along it
-                for dx in (0.0, 1.2, -1.2, 2.4, -2.4):
-                    box = np.array([p[0] - w / 2 + dx * w, p[1] - h / 2, p[0] + w / 2 + dx * w, p[1] + h / 2])
-                    if free(box):
-                        L.label_boxes[i] = box
-                        placed.append(box)
-                        break
+                boxes = np.array([[p[0] - w / 2 + dx * w, p[1] - h / 2, p[0] + w / 2 + dx * w, p[1] + h / 2]
+                                  for dx in (0.0, 1.2, -1.2, 2.4, -2.4)])
+                free = np.flatnonzero(_free_boxes(boxes, anchors, r_hit, placed, size))
+                if len(free):
+                    L.label_boxes[i] = boxes[free[0]]
+                    placed.append(boxes[free[0]])
                 continue
-            # the layer's own side at the three shorter lengths first, then every side, nearest first
-            for k, dist in [(first, x) for x in LEADER_PX[:3]] + [(k, x) for x in LEADER_PX for k in dirs]:
-                d = np.array(DIRECTIONS[k], float)
-                u = d / np.linalg.norm(d)
-                end = p + u * (r + dist * scale)
-                box = _box_at(end, d, w, h)
-                if free(box):
-                    L.label_boxes[i] = box
-                    L.leaders[i] = [p + u * max(L.size_px / 2 + 2, r * 0.6), end]
-                    L.label_anchors[i] = f"{VERTICAL[int(d[1])]}-{HORIZONTAL[int(d[0])]}"
-                    placed.append(box)
+            ends = p + unit * (r + reach * scale)
+            boxes = _boxes_at(ends, d, w, h)
+            near = anchors[(np.abs(anchors - p) <= r + LEADER_PX[-1] * scale + w + h + r_hit).all(axis=1)]
+            j = None
+            for k0, k1 in ((0, 3), (3, len(boxes))):  # most labels find a place on their own side, nearest first
+                free = np.flatnonzero(_free_boxes(boxes[k0:k1], near, r_hit, placed, size))
+                if len(free):
+                    j = k0 + int(free[0])
                     break
+            if j is not None:
+                L.label_boxes[i] = boxes[j]
+                L.leaders[i] = [p + unit[j] * max(L.size_px / 2 + 2, r * 0.6), ends[j]]
+                L.label_anchors[i] = f"{VERTICAL[int(d[j][1])]}-{HORIZONTAL[int(d[j][0])]}"
+                placed.append(boxes[j])
     return layers

@@ -32,6 +32,7 @@ from geoloc.vocab import KINDS, MODES, STATUS_LABELS
 NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
 MAX_LIST = 30
+MAX_OBS_OPTIONS = 100  # the selected object's observations listed for deletion: the newest (all cost every click)
 STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
 # Not the arrow keys or W/A/S/D/Q/E: viser moves its 3D camera with those (and the view snaps back to the frame).
 KEYS = [  # (label, hotkey, modifier, description, method)
@@ -291,7 +292,7 @@ class Panel:
                      f"N **{f.n_utm33:.2f}**") if f else ""
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
-            obs = sorted(ws.session.observations_of(obj.id), key=lambda o: -o.id)
+            obs = ws.session.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
             obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):

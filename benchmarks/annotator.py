@@ -190,6 +190,101 @@ def bench_big_session(rec: Path, n_obs: int) -> dict:
     return out
 
 
+def make_object_session(rec: Path, session_dir: Path, n_obs: int) -> tuple[int, str, int, float, float]:
+    """A session whose object #1 has `n_obs` observations, all in the frame that is then clicked (the worst case:
+    what a flood of clicks at one base leaves), at the clicks_truth pixel of a sign near 10 m with 1 px noise; and
+    (its id, the camera, frame, u, v of that pixel)."""
+    from geoloc.recording import open_recording
+    from geoloc.session import Session, sqlite_path, write_config
+    from geoloc.workflow import locate_observations
+
+    r = open_recording(rec)
+    clicks = r.clicks_truth
+    sign = clicks[clicks["object_id"] == clicks["object_id"].iloc[0]]
+    near = sign.iloc[int(np.argmin(np.abs(sign["distance_m"].to_numpy() - 10.0)))]
+    rng = np.random.default_rng(0)
+    df = pd.DataFrame({"camera": str(near["camera"]), "frame": int(near["frame"]), "t_us": int(near["t_us"]),
+                       "u": float(near["u"]) + rng.normal(0, 1, n_obs),
+                       "v": float(near["v"]) + rng.normal(0, 1, n_obs)})
+    est = locate_observations(r.rig, r.track, df, "precise", 100.0)
+    write_config(session_dir, rec, {"mode": "precise", "latency_ms": 100.0})
+    s = Session(sqlite_path(session_dir))
+    oid = None
+    for i in range(n_obs):
+        ch = s.add_observation("analyst", oid, str(df["camera"][i]), int(df["frame"][i]), int(df["t_us"][i]),
+                               float(df["u"][i]), float(df["v"][i]), {k: est[k][i] for k in est},
+                               {"kind": "sign", "sign_code": "142"})
+        oid = ch.object_id
+    s.close()
+    r.close()
+    return oid, str(near["camera"]), int(near["frame"]), float(near["u"]), float(near["v"])
+
+
+def _saved_count(client) -> int:
+    """The observation count of the client's status line when it says all is saved (-1 otherwise)."""
+    import re
+
+    m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations",
+                  client.markdown("All changes saved") or "")
+    return int(m.group(1)) if m else -1
+
+
+def bench_click_cost(rec: Path, sizes=(10, 100, 1000), n_clicks: int = 40, flood_s: float = 6.0,
+                     flood_hz: float = 8.0) -> dict:
+    """Clicks into one object that already has 10, 100, 1000 observations, with a second tab watching: the
+    server-side time of a click (one at a time, each waiting for its "Saved"), and a flood (`flood_hz` clicks per
+    second for `flood_s`, not waiting): how far behind the last click's confirmation and the other tab's count
+    are when the flood stops."""
+    out = {}
+    for n_obs in sizes:
+        tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-obj-"))
+        try:
+            out.update(_click_cost(rec, tmp / "session", n_obs, n_clicks, int(flood_s * flood_hz), flood_hz))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def _click_cost(rec: Path, session: Path, n_obs: int, n_clicks: int, n_flood: int, flood_hz: float) -> dict:
+    from annotator.app import start
+    from annotator.testing import WsClient
+
+    out = {}
+    oid, cam, frame, u, v = make_object_session(rec, session, n_obs)
+    app = start(session, None, port=0, analyst="bench", say=lambda m: None)
+    try:
+        c, other = WsClient(app.url), WsClient(app.url)
+        for x in (c, other):
+            x.ready()
+            x.wait_for(lambda x=x: _saved_count(x) == n_obs, 30)
+        cs = app.clients.all()[0]
+        cs.set_camera(cam)
+        cs.select(oid)
+        cs.goto(frame)
+        cs.pump.wait_idle(10)
+        app.ws.stats.clear()
+        for k in range(n_clicks):
+            c.click(u + np.sin(k), v + np.cos(k))
+            c.wait_for(lambda want=n_obs + k + 1: _saved_count(c) == want, 30)
+        srv = app.ws.stats.values("click")
+        out[f"obj{n_obs}_click_p50"], out[f"obj{n_obs}_click_p95"] = pct(srv, 50), pct(srv, 95)
+        want = n_obs + n_clicks + n_flood
+        t0 = time.perf_counter()
+        for k in range(n_flood):
+            time.sleep(max(0.0, t0 + k / flood_hz - time.perf_counter()))
+            c.click(u + np.sin(k) * 2, v + np.cos(k) * 2)
+        t_end = time.perf_counter()
+        c.wait_for(lambda: _saved_count(c) == want, 300)
+        out[f"obj{n_obs}_flood_self_lag_s"] = time.perf_counter() - t_end
+        other.wait_for(lambda: _saved_count(other) == want, 300)
+        out[f"obj{n_obs}_flood_other_lag_s"] = time.perf_counter() - t_end
+        for x in (c, other):
+            x.close()
+    finally:
+        app.stop()
+    return out
+
+
 class Screencast:
     """Chromium's own screencast (CDP Page.startScreencast): every composited frame with its timestamp, so what
     the page shows is timed without slowing it down (a screenshot costs a forced render of its own)."""
@@ -419,9 +514,15 @@ def main(argv=None) -> int:
     ap.add_argument("--observations", type=int, default=10_000)
     ap.add_argument("--no-browser", action="store_true")
     ap.add_argument("--page-load-only", action="store_true", help="only the page-load rows (app vs bare viser)")
+    ap.add_argument("--object-sizes-only", action="store_true",
+                    help="only the rows of clicks into an object with 10, 100, 1000 observations")
     a = ap.parse_args(argv)
     rec = find_recording(a.recording)
     print(f"recording: {rec}")
+    if a.object_sizes_only:
+        r = bench_click_cost(rec)
+        _print_rows(_object_rows(r))
+        return 0
     if a.page_load_only:
         r = bench_page_load(rec)
         print(f"app loads {r['load_app_s']}, bare viser {r['load_bare_s']}, bare viser without environment "
@@ -430,6 +531,7 @@ def main(argv=None) -> int:
         return 0
     r = bench_clicks_and_frames(rec, a.clicks, a.frames)
     r.update(bench_big_session(rec, a.observations))
+    r.update(bench_click_cost(rec))
     if not a.no_browser:
         r.update(bench_page_load(rec))
         r.update(bench_browser(rec))
@@ -449,7 +551,7 @@ def main(argv=None) -> int:
         (f"session with {a.observations} observations ({r['big_n_objects']} objects): open",
          f"{r['big_open_s']:.2f} s", "< 2 s", r["big_open_s"] < 2.0),
         ("  then first tab ready (panel, lists, frame)", f"{r['big_first_tab_s']:.2f} s", "", None),
-    ]
+    ] + _object_rows(r)
     if not a.no_browser:
         rows += _load_rows(r) + [
             (f"Chromium: click to label in the panel (median / max of {r['n_browser_clicks']})",
@@ -461,6 +563,22 @@ def main(argv=None) -> int:
         ]
     _print_rows(rows)
     return 0
+
+
+def _object_rows(r: dict) -> list:
+    rows = []
+    base = r.get("obj10_click_p50", float("nan"))
+    for n in (10, 100, 1000):
+        if f"obj{n}_click_p50" not in r:
+            continue
+        rows += [(f"click into an object of {n} observations (all in the clicked frame), server side: p50 / p95; "
+                  "p50 ratio to 10 observations, same run",
+                  f"{ms(r[f'obj{n}_click_p50'])} / {ms(r[f'obj{n}_click_p95'])}; {r[f'obj{n}_click_p50'] / base:.2f}",
+                  "ratio < 1.5", r[f"obj{n}_click_p50"] / base < 1.5),
+                 ("  then 8 clicks/s for 6 s into it: the last click's confirmation / the other tab's count, after "
+                  "the last click", f"{r[f'obj{n}_flood_self_lag_s']:.2f} s / {r[f'obj{n}_flood_other_lag_s']:.2f} s",
+                  "< 1 s", max(r[f"obj{n}_flood_self_lag_s"], r[f"obj{n}_flood_other_lag_s"]) < 1.0)]
+    return rows
 
 
 def _load_rows(r: dict) -> list:

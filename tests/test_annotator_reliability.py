@@ -277,3 +277,46 @@ def test_two_tabs_clicking_at_once_stay_concurrent(tmp_path, recording):
     finally:
         release.set()
         app.stop()
+
+
+def test_a_burst_of_clicks_costs_one_redraw_not_one_per_click(tmp_path, recording):
+    """Clicks that arrive faster than the tab handles them are each stored, and the tab draws once for those that
+    waited (the per-click cost does not grow with a burst's length, nor with the object's observations)."""
+    held, release = threading.Event(), threading.Event()
+    app = start(tmp_path / "session", recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
+    try:
+        c = WsClient(app.url)
+        c.ready()
+        c.set("Frame", 4)
+        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+        cs = app.clients.all()[0]
+        c.click(700.0, 760.0)
+        c.wait_for(lambda: 1 in _status_counts(c), 30)
+        plain, drawn = cs.on_pixel, []
+        real_redraw = cs.redraw_overlays
+
+        def slow(*args, **kw):
+            if not held.is_set():  # the first of the burst waits until all of it is queued
+                held.set()
+                release.wait(60)
+            return plain(*args, **kw)
+
+        def counted():
+            drawn.append(1)
+            real_redraw()
+
+        cs.on_pixel, cs.redraw_overlays = slow, counted
+        for i in range(20):
+            c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)  # one base, a pixel of jitter
+        wait_until(lambda: cs.clicks.pending >= 20, "the burst queued")
+        release.set()
+        c.wait_for(lambda: 21 in _status_counts(c), 60)
+        assert cs.wait_idle(30)
+        s = app.ws.session
+        assert [len(s.observations_of(o.id)) for o in s.live_objects()] == [21]
+        assert len(drawn) <= 6, len(drawn)  # its own last click, and the other tabs' debounced refresh (0.15 s)
+        assert "#1 now 21 obs" in (c.markdown("Saved:") or "")
+        c.close()
+    finally:
+        release.set()
+        app.stop()

@@ -307,6 +307,61 @@ def test_observations_frame_columns(store):
     assert abs(df["sigma_m"].iloc[0] - 0.2) < 1e-12
 
 
+def _frame_from_rows(store, ids):
+    """`observations_frame` as it was built before the kept columns: from the mirror's rows, one by one."""
+    obs = [o for oid in ids for o in store.observations_of(oid)]
+    cols = {"observation_id": [o.id for o in obs], "object_id": [o.object_id for o in obs],
+            "camera": [o.camera for o in obs], "frame": [o.frame for o in obs], "t_us": [o.t_us for o in obs],
+            "u": [o.u for o in obs], "v": [o.v for o in obs], "analyst": [o.analyst for o in obs],
+            "status": [o.status or "" for o in obs], "source": [o.source for o in obs],
+            "score": np.array([o.score for o in obs], dtype=float)}
+    for k in ("lat", "lon", "distance_m", "range_m", "cov_ee", "cov_en", "cov_nn"):
+        cols[k] = np.array([getattr(o, k) for o in obs], dtype=float)
+    df = pd.DataFrame(cols)
+    df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
+    return df
+
+
+def test_an_objects_columns_grow_with_its_clicks_and_follow_every_other_change(store, monkeypatch):
+    """A click into an object reads its observations as numpy columns that the store grows in place (a click on
+    an object of 1000 observations costs no loop over them); a delete, an undo, a recompute or a reload gives
+    exactly what the rows say."""
+    from geoloc.session import store as store_module
+
+    built = []
+    real = store_module.ObservationColumns.__init__
+
+    def counting(self, rows):
+        built.append(1)
+        real(self, rows)
+
+    monkeypatch.setattr(store_module.ObservationColumns, "__init__", counting)
+    a = store.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est()).object_id
+    b = store.add_observation("ana", None, "C3", 1, 1, 11.0, 20.0, {**est(), "status": "outside_image"}).object_id
+    store.observations_frame([a])
+    for i in range(30):
+        store.add_observation("ana", a, "C3", i, i, 10.0 + i, 20.0, est(lat=63.43 + i * 1e-7))
+        pd.testing.assert_frame_equal(store.observations_frame([a]), _frame_from_rows(store, [a]))
+    assert len(built) == 1  # grown by each click, never rebuilt
+    pd.testing.assert_frame_equal(store.observations_frame([a, b]), _frame_from_rows(store, [a, b]))
+    first = store.observations_of(a)[3].id
+    store.delete_observation("ana", first)
+    pd.testing.assert_frame_equal(store.observations_frame([a, b]), _frame_from_rows(store, [a, b]))
+    assert first not in set(store.observations_frame([a])["observation_id"])
+    store.undo("ana")
+    assert first in set(store.observations_frame([a])["observation_id"])
+    pd.testing.assert_frame_equal(store.observations_frame([a]), _frame_from_rows(store, [a]))
+    store.recompute("ana", lambda df: {**{k: np.full(len(df), 1.0) for k in ("lat", "lon", "distance_m",
+                                                                            "range_m", "cov_ee", "cov_en",
+                                                                            "cov_nn")},
+                                       "status": np.full(len(df), "ok", dtype=object)}, "k2")
+    got = store.observations_frame([a, b])
+    assert (got["lat"] == 1.0).all() and (got["status"] == "ok").all()
+    pd.testing.assert_frame_equal(got, _frame_from_rows(store, [a, b]))
+    newest = store.latest_observations_of(a, 5)
+    assert [o.id for o in newest] == sorted((o.id for o in store.observations_of(a)), reverse=True)[:5]
+
+
 def test_undoing_an_object_others_use_keeps_it(store):
     a = store.add_observation("ana", None, "C3", 1, 1, 10.0, 20.0, est())
     store.add_observation("bo", a.object_id, "C3", 2, 2, 11.0, 21.0, est())

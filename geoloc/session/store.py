@@ -43,6 +43,9 @@ from geoloc.session.undo import plan_replay, reviewed_in_plan, undo_stacks
 from geoloc.session.url import is_db_url
 from geoloc.vocab import KINDS, REVIEW_STATUSES
 
+_FRAME_ORDER = ("observation_id", "object_id", "camera", "frame", "t_us", "u", "v", "analyst", "status", "source",
+                "score", *ESTIMATE_FIELDS[1:])  # the columns of `Session.observations_frame`, in order
+
 
 def _json(d) -> str | None:
     return None if d is None else json.dumps(d, ensure_ascii=False, sort_keys=True, allow_nan=True)
@@ -74,6 +77,49 @@ def _writer(method):
     return wrapper
 
 
+class ObservationColumns:
+    """One object's live observations as numpy columns (`FIELDS`, in id order), grown in place as clicks come:
+    reading them costs the same for an object of 10 observations as for one of 10,000, where building them from
+    the mirror's rows cost a Python loop over all of them on every click. The store drops an object's columns
+    whenever one of its observations changes other than by being added (and all of them when it reloads)."""
+
+    FIELDS = ("id", "object_id", "camera", "frame", "t_us", "u", "v", "analyst", "status", "source", "score",
+              *ESTIMATE_FIELDS[1:])
+    _TEXT = ("camera", "analyst", "status", "source")
+    _INT = ("id", "object_id", "frame", "t_us")
+
+    def __init__(self, rows: Iterable[ObservationRow]):
+        rows = list(rows)
+        self.n = len(rows)
+        cap = max(16, 2 * self.n)
+        self._a: dict[str, np.ndarray] = {}
+        for f in self.FIELDS:
+            dtype = object if f in self._TEXT else np.int64 if f in self._INT else float
+            a = np.empty(cap, dtype=dtype)
+            a[: self.n] = [self._value(o, f) for o in rows]
+            self._a[f] = a
+
+    @staticmethod
+    def _value(o: ObservationRow, f: str):
+        return (o.status or "") if f == "status" else getattr(o, f)
+
+    def append(self, o: ObservationRow) -> None:
+        if self.n == len(self._a["id"]):
+            for f, a in self._a.items():
+                b = np.empty(2 * len(a), dtype=a.dtype)
+                b[: self.n] = a[: self.n]
+                self._a[f] = b
+        for f, a in self._a.items():
+            a[self.n] = self._value(o, f)
+        self.n += 1
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """{field: array} of the live observations (views: valid until the next append, which never writes
+        inside them)."""
+        n = self.n
+        return {f: a[:n] for f, a in self._a.items()}
+
+
 @dataclass
 class Change:
     """What a write did: the action id, the audit rows written, and the objects whose estimate changed."""
@@ -92,6 +138,7 @@ class Session:
     def __init__(self, db_path, readonly: bool = False):
         self.readonly = readonly
         self._lock = threading.RLock()
+        self._columns_lock = threading.Lock()  # `_columns` (built by readers, grown by writers)
         self.version = 0  # bumped on every change (for UIs that poll)
         self.last_saved: str = ""
         self._counts: tuple[int, dict] | None = None
@@ -280,6 +327,8 @@ class Session:
             vals = [nan if (x is None and i >= 11) else x for i, x in enumerate(r)]
             self.observations[r[0]] = ObservationRow(*vals)
         self._by_object: dict[int, list[int]] = {}
+        with self._columns_lock:
+            self._columns: dict[int, ObservationColumns] = {}
         for o in self.observations.values():
             self._by_object.setdefault(o.object_id, []).append(o.id)
         self.comments: dict[int, list[CommentRow]] = {}
@@ -534,6 +583,7 @@ class Session:
                     self._by_object.setdefault(row.object_id, []).append(row.id)
                 else:
                     have.__dict__.update(row.__dict__)
+                self._drop_columns(row.object_id)
                 changed.add(row.object_id)
         if ids["comment"]:
             for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments WHERE id = ANY(?)",
@@ -798,6 +848,9 @@ class Session:
         self._audit(ch, at, analyst, "observation.create", "observation", obs_id, None, audit)
         self.observations[obs_id] = row
         self._by_object.setdefault(int(oid), []).append(obs_id)
+        with self._columns_lock:
+            if int(oid) in self._columns:
+                self._columns[int(oid)].append(row)
         ch.objects.add(int(oid))
         ch.observation_id = obs_id
         ch.object_id = int(oid)
@@ -930,6 +983,7 @@ class Session:
         self._db.execute(f"UPDATE observations SET {cols} WHERE id = ?", (*values.values(), obs.id))
         for k, v in values.items():
             setattr(obs, k, v)
+        self._drop_columns(obs.object_id)
 
     # -- undo / redo (the rules in geoloc.session.undo) ------------------------------------------------------
     def _replay(self, analyst: str, action_id: int, forward: bool, force: bool = False) -> Change:
@@ -1017,6 +1071,8 @@ class Session:
                 for r, o in zip(rows, obs, strict=True):
                     for k, x in zip(ESTIMATE_FIELDS, r[:-1], strict=True):
                         setattr(o, k, nan if x is None else x)
+                with self._columns_lock:
+                    self._columns = {}
                 ch.objects.update(o.object_id for o in obs)
 
             return self._run(fn)
@@ -1083,17 +1139,51 @@ class Session:
         out = [self.observations[i] for i in self._by_object.get(int(object_id), [])]
         return out if include_deleted else [o for o in out if not o.deleted]
 
+    def observation_columns(self, object_id: int) -> dict[str, np.ndarray]:
+        """The live observations of object `object_id` as numpy columns (`ObservationColumns.FIELDS`, id order),
+        kept up to date as clicks are added: the per-click reads of fusion and drawing cost no loop over the
+        object's observations."""
+        oid = int(object_id)
+        with self._columns_lock:  # not the store's lock: a slow commit must not hold up drawing
+            cols = self._columns.get(oid)
+            if cols is None:
+                cols = self._columns[oid] = ObservationColumns(self.observations_of(oid))
+            return cols.columns()
+
+    def _drop_columns(self, object_id: int) -> None:
+        with self._columns_lock:
+            self._columns.pop(int(object_id), None)
+
+    def latest_observations_of(self, object_id: int, n: int) -> list[ObservationRow]:
+        """The `n` newest live observations of an object, newest first (without reading the older ones)."""
+        out: list[ObservationRow] = []
+        for i in reversed(self._by_object.get(int(object_id), [])):
+            o = self.observations[i]
+            if not o.deleted:
+                out.append(o)
+                if len(out) == n:
+                    break
+        return sorted(out, key=lambda o: -o.id)
+
     def live_observations(self) -> list[ObservationRow]:
         return [o for o in self.observations.values()
                 if not o.deleted and not self.objects[o.object_id].deleted]
 
     def observations_frame(self, object_ids: Iterable[int] | None = None) -> pd.DataFrame:
         """Live observations (of `object_ids`, default all) as a `locate()`-style estimates DataFrame."""
-        if object_ids is None:
-            obs = self.live_observations()
+        if object_ids is not None:
+            ids = [oid for oid in object_ids if oid in self.objects and not self.objects[oid].deleted]
+            if ids and len(ids) <= 8:  # a click's object or a few: their kept columns, no loop over their rows
+                parts = [self.observation_columns(oid) for oid in ids]
+                cols = {"observation_id" if f == "id" else f: np.concatenate([p[f] for p in parts])
+                        for f in ObservationColumns.FIELDS}
+                cols = {k: cols[k] for k in _FRAME_ORDER}
+                df = pd.DataFrame(cols)
+                df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
+                return df
+            obs = [o for oid in ids for o in self.observations_of(oid)]
         else:
-            obs = [o for oid in object_ids if oid in self.objects and not self.objects[oid].deleted
-                   for o in self.observations_of(oid)]
+            obs = self.live_observations()
         cols = {
             "observation_id": [o.id for o in obs], "object_id": [o.object_id for o in obs],
             "camera": [o.camera for o in obs], "frame": [o.frame for o in obs], "t_us": [o.t_us for o in obs],
