@@ -167,3 +167,62 @@ def test_kill_9_of_one_of_two_annotator_processes_loses_nothing_acknowledged(rec
         assert c.execute("SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0] == n + m + 1
         assert c.execute("SELECT count(*) FROM audit WHERE what = 'observation.create'").fetchone()[0] == n + m + 1
         assert c.execute("SELECT count(DISTINCT (u, v)) FROM observations").fetchone()[0] == n + m + 1
+
+
+def _saved_counts(c) -> list[int]:
+    """Every observation count the tab's status line said was saved, in order."""
+    out = []
+    with c.cv:
+        for _, msg in c.log:
+            p = msg.get("props") or msg.get("updates") or {}
+            text = p.get("_markdown") if isinstance(p, dict) else None
+            m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations", text or "")
+            if m:
+                out.append(int(m.group(1)))
+    return out
+
+
+def test_the_server_killed_mid_burst_every_committed_click_is_confirmed_and_no_status_queries_it(
+        recording, tmp_path, pg_url, pg_cluster):
+    """`pg_ctl stop -m immediate` while one tab clicks 10 times a second: the tab says the database is unreachable
+    by itself (the listener, not a click timing out), no status line asks the dead connection anything (it
+    raised after a committed click, whose "Saved" then never came), and once the server is back every click it
+    committed is confirmed and none is stored twice."""
+    p, url = serve(tmp_path / "session", recording, pg_url)
+    stopped = False
+    try:
+        c = WsClient(url)
+        c.ready()
+        c.set("Frame", 4)
+        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+        for i in range(10):
+            c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)
+            time.sleep(0.1)
+        c.wait_for(lambda: 10 in _saved_counts(c), 60)
+        for i in range(10, 20):  # the burst goes on as the server dies
+            c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)
+            if i == 12:
+                t_stop = time.monotonic()
+                pg_cluster.stop("immediate")
+                stopped = True
+            time.sleep(0.1)
+        c.wait_for(lambda: (c.markdown("NOT SAVED") or "").find("unreachable") >= 0, 60)
+        print(f"\noutage shown {time.monotonic() - t_stop:.2f} s after the server was killed")
+        pg_cluster.start()
+        stopped = False
+        with psycopg.connect(pg_url) as db:
+            wait_until(lambda: c.markdown("All changes saved") and _saved_counts(c)[-1] == db.execute(
+                "SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0], "the store back, all shown")
+            n = db.execute("SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0]
+            assert db.execute("SELECT count(DISTINCT (u, v)) FROM observations").fetchone()[0] == n  # none twice
+            assert db.execute("SELECT count(*) FROM audit WHERE what = 'observation.create'").fetchone()[0] == n
+        assert 10 <= n <= 20
+        c.click(701.0, 761.0)  # saving resumed by itself
+        c.wait_for(lambda: n + 1 in _saved_counts(c), 60)
+        c.close()
+    finally:
+        if stopped:
+            pg_cluster.start()
+        p.terminate()
+        _, err = p.communicate(timeout=30)
+    assert "Traceback" not in err and "OperationalError" not in err, err

@@ -316,6 +316,8 @@ class Session:
             self._seen_ids: dict[int, int] = {}
         self._counts = None
         self._last_action = None
+        self._n_audit = int(self._db.execute("SELECT COUNT(*) FROM audit").fetchone()[0])
+        self._audit_pending = 0  # audit rows of the write under way (counted once it is committed)
         self.objects: dict[int, ObjectRow] = {}
         self.observations: dict[int, ObservationRow] = {}
         cur = self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects")
@@ -357,6 +359,7 @@ class Session:
 
     # -- transactions -----------------------------------------------------------------------------------
     def _begin(self) -> None:
+        self._audit_pending = 0
         if self.readonly:
             raise InputError("the session is open read-only", str(self.path))
         if self._pg:
@@ -377,12 +380,15 @@ class Session:
             "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (ch.action_id, at, analyst, what, entity, entity_id, _json(old), _json(new), undo_of, redo_of))
         ch.audit_ids.append(int(cur.lastrowid))
+        self._audit_pending += 1
 
     def _commit(self, ch: Change | None = None) -> None:
         if self._pg:
             self._commit_pg(ch)
         else:
             self._db.execute("COMMIT")
+        self._n_audit += self._audit_pending
+        self._audit_pending = 0
         self.version += 1
         self.last_saved = now_iso()
 
@@ -543,6 +549,7 @@ class Session:
         xmin = int(got[0][0])
         seen = self._seen_ids
         rows = [r[1:5] for r in got if r[1] is not None and r[1] not in seen]
+        self._n_audit += len(rows)
         for r in got:
             if r[1] is not None:
                 seen[r[1]] = int(r[5])
@@ -1210,13 +1217,21 @@ class Session:
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
 
     def counts(self) -> dict:
-        """Live objects, live observations and audit rows (cached until the next change)."""
-        with self._lock:
-            if self._counts is None or self._counts[0] != self.version:
-                c = {"objects": len(self.live_objects()), "observations": len(self.live_observations()),
-                     "audit": int(self._db.execute("SELECT COUNT(*) FROM audit").fetchone()[0])}
-                self._counts = (self.version, c)
-            return dict(self._counts[1])
+        """Live objects, live observations and audit rows, from the mirror (cached until the next change). Never
+        a query, nor the store's lock: a status line asks for them, and a status line must answer while the
+        database is gone (or a write is waiting for it)."""
+        version = self.version
+        cached = self._counts
+        if cached is not None and cached[0] == version:
+            return dict(cached[1])
+        objects = dict(self.objects)  # copies: a write may change the mirror meanwhile
+        obs = list(self.observations.values())
+        c = {"objects": sum(1 for o in objects.values() if not o.deleted),
+             "observations": sum(1 for o in obs if not o.deleted and o.object_id in objects
+                                 and not objects[o.object_id].deleted),
+             "audit": self._n_audit}
+        self._counts = (version, c)
+        return dict(c)
 
 
 # ------------------------------------------------------------------------------------------------ opening
