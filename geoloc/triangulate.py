@@ -411,11 +411,29 @@ def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, st
         a, _ = problem.normal(x, w, prior)
     cov = np.full((obs.m, 3, 3), np.nan)
     good = fit & np.isfinite(a).all(axis=(1, 2))
-    cov[good] = np.linalg.inv(a[good])
+    cov[good] = _inverse(a[good])
     lat, lon = geodesy.latlon_from_enu(lat_s, lon_s, x[:, 0], x[:, 1])
     return Triangulated(lat_deg=lat, lon_deg=lon, height_m=x[:, 2], road_height_m=plane.height_at(x[:, 0], x[:, 1]),
                         cov_enu_m2=cov, parallax_deg=np.where(fit, _parallax_deg(rig, obs, x[obs.code]), np.nan),
                         n_obs=n_obs, chi2=cost, converged=converged & fit, on_road=on_road & fit)
+
+
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """Inverses of the (M, 3, 3) normal matrices; NaN for a singular one (every click of an object from one camera
+    position: the rays meet only there, so the point is not observable in 3D and the ground plane stands)."""
+    out = np.full(a.shape, np.nan)
+    scale = np.abs(a).max(axis=(1, 2)) if len(a) else np.zeros(0)
+    ok = np.abs(np.linalg.det(a)) > 1e-12 * np.maximum(scale, 1e-300) ** 3
+    if ok.any():
+        try:
+            out[ok] = np.linalg.inv(a[ok])
+        except np.linalg.LinAlgError:  # nearly singular after all: one by one
+            for i in np.flatnonzero(ok):
+                try:
+                    out[i] = np.linalg.inv(a[i])
+                except np.linalg.LinAlgError:
+                    pass
+    return out
 
 
 def _road_component(h_post, a, off_sigma_m: float, on_sigma_m: float) -> np.ndarray:
@@ -425,7 +443,7 @@ def _road_component(h_post, a, off_sigma_m: float, on_sigma_m: float) -> np.ndar
     marginal likelihood N(h_d; 0, s_d^2 + s_c^2) is larger wins (equal prior odds). One observation carries no
     height: the on-road component, i.e. the ground plane."""
     with np.errstate(invalid="ignore", divide="ignore"):
-        var_post = np.linalg.inv(np.where(np.isfinite(a), a, np.eye(3)))[:, 2, 2]
+        var_post = _inverse(np.where(np.isfinite(a), a, np.eye(3)))[:, 2, 2]
         prec_d = 1.0 / var_post - 1.0 / off_sigma_m**2
         var_d = np.where(prec_d > 1e-9, 1.0 / prec_d, np.inf)
         h_d = h_post * (var_d + off_sigma_m**2) / off_sigma_m**2

@@ -104,6 +104,21 @@ def test_clicks_from_one_position_fall_back_to_the_ground_plane_and_say_so(rig8,
     assert row["height_above_road_m"] == 0.0
 
 
+@pytest.mark.parametrize("method", ["auto", "3d"])
+def test_stored_estimates_far_from_where_their_pixels_look_are_no_error(rig8, method):
+    """Estimates kept from other settings or another calibration (a CLI report does not recompute them) can lie
+    where the clicks' pixels do not see: no observation projects from the fit's start, the normal matrix is all
+    zeros, and inverting it raised LinAlgError. The ground plane stands."""
+    track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
+    lat, lon = point_ahead(track, FRAMES_US[0], 12.0, 3.0)
+    clicks = pd.concat([clicks_of(rig8, track, lat, lon, 0.0, frames_us=FRAMES_US[:1])] * 5, ignore_index=True)
+    clicks["u"] += np.arange(5.0)
+    est = locate(rig8, track, clicks)
+    est["lat"] -= 0.005  # 550 m south of the drive
+    row = fuse_3d(rig8, track, est, method=method).iloc[0]
+    assert row["method"] == "ground" and np.isfinite(row["lat"])
+
+
 def test_auto_takes_3d_only_from_3_degrees_of_parallax(rig8):
     track = synthetic_track(speed_mps=10.0, heading0_deg=30.0)
     lat, lon = point_ahead(track, FRAMES_US[0], 60.0, -1.0)  # far and nearly straight ahead: little parallax
