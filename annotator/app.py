@@ -32,6 +32,7 @@ from geoloc.session import (
     SessionLock,
     StoreError,
     check_db_url,
+    check_store,
     read_config,
     recording_path,
     sqlite_path,
@@ -199,16 +200,22 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
     rec = open_recording(rec_dir)
     if db:
         check_db_url(db)
+    else:  # a damaged store is refused before the lock: the refusal leaves the folder as it was
+        check_store(sqlite_path(session_dir), must_exist=cfg is not None)
     lock = SharedStore() if db else SessionLock(session_dir).acquire()
     try:
         if lock.took_over:
             h = lock.took_over
             say(f"annotator: note: took over a stale lock (PID {h.get('pid')} on {h.get('host')} is gone)")
-        if cfg is None:
-            latency, why = _initial_latency(rec.meta)
-            cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency})
-            say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
         session = Session(db or sqlite_path(session_dir))
+        if cfg is None:  # after the store: a session.json always has its store beside it
+            latency, why = _initial_latency(rec.meta)
+            try:
+                cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency})
+            except BaseException:
+                session.close()
+                raise
+            say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
         if db:
             say(f"annotator: store {session.path} (PostgreSQL, shared"
                 + (f"; no PostGIS views: {session.gis_problem})" if session.gis_problem else "; PostGIS views)"))

@@ -40,6 +40,7 @@ import pandas as pd
 from geoloc import geodesy
 from geoloc.errors import InputError
 from geoloc.io import atomic_write_bytes, csv_safe, csv_text
+from geoloc.session.store import check_store, readonly_uri
 
 BACKUP_FORMAT = "geoloc-session-backup"
 BACKUP_FORMAT_VERSION = 1
@@ -233,15 +234,16 @@ def _session_files(session) -> tuple[Path, Path | None]:
     else:
         db = p
         cfg = p.with_name(SESSION_CONFIG)
-    if not db.is_file():
+    if not db.exists() and not cfg.is_file():
         raise InputError("no session database here (expected a session folder or its session.sqlite)", str(p))
+    check_store(db)  # damaged, truncated, empty or newer: refused before anything is copied
     return db, (cfg if cfg.is_file() else None)
 
 
 def _snapshot(db: Path, dest: Path) -> dict:
     """Copy `db` to `dest` with the backup API in one step (one read transaction = one consistent snapshot)."""
     try:
-        src = sqlite3.connect(f"{db.resolve().as_uri()}?mode=ro", uri=True, timeout=30)
+        src = sqlite3.connect(readonly_uri(db), uri=True, timeout=30)
     except sqlite3.Error as exc:
         raise InputError(f"cannot open as SQLite ({exc})", str(db)) from None
     dst = sqlite3.connect(dest)

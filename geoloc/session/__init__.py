@@ -46,7 +46,8 @@ Where each part lives (every name is re-exported here, so `from geoloc.session i
     lock.py     session.lock: SessionLock, SessionBusy
     schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow,
                 NvdbMarkRow)
-    store.py    Session (the store and its writes), Change, open_session
+    store.py    Session (the store and its writes), Change, open_session, check_store (refusals that touch
+                nothing), readonly_uri
     undo.py     undo/redo replay from the audit log
     pg.py       the PostgreSQL dialect: PG_MIGRATIONS, PgConnection, the NOTIFY Listener, the PostGIS views
     url.py      is_db_url, check_db_url, redact (no psycopg import: SQLite never loads it)
@@ -75,7 +76,7 @@ from geoloc.session.schema import (
     ObservationRow,
     now_iso,
 )
-from geoloc.session.store import Change, Session, open_session
+from geoloc.session.store import Change, Session, check_store, open_session, readonly_uri
 from geoloc.session.url import check_db_url, is_db_url, redact
 
 __all__ = [
@@ -100,11 +101,13 @@ __all__ = [
     "StoreError",
     "UndoError",
     "check_db_url",
+    "check_store",
     "is_db_url",
     "redact",
     "now_iso",
     "open_session",
     "read_config",
+    "readonly_uri",
     "recording_path",
     "sqlite_path",
     "store_error",

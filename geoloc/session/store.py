@@ -163,10 +163,13 @@ class Session:
             self._open_pg()
             return
         self.path = Path(db_path)
+        # before connecting: a refused store gets no -wal, -shm or new file beside it
+        check_store(self.path, must_exist=readonly)
         if readonly:
-            if not self.path.is_file():
-                raise InputError("no session store here", str(self.path))
-            self._db = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            try:
+                self._db = sqlite3.connect(readonly_uri(self.path), uri=True, check_same_thread=False)
+            except sqlite3.Error as exc:
+                raise self._open_error(exc) from None
         else:
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -1235,6 +1238,64 @@ class Session:
 
 
 # ------------------------------------------------------------------------------------------------ opening
+
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def readonly_uri(path) -> str:
+    """The `file:` URI that opens an SQLite store read-only and creates nothing beside it. With no -wal or -shm
+    beside it (a store closed cleanly: all of it is in the file) `immutable`; with them (a store in use, or one
+    whose writer was killed, its last commits still in the WAL) `mode=ro`, which reads through them. Plain
+    `mode=ro` on a WAL store creates the -wal and -shm it lacks."""
+    p = Path(path).resolve()
+    if p.with_name(p.name + "-wal").exists() or p.with_name(p.name + "-shm").exists():
+        return f"{p.as_uri()}?mode=ro"
+    return f"{p.as_uri()}?mode=ro&immutable=1"
+
+
+def check_store(path, must_exist: bool = True) -> None:
+    """Refuse, with an `InputError` of one line, a session.sqlite that cannot be opened as a session store:
+    missing (`must_exist`; beside a session.json that is a damaged session), empty (0 bytes), not an SQLite file,
+    truncated or damaged (SQLite's quick_check), or written by a newer program. Reads only: a refusal leaves the
+    folder exactly as it was (the annotator checks before it takes the session lock)."""
+    path = Path(path)
+    if not path.exists():
+        if not must_exist:
+            return
+        if path.with_name("session.json").is_file():
+            raise InputError("damaged session: session.json is here but its store session.sqlite is missing "
+                             "(restore it from a backup; a session kept in PostgreSQL is opened with --db)",
+                             str(path))
+        raise InputError("no session store here", str(path))
+    if not path.is_file():
+        raise InputError("not a session store (not a regular file)", str(path))
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+    except OSError as exc:
+        raise InputError(f"cannot read the session store: {store_problem(exc)}", str(path)) from None
+    if not head:
+        raise InputError("damaged session: session.sqlite is empty (0 bytes: a copy or a disk that failed?); "
+                         "restore it from a backup", str(path))
+    if head != SQLITE_HEADER:
+        raise InputError("not a readable session store (not an SQLite database)", str(path))
+    try:
+        con = sqlite3.connect(readonly_uri(path), uri=True)
+        try:
+            have = int(con.execute("PRAGMA user_version").fetchone()[0])
+            if have > SCHEMA_VERSION:
+                raise InputError(f"written by a newer program (schema {have}, this one knows up to "
+                                 f"{SCHEMA_VERSION}); update geoloc", str(path))
+            problem = con.execute("PRAGMA quick_check(1)").fetchone()[0]
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        problem = str(exc)
+    if problem != "ok":
+        problem = " ".join(str(problem).split())  # quick_check's report has several lines
+        raise InputError(f"damaged session store ({problem[:200]}: truncated or corrupted?); restore it from a "
+                         "backup", str(path))
 
 
 def open_session(session, readonly: bool = False, db: str | None = None) -> Session:
