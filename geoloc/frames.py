@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text, read_csv_checked, replace_dir_atomically
+from geoloc.io import MAX_ABS_T_US, atomic_write_text, read_csv_checked, replace_dir_atomically
 
 CACHE_FORMAT = "geoloc-frame-cache"
 CACHE_VERSION = 1
@@ -368,12 +368,16 @@ def read_timestamps(path, label: str | None = None) -> tuple[np.ndarray, np.ndar
             continue
         parts = s.replace(",", " ").split()
         try:
-            if len(parts) != 2:
+            if len(parts) != 2 or max(len(parts[0]), len(parts[1])) > 40:
                 raise ValueError
             a, b = int(parts[0]), int(parts[1])
         except ValueError:
             raise InputError(f"expected '<frame index> <timestamp_us>' (two integers), got {s[:80]!r}", label,
                              f"line {n}") from None
+        for what, x in (("frame index", a), ("timestamp", b)):
+            if abs(x) >= MAX_ABS_T_US:
+                raise InputError(f"{what} {x} is at or beyond +-2**53 (whole numbers are exact only below; a "
+                                 "timestamp is microseconds)", label, f"line {n}")
         idx.append(a)
         ts.append(b)
         lines.append(n)
@@ -545,8 +549,44 @@ class VideoSource(_SourceBase):
             for i in manifest.get("unreadable", []):
                 if i < self.n_frames:
                     self.unreadable.add(int(i))
+        elif not open_problem:
+            self._probe()
         if cache == "build":
             self.build_cache()
+
+    def _probe(self) -> None:
+        """No frame cache yet: decode the first and the last frame now. A file that is no video (0 bytes, random
+        bytes named .h264) or whose pictures do not decode would otherwise pass as a healthy camera of as many
+        frames as its timestamps file lists, until someone looked at a frame. The last frame is tried where it
+        can be reached cheaply (an mp4, or an H.264 stream from the keyframe before it); otherwise the cache
+        build, which decodes every frame, finds a damaged end."""
+        if self.n_frames == 0:
+            return
+        if self._fingerprint["size"] == 0:
+            self.problems.append(f"{self.label}: the video file is empty (0 bytes): no frame can be decoded, "
+                                 "every frame is unreadable")
+            self.unreadable.update(range(self.n_frames))
+            return
+        readable = np.setdiff1d(np.arange(self.n_frames), np.fromiter(self.unreadable, dtype=np.int64))
+        if not readable.size:
+            return  # already said why (no keyframe, ...)
+        first, last = int(readable[0]), int(readable[-1])
+        said = len(self.problems)
+        try:
+            if self._decode_direct(self._k(first)) is None:
+                del self.problems[said:]  # one line says it all
+                kind = "an H.264/H.265 stream" if self.stream is not None else "a video OpenCV can read"
+                self.problems.append(f"{self.label}: no frame decodes (not even frame {first}, the first that "
+                                     f"should: not {kind}, or damaged): every frame is unreadable")
+                self.unreadable.update(range(self.n_frames))
+                return
+            cheap = self.container or self._seek_point(self._k(last)) is not None
+            if last != first and cheap and last < self.n_frames and last not in self.unreadable \
+                    and self._decode_direct(self._k(last)) is None and last < self.n_frames:
+                self._mark_unreadable(last, "does not decode (the file may be cut short)")
+        finally:
+            with self._cap_lock:
+                self._release_capture()
 
     def _stream_from(self, manifest: dict | None):
         """The stream index: from the cache manifest when it has one, else scanned now (headers only)."""

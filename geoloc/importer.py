@@ -303,15 +303,32 @@ def import_drive(trip_dir, out_dir, gnss: str | os.PathLike | None = None, copy:
         if build_cache:
             _build_caches(dsts, progress)
             cache_built = True
-        with open_recording(tmp, cache="off") as rec:
-            problems = rec.problems
-            counts = {n: s.n_frames for n, s in rec.cameras.items()}
+        try:
+            with open_recording(tmp, cache="off") as rec:
+                problems = rec.problems
+                counts = {n: s.n_frames for n, s in rec.cameras.items()}
+                usable = sum(s.n_frames - len(s.unreadable) for s in rec.cameras.values())
+        except InputError as exc:  # nothing usable after all: say it of the trip's files, not of the folder
+            raise InputError(_in_trip(exc.problem, tmp, trip, videos, dsts), str(trip)) from None  # being built
+        if usable <= 0:
+            raise InputError("no camera has a frame that decodes: " + "; ".join(
+                _in_trip(p, tmp, trip, videos, dsts) for p in problems), str(trip))
         _fsync_tree(tmp)
     problems = [p.replace(str(tmp), str(out)) for p in problems]
     return ImportReport(out=out, cameras=counts, gnss=why, n_fixes=len(track),
                         heading="fixed" if heading_deg is not None else "derived", junk_lines=log.junk,
                         junk_examples=log.junk_examples, linked=linked_all, cache_built=cache_built, notes=notes,
                         problems=problems)
+
+
+def _in_trip(text: str, tmp: Path, trip: Path, videos: dict, dsts: dict) -> str:
+    """`text` (a problem of the recording being built in `tmp`) naming the trip's own files instead: that folder
+    is removed when the import fails."""
+    for name, (vp, tp, _) in videos.items():
+        dst = dsts.get(name)
+        if dst is not None:
+            text = text.replace(f"cameras/{dst.name}.timestamps", str(tp)).replace(f"cameras/{dst.name}", str(vp))
+    return text.replace(f"{tmp}: ", "").replace(str(tmp), str(trip))
 
 
 def _check_folders(trip_dir, out_dir, force: bool) -> tuple[Path, Path]:

@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 
+import pytest
 from test_frames_h264 import drop_leading_pictures, pictures
 from test_importer import C1, C2, DT, RIG, T0, H, W, coded_frame, drive_fixes, read_code, write_gnss_log
 
@@ -91,3 +92,69 @@ def test_import_of_an_h265_camera_keeps_its_name_and_frames(tmp_path):
         assert src.stream.codec == "h265" and src.cached
         for i in (0, 39, 30, 17):
             assert read_code(src.image(i)) == i
+
+
+def _import_cli(trip, out):
+    return subprocess.run([sys.executable, "-m", "geoloc.cli", "import-drive", str(trip), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+
+
+def _check_cli(rec):
+    return subprocess.run([sys.executable, "-m", "geoloc.cli", "check-recording", str(rec)], capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.mark.parametrize("content", ["empty", "random"])
+def test_a_video_that_is_not_video_is_a_problem_not_a_healthy_camera(tmp_path, content):
+    """A 0-byte C1 video, or 1 MiB of random bytes named .h264: it imported with "problems: 0" and
+    check-recording reported a healthy camera of as many frames as its timestamps file has lines."""
+    import os
+
+    trip = make_h264_trip(tmp_path / "trip")
+    (trip / f"{C1}.h264").write_bytes(b"" if content == "empty" else os.urandom(1 << 20))
+    r = _import_cli(trip, tmp_path / "rec")
+    assert r.returncode == 0, r.stderr
+    want = "empty (0 bytes)" if content == "empty" else "no frame decodes"
+    line = [x for x in r.stdout.splitlines() if C1 in x and want in x]
+    assert line and "every frame is unreadable" in line[0], r.stdout
+    assert "problems: 0" not in r.stdout
+    c = _check_cli(tmp_path / "rec")
+    assert c.returncode == 0 and f"{N} unreadable" in c.stdout and want in c.stdout, c.stdout
+    with open_recording(tmp_path / "rec", cache="off") as rec:
+        assert rec.cameras[C1].unreadable == set(range(N)) and rec.cameras[C1].image(0) is None
+
+
+def test_a_timestamp_too_large_for_microseconds_is_one_line_naming_the_line(tmp_path):
+    trip = make_h264_trip(tmp_path / "trip")
+    ts = trip / f"{C1}.h264.timestamps"
+    lines = ts.read_text().splitlines()
+    lines[3] = "3 99999999999999999999"
+    ts.write_text("\n".join(lines) + "\n")
+    r = _import_cli(trip, tmp_path / "rec")
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert f"{C1}.h264.timestamps: line 4: timestamp 99999999999999999999" in err
+    assert not (tmp_path / "rec").exists()
+
+
+def test_the_only_stream_cut_to_200_bytes_names_the_trip_not_a_temporary_folder(tmp_path):
+    """200 bytes of a full-size stream hold its parameter sets and no picture: with no other camera nothing is
+    left to import, and the one line names the trip's video (it named the import's removed temporary folder)."""
+    import numpy as np
+
+    trip = tmp_path / "trip"
+    trip.mkdir()
+    shutil.copyfile(RIG, trip / "rig.json")
+    rng = np.random.default_rng(0)
+    frames = (rng.integers(0, 255, (1208, 1920, 3), dtype=np.uint8) for _ in range(4))
+    write_stream(trip / f"{C1}.h264", frames, 1920, 1208, bframes=0, gop=30)
+    v = trip / f"{C1}.h264"
+    v.write_bytes(v.read_bytes()[:200])
+    (trip / f"{C1}.h264.timestamps").write_text("".join(f"{i} {T0 + i * DT}\n" for i in range(4)))
+    t, _, lat, lon = drive_fixes()
+    write_gnss_log(trip / "gnss50_vehicle.txt", 0, t, lat, lon, junk=False)
+    r = _import_cli(trip, tmp_path / "rec")
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert str(trip / f"{C1}.h264") in err and ".tmp-" not in err, err
+    assert not (tmp_path / "rec").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".rec")]
