@@ -343,6 +343,9 @@ def _check_folders(trip_dir, out_dir, force: bool) -> tuple[Path, Path]:
         raise InputError("already exists (pass --force to replace it)", str(out))
     if out.resolve() == trip.resolve():
         raise InputError("the output folder must not be the trip folder", str(out))
+    if trip.resolve() in out.resolve().parents:
+        raise InputError(f"is inside the trip folder {trip}: the import would write into its input; give a folder "
+                         "elsewhere", str(out))
     return trip, out
 
 

@@ -45,6 +45,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import stat
 import struct
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -65,6 +66,10 @@ CENTRELINE_SIGMA_M = 1.5
 CAL_PITCH_SIGMA_DEG = 0.75  # the calibration's horizon vs the lane vanishing point in the test image: 24 px
 CAL_YAW_SIGMA_DEG = 0.65  # TiltPoint vs the lane vanishing point: 21 px
 IDENTICAL_DEG = 1e-7  # positions closer than this (1 cm) are "the same position"
+# the JSON record's fields the import reads, and the types they must have
+JSON_TYPES = {"exif_imageproperties": (str,), "exif_reflinkinfo": (str,), "senterlinjeposisjon": (str,),
+              "feltkode": (str, int), "exif_feltkode": (str, int), "lenkeretning": (int, float),
+              "retningsnudd": (str,)}
 CALIBRATION_KEYS = ("CameraHeight", "BaselineDistance", "BaseLinePosition", "BaseLineTickInterval", "TiltPoint",
                     "Tilt")
 
@@ -88,6 +93,8 @@ def _jpeg_segments(data: bytes, label: str) -> tuple[bytes | None, tuple[int, in
             i += 2
             continue
         (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if length < 2:
+            raise InputError(f"broken JPEG segment length {length} at byte {i}", label)
         body = data[i + 4 : i + 2 + length]
         if marker == 0xE1 and body.startswith(b"Exif\x00\x00") and exif is None:
             exif = body[6:]
@@ -112,6 +119,8 @@ def _ifd(tiff: bytes, offset: int, end: str) -> dict[int, object]:
             break
         tag, typ, count = struct.unpack(end + "HHI", tiff[e : e + 8])
         size = _TYPES.get(typ, 1) * count
+        if size > len(tiff):  # a count the block cannot hold: a cut or damaged EXIF
+            raise struct.error(f"tag {tag} claims {count} values, more than the EXIF block holds")
         raw = tiff[e + 8 : e + 12] if size <= 4 else None
         if raw is None:
             (ptr,) = struct.unpack(end + "I", tiff[e + 8 : e + 12])
@@ -132,10 +141,34 @@ def _ifd(tiff: bytes, offset: int, end: str) -> dict[int, object]:
 
 def read_exif(path) -> dict:
     """The EXIF fields the import uses: gps_lat, gps_lon, gps_alt (deg, deg, m), datetime_original (str),
-    image_properties (the XML text of tag 40055), width, height (from the JPEG frame header)."""
+    image_properties (the XML text of tag 40055), width, height (from the JPEG frame header), and `jpeg_problem`
+    (None, or what is wrong with the image data itself: cut short). InputError naming the file when its JPEG
+    markers or EXIF cannot be read (cut short, damaged) or its GPS position is not a number."""
     path = Path(path)
-    data = path.read_bytes()
-    tiff, size = _jpeg_segments(data, str(path))
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot be read ({exc.strerror or exc})", str(path)) from None
+    try:
+        out = _read_exif(data, str(path))
+    except (struct.error, IndexError, TypeError, ValueError, OverflowError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"its JPEG header or EXIF data is cut short or damaged ({exc})", str(path)) from None
+    for key, name, limit in (("gps_lat", "latitude", 90.0), ("gps_lon", "longitude", 180.0),
+                             ("gps_alt", "altitude", 1e5)):
+        x = out.get(key)
+        if x is not None and not (math.isfinite(x) and abs(x) <= limit):
+            raise InputError(f"the EXIF GPS {name} is {x} (a rational with denominator 0, or out of range)",
+                             str(path))
+    from geoloc.frames import check_jpeg
+
+    out["jpeg_problem"] = check_jpeg(data)
+    return out
+
+
+def _read_exif(data: bytes, label: str) -> dict:
+    tiff, size = _jpeg_segments(data, label)
     out: dict = {"width": size[0] if size else None, "height": size[1] if size else None}
     if tiff is None or len(tiff) < 8:
         return out
@@ -195,6 +228,7 @@ class VegbildeImage:
     lane: int | None = None
     link_azimuth_deg: float | None = None
     reversed_metering: bool = False
+    jpeg_problem: str | None = None  # the image data is cut short (its frame is unreadable): geoloc.frames.check_jpeg
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -207,6 +241,8 @@ def _xml_fields(text: str, label: str) -> dict:
         root = ET.fromstring(text.encode("utf-8") if isinstance(text, str) else text)
     except ET.ParseError as exc:
         raise InputError(f"the ImageProperties XML does not parse ({exc})", label) from None
+    except RecursionError:
+        raise InputError("the ImageProperties XML is nested too deeply to read", label) from None
     out = {"Date": root.get("Date")}
     for child in root.iter():
         tag = child.tag.split("}")[-1]
@@ -263,10 +299,17 @@ def read_image(path) -> VegbildeImage:
     if side.is_file():
         try:
             rec = json.loads(side.read_text(encoding="utf-8"))
+        except RecursionError:
+            raise InputError("its JSON record is nested too deeply to read", str(side)) from None
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read its JSON record ({exc})", str(side)) from None
         if not isinstance(rec, dict):
             raise InputError("expected a JSON object", str(side))
+        for key, types in JSON_TYPES.items():
+            if rec.get(key) is not None and (not isinstance(rec[key], types) or isinstance(rec[key], bool)):
+                want = " or ".join("a number" if t in (int, float) else "text" for t in types)
+                raise InputError(f"{key} is {type(rec[key]).__name__} {json.dumps(rec[key])[:40]}, not {want}",
+                                 str(side))
     xml = exif.get("image_properties") or rec.get("exif_imageproperties")
     if not xml:
         raise InputError("no ViaPhoto ImageProperties (EXIF tag 40055): not a Vegbilder image?", label)
@@ -275,7 +318,7 @@ def read_image(path) -> VegbildeImage:
     if exif.get("width") is None:
         raise InputError("no JPEG frame header (image size unknown)", label)
     img = VegbildeImage(path=path, t_us=_time_us(props.get("Date"), label), width=exif["width"],
-                        height=exif["height"], calibration=cal)
+                        height=exif["height"], calibration=cal, jpeg_problem=exif.get("jpeg_problem"))
     img.lat, img.lon, img.alt_m = exif.get("gps_lat"), exif.get("gps_lon"), exif.get("gps_alt")
     if img.lat is None:
         img.lat, img.lon = _num(props, "dLatitude", label, False), _num(props, "dLongitude", label, False)
@@ -480,6 +523,33 @@ def _gnss_track(images: list[VegbildeImage], notes: list[str]):
                              heading_source=None if heading is None else np.full(len(images), "measured"))
 
 
+def _image_files(folder: Path) -> tuple[list[Path], list[str]]:
+    """The folder's .jpg / .jpeg files (not its subfolders), and a problem for each such name that is no regular
+    file: a symbolic link that loops or points nowhere, one to a device (/dev/zero would be read for ever) or a
+    FIFO, a folder. They are left out, and said so."""
+    paths, problems = [], []
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in (".jpg", ".jpeg"):
+            continue
+        link = p.is_symlink()
+        try:
+            target = p.resolve(strict=True) if link else p
+            mode = target.stat().st_mode
+        except (OSError, RuntimeError) as exc:
+            why = "loops" if isinstance(exc, RuntimeError) or getattr(exc, "errno", None) == 40 else \
+                "points to nothing"
+            problems.append(f"{p}: a symbolic link that {why}; left out")
+            continue
+        if not stat.S_ISREG(mode):
+            kind = "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a FIFO" if stat.S_ISFIFO(mode) \
+                else "a folder" if stat.S_ISDIR(mode) else "not a regular file"
+            problems.append(f"{p}: {'a symbolic link to ' + str(target) + ', ' if link else ''}{kind}, not an "
+                            "image file; left out")
+            continue
+        paths.append(p)
+    return paths, problems
+
+
 def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False, force: bool = False
                      ) -> VegbilderReport:
     """Import every Vegbilder JPEG of `folder` (not its subfolders) as a recording in `out_dir` (see the module
@@ -496,10 +566,15 @@ def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False
         raise InputError("not a folder", str(folder))
     if out.exists() and not force:
         raise InputError("already exists (pass --force to replace it)", str(out))
-    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".jpg", ".jpeg"))
+    if folder.resolve() == out.resolve() or folder.resolve() in out.resolve().parents:
+        raise InputError(f"is inside the input folder {folder}: the import would write into its input; give a "
+                         "folder elsewhere", str(out))
+    paths, problems = _image_files(folder)
     if not paths:
-        raise InputError("no .jpg images in the folder", str(folder))
+        raise InputError("no .jpg images in the folder" + (f" ({'; '.join(problems)})" if problems else ""),
+                         str(folder))
     images = sorted((read_image(p) for p in paths), key=lambda im: (im.t_us, im.name))
+    problems += [f"{im.path}: {im.jpeg_problem}: its frame is unreadable" for im in images if im.jpeg_problem]
     for a, b in zip(images, images[1:], strict=False):
         if a.t_us == b.t_us:
             raise InputError(f"{a.name} and {b.name} have the same capture time; a recording needs one time per "
@@ -537,6 +612,6 @@ def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False
                        "notes": notes},
         }
         atomic_write_text(tmp / "recording.json", json.dumps(meta, indent=2) + "\n")
-        with open_recording(tmp, cache="off") as rec:
-            problems = [p.replace(str(tmp), str(out)) for p in rec.problems]
+        with open_recording(tmp, cache="off") as rec:  # (a cut image's frame is found unreadable when read)
+            problems += [p.replace(str(tmp), str(out)) for p in rec.problems]
     return VegbilderReport(out=out, n_images=len(images), position=position, notes=notes, problems=problems)

@@ -158,3 +158,12 @@ def test_the_only_stream_cut_to_200_bytes_names_the_trip_not_a_temporary_folder(
     assert r.returncode == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
     assert str(trip / f"{C1}.h264") in err and ".tmp-" not in err, err
     assert not (tmp_path / "rec").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".rec")]
+
+
+def test_out_inside_the_trip_folder_is_refused(tmp_path):
+    trip = make_h264_trip(tmp_path / "trip")
+    before = sorted(p.name for p in trip.iterdir())
+    r = _import_cli(trip, trip / "rec")
+    err = r.stderr.strip()
+    assert r.returncode == 2 and len(err.splitlines()) == 1 and "inside the trip folder" in err, err
+    assert sorted(p.name for p in trip.iterdir()) == before

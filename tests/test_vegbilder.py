@@ -246,3 +246,96 @@ def test_recording_json_track_max_gap_is_checked(fv286, tmp_path):
     (rec_dir / "recording.json").write_text(json.dumps(meta))
     with open_recording(rec_dir) as rec:
         assert any("gap" in p for p in rec.problems)
+
+
+# -- bad Vegbilder folders: one line naming the file, exit 2, nothing written; or a problem in the report ----------
+
+
+def _three_images(folder: Path) -> list[Path]:
+    """The three Fv286 images with their EXIF longitudes moved apart (a folder that imports), without JSON."""
+    folder.mkdir()
+    for k, f in enumerate(sorted(FV286.glob("*.jpg"))):
+        _move_exif_gps(f, folder / f.name, 0.5 * k, None)
+    return sorted(folder.glob("*.jpg"))
+
+
+def _import_cli(folder: Path, out: Path):
+    return subprocess.run([sys.executable, "-m", "geoloc.cli", "import-vegbilder", str(folder), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _gps_latitude_denominator_zero(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    i = data.index(b"Exif\x00\x00") + 6
+    end = "<" if data[i:i + 2] == b"II" else ">"
+
+    def entries(off):
+        (n,) = struct.unpack(end + "H", data[i + off:i + off + 2])
+        for k in range(n):
+            e = i + off + 2 + 12 * k
+            yield struct.unpack(end + "HH", data[e:e + 4])[0], struct.unpack(end + "I", data[e + 8:e + 12])[0]
+
+    (ifd0,) = struct.unpack(end + "I", data[i + 4:i + 8])
+    gps = next(v for t, v in entries(ifd0) if t == 0x8825)
+    ptr = next(v for t, v in entries(gps) if t == 2)  # GPSLatitude: three rationals; the degrees' denominator 0
+    data[i + ptr + 4:i + ptr + 8] = struct.pack(end + "I", 0)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("cut_to_200_bytes", "EXIF data is cut short or damaged"),
+    ("json_wrong_types", "senterlinjeposisjon is int 12, not text"),
+    ("json_nested_deeply", "nested too deeply"),
+    ("gps_denominator_0", "EXIF GPS latitude is nan"),
+])
+def test_a_damaged_image_or_record_is_one_line_naming_the_file(tmp_path, damage, says):
+    """Each gave a traceback: struct.error in the EXIF parser, TypeError, RecursionError, ValueError."""
+    imgs = _three_images(tmp_path / "imgs")
+    bad = imgs[1]
+    if damage == "cut_to_200_bytes":
+        bad.write_bytes(bad.read_bytes()[:200])
+    elif damage == "json_wrong_types":
+        bad.with_suffix(".json").write_text(json.dumps({"senterlinjeposisjon": 12, "feltkode": [1]}))
+        bad = bad.with_suffix(".json")
+    elif damage == "json_nested_deeply":
+        bad.with_suffix(".json").write_text('{"a":' * 100_000 + "1" + "}" * 100_000)
+        bad = bad.with_suffix(".json")
+    else:
+        _gps_latitude_denominator_zero(bad)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "imgs").iterdir()}
+    r = _import_cli(tmp_path / "imgs", tmp_path / "rec")
+    one_line_error(r.returncode, r.stderr, str(bad), says)
+    assert not (tmp_path / "rec").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["imgs"]
+    assert {p.name: p.read_bytes() for p in (tmp_path / "imgs").iterdir()} == before
+
+
+def test_a_jpeg_cut_in_half_is_a_problem_and_its_frame_unreadable(tmp_path):
+    imgs = _three_images(tmp_path / "imgs")
+    imgs[1].write_bytes(imgs[1].read_bytes()[: imgs[1].stat().st_size // 2])  # its EXIF intact, its pixels not
+    rep = import_vegbilder(tmp_path / "imgs", tmp_path / "rec")
+    assert any(str(imgs[1]) in p and "truncated" in p for p in rep.problems), rep.problems
+    with open_recording(tmp_path / "rec", cache="off") as rec:
+        cam = rec.cameras[CAMERA]
+        k = [cam.files[i] for i in range(cam.n_frames)].index(imgs[1].name)
+        assert cam.jpeg_bytes(k) is None and k in cam.unreadable
+        assert cam.jpeg_bytes((k + 1) % 3) is not None
+
+
+def test_symlink_loops_and_links_to_devices_are_reported_not_skipped_silently(tmp_path):
+    import os
+
+    _three_images(tmp_path / "imgs")
+    os.symlink(tmp_path / "imgs" / "loop.jpg", tmp_path / "imgs" / "loop.jpg")
+    os.symlink("/dev/zero", tmp_path / "imgs" / "zero.jpg")  # read, it would never end
+    rep = import_vegbilder(tmp_path / "imgs", tmp_path / "rec")
+    assert rep.n_images == 3
+    assert any("loop.jpg: a symbolic link that loops" in p for p in rep.problems), rep.problems
+    assert any("zero.jpg: a symbolic link to /dev/zero, a device" in p for p in rep.problems), rep.problems
+
+
+def test_out_inside_the_input_folder_is_refused(tmp_path):
+    _three_images(tmp_path / "imgs")
+    before = sorted(p.name for p in (tmp_path / "imgs").iterdir())
+    r = _import_cli(tmp_path / "imgs", tmp_path / "imgs" / "rec")
+    one_line_error(r.returncode, r.stderr, str(tmp_path / "imgs" / "rec"), "inside the input folder")
+    assert sorted(p.name for p in (tmp_path / "imgs").iterdir()) == before
