@@ -115,6 +115,8 @@ class Drive:
     settings: dict
     analysts: list[str]
     estimates: pd.DataFrame
+    fingerprint: str = ""  # sha256 of its recording's track.csv ('' without one): the drive itself
+    clicks: frozenset = frozenset()  # its live observations (camera, t_us, u, v, lat, lon): a copy has the same
 
     def meta(self) -> dict:
         n_pos = int(np.isfinite(self.estimates["e_utm33"].to_numpy(float)).sum())
@@ -156,8 +158,10 @@ def load_drive(session, name: str | None = None, method: str = "ground") -> Driv
     s = open_session(session, readonly=True) if own else session
     try:
         est = session_estimates(s, **fusion)
-        analysts = sorted({o.created_by for o in s.live_objects()} | {o.analyst for o in s.live_observations()}
-                          - {""})
+        live = s.live_observations()
+        analysts = sorted({o.created_by for o in s.live_objects()} | {o.analyst for o in live} - {""})
+        clicks = frozenset((o.camera, int(o.t_us), round(float(o.u), 4), round(float(o.v), 4), _key_deg(o.lat),
+                            _key_deg(o.lon)) for o in live)
     finally:
         if own:
             s.close()
@@ -165,7 +169,39 @@ def load_drive(session, name: str | None = None, method: str = "ground") -> Driv
         from geoloc.session.url import redact
 
         text = redact(text)
-    return Drive(name or text, text, recording, settings, analysts, est)
+    return Drive(name or text, text, recording, settings, analysts, est, _track_fingerprint(recording), clicks)
+
+
+def _key_deg(x) -> float | None:
+    x = float(x)
+    return round(x, 9) if np.isfinite(x) else None
+
+
+def _track_fingerprint(recording: str) -> str:
+    """sha256 of a recording's track.csv: a drive's GNSS track is its own (a copy of the recording, or a second
+    session of it, has the same); '' without one."""
+    import hashlib
+
+    if not recording:
+        return ""
+    try:
+        return hashlib.sha256((Path(recording) / "track.csv").read_bytes()).hexdigest()
+    except OSError:
+        return ""
+
+
+def same_drive(a: Drive, b: Drive) -> str:
+    """Why two sessions are one drive ('' when they are not): the same recording (its track.csv identical), or
+    at least half of the smaller one's observations identical in the other (a copy of the session). A campaign
+    treats its sessions as independent drives, each with its own latency and calibration error: one drive
+    counted twice would be taken for two that agree (a between-drive sigma of 0)."""
+    if a.fingerprint and a.fingerprint == b.fingerprint:
+        same = "the same recording" if a.recording == b.recording else "recordings with an identical track.csv"
+        return f"{same} ({a.recording}" + ("" if a.recording == b.recording else f", {b.recording}") + ")"
+    common = len(a.clicks & b.clicks)
+    if common and common >= 0.5 * min(len(a.clicks), len(b.clicks)):
+        return f"{common} of their observations ({len(a.clicks)} and {len(b.clicks)}) are identical"
+    return ""
 
 
 def _fusion_inputs(source: str, recording: str, settings: dict, method: str) -> dict:
@@ -414,7 +450,7 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
           conflict_sigmas: float = CONFLICT_SIGMAS, name: str = "", method: str = "ground") -> Campaign:
     """Group and fuse the objects of `sessions` (at least two; see the module docstring; `method`: how each drive
     fuses its own clicks, see `load_drive`). InputError for a session that is missing or unreadable, given twice,
-    has no located object, or shares no sign with the others."""
+    the same drive as another (`same_drive`), has no located object, or shares no sign with the others."""
     sessions = list(sessions)
     if len(sessions) < 2:
         raise InputError("a campaign merges at least two sessions", "campaign merge")
@@ -425,6 +461,12 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
             raise InputError("given twice", s)
         seen[key] = s
     drives = [load_drive(s, n, method) for s, n in zip(sessions, _unique_names(sessions), strict=True)]
+    for i, a in enumerate(drives):
+        for b in drives[i + 1:]:
+            why = same_drive(a, b)
+            if why:
+                raise InputError(f"is the same drive as {b.source}: {why}; a campaign fuses independent drives, so "
+                                 "give each drive once", a.source)
     obj, other = _objects(drives)
     for d, dr in enumerate(drives):
         if not (obj.drive == d).any():

@@ -3,6 +3,7 @@ review, the folder format, the report from a campaign, and bad input. Real SQLit
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -20,10 +21,15 @@ E0, N0 = 270500.0, 7041700.0
 SIGNS = {"A": (0.0, 0.0, "516"), "B": (8.0, 0.0, "516"), "C": (30.0, 1.0, "362.50"), "D": (30.4, 1.0, "808")}
 
 
+_DRIVE_T_US = itertools.count(1_000_000, 60_000_000)  # each session a drive of its own: its own minute
+
+
 def make_session(folder, objects, analyst="ana", recording=None):
     """A real session: per object (sign_code, e, n, sigma_m[, review_status[, kind]]) one observation whose
-    estimate is that position with covariance sigma^2/2 per axis (so the object's fused sigma_m is sigma)."""
+    estimate is that position with covariance sigma^2/2 per axis (so the object's fused sigma_m is sigma). Each
+    session's clicks are at times of its own, as different drives' are (identical clicks are a copied session)."""
     folder.mkdir(parents=True, exist_ok=True)
+    t_us = next(_DRIVE_T_US)
     if recording is not None:
         write_config(folder, recording)
     s = Session(folder / "session.sqlite")
@@ -37,7 +43,7 @@ def make_session(folder, objects, analyst="ana", recording=None):
                "cov_ee": sig**2 / 2, "cov_en": 0.0, "cov_nn": sig**2 / 2}
         if np.isnan(e):
             est.update(status="above_horizon", lat=float("nan"), lon=float("nan"))
-        ch = s.add_observation(analyst, None, "C3_tricam120", 10, 1_000_000, 900.0, 700.0, est,
+        ch = s.add_observation(analyst, None, "C3_tricam120", 10, t_us, 900.0, 700.0, est,
                                {"kind": kind, "sign_code": code})
         ids.append(ch.object_id)
         if status in ("confirmed", "rejected"):
@@ -254,7 +260,8 @@ def test_nvdb_report_from_a_campaign(tmp_path, capsys):
         sh = rng.normal(0, 0.1, 2)
         objs = [(o.code, truth.loc[o.object_id, "e_utm33"] + sh[0], truth.loc[o.object_id, "n_utm33"] + sh[1],
                  0.05, "confirmed") for o in signs]
-        ds.append(make_session(tmp_path / f"d{k}", objs, recording=rec)[0])
+        ds.append(make_session(tmp_path / f"d{k}", objs, recording=rec if k == 0 else None)[0])  # one recording
+        # is one drive: the NVDB cache comes with the first
     camp, rep = tmp_path / "camp", tmp_path / "report"
     assert main(["campaign", "merge", *map(str, ds), "--out", str(camp)]) == 0
     assert main(["campaign", "report", str(camp), "--out", str(rep), "--analyst", "rita"]) == 0  # nvdb/ of rec
@@ -295,13 +302,16 @@ def clicked_session(folder, rec, codes, step, offset, latency_ms=0.0):
 
 
 def test_real_clicks_on_two_drives_ground_and_3d(tmp_path, capsys):
+    from dataclasses import replace
+
     from geoloc.simulate import Knobs, get_scenario, simulate
 
-    rec = tmp_path / "rec"
-    simulate("demo", rec, seed=2, render=False, knobs=Knobs.zero())
+    recs = [tmp_path / f"rec{k}" for k in range(2)]
+    for k, rec in enumerate(recs):  # two drives: GNSS noise of 1 mm, their own
+        simulate("demo", rec, seed=2 + k, render=False, knobs=replace(Knobs.zero(), gnss_sigma_m=0.001))
     codes = {o.object_id: o.code for o in get_scenario("demo").world.objects if o.kind == "sign"}
-    ds = [clicked_session(tmp_path / f"d{k}", rec, codes, 15, k * 7) for k in range(2)]
-    truth = pd.read_csv(rec / "truth.csv").set_index("object_id")
+    ds = [clicked_session(tmp_path / f"d{k}", recs[k], codes, 15, k * 7) for k in range(2)]
+    truth = pd.read_csv(recs[0] / "truth.csv").set_index("object_id")
     for method in ("ground", "auto"):
         c = cp.merge(ds, method=method)
         assert len(c.signs) == len(codes) and (c.signs["n_drives"] == 2).all() and c.meta["parameters"]["method"] \
@@ -315,3 +325,28 @@ def test_real_clicks_on_two_drives_ground_and_3d(tmp_path, capsys):
     bare = make_session(tmp_path / "bare", [("516", E0, N0, 0.05)])[0]
     assert "needs the session's recording" in one_error(
         capsys, ["campaign", "merge", str(ds[0]), str(bare), "--method", "auto", "--out", str(tmp_path / "c")])
+
+
+def test_the_same_drive_twice_is_refused_naming_both(tmp_path, capsys):
+    """Two copies of one session in two folders merged as two independent drives ("3 ok, between-drive sigma
+    0.000 m"): refused, by their identical observations, and two sessions of one recording by its track."""
+    import shutil
+
+    d0, d1 = drive(tmp_path, "d0"), drive(tmp_path, "d1", (0.03, -0.02))
+    copy = tmp_path / "elsewhere" / "d0-copy"
+    shutil.copytree(d0, copy)
+    out = tmp_path / "camp"
+    err = one_error(capsys, ["campaign", "merge", str(d0), str(d1), str(copy), "--out", out.as_posix()])
+    assert f"{d0}: is the same drive as {copy}" in err and "4 of their observations" in err, err
+    assert not out.exists()
+    # one recording, two sessions (another analyst, other frames): one drive all the same
+    rec = tmp_path / "recording"
+    rec.mkdir()
+    (rec / "track.csv").write_text("t_us,lat,lon,heading_deg\n0,63.4,10.4,0\n1000000,63.4001,10.4,0\n")
+    a = make_session(tmp_path / "a", [("516", E0, N0, 0.05)], recording=rec)[0]
+    b = make_session(tmp_path / "b", [("516", E0 + 0.02, N0, 0.05)], recording=rec)[0]
+    err = one_error(capsys, ["campaign", "merge", str(a), str(b), "--out", out.as_posix()])
+    assert f"{a}: is the same drive as {b}: the same recording ({rec.resolve()})" in err, err
+    with pytest.raises(InputError, match="same drive"):
+        cp.merge([d0, copy])
+    assert len(cp.merge([d0, d1]).signs) == 4  # two drives of their own still merge
