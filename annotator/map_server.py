@@ -812,8 +812,9 @@ class _Handler(BaseHTTPRequestHandler):
         if not isinstance(msg, dict):
             raise _BadRequest("body must be a JSON object")
         oid = msg.get("object_id")
-        if isinstance(oid, bool) or not (isinstance(oid, int) or (isinstance(oid, str) and 0 < len(oid) <= 64)):
-            raise _BadRequest("object_id must be an integer or a short string")
+        if isinstance(oid, bool) or not (isinstance(oid, int) or (isinstance(oid, str) and 0 < len(oid) <= 64
+                                                                   and oid.isprintable())):
+            raise _BadRequest("object_id must be an integer or a short string (no NUL or other control character)")
         client = self._resolve(msg.get("client"))
         self.ms.provider.on_map_select(client, oid)
         self._json({"ok": True})

@@ -22,6 +22,7 @@ some other way. There is still NO authentication: anyone who can reach an allowe
 from __future__ import annotations
 
 import ipaddress
+import re
 import socket
 import threading
 import urllib.parse
@@ -53,14 +54,21 @@ def _machine_names() -> set[str]:
     return {n for n in names if n}
 
 
+_HOST_PORT = re.compile(r"(?:\[([0-9a-f:.]+)\]|([a-z0-9._-]+))(?::([0-9]{1,5}))?")
+
+
 def split_host(host_header: str) -> str:
-    """The host name of a `Host` header value (`[::1]:8080` -> `::1`, `Example.org:80` -> `example.org`)."""
+    """The host name of a `Host` header value (`[::1]:8080` -> `::1`, `Example.org:80` -> `example.org`), or of a
+    bare host name or IPv6 address; '' for anything that is not `host[:port]` (RFC 9110), which no server
+    answers to. Read loosely (the text before the last colon), `127.0.0.1:8080@evil.example` was loopback."""
     h = host_header.strip().lower()
-    if h.startswith("["):
-        return h[1: h.find("]")] if "]" in h else h[1:]
-    if h.count(":") == 1:
-        return h.rsplit(":", 1)[0]
-    return h
+    m = _HOST_PORT.fullmatch(h)
+    if m:
+        return m.group(1) or m.group(2)
+    try:
+        return h if ipaddress.IPv6Address(h) else ""
+    except ValueError:
+        return ""
 
 
 def normalise_origin(origin: str) -> str:

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
+from geoloc.io import round_floats
 
 _EXTRA = ["frame", "u_pred", "v_pred", "fb_err_px"]
 
@@ -41,9 +42,9 @@ def _output(clicks: pd.DataFrame, props: pd.DataFrame, keep_all: bool) -> pd.Dat
     base = base.reindex(columns=cols)
     tracked = props.reindex(columns=cols)
     for c, d in (("u", 3), ("v", 3), ("u_pred", 3), ("v_pred", 3), ("fb_err_px", 4)):
-        tracked[c] = props[c].round(d)
+        tracked[c] = round_floats(props[c].astype(float), d)
     out = pd.concat([base, tracked], ignore_index=True)
-    out["score"] = out["score"].astype(float).round(3)
+    out["score"] = round_floats(out["score"].astype(float), 3)
     out["t_us"] = out["t_us"].astype(np.int64)
     out["frame"] = out["frame"].astype(np.int64)
     return out.sort_values(["object_id", "camera", "t_us"], kind="stable").reset_index(drop=True)

@@ -39,7 +39,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_bytes, csv_safe, csv_text
+from geoloc.io import atomic_write_bytes, csv_safe, csv_text, round_floats
 from geoloc.session.store import check_store, readonly_uri
 
 BACKUP_FORMAT = "geoloc-session-backup"
@@ -184,7 +184,7 @@ def estimates_table(df: pd.DataFrame, source: str = "estimates") -> pd.DataFrame
     out = out[first + [c for c in out.columns if c not in first]]
     for c, d in DECIMALS.items():
         if c in out.columns and pd.api.types.is_float_dtype(out[c]):
-            out[c] = out[c].round(d)
+            out[c] = round_floats(out[c], d)
     return csv_safe(out)  # formula-like text guarded, +-inf empty: the rule of every CSV we write
 
 

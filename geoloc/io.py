@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import shutil
 import stat
 import tempfile
@@ -273,6 +274,9 @@ def write_csv_atomic(df: pd.DataFrame, path: str | os.PathLike, float_format: st
     return atomic_write_text(path, csv_text(df, float_format=float_format))
 
 
+_CONTROL = re.compile("[\x00-\x1f\x7f]")  # C0 control characters and DEL: never part of an identifier
+
+
 def read_csv_checked(
     path: str | os.PathLike,
     required: Iterable[str],
@@ -311,6 +315,12 @@ def read_csv_checked(
             if blank.any():
                 i = int(np.flatnonzero(blank)[0])
                 raise InputError(f"column {c!r} is empty", src, f"row {i + 2}")
+            control = df[c].str.contains(_CONTROL, regex=True).to_numpy()
+            if control.any():  # an identifier with a NUL byte or a line break is not one (nor safe to write out)
+                i = int(np.flatnonzero(control)[0])
+                ch = _CONTROL.search(df[c].iloc[i]).group()
+                raise InputError(f"column {c!r} has a control character ({ch!r}) in {df[c].iloc[i][:40]!r}", src,
+                                 f"row {i + 2}")
     number_cols = set(numeric) | set(optional_numeric)
     for c in df.columns:
         if c not in number_cols:
@@ -346,10 +356,19 @@ def read_csv_checked(
     return df
 
 
+def round_floats(values, digits: int):
+    """`values` (an array or a Series) rounded to `digits` decimals, those too large to have any (|x| >= 1e15)
+    kept as they are: numpy rounds by multiplying by 10**digits, which overflowed 1e308 into inf (and warned)."""
+    a = np.asarray(values, dtype=float)
+    small = np.abs(np.nan_to_num(a, nan=0.0)) < 1e15
+    out = np.where(small, np.round(np.where(small, a, 0.0), digits), a)
+    return pd.Series(out, index=values.index, name=values.name) if isinstance(values, pd.Series) else out
+
+
 def round_columns(df: pd.DataFrame, digits: dict[str, int]) -> pd.DataFrame:
     """A copy of `df` with each float column named in `digits` rounded to that many decimals (for output files)."""
     out = df.copy()
     for c, d in digits.items():
         if c in out.columns and pd.api.types.is_float_dtype(out[c]):
-            out[c] = out[c].round(d)
+            out[c] = round_floats(out[c], d)
     return out

@@ -39,7 +39,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_text, csv_text
+from geoloc.io import atomic_write_text, csv_text, round_floats
 from geoloc.matching import codes_agree, match_estimates, normalize_codes, offset_and_bearing, sign_points
 from geoloc.nvdb import PROP_GEOM, TYPE_SKILTPLATE, TYPE_SKILTPUNKT, split_ids
 from geoloc.vocab import MATCH_RADIUS_M, MATCH_THRESHOLD_M
@@ -494,9 +494,9 @@ def _review_table(m: pd.DataFrame, analyst: str) -> pd.DataFrame:
         ("bearing_deg", 1),
         ("limit_m", 3),
     ):
-        rv[c] = rv[c].astype(float).round(nd)
+        rv[c] = round_floats(rv[c].astype(float), nd)
     for c in ("height_m", "height_above_road_m"):
-        rv[c] = pd.to_numeric(rv[c], errors="coerce").round(3)
+        rv[c] = round_floats(pd.to_numeric(rv[c], errors="coerce"), 3)
     return rv
 
 

@@ -48,6 +48,11 @@ __all__ = [
 REQUIRED = ("t_us", "lat", "lon")
 OPTIONAL = ("heading_deg", "height_m", "speed_mps", "pitch_deg", "roll_deg", "sigma_m")
 NUMERIC = REQUIRED + OPTIONAL
+# the largest magnitude each column may have: beyond, it is not a measurement (and squaring it, as the
+# uncertainty does, overflows)
+PLAUSIBLE = {"sigma_m": (1e4, "a GNSS 1-sigma in metres"), "height_m": (1e5, "metres"),
+             "speed_mps": (1e3, "metres per second"), "pitch_deg": (90.0, "degrees"), "roll_deg": (180.0, "degrees"),
+             "heading_deg": (1e6, "degrees")}
 COLUMNS = (
     "t_us",
     "lat",
@@ -299,6 +304,12 @@ def _check_order_and_ranges(arrays: dict, src: str, label) -> None:
         if bad.size:
             i = int(bad[0])
             raise InputError(f"column 'sigma_m' is {arrays['sigma_m'][i]!r}, negative", src, label(i))
+    for name, (limit, what) in PLAUSIBLE.items():
+        a = arrays.get(name)
+        bad = np.flatnonzero(np.abs(a) > limit) if a is not None else ()
+        if len(bad):
+            i = int(bad[0])
+            raise InputError(f"column {name!r} is {float(a[i]):g}, beyond {limit:g} ({what})", src, label(i))
 
 
 def _heading_sources(hs, n: int, src: str, label) -> np.ndarray | None:

@@ -356,3 +356,42 @@ def test_absurd_numeric_options_are_usage_errors(files, capsys, flag, value):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and flag in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("fuse", [False, True])
+def test_huge_pixels_are_outside_the_image_without_a_warning_and_written_as_given(files, capsys, fuse):
+    """u = 1e308 leaked numpy's 'overflow encountered in multiply' (rounding for output) and was written as inf."""
+    tmp, rp, tp, cp = files
+    cp.write_text(HDR + f"s1,{CAM},1000000,1e308,760\ns1,{CAM},1500000,1250,-1e308\ns2,{CAM},2000000,700,800\n")
+    out = tmp / "est.csv"
+    code, _, err = run(["locate", "--rig", rp, "--track", tp, "--clicks", cp, "--out", out]
+                       + (["--fuse"] if fuse else []), capsys)
+    assert code == 0 and "Warning" not in err, err
+    if not fuse:
+        df = pd.read_csv(out)
+        assert list(df["status"][:2]) == ["outside_image", "outside_image"]
+        assert df["u"][0] == 1e308 and df["v"][1] == -1e308
+
+
+def test_a_track_sigma_beyond_any_gnss_is_one_line_naming_the_row(files, capsys):
+    """track sigma_m = 1e308 leaked 'overflow encountered in square' from the uncertainty."""
+    tmp, rp, tp, cp = files
+    t = pd.read_csv(tp)
+    t["sigma_m"] = 0.02
+    t.loc[3, "sigma_m"] = 1e308
+    t.to_csv(tp, index=False)
+    code, _, err = run(["locate", "--rig", rp, "--track", tp, "--clicks", cp, "--out", tmp / "e.csv"], capsys)
+    one_line_error(code, err, str(tp), "row 5", "sigma_m", "1e+308")
+
+
+@pytest.mark.parametrize("oid", ["s\x001", "s1\r", "a\nb"])
+def test_a_control_character_in_an_object_id_is_refused_naming_the_row(files, capsys, oid):
+    tmp, rp, tp, cp = files
+    with open(cp, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["object_id", "camera", "t_us", "u", "v"])
+        w.writerow(["ok", CAM, 1000000, 1200, 760])
+        w.writerow([oid, CAM, 1500000, 1250, 780])
+    code, _, err = run(["locate", "--rig", rp, "--track", tp, "--clicks", cp, "--out", tmp / "e.csv"], capsys)
+    one_line_error(code, err, str(cp), "row 3", "control character")
+    assert not (tmp / "e.csv").exists()

@@ -201,6 +201,8 @@ def test_refuses_foreign_host_header(server):
     assert get(server, "/api/version", headers={"Host": f"localhost:{server.port}"})[0] == 200
     assert get(server, "/api/version", headers={"Host": f"[::1]:{server.port}"})[0] == 200
     assert get(server, "/api/version", headers={"Host": ""})[0] == 403
+    for bad in (f"127.0.0.1:{server.port}@evil.example", f"localhost:{server.port}/x", f"[::1]:{server.port}@x"):
+        assert get(server, "/api/version", headers={"Host": bad})[0] == 403, bad
 
 
 def test_host_check_follows_the_apps_loopback_rule(data):
@@ -374,6 +376,8 @@ def test_select_calls_the_provider(server, data):
     assert post_json(server, {"client": t3})[0] == 400
     assert post_json(server, {"client": t3, "object_id": True})[0] == 400
     assert post_json(server, {"client": t3, "object_id": [1]})[0] == 400
+    assert post_json(server, {"client": t3, "object_id": "S01\x00"})[0] == 400  # a NUL byte in an object id
+    assert post_json(server, {"client": t3, "object_id": "S\n01"})[0] == 400
     assert post_json(server, {"client": "<x>", "object_id": 1})[0] == 400
     assert post_json(server, [1, 2])[0] == 400
     big = json.dumps({"client": "3", "object_id": 1, "pad": "x" * 5000}).encode()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 import uuid
@@ -417,3 +418,34 @@ def test_the_total_wait_across_retries_is_capped():
         with pytest.raises(nvdb.NvdbError, match=r"the 2 s retry wait budget is used up"):
             c.fetch_objects(96)
     assert sum(slept) == pytest.approx(2.0) and len(slept) < 10
+
+
+@pytest.mark.parametrize("bad", [10**4000, 2**63, 0, -5], ids=["4001 digits", "2**63", "0", "-5"])
+def test_an_object_id_beyond_64_bits_ends_the_fetch_in_one_short_line(bad):
+    """An NVDB id of thousands of digits is refused by the page check, its message cut short (the whole number
+    printed was one line of as many characters), before any of it is converted or stored."""
+    objs = nvdb.build_v4_objects(poles(2))
+    objs[0]["id"] = bad
+    page = {"objekter": objs, "metadata": {"returnert": len(objs), "sidestørrelse": 1000}}
+    with serve(pages={96: [page]}) as url:
+        with pytest.raises(nvdb.NvdbError, match=r"object #1 has the id .* not an NVDB id") as ei:
+            fast_client(url).fetch_objects(96)
+    assert len(str(ei.value)) < 400 and "\n" not in str(ei.value)
+
+
+@pytest.mark.parametrize("raw", ['"' + "9" * 100_000 + '"', "9" * 100_000, "1e400", "1.5", "true"],
+                         ids=["string of 100000 digits", "100000 digits", "1e400", "1.5", "true"])
+def test_ids_that_are_no_nvdb_ids_are_input_errors_of_one_short_line(raw):
+    o = nvdb.build_v4_objects(poles(1))[1]
+    text = json.dumps({"objekter": [dict(o, id=0)], "metadata": {"returnert": 1}}).replace('"id": 0', f'"id": {raw}', 1)
+    try:
+        page = json.loads(text)
+    except ValueError:  # more digits than Python reads: the client says the answer is not JSON (test_nvdb_client)
+        assert raw == "9" * 100_000
+        return
+    with pytest.raises((InputError, nvdb.NvdbError)) as ei:
+        nvdb.client._check_page(page, "http://x/", "page 1")
+    with pytest.raises(InputError) as ei2:
+        nvdb.parse_objects(page["objekter"])
+    for e in (ei.value, ei2.value):
+        assert len(str(e)) < 400 and "Traceback" not in str(e)

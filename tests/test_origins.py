@@ -106,6 +106,15 @@ def test_a_foreign_host_is_refused_on_http_and_websocket(guarded, host):
     assert exc.value.response.status_code == 403
 
 
+@pytest.mark.parametrize("host", ["127.0.0.1:{port}@evil.example", "[::1]:{port}@evil.example",
+                                  "localhost:{port}/x", "127.0.0.1:{port} x", "127.0.0.1:{port}:{port}"])
+def test_a_host_header_that_is_not_host_and_port_is_refused(guarded, host):
+    """Read as the text before its last colon, `Host: 127.0.0.1:PORT@evil.example` was loopback."""
+    port = guarded.get_port()
+    status, body = get(port, "/", host=host.format(port=port))
+    assert status == 403 and b"<script" not in body
+
+
 def test_the_own_host_gets_the_client_bundle(guarded):
     port = guarded.get_port()
     for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}", "annotate.example.org"):
@@ -123,6 +132,9 @@ def test_policy_rules():
     assert not AllowedOrigins("192.0.2.7").host_ok("localhost")  # a non-loopback bind does not answer to localhost
     assert AllowedOrigins("0.0.0.0").host_ok("localhost:8080")
     assert split_host("[::1]:8080") == "::1" and split_host("Example.org:80") == "example.org"
+    assert split_host("::1") == "::1" and split_host("localhost") == "localhost"
+    for bad in ("127.0.0.1:8080@evil.example", "127.0.0.1:80:80", "127.0.0.1:x", "[::1]x", "a b", "127.0.0.1:123456"):
+        assert split_host(bad) == "" and not p.host_ok(bad), bad
     assert normalise_origin("HTTP://a.b:80") == "http://a.b"
     assert is_loopback("127.3.4.5") and is_loopback("[::1]") and not is_loopback("0.0.0.0")
     for bad in ("ftp://a", "http://a/path", "a.b", "http://u:p@a"):

@@ -60,10 +60,13 @@ def test_marks_are_stored_undone_and_redone(store, tmp_path):
     assert (log["what"] == "nvdb_mark.update").sum() == 3
 
 
-@pytest.mark.parametrize("nvdb_id, mark", [("abc", "skipped"), ("12", "gone"), ("", "skipped")])
+@pytest.mark.parametrize("nvdb_id, mark", [("abc", "skipped"), ("12", "gone"), ("", "skipped"),
+                                           ("9" * 100_000, "skipped"), ("١٢٣", "skipped")],
+                         ids=["letters", "bad mark", "empty", "100000 digits", "arabic digits"])
 def test_bad_marks_are_refused(store, nvdb_id, mark):
-    with pytest.raises(InputError):
+    with pytest.raises(InputError) as e:
         store.set_nvdb_mark("kari", nvdb_id, mark)
+    assert len(str(e.value)) < 200  # an id of 100,000 digits is not repeated back in full
     assert store.nvdb_marks == {}
 
 

@@ -52,7 +52,7 @@ import urllib3
 
 from geoloc.errors import InputError
 from geoloc.nvdb.deadline import Watchdog, new_session
-from geoloc.nvdb.parse import _is_int, _object_problem, _srid_code
+from geoloc.nvdb.parse import _is_int, _object_problem, _srid_code, nvdb_object_id, shown
 from geoloc.nvdb.schema import DEFAULT_SRID, TYPE_NAMES
 
 DEFAULT_BASE_URL = "https://nvdbapiles.atlas.vegvesen.no"
@@ -700,6 +700,9 @@ def _check_page(data, url: str, where: str) -> list[dict]:
     for i, o in enumerate(objs):
         if not isinstance(o, dict) or not _is_int(o.get("id")):
             raise NvdbError(f"{where}: object #{i + 1} has no integer 'id'", url)
+        if nvdb_object_id(o["id"]) is None:
+            raise NvdbError(f"{where}: object #{i + 1} has the id {shown(o['id'])}, not an NVDB id (1 .. 2**63 - 1)",
+                            url)
         problem = _object_problem(o)
         if problem:
             raise NvdbError(f"{where}: object {o['id']} (#{i + 1}): {problem}; refused", url)

@@ -55,6 +55,31 @@ SIGN_COLUMNS = [
 # ------------------------------------------------------------------------------------------ shape checks
 
 
+MAX_ID_DIGITS = 19  # NVDB ids are 64-bit integers
+
+
+def nvdb_object_id(v) -> int | None:
+    """An NVDB object id as an int: a JSON integer or a string of digits, 1 .. 2**63 - 1; None for anything else
+    (a bool, a float such as 1.5 or 1e400, a string of 100,000 digits: refused before converting anything)."""
+    if isinstance(v, str):
+        v = v.strip()
+        if not (v.isascii() and v.isdigit() and len(v) <= MAX_ID_DIGITS):
+            return None
+        v = int(v)
+    if not _is_int(v) or not 0 < v < 2**63:
+        return None
+    return int(v)
+
+
+def shown(v, n: int = 40) -> str:
+    """A value for an error message: its repr, cut to `n` characters (an id of 100,000 digits is one line still)."""
+    try:
+        r = repr(v) if not isinstance(v, int) or abs(v) < 10**n else f"an integer of {len(str(abs(v)))} digits"
+    except ValueError:  # more digits than Python converts
+        r = "an integer of more than 4300 digits"
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -135,8 +160,11 @@ def _object_problem(o: dict) -> str | None:
             if bad := want(vo, list, f"{name}.vegobjekter", "a list"):
                 return bad
             for v in vo or []:
-                if not (_is_int(v) or isinstance(v, dict) and _is_int(v.get("id"))):
+                vid = v.get("id") if isinstance(v, dict) else v
+                if not _is_int(vid):
                     return f"'{name}.vegobjekter' holds {_kind(v)}, not an object id"
+                if nvdb_object_id(vid) is None:
+                    return f"'{name}.vegobjekter' holds {shown(vid)}, not an NVDB id (1 .. 2**63 - 1)"
     return None
 
 
@@ -246,10 +274,10 @@ def _object_row(o, i: int, type_id: int | None, source: str) -> _Row:
     """One object -> its `_Row`: id, shape check, type and version, properties, point geometry, relations."""
     if not isinstance(o, dict) or o.get("id") is None:
         raise InputError("object has no 'id'", source, f"object #{i + 1}")
-    try:
-        oid = int(o["id"])
-    except (TypeError, ValueError):
-        raise InputError(f"object id {o.get('id')!r} is not an integer", source, f"object #{i + 1}") from None
+    oid = nvdb_object_id(o["id"])
+    if oid is None:
+        raise InputError(f"object id {shown(o['id'])} is not an NVDB id (a whole number from 1 to 2**63 - 1)",
+                         source, f"object #{i + 1}")
     problem = _object_problem(o)
     if problem:
         raise InputError(problem, source, f"id {oid}")

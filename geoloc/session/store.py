@@ -951,8 +951,8 @@ class Session:
         (`mark=''`). One undoable action (`nvdb_mark.update`); a no-op writes nothing."""
         analyst = self._analyst(analyst)
         key = str(nvdb_id).strip()
-        if not key.isdigit():
-            raise InputError(f"an NVDB id is a number, not {key!r}", where="nvdb_id")
+        if not (key.isascii() and key.isdigit() and len(key) <= 19):  # NVDB ids are 64-bit integers
+            raise InputError(f"an NVDB id is a number of at most 19 digits, not {key[:40]!r}", where="nvdb_id")
         if mark not in ("", *NVDB_MARKS):
             raise InputError(f"mark must be one of {', '.join(NVDB_MARKS)} (or empty), not {mark!r}", where="mark")
         with self._lock:
