@@ -147,15 +147,15 @@ def test_kill_9_of_one_of_two_annotator_processes_loses_nothing_acknowledged(rec
         ca, cb = clients
         for i in range(n):  # "saved" is shown only after the commit: each click acknowledged before the next
             ca.click(700.0 + 20 * i, 760.0 + 3 * i)
-            ca.wait_for(lambda i=i: ca.markdown(f"{i + 1} observations") and ca.markdown("All changes saved"), 30)
+            ca.wait_for(lambda i=i: i + 1 in _saved_counts(ca), 30)
         for i in range(m):  # the other process counts the first one's clicks too (NOTIFY)
             cb.click(720.0 + 20 * i, 790.0 + 3 * i)
-            cb.wait_for(lambda i=i: cb.markdown(f"{n + i + 1} observations") and cb.markdown("All changes saved"),
-                        30)
+            cb.wait_for(lambda i=i: n + i + 1 in _saved_counts(cb), 30)
+        assert max(_saved_counts(ca)) >= n and max(_saved_counts(cb)) == n + m  # acknowledged before the kill
         os.kill(procs[0].pid, signal.SIGKILL)
         procs[0].wait()
         cb.click(1000.0, 800.0)  # the survivor goes on
-        cb.wait_for(lambda: cb.markdown(f"{n + m + 1} observations") and cb.markdown("All changes saved"), 30)
+        cb.wait_for(lambda: n + m + 1 in _saved_counts(cb), 30)
     finally:
         for c in clients:
             c.close()

@@ -52,32 +52,54 @@ def count(db, sql):
         c.close()
 
 
-def test_kill_9_after_n_clicks_loses_nothing(tmp_path, recording):
-    n = 25
+def test_kill_9_mid_burst_loses_no_acknowledged_click(tmp_path, recording):
+    """A tab clicks on and on (every 20 ms, not waiting) and the server is killed -9 once it has acknowledged a
+    few: every click whose "saved" the tab was shown is in the file, nothing is there twice, and the app starts
+    again on it. The test fails when no click was acknowledged before the kill (a kill that came too soon proves
+    nothing), however loaded the machine is: it waits for the acknowledgements, not for a time."""
     session = tmp_path / "session"
     p, url = serve(session, recording)
+    sent, stop = [], threading.Event()
     try:
         c = WsClient(url)
         c.ready()
         c.set("Frame", 4)
-        c.wait_for(lambda: c.markdown("Frame **4**"), 30)
-        for i in range(n):
-            c.click(700.0 + 20 * i, 760.0 + 3 * i)
-            # the UI says "saved" only after the commit: wait for it, then the next click
-            c.wait_for(lambda i=i: c.markdown(f"{i + 1} observations") and c.markdown("All changes saved"), 30)
+        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+
+        def burst():
+            for i in range(400):
+                if stop.is_set():
+                    return
+                c.click(650.0 + (i % 40) * 5.0, 700.0 + (i // 40) * 8.0)  # every click its own pixel
+                sent.append(i)
+                time.sleep(0.02)
+
+        t = threading.Thread(target=burst, daemon=True)
+        t.start()
+        c.wait_for(lambda: max(_status_counts(c), default=0) >= 5, 120)
+        os.kill(p.pid, signal.SIGKILL)
+        stop.set()
+        t.join(30)
+        p.wait()
         c.close()
     finally:
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait()
+        stop.set()
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait()
+    acknowledged = max(_status_counts(c), default=0)  # every status line the tab got was sent after a commit
+    assert acknowledged >= 5, "no click was acknowledged before the kill"
     db = session / "session.sqlite"
-    assert count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0") == n
-    assert count(db, "SELECT COUNT(*) FROM audit WHERE what = 'observation.create'") == n
-    # the stale lock of the killed process does not block a restart, and the app shows all N
+    stored = count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0")
+    assert acknowledged <= stored <= len(sent), (acknowledged, stored, len(sent))
+    assert count(db, "SELECT COUNT(*) FROM audit WHERE what = 'observation.create'") == stored
+    assert count(db, "SELECT COUNT(DISTINCT u || ',' || v) FROM observations") == stored  # none twice
+    # the lock of the killed process does not block a restart, and the app shows all of them
     p, url = serve(session)
     try:
         c = WsClient(url)
         c.ready()
-        c.wait_for(lambda: c.markdown(f"{n} observations"), 30)
+        c.wait_for(lambda: c.markdown(f" {stored} observations"), 30)
         c.close()
     finally:
         p.terminate()

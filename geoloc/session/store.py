@@ -1220,21 +1220,32 @@ class Session:
         return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
 
     def counts(self) -> dict:
-        """Live objects, live observations and audit rows, from the mirror (cached until the next change). Never
-        a query, nor the store's lock: a status line asks for them, and a status line must answer while the
-        database is gone (or a write is waiting for it)."""
+        """Live objects, live observations and audit rows of what is committed, from the mirror (cached until the
+        next change). Never a query, and never a wait for the store's lock: a status line asks for them, and it
+        must answer while the database is gone (or a write waits for it). While a write is under way its rows are
+        in the mirror before they are committed, so the counts of the last commit are given then."""
         version = self.version
         cached = self._counts
         if cached is not None and cached[0] == version:
             return dict(cached[1])
-        objects = dict(self.objects)  # copies: a write may change the mirror meanwhile
-        obs = list(self.observations.values())
-        c = {"objects": sum(1 for o in objects.values() if not o.deleted),
-             "observations": sum(1 for o in obs if not o.deleted and o.object_id in objects
-                                 and not objects[o.object_id].deleted),
-             "audit": self._n_audit}
-        self._counts = (version, c)
+        if not self._lock.acquire(blocking=False):
+            if cached is not None:
+                return dict(cached[1])
+            return self._count_mirror()  # (only before the first count: a write already under way)
+        try:
+            c = self._count_mirror()
+            self._counts = (self.version, c)
+        finally:
+            self._lock.release()
         return dict(c)
+
+    def _count_mirror(self) -> dict:
+        objects = dict(self.objects)
+        obs = list(self.observations.values())
+        return {"objects": sum(1 for o in objects.values() if not o.deleted),
+                "observations": sum(1 for o in obs if not o.deleted and o.object_id in objects
+                                    and not objects[o.object_id].deleted),
+                "audit": self._n_audit}
 
 
 # ------------------------------------------------------------------------------------------------ opening
