@@ -9,6 +9,7 @@ of JPEG frames in which each ground-truth object's base is drawn as a dot exactl
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -131,6 +132,9 @@ def _write_nvdb(folder: Path, truth: pd.DataFrame, lat, lon, fwd) -> None:
 
 
 # ------------------------------------------------------------------------------------------- websocket client
+
+
+_SAVED = re.compile(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations")
 
 
 class WsClient:
@@ -276,6 +280,23 @@ class WsClient:
                 if isinstance(text, str) and contains in text:
                     return True
         return False
+
+    def saved_counts(self) -> list[int]:
+        """Every observation count the tab's status line said was saved ("✔ All changes saved ... N observations",
+        sent only after the commit), in the order they came: the clicks this client was told are saved."""
+        with self.cv:
+            texts = [(msg.get("props") or msg.get("updates") or {}) for _, msg in self.log]
+        out = []
+        for p in texts:
+            m = _SAVED.search(p.get("_markdown") or "") if isinstance(p, dict) else None
+            if m:
+                out.append(int(m.group(1)))
+        return out
+
+    def saved_count(self) -> int:
+        """The observation count of the status line as it is now when it says all is saved (-1 otherwise)."""
+        m = _SAVED.search(self.markdown("All changes saved") or "")
+        return int(m.group(1)) if m else -1
 
     def labels(self) -> list[str]:
         with self.cv:

@@ -220,68 +220,81 @@ def make_object_session(rec: Path, session_dir: Path, n_obs: int) -> tuple[int, 
     return oid, str(near["camera"]), int(near["frame"]), float(near["u"]), float(near["v"])
 
 
-def _saved_count(client) -> int:
-    """The observation count of the client's status line when it says all is saved (-1 otherwise)."""
-    import re
+def _cpu_timed(fn, into: list):
+    """`fn` (a tab's click handler), recording the CPU time of the thread that runs it: the click's own work,
+    which the machine's load does not inflate as it inflates wall time."""
+    def timed(*args, **kw):
+        t0 = time.thread_time()
+        try:
+            return fn(*args, **kw)
+        finally:
+            into.append(time.thread_time() - t0)
 
-    m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations",
-                  client.markdown("All changes saved") or "")
-    return int(m.group(1)) if m else -1
+    return timed
 
 
 def bench_click_cost(rec: Path, sizes=(10, 100, 1000), n_clicks: int = 40, flood_s: float = 6.0,
                      flood_hz: float = 8.0) -> dict:
-    """Clicks into one object that already has 10, 100, 1000 observations, with a second tab watching: the
-    server-side time of a click (one at a time, each waiting for its "Saved"), and a flood (`flood_hz` clicks per
-    second for `flood_s`, not waiting): how far behind the last click's confirmation and the other tab's count
-    are when the flood stops."""
-    out = {}
-    for n_obs in sizes:
-        tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-obj-"))
-        try:
-            out.update(_click_cost(rec, tmp / "session", n_obs, n_clicks, int(flood_s * flood_hz), flood_hz))
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return out
-
-
-def _click_cost(rec: Path, session: Path, n_obs: int, n_clicks: int, n_flood: int, flood_hz: float) -> dict:
+    """Clicks into one object that already has 10, 100, 1000 observations (one app each, all running, a second
+    tab watching each): the server-side time of a click, the sizes taking turns click by click so that each is
+    timed under the same load (one at a time, each waiting for its "Saved"); then per size a flood (`flood_hz`
+    clicks per second for `flood_s`, not waiting): how far behind the last click's confirmation and the other
+    tab's count are when the flood stops."""
     from annotator.app import start
     from annotator.testing import WsClient
 
     out = {}
-    oid, cam, frame, u, v = make_object_session(rec, session, n_obs)
-    app = start(session, None, port=0, analyst="bench", say=lambda m: None)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-annotator-obj-"))
+    apps, tabs, cpu = {}, {}, {}
     try:
-        c, other = WsClient(app.url), WsClient(app.url)
-        for x in (c, other):
-            x.ready()
-            x.wait_for(lambda x=x: _saved_count(x) == n_obs, 30)
-        cs = app.clients.all()[0]
-        cs.set_camera(cam)
-        cs.select(oid)
-        cs.goto(frame)
-        cs.pump.wait_idle(10)
-        app.ws.stats.clear()
+        for n_obs in sizes:
+            where = make_object_session(rec, tmp / f"session{n_obs}", n_obs)
+            apps[n_obs] = start(tmp / f"session{n_obs}", None, port=0, analyst="bench", say=lambda m: None)
+            c = WsClient(apps[n_obs].url)
+            c.ready()
+            cs = apps[n_obs].clients.all()[0]  # the clicking tab's session (the watching tab connects after it)
+            other = WsClient(apps[n_obs].url)
+            for x in (c, other):
+                x.ready()
+                x.wait_for(lambda x=x, n_obs=n_obs: x.saved_count() == n_obs, 60)
+            oid, cam, frame, u, v = where
+            cs.set_camera(cam)
+            cs.select(oid)
+            cs.goto(frame)
+            cs.pump.wait_idle(10)
+            apps[n_obs].ws.stats.clear()
+            cpu[n_obs] = []
+            cs._on_pixel = _cpu_timed(cs._on_pixel, cpu[n_obs])
+            tabs[n_obs] = (c, other, u, v)
         for k in range(n_clicks):
-            c.click(u + np.sin(k), v + np.cos(k))
-            c.wait_for(lambda want=n_obs + k + 1: _saved_count(c) == want, 30)
-        srv = app.ws.stats.values("click")
-        out[f"obj{n_obs}_click_p50"], out[f"obj{n_obs}_click_p95"] = pct(srv, 50), pct(srv, 95)
-        want = n_obs + n_clicks + n_flood
-        t0 = time.perf_counter()
-        for k in range(n_flood):
-            time.sleep(max(0.0, t0 + k / flood_hz - time.perf_counter()))
-            c.click(u + np.sin(k) * 2, v + np.cos(k) * 2)
-        t_end = time.perf_counter()
-        c.wait_for(lambda: _saved_count(c) == want, 300)
-        out[f"obj{n_obs}_flood_self_lag_s"] = time.perf_counter() - t_end
-        other.wait_for(lambda: _saved_count(other) == want, 300)
-        out[f"obj{n_obs}_flood_other_lag_s"] = time.perf_counter() - t_end
-        for x in (c, other):
-            x.close()
+            for n_obs in sizes:
+                c, _, u, v = tabs[n_obs]
+                c.click(u + np.sin(k), v + np.cos(k))
+                c.wait_for(lambda c=c, want=n_obs + k + 1: c.saved_count() == want, 60)
+        for n_obs in sizes:
+            srv = apps[n_obs].ws.stats.values("click")
+            out[f"obj{n_obs}_click_p50"], out[f"obj{n_obs}_click_p95"] = pct(srv, 50), pct(srv, 95)
+            out[f"obj{n_obs}_cpu_p50"], out[f"obj{n_obs}_cpu_p95"] = pct(cpu[n_obs], 50), pct(cpu[n_obs], 95)
+        n_flood = int(flood_s * flood_hz)
+        for n_obs in sizes:
+            c, other, u, v = tabs[n_obs]
+            want = n_obs + n_clicks + n_flood
+            t0 = time.perf_counter()
+            for k in range(n_flood):
+                time.sleep(max(0.0, t0 + k / flood_hz - time.perf_counter()))
+                c.click(u + np.sin(k) * 2, v + np.cos(k) * 2)
+            t_end = time.perf_counter()
+            c.wait_for(lambda c=c, want=want: c.saved_count() == want, 300)
+            out[f"obj{n_obs}_flood_self_lag_s"] = time.perf_counter() - t_end
+            other.wait_for(lambda other=other, want=want: other.saved_count() == want, 300)
+            out[f"obj{n_obs}_flood_other_lag_s"] = time.perf_counter() - t_end
     finally:
-        app.stop()
+        for c, other, _, _ in tabs.values():
+            c.close()
+            other.close()
+        for app in apps.values():
+            app.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
@@ -516,12 +529,14 @@ def main(argv=None) -> int:
     ap.add_argument("--page-load-only", action="store_true", help="only the page-load rows (app vs bare viser)")
     ap.add_argument("--object-sizes-only", action="store_true",
                     help="only the rows of clicks into an object with 10, 100, 1000 observations")
+    ap.add_argument("--object-sizes", default="10,100,1000", help="the object sizes (observations), comma separated")
     a = ap.parse_args(argv)
     rec = find_recording(a.recording)
     print(f"recording: {rec}")
+    sizes = tuple(int(x) for x in a.object_sizes.split(","))
     if a.object_sizes_only:
-        r = bench_click_cost(rec)
-        _print_rows(_object_rows(r))
+        r = bench_click_cost(rec, sizes)
+        _print_rows(_object_rows(r, sizes))
         return 0
     if a.page_load_only:
         r = bench_page_load(rec)
@@ -531,7 +546,7 @@ def main(argv=None) -> int:
         return 0
     r = bench_clicks_and_frames(rec, a.clicks, a.frames)
     r.update(bench_big_session(rec, a.observations))
-    r.update(bench_click_cost(rec))
+    r.update(bench_click_cost(rec, sizes))
     if not a.no_browser:
         r.update(bench_page_load(rec))
         r.update(bench_browser(rec))
@@ -551,7 +566,7 @@ def main(argv=None) -> int:
         (f"session with {a.observations} observations ({r['big_n_objects']} objects): open",
          f"{r['big_open_s']:.2f} s", "< 2 s", r["big_open_s"] < 2.0),
         ("  then first tab ready (panel, lists, frame)", f"{r['big_first_tab_s']:.2f} s", "", None),
-    ] + _object_rows(r)
+    ] + _object_rows(r, sizes)
     if not a.no_browser:
         rows += _load_rows(r) + [
             (f"Chromium: click to label in the panel (median / max of {r['n_browser_clicks']})",
@@ -565,16 +580,17 @@ def main(argv=None) -> int:
     return 0
 
 
-def _object_rows(r: dict) -> list:
+def _object_rows(r: dict, sizes=(10, 100, 1000)) -> list:
     rows = []
-    base = r.get("obj10_click_p50", float("nan"))
-    for n in (10, 100, 1000):
+    base = r.get(f"obj{sizes[0]}_cpu_p50", float("nan"))
+    for n in sizes:
         if f"obj{n}_click_p50" not in r:
             continue
-        rows += [(f"click into an object of {n} observations (all in the clicked frame), server side: p50 / p95; "
-                  "p50 ratio to 10 observations, same run",
-                  f"{ms(r[f'obj{n}_click_p50'])} / {ms(r[f'obj{n}_click_p95'])}; {r[f'obj{n}_click_p50'] / base:.2f}",
-                  "ratio < 1.5", r[f"obj{n}_click_p50"] / base < 1.5),
+        ratio = r[f"obj{n}_cpu_p50"] / base
+        rows += [(f"click into an object of {n} observations (all in the clicked frame), server side: CPU p50 / p95 "
+                  f"(wall p50); CPU p50 ratio to {sizes[0]} observations (the sizes take turns, click by click)",
+                  f"{ms(r[f'obj{n}_cpu_p50'])} / {ms(r[f'obj{n}_cpu_p95'])} ({ms(r[f'obj{n}_click_p50'])}); "
+                  f"{ratio:.2f}", "ratio < 1.5", ratio < 1.5),
                  ("  then 8 clicks/s for 6 s into it: the last click's confirmation / the other tab's count, after "
                   "the last click", f"{r[f'obj{n}_flood_self_lag_s']:.2f} s / {r[f'obj{n}_flood_other_lag_s']:.2f} s",
                   "< 1 s", max(r[f"obj{n}_flood_self_lag_s"], r[f"obj{n}_flood_other_lag_s"]) < 1.0)]

@@ -147,15 +147,15 @@ def test_kill_9_of_one_of_two_annotator_processes_loses_nothing_acknowledged(rec
         ca, cb = clients
         for i in range(n):  # "saved" is shown only after the commit: each click acknowledged before the next
             ca.click(700.0 + 20 * i, 760.0 + 3 * i)
-            ca.wait_for(lambda i=i: i + 1 in _saved_counts(ca), 30)
+            ca.wait_for(lambda i=i: i + 1 in ca.saved_counts(), 30)
         for i in range(m):  # the other process counts the first one's clicks too (NOTIFY)
             cb.click(720.0 + 20 * i, 790.0 + 3 * i)
-            cb.wait_for(lambda i=i: n + i + 1 in _saved_counts(cb), 30)
-        assert max(_saved_counts(ca)) >= n and max(_saved_counts(cb)) == n + m  # acknowledged before the kill
+            cb.wait_for(lambda i=i: n + i + 1 in cb.saved_counts(), 30)
+        assert max(ca.saved_counts()) >= n and max(cb.saved_counts()) == n + m  # acknowledged before the kill
         os.kill(procs[0].pid, signal.SIGKILL)
         procs[0].wait()
         cb.click(1000.0, 800.0)  # the survivor goes on
-        cb.wait_for(lambda: n + m + 1 in _saved_counts(cb), 30)
+        cb.wait_for(lambda: n + m + 1 in cb.saved_counts(), 30)
     finally:
         for c in clients:
             c.close()
@@ -167,19 +167,6 @@ def test_kill_9_of_one_of_two_annotator_processes_loses_nothing_acknowledged(rec
         assert c.execute("SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0] == n + m + 1
         assert c.execute("SELECT count(*) FROM audit WHERE what = 'observation.create'").fetchone()[0] == n + m + 1
         assert c.execute("SELECT count(DISTINCT (u, v)) FROM observations").fetchone()[0] == n + m + 1
-
-
-def _saved_counts(c) -> list[int]:
-    """Every observation count the tab's status line said was saved, in order."""
-    out = []
-    with c.cv:
-        for _, msg in c.log:
-            p = msg.get("props") or msg.get("updates") or {}
-            text = p.get("_markdown") if isinstance(p, dict) else None
-            m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations", text or "")
-            if m:
-                out.append(int(m.group(1)))
-    return out
 
 
 def test_the_server_killed_mid_burst_every_committed_click_is_confirmed_and_no_status_queries_it(
@@ -198,7 +185,7 @@ def test_the_server_killed_mid_burst_every_committed_click_is_confirmed_and_no_s
         for i in range(10):
             c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)
             time.sleep(0.1)
-        c.wait_for(lambda: 10 in _saved_counts(c), 60)
+        c.wait_for(lambda: 10 in c.saved_counts(), 60)
         for i in range(10, 20):  # the burst goes on as the server dies
             c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)
             if i == 12:
@@ -211,14 +198,14 @@ def test_the_server_killed_mid_burst_every_committed_click_is_confirmed_and_no_s
         pg_cluster.start()
         stopped = False
         with psycopg.connect(pg_url) as db:
-            wait_until(lambda: c.markdown("All changes saved") and _saved_counts(c)[-1] == db.execute(
+            wait_until(lambda: c.markdown("All changes saved") and c.saved_counts()[-1] == db.execute(
                 "SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0], "the store back, all shown")
             n = db.execute("SELECT count(*) FROM observations WHERE deleted = 0").fetchone()[0]
             assert db.execute("SELECT count(DISTINCT (u, v)) FROM observations").fetchone()[0] == n  # none twice
             assert db.execute("SELECT count(*) FROM audit WHERE what = 'observation.create'").fetchone()[0] == n
         assert 10 <= n <= 20
         c.click(701.0, 761.0)  # saving resumed by itself
-        c.wait_for(lambda: n + 1 in _saved_counts(c), 60)
+        c.wait_for(lambda: n + 1 in c.saved_counts(), 60)
         c.close()
     finally:
         if stopped:

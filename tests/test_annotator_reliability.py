@@ -76,7 +76,7 @@ def test_kill_9_mid_burst_loses_no_acknowledged_click(tmp_path, recording):
 
         t = threading.Thread(target=burst, daemon=True)
         t.start()
-        c.wait_for(lambda: max(_status_counts(c), default=0) >= 5, 120)
+        c.wait_for(lambda: max(c.saved_counts(), default=0) >= 5, 120)
         os.kill(p.pid, signal.SIGKILL)
         stop.set()
         t.join(30)
@@ -87,7 +87,7 @@ def test_kill_9_mid_burst_loses_no_acknowledged_click(tmp_path, recording):
         if p.poll() is None:
             os.kill(p.pid, signal.SIGKILL)
             p.wait()
-    acknowledged = max(_status_counts(c), default=0)  # every status line the tab got was sent after a commit
+    acknowledged = max(c.saved_counts(), default=0)  # every status line the tab got was sent after a commit
     assert acknowledged >= 5, "no click was acknowledged before the kill"
     db = session / "session.sqlite"
     stored = count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0")
@@ -218,18 +218,13 @@ def test_start_on_a_read_only_or_full_session_folder_is_one_line_exit_2(tmp_path
     assert "disk is full" in err
 
 
-def _status_counts(c) -> list[int]:
-    """Every observation count the tab's status line said was saved, in order ("✔ All changes saved ... N
-    observations": sent only after the commit)."""
-    out = []
-    with c.cv:
-        for _, msg in c.log:
-            p = msg.get("props") or msg.get("updates") or {}
-            text = p.get("_markdown") if isinstance(p, dict) else None
-            m = re.search(r"All changes saved\*\* \(last [^)]*\) · \d+ objects, (\d+) observations", text or "")
-            if m:
-                out.append(int(m.group(1)))
-    return out
+def _tab_on_frame_4(app) -> WsClient:
+    """A websocket client on the app, on frame 4 with the status line saying all is saved."""
+    c = WsClient(app.url)
+    c.ready()
+    c.set("Frame", 4)
+    c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+    return c
 
 
 def test_rapid_clicks_of_one_tab_under_load_make_one_object_in_click_order(tmp_path, recording):
@@ -240,10 +235,7 @@ def test_rapid_clicks_of_one_tab_under_load_make_one_object_in_click_order(tmp_p
 
     app = start(tmp_path / "session", recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
     try:
-        c = WsClient(app.url)
-        c.ready()
-        c.set("Frame", 4)
-        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+        c = _tab_on_frame_4(app)
         with Load(2, use_stress_ng=False):
             for k in range(3):  # three bursts, each a new object
                 if k:
@@ -252,7 +244,7 @@ def test_rapid_clicks_of_one_tab_under_load_make_one_object_in_click_order(tmp_p
                 for i in range(7):
                     c.click(650.0 + 40 * i, 760.0 + 2 * i + 20 * k)
                     time.sleep(0.03)
-                c.wait_for(lambda k=k: 7 * (k + 1) in _status_counts(c), 60)
+                c.wait_for(lambda k=k: 7 * (k + 1) in c.saved_counts(), 60)
         s = app.ws.session
         objs = sorted(s.live_objects(), key=lambda o: o.id)
         assert [len(s.observations_of(o.id)) for o in objs] == [7, 7, 7]
@@ -288,10 +280,10 @@ def test_two_tabs_clicking_at_once_stay_concurrent(tmp_path, recording):
         ca.click(720.0, 760.0)  # queued behind the held one
         wait_until(held.is_set, "tab A's click running")
         cb.click(900.0, 780.0)
-        cb.wait_for(lambda: 1 in _status_counts(cb), 60)
+        cb.wait_for(lambda: 1 in cb.saved_counts(), 60)
         assert len(app.ws.session.live_observations()) == 1  # B's, while A's are still waiting
         release.set()
-        ca.wait_for(lambda: 3 in _status_counts(ca), 60)
+        ca.wait_for(lambda: 3 in ca.saved_counts(), 60)
         us = [o.u for o in sorted(app.ws.session.live_observations(), key=lambda o: o.id)]
         assert abs(us[0] - 900) < 1 and abs(us[1] - 700) < 1 and abs(us[2] - 720) < 1, us
         for c in (ca, cb):
@@ -307,13 +299,10 @@ def test_a_burst_of_clicks_costs_one_redraw_not_one_per_click(tmp_path, recordin
     held, release = threading.Event(), threading.Event()
     app = start(tmp_path / "session", recording, port=0, analyst="tester", say=lambda m: None, with_map=False)
     try:
-        c = WsClient(app.url)
-        c.ready()
-        c.set("Frame", 4)
-        c.wait_for(lambda: c.markdown("Frame **4**") and c.markdown("All changes saved"), 30)
+        c = _tab_on_frame_4(app)
         cs = app.clients.all()[0]
         c.click(700.0, 760.0)
-        c.wait_for(lambda: 1 in _status_counts(c), 30)
+        c.wait_for(lambda: 1 in c.saved_counts(), 30)
         plain, drawn = cs.on_pixel, []
         real_redraw = cs.redraw_overlays
 
@@ -332,7 +321,7 @@ def test_a_burst_of_clicks_costs_one_redraw_not_one_per_click(tmp_path, recordin
             c.click(700.0 + (i % 5) * 0.5, 760.0 + (i // 5) * 0.5)  # one base, a pixel of jitter
         wait_until(lambda: cs.clicks.pending >= 20, "the burst queued")
         release.set()
-        c.wait_for(lambda: 21 in _status_counts(c), 60)
+        c.wait_for(lambda: 21 in c.saved_counts(), 60)
         assert cs.wait_idle(30)
         s = app.ws.session
         assert [len(s.observations_of(o.id)) for o in s.live_objects()] == [21]

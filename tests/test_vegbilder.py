@@ -177,10 +177,8 @@ def test_click_uncertainty_includes_the_calibration_and_the_position(fv286):
     assert 0.4 < cal_share[1] < 1.5
 
 
-def _move_exif_gps(src: Path, dst: Path, d_lon_s: float, json_record: dict | None) -> None:
-    """Copy a real image with its EXIF GPS longitude seconds shifted by `d_lon_s` (in place in the TIFF block,
-    same size), and write `json_record` beside it."""
-    data = bytearray(src.read_bytes())
+def _gps_value(data: bytearray, tag: int) -> tuple[int, str]:
+    """(byte offset in `data` of the value of EXIF GPS tag `tag`, the TIFF byte order) of a real image's bytes."""
     i = data.index(b"Exif\x00\x00") + 6
     end = "<" if data[i:i + 2] == b"II" else ">"
 
@@ -192,9 +190,16 @@ def _move_exif_gps(src: Path, dst: Path, d_lon_s: float, json_record: dict | Non
 
     (ifd0,) = struct.unpack(end + "I", data[i + 4:i + 8])
     gps = next(v for t, _, _, v in ifd_entries(ifd0) if t == 0x8825)
-    ptr = next(v for t, _, _, v in ifd_entries(gps) if t == 4)
-    sec_num, sec_den = struct.unpack(end + "II", data[i + ptr + 16:i + ptr + 24])
-    data[i + ptr + 16:i + ptr + 24] = struct.pack(end + "II", int(sec_num + d_lon_s * sec_den), sec_den)
+    return i + next(v for t, _, _, v in ifd_entries(gps) if t == tag), end
+
+
+def _move_exif_gps(src: Path, dst: Path, d_lon_s: float, json_record: dict | None) -> None:
+    """Copy a real image with its EXIF GPS longitude seconds shifted by `d_lon_s` (in place in the TIFF block,
+    same size), and write `json_record` beside it."""
+    data = bytearray(src.read_bytes())
+    at, end = _gps_value(data, 4)  # GPSLongitude: degrees, minutes, seconds
+    sec_num, sec_den = struct.unpack(end + "II", data[at + 16:at + 24])
+    data[at + 16:at + 24] = struct.pack(end + "II", int(sec_num + d_lon_s * sec_den), sec_den)
     dst.write_bytes(bytes(data))
     if json_record is not None:
         dst.with_suffix(".json").write_text(json.dumps(json_record))
@@ -266,19 +271,8 @@ def _import_cli(folder: Path, out: Path):
 
 def _gps_latitude_denominator_zero(path: Path) -> None:
     data = bytearray(path.read_bytes())
-    i = data.index(b"Exif\x00\x00") + 6
-    end = "<" if data[i:i + 2] == b"II" else ">"
-
-    def entries(off):
-        (n,) = struct.unpack(end + "H", data[i + off:i + off + 2])
-        for k in range(n):
-            e = i + off + 2 + 12 * k
-            yield struct.unpack(end + "HH", data[e:e + 4])[0], struct.unpack(end + "I", data[e + 8:e + 12])[0]
-
-    (ifd0,) = struct.unpack(end + "I", data[i + 4:i + 8])
-    gps = next(v for t, v in entries(ifd0) if t == 0x8825)
-    ptr = next(v for t, v in entries(gps) if t == 2)  # GPSLatitude: three rationals; the degrees' denominator 0
-    data[i + ptr + 4:i + ptr + 8] = struct.pack(end + "I", 0)
+    at, end = _gps_value(data, 2)  # GPSLatitude: three rationals; the degrees' denominator 0
+    data[at + 4:at + 8] = struct.pack(end + "I", 0)
     path.write_bytes(bytes(data))
 
 
