@@ -194,6 +194,12 @@ def _flatten(a: np.ndarray, n: int, what: str) -> tuple[np.ndarray, tuple[int, .
     return a.reshape(-1, n), a.shape[:-1]
 
 
+def _columns(uv_px) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels as two contiguous (N,) arrays u, v: arithmetic on the strided columns of an (N, 2) array
+    runs in numpy's slow loops, so one transposing copy pays for itself at the second operation."""
+    return np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2).T)
+
+
 def _image_corners_px(width: int, height: int) -> np.ndarray:
     return np.array(
         [[-0.5, -0.5], [width - 0.5, -0.5], [-0.5, height - 0.5], [width - 0.5, height - 0.5]], dtype=float
@@ -214,6 +220,15 @@ def _unprojected(ray: np.ndarray, inside: np.ndarray, valid: np.ndarray, lead: t
     status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
     ray[status != OK] = np.nan
     return ray.reshape(*lead, 3), status.reshape(lead)
+
+
+def _status_components(x, y, z, inside: np.ndarray, valid: np.ndarray):
+    """`_unprojected` for component arrays (N,): the status, and NaN components where it is not OK."""
+    status = np.where(inside, np.where(valid, OK, OUTSIDE_FIELD), OUTSIDE_IMAGE).astype(np.uint8)
+    bad = np.flatnonzero(status != OK)
+    if bad.size:
+        x[bad] = y[bad] = z[bad] = np.nan
+    return x, y, z, status
 
 
 def _ray_angle_rad(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -262,6 +277,14 @@ class CameraModel:
 
     # -- shared ----------------------------------------------------------------------------------------------
 
+    def unproject_components(self, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`unproject` for (N, 2) pixels as three contiguous (N,) ray components and the status: (x, y, z,
+        status). The layout the locate pipeline computes with (component arrays beat (N, 3) rows there); models
+        that can build the components directly override it and skip the stacking."""
+        ray, status = self.unproject(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2))
+        x, y, z = np.ascontiguousarray(ray.T)
+        return x, y, z, status
+
     def pixel_to_ray(self, uv_px: np.ndarray) -> np.ndarray:
         return self.unproject(uv_px)[0]
 
@@ -274,9 +297,16 @@ class CameraModel:
         `project` uses tol_px = 1e-9 so that a ray through an edge pixel is not flagged by rounding.
         """
         uv = np.asarray(uv_px, dtype=float)
-        u, v = uv[..., 0], uv[..., 1]
+        return self._inside(uv[..., 0], uv[..., 1], tol_px)
+
+    def _inside(self, u, v, tol_px: float = 0.0):
+        """`in_image` on the column arrays u, v."""
         lo = -0.5 - tol_px
-        return (u >= lo) & (u <= self.width - lo - 1) & (v >= lo) & (v <= self.height - lo - 1)
+        inside = u >= lo
+        inside &= u <= self.width - lo - 1
+        inside &= v >= lo
+        inside &= v <= self.height - lo - 1
+        return inside
 
     #: pixel spacing of the cached Jacobian grid used by `unproject_jacobian`
     JACOBIAN_GRID_PX = 8
@@ -499,19 +529,25 @@ class FThetaCamera(CameraModel):
 
     def unproject(self, uv_px):
         uv, lead = _flatten(uv_px, 2, "uv_px")
-        inside = self.in_image(uv)
-        dxy = uv - [self.cx_px, self.cy_px]
+        x, y, z, status = self.unproject_components(uv)
+        return np.column_stack([x, y, z]).reshape(*lead, 3), status.reshape(lead)
+
+    def unproject_components(self, uv_px):
+        u, v = _columns(uv_px)
+        inside = self._inside(u, v)
+        dx = u - self.cx_px
+        dy = v - self.cy_px
         if not self._a_is_identity:
-            dxy = dxy @ self.A_inv.T
-        r = np.hypot(dxy[:, 0], dxy[:, 1])
+            a = self.A_inv
+            dx, dy = a[0, 0] * dx + a[0, 1] * dy, a[1, 0] * dx + a[1, 1] * dy
+        r = np.sqrt(dx * dx + dy * dy)  # not np.hypot: 3x slower, and pixel offsets can neither over- nor underflow
         valid = inside & (r <= self.r_max_px * (1 + 1e-12))
         r_use = np.where(valid, r, 0.0)
         theta, ok = self._angle_from_radius(r_use)
         valid &= ok
         with np.errstate(divide="ignore", invalid="ignore"):
             s = np.where(r_use > 0, np.sin(theta) / r_use, 0.0)
-        ray = np.column_stack([s * dxy[:, 0], s * dxy[:, 1], np.cos(theta)])
-        return _unprojected(ray, inside, valid, lead)
+        return _status_components(s * dx, s * dy, np.cos(theta), inside, valid)
 
     def project(self, ray_cam):
         xyz, lead = _flatten(ray_cam, 3, "ray_cam")
@@ -788,6 +824,8 @@ class PinholeCamera(CameraModel):
             self._dist, self._ddist, np.array([self.rd_max]), np.array([self.rd_max]), limit, atol=1e-12
         )
         self.ru_max = float(r[0])
+        # without distortion the radial factor is 1: no iterative undistortion, and the Jacobian is exact
+        self._undistorted = self.k == (0.0, 0.0, 0.0)
 
     def _dist(self, r):
         return npoly.polyval(r, self._D)
@@ -805,6 +843,42 @@ class PinholeCamera(CameraModel):
 
     def unproject(self, uv_px):
         uv, lead = _flatten(uv_px, 2, "uv_px")
+        if self._undistorted:
+            x, y, z, status = self.unproject_components(uv)
+            return np.column_stack([x, y, z]).reshape(*lead, 3), status.reshape(lead)
+        return self._unproject_newton(uv, lead)
+
+    def unproject_components(self, uv_px):
+        if not self._undistorted:
+            return super().unproject_components(uv_px)
+        u, v = _columns(uv_px)
+        # D(r) = r: the ray is (xn, yn, 1) normalised. Every pixel inside the image is inside the field, since
+        # rd_max is the radius of the image corner farthest from the principal point (so `valid` = `inside`).
+        inside = self._inside(u, v)
+        xn = (u - self.cx_px) * (1.0 / self.fx_px)
+        yn = (v - self.cy_px) * (1.0 / self.fy_px)
+        with np.errstate(invalid="ignore"):  # infinite pixels: NaN rays, and OUTSIDE_IMAGE says why
+            z = 1.0 / np.sqrt(xn * xn + yn * yn + 1.0)
+            return _status_components(xn * z, yn * z, z, inside, inside)
+
+    def unproject_jacobian(self, uv_px):
+        """Exact for an undistorted pinhole (ray = q/|q|, q = (xn, yn, 1): d ray/du = z/fx (1 - x^2, -x y,
+        -x z), d ray/dv = z/fy (-x y, 1 - y^2, -y z) for the unit ray (x, y, z)); the base class's table
+        otherwise."""
+        if not self._undistorted:
+            return super().unproject_jacobian(uv_px)
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        xn = (uv[:, 0] - self.cx_px) * (1.0 / self.fx_px)
+        yn = (uv[:, 1] - self.cy_px) * (1.0 / self.fy_px)
+        z = 1.0 / np.sqrt(xn * xn + yn * yn + 1.0)
+        x, y = xn * z, yn * z
+        ku, kv = z * (1.0 / self.fx_px), z * (1.0 / self.fy_px)
+        xy = x * y
+        return np.column_stack([ku * (1.0 - x * x), -ku * xy, -ku * x * z,
+                                -kv * xy, kv * (1.0 - y * y), -kv * y * z])
+
+    def _unproject_newton(self, uv, lead):
+        """The general unprojection: the radial factor inverted by a bracketed Newton iteration."""
         inside = self.in_image(uv)
         xyd = (uv - [self.cx_px, self.cy_px]) / [self.fx_px, self.fy_px]
         rd = np.hypot(xyd[:, 0], xyd[:, 1])

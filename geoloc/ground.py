@@ -30,20 +30,21 @@ def on_car_mask(cam, uv_px: np.ndarray) -> np.ndarray:
     Looks up the stored low-resolution mask with the same nearest-neighbour rule that `RigCamera.car_mask()` uses
     to upscale it (identical answers; the small mask stays in cache, which matters at a million clicks).
     """
-    uv_px = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+    # the columns as contiguous arrays: numpy's loops over the strided columns of (N, 2) are several times slower
+    u, v = np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2).T)
     low = getattr(cam, "car_mask_lowres", None)
     if low is None:
         if cam.car_mask() is None:
-            return np.zeros(len(uv_px), dtype=bool)
+            return np.zeros(len(u), dtype=bool)
         low = cam.car_mask()
     h_lo, w_lo = low.shape
     h, w = cam.model.height, cam.model.width
     # the nearest pixel is floor(u + 0.5); fmax/fmin map NaN to a bound, and NaN pixels are masked out below
-    col = np.fmin(np.fmax(uv_px[:, 0] + 0.5, 0.0), w - 1).astype(np.intp)
-    row = np.fmin(np.fmax(uv_px[:, 1] + 0.5, 0.0), h - 1).astype(np.intp)
+    col = np.fmin(np.fmax(u + 0.5, 0.0), w - 1).astype(np.intp)
+    row = np.fmin(np.fmax(v + 0.5, 0.0), h - 1).astype(np.intp)
     j = np.minimum(((col + 0.5) * (w_lo / w)).astype(np.intp), w_lo - 1)
     i = np.minimum(((row + 0.5) * (h_lo / h)).astype(np.intp), h_lo - 1)
-    return np.ascontiguousarray(low).ravel()[i * w_lo + j] & np.isfinite(uv_px[:, 0]) & np.isfinite(uv_px[:, 1])
+    return np.ascontiguousarray(low).ravel()[i * w_lo + j] & np.isfinite(u) & np.isfinite(v)
 
 
 def intersect_ground(

@@ -46,6 +46,7 @@ from geoloc.world import rig_to_level
 PAPER_EARTH_RADIUS_M = 6371008.8
 CHI2_2DOF_999 = 13.815510557964274  # chi-square 99.9 % quantile, 2 degrees of freedom
 _CHUNK = 1 << 15  # points per vectorised block: keeps the temporaries in cache
+_FAST_PATHS = True  # one pose per frame time (`_one_pose_block`); False: the general block (for the tests)
 
 ESTIMATE_COLUMNS = [
     "object_id", "camera", "t_us", "u", "v", "lat", "lon", "e_utm33", "n_utm33", "distance_m", "bearing_deg",
@@ -157,7 +158,7 @@ def _ground_hit(d, c, max_range_m):
     dx, dy, dz = d
     with np.errstate(divide="ignore", invalid="ignore"):
         s = -c[2] / dz
-        horiz = s * np.hypot(dx, dy)
+        horiz = s * np.sqrt(dx * dx + dy * dy)  # np.hypot is 3x slower; unit-ray components cannot overflow
     above = ~(dz < 0) | ~(horiz <= max_range_m)
     return s, horiz, above
 
@@ -168,18 +169,31 @@ def _dp(s_over_dz, s, d, w):
     return s * w[0] - d[0] * k, s * w[1] - d[1] * k
 
 
-def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool, step_terms):
-    ray_cam, status = cam.model.unproject(uv)
+def _mark(status, cam, uv, above, pose_status):
+    """The block's statuses after the camera model's: above the horizon, on the car mask, then the pose's
+    (which wins: without a pose nothing else about the click can be known)."""
+    status[above & (status == st.OK)] = st.ABOVE_HORIZON
+    if getattr(cam, "car_mask_lowres", None) is not None or cam.car_mask() is not None:
+        status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
+    bad_pose = pose_status != st.OK
+    if bad_pose.any():
+        if bad_pose.shape == status.shape:
+            status[bad_pose] = pose_status[bad_pose]
+        else:  # one pose for the whole block
+            status[:] = pose_status[0]
+    return status
+
+
+def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool, step_terms,
+                   uncertainty: bool = True):
+    """The general precise block: one pose per click (`pose` from `Track.pose_at`, N long)."""
+    x, y, z, status = cam.model.unproject_components(uv)
     pitch, roll = pose.pitch_deg, pose.roll_deg
-    d = _to_level(cam, *np.ascontiguousarray(ray_cam.T), pitch, roll, has_attitude)
+    d = _to_level(cam, x, y, z, pitch, roll, has_attitude)
     t = np.asarray(cam.t_rig_m, dtype=np.float64)
     c = rig_to_level(t[0], t[1], t[2], pitch, roll) if has_attitude else tuple(t)
     s, range_m, above = _ground_hit(d, c, max_range_m)
-    status[above & (status == st.OK)] = st.ABOVE_HORIZON
-    status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
-    bad_pose = pose.status != st.OK
-    if bad_pose.any():
-        status[bad_pose] = pose.status[bad_pose]
+    _mark(status, cam, uv, above, pose.status)
     px = c[0] + s * d[0]
     py = c[1] + s * d[1]
     if has_attitude:
@@ -187,12 +201,21 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     else:
         lx, ly = lever_rig[0], lever_rig[1]
     ox, oy = px - lx, py - ly
-    hr = np.radians(pose.heading_deg)
-    sh, ch = np.sin(hr), np.cos(hr)
+    if pose.heading_sin is not None:
+        sh, ch = pose.heading_sin, pose.heading_cos
+    else:
+        hr = np.radians(pose.heading_deg)
+        sh, ch = np.sin(hr), np.cos(hr)
     east = ox * sh - oy * ch
     north = ox * ch + oy * sh
-    terms = None if pose.segment is None else [t[pose.segment] for t in step_terms]
+    terms = pose.step_terms
+    if terms is None and pose.segment is not None:
+        terms = [t[pose.segment] for t in step_terms]
     lat, lon = geodesy.destination_local(pose.lat_deg, pose.lon_deg, east, north, terms=terms)
+    out = {"lat": lat, "lon": lon, "east_m": east, "north_m": north, "range_m": range_m,
+           "speed_mps": pose.speed_mps, "status": status}
+    if not uncertainty:
+        return out
 
     # --- first-order uncertainty; Jacobians in the level frame (x forward, y left), then turned to ENU ---
     jac = np.ascontiguousarray(cam.model.unproject_jacobian(uv).T)  # (6, N): d ray/du, d ray/dv
@@ -217,7 +240,13 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     cee = ss * lxx - 2 * sc * lxy + cc * lyy
     cen = sc * (lxx - lyy) + (ss - cc) * lxy
     cnn = cc * lxx + 2 * sc * lxy + ss * lyy
-    # timing: d(position)/dt = vehicle velocity + yaw rate x offset (heading is clockwise: d(e,n)/dpsi = (n,-e))
+    out["cov_ee"], out["cov_en"], out["cov_nn"] = _add_pose_terms(cee, cen, cnn, pose, noise, east, north)
+    return out
+
+
+def _add_pose_terms(cee, cen, cnn, pose, noise: Noise, east, north):
+    """The GNSS and timing terms of the covariance. Timing: d(position)/dt = vehicle velocity + yaw rate x
+    offset (heading is clockwise: d(e,n)/dpsi = (n,-e))."""
     wr = np.radians(pose.yaw_rate_dps)
     jt_e = pose.velocity_en_mps[:, 0] + wr * north
     jt_n = pose.velocity_en_mps[:, 1] - wr * east
@@ -226,21 +255,110 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
     cee += s_t2 * jt_e * jt_e + g2
     cen += s_t2 * jt_e * jt_n
     cnn += s_t2 * jt_n * jt_n + g2
-    return {
-        "lat": lat, "lon": lon, "east_m": east, "north_m": north, "range_m": range_m,
-        "cov_ee": cee, "cov_en": cen, "cov_nn": cnn, "speed_mps": pose.speed_mps, "status": status,
-    }
+    return cee, cen, cnn
 
 
-def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
+def _level_matrix(pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """The rotation `world.rig_to_level` applies, as a matrix."""
+    return np.array([rig_to_level(*e, pitch_deg, roll_deg) for e in np.eye(3)], dtype=np.float64).T
+
+
+def _one_pose_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_attitude: bool, step_terms,
+                    uncertainty: bool = True):
+    """`_precise_block` for clicks that share one pose (one frame time: `pose` is 1 long), e.g. every click
+    of a frame or of a static camera. The rig -> level -> ENU rotations fold into one matrix, so a click costs
+    one rotation and the ground intersection happens directly in ENU (whose vertical is the level frame's);
+    the same formulas otherwise, equal to the general block to rounding (tests/test_locate.py). The pose's
+    values are Python floats here: numpy runs a (1,) array against an (N,) one in its slow strided loops."""
+    hr = np.radians(float(pose.heading_deg[0]))
+    sh, ch = np.sin(hr), np.cos(hr)
+    to_enu = np.array([[sh, -ch, 0.0], [ch, sh, 0.0], [0.0, 0.0, 1.0]])  # level (forward, left, up) -> ENU
+    if has_attitude:
+        to_enu = to_enu @ _level_matrix(float(pose.pitch_deg[0]), float(pose.roll_deg[0]))
+    R = to_enu @ cam.R_cam2rig  # camera -> ENU
+    c = [float(a) for a in to_enu @ np.asarray(cam.t_rig_m, dtype=np.float64)]
+    ant = [float(a) for a in to_enu @ np.asarray(lever_rig, dtype=np.float64)]
+    x, y, z, status = cam.model.unproject_components(uv)
+    de, dn, du = _rot(R, x, y, z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_du = 1.0 / du
+    s = inv_du * -c[2]
+    ge, gn = s * de, s * dn  # ground point - camera centre, east and north
+    range_m = np.sqrt(ge * ge + gn * gn)
+    above = ~(du < 0) | ~(range_m <= max_range_m)
+    _mark(status, cam, uv, above, pose.status)
+    east = ge + (c[0] - ant[0])
+    north = gn + (c[1] - ant[1])
+    if pose.step_terms is not None:
+        terms = pose.step_terms
+    elif pose.segment is not None and step_terms is not None:
+        terms = [t[pose.segment] for t in step_terms]
+    else:
+        terms = geodesy.local_step_terms(pose.lat_deg)
+    lat, lon = geodesy._local_step(float(pose.lat_deg[0]), float(pose.lon_deg[0]), east, north,
+                                   [float(t[0]) for t in terms])
+    out = {"lat": lat, "lon": lon, "east_m": east, "north_m": north, "range_m": range_m,
+           "speed_mps": np.full(len(east), float(pose.speed_mps[0])), "status": status}
+    if not uncertainty:
+        return out
+
+    # First-order uncertainty directly in ENU: dP = s (w_en - d_en w_u / d_u) for a change w of the ray d.
+    # Each Jacobian is scaled by its 1-sigma first, so the covariance is a plain sum of outer products.
+    te, tn = de * inv_du, dn * inv_du
+    model = cam.model
+    sp = s * noise.pixel_px
+    if getattr(model, "_undistorted", False):
+        # undistorted pinhole: the unnormalised ray q = (xn, yn, 1) has the constant derivatives (1/fx, 0, 0)
+        # and (0, 1/fy, 0), and P does not depend on the ray's length: dP/du = s z_cam (wq_en - d_en wq_u/d_u)
+        sp *= z
+        wu, wv = [float(a) for a in R[:, 0] / model.fx_px], [float(a) for a in R[:, 1] / model.fy_px]
+    else:
+        j = np.ascontiguousarray(model.unproject_jacobian(uv).T)
+        wu, wv = _rot(R, j[0], j[1], j[2]), _rot(R, j[3], j[4], j[5])
+    ux, uy = sp * (wu[0] - te * wu[2]), sp * (wu[1] - tn * wu[2])
+    vx, vy = sp * (wv[0] - te * wv[2]), sp * (wv[1] - tn * wv[2])
+    # camera pitch: the ray turns about the camera's x axis a, w = a x d
+    a = [float(v) for v in R[:, 0]]
+    we, wn, wz = a[1] * du - a[2] * dn, a[2] * de - a[0] * du, a[0] * dn - a[1] * de
+    sq = s * np.radians(noise.cam_pitch_deg)
+    qx, qy = sq * (we - te * wz), sq * (wn - tn * wz)
+    # camera yaw: the ground point turns about the vertical through the camera, dP = z x (P - c) = (-gn, ge)
+    k_yaw = np.radians(noise.cam_yaw_deg)
+    yx, yy = gn * -k_yaw, ge * k_yaw
+    # timing: d(position)/dt = vehicle velocity + yaw rate x offset (heading clockwise: d(e,n)/dpsi = (n,-e))
+    k_t = noise.latency_ms / 1000.0
+    wr = np.radians(float(pose.yaw_rate_dps[0])) * k_t
+    te_ = north * wr + float(pose.velocity_en_mps[0, 0]) * k_t
+    tn_ = east * -wr + float(pose.velocity_en_mps[0, 1]) * k_t
+    g2 = (float(pose.sigma_m[0]) if noise.gnss_m is None else noise.gnss_m) ** 2
+    cee = ux * ux
+    cee += vx * vx
+    cee += qx * qx
+    cee += yx * yx
+    cee += te_ * te_
+    cee += g2
+    cen = ux * uy
+    cen += vx * vy
+    cen += qx * qy
+    cen += yx * yy
+    cen += te_ * tn_
+    cnn = uy * uy
+    cnn += vy * vy
+    cnn += qy * qy
+    cnn += yy * yy
+    cnn += tn_ * tn_
+    cnn += g2
+    out["cov_ee"], out["cov_en"], out["cov_nn"] = cee, cen, cnn
+    return out
+
+
+def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig, uncertainty: bool = True):
     idx, pstatus = track.nearest_fix(t_q_us)
-    ray_cam, status = cam.model.unproject(uv)
-    d = _rot(cam.R_cam2rig, *np.ascontiguousarray(ray_cam.T))
+    x, y, z, status = cam.model.unproject_components(uv)
+    d = _rot(cam.R_cam2rig, x, y, z)
     c = np.asarray(cam.t_rig_m, dtype=np.float64)
     s, range_m, above = _ground_hit(d, c, max_range_m)
-    status = np.where(status == st.OK, np.where(above, st.ABOVE_HORIZON, st.OK), status)
-    status[(status == st.OK) & on_car_mask(cam, uv)] = st.CAR_MASK
-    status = np.where(pstatus != st.OK, pstatus, status).astype(np.uint8)
+    _mark(status, cam, uv, above, pstatus)
     distance = s  # |s d| with a unit ray: the camera -> ground-point (slant) distance
     w = cam.model.width
     heading = (cam.model.hfov_deg / w) * (uv[:, 0] - w / 2) + (-cam.yaw_deg) + track.heading_deg[idx]
@@ -259,6 +377,12 @@ def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     dlam = np.arctan2(sin_t * sin_d * cos_phi1, cos_d - sin_phi1 * sin_phi2)
     lat = np.degrees(phi2)
     lon = track.lon_deg[idx] + np.degrees(dlam)
+    speed = track.speed_mps[idx]
+    out = {"lat": lat, "lon": lon,
+           "east_m": distance * sin_t, "north_m": distance * cos_t,  # spherical offsets from the fix
+           "range_m": range_m, "speed_mps": speed, "status": status}
+    if not uncertainty:
+        return out
     # closed-form uncertainty: radial from the depression-angle error, tangential from the bearing error
     f_px = w / np.radians(cam.model.hfov_deg)
     s_beta2 = (noise.pixel_px / f_px) ** 2 + np.radians(noise.cam_pitch_deg) ** 2
@@ -266,19 +390,34 @@ def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig):
     r2 = range_m * range_m
     v_rad = r2 * r2 / (c[2] * c[2]) * s_beta2
     v_tan = r2 * s_psi2
-    speed = track.speed_mps[idx]
     gnss = track.sigma_m[idx] if noise.gnss_m is None else noise.gnss_m
     extra = gnss * gnss + (speed * (noise.latency_ms / 1000.0)) ** 2
     ss, cc, sc = sin_t * sin_t, cos_t * cos_t, sin_t * cos_t
-    return {
-        "lat": lat, "lon": lon,
-        "east_m": distance * sin_t, "north_m": distance * cos_t,  # spherical offsets from the fix
-        "range_m": range_m,
-        "cov_ee": v_rad * ss + v_tan * cc + extra,
-        "cov_en": (v_rad - v_tan) * sc,
-        "cov_nn": v_rad * cc + v_tan * ss + extra,
-        "speed_mps": speed, "status": status,
-    }
+    out["cov_ee"] = v_rad * ss + v_tan * cc + extra
+    out["cov_en"] = (v_rad - v_tan) * sc
+    out["cov_nn"] = v_rad * cc + v_tan * ss + extra
+    return out
+
+
+def _finish_block(block: dict, n: int) -> dict:
+    """NO_POSITION where the position is not a valid lat/lon (past a pole, at infinity), NaN in every value
+    of a click whose status is not OK, and NaN covariances when they were not asked for."""
+    for k in ("cov_ee", "cov_en", "cov_nn"):
+        if k not in block:
+            block[k] = np.full(n, np.nan)
+    status = block["status"]
+    with np.errstate(invalid="ignore"):  # NaN compares False, so NaN latitudes count as off too
+        off = ~((np.abs(block["lat"]) <= 90.0) & np.isfinite(block["lon"]))
+    status[off & (status == st.OK)] = st.NO_POSITION
+    for k in _FIELDS:  # every value its own (n,) array: the result hands them out
+        a = block[k]
+        if a.shape != (n,) or not a.flags.writeable:
+            block[k] = np.array(np.broadcast_to(a, (n,)), dtype=np.float64)
+    bad = np.flatnonzero(status != st.OK)
+    if bad.size:
+        for k in _FIELDS:
+            block[k][bad] = np.nan
+    return block
 
 
 def locate_arrays(
@@ -291,9 +430,14 @@ def locate_arrays(
     latency_ms: float = 0.0,
     noise: Noise | None = None,
     max_range_m: float = DEFAULT_MAX_RANGE_M,
+    uncertainty: bool = True,
 ) -> Located:
     """Vectorised core: N clicks -> `Located`. `camera` is one name or an array of N names. `noise` None: the
-    defaults with the rig's own calibration terms (`Noise.for_rig`)."""
+    defaults with the rig's own calibration terms (`Noise.for_rig`). `uncertainty=False` leaves the
+    covariance out (NaN in `cov_*` and `sigma_m`): the same positions and statuses, in about half the time.
+
+    Clicks of one camera at one frame time share one pose, looked up once (`_one_pose_block`).
+    """
     noise = Noise.for_rig(rig) if noise is None else noise
     if mode not in MODES:
         raise InputError(f"unknown mode {mode!r} (use one of {', '.join(MODES)})", where="mode")
@@ -312,8 +456,6 @@ def locate_arrays(
         groups = [(name, np.flatnonzero(inv == k)) for k, name in enumerate(names)]
         if len(groups) == 1:
             groups = [(groups[0][0], None)]
-    result = {k: np.empty(n) for k in _FIELDS}
-    result["status"] = np.empty(n, dtype=np.uint8)
     lever = np.asarray(rig.gnss_lever_arm_rig_m, dtype=np.float64)
     has_attitude = bool({"pitch_deg", "roll_deg"} & set(getattr(track, "columns", ("pitch_deg", "roll_deg"))))
     trig = None
@@ -322,27 +464,37 @@ def locate_arrays(
         phi = np.radians(track.lat_deg)
         trig = (np.sin(phi), np.cos(phi))
     t_q = t_us + np.int64(round(latency_ms * 1000.0))
+    single = len(groups) == 1 and n <= _CHUNK  # one block: its arrays are the result, nothing to copy
+    result = None
+    if not single:
+        result = {k: np.empty(n) for k in _FIELDS}
+        result["status"] = np.empty(n, dtype=np.uint8)
     for name, sel in groups:
         cam = rig.camera(name)
         count = n if sel is None else len(sel)
+        t_group = t_us if sel is None else t_us[sel]
+        one_time = _FAST_PATHS and count > 0 and t_group.min() == t_group.max()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pose1 = track.pose_at(t_group[:1], latency_ms) if one_time and mode == "precise" else None
         for start in range(0, count, _CHUNK):
             part = slice(start, min(start + _CHUNK, count)) if sel is None else sel[start : start + _CHUNK]
+            uv = uv_px[part]
             with np.errstate(invalid="ignore", divide="ignore"):  # NaN + a status is the documented answer
-                if mode == "precise":
-                    pose = track.pose_at(t_us[part], latency_ms)
-                    block = _precise_block(cam, lever, pose, uv_px[part], noise, max_range_m, has_attitude,
-                                           step_terms)
+                if mode == "paper":
+                    block = _paper_block(cam, track, t_q[part], uv, noise, max_range_m, trig, uncertainty)
+                elif pose1 is not None:
+                    block = _one_pose_block(cam, lever, pose1, uv, noise, max_range_m, has_attitude, step_terms,
+                                            uncertainty)
                 else:
-                    block = _paper_block(cam, track, t_q[part], uv_px[part], noise, max_range_m, trig)
-            for k, arr in block.items():
-                result[k][part] = arr
-    with np.errstate(invalid="ignore"):  # a ground point past a pole or at infinity has no position
-        off = ~(np.isfinite(result["lat"]) & np.isfinite(result["lon"]) & (np.abs(result["lat"]) <= 90.0))
-    result["status"][(result["status"] == st.OK) & off] = st.NO_POSITION
-    bad = result["status"] != st.OK
-    if bad.any():
-        for k in _FIELDS:
-            result[k][bad] = np.nan
+                    pose = track.pose_at(t_us[part], latency_ms)
+                    block = _precise_block(cam, lever, pose, uv, noise, max_range_m, has_attitude, step_terms,
+                                           uncertainty)
+            block = _finish_block(block, len(uv))
+            if single:
+                result = block
+            else:
+                for k, arr in block.items():
+                    result[k][part] = arr
     return Located(**result)
 
 

@@ -128,6 +128,11 @@ class Pose:
     status: np.ndarray
     #: index of the earlier bracketing fix of each query (for per-fix precomputed terms, see Track.step_terms)
     segment: np.ndarray | None = None
+    #: Track.step_terms at `segment` (the terms of the geodesic step from each pose), gathered once
+    step_terms: list | None = None
+    #: sin and cos of the heading (None: not computed), for the rotations into ENU
+    heading_sin: np.ndarray | None = None
+    heading_cos: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.status)
@@ -138,6 +143,19 @@ class Pose:
 
 def _wrap180(angle_deg):
     return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+def _sin_cos_small(angle_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sin, cos) of angles that are mostly tiny (a heading's change within one GNSS epoch): by their Taylor
+    series when every |angle| <= 0.1 rad (truncation below 3e-19, i.e. float64 rounding), else np.sin/np.cos.
+    The series is ~3x cheaper than numpy's sin and cos."""
+    if not np.fmax.reduce(np.abs(angle_rad), initial=0.0) <= 0.1:
+        return np.sin(angle_rad), np.cos(angle_rad)
+    d2 = angle_rad * angle_rad
+    sin = angle_rad * (1.0 - d2 * (1 / 6) * (1.0 - d2 * (1 / 20) * (1.0 - d2 * (1 / 42) * (1.0 - d2 * (1 / 72)))))
+    cos = 1.0 - d2 * 0.5 * (1.0 - d2 * (1 / 12) * (1.0 - d2 * (1 / 30) * (1.0 - d2 * (1 / 56) *
+                                                                          (1.0 - d2 * (1 / 90)))))
+    return sin, cos
 
 
 def _chords(t_us, lat_deg, lon_deg):
@@ -425,7 +443,14 @@ class Track:
         self._seg_dt_us = seg_dt_us
         self._seg_ok = seg_dt_us <= self.max_gap_s * 1e6
         self._seg_dh = _wrap180(np.diff(self.heading_deg))
-        self._seg_vel = np.stack([e, nn], axis=1) / (seg_dt_us[:, None] * 1e-6)
+        # the heading's sin/cos at each segment's start and its change along it: pose_at turns the first by the
+        # second (angle sum, series for the small change) instead of taking sin and cos of every pose's heading
+        h0 = np.radians(self.heading_deg[:-1])
+        self._seg_sin_h, self._seg_cos_h = np.sin(h0), np.cos(h0)
+        self._seg_dh_rad = np.radians(self._seg_dh)
+        # (2, segments): a gather along axis 1 gives (2, N) rows, handed out as the (N, 2) view `.T` (a gather
+        # of (N, 2) rows from an (n, 2) table is ~5x slower, and the consumers read one column at a time)
+        self._seg_vel_t = np.stack([e, nn]) / (seg_dt_us * 1e-6)
         self._seg_speed = np.hypot(e, nn) / (seg_dt_us * 1e-6)
         self._seg_yaw_rate = self._seg_dh / (seg_dt_us * 1e-6)
         self._seg_terms = geodesy.local_step_terms(self.lat_deg[:-1])  # the local step's per-origin coefficients
@@ -601,18 +626,22 @@ class Track:
         n = len(rel)
         have = self.columns
         height = lin("height_m") if "height_m" in have else np.full(n, np.nan)
-        heading = self.heading_deg[idx] + f * self._seg_dh[idx]
-        heading %= 360.0
+        heading = self.heading_deg[idx] + f * self._seg_dh[idx]  # in (-180, 540): wrap by one turn at most
+        sd, cd = _sin_cos_small(f * self._seg_dh_rad[idx])
+        sh0, ch0 = self._seg_sin_h[idx], self._seg_cos_h[idx]
+        h_sin, h_cos = sh0 * cd + ch0 * sd, ch0 * cd - sh0 * sd
+        heading -= 360.0 * (heading >= 360.0)  # what `% 360.0` gives, bit for bit, at a fifth of its cost
+        heading += 360.0 * (heading < 0.0)
         pitch = lin("pitch_deg") if "pitch_deg" in have else np.zeros(n)
         roll = lin("roll_deg") if "roll_deg" in have else np.zeros(n)
         sigma = lin("sigma_m") if "sigma_m" in have else np.full(n, DEFAULT_SIGMA_M)
         speed = lin("speed_mps") if "speed_mps" in have else self._seg_speed[idx]
-        vel = self._seg_vel[idx]
+        vel = self._seg_vel_t.take(idx, axis=1).T
         yaw_rate = self._seg_yaw_rate[idx]
         status = np.where(ok, OK, NO_POSE).astype(np.uint8)
         if not ok.all():
             bad = ~ok
-            for a in (lat, lon, height, heading, pitch, roll, sigma, speed, yaw_rate, vel):
+            for a in (lat, lon, height, heading, pitch, roll, sigma, speed, yaw_rate, vel, h_sin, h_cos):
                 a[bad] = np.nan
         return Pose(
             t_us=t_abs,
@@ -628,6 +657,9 @@ class Track:
             yaw_rate_dps=yaw_rate,
             status=status,
             segment=idx,
+            step_terms=terms,
+            heading_sin=h_sin,
+            heading_cos=h_cos,
         )
 
     def nearest_fix(self, t_us, latency_ms=0.0):
