@@ -6,18 +6,26 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements.lock
+BENCH_LOCK := requirements-bench.lock
 
 .PHONY: run example test bench lock screenshots load-test test-oldest clean
 
 # pip installs exactly the locked files (--require-hashes), then this project itself without touching them
 # (--no-deps, and --no-build-isolation so the build uses the locked setuptools instead of fetching one).
 # --no-compile: byte-compiling every installed module took half the install (~30 s of ~60 s on a 2-core machine);
-# Python compiles the modules it imports on first use instead
-$(STAMP): $(LOCK) pyproject.toml
+# Python compiles the modules it imports on first use instead.
+# The benchmark-only peer (the `bench` extra) comes from its own lock, also without its declared dependencies,
+# whose metadata is wrong (see requirements-bench.lock): `pip check` must find nothing else broken, and the peer
+# must import with what requirements.lock installed.
+$(STAMP): $(LOCK) $(BENCH_LOCK) pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --no-compile --require-hashes --no-deps -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-compile --require-hashes --no-deps -r $(BENCH_LOCK)
 	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
-	$(BIN)/python -m pip check
+	@$(BIN)/python -m pip check > $(VENV)/pip-check.txt || true; \
+	  if grep -v -e '^No broken requirements found' -e '^cameratransform 1\.2\.1 ' $(VENV)/pip-check.txt; then \
+	    echo "pip check: broken requirements (above)"; exit 1; fi
+	$(BIN)/python -c "import cameratransform"
 	touch $(STAMP)
 
 SHARED_RIG := ../shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json
@@ -36,10 +44,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 # re-resolve every dependency (pyproject.toml's ranges, the test and dev extras, the build's setuptools) to the
-# newest release and rewrite the lock with hashes; the venv is then rebuilt from it by the next make
+# newest release and rewrite the lock with hashes; then the bench extra's own lock (its exact pins' wheels and
+# their hashes, no dependencies: see requirements-bench.lock); the venv is rebuilt from both by the next make
 lock: $(STAMP)
 	$(BIN)/pip-compile -q --upgrade --generate-hashes --allow-unsafe --strip-extras --all-build-deps \
 	    --extra test --extra dev --no-emit-find-links --no-emit-index-url -o $(LOCK) pyproject.toml
+	$(BIN)/python -m benchmarks.lock_bench $(BENCH_LOCK)
 	rm -f $(STAMP)
 
 # the full suite three times while two busy processes load both cores (tests/cpu_load.py starts and stops them)
@@ -68,6 +78,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.terrain
 	$(BIN)/python -m benchmarks.campaign
 	$(BIN)/python -m benchmarks.store
+	$(BIN)/python -m benchmarks.peer
 
 clean:
 	rm -rf $(VENV) .venv-oldest .pytest_cache
