@@ -20,6 +20,7 @@ benchmarks/out/assist.md.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import zlib
@@ -165,16 +166,74 @@ def _timing(rec, s: dict) -> list[str]:
             f"(propose's floor; tracking itself ~{p - g:.0f} ms)"]
 
 
+def _clicks_one_per_object(rec, seed: int) -> list[pd.DataFrame]:
+    """The timing's clicks: one per object at a random frame of its visible span (as `_scenario`, no noise)."""
+    rng = np.random.default_rng(seed)
+    ct = rec.clicks_truth
+    out = []
+    for oid, g in ct[ct["distance_m"] <= MAX_RANGE_M].groupby("object_id", sort=True):
+        g = g.sort_values("frame")
+        if len(g) < 5:
+            continue
+        r = g.iloc[int(rng.integers(len(g)))]
+        out.append(pd.DataFrame([{"object_id": oid, "camera": r["camera"], "t_us": int(r["t_us"]), "u": r["u"],
+                                  "v": r["v"]}]))
+    return out
+
+
+def ab_timing(path: Path, base_dir: str, seed: int, rounds: int) -> list[str]:
+    """Before/after in one process: this checkout's `propose` and another checkout's (a git worktree of an older
+    commit, through benchmarks.baseline), on the same clicks, taking turns; ms per 60 frames examined, wall and
+    CPU, median over the objects of each version's median over `rounds`."""
+    from benchmarks.baseline import load_geoloc, this_geoloc
+
+    versions = [("this checkout", this_geoloc(("assist", "recording"))),
+                (None, load_geoloc(base_dir, ("assist", "recording")))]
+    recs = [g.recording.open_recording(path) for _, g in versions]
+    latency_ms = float(recs[0].meta.get("gnss_latency_ms") or 0.0)
+    clicks = _clicks_one_per_object(recs[0], seed)
+    per = {i: {"wall": [[] for _ in clicks], "cpu": [[] for _ in clicks]} for i in range(len(versions))}
+    for r in range(rounds + 1):  # the first round warms the frame files' page cache for both
+        for k, click in enumerate(clicks):
+            for i, (_, g) in enumerate(versions):
+                w0, c0 = time.perf_counter(), time.process_time()
+                props = g.assist.propose(recs[i], click, latency_ms=latency_ms, max_range_m=MAX_RANGE_M)
+                w, c = time.perf_counter() - w0, time.process_time() - c0
+                if r:
+                    scale = 60.0 / max(len(props), 1)
+                    per[i]["wall"][k].append(w * scale)
+                    per[i]["cpu"][k].append(c * scale)
+    for rec in recs:
+        rec.close()
+    lines = [f"### Before / after, same run ({len(clicks)} objects of {path.name}, {rounds} rounds taking turns, "
+             f"load average {os.getloadavg()[0]:.1f})", "",
+             "| version | ms per 60 frames, wall (median over objects) | CPU |", "| --- | --- | --- |"]
+    for i, (label, g) in enumerate(versions):
+        wall = np.median([np.median(x) for x in per[i]["wall"]]) * 1e3
+        cpu = np.median([np.median(x) for x in per[i]["cpu"]]) * 1e3
+        lines.append(f"| {label or g.label} | {wall:.0f} | {cpu:.0f} |")
+    return lines
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demo", help="a rendered demo recording (default: simulated into benchmarks/out/)")
     ap.add_argument("--urban", help="a rendered urban recording (default: simulated, frame_step 2)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--base", help="time only: this checkout's propose against another checkout's (e.g. a git "
+                    "worktree of an older commit) on the demo, in one process")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the --base timing")
     args = ap.parse_args(argv)
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    if args.base:
+        rec = _recording(args.demo, "demo", 1, say)
+        path = Path(rec.path)
+        rec.close()
+        print("\n".join(ab_timing(path, args.base, args.seed, args.rounds)))
+        return 0
     lines = ["# Proposals from one click (benchmarks/assist.py)", ""]
     for name, path, step in (("demo", args.demo, 1), ("urban", args.urban, 2)):
         rec = _recording(path, name, step, say)

@@ -40,7 +40,7 @@ def load_geoloc(root, modules=MODULES) -> SimpleNamespace:
         for k in list(_ours()):
             del sys.modules[k]
         sys.modules.update(saved)
-    where = Path(mods["locate"].__file__).resolve()
+    where = Path(mods[modules[0]].__file__).resolve()
     if root not in where.parents:
         raise SystemExit(f"{root}: imported {where} instead (is that checkout's geoloc shadowed?)")
     try:
@@ -54,4 +54,4 @@ def load_geoloc(root, modules=MODULES) -> SimpleNamespace:
 def this_geoloc(modules=MODULES) -> SimpleNamespace:
     """The same namespace for this checkout's `geoloc`."""
     mods = {name: importlib.import_module(f"geoloc.{name}") for name in modules}
-    return SimpleNamespace(label="this checkout", root=Path(mods["locate"].__file__).resolve().parents[1], **mods)
+    return SimpleNamespace(label="this checkout", root=Path(mods[modules[0]].__file__).resolve().parents[1], **mods)

@@ -31,6 +31,8 @@ background thread stop early (the app calls `propose` off the click path).
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -139,11 +141,36 @@ def predict(rig, track, camera: str, t_us, est: Estimate, latency_ms: float = 0.
     return Prediction(uv, cov_px, jac, jz, status, range_m)
 
 
+def _inv2(m: np.ndarray) -> np.ndarray:
+    """np.linalg.inv of a 2x2 matrix in closed form (the LAPACK call's overhead was a tenth of a chain's time);
+    LinAlgError when it is exactly singular, as np.linalg.inv."""
+    a, b, c, d = float(m[0, 0]), float(m[0, 1]), float(m[1, 0]), float(m[1, 1])
+    det = a * d - b * c
+    if det == 0.0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return np.array([[d, -b], [-c, a]]) / det
+
+
+def _pinv2(m: np.ndarray) -> np.ndarray:
+    """np.linalg.pinv of a 2x2 matrix: the closed-form inverse when it is well conditioned, else pinv (SVD)."""
+    a, b, c, d = float(m[0, 0]), float(m[0, 1]), float(m[1, 0]), float(m[1, 1])
+    det = a * d - b * c
+    scale = max(abs(a), abs(b), abs(c), abs(d))
+    if math.isfinite(det) and abs(det) > 1e-10 * scale * scale:
+        return np.array([[d, -b], [-c, a]]) / det
+    return np.linalg.pinv(m)
+
+
 def _mahalanobis(d_uv: np.ndarray, cov_px: np.ndarray) -> float:
-    try:
-        return float(np.sqrt(d_uv @ np.linalg.solve(cov_px, d_uv)))
-    except np.linalg.LinAlgError:
-        return float("inf")
+    a, b, c, d = float(cov_px[0, 0]), float(cov_px[0, 1]), float(cov_px[1, 0]), float(cov_px[1, 1])
+    det = a * d - b * c
+    if not (math.isfinite(det) and det > 0.0):  # not positive definite: LAPACK decides, as before
+        try:
+            return float(np.sqrt(d_uv @ np.linalg.solve(cov_px, d_uv)))
+        except np.linalg.LinAlgError:
+            return float("inf")
+    x, y = float(d_uv[0]), float(d_uv[1])
+    return math.sqrt(max((d * x * x - (b + c) * x * y + a * y * y) / det, 0.0))
 
 
 # ------------------------------------------------------------------------------------------------ image steps
@@ -220,7 +247,7 @@ def _lk_step(prev_gray, next_gray, p_uv, guess_uv, params: TrackParams):
     r, ok_b, _ = cv2.calcOpticalFlowPyrLK(b, a, q, p0.copy(), **lk)
     if not ok_b[0, 0] or not np.all(np.isfinite(r)):
         return None, float("nan")
-    fb = float(np.linalg.norm(r.ravel() - p0.ravel()))
+    fb = math.hypot(*(r.ravel() - p0.ravel()))
     return q.ravel().astype(np.float64) + off, fb
 
 
@@ -229,7 +256,7 @@ def _anchor_step(seed: _Seed, gray, guess_uv, a_kj: np.ndarray, params: TrackPar
     offsets) to frame j's geometry, onto frame j from `guess_uv` (the chained result): the click's own
     appearance anchors every frame, so chaining errors do not accumulate. (q, fb_err_px) or (None, nan)."""
     try:
-        a_inv = np.linalg.inv(a_kj)
+        a_inv = _inv2(a_kj)
     except np.linalg.LinAlgError:
         return None, float("nan")
     levels = 2
@@ -255,7 +282,7 @@ def _anchor_step(seed: _Seed, gray, guess_uv, a_kj: np.ndarray, params: TrackPar
     r, ok_b, _ = cv2.calcOpticalFlowPyrLK(sub, warped, q, p0.copy(), **lk)
     if not ok_b[0, 0] or not np.all(np.isfinite(r)):
         return None, float("nan")
-    return q.ravel().astype(np.float64) + [x0, y0], float(np.linalg.norm(r.ravel() - p0.ravel()))
+    return q.ravel().astype(np.float64) + [x0, y0], math.hypot(*(r.ravel() - p0.ravel()))
 
 
 def _scaled_template(seed: _Seed, range_m: float) -> np.ndarray:
@@ -310,15 +337,22 @@ def _ncc_search(gray, tmpl: np.ndarray, pred_uv, cov_px, params: TrackParams):
     return uv
 
 
+@functools.lru_cache(maxsize=8)
+def _window_grid(half_px: float) -> np.ndarray:
+    """5 x 5 points spanning a window of half-side `half_px` around (0, 0), (25, 2), read-only."""
+    g = np.linspace(-half_px, half_px, 5)
+    pts = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    pts.setflags(write=False)
+    return pts
+
+
 def _window_status(cam, uv, params: TrackParams) -> str | None:
     """leaves_image / car_mask for the LK window around uv, else None."""
     h, w = cam.model.height, cam.model.width
     r = params.win_px / 2.0
     if uv[0] - r < -0.5 or uv[1] - r < -0.5 or uv[0] + r > w - 0.5 or uv[1] + r > h - 0.5:
         return "leaves_image"
-    g = np.linspace(-r, r, 5)
-    pts = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) + uv
-    if on_car_mask(cam, pts).any():
+    if on_car_mask(cam, _window_grid(r) + uv).any():
         return "car_mask"
     return None
 
@@ -403,11 +437,16 @@ def _map_between(jac_k, jac_z_k, jac_j, jac_z_j) -> np.ndarray:
     """The 2x2 map of small image offsets around the base from one view (k) to another (j, the same camera at
     another time or another camera), exact for the vertical pole through the base and for the ground direction
     across the line of sight in view j."""
-    view = np.linalg.solve(jac_j, np.array([0.0, 1.0]))  # ground direction that moves v: along the sight line
-    across = np.array([-view[1], view[0]]) / max(np.hypot(*view), 1e-12)
+    a, b, c, d = float(jac_j[0, 0]), float(jac_j[0, 1]), float(jac_j[1, 0]), float(jac_j[1, 1])
+    det = a * d - b * c
+    if det == 0.0 or not math.isfinite(det):
+        view = np.linalg.solve(jac_j, np.array([0.0, 1.0]))  # LAPACK's answer (or its LinAlgError), as before
+    else:
+        view = np.array([-b, a]) / det  # jac_j^-1 (0, 1): the ground direction that moves v, along the sight line
+    across = np.array([-view[1], view[0]]) / max(math.hypot(*view), 1e-12)
     src = np.column_stack([jac_k @ across, jac_z_k])
     dst = np.column_stack([jac_j @ across, jac_z_j])
-    return dst @ np.linalg.pinv(src)
+    return dst @ _pinv2(src)
 
 
 def _step(c: _Camera, seed: _Seed, prev_gray, gray, p, j: int, step: int):
@@ -528,7 +567,7 @@ def _camera_rows(c: _Camera, clicks: pd.DataFrame) -> list[dict]:
 def _warped_patch(seed: _Seed, a_kj: np.ndarray, n: int) -> np.ndarray | None:
     """The clicked frame around the click, warped by a_kj into another view's geometry: an n x n template."""
     try:
-        a_inv = np.linalg.inv(a_kj)
+        a_inv = _inv2(a_kj)
     except np.linalg.LinAlgError:
         return None
     if not np.all(np.isfinite(a_inv)):
