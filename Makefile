@@ -65,6 +65,7 @@ screenshots: $(STAMP)
 test-oldest:
 	test -x .venv-oldest/bin/python || $(PY) -m venv .venv-oldest
 	.venv-oldest/bin/python -m pip install -q -r requirements-oldest.txt
+	.venv-oldest/bin/python -m pip install -q --no-deps --require-hashes -r $(BENCH_LOCK)
 	.venv-oldest/bin/python -m pip install -q --no-deps -e .
 	.venv-oldest/bin/python -m pytest -q -p no:cacheprovider
 

@@ -103,15 +103,19 @@ def _decode_reference_s(rec, camera: str, frames: np.ndarray) -> tuple[float, fl
     return out[0], out[1]
 
 
+def _objects(rec):
+    """(object_id, its clicks_truth rows within range by frame) of every object seen in 5 frames or more."""
+    ct = rec.clicks_truth
+    for oid, g in ct[ct["distance_m"] <= MAX_RANGE_M].groupby("object_id", sort=True):
+        if len(g) >= 5:
+            yield oid, g.sort_values("frame")
+
+
 def _scenario(rec, name: str, seed: int, noise_px: float, say) -> dict:
     rng = np.random.default_rng(seed)
     latency_ms = float(rec.meta.get("gnss_latency_ms") or 0.0)
-    ct = rec.clicks_truth
     results = []
-    for oid, g in ct[ct["distance_m"] <= MAX_RANGE_M].groupby("object_id", sort=True):
-        g = g.sort_values("frame")
-        if len(g) < 5:
-            continue
+    for oid, g in _objects(rec):
         results.append(_one_object(rec, oid, g, rng, latency_ms, noise_px))
         say(f"  {name} {oid}: {int((results[-1]['rows']['status'] == 'proposed').sum())} proposed")
     return {"name": name, "noise_px": noise_px, "results": results}
@@ -169,12 +173,8 @@ def _timing(rec, s: dict) -> list[str]:
 def _clicks_one_per_object(rec, seed: int) -> list[pd.DataFrame]:
     """The timing's clicks: one per object at a random frame of its visible span (as `_scenario`, no noise)."""
     rng = np.random.default_rng(seed)
-    ct = rec.clicks_truth
     out = []
-    for oid, g in ct[ct["distance_m"] <= MAX_RANGE_M].groupby("object_id", sort=True):
-        g = g.sort_values("frame")
-        if len(g) < 5:
-            continue
+    for oid, g in _objects(rec):
         r = g.iloc[int(rng.integers(len(g)))]
         out.append(pd.DataFrame([{"object_id": oid, "camera": r["camera"], "t_us": int(r["t_us"]), "u": r["u"],
                                   "v": r["v"]}]))

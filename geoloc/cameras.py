@@ -12,7 +12,9 @@ Every model has attributes `width`, `height` (px) and the same two functions
     unproject(uv_px (N, 2)) -> (ray_cam (N, 3) unit vectors, status (N,) uint8)
     project(ray_cam (N, 3)) -> (uv_px (N, 2), status (N,) uint8)
 (any leading shape works: (..., 2) -> (..., 3)), the wrappers `pixel_to_ray`, `ray_to_pixel` (just the
-array), `hfov_deg`, `vfov_deg`, `max_angle_deg` and `describe()`. Status codes come from `geoloc.status`:
+array), `hfov_deg`, `vfov_deg`, `max_angle_deg` and `describe()`; `unproject_components(uv (N, 2)) -> (x, y, z,
+status)` is `unproject` as contiguous component arrays (what geoloc.locate computes with) and
+`unproject_jacobian(uv)` the ray's derivatives for error propagation. Status codes come from `geoloc.status`:
     unproject  pixel outside the image rectangle (or NaN)    -> NaN ray, OUTSIDE_IMAGE
                pixel where the model is not valid             -> NaN ray, OUTSIDE_FIELD
     project    ray beyond the model's validated field         -> NaN pixel, OUTSIDE_FIELD; BEHIND_CAMERA if
@@ -48,7 +50,8 @@ OcamCamera (OCamCalib calib_results.txt via `load_ocam_calib`, or DriveWorks `Mo
 PinholeCamera (DriveWorks `Model: "pinhole"`)
     width, height, cx_px, cy_px, fx_px, fy_px, k1, k2, k3 (radial)
     xn = x/z, yn = y/z, r2 = xn^2 + yn^2, (xd, yd) = (xn, yn)(1 + k1 r2 + k2 r2^2 + k3 r2^3),
-    u = fx xd + cx, v = fy yd + cy. Unprojection inverts the radial factor iteratively (Newton on the radius).
+    u = fx xd + cx, v = fy yd + cy. Unprojection inverts the radial factor iteratively (Newton on the radius);
+    without distortion (k1 = k2 = k3 = 0) it is the closed form normalise(xn, yn, 1), with an exact Jacobian.
 
 How to add a model
 ------------------

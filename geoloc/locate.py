@@ -23,6 +23,10 @@ sources in `Noise` (pixel noise, camera pitch and yaw, GNSS position, timing/lat
 error sqrt(trace(C)), and the ellipse axes and azimuth are given too. Systematic errors that the noise model does not
 describe (a wrong calibration, an unestimated latency) are not in it.
 
+Speed: clicks of one camera at one frame time share one pose (`_one_pose_block`, the rotations folded into one
+matrix); `uncertainty=False` skips the covariance. Both give what the general per-click block gives, to rounding
+(tests/test_locate_fast.py); `python -m benchmarks.locate` and `benchmarks.peer` measure them.
+
 Fusion: `fuse(estimates)` combines all `ok` estimates with the same `object_id` by inverse-covariance weighted least
 squares in a local tangent plane, flags observations whose chi-square exceeds the 99.9 % quantile (2 dof) as
 outliers, refits without them, and reports `n_obs`, the fused covariance and a consistency test.
@@ -331,25 +335,22 @@ def _one_pose_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_att
     te_ = north * wr + float(pose.velocity_en_mps[0, 0]) * k_t
     tn_ = east * -wr + float(pose.velocity_en_mps[0, 1]) * k_t
     g2 = (float(pose.sigma_m[0]) if noise.gnss_m is None else noise.gnss_m) ** 2
-    cee = ux * ux
-    cee += vx * vx
-    cee += qx * qx
-    cee += yx * yx
-    cee += te_ * te_
+    cee, cen, cnn = _sum_of_outer([(ux, uy), (vx, vy), (qx, qy), (yx, yy), (te_, tn_)])
     cee += g2
-    cen = ux * uy
-    cen += vx * vy
-    cen += qx * qy
-    cen += yx * yy
-    cen += te_ * tn_
-    cnn = uy * uy
-    cnn += vy * vy
-    cnn += qy * qy
-    cnn += yy * yy
-    cnn += tn_ * tn_
     cnn += g2
     out["cov_ee"], out["cov_en"], out["cov_nn"] = cee, cen, cnn
     return out
+
+
+def _sum_of_outer(columns):
+    """(ee, en, nn) of the sum of the outer products of 1-sigma Jacobian columns (d_east, d_north), in place."""
+    (e0, n0), *rest = columns
+    cee, cen, cnn = e0 * e0, e0 * n0, n0 * n0
+    for e, n in rest:
+        cee += e * e
+        cen += e * n
+        cnn += n * n
+    return cee, cen, cnn
 
 
 def _paper_block(cam, track, t_q_us, uv, noise: Noise, max_range_m, trig, uncertainty: bool = True):

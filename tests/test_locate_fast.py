@@ -137,7 +137,8 @@ def test_undistorted_pinhole_unprojects_as_the_newton_iteration():
     cam = PinholeCamera(1920, 1080, 959.5, 539.5, 1000.0, 1010.0)
     uv = _pixels(1920, 1080)
     ray, status = cam.unproject(uv)
-    ray_n, status_n = cam._unproject_newton(uv, (len(uv),))
+    with np.errstate(invalid="ignore"):  # the infinite pixel: NaN, and its status says why
+        ray_n, status_n = cam._unproject_newton(uv, (len(uv),))
     np.testing.assert_array_equal(status, status_n)
     assert {0, 1} == set(np.unique(status))
     np.testing.assert_array_equal(np.isnan(ray), np.isnan(ray_n))
