@@ -465,7 +465,7 @@ def locate_arrays(
         phi = np.radians(track.lat_deg)
         trig = (np.sin(phi), np.cos(phi))
     t_q = t_us + np.int64(round(latency_ms * 1000.0))
-    single = len(groups) == 1 and n <= _CHUNK  # one block: its arrays are the result, nothing to copy
+    single = len(groups) == 1 and 0 < n <= _CHUNK  # one block: its arrays are the result, nothing to copy
     result = None
     if not single:
         result = {k: np.empty(n) for k in _FIELDS}

@@ -173,3 +173,11 @@ def test_pose_heading_sin_cos_match_numpy():
         np.testing.assert_allclose(p.heading_cos[ok], np.cos(h), rtol=0, atol=2e-15)
         assert np.isnan(p.heading_sin[~ok]).all()
         assert ((p.heading_deg[ok] >= 0) & (p.heading_deg[ok] < 360)).all()
+
+
+@pytest.mark.parametrize("mode", ["precise", "paper"])
+def test_no_clicks_give_empty_arrays(rig8, mode):
+    track = synthetic_track()
+    for cams in ("C3_tricam120", np.array([], dtype=str)):
+        loc = locate_arrays(rig8, track, cams, np.zeros(0, np.int64), np.zeros((0, 2)), mode=mode)
+        assert loc.lat.shape == (0,) and loc.status.shape == (0,) and loc.status.dtype == np.uint8
