@@ -222,7 +222,9 @@ def _precise_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_atti
         return out
 
     # --- first-order uncertainty; Jacobians in the level frame (x forward, y left), then turned to ENU ---
-    jac = np.ascontiguousarray(cam.model.unproject_jacobian(uv).T)  # (6, N): d ray/du, d ray/dv
+    # (6, N): d ray/du, d ray/dv, as float64 (the table is float32; numpy < 2 would keep float32 through the
+    # products with the float64 rotation's scalars)
+    jac = np.ascontiguousarray(cam.model.unproject_jacobian(uv).T, dtype=np.float64)
     s_over_dz = s / d[2]
     ux, uy = _dp(s_over_dz, s, d, _to_level(cam, jac[0], jac[1], jac[2], pitch, roll, has_attitude))
     vx, vy = _dp(s_over_dz, s, d, _to_level(cam, jac[3], jac[4], jac[5], pitch, roll, has_attitude))
@@ -317,7 +319,7 @@ def _one_pose_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_att
         sp *= z
         wu, wv = [float(a) for a in R[:, 0] / model.fx_px], [float(a) for a in R[:, 1] / model.fy_px]
     else:
-        j = np.ascontiguousarray(model.unproject_jacobian(uv).T)
+        j = np.ascontiguousarray(model.unproject_jacobian(uv).T, dtype=np.float64)
         wu, wv = _rot(R, j[0], j[1], j[2]), _rot(R, j[3], j[4], j[5])
     ux, uy = sp * (wu[0] - te * wu[2]), sp * (wu[1] - tn * wu[2])
     vx, vy = sp * (wv[0] - te * wv[2]), sp * (wv[1] - tn * wv[2])
