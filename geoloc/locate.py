@@ -274,7 +274,7 @@ def _one_pose_block(cam, lever_rig, pose, uv, noise: Noise, max_range_m, has_att
     """`_precise_block` for clicks that share one pose (one frame time: `pose` is 1 long), e.g. every click
     of a frame or of a static camera. The rig -> level -> ENU rotations fold into one matrix, so a click costs
     one rotation and the ground intersection happens directly in ENU (whose vertical is the level frame's);
-    the same formulas otherwise, equal to the general block to rounding (tests/test_locate.py). The pose's
+    the same formulas otherwise, equal to the general block to rounding (tests/test_locate_fast.py). The pose's
     values are Python floats here: numpy runs a (1,) array against an (N,) one in its slow strided loops."""
     hr = np.radians(float(pose.heading_deg[0]))
     sh, ch = np.sin(hr), np.cos(hr)
