@@ -197,10 +197,17 @@ def _flatten(a: np.ndarray, n: int, what: str) -> tuple[np.ndarray, tuple[int, .
     return a.reshape(-1, n), a.shape[:-1]
 
 
+FAR_PX = 1e9  # a pixel farther out than this is as far outside every image (at most 16384 px a side) as this one
+
+
 def _columns(uv_px) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) pixels as two contiguous (N,) arrays u, v: arithmetic on the strided columns of an (N, 2) array
-    runs in numpy's slow loops, so one transposing copy pays for itself at the second operation."""
-    return np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2).T)
+    runs in numpy's slow loops, so one transposing copy pays for itself at the second operation. Pixels beyond
+    +-`FAR_PX` are brought to it (NaN stays NaN): squared on the way in (a click at u = 1e308) they overflowed."""
+    uv = np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2).T)
+    if not np.fmax.reduce(np.abs(uv), axis=None, initial=0.0) <= FAR_PX:
+        uv = np.clip(uv, -FAR_PX, FAR_PX)
+    return uv
 
 
 def _image_corners_px(width: int, height: int) -> np.ndarray:
