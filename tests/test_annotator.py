@@ -227,8 +227,9 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     fire(cs, p.note, "<script>alert(1)</scr")  # typing: saved once the analyst stops
     fire(cs, p.note, "<script>alert(1)</script>")
     assert obj.note == "" and "Not saved yet" in p.status.content
-    wait_until(lambda: obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content,
-               f"the note saved once typing settled ({cs.TYPING_SETTLE_S} s)")
+    wait_until(lambda: obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content
+               and "Note: &lt;script&gt;" in p.editing.content,  # the panel is refreshed just after the status
+               f"the note saved once typing settled ({cs.TYPING_SETTLE_S} s), and shown")
     assert (app.ws.session.audit_log()["what"] == "object.update").sum() == 2  # code + note, not per key
     # every text reaching HTML is escaped
     for h in (p.editing, p.table, p.msg):
