@@ -20,12 +20,16 @@ camera `camera` taken at time `t_us`.
 
 Uncertainty (both modes): a 2x2 horizontal covariance in ENU by first-order propagation of the independent error
 sources in `Noise` (pixel noise, camera pitch and yaw, GNSS position, timing/latency); `sigma_m` is the RMS radial
-error sqrt(trace(C)), and the ellipse axes and azimuth are given too. Systematic errors that the noise model does not
-describe (a wrong calibration, an unestimated latency) are not in it.
+error sqrt(trace(C)), and the ellipse axes and azimuth are given too. A single click's covariance treats every source
+as its own; a calibration error or a latency error is in fact the same for every click of a drive.
 
 Fusion: `fuse(estimates)` combines all `ok` estimates with the same `object_id` by inverse-covariance weighted least
 squares in a local tangent plane, flags observations whose chi-square exceeds the 99.9 % quantile (2 dof) as
-outliers, refits without them, and reports `n_obs`, the fused covariance and a consistency test.
+outliers, refits without them, and reports `n_obs`, the fused covariance and a consistency test. With
+`shared=` (`geoloc.calibration.shared_errors`) the fused covariance is honest about errors that all clicks share:
+for the weighted mean x = sum A_i y_i (A_i = (sum W)^-1 W_i) it is sum A_i P_i A_i^T (P_i the click's independent
+noise) + J S J^T, with J = sum A_i J_i the mean response to the shared parameters and S their covariance, so more
+clicks no longer shrink a calibration error (the weights, and so the positions, are unchanged).
 """
 
 from __future__ import annotations
@@ -56,13 +60,21 @@ FUSED_COLUMNS = ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_
 
 @dataclass(frozen=True)
 class Noise:
-    """1-sigma error sources propagated into every estimate. `gnss_m=None` takes the track's `sigma_m`."""
+    """1-sigma error sources. `gnss_m=None` takes the track's `sigma_m`.
+
+    A single click's covariance (`locate_arrays`) propagates pixel, camera pitch and yaw, GNSS and timing as if
+    independent. Fusion (`fuse(shared=...)`, `geoloc.triangulate`) treats the calibration terms (camera roll,
+    pitch, yaw, height, latency) as errors shared by every click of the drive, and GNSS and `heading_deg` as shared
+    by the clicks of one object (`geoloc.calibration`)."""
 
     pixel_px: float = 1.0
     cam_pitch_deg: float = 0.1
     cam_yaw_deg: float = 0.1
     gnss_m: float | None = None
     latency_ms: float = 20.0
+    cam_roll_deg: float = 0.05
+    cam_height_m: float = 0.01
+    heading_deg: float = 0.1
 
     @classmethod
     def for_rig(cls, rig) -> Noise:
@@ -70,9 +82,81 @@ class Noise:
         `"geoloc": {"noise": {"cam_pitch_deg": .., "cam_yaw_deg": ..}}`, as geoloc.vegbilder writes)."""
         raw = getattr(rig, "raw", None)
         given = ((raw or {}).get("geoloc") or {}).get("noise") or {} if isinstance(raw, dict) else {}
-        keys = ("pixel_px", "cam_pitch_deg", "cam_yaw_deg")
+        keys = ("pixel_px", "cam_pitch_deg", "cam_yaw_deg", "cam_roll_deg", "cam_height_m")
         vals = {k: float(given[k]) for k in keys if isinstance(given.get(k), (int, float))}
         return cls(**vals)
+
+    @classmethod
+    def zero(cls, **given) -> Noise:
+        """Every source at zero except those `given` (e.g. `Noise.zero(pixel_px=1.0)`: click noise alone)."""
+        zero = {"pixel_px": 0.0, "cam_pitch_deg": 0.0, "cam_yaw_deg": 0.0, "gnss_m": 0.0, "latency_ms": 0.0,
+                "cam_roll_deg": 0.0, "cam_height_m": 0.0, "heading_deg": 0.0}
+        return cls(**{**zero, **given})
+
+
+#: correlation time of GNSS position and heading errors (RTK and INS errors wander over seconds, they are not white;
+#: the simulator's default): pose errors of clicks dt apart correlate by exp(-|dt| / GNSS_CORRELATION_S)
+GNSS_CORRELATION_S = 10.0
+
+
+@dataclass(frozen=True)
+class SharedErrors:
+    """Errors shared by several clicks, for `fuse(shared=...)` (built by `geoloc.calibration.shared_errors`),
+    aligned with the rows of the estimates:
+    - `jac` (N, 2, K) d(east, north)/d(parameter) (m per unit) of the drive-wide parameters `names` (a camera's
+      calibration, the latency) and `cov` (K, K) their covariance;
+    - `pose_jac` (N, 2, C) the response to each pose error source `pose_names` (GNSS east, north, up, heading; one
+      sigma each), correlated between clicks by exp(-|t_i - t_j| / `correlation_s`), `t_s` (N,) the click times;
+    - `indep` (N, 3) each row's independent covariance (ee, en, nn: the click noise)."""
+
+    jac: np.ndarray
+    cov: np.ndarray
+    indep: np.ndarray
+    names: tuple = ()
+    pose_jac: np.ndarray | None = None
+    t_s: np.ndarray | None = None
+    pose_names: tuple = ()
+    correlation_s: float = GNSS_CORRELATION_S
+
+    def rows(self, keep) -> SharedErrors:
+        """The same for a subset of the rows (a boolean mask or indices)."""
+        pj = None if self.pose_jac is None else np.asarray(self.pose_jac)[keep]
+        ts = None if self.t_s is None else np.asarray(self.t_s)[keep]
+        return SharedErrors(np.asarray(self.jac)[keep], self.cov, np.asarray(self.indep)[keep], self.names, pj, ts,
+                            self.pose_names, self.correlation_s)
+
+
+def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELATION_S) -> np.ndarray:
+    """sum_ij rho_ij a_i a_j^T per object (codes 0..m-1) over each source c, for influences infl (N, d, C) of
+    unit-variance sources correlated in time, rho_ij = exp(-|t_i - t_j| / correlation_s): (m, d, d). Clicks within
+    correlation_s / 50 of each other are summed first (rho > 0.98 there), so an object's cost stays bounded."""
+    infl = np.asarray(infl, dtype=np.float64)
+    n, d, c = infl.shape
+    out = np.zeros((m, d, d))
+    if n == 0:
+        return out
+    t_s = np.asarray(t_s, dtype=np.float64)
+    if correlation_s <= 0:  # white: independent per click
+        prod = np.einsum("nic,njc->nij", infl, infl).reshape(n, -1)
+        return np.stack([np.bincount(codes, weights=prod[:, k], minlength=m) for k in range(d * d)],
+                        axis=1).reshape(m, d, d)
+    step = correlation_s / 50.0
+    tb = np.floor((t_s - np.nanmin(t_s)) / step).astype(np.int64)
+    key, inv = np.unique(np.column_stack([codes, tb]), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    flat = infl.reshape(n, -1)
+    summed = np.stack([np.bincount(inv, weights=flat[:, k], minlength=len(key)) for k in range(d * c)], axis=1)
+    summed = summed.reshape(len(key), d, c)
+    tc = np.bincount(inv, weights=t_s, minlength=len(key)) / np.bincount(inv, minlength=len(key))
+    starts = np.searchsorted(key[:, 0], np.arange(m + 1))
+    for o in range(m):
+        a, b = starts[o], starts[o + 1]
+        if a == b:
+            continue
+        rho = np.exp(-np.abs(tc[a:b, None] - tc[None, a:b]) / correlation_s)
+        s = summed[a:b]  # (k, d, C)
+        out[o] = np.einsum("kic,kl,ljc->ij", s, rho, s)
+    return out
 
 
 @dataclass(frozen=True)
@@ -436,7 +520,40 @@ def _weighted_fit(codes, m: int, e, n, w, use):
     return fe, fn, cov, chi_i
 
 
-def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.DataFrame:
+def _shared_cov(codes, m: int, use, cov, w, shared: SharedErrors):
+    """The honest fused covariance (see the module docstring) of the `use` rows: (ee, en, nn), the part of the
+    drive-wide parameters alone (M, 2, 2), their mean Jacobian J (M, 2, K), and each row's influence of its pose
+    errors A_i G_i (N, 2, C)."""
+    fee, fen, fnn = (c[codes] for c in cov)
+    wee, wen, wnn = w
+    # A_i = F W_i, with F the fused covariance and W_i the row's inverse covariance (both symmetric 2x2)
+    a = np.empty((len(codes), 2, 2))
+    a[:, 0, 0] = fee * wee + fen * wen
+    a[:, 0, 1] = fee * wen + fen * wnn
+    a[:, 1, 0] = fen * wee + fnn * wen
+    a[:, 1, 1] = fen * wen + fnn * wnn
+    a[~use] = 0.0
+    a = np.nan_to_num(a)
+    p = np.empty((len(codes), 2, 2))
+    p[:, 0, 0], p[:, 0, 1], p[:, 1, 0], p[:, 1, 1] = (shared.indep[:, 0], shared.indep[:, 1], shared.indep[:, 1],
+                                                      shared.indep[:, 2])
+    api = np.einsum("nij,njk,nlk->nil", a, p, a).reshape(-1, 4)
+    tot = np.stack([np.bincount(codes, weights=api[:, k], minlength=m) for k in range(4)], axis=1).reshape(m, 2, 2)
+    aj = np.einsum("nij,njk->nik", a, shared.jac)  # (N, 2, K)
+    kk = aj.shape[2]
+    jbar = np.stack([np.bincount(codes, weights=aj[:, r, k], minlength=m) for r in range(2) for k in range(kk)],
+                    axis=1).reshape(m, 2, kk)
+    drive = np.einsum("mik,kl,mjl->mij", jbar, shared.cov, jbar)
+    tot += drive
+    infl = None
+    if shared.pose_jac is not None:
+        infl = np.einsum("nij,njc->nic", a, shared.pose_jac)
+        tot += correlated_cov(codes, m, infl, shared.t_s, shared.correlation_s)
+    return (tot[:, 0, 0], tot[:, 0, 1], tot[:, 1, 1]), drive, jbar, infl
+
+
+def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999, shared: SharedErrors | None = None
+         ) -> pd.DataFrame:
     """One position per `object_id` from the `ok` rows of `locate()`'s output.
 
     Inverse-covariance weighted least squares in a tangent plane at the first estimate of each object; observations
@@ -444,6 +561,11 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     them (when at least one observation remains). Columns: `object_id, lat, lon, e_utm33, n_utm33, sigma_m, n_obs,
     status` (`ok`, `inconsistent` when the remaining chi-square test fails, `no_observations`), then `n_outliers,
     chi2, sigma_major_m, sigma_minor_m, ellipse_azimuth_deg, cov_ee, cov_en, cov_nn, mean_range_m`.
+
+    `shared` (aligned with the rows of `estimates`): the covariance is the honest one of errors shared by the
+    clicks (module docstring), and `sigma_calibration_m` the part of the drive's calibration and latency in it;
+    `attrs["shared_jac"]` holds each placed object's mean Jacobian (M, 2, K), `attrs["pose_influence"]` each row's
+    A_i G_i (N, 2, C; 0 where a row is not used).
     """
     need = ["object_id", "lat", "lon", "cov_ee", "cov_en", "cov_nn", "status"]
     missing = [c for c in need if c not in estimates.columns]
@@ -474,6 +596,11 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
         fe, fn, cov, chi_i = _weighted_fit(codes, m, e, n, w, use)
     n_obs = np.bincount(codes[use], minlength=m)
     chi2 = np.bincount(codes[use], weights=chi_i[use], minlength=m)
+    cal_part = None
+    if shared is not None:
+        rows = (estimates["status"] == "ok").to_numpy()
+        with np.errstate(invalid="ignore"):
+            cov, cal_part, jbar, infl = _shared_cov(codes, m, use, cov, w, shared.rows(rows))
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         flat, flon = geodesy.destination_local(lat0, lon0, fe, fn)
         fe33, fn33 = geodesy.utm33_from_latlon(flat, flon)
@@ -495,6 +622,8 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
                           "n_outliers": np.bincount(codes[~use], minlength=m), "chi2": chi2,
                           "sigma_major_m": major, "sigma_minor_m": minor, "ellipse_azimuth_deg": az,
                           "cov_ee": cov[0], "cov_en": cov[1], "cov_nn": cov[2], "mean_range_m": mean_range})
+    if cal_part is not None:
+        fused["sigma_calibration_m"] = np.sqrt(np.maximum(cal_part[:, 0, 0] + cal_part[:, 1, 1], 0.0))
     seen = set(uniq)
     missing_ids = [i for i in ids_all if i not in seen]
     if missing_ids:
@@ -504,4 +633,10 @@ def fuse(estimates: pd.DataFrame, chi2_threshold: float = CHI2_2DOF_999) -> pd.D
     outlier_flags = pd.Series(False, index=estimates.index)
     outlier_flags.loc[ok.index[~use]] = True
     fused.attrs["outlier_rows"] = outlier_flags
+    if shared is not None:
+        fused.attrs["shared_jac"] = jbar
+        if infl is not None:
+            full = np.zeros((len(estimates),) + infl.shape[1:])
+            full[np.flatnonzero(rows)] = infl
+            fused.attrs["pose_influence"] = full
     return fused

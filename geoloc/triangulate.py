@@ -47,7 +47,7 @@ angle between the viewing rays of an object's observations at the solution.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -97,6 +97,17 @@ class Triangulated:
     chi2: np.ndarray  # the minimised cost (pixel and prior terms)
     converged: np.ndarray
     on_road: np.ndarray = None  # (M,) bool: the two-component prior chose "on the road surface"
+    # with a calibration (`triangulate(..., calibration=)`): cov_enu_m2 is the honest covariance, shared_jac
+    # (M, 3, K) d(point)/d(shared parameter) (`geoloc.calibration`: the drive's calibration, then the per-object
+    # GNSS east, north, up and heading), cov_indep_m2 (M, 3, 3) the click noise's part, cov_calibration_m2 the
+    # drive's calibration's part
+    shared_jac: np.ndarray = None
+    cov_indep_m2: np.ndarray = None
+    cov_calibration_m2: np.ndarray = None
+    # (N + M, 3, C): each given observation's pose-error influence on its object's point (0 where it was not
+    # used), then one row per object for the road prior's fix; with their times (s)
+    pose_influence: np.ndarray = None
+    pose_t_s: np.ndarray = None
 
     @property
     def height_above_road_m(self) -> np.ndarray:
@@ -110,6 +121,12 @@ class Triangulated:
     @property
     def sigma_height_m(self) -> np.ndarray:
         return np.sqrt(self.cov_enu_m2[:, 2, 2])
+
+    @property
+    def sigma_calibration_m(self) -> np.ndarray:
+        """Horizontal RMS radial 1-sigma of the drive's calibration alone (NaN without a calibration)."""
+        c = self.cov_calibration_m2
+        return np.full(len(self.lat_deg), np.nan) if c is None else np.sqrt(c[:, 0, 0] + c[:, 1, 1])
 
 
 @dataclass(frozen=True)
@@ -136,6 +153,7 @@ class RoadPlane:
     origin_u: np.ndarray
     slope_e: np.ndarray
     slope_n: np.ndarray
+    fix_index: np.ndarray | None = None  # the track fix each plane was taken at
 
     def height_at(self, e, n):
         return self.origin_u + self.slope_e * (e - self.origin_e) + self.slope_n * (n - self.origin_n)
@@ -179,7 +197,7 @@ def road_planes(rig, track, lat_deg, lon_deg) -> RoadPlane:
     nx, ny, nz = rig_to_level(0.0, 0.0, 1.0, p, r)  # the rig's up axis in the level frame
     ne, nn = level_to_enu(nx, ny, hd)
     nan = np.where(finite, 0.0, np.nan)
-    return RoadPlane(ae - de + nan, an - dn + nan, origin_u + nan, -ne / nz + nan, -nn / nz + nan)
+    return RoadPlane(ae - de + nan, an - dn + nan, origin_u + nan, -ne / nz + nan, -nn / nz + nan, k)
 
 
 def _project(rig, obs: _Obs, x_obs, pose=None, origin_u_m=None, turn=None):
@@ -375,12 +393,15 @@ def _subset(obs: _Obs, keep) -> _Obs:
 @np.errstate(invalid="ignore", divide="ignore")
 def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, start_lon_deg,
                 latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
-                gnss_height_m: float | None = None, on_road_sigma_m: float | None = ON_ROAD_SIGMA_M) -> Triangulated:
+                gnss_height_m: float | None = None, on_road_sigma_m: float | None = ON_ROAD_SIGMA_M,
+                calibration=None) -> Triangulated:
     """The 3D point of each of M objects from its N observations (see the module docstring).
 
     `object_index` (N,) in 0..M-1 names each observation's object, `camera` one name or (N,) names, `t_us` (N,)
     frame times, `uv_px` (N, 2) the clicks; `start_lat_deg`/`start_lon_deg` (M,) each object's ground-plane fused
     position (the frame origin and the start of the fit). `gnss_height_m` None: 2 x the horizontal sigma.
+    `calibration` (`geoloc.calibration.Calibration`): the covariance is the honest one of the errors shared by the
+    clicks (`_shared_covariance`) instead of treating them as independent.
     """
     if not (np.isfinite(road_sigma_m) and road_sigma_m > 0):
         raise InputError(f"road_sigma_m must be a positive number of metres, not {road_sigma_m!r}")
@@ -403,7 +424,14 @@ def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, st
     a, _ = problem.normal(x, w, prior)
     on_road = np.zeros(obs.m, dtype=bool)
     if on_road_sigma_m is not None:  # the two-component prior: on the road surface, or off it (see above)
-        sig = _road_component(x[:, 2] - plane.height_at(x[:, 0], x[:, 1]), a, road_sigma_m, on_road_sigma_m)
+        extra = 0.0
+        if calibration is not None:  # the height's error from the shared errors (a pitch error lifts the point)
+            good0 = fit & np.isfinite(a).all(axis=(1, 2))
+            c_all, _, c_ind, _, _ = _shared_covariance(rig, track, obs, x, problem, good0, latency_ms, calibration,
+                                                       noise, gnss_height_m, plane)
+            extra = np.nan_to_num(np.maximum(c_all[:, 2, 2] - c_ind[:, 2, 2], 0.0))
+        sig = _road_component(x[:, 2] - plane.height_at(x[:, 0], x[:, 1]), a, road_sigma_m, on_road_sigma_m,
+                              extra)
         on_road = sig == on_road_sigma_m
         problem = _Problem(rig, obs, plane, sig, chol)
         x, converged = _levenberg_marquardt(problem, np.where(np.isfinite(x), x, x0))
@@ -412,23 +440,148 @@ def triangulate(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, st
     cov = np.full((obs.m, 3, 3), np.nan)
     good = fit & np.isfinite(a).all(axis=(1, 2))
     cov[good] = np.linalg.inv(a[good])
+    extra = {}
+    if calibration is not None:
+        cov, jac, indep, cal_cov, pose = _shared_covariance(rig, track, obs, x, problem, good, latency_ms,
+                                                            calibration, noise, gnss_height_m, plane)
+        # the pose influences on the rows given (0 for those that did not project at the start)
+        codes_all, infl, t_all = pose
+        n_in = len(usable)
+        full = np.zeros((n_in + obs.m,) + infl.shape[1:])
+        full[np.flatnonzero(usable)] = infl[:len(obs.code)]
+        full[n_in:] = infl[len(obs.code):]
+        t_in = np.concatenate([np.asarray(t_us, dtype=np.int64).reshape(-1) * 1e-6, t_all[len(obs.code):]])
+        extra = {"shared_jac": jac, "cov_indep_m2": indep, "cov_calibration_m2": cal_cov,
+                 "pose_influence": full, "pose_t_s": t_in}
     lat, lon = geodesy.latlon_from_enu(lat_s, lon_s, x[:, 0], x[:, 1])
     return Triangulated(lat_deg=lat, lon_deg=lon, height_m=x[:, 2], road_height_m=plane.height_at(x[:, 0], x[:, 1]),
                         cov_enu_m2=cov, parallax_deg=np.where(fit, _parallax_deg(rig, obs, x[obs.code]), np.nan),
-                        n_obs=n_obs, chi2=cost, converged=converged & fit, on_road=on_road & fit)
+                        n_obs=n_obs, chi2=cost, converged=converged & fit, on_road=on_road & fit, **extra)
 
 
-def _road_component(h_post, a, off_sigma_m: float, on_sigma_m: float) -> np.ndarray:
+def _param_pixel_jacobian(rig, track, obs: _Obs, x_obs, latency_ms, name: str, h: float, gnss, gnss_u):
+    """d pixel / d(assumed parameter `name`) (N, 2) by central differences of step h (`geoloc.calibration`
+    names; the per-object ones move the antenna or turn the heading)."""
+    from geoloc.calibration import LATENCY, perturbed
+
+    def proj(delta):
+        if name == LATENCY:
+            pose = track.pose_at(obs.t_us, latency_ms + delta)
+            return _project(rig, obs, x_obs, pose, rig_origin_height_m(rig, pose, track.has_height))
+        if name == "heading_deg":
+            pose = replace(obs.pose, heading_deg=obs.pose.heading_deg + delta)
+            return _project(rig, obs, x_obs, pose)
+        if name in ("gnss_e_m", "gnss_n_m", "gnss_u_m"):  # the antenna assumed elsewhere: the point relative to it
+            k = ("gnss_e_m", "gnss_n_m", "gnss_u_m").index(name)
+            xp = x_obs.copy()
+            xp[:, k] -= delta * (gnss_u if k == 2 else gnss)
+            return _project(rig, obs, xp)
+        r, _ = perturbed(rig, name, delta)
+        cam_name = name.split(".", 1)[0]
+        groups = [(r.cameras[cam_name] if cam.name == cam_name else cam, sel) for cam, sel in obs.groups]
+        return _project(r, replace(obs, groups=groups), x_obs)
+
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num((proj(h) - proj(-h)) / (2 * h))
+
+
+def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal, noise: Noise, gnss_height_m,
+                       plane: RoadPlane):
+    """The honest covariance of the fitted points x (M, 3): first-order propagation through the estimator (the
+    weighted least squares of the fit, normal matrix A) of
+    - the click noise alone: A^-1 (sum_i J_i^T S_i^-1 P_i S_i^-1 J_i + the road prior's pseudo-observation) A^-1;
+    - the drive's calibration: d x / d theta = -A^-1 sum_i J_i^T S_i^-1 K_i, K_i = d pixel_i / d theta (the same
+      parameters and signs as the ground plane's, `geoloc.calibration`), with the calibration's covariance;
+    - each click's pose errors (GNSS east, north, up; heading), correlated in time (`locate.correlated_cov`), and
+      the GNSS height of the fix the road prior was taken from, which moves the prior's surface.
+    Returns (cov, jac (M, 3, K), cov of the click noise, cov of the calibration alone, pose influences (N, 3, C),
+    their times (s))."""
+    from geoloc.calibration import POSE_SOURCES, _step
+    from geoloc.locate import correlated_cov
+
+    m, code = obs.m, obs.code
+    cams = sorted({cam.name for cam, _ in obs.groups})
+    cal = cal.for_cameras(sorted(set(cams) | set(cal.cameras)), noise)
+    xo = x[code]
+    uv = _project(rig, obs, xo)
+    jx = _whiten(_pixel_jacobian(rig, obs, xo, uv), problem.chol)  # (N, 2, 3)
+    a, _ = problem.normal(x, *problem.residuals(x)[:2])
+    ainv = np.zeros((m, 3, 3))
+    ainv[good] = np.linalg.inv(a[good])
+    # the click noise, whitened: L^-1 (s^2 I) L^-T
+    chol_a, chol_b, chol_c = problem.chol
+    li = np.zeros((len(code), 2, 2))
+    li[:, 0, 0] = 1.0 / chol_a
+    li[:, 1, 0] = -chol_b / (chol_a * chol_c)
+    li[:, 1, 1] = 1.0 / chol_c
+    pw = noise.pixel_px**2 * np.einsum("nij,nkj->nik", li, li)
+    mid = np.einsum("nki,nkl,nlj->nij", jx, pw, jx).reshape(-1, 9)
+    mid = np.stack([np.bincount(code, weights=mid[:, k], minlength=m) for k in range(9)], axis=1).reshape(m, 3, 3)
+    mid += problem.q[:, :, None] * problem.q[:, None, :]
+    indep = np.einsum("mij,mjk,mlk->mil", ainv, mid, ainv)
+
+    def influence(kp):
+        """-A^-1 J_i^T S_i^-1 K_i per observation (N, 3) for pixel Jacobians kp (N, 2)."""
+        gk = np.einsum("nki,nk->ni", jx, _whiten(kp, problem.chol))
+        return -np.einsum("nij,nj->ni", ainv[code], gk)
+
+    def summed(v):
+        return np.stack([np.bincount(code, weights=v[:, i], minlength=m) for i in range(3)], axis=1)
+
+    g = obs.pose.sigma_m if noise.gnss_m is None else np.full(len(code), noise.gnss_m)
+    gu = (g * GNSS_HEIGHT_FACTOR if gnss_height_m is None else np.full(len(code), gnss_height_m)) \
+        if track.has_height else np.zeros(len(code))
+    kc = len(cal.names)
+    jac = np.zeros((m, 3, kc))
+    for k, name in enumerate(cal.names):
+        if cal.cov[k, k] <= 0 or (name != "latency_ms" and name.split(".", 1)[0] not in cams):
+            continue
+        h = _step(name, np.sqrt(cal.cov[k, k]))
+        jac[:, :, k] = summed(influence(_param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, h, g, gu)))
+    pose = np.zeros((len(code), 3, len(POSE_SOURCES)))
+    for c, name in enumerate(POSE_SOURCES):
+        if name == "heading_deg":
+            if noise.heading_deg <= 0:
+                continue
+            kp = _param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, noise.heading_deg, g, gu) \
+                * noise.heading_deg
+        else:  # one sigma moves the antenna by g (gu)
+            kp = _param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, 1.0, g, gu)
+        pose[:, :, c] = influence(kp)
+    t_s = obs.t_us * 1e-6
+    # the road prior's surface is the GNSS height of one fix minus the lever arm: its error is that fix's
+    prior = np.zeros((m, 3, len(POSE_SOURCES)))
+    if track.has_height and plane.fix_index is not None:
+        kfix = np.clip(plane.fix_index, 0, len(track.t_us) - 1)
+        g_fix = track.sigma_m[kfix] if noise.gnss_m is None else np.full(m, noise.gnss_m)
+        gu_fix = g_fix * GNSS_HEIGHT_FACTOR if gnss_height_m is None else np.full(m, gnss_height_m)
+        # a surface higher by eps changes the prior residual by -eps / sigma: d x = A^-1 q eps / sigma
+        prior[:, :, 2] = np.einsum("mij,mj->mi", ainv, problem.q) / problem.sigma[:, None] * gu_fix[:, None]
+        t_fix = track.t_us[kfix] * 1e-6
+    else:
+        t_fix = np.zeros(m)
+    infl = np.concatenate([pose, prior])
+    t_all = np.concatenate([t_s, t_fix])
+    codes_all = np.concatenate([code, np.arange(m)])
+    corr = correlated_cov(codes_all, m, infl, t_all)
+    cal_cov = np.einsum("mik,kl,mjl->mij", jac, cal.cov, jac)
+    cov = indep + cal_cov + corr
+    return cov, jac, indep, cal_cov, (codes_all, infl, t_all)
+
+
+def _road_component(h_post, a, off_sigma_m: float, on_sigma_m: float, extra_var_m2=0.0) -> np.ndarray:
     """Per object, the prior sigma of the more likely component given a fit with prior sigma `off_sigma_m`
     (height above road `h_post`, normal matrix `a`): the data-only height and its variance are recovered from the
     posterior (a Gaussian prior shrinks the data's estimate by s_d^2 / (s_d^2 + s_r^2)), and the component whose
     marginal likelihood N(h_d; 0, s_d^2 + s_c^2) is larger wins (equal prior odds). One observation carries no
-    height: the on-road component, i.e. the ground plane."""
+    height: the on-road component, i.e. the ground plane. `extra_var_m2`: the height's variance from errors the
+    clicks share (a calibration), added to the data's own."""
     with np.errstate(invalid="ignore", divide="ignore"):
         var_post = np.linalg.inv(np.where(np.isfinite(a), a, np.eye(3)))[:, 2, 2]
         prec_d = 1.0 / var_post - 1.0 / off_sigma_m**2
         var_d = np.where(prec_d > 1e-9, 1.0 / prec_d, np.inf)
         h_d = h_post * (var_d + off_sigma_m**2) / off_sigma_m**2
+        var_d = var_d + extra_var_m2
 
         def loglik(s2):
             v = var_d + s2
@@ -463,11 +616,13 @@ def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: floa
     if tri.on_road is not None and ground_sigmas is not None:
         # on the road surface, and the ground-plane estimate agrees: the road-plane model holds, and the ground
         # plane uses it exactly (per click), where the 3D fit only has the road under the point from one fix
-        exact = use & tri.on_road & (np.nan_to_num(np.asarray(ground_sigmas, dtype=float), nan=np.inf)
-                                     <= AGREE_SIGMAS)
+        agree = AGREE_SIGMAS if tri.shared_jac is None else DISAGREE_SIGMAS  # honest: not flagged is agreeing
+        exact = use & tri.on_road & (np.nan_to_num(np.asarray(ground_sigmas, dtype=float), nan=np.inf) <= agree)
         note = np.where(exact, "on the road surface, and the ground plane agrees: ground plane", note)
         use &= ~exact
-    if method == "auto" and ground_sigma_m is not None and tri.on_road is None:  # the single prior only
+    if method == "auto" and ground_sigma_m is not None and (tri.on_road is None or tri.shared_jac is not None):
+        # never the estimate the error model says is worse: with errors shared by the clicks (a calibration),
+        # the 3D point is taken only where the two disagree or where it is at least as precise
         better = np.nan_to_num(tri.sigma_m, nan=np.inf) <= np.nan_to_num(ground_sigma_m, nan=np.inf)
         keep_ground = ~better if flag is None else ~better & ~np.asarray(flag, dtype=bool)
         note = np.where(use & keep_ground, "the clicks agree with the road plane, which is more precise: ground "
@@ -476,19 +631,41 @@ def _choose(method: str, tri: Triangulated | None, n_obs, min_parallax_deg: floa
     return use, np.where(n_obs > 0, note, "")
 
 
-def _disagreement_sigmas(tri: Triangulated, ground_lat, ground_lon):
-    """Horizontal ground-plane minus 3D difference in the 3D estimate's own sigmas (Mahalanobis, 2-D): a
-    conservative test (the difference's covariance is smaller, the two estimates share their clicks)."""
+def _disagreement_sigmas(tri: Triangulated, ground_lat, ground_lon, diff_cov=None):
+    """Horizontal ground-plane minus 3D difference in sigmas (Mahalanobis, 2-D): of the 3D estimate's own
+    covariance, or `diff_cov` (M, 2, 2; `_difference_cov`). Conservative: the two share their clicks."""
     de, dn = geodesy.enu_from_latlon(tri.lat_deg, tri.lon_deg, ground_lat, ground_lon)
-    c = tri.cov_enu_m2
+    c = tri.cov_enu_m2 if diff_cov is None else diff_cov
     det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] ** 2
     with np.errstate(invalid="ignore", divide="ignore"):
         d2 = (c[:, 1, 1] * de * de - 2 * c[:, 0, 1] * de * dn + c[:, 0, 0] * dn * dn) / det
     return np.sqrt(d2)
 
 
+def _difference_cov(tri: Triangulated, fused: pd.DataFrame, shared, row_pos, code):
+    """The covariance of the ground-plane minus 3D difference from what moves the two differently: the 3D
+    estimate's click noise, the shared calibration (a pitch error moves a ground-plane base along the ray, a 3D
+    point less) and the pose errors of each click (`row_pos`: the estimates rows given to `triangulate`, `code`
+    their objects)."""
+    from geoloc.locate import correlated_cov
+
+    m = len(tri.lat_deg)
+    jg = np.zeros((m, 2, tri.shared_jac.shape[2]))
+    got = fused.attrs.get("shared_jac")
+    if got is not None:
+        jg[:len(got)] = np.nan_to_num(got[:, :, :jg.shape[2]])
+    d = jg - tri.shared_jac[:, :2, :]
+    c = np.nan_to_num(tri.cov_indep_m2[:, :2, :2]) + np.einsum("mik,kl,mjl->mij", d, shared.cov, d)
+    pg = fused.attrs.get("pose_influence")
+    if pg is not None and tri.pose_influence is not None:
+        n = len(row_pos)
+        diff = np.concatenate([pg[row_pos] - tri.pose_influence[:n, :2], -tri.pose_influence[n:, :2]])
+        c += correlated_cov(np.concatenate([code, np.arange(m)]), m, diff, tri.pose_t_s, shared.correlation_s)
+    return c
+
+
 FUSED_3D_COLUMNS = ["height_m", "height_above_road_m", "method", "parallax_deg"]
-EXTENDED_3D_COLUMNS = ["sigma_height_m", "ground_3d_sigmas", "ground_3d_flag", "note"]
+EXTENDED_3D_COLUMNS = ["sigma_height_m", "ground_3d_sigmas", "ground_3d_flag", "note", "sigma_calibration_m"]
 
 
 def _ground_table(rig, track, fused: pd.DataFrame, note: str) -> pd.DataFrame:
@@ -504,6 +681,8 @@ def _ground_table(rig, track, fused: pd.DataFrame, note: str) -> pd.DataFrame:
     out["ground_3d_sigmas"] = np.nan
     out["ground_3d_flag"] = False
     out["note"] = np.where(placed, note, "")
+    if "sigma_calibration_m" not in out.columns:
+        out["sigma_calibration_m"] = np.nan
     return out
 
 
@@ -521,14 +700,20 @@ def _observation_rows(estimates: pd.DataFrame, fused: pd.DataFrame):
 def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, fused: pd.DataFrame | None = None,
             latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
             min_parallax_deg: float = MIN_PARALLAX_DEG, gnss_height_m: float | None = None,
-            on_road_sigma_m: float | None = ON_ROAD_SIGMA_M) -> pd.DataFrame:
+            on_road_sigma_m: float | None = ON_ROAD_SIGMA_M, calibration=None, shared: bool = True) -> pd.DataFrame:
     """`locate.fuse`'s table (`fused`, computed when None) with the 3D estimate where `method` asks for it.
 
     `method`: `ground` (the ground-plane fusion), `3d` (the 3D point wherever the rays cross: two observations
-    and more than DEGENERATE_PARALLAX_DEG), `auto` (3D from `min_parallax_deg` of parallax). Adds
-    FUSED_3D_COLUMNS and EXTENDED_3D_COLUMNS; rows on the 3D estimate get its position, covariance and chi-square
-    (status `inconsistent` past the 99.9 % quantile of 2 n_obs - 2 dof). Paper-mode estimates stay on the ground
-    plane (`3d` is refused for them). `latency_ms` and `noise` must be those `estimates` were made with.
+    and more than DEGENERATE_PARALLAX_DEG), `auto` (3D from `min_parallax_deg` of parallax, unless the error
+    model says the ground plane is more precise and the two agree). Adds FUSED_3D_COLUMNS and
+    EXTENDED_3D_COLUMNS; rows on the 3D estimate get its position, covariance and chi-square (status `inconsistent`
+    past the 99.9 % quantile of 2 n_obs - 2 dof). Paper-mode estimates stay on the ground plane (`3d` is refused for
+    them). `latency_ms` and `noise` must be those `estimates` were made with.
+
+    The uncertainty (`shared` True, the default; precise mode) treats the drive's calibration and latency as
+    errors shared by all its clicks, and GNSS and heading as shared by the clicks of one object
+    (`geoloc.calibration`): `calibration` the drive's `Calibration` (its `apply`-ed rig is `rig`), or None for the
+    prior of `noise` (uncalibrated). `shared` False: every click's errors independent (the old model).
     """
     if method not in METHODS:
         raise InputError(f"unknown method {method!r} (use one of {', '.join(METHODS)})", where="method")
@@ -539,6 +724,15 @@ def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, f
     if paper and method == "3d":
         raise InputError("the 3D method needs precise-mode estimates (paper mode is the paper's ground plane)",
                          where="method")
+    cal, shared_err = None, None
+    if shared and not paper and len(estimates):
+        from geoloc.calibration import Calibration, shared_errors
+
+        cams = sorted(set(estimates["camera"].astype(str)))
+        cal = Calibration.prior(rig, latency_ms, noise, cams) if calibration is None else \
+            calibration.for_cameras(sorted(set(cams) | set(calibration.cameras)), noise)
+        shared_err = shared_errors(rig, track, estimates, cal, noise, latency_ms)
+        fused = fuse(estimates, shared=shared_err)
     fused = fuse(estimates) if fused is None else fused
     if method == "ground" or paper:
         return _ground_table(rig, track, fused, "paper mode: ground plane" if paper else "ground plane asked for")
@@ -546,9 +740,13 @@ def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, f
     rows, code = _observation_rows(estimates, fused)
     tri = triangulate(rig, track, code, rows["camera"].astype(str).to_numpy(), rows["t_us"].to_numpy(np.int64),
                       rows[["u", "v"]].to_numpy(float), out["lat"].to_numpy(float), out["lon"].to_numpy(float),
-                      latency_ms, noise, road_sigma_m, gnss_height_m, on_road_sigma_m)
+                      latency_ms, noise, road_sigma_m, gnss_height_m, on_road_sigma_m, calibration=cal)
     out["parallax_deg"] = tri.parallax_deg
-    out["ground_3d_sigmas"] = _disagreement_sigmas(tri, out["lat"].to_numpy(float), out["lon"].to_numpy(float))
+    diff = None
+    if shared_err is not None and tri.shared_jac is not None:
+        diff = _difference_cov(tri, fused, shared_err, estimates.index.get_indexer(rows.index), code)
+    out["ground_3d_sigmas"] = _disagreement_sigmas(tri, out["lat"].to_numpy(float), out["lon"].to_numpy(float),
+                                                   diff)
     out["ground_3d_flag"] = out["ground_3d_sigmas"].to_numpy() > DISAGREE_SIGMAS
     use, note = _choose(method, tri, out["n_obs"].fillna(0).to_numpy(int), min_parallax_deg,
                         out["sigma_m"].to_numpy(float), out["ground_3d_flag"].to_numpy(),
@@ -572,7 +770,7 @@ def _put_3d(out: pd.DataFrame, tri: Triangulated, use) -> None:
               "chi2": tri.chi2[use], "sigma_major_m": major, "sigma_minor_m": minor, "ellipse_azimuth_deg": az,
               "cov_ee": c[:, 0, 0], "cov_en": c[:, 0, 1], "cov_nn": c[:, 1, 1], "height_m": tri.height_m[use],
               "height_above_road_m": tri.height_above_road_m[use], "method": "3d",
-              "sigma_height_m": tri.sigma_height_m[use]}
+              "sigma_height_m": tri.sigma_height_m[use], "sigma_calibration_m": tri.sigma_calibration_m[use]}
     idx = out.index[use]
     for k, v in values.items():
         if k in out.columns:

@@ -74,7 +74,8 @@ def test_default_rig_is_the_shared_naplab_rig_beside_the_checkout(monkeypatch):
 
 
 # sha256 of every file of `simulate("demo", seed=0, render=False)`, pinned when geoloc/simulate.py became the
-# package geoloc/simulate/ (the split changed no byte). A deliberate change of the output updates these.
+# package geoloc/simulate/ (the split changed no byte). A deliberate change of the output updates these (the
+# calib_roll_deg knob changed recording.json only).
 DEMO_SEED0_SHA256 = {
     "clicks_truth.csv": "e51f8b94dbbdde62cac8a7a3d46e9c5cf0301390ab95f1f451bf87ff7ee9fb6d",
     "nvdb/pages/sim/95_0001.json": "ede777825dbee0615128a17541c6779c3789dd05626fca5a81d2e485d8879c09",
@@ -84,7 +85,7 @@ DEMO_SEED0_SHA256 = {
     "nvdb/query.json": "3c5f24bf4978111206d707e0553b37892e3b22c98781b1d6dafba4c7d4f27c08",
     "nvdb/signs.csv": "de0345ebbda70f5f7d43ce65ca72c666a8b7ba837fbcc7ef6e02977bad746252",
     "nvdb/truth_labels.csv": "5060f7b6174e75598d36da00ba3d8a293863943d1f6d0ade60866859a2f33f58",
-    "recording.json": "2c57497c71e871a1c4616759f498d4ad2b19f098cfa6c796eff7d4a88665d142",
+    "recording.json": "b49622f0a652fb37584e58a60522c74cc3afc31d3548da8d013f82590e91fac0",
     "track.csv": "8a2ce01d560b5570f16c3ef104e53b9e3158bb45f751bfb15c684a5977941f07",
     "truth.csv": "b0efa51fa08cb535fb48227e3d26d4899fd42bd47ec23e6f97fb4c66aeefa175",
 }

@@ -20,8 +20,8 @@ from geoloc.triangulate import fuse_3d, rig_origin_height_m, triangulate
 from geoloc.world import rig_to_level
 
 CAM = "C3_tricam120"
-EXACT = Noise(pixel_px=0.01, cam_pitch_deg=0.0, cam_yaw_deg=0.0, gnss_m=0.0, latency_ms=0.0)  # exact clicks
-PIXELS_ONLY = Noise(pixel_px=1.0, cam_pitch_deg=0.0, cam_yaw_deg=0.0, gnss_m=0.0, latency_ms=0.0)
+EXACT = Noise.zero(pixel_px=0.01)  # exact clicks
+PIXELS_ONLY = Noise.zero(pixel_px=1.0)
 FRAMES_US = np.arange(5_000_000, 6_500_000, 300_000)  # five frames 0.3 s apart
 
 

@@ -47,6 +47,7 @@ class Knobs:
     calib_yaw_deg: float = 0.1  # true camera turned LEFT by this much more than rig.json says
     cam_height_m: float = 0.01  # true camera this much higher than rig.json says
     click_sigma_px: float = 1.0  # click noise, 1 sigma per axis (applied by add_click_noise, not in the files)
+    calib_roll_deg: float = 0.0  # true camera rolled (left side up) by this much more than rig.json says
 
     HELP = {
         "gnss_sigma_m": "GNSS position noise, 1 sigma per horizontal axis, m (RTK: 0.02)",
@@ -58,13 +59,14 @@ class Knobs:
         "calib_yaw_deg": "calibration error: true camera yawed left by this more than rig.json, deg",
         "cam_height_m": "calibration error: true camera higher than rig.json by this, m",
         "click_sigma_px": "click noise, 1 sigma per axis, px (applied by the benchmark, not written)",
+        "calib_roll_deg": "calibration error: true camera rolled by this more than rig.json, deg",
     }
 
     @classmethod
     def zero(cls) -> Knobs:
         """Every error knob at zero (5 Hz GNSS kept): locating clicks_truth then recovers the truth."""
         return cls(gnss_sigma_m=0.0, gnss_latency_ms=0.0, heading_sigma_deg=0.0, calib_pitch_deg=0.0,
-                   calib_yaw_deg=0.0, cam_height_m=0.0, click_sigma_px=0.0)
+                   calib_yaw_deg=0.0, cam_height_m=0.0, click_sigma_px=0.0, calib_roll_deg=0.0)
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -76,9 +78,9 @@ def random_stream(seed: int, purpose: str) -> np.random.Generator:
 
 
 def true_rig(rig, knobs: Knobs):
-    """The rig as it really is: every camera perturbed by the calibration knobs (pitch, yaw, height)."""
-    cams = {name: cam.with_extrinsics_offset(d_pitch_deg=knobs.calib_pitch_deg, d_yaw_deg=knobs.calib_yaw_deg,
-                                             d_t_m=(0.0, 0.0, knobs.cam_height_m))
+    """The rig as it really is: every camera perturbed by the calibration knobs (roll, pitch, yaw, height)."""
+    cams = {name: cam.with_extrinsics_offset(d_roll_deg=knobs.calib_roll_deg, d_pitch_deg=knobs.calib_pitch_deg,
+                                             d_yaw_deg=knobs.calib_yaw_deg, d_t_m=(0.0, 0.0, knobs.cam_height_m))
             for name, cam in rig.cameras.items()}
     return replace(rig, cameras=cams)
 

@@ -157,8 +157,8 @@ def recording_meta(sc: Scenario, seed: int, camera: str, knobs: Knobs, render: b
         "knobs": knobs.to_dict(),
         "truth": {
             "gnss_latency_ms": knobs.gnss_latency_ms,
-            "calibration_offset": {"d_pitch_deg": knobs.calib_pitch_deg, "d_yaw_deg": knobs.calib_yaw_deg,
-                                   "d_height_m": knobs.cam_height_m,
+            "calibration_offset": {"d_roll_deg": knobs.calib_roll_deg, "d_pitch_deg": knobs.calib_pitch_deg,
+                                   "d_yaw_deg": knobs.calib_yaw_deg, "d_height_m": knobs.cam_height_m,
                                    "note": "true camera = rig.json camera .with_extrinsics_offset(...)"},
             "anchor": {"lat": ANCHOR_LAT, "lon": ANCHOR_LON, "ground_h_m": GROUND_H_M},
             "max_click_range_m": MAX_CLICK_RANGE_M,
