@@ -151,11 +151,23 @@ def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELA
     starts = np.searchsorted(key[:, 0], np.arange(m + 1))
     for o in range(m):
         a, b = starts[o], starts[o + 1]
-        if a == b:
-            continue
-        rho = np.exp(-np.abs(tc[a:b, None] - tc[None, a:b]) / correlation_s)
-        s = summed[a:b]  # (k, d, C)
-        out[o] = np.einsum("kic,kl,ljc->ij", s, rho, s)
+        if a < b:
+            out[o] = _pair_sum(tc[a:b], summed[a:b], correlation_s)
+    return out
+
+
+def _pair_sum(tc, s, correlation_s: float, block: int = 1024) -> np.ndarray:
+    """sum_kl rho_kl s_k s_l^T (over the sources) for bins at times tc (sorted) with sums s (k, d, C); in blocks of
+    `block` bins against the bins within 8 correlation times (rho < 3.4e-4 beyond), so a long drive stays cheap."""
+    n = len(tc)
+    d = s.shape[1]
+    out = np.zeros((d, d))
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        lo = int(np.searchsorted(tc, tc[a] - 8 * correlation_s))
+        hi = int(np.searchsorted(tc, tc[b - 1] + 8 * correlation_s, side="right"))
+        rho = np.exp(-np.abs(tc[a:b, None] - tc[None, lo:hi]) / correlation_s)
+        out += np.einsum("kic,kl,ljc->ij", s[a:b], rho, s[lo:hi])
     return out
 
 

@@ -1,0 +1,782 @@
+"""Calibrate a drive from its own evidence: each camera's mounting (roll, pitch, yaw, height) and the GNSS latency.
+
+    cal = calibrate(rig, track, clicks, control=control)       # -> geoloc.calibration.Calibration
+    write_calibration(cal, rig, "out/")                         # out/rig.json + out/calibration.json
+    # then: geoloc locate --rig out/rig.json --latency-ms <cal.latency_ms>
+
+This is the boresight and lever-arm calibration of mobile mapping against ground control, and bundle adjustment
+without it: every click of a drive sees the same camera through the same GNSS stack, so the corrections that make
+the clicks of each object agree with each other (and with the control points' CPOS truth) are the drive's own.
+The conventions of the parameters (DriveWorks `correction_sensor_R_FLU` / `correction_rig_T`, latency added to
+frame times) are those of `geoloc.calibration`.
+
+The model
+---------
+Unknowns: theta, the corrections asked for (`fit`: per fitted camera any of roll, pitch, yaw (deg) and height (m);
+one latency (ms)), and each object's position. Each object is one of
+- a ground point (east, north): its clicks meet the rig's ground plane (`geoloc.locate.locate_arrays` with the
+  corrected rig), as the ground-plane method assumes; a base on the road (the two-component road prior of
+  `geoloc.triangulate` says so, or it is a control point);
+- a free 3D point (east, north, up): a base off the road (fuse_3d auto chose the 3D point off the road surface);
+  its clicks are pixel residuals of the point projected through the corrected rig at the pose (`triangulate`'s
+  forward model).
+A control point (CONTROL.csv: `object_id` and `lat, lon` or `e_utm33, n_utm33`, optional `h`, optional `sigma_m`,
+default CONTROL_SIGMA_M) is a ground point with a prior at its truth of 1-sigma sqrt(sigma_m^2 + GNSS^2): the
+vehicle's own GNSS error at the time (the track's `sigma_m`) moves the clicks as a whole. Control points must be
+on the road surface (with track heights and `h`, one more than CONTROL_MAX_OFF_ROAD_M off it is refused).
+
+Residuals (whitened): a ground point's clicks, p_i(theta) - x_o, by each click's ground-plane covariance from 1 px
+of click noise (`Noise.pixel_px`); the ground points are eliminated (variable projection: for a given theta each
+is the weighted mean of its clicks, with its control prior), so the solver sees theta and the 3D points only;
+a 3D point's clicks in pixels / `pixel_px`; a weak prior on each parameter (FIT_PRIOR: keeps a parameter the drive
+cannot see from wandering) and on each 3D point (POINT_PRIOR_M).
+
+Solver: `scipy.optimize.least_squares` (trust region reflective) with the `soft_l1` loss, three rounds: robust fit
+at the robust scale of the start; clicks whose residual exceeds OUTLIER_SIGMAS robust sigmas are dropped; the final
+fit. The covariance is (J^T J)^-1 at the solution scaled by the reduced chi-square when that exceeds 1 (the GNSS
+and heading errors are not white; the scale covers them). The observability test: a parameter whose 1-sigma from
+the fit exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty (`Noise`: what one would assume without the fit)
+is not observable from this drive; it is reported, kept at its input value with the assumed sigma, and the fit is
+made again without it. Typical cases: latency at constant speed on a straight road without control points (it
+moves every estimate by the same vector); roll with few objects, or all on one side; height with free 3D points
+only (it moves them up or down).
+
+Figures it reports (calibration.json, `CalibrationResult`): the control residuals before (input rig and latency)
+and after (the fitted calibration), each control point's leave-one-out error (fit without it, its own fused
+position's error: the honest figure), the outlier clicks, and a plain statement of what was fitted and what not.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import least_squares
+
+from geoloc import geodesy
+from geoloc.calibration import (
+    CAMERA_PARAMETERS,
+    FIT_NAMES,
+    LATENCY,
+    Calibration,
+    corrected_rig_dict,
+    prior_sigmas,
+    rig_fingerprint,
+    with_cameras,
+)
+from geoloc.errors import InputError
+from geoloc.locate import Noise, correlated_cov, locate, locate_arrays
+from geoloc.rig import S_RDF_TO_FLU, rotation_rpy_deg
+
+DEFAULT_FIT = ("roll", "pitch", "yaw", "height", "latency")
+CONTROL_SIGMA_M = 0.01  # CPOS: centimetre truth, 1-sigma per axis
+CONTROL_MAX_OFF_ROAD_M = 0.3
+FIT_PRIOR = {"deg": 2.0, "m": 0.2, "ms": 500.0}  # 1-sigma of the weak prior on each parameter
+POINT_PRIOR_M = 5.0  # 1-sigma of the weak prior on a 3D point (around its start)
+OUTLIER_SIGMAS = 5.0
+UNOBSERVABLE_FRACTION = 0.5
+MIN_CLICKS = 2  # an object without control needs this many usable clicks to say anything
+_FD_STEP = {"deg": 1e-3, "m": 1e-4, "ms": 0.1}  # forward-difference steps of the parameters
+_FD_POINT_M = 1e-4
+
+
+def _unit(name: str) -> str:
+    return name.rsplit("_", 1)[-1]
+
+
+def parse_fit(text: str | None) -> tuple[str, ...]:
+    """`--fit roll,pitch,yaw,height,latency` -> the words (InputError for an unknown one)."""
+    if text is None:
+        return DEFAULT_FIT
+    words = tuple(dict.fromkeys(w.strip().lower() for w in str(text).split(",") if w.strip()))
+    bad = [w for w in words if w not in FIT_NAMES]
+    if bad or not words:
+        raise InputError(f"unknown parameter(s) {', '.join(bad) or '(none)'}: give a comma-separated subset of "
+                         f"{','.join(DEFAULT_FIT)}", where="--fit")
+    return words
+
+
+def read_control(path) -> pd.DataFrame:
+    """CONTROL.csv: `object_id` and `lat, lon` or `e_utm33, n_utm33` (EPSG:25833), optional `h`, `sigma_m`."""
+    from geoloc.io import read_csv_checked
+
+    df = read_csv_checked(path, required=["object_id"], nonempty=["object_id"],
+                          optional_numeric=["lat", "lon", "e_utm33", "n_utm33", "h", "sigma_m"])
+    return check_control(df, str(path))
+
+
+def check_control(df: pd.DataFrame, source: str = "control") -> pd.DataFrame:
+    """Control points with `lat, lon` filled in (InputError for missing positions, duplicates, bad sigmas)."""
+    from geoloc.evaluate import latlon_of
+
+    df = df.copy()
+    df["object_id"] = df["object_id"].astype(str)
+    lat, lon = latlon_of(df, source)
+    bad = ~(np.isfinite(lat) & np.isfinite(lon))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InputError("no position (lat, lon or e_utm33, n_utm33)", source, f"row {i + 2}")
+    dup = df["object_id"].duplicated().to_numpy()
+    if dup.any():
+        i = int(np.flatnonzero(dup)[0])
+        raise InputError(f"control point {df['object_id'].iloc[i]!r} appears twice", source, f"row {i + 2}")
+    if "sigma_m" in df.columns:
+        s = df["sigma_m"].to_numpy(float)
+        if np.any(np.isfinite(s) & (s <= 0)):
+            i = int(np.flatnonzero(np.isfinite(s) & (s <= 0))[0])
+            raise InputError("sigma_m must be positive", source, f"row {i + 2}")
+    df["lat"], df["lon"] = lat, lon
+    return df
+
+
+# ------------------------------------------------------------------------------------------------ the rig
+
+
+@dataclass(frozen=True)
+class _Basis:
+    """One camera's rig.json extrinsics: R(nominal), the correction it already has, the corrected centre."""
+
+    R_nominal: np.ndarray
+    rpy_in: np.ndarray
+    t_in: np.ndarray
+
+
+def _basis(rig, name: str) -> _Basis:
+    cam = rig.cameras[name]
+    sensor = next((s for s in (getattr(rig, "raw", None) or {}).get("rig", {}).get("sensors", [])
+                   if isinstance(s, dict) and s.get("name") == name), None)
+    rpy_in = np.zeros(3)
+    if sensor is not None and isinstance(sensor.get("correction_sensor_R_FLU"), dict):
+        rpy_in = np.asarray(sensor["correction_sensor_R_FLU"].get("roll-pitch-yaw", [0, 0, 0]), dtype=float)
+    R_nominal = cam.R_cam2rig @ S_RDF_TO_FLU.T @ rotation_rpy_deg(rpy_in).T
+    return _Basis(R_nominal, rpy_in, np.asarray(cam.t_rig_m, dtype=float))
+
+
+def _corrected(rig, bases: dict, d: dict):
+    """The rig with corrections d {camera: (d_roll, d_pitch, d_yaw, d_height)} on top of its own, exactly as
+    rig.json will hold them: R = R(nominal) R(correction_in + d) S, t = t + (0, 0, d_height)."""
+    from scipy.spatial.transform import Rotation
+
+    cams = {}
+    for name, dd in d.items():
+        b = bases[name]
+        Rn = b.R_nominal @ rotation_rpy_deg(b.rpy_in + dd[:3])
+        cams[name] = replace(rig.cameras[name], R_cam2rig=Rn @ S_RDF_TO_FLU,
+                             t_rig_m=b.t_in + np.array([0.0, 0.0, dd[3]]),
+                             rpy_deg=Rotation.from_matrix(Rn).as_euler("xyz", degrees=True))
+    return with_cameras(rig, cams)
+
+
+# ------------------------------------------------------------------------------------------------ the problem
+
+
+@dataclass
+class _Data:
+    """The checked clicks (ok at the start), objects and control points of one fit."""
+
+    cams: np.ndarray
+    t_us: np.ndarray
+    uv: np.ndarray
+    code: np.ndarray  # object index per click
+    ids: list  # object ids
+    is3d: np.ndarray  # (M,) free 3D point
+    control: dict  # object index -> (e, n, sigma_m) in the drive's plane
+    lat0: float
+    lon0: float
+    x3d0: np.ndarray  # (M, 3) start of the 3D points (NaN for ground points)
+
+
+class _Problem:
+    """theta (and the 3D points) -> whitened residuals, with the ground points eliminated."""
+
+    def __init__(self, rig, track, data: _Data, params: list[str], theta0: dict, latency0: float, noise: Noise,
+                 keep: np.ndarray, drop_control: int | None = None):
+        self.rig, self.track, self.d, self.params, self.noise = rig, track, data, params, noise
+        self.theta0, self.latency0 = theta0, latency0
+        self.bases = {c: _basis(rig, c) for c in rig.cameras}
+        self.keep = keep  # clicks in use (not outliers)
+        self.drop_control = drop_control
+        self.m = len(data.ids)
+        self.ground_rows = keep & ~data.is3d[data.code]
+        self.rows3d = keep & data.is3d[data.code]
+        self.idx3d = np.flatnonzero(data.is3d)
+        self.k = len(params)
+        # each ground click's weight: the inverse of its ground-plane covariance from click noise alone, at the start
+        loc = self._locate(self._theta_dict(np.zeros(self.k)), Noise.zero(pixel_px=max(noise.pixel_px, 1e-3)))
+        det = loc.cov_ee * loc.cov_nn - loc.cov_en**2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.stack([loc.cov_nn / det, -loc.cov_en / det, loc.cov_ee / det], axis=1)
+        self.w = np.nan_to_num(w)
+        # L^T with W = L L^T (the residual L^T (p - x) has |.|^2 = (p - x)^T W (p - x))
+        a = np.sqrt(np.maximum(self.w[:, 0], 1e-30))
+        b = self.w[:, 1] / a
+        c = np.sqrt(np.maximum(self.w[:, 2] - b * b, 1e-30))
+        self.lt = (a, b, c)
+        self._obs3d = None
+        if self.rows3d.any():
+            self._init_3d()
+
+    # -- parameters ---------------------------------------------------------------------------------------
+    def _theta_dict(self, theta):
+        """Per camera (d_roll, d_pitch, d_yaw, d_height) and the latency, from the vector of fitted values."""
+        cams = {c: np.array(v, dtype=float) for c, v in self.theta0.items()}
+        lat = self.latency0
+        for name, v in zip(self.params, theta, strict=True):
+            if name == LATENCY:
+                lat = self.latency0 + v
+            else:
+                c, p = name.split(".", 1)
+                cams[c][CAMERA_PARAMETERS.index(p)] += v
+        return cams, lat
+
+    def rig_at(self, theta_d):
+        return _corrected(self.rig, self.bases, theta_d[0])
+
+    def _locate(self, theta_d, noise=None):
+        r = self.rig_at(theta_d)
+        return locate_arrays(r, self.track, self.d.cams, self.d.t_us, self.d.uv, "precise", theta_d[1],
+                             noise=Noise.zero() if noise is None else noise)
+
+    # -- ground points ------------------------------------------------------------------------------------
+    def ground_points(self, theta_d, with_control: bool = True):
+        """Each click's ground-plane position (N, 2) in the drive's plane, each ground object's weighted mean
+        (M, 2) (with its control prior when `with_control`), and the click's status."""
+        loc = self._locate(theta_d)
+        with np.errstate(invalid="ignore"):
+            e, n = geodesy.enu_from_latlon(self.d.lat0, self.d.lon0, loc.lat, loc.lon)
+        p = np.column_stack([e, n])
+        ok = self.ground_rows & np.isfinite(p).all(axis=1)
+        code, m = self.d.code, self.m
+        w = np.where(ok[:, None], self.w, 0.0)
+        pe, pn = np.nan_to_num(p[:, 0]), np.nan_to_num(p[:, 1])
+
+        def s(x):
+            return np.bincount(code, weights=x, minlength=m)
+
+        see, sen, snn = s(w[:, 0]), s(w[:, 1]), s(w[:, 2])
+        be, bn = s(w[:, 0] * pe + w[:, 1] * pn), s(w[:, 1] * pe + w[:, 2] * pn)
+        if with_control:
+            for o, (ce, cn, sig) in self.d.control.items():
+                if o == self.drop_control:
+                    continue
+                wc = 1.0 / sig**2
+                see[o] += wc
+                snn[o] += wc
+                be[o] += wc * ce
+                bn[o] += wc * cn
+        det = see * snn - sen**2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            xe = (snn * be - sen * bn) / det
+            xn = (see * bn - sen * be) / det
+        return p, np.column_stack([xe, xn]), ok
+
+    # -- 3D points ------------------------------------------------------------------------------------------
+    def _init_3d(self):
+        from geoloc.triangulate import _Obs, rig_origin_height_m
+
+        sel = np.flatnonzero(self.rows3d)
+        names, inv = np.unique(self.d.cams[sel], return_inverse=True)
+        self._names3d = names
+        self._groups3d = [np.flatnonzero(inv == k) for k in range(len(names))]
+        self._sel3d = sel
+        self._code3d = np.searchsorted(self.idx3d, self.d.code[sel])
+        pose = self.track.pose_at(self.d.t_us[sel], self.latency0)
+        self._obs3d = _Obs(self._code3d, [(self.rig.cameras[n], g) for n, g in zip(names, self._groups3d,
+                                                                                    strict=True)],
+                           self.d.uv[sel], self.d.t_us[sel], pose,
+                           rig_origin_height_m(self.rig, pose, self.track.has_height),
+                           np.full(len(sel), self.d.lat0), np.full(len(sel), self.d.lon0), len(self.idx3d))
+
+    def pixels_3d(self, theta_d, x3d):
+        """Pixels (n3, 2) of the 3D points x3d (M3, 3) at the corrected rig and latency."""
+        from geoloc.triangulate import _project, rig_origin_height_m
+
+        r = self.rig_at(theta_d)
+        obs = self._obs3d
+        pose = self.track.pose_at(obs.t_us, theta_d[1])
+        obs = replace(obs, groups=[(r.cameras[n], g) for n, g in zip(self._names3d, self._groups3d, strict=True)],
+                      pose=pose, origin_u_m=rig_origin_height_m(r, pose, self.track.has_height))
+        return _project(r, obs, x3d[self._code3d])
+
+    # -- residuals --------------------------------------------------------------------------------------------
+    def split(self, x):
+        return x[:self.k], x[self.k:].reshape(-1, 3)
+
+    def residuals(self, x):
+        theta, x3d = self.split(x)
+        td = self._theta_dict(theta)
+        p, xm, ok = self.ground_points(td)
+        dx = p - xm[self.d.code]
+        a, b, c = self.lt
+        rg = np.column_stack([a * dx[:, 0] + b * dx[:, 1], c * dx[:, 1]])
+        rg[~ok] = 0.0
+        parts = [rg.ravel()]
+        for o, (ce, cn, sig) in self.d.control.items():
+            if o != self.drop_control:
+                parts.append((xm[o] - [ce, cn]) / sig)
+        if self._obs3d is not None:
+            uv = self.pixels_3d(td, x3d)
+            r3 = (uv - self._obs3d.uv_px) / max(self.noise.pixel_px, 1e-3)
+            r3[~np.isfinite(r3)] = 0.0
+            parts.append(r3.ravel())
+            parts.append(((x3d - self.d.x3d0[self.idx3d]) / POINT_PRIOR_M).ravel())
+        parts.append(np.array([v / FIT_PRIOR[_unit(n)] for n, v in zip(self.params, theta, strict=True)]))
+        return np.concatenate(parts)
+
+    def jacobian(self, x):
+        """Forward differences: one evaluation per parameter, three for all 3D points at once (each click's
+        residual depends on its own point only)."""
+        r0 = self.residuals(x)
+        cols = []
+        for j, name in enumerate(self.params):
+            h = _FD_STEP[_unit(name)]
+            xp = x.copy()
+            xp[j] += h
+            cols.append((self.residuals(xp) - r0) / h)
+        jac = np.column_stack(cols) if cols else np.zeros((len(r0), 0))
+        n3 = len(self.idx3d)
+        if n3:
+            j3 = np.zeros((len(r0), 3 * n3))
+            for axis in range(3):
+                xp = x.copy()
+                xp[self.k + axis::3] += _FD_POINT_M
+                dr = (self.residuals(xp) - r0) / _FD_POINT_M
+                # rows of the 3D clicks and of the point priors depend on one point each: put them in its column
+                start = len(r0) - self.k - 3 * n3 - 2 * len(self._sel3d)
+                rows_px = start + np.arange(2 * len(self._sel3d))
+                pt = np.repeat(self._code3d, 2)
+                j3[rows_px, 3 * pt + axis] = dr[rows_px]
+                rows_pr = start + 2 * len(self._sel3d) + np.arange(3 * n3)
+                j3[rows_pr, 3 * np.repeat(np.arange(n3), 3) + axis] = dr[rows_pr]
+            jac = np.column_stack([jac, j3])
+        return jac
+
+    def pose_response(self, x):
+        """Each click's whitened residual response to its own pose errors (N, 2, C), one sigma of each source of
+        `geoloc.calibration.POSE_SOURCES` (GNSS east, north, up; heading), and the residual rows of each click
+        (N, 2)."""
+        from geoloc.calibration import POSE_SOURCES
+        from geoloc.triangulate import _param_pixel_jacobian
+
+        theta, x3d = self.split(x)
+        td = self._theta_dict(theta)
+        n = len(self.d.cams)
+        resp = np.zeros((n, 2, len(POSE_SOURCES)))
+        loc = self._locate(td)
+        pose = self.track.pose_at(self.d.t_us, td[1])
+        g = np.nan_to_num(pose.sigma_m if self.noise.gnss_m is None else np.full(n, self.noise.gnss_m))
+        hr = np.radians(self.noise.heading_deg)
+        ge = np.zeros((n, 2, len(POSE_SOURCES)))
+        ge[:, 0, 0] = g
+        ge[:, 1, 1] = g
+        ge[:, 0, 3] = hr * np.nan_to_num(loc.north_m)
+        ge[:, 1, 3] = -hr * np.nan_to_num(loc.east_m)
+        a, b, c = self.lt
+        resp[:, 0] = a[:, None] * ge[:, 0] + b[:, None] * ge[:, 1]
+        resp[:, 1] = c[:, None] * ge[:, 1]
+        resp[~self.ground_rows] = 0.0
+        rows = np.column_stack([2 * np.arange(n), 2 * np.arange(n) + 1])
+        if self._obs3d is not None:
+            from geoloc.triangulate import GNSS_HEIGHT_FACTOR, rig_origin_height_m
+
+            r = self.rig_at(td)
+            obs = self._obs3d
+            p3 = self.track.pose_at(obs.t_us, td[1])
+            obs = replace(obs, groups=[(r.cameras[nm], gg) for nm, gg in zip(self._names3d, self._groups3d,
+                                                                              strict=True)],
+                          pose=p3, origin_u_m=rig_origin_height_m(r, p3, self.track.has_height))
+            g3 = g[self._sel3d]
+            gu = g3 * GNSS_HEIGHT_FACTOR if self.track.has_height else np.zeros(len(g3))
+            xo = x3d[self._code3d]
+            for k, name in enumerate(POSE_SOURCES):
+                h = self.noise.heading_deg if name == "heading_deg" else 1.0
+                if h <= 0:
+                    continue
+                kp = _param_pixel_jacobian(r, self.track, obs, xo, td[1], name, h, g3, gu)
+                resp[self._sel3d, :, k] = kp * (h if name == "heading_deg" else 1.0) / max(self.noise.pixel_px,
+                                                                                           1e-3)
+            start = self._start3d()
+            rows[self._sel3d] = start + np.arange(2 * len(self._sel3d)).reshape(-1, 2)
+        resp[~self.keep] = 0.0
+        return resp, rows
+
+    def _start3d(self) -> int:
+        return (2 * len(self.d.cams) + 2 * len([o for o in self.d.control if o != self.drop_control]))
+
+    def click_residuals(self, x) -> np.ndarray:
+        """Each click's whitened residual (N, 2), ground and 3D clicks alike (0 for clicks not in use)."""
+        r = self.residuals(x)
+        n = len(self.d.cams)
+        out = r[:2 * n].reshape(n, 2).copy()
+        if self._obs3d is not None:
+            start = self._start3d()
+            out[self._sel3d] = r[start:start + 2 * len(self._sel3d)].reshape(-1, 2)
+        return out
+
+
+# ------------------------------------------------------------------------------------------------ the fit
+
+
+@dataclass
+class _Fit:
+    x: np.ndarray
+    cov: np.ndarray  # over x
+    chi2: float
+    dof: int
+    scale2: float
+    rms_px: float
+    white: np.ndarray = None  # the covariance from the click noise alone (the geometry's information)
+
+
+def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
+    if problem.k == 0 and len(x0) == 0:
+        r = problem.residuals(x0)
+        return _Fit(x0, np.zeros((0, 0)), float(r @ r), 1, 1.0, float("nan"), np.zeros((0, 0)))
+    res = least_squares(problem.residuals, x0, jac=problem.jacobian, method="trf", loss="soft_l1",
+                        f_scale=max(f_scale, 1e-3), x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=200)
+    x = res.x
+    r = problem.residuals(x)
+    jac = problem.jacobian(x)
+    n_res = int(np.count_nonzero(r))
+    dof = max(n_res - len(x), 1)
+    chi2 = float(r @ r)
+    scale2 = max(1.0, chi2 / dof)
+    with np.errstate(invalid="ignore"):
+        jtj_inv = np.linalg.pinv(jac.T @ jac)
+        cov = jtj_inv * scale2
+        white = cov.copy()
+        # the pose errors (GNSS, heading) are not white but wander over seconds: their part by propagation,
+        # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time; GNSS over the
+        # whole drive, heading within each object only: the drive's mean heading error is part of the fitted yaw
+        # (a heading bias and a camera yaw are the same thing to every click), only its wander is an error
+        resp, rows = problem.pose_response(x)
+        ji = jac[rows]  # (N, 2, K)
+        infl = -np.einsum("kl,nrl,nrc->nkc", jtj_inv, ji, resp)
+        t_s = problem.d.t_us * 1e-6
+        cov = cov + correlated_cov(np.zeros(len(resp), dtype=np.intp), 1, infl[:, :, :3], t_s)[0]
+        m = problem.m
+        cov = cov + correlated_cov(problem.d.code, m, infl[:, :, 3:], t_s).sum(axis=0)
+    rc = problem.click_residuals(x).ravel()
+    rc = rc[rc != 0]
+    return _Fit(x, cov, chi2, dof, scale2, float(np.sqrt(np.mean(rc**2))) if rc.size else float("nan"), white)
+
+
+def _robust_sigma(r) -> float:
+    r = r[r != 0]
+    return float(1.4826 * np.median(np.abs(r - np.median(r)))) if r.size else 1.0
+
+
+@dataclass
+class CalibrationResult:
+    """What `calibrate` found: the calibration, and the figures behind it (also in `calibration.meta`)."""
+
+    calibration: Calibration
+    control: pd.DataFrame  # object_id, n_clicks, residual_before_m, residual_after_m, loo_error_m
+    unobservable: list  # [{parameter, sigma, assumed, reason}]
+    statement: str
+    outliers: pd.DataFrame  # the clicks left out as outliers
+
+    @property
+    def lines(self) -> list[str]:
+        """`latency_ms=...` and one line per camera (what the CLI prints)."""
+        cal = self.calibration
+        out = [f"latency_ms={cal.latency_ms:.1f}" + (f" sigma_ms={cal.latency_sigma_ms:.1f}"
+                                                    if LATENCY in cal.fitted else " (not fitted)")]
+        for c in cal.cameras:
+            fit = [p for p in CAMERA_PARAMETERS if f"{c}.{p}" in cal.fitted]
+            if not fit:
+                continue
+            txt = []
+            for p in fit:
+                v, s = cal.value(f"{c}.{p}"), cal.sigma(f"{c}.{p}")
+                word = p.split("_")[0]
+                txt.append(f"{word}={v * 100:+.2f}+-{s * 100:.2f}cm" if p == "height_m"
+                           else f"{word}={v:+.4f}+-{s:.4f}deg")
+            out.append(f"{c}: " + " ".join(txt))
+        return out
+
+
+def _objects_model(rig, track, clicks, est, latency_ms, noise):
+    """Which objects are free 3D points: where `fuse_3d` auto takes the 3D point off the road surface."""
+    from geoloc.triangulate import fuse_3d
+
+    fused = fuse_3d(rig, track, est, method="auto", latency_ms=latency_ms, noise=noise)
+    off = (fused["method"] == "3d") & (fused["height_above_road_m"].abs() > 0.05)
+    return fused.set_index("object_id"), set(fused.loc[off, "object_id"])
+
+
+def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = None, cameras=None,
+              fit=DEFAULT_FIT, latency_ms: float = 0.0, noise: Noise | None = None, source: dict | None = None,
+              loo: bool = True) -> CalibrationResult:
+    """Fit the calibration of one drive (see the module docstring). `clicks`: object_id, camera, t_us, u, v
+    (located with `rig` and `latency_ms`, the input calibration); `control`: `check_control`'s table or None
+    (self-calibration); `cameras`: the cameras to correct (default: every camera with clicks); `fit`: words of
+    FIT_NAMES. InputError for unknown control ids, too few control points for `fit`, a degenerate drive."""
+    noise = Noise.for_rig(rig) if noise is None else noise
+    source = dict(source or {})
+    fit = tuple(parse_fit(",".join(fit)) if not isinstance(fit, str) else parse_fit(fit))
+    clicks = clicks.copy()
+    clicks["object_id"] = clicks["object_id"].astype(str)
+    clicks_src = source.get("clicks", "clicks")
+    unknown = sorted(set(clicks["camera"].astype(str)) - set(rig.cameras))
+    if unknown:
+        raise InputError(f"unknown camera {unknown[0]!r} (the rig has {', '.join(rig.cameras)})", clicks_src)
+    seen = list(dict.fromkeys(clicks["camera"].astype(str)))
+    if cameras is None:
+        cameras = seen
+    else:
+        cameras = [rig.camera(c).name for c in cameras]
+        absent = [c for c in cameras if c not in seen]
+        if absent:
+            raise InputError(f"camera {absent[0]} has no clicks to calibrate it from", "--cameras")
+    est = locate(rig, track, clicks, latency_ms=latency_ms, noise=noise, source=clicks_src)
+    ok = (est["status"] == "ok").to_numpy()
+    est_ok = est[ok].reset_index(drop=True)
+    counts = est_ok["object_id"].value_counts()
+    ctrl_src = source.get("control", "control")
+    ctrl = None if control is None or len(control) == 0 else control.reset_index(drop=True)
+    if ctrl is not None:
+        known = set(clicks["object_id"])
+        bad = [i for i, o in enumerate(ctrl["object_id"].astype(str)) if o not in known]
+        if bad:
+            raise InputError(f"control point {ctrl['object_id'].iloc[bad[0]]!r} is not an object of the clicks "
+                             f"({len(bad)} unknown control id(s))", ctrl_src, f"row {bad[0] + 2}")
+        none = [i for i, o in enumerate(ctrl["object_id"].astype(str)) if counts.get(o, 0) == 0]
+        if none:
+            raise InputError(f"control point {ctrl['object_id'].iloc[none[0]]!r} has no usable click",
+                             ctrl_src, f"row {none[0] + 2}")
+        per_camera = max(sum(1 for w in fit if w != "latency"), 0) + ("latency" in fit)
+        need = max(1, math.ceil(per_camera / 2))
+        if len(ctrl) < need:
+            raise InputError(f"{len(ctrl)} control point(s); --fit {','.join(fit)} needs at least {need} (each "
+                             "gives two horizontal constraints): give more, fit fewer parameters, or calibrate "
+                             "without --control", ctrl_src)
+    ctrl_ids = set() if ctrl is None else set(ctrl["object_id"].astype(str))
+    usable = [o for o in counts.index if counts[o] >= MIN_CLICKS or o in ctrl_ids]
+    if not usable or (ctrl is None and len(usable) < 1):
+        raise InputError(f"degenerate drive: no object has {MIN_CLICKS} or more usable clicks (of "
+                         f"{len(clicks)} clicks, {int(ok.sum())} locate)", clicks_src)
+    est_ok = est_ok[est_ok["object_id"].isin(usable)].reset_index(drop=True)
+    fused, off_road = _objects_model(rig, track, clicks, est_ok, latency_ms, noise)
+    off_road -= ctrl_ids
+    ids = list(dict.fromkeys(est_ok["object_id"]))
+    code = pd.Index(ids).get_indexer(est_ok["object_id"])
+    lat0, lon0 = float(np.nanmean(est_ok["lat"])), float(np.nanmean(est_ok["lon"]))
+    is3d = np.array([o in off_road for o in ids])
+    x3d0 = np.full((len(ids), 3), np.nan)
+    for k, o in enumerate(ids):
+        if is3d[k]:
+            r = fused.loc[o]
+            e, n = geodesy.enu_from_latlon(lat0, lon0, float(r["lat"]), float(r["lon"]))
+            x3d0[k] = [float(e), float(n), float(r["height_m"])]
+    control_pts, truth_en = {}, {}
+    if ctrl is not None:
+        g = est_ok.groupby("object_id")["t_us"].median()
+        for _, row in ctrl.iterrows():
+            o = str(row["object_id"])
+            k = ids.index(o)
+            ce, cn = geodesy.enu_from_latlon(lat0, lon0, float(row["lat"]), float(row["lon"]))
+            s_truth = float(row["sigma_m"]) if "sigma_m" in ctrl.columns and np.isfinite(row["sigma_m"]) \
+                else CONTROL_SIGMA_M
+            s_gnss = float(track.pose_at(np.array([int(g[o])]), latency_ms).sigma_m[0]) if noise.gnss_m is None \
+                else float(noise.gnss_m)
+            control_pts[k] = (float(ce), float(cn), float(np.hypot(s_truth, np.nan_to_num(s_gnss))))
+            truth_en[k] = (float(ce), float(cn))
+            _check_on_road(rig, track, row, o, ctrl_src)
+    data = _Data(est_ok["camera"].astype(str).to_numpy(), est_ok["t_us"].to_numpy(np.int64),
+                 est_ok[["u", "v"]].to_numpy(float), code, ids, is3d, control_pts, lat0, lon0, x3d0)
+    theta0 = {c: np.zeros(4) for c in rig.cameras}
+    want = [FIT_NAMES[w] for w in fit]
+    params = [f"{c}.{p}" for c in cameras for p in CAMERA_PARAMETERS if p in want]
+    if LATENCY in want:
+        params.append(LATENCY)
+    assumed = prior_sigmas(noise)
+    keep = np.ones(len(code), dtype=bool)
+
+    def run(params_, keep_, drop=None, x_start=None):
+        pb = _Problem(rig, track, data, params_, theta0, latency_ms, noise, keep_, drop)
+        x0 = np.concatenate([np.zeros(len(params_)), np.nan_to_num(x3d0[is3d]).ravel()]) if x_start is None \
+            else x_start
+        return pb, _solve(pb, x0, 3.0 * max(_robust_sigma(pb.click_residuals(x0).ravel()), 1.0))
+
+    pb, f1 = run(params, keep)
+    # outliers: clicks far beyond the robust scale of the first fit
+    r = pb.click_residuals(f1.x)
+    s = _robust_sigma(r.ravel())
+    bad = np.abs(r).max(axis=1) > max(OUTLIER_SIGMAS * s, 3.0)
+    keep = ~bad
+    pb, f2 = run(params, keep, x_start=f1.x)
+    # observability: what the drive's geometry determines better than one would assume without it
+    unobs = []
+    sig = np.sqrt(np.maximum(np.diag(f2.white)[:len(params)], 0.0))
+    for j, name in enumerate(params):
+        a = assumed[name.split(".", 1)[-1]]
+        if not (sig[j] <= UNOBSERVABLE_FRACTION * a):
+            unobs.append({"parameter": name, "sigma": float(sig[j]), "assumed": float(a),
+                          "reason": _reason(name, data, track, latency_ms, ctrl is not None, sig[j], a)})
+    fitted = [p for p in params if p not in {u["parameter"] for u in unobs}]
+    if params and not fitted:
+        raise InputError("degenerate drive: nothing of --fit " + ",".join(fit) + " is observable from these "
+                         "clicks; " + "; ".join(f"{u['parameter']}: {u['reason']}" for u in unobs), clicks_src)
+    if len(fitted) < len(params):
+        x_start = np.concatenate([[f2.x[params.index(p)] for p in fitted], f2.x[len(params):]])
+        pb, f2 = run(fitted, keep, x_start=x_start)
+    theta = f2.x[:len(fitted)]
+    td = pb._theta_dict(theta)
+    # the calibration: corrections relative to the input rig, covariance of the fitted ones, prior for the rest
+    cams_all = tuple(seen) + tuple(c for c in cameras if c not in seen)
+    cal = Calibration.prior(rig, latency_ms, noise, cams_all)
+    names = cal.names
+    vals = np.zeros(len(names))
+    cov = cal.cov.copy()
+    for c in cams_all:
+        for q, p in enumerate(CAMERA_PARAMETERS):
+            vals[names.index(f"{c}.{p}")] = td[0][c][q]
+    vals[-1] = td[1] - latency_ms
+    fi = [names.index(p) for p in fitted]
+    cov[fi, :] = 0.0
+    cov[:, fi] = 0.0
+    cov[np.ix_(fi, fi)] = f2.cov[:len(fitted), :len(fitted)]
+    cal = replace(cal, values=vals, cov=cov, latency_ms=float(td[1]), kind="fitted", fitted=tuple(fitted),
+                  rig_in=rig_fingerprint(rig), rig_out=rig_fingerprint(_written_rig(rig, vals, cal)))
+    # control residuals before and after, and leave-one-out
+    ctab = _control_table(pb, data, f2, fitted, truth_en, est_ok, loo, keep, run)
+    outliers = est_ok.loc[~keep, ["object_id", "camera", "t_us", "u", "v"]].reset_index(drop=True)
+    statement = _statement(cal, fitted, unobs, data, ctrl is not None, len(outliers), f2)
+    meta = {"created": _now(), "inputs": source, "statement": statement,
+            "fit_asked": list(fit), "cameras_fitted": list(cameras),
+            "unobservable": unobs, "n_clicks": int(len(clicks)), "n_clicks_used": int(keep.sum()),
+            "n_outliers": int(len(outliers)), "outliers": outliers.to_dict("records"),
+            "n_objects": len(ids), "n_free_3d_points": int(is3d.sum()), "n_control": len(control_pts),
+            "rms_click_residual_sigmas": f2.rms_px, "residual_scale": float(np.sqrt(f2.scale2)),
+            "control": ctab.to_dict("records")}
+    cal = replace(cal, meta=_json_safe(meta))
+    return CalibrationResult(cal, ctab, unobs, statement, outliers)
+
+
+def _written_rig(rig, vals, cal):
+    from geoloc.rig import rig_from_dict
+
+    return rig_from_dict(corrected_rig_dict(rig.raw, replace(cal, values=vals)), rig.source)
+
+
+def _check_on_road(rig, track, row, object_id, source):
+    """A control point with `h` must lie on the road surface (the ground-plane model of a control point)."""
+    if not track.has_height or "h" not in row.index or not np.isfinite(row["h"]):
+        return
+    from geoloc.triangulate import road_planes
+
+    plane = road_planes(rig, track, np.array([row["lat"]]), np.array([row["lon"]]))
+    off = float(row["h"]) - float(plane.height_at(0.0, 0.0)[0])
+    if abs(off) > CONTROL_MAX_OFF_ROAD_M:
+        raise InputError(f"control point {object_id!r} is {abs(off):.2f} m {'below' if off < 0 else 'above'} the "
+                         "road surface: control points must be on the road (a CPOS marker)", source)
+
+
+def _reason(name, data: _Data, track, latency_ms, has_control, sigma, assumed) -> str:
+    """A plain reason why `name` is not observable from this drive."""
+    pose = track.pose_at(data.t_us, latency_ms)
+    sp = pose.speed_mps[np.isfinite(pose.speed_mps)]
+    yaw = np.abs(pose.yaw_rate_dps[np.isfinite(pose.yaw_rate_dps)])
+    base = f"the clicks determine it to +-{sigma:.3g} only, no better than the assumed +-{assumed:.3g}"
+    if name == LATENCY:
+        if sp.size and sp.max() < 0.5:
+            return base + ": the car does not move while the objects are clicked"
+        if not has_control and sp.size and (sp.max() - sp.min()) < 0.15 * max(sp.mean(), 0.1) \
+                and (yaw.size == 0 or np.percentile(yaw, 90) < 2.0):
+            return (base + f": at a nearly constant {sp.mean():.1f} m/s on a straight road without control points a "
+                    "latency moves every estimate by the same vector along the road; it needs speed changes, "
+                    "turns or control points")
+        return base + ": it needs speed changes or turns while objects are seen, or control points"
+    p = name.split(".", 1)[-1]
+    if p == "roll_deg":
+        return base + (f": roll turns the view about the optical axis; with {len(data.ids)} object(s) it needs "
+                       "objects at different sides and distances, or control points")
+    if p == "height_m":
+        if data.is3d.all() and not has_control:
+            return base + ": with every object a free 3D point, a camera height error only moves them up or down"
+        return base + ": it needs control points, or bases on the road seen over a range of distances"
+    return base + ": the objects are seen from too few positions or directions"
+
+
+def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth_en, est_ok, loo: bool, keep, run):
+    """Per control point: clicks, the error of its own fused position (its clicks alone) before (the input
+    calibration) and after (the fit), and the leave-one-out error (fit without it)."""
+    rows = []
+    if not truth_en:
+        return pd.DataFrame(columns=["object_id", "n_clicks", "residual_before_m", "residual_after_m",
+                                     "loo_error_m"])
+    zero = pb._theta_dict(np.zeros(len(fitted)))
+    after = pb._theta_dict(fit.x[:len(fitted)])
+    _, before_xy, _ = pb.ground_points(zero, with_control=False)
+    _, after_xy, _ = pb.ground_points(after, with_control=False)
+    for k, (te, tn) in truth_en.items():
+        loo_err = float("nan")
+        if loo and len(truth_en) >= 1:
+            pl, fl = run(fitted, keep, drop=k, x_start=fit.x)
+            _, xy, _ = pl.ground_points(pl._theta_dict(fl.x[:len(fitted)]), with_control=False)
+            loo_err = float(np.hypot(xy[k, 0] - te, xy[k, 1] - tn))
+        rows.append({"object_id": data.ids[k], "n_clicks": int(((data.code == k) & keep).sum()),
+                     "residual_before_m": float(np.hypot(before_xy[k, 0] - te, before_xy[k, 1] - tn)),
+                     "residual_after_m": float(np.hypot(after_xy[k, 0] - te, after_xy[k, 1] - tn)),
+                     "loo_error_m": loo_err})
+    return pd.DataFrame(rows)
+
+
+def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit) -> str:
+    how = (f"{len(data.control)} control point(s) and the multi-view consistency of {len(data.ids)} object(s)"
+           if has_control else f"the multi-view consistency of {len(data.ids)} object(s) (no control points)")
+    parts = [f"Fitted from {how}: " + (", ".join(fitted) if fitted else "nothing") + "."]
+    if unobs:
+        parts.append("Not observable from this drive, kept at the input value with the assumed uncertainty: "
+                     + "; ".join(f"{u['parameter']} ({u['reason']})" for u in unobs) + ".")
+    if n_out:
+        parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
+    parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "
+                 f"by {np.sqrt(fit.scale2):.2f}.")
+    return " ".join(parts)
+
+
+def _now() -> str:
+    from geoloc.session import now_iso
+
+    return now_iso()
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+RIG_FILE = "rig.json"
+CALIBRATION_FILE = "calibration.json"
+
+
+def write_calibration(result: CalibrationResult | Calibration, rig, out_dir) -> tuple[Path, Path]:
+    """`out_dir/rig.json` (the input rig with the fitted cameras' `correction_sensor_R_FLU` and
+    `correction_rig_T`; nothing else changes) and `out_dir/calibration.json`, each written atomically."""
+    from geoloc.io import atomic_write_text
+
+    cal = result.calibration if isinstance(result, CalibrationResult) else result
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", str(out))
+    out.mkdir(parents=True, exist_ok=True)
+    rig_dict = corrected_rig_dict(rig.raw, cal)
+    p_rig = atomic_write_text(out / RIG_FILE, json.dumps(rig_dict, indent=4) + "\n")
+    p_cal = atomic_write_text(out / CALIBRATION_FILE, json.dumps(_json_safe(cal.to_dict()), indent=2) + "\n")
+    return p_rig, p_cal
