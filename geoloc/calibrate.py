@@ -15,11 +15,10 @@ The model
 Unknowns: theta, the corrections asked for (`fit`: per fitted camera any of roll, pitch, yaw (deg) and height (m);
 one latency (ms)), and each object's position. Each object is one of
 - a ground point (east, north): its clicks meet the rig's ground plane (`geoloc.locate.locate_arrays` with the
-  corrected rig), as the ground-plane method assumes; a base on the road (the two-component road prior of
-  `geoloc.triangulate` says so, or it is a control point);
-- a free 3D point (east, north, up): a base off the road (fuse_3d auto chose the 3D point off the road surface);
-  its clicks are pixel residuals of the point projected through the corrected rig at the pose (`triangulate`'s
-  forward model).
+  corrected rig), as the ground-plane method assumes: a base on the road (fuse_3d auto keeps the ground plane)
+  where the road is one plane (a track without pitch and roll: with them, every object is a 3D point);
+- a free 3D point (east, north, up): any other (a base off the road, or a hilly road); its clicks are pixel
+  residuals of the point projected through the corrected rig at the pose (`triangulate`'s forward model).
 A control point (CONTROL.csv: `object_id` and `lat, lon` or `e_utm33, n_utm33`, optional `h`, optional `sigma_m`,
 default CONTROL_SIGMA_M) is a ground point with a prior at its truth of 1-sigma sqrt(sigma_m^2 + GNSS^2): the
 vehicle's own GNSS error at the time (the track's `sigma_m`) moves the clicks as a whole. Control points must be
@@ -28,18 +27,22 @@ on the road surface (with track heights and `h`, one more than CONTROL_MAX_OFF_R
 Residuals (whitened): a ground point's clicks, p_i(theta) - x_o, by each click's ground-plane covariance from 1 px
 of click noise (`Noise.pixel_px`); the ground points are eliminated (variable projection: for a given theta each
 is the weighted mean of its clicks, with its control prior), so the solver sees theta and the 3D points only;
-a 3D point's clicks in pixels / `pixel_px`; a weak prior on each parameter (FIT_PRIOR: keeps a parameter the drive
-cannot see from wandering) and on each 3D point (POINT_PRIOR_M).
+a 3D point's clicks in pixels / `pixel_px`; a prior on each parameter, centred on the input calibration, of the
+assumed uncertainty (`Noise`: roll, pitch, yaw, height, latency; FIT_PRIOR where that is 0), so a parameter the drive
+cannot see stays at about its assumption and the others' covariance includes it; a weak prior on each 3D point
+(POINT_PRIOR_M).
 
 Solver: `scipy.optimize.least_squares` (trust region reflective) with the `soft_l1` loss, three rounds: robust fit
 at the robust scale of the start; clicks whose residual exceeds OUTLIER_SIGMAS robust sigmas are dropped; the final
-fit. The covariance is (J^T J)^-1 at the solution scaled by the reduced chi-square when that exceeds 1 (the GNSS
-and heading errors are not white; the scale covers them). The observability test: a parameter whose 1-sigma from
-the fit exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty (`Noise`: what one would assume without the fit)
-is not observable from this drive; it is reported, kept at its input value with the assumed sigma, and the fit is
-made again without it. Typical cases: latency at constant speed on a straight road without control points (it
+fit. The covariance is (J^T J)^-1 at the solution, scaled by the reduced chi-square when that exceeds 1, plus the
+GNSS and heading errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`:
+GNSS over the whole drive; heading within each object, since a drive's mean heading error is part of its fitted
+yaw: a heading bias and a camera yaw are the same thing to every click). The observability test: a parameter whose
+1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
+observable from this drive: the fit leaves it at about its assumption (near the input value, sigma near the
+assumed), and says so. Typical cases: latency at constant speed on a straight road without control points (it
 moves every estimate by the same vector); roll with few objects, or all on one side; height with free 3D points
-only (it moves them up or down).
+only (it moves them up or down). When nothing asked for is observable, the drive is degenerate (InputError).
 
 Figures it reports (calibration.json, `CalibrationResult`): the control residuals before (input rig and latency)
 and after (the fitted calibration), each control point's leave-one-out error (fit without it, its own fused
@@ -61,6 +64,7 @@ from geoloc import geodesy
 from geoloc.calibration import (
     CAMERA_PARAMETERS,
     FIT_NAMES,
+    GNSS_HEIGHT_FACTOR,
     LATENCY,
     Calibration,
     corrected_rig_dict,
@@ -74,8 +78,8 @@ from geoloc.rig import S_RDF_TO_FLU, rotation_rpy_deg
 
 DEFAULT_FIT = ("roll", "pitch", "yaw", "height", "latency")
 CONTROL_SIGMA_M = 0.01  # CPOS: centimetre truth, 1-sigma per axis
-CONTROL_MAX_OFF_ROAD_M = 0.3
-FIT_PRIOR = {"deg": 2.0, "m": 0.2, "ms": 500.0}  # 1-sigma of the weak prior on each parameter
+CONTROL_MAX_OFF_ROAD_M = 0.3  # a control point with `h` this far off the road surface is fitted as a 3D point
+FIT_PRIOR = {"deg": 2.0, "m": 0.2, "ms": 500.0}  # 1-sigma of the prior on a parameter assumed exact
 POINT_PRIOR_M = 5.0  # 1-sigma of the weak prior on a 3D point (around its start)
 OUTLIER_SIGMAS = 5.0
 UNOBSERVABLE_FRACTION = 0.5
@@ -188,6 +192,7 @@ class _Data:
     lat0: float
     lon0: float
     x3d0: np.ndarray  # (M, 3) start of the 3D points (NaN for ground points)
+    control_3d: dict  # object index -> (e, n, h, sigma_horizontal, sigma_vertical): control points fitted in 3D
 
 
 class _Problem:
@@ -205,6 +210,11 @@ class _Problem:
         self.rows3d = keep & data.is3d[data.code]
         self.idx3d = np.flatnonzero(data.is3d)
         self.k = len(params)
+        # the prior of each parameter: the assumed uncertainty (what one would say without the fit), or FIT_PRIOR
+        # where that is 0
+        assumed = prior_sigmas(noise)
+        self.prior_sigma = np.array([assumed[n.split(".", 1)[-1]] if assumed[n.split(".", 1)[-1]] > 0
+                                     else FIT_PRIOR[_unit(n)] for n in params], dtype=float)
         # each ground click's weight: the inverse of its ground-plane covariance from click noise alone, at the start
         loc = self._locate(self._theta_dict(np.zeros(self.k)), Noise.zero(pixel_px=max(noise.pixel_px, 1e-3)))
         det = loc.cov_ee * loc.cov_nn - loc.cov_en**2
@@ -217,6 +227,14 @@ class _Problem:
         c = np.sqrt(np.maximum(self.w[:, 2] - b * b, 1e-30))
         self.lt = (a, b, c)
         self._obs3d = None
+        # each 3D point's prior: its truth for a 3D control point, else a weak one around its start
+        self.point_prior_mean = data.x3d0[self.idx3d].copy()
+        self.point_prior_sigma = np.full((len(self.idx3d), 3), POINT_PRIOR_M)
+        for j, o in enumerate(self.idx3d):
+            if o in data.control_3d and o != drop_control:
+                ce, cn, h, s_h, s_v = data.control_3d[o]
+                self.point_prior_mean[j] = [ce, cn, h]
+                self.point_prior_sigma[j] = [s_h, s_h, s_v]
         if self.rows3d.any():
             self._init_3d()
 
@@ -323,8 +341,8 @@ class _Problem:
             r3 = (uv - self._obs3d.uv_px) / max(self.noise.pixel_px, 1e-3)
             r3[~np.isfinite(r3)] = 0.0
             parts.append(r3.ravel())
-            parts.append(((x3d - self.d.x3d0[self.idx3d]) / POINT_PRIOR_M).ravel())
-        parts.append(np.array([v / FIT_PRIOR[_unit(n)] for n, v in zip(self.params, theta, strict=True)]))
+            parts.append(((x3d - self.point_prior_mean) / self.point_prior_sigma).ravel())
+        parts.append(theta / self.prior_sigma)
         return np.concatenate(parts)
 
     def jacobian(self, x):
@@ -502,12 +520,18 @@ class CalibrationResult:
 
 
 def _objects_model(rig, track, clicks, est, latency_ms, noise):
-    """Which objects are free 3D points: where `fuse_3d` auto takes the 3D point off the road surface."""
+    """Which objects are free 3D points: where `fuse_3d` auto takes the 3D point (the ground plane disagrees
+    with it: a base off the road, or a road that is not the rig's plane there, on a crest or in a sag)."""
     from geoloc.triangulate import fuse_3d
 
     fused = fuse_3d(rig, track, est, method="auto", latency_ms=latency_ms, noise=noise)
-    off = (fused["method"] == "3d") & (fused["height_above_road_m"].abs() > 0.05)
-    return fused.set_index("object_id"), set(fused.loc[off, "object_id"])
+    free = set(fused.loc[fused["method"] == "3d", "object_id"])
+    if {"pitch_deg", "roll_deg"} & set(getattr(track, "columns", ())):
+        # a track with the vehicle's attitude: the road is not one plane, and the rig's plane at a click is the
+        # road at the base only to a few cm (crossfall, shoulders, grade changes), which is what a height or
+        # pitch correction would then absorb: every object is a free 3D point
+        free = set(fused["object_id"])
+    return fused.set_index("object_id"), free
 
 
 def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = None, cameras=None,
@@ -563,7 +587,6 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
                          f"{len(clicks)} clicks, {int(ok.sum())} locate)", clicks_src)
     est_ok = est_ok[est_ok["object_id"].isin(usable)].reset_index(drop=True)
     fused, off_road = _objects_model(rig, track, clicks, est_ok, latency_ms, noise)
-    off_road -= ctrl_ids
     ids = list(dict.fromkeys(est_ok["object_id"]))
     code = pd.Index(ids).get_indexer(est_ok["object_id"])
     lat0, lon0 = float(np.nanmean(est_ok["lat"])), float(np.nanmean(est_ok["lon"]))
@@ -574,7 +597,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
             r = fused.loc[o]
             e, n = geodesy.enu_from_latlon(lat0, lon0, float(r["lat"]), float(r["lon"]))
             x3d0[k] = [float(e), float(n), float(r["height_m"])]
-    control_pts, truth_en = {}, {}
+    control_pts, control_3d, truth = {}, {}, {}
     if ctrl is not None:
         g = est_ok.groupby("object_id")["t_us"].median()
         for _, row in ctrl.iterrows():
@@ -585,17 +608,27 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
                 else CONTROL_SIGMA_M
             s_gnss = float(track.pose_at(np.array([int(g[o])]), latency_ms).sigma_m[0]) if noise.gnss_m is None \
                 else float(noise.gnss_m)
-            control_pts[k] = (float(ce), float(cn), float(np.hypot(s_truth, np.nan_to_num(s_gnss))))
-            truth_en[k] = (float(ce), float(cn))
-            _check_on_road(rig, track, row, o, ctrl_src)
+            s_h = float(np.hypot(s_truth, np.nan_to_num(s_gnss)))
+            h = float(row["h"]) if "h" in ctrl.columns and np.isfinite(row["h"]) else np.nan
+            truth[k] = (float(ce), float(cn), h)
+            if np.isfinite(h) and track.has_height and (is3d[k] or _off_road_m(rig, track, row) >
+                                                         CONTROL_MAX_OFF_ROAD_M):
+                # a 3D control point (off the road, or where the road is not the rig's plane): its height known
+                # to the GNSS height's uncertainty
+                is3d[k] = True
+                s_v = float(np.hypot(s_truth, GNSS_HEIGHT_FACTOR * np.nan_to_num(s_gnss)))
+                control_3d[k] = (float(ce), float(cn), h, s_h, s_v)
+                x3d0[k] = [float(ce), float(cn), h]
+            else:
+                is3d[k] = False  # on the road plane: a ground control point
+                control_pts[k] = (float(ce), float(cn), s_h)
     data = _Data(est_ok["camera"].astype(str).to_numpy(), est_ok["t_us"].to_numpy(np.int64),
-                 est_ok[["u", "v"]].to_numpy(float), code, ids, is3d, control_pts, lat0, lon0, x3d0)
+                 est_ok[["u", "v"]].to_numpy(float), code, ids, is3d, control_pts, lat0, lon0, x3d0, control_3d)
     theta0 = {c: np.zeros(4) for c in rig.cameras}
     want = [FIT_NAMES[w] for w in fit]
     params = [f"{c}.{p}" for c in cameras for p in CAMERA_PARAMETERS if p in want]
     if LATENCY in want:
         params.append(LATENCY)
-    assumed = prior_sigmas(noise)
     keep = np.ones(len(code), dtype=bool)
 
     def run(params_, keep_, drop=None, x_start=None):
@@ -611,21 +644,18 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
     bad = np.abs(r).max(axis=1) > max(OUTLIER_SIGMAS * s, 3.0)
     keep = ~bad
     pb, f2 = run(params, keep, x_start=f1.x)
-    # observability: what the drive's geometry determines better than one would assume without it
+    # observability: what the drive's geometry determines clearly better than the assumed uncertainty
     unobs = []
     sig = np.sqrt(np.maximum(np.diag(f2.white)[:len(params)], 0.0))
     for j, name in enumerate(params):
-        a = assumed[name.split(".", 1)[-1]]
+        a = float(pb.prior_sigma[j])
         if not (sig[j] <= UNOBSERVABLE_FRACTION * a):
-            unobs.append({"parameter": name, "sigma": float(sig[j]), "assumed": float(a),
+            unobs.append({"parameter": name, "sigma": float(sig[j]), "assumed": a,
                           "reason": _reason(name, data, track, latency_ms, ctrl is not None, sig[j], a)})
-    fitted = [p for p in params if p not in {u["parameter"] for u in unobs}]
-    if params and not fitted:
+    if params and len(unobs) == len(params):
         raise InputError("degenerate drive: nothing of --fit " + ",".join(fit) + " is observable from these "
                          "clicks; " + "; ".join(f"{u['parameter']}: {u['reason']}" for u in unobs), clicks_src)
-    if len(fitted) < len(params):
-        x_start = np.concatenate([[f2.x[params.index(p)] for p in fitted], f2.x[len(params):]])
-        pb, f2 = run(fitted, keep, x_start=x_start)
+    fitted = list(params)
     theta = f2.x[:len(fitted)]
     td = pb._theta_dict(theta)
     # the calibration: corrections relative to the input rig, covariance of the fitted ones, prior for the rest
@@ -645,7 +675,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
     cal = replace(cal, values=vals, cov=cov, latency_ms=float(td[1]), kind="fitted", fitted=tuple(fitted),
                   rig_in=rig_fingerprint(rig), rig_out=rig_fingerprint(_written_rig(rig, vals, cal)))
     # control residuals before and after, and leave-one-out
-    ctab = _control_table(pb, data, f2, fitted, truth_en, est_ok, loo, keep, run)
+    ctab = _control_table(pb, data, f2, fitted, truth, loo, keep, run)
     outliers = est_ok.loc[~keep, ["object_id", "camera", "t_us", "u", "v"]].reset_index(drop=True)
     statement = _statement(cal, fitted, unobs, data, ctrl is not None, len(outliers), f2)
     meta = {"created": _now(), "inputs": source, "statement": statement,
@@ -665,17 +695,12 @@ def _written_rig(rig, vals, cal):
     return rig_from_dict(corrected_rig_dict(rig.raw, replace(cal, values=vals)), rig.source)
 
 
-def _check_on_road(rig, track, row, object_id, source):
-    """A control point with `h` must lie on the road surface (the ground-plane model of a control point)."""
-    if not track.has_height or "h" not in row.index or not np.isfinite(row["h"]):
-        return
+def _off_road_m(rig, track, row) -> float:
+    """How far a control point's `h` lies from the road surface under it (the rig's plane at the nearest fix)."""
     from geoloc.triangulate import road_planes
 
     plane = road_planes(rig, track, np.array([row["lat"]]), np.array([row["lon"]]))
-    off = float(row["h"]) - float(plane.height_at(0.0, 0.0)[0])
-    if abs(off) > CONTROL_MAX_OFF_ROAD_M:
-        raise InputError(f"control point {object_id!r} is {abs(off):.2f} m {'below' if off < 0 else 'above'} the "
-                         "road surface: control points must be on the road (a CPOS marker)", source)
+    return abs(float(row["h"]) - float(plane.height_at(0.0, 0.0)[0]))
 
 
 def _reason(name, data: _Data, track, latency_ms, has_control, sigma, assumed) -> str:
@@ -683,7 +708,7 @@ def _reason(name, data: _Data, track, latency_ms, has_control, sigma, assumed) -
     pose = track.pose_at(data.t_us, latency_ms)
     sp = pose.speed_mps[np.isfinite(pose.speed_mps)]
     yaw = np.abs(pose.yaw_rate_dps[np.isfinite(pose.yaw_rate_dps)])
-    base = f"the clicks determine it to +-{sigma:.3g} only, no better than the assumed +-{assumed:.3g}"
+    base = f"the clicks determine it to +-{sigma:.3g}, hardly better than the assumed +-{assumed:.3g}"
     if name == LATENCY:
         if sp.size and sp.max() < 0.5:
             return base + ": the car does not move while the objects are clicked"
@@ -704,37 +729,54 @@ def _reason(name, data: _Data, track, latency_ms, has_control, sigma, assumed) -
     return base + ": the objects are seen from too few positions or directions"
 
 
-def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth_en, est_ok, loo: bool, keep, run):
-    """Per control point: clicks, the error of its own fused position (its clicks alone) before (the input
-    calibration) and after (the fit), and the leave-one-out error (fit without it)."""
-    rows = []
-    if not truth_en:
-        return pd.DataFrame(columns=["object_id", "n_clicks", "residual_before_m", "residual_after_m",
-                                     "loo_error_m"])
+def _own_position(pb: _Problem, theta_d, rows) -> np.ndarray:
+    """The fused position (the app's auto method) of one object from its clicks `rows` alone, located with the
+    calibration `theta_d`: (east, north) in the drive's plane."""
+    from geoloc.triangulate import fuse_3d
+
+    d = pb.d
+    clicks = pd.DataFrame({"object_id": "o", "camera": d.cams[rows], "t_us": d.t_us[rows], "u": d.uv[rows, 0],
+                           "v": d.uv[rows, 1]})
+    r = pb.rig_at(theta_d)
+    est = locate(r, pb.track, clicks, latency_ms=theta_d[1], noise=pb.noise)
+    f = fuse_3d(r, pb.track, est, method="auto", latency_ms=theta_d[1], noise=pb.noise)
+    e, n = geodesy.enu_from_latlon(d.lat0, d.lon0, float(f["lat"].iloc[0]), float(f["lon"].iloc[0]))
+    return np.array([float(e), float(n)])
+
+
+def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth, loo: bool, keep, run):
+    """Per control point: clicks, the error of its own fused position (its clicks alone, `_own_position`) before
+    (the input calibration) and after (the fit), and the leave-one-out error (the fit without its truth)."""
+    cols = ["object_id", "n_clicks", "model", "residual_before_m", "residual_after_m", "loo_error_m"]
+    if not truth:
+        return pd.DataFrame(columns=cols)
     zero = pb._theta_dict(np.zeros(len(fitted)))
     after = pb._theta_dict(fit.x[:len(fitted)])
-    _, before_xy, _ = pb.ground_points(zero, with_control=False)
-    _, after_xy, _ = pb.ground_points(after, with_control=False)
-    for k, (te, tn) in truth_en.items():
+    rows = []
+    for k, (te, tn, _h) in truth.items():
+        sel = (data.code == k) & keep
+        t = np.array([te, tn])
         loo_err = float("nan")
-        if loo and len(truth_en) >= 1:
+        if loo:
             pl, fl = run(fitted, keep, drop=k, x_start=fit.x)
-            _, xy, _ = pl.ground_points(pl._theta_dict(fl.x[:len(fitted)]), with_control=False)
-            loo_err = float(np.hypot(xy[k, 0] - te, xy[k, 1] - tn))
-        rows.append({"object_id": data.ids[k], "n_clicks": int(((data.code == k) & keep).sum()),
-                     "residual_before_m": float(np.hypot(before_xy[k, 0] - te, before_xy[k, 1] - tn)),
-                     "residual_after_m": float(np.hypot(after_xy[k, 0] - te, after_xy[k, 1] - tn)),
+            loo_err = float(np.linalg.norm(_own_position(pl, pl._theta_dict(fl.x[:len(fitted)]), sel) - t))
+        rows.append({"object_id": data.ids[k], "n_clicks": int(sel.sum()),
+                     "model": "3d" if data.is3d[k] else "ground",
+                     "residual_before_m": float(np.linalg.norm(_own_position(pb, zero, sel) - t)),
+                     "residual_after_m": float(np.linalg.norm(_own_position(pb, after, sel) - t)),
                      "loo_error_m": loo_err})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=cols)
 
 
 def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit) -> str:
-    how = (f"{len(data.control)} control point(s) and the multi-view consistency of {len(data.ids)} object(s)"
+    how = (f"{len(data.control) + len(data.control_3d)} control point(s) and the multi-view consistency of "
+           f"{len(data.ids)} object(s)"
            if has_control else f"the multi-view consistency of {len(data.ids)} object(s) (no control points)")
     parts = [f"Fitted from {how}: " + (", ".join(fitted) if fitted else "nothing") + "."]
     if unobs:
-        parts.append("Not observable from this drive, kept at the input value with the assumed uncertainty: "
-                     + "; ".join(f"{u['parameter']} ({u['reason']})" for u in unobs) + ".")
+        parts.append("Not observable from this drive (it stays at about its assumption: near the input value, "
+                     "with about the assumed sigma): " + "; ".join(f"{u['parameter']} ({u['reason']})"
+                                                                  for u in unobs) + ".")
     if n_out:
         parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
     parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "

@@ -1,0 +1,289 @@
+"""geoloc.calibrate and geoloc.calibration: the fit recovers injected corrections, ignores outliers, says what it
+cannot see, writes a rig that reproduces it; the CLI refuses bad input in one line (exit 2)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+from synth import synthetic_track
+
+from geoloc import geodesy
+from geoloc import simulate as sim
+from geoloc.calibrate import calibrate, check_control, write_calibration
+from geoloc.calibration import Calibration, calibration_beside, read_calibration, rig_fingerprint
+from geoloc.cli import main
+from geoloc.errors import InputError
+from geoloc.locate import Noise, locate, locate_arrays
+from geoloc.project import world_to_pixel
+from geoloc.rig import S_RDF_TO_FLU, load_rig
+from geoloc.triangulate import fuse_3d
+
+pytestmark = pytest.mark.shared  # the NAPLab rig in ../shared/reference/rigs: fails (never skips) without it
+
+CAM = "C3_tricam120"
+INJECTED = {"calib_roll_deg": 0.05, "calib_pitch_deg": 0.2, "calib_yaw_deg": -0.15, "cam_height_m": 0.02,
+            "gnss_latency_ms": 60.0}
+EXACT = Noise(pixel_px=0.1)  # exact clicks: the prior (Noise's assumed calibration sigmas) hardly pulls
+
+
+def _exact_demo(tmp_path, **extra):
+    """The demo drive with only the injected calibration wrong (no GNSS or heading noise, 50 Hz fixes)."""
+    k = sim.Knobs(**{**sim.Knobs.zero().to_dict(), "gnss_rate_hz": 50.0, **INJECTED, **extra})
+    s = sim.simulate("demo", tmp_path / "demo", seed=1, knobs=k, render=False)
+    clicks = s.clicks_truth[s.clicks_truth["frame"] % 3 == 0].reset_index(drop=True)
+    return s, load_rig(s.out_dir / "rig.json"), clicks, k
+
+
+def _true_correction(rig, knobs):
+    """The injected error as the correction of rig.json's camera (roll, pitch, yaw deg; height m)."""
+    true = sim.true_rig(rig, knobs).cameras[CAM]
+    R0 = rig.cameras[CAM].R_cam2rig @ S_RDF_TO_FLU.T
+    R1 = true.R_cam2rig @ S_RDF_TO_FLU.T
+    return np.append(Rotation.from_matrix(R0.T @ R1).as_euler("xyz", degrees=True), knobs.cam_height_m)
+
+
+def _fitted(cal):
+    return np.array([cal.value(f"{CAM}.{p}") for p in ("roll_deg", "pitch_deg", "yaw_deg", "height_m")])
+
+
+def _markers(truth):
+    return check_control(truth[truth["kind"] == "marker"])
+
+
+@pytest.mark.parametrize("with_control", [True, False])
+def test_exact_drive_recovers_the_injected_corrections(tmp_path, with_control):
+    s, rig, clicks, k = _exact_demo(tmp_path)
+    res = calibrate(rig, s.track, clicks, _markers(s.truth) if with_control else None, noise=EXACT)
+    cal = res.calibration
+    want = _true_correction(rig, k)
+    got = _fitted(cal)
+    np.testing.assert_allclose(got[:3], want[:3], atol=0.01)  # deg
+    assert abs(got[3] - want[3]) < 0.002  # m
+    assert abs(cal.latency_ms - k.gnss_latency_ms) < 2.0
+    assert cal.kind == "fitted" and not res.unobservable
+    assert res.lines[0].startswith("latency_ms=")
+    if with_control:  # each control point: far off before, on it after, and on it without its own truth
+        assert (res.control["residual_before_m"] > 0.2).all()
+        assert (res.control["residual_after_m"] < 0.01).all()
+        assert (res.control["loo_error_m"] < 0.01).all()
+
+
+def test_an_outlier_click_does_not_move_the_fit(tmp_path):
+    s, rig, clicks, _ = _exact_demo(tmp_path)
+    clean = calibrate(rig, s.track, clicks, _markers(s.truth), noise=EXACT, loo=False)
+    bad = clicks.copy()
+    i = int(np.flatnonzero((bad["object_id"] == "S03").to_numpy())[5])
+    bad.loc[i, "u"] += 80.0  # a click 80 px beside the base
+    dirty = calibrate(rig, s.track, bad, _markers(s.truth), noise=EXACT, loo=False)
+    assert np.abs(_fitted(dirty.calibration)[:3] - _fitted(clean.calibration)[:3]).max() < 0.002
+    assert abs(dirty.calibration.latency_ms - clean.calibration.latency_ms) < 0.2
+    out = dirty.outliers
+    assert len(out) == 1 and out["object_id"].iloc[0] == "S03" and out["t_us"].iloc[0] == bad.loc[i, "t_us"]
+    assert "1 click(s) left out as outliers" in dirty.statement
+
+
+def _straight_drive_clicks(rig, track, n_objects=6):
+    """Exact clicks on ground points beside a straight road, from several frames each."""
+    rows = []
+    for k in range(n_objects):
+        t0 = 2_000_000 + 2_000_000 * k
+        pose = track.pose_at(np.array([t0]))
+        side = -4.0 if k % 2 else 3.5
+        h = np.radians(pose.heading_deg[0])
+        e, n = 25.0 * np.sin(h) - side * np.cos(h), 25.0 * np.cos(h) + side * np.sin(h)
+        lat, lon = geodesy.latlon_from_enu(pose.lat_deg[0], pose.lon_deg[0], e, n)
+        frames = t0 + np.arange(0, 1_200_000, 150_000)
+        uv, status, _ = world_to_pixel(rig, track, CAM, frames, np.full(len(frames), lat), np.full(len(frames), lon))
+        ok = status == 0
+        rows.append(pd.DataFrame({"object_id": f"o{k}", "camera": CAM, "t_us": frames[ok], "u": uv[ok, 0],
+                                  "v": uv[ok, 1]}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def test_latency_at_constant_speed_without_control_is_reported_unobservable(rig8):
+    track = synthetic_track(duration_s=20.0, speed_mps=15.0, heading0_deg=30.0)
+    clicks = _straight_drive_clicks(rig8, track)
+    res = calibrate(rig8, track, clicks, fit=("pitch", "yaw", "latency"), latency_ms=0.0, noise=EXACT, loo=False)
+    unobs = {u["parameter"]: u["reason"] for u in res.unobservable}
+    assert set(unobs) == {"latency_ms"}
+    assert "constant" in unobs["latency_ms"] and "control" in unobs["latency_ms"]
+    assert "Not observable from this drive" in res.statement and "latency_ms" in res.statement
+    cal = res.calibration
+    assert cal.latency_sigma_ms > 0.5 * EXACT.latency_ms  # left at about its assumption
+    assert abs(cal.latency_ms) < 0.5 * EXACT.latency_ms
+    assert abs(cal.value(f"{CAM}.pitch_deg")) < 0.005  # the clicks are exact: nothing to correct
+
+
+def test_a_parked_car_without_control_is_a_degenerate_drive(rig8):
+    track = synthetic_track(duration_s=20.0, speed_mps=0.0, heading0_deg=30.0)
+    clicks = _straight_drive_clicks(rig8, track, 3)
+    with pytest.raises(InputError, match="degenerate drive"):
+        calibrate(rig8, track, clicks, fit=("latency",), noise=EXACT, loo=False)
+
+
+def test_the_written_rig_loads_and_reproduces_the_fit(tmp_path):
+    s, rig, clicks, _ = _exact_demo(tmp_path)
+    res = calibrate(rig, s.track, clicks, _markers(s.truth), noise=EXACT, loo=False)
+    cal = res.calibration
+    p_rig, p_cal = write_calibration(res, rig, tmp_path / "cal")
+    new = load_rig(p_rig)
+    # only the fitted camera's correction fields changed, nothing else
+    a, b = json.loads((s.out_dir / "rig.json").read_text()), json.loads(p_rig.read_text())
+    for sa, sb in zip(a["rig"]["sensors"], b["rig"]["sensors"], strict=True):
+        extra = {"correction_sensor_R_FLU", "correction_rig_T"} if sa["name"] == CAM else set()
+        assert {k: v for k, v in sb.items() if k not in extra} == sa
+    assert {k: v for k, v in b.items() if k != "rig"} == {k: v for k, v in a.items() if k != "rig"}
+    assert b["rig"]["sensors"][[x["name"] for x in b["rig"]["sensors"]].index(CAM)]["correction_sensor_R_FLU"][
+        "roll-pitch-yaw"] == pytest.approx(_fitted(cal)[:3], abs=1e-8)
+    # the loaded rig is the fit's corrected rig: same extrinsics, same positions for every click
+    applied = cal.apply(rig)
+    np.testing.assert_allclose(new.cameras[CAM].R_cam2rig, applied.cameras[CAM].R_cam2rig, atol=1e-12)
+    np.testing.assert_allclose(new.cameras[CAM].t_rig_m, applied.cameras[CAM].t_rig_m, atol=1e-12)
+    args = (s.track, clicks["camera"].to_numpy(), clicks["t_us"].to_numpy(), clicks[["u", "v"]].to_numpy(float))
+    la = locate_arrays(new, *args, latency_ms=cal.latency_ms)
+    lb = locate_arrays(applied, *args, latency_ms=cal.latency_ms)
+    np.testing.assert_allclose(la.lat, lb.lat, atol=1e-12)
+    # and they sit on the truth: every control point's clicks within 1 cm
+    est = locate(new, s.track, clicks, latency_ms=cal.latency_ms, noise=EXACT)
+    f = fuse_3d(new, s.track, est, method="ground", latency_ms=cal.latency_ms, noise=EXACT, calibration=cal)
+    t = s.truth.set_index("object_id").loc[f["object_id"]]
+    assert np.hypot(f["e_utm33"].to_numpy() - t["e_utm33"].to_numpy(),
+                    f["n_utm33"].to_numpy() - t["n_utm33"].to_numpy()).max() < 0.01
+    # calibration.json reads back; it names the written rig, so `locate --rig out/rig.json` finds it beside it
+    back = read_calibration(p_cal)
+    assert back.rig_out == rig_fingerprint(new) and back.rig_in == rig_fingerprint(rig)
+    np.testing.assert_allclose(back.cov, cal.cov)
+    assert calibration_beside(p_rig) is not None and calibration_beside(s.out_dir / "rig.json") is None
+    assert back.apply(new) is new and back.apply(rig).cameras[CAM].R_cam2rig == pytest.approx(
+        new.cameras[CAM].R_cam2rig)
+    other = load_rig(p_rig)
+    other.raw["rig"]["sensors"][0]["nominalSensor2Rig_FLU"]["t"][0] += 1.0
+    with pytest.raises(InputError, match="another rig"):
+        back.apply(other)
+
+
+def test_calibration_round_trip_and_cameras(rig8):
+    cal = Calibration.prior(rig8, 50.0, Noise(), [CAM])
+    assert cal.sigma(f"{CAM}.pitch_deg") == 0.1 and cal.latency_sigma_ms == 20.0 and cal.kind == "prior"
+    back = Calibration.from_dict(json.loads(json.dumps(cal.to_dict())))
+    assert back.names == cal.names and back.latency_ms == 50.0
+    two = cal.for_cameras([CAM, "C1_front60Single"], Noise(cam_roll_deg=0.3))
+    assert two.sigma("C1_front60Single.roll_deg") == 0.3 and two.sigma(f"{CAM}.roll_deg") == 0.05
+    with pytest.raises(InputError, match="not a calibration"):
+        Calibration.from_dict({"format": "x"})
+
+
+# ------------------------------------------------------------------------------------------------ the CLI
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cal")
+    k = sim.Knobs(**{**sim.Knobs().to_dict(), **INJECTED})
+    s = sim.simulate("demo", tmp / "demo", seed=1, knobs=k, render=False)
+    clicks = s.clicks_truth[s.clicks_truth["frame"] % 4 == 0]
+    clicks.to_csv(tmp / "clicks.csv", index=False)
+    s.truth[s.truth["kind"] == "marker"].to_csv(tmp / "control.csv", index=False)
+    return tmp, s
+
+
+def _cli(tmp, *extra):
+    return main(["calibrate", "--rig", str(tmp / "demo" / "rig.json"), "--track", str(tmp / "demo" / "track.csv"),
+                 "--clicks", str(tmp / "clicks.csv"), *extra])
+
+
+def test_cli_calibrates_and_locate_uses_it(drive, capsys):
+    tmp, s = drive
+    assert _cli(tmp, "--control", str(tmp / "control.csv"), "--latency-ms", "100", "--out", str(tmp / "out")) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    latency = [ln for ln in lines if ln.startswith("latency_ms=")]
+    assert len(latency) == 1 and any(ln.startswith(f"{CAM}: roll=") for ln in lines)
+    assert "M01:" in out  # the control points' residuals and leave-one-out errors
+    cal = read_calibration(tmp / "out" / "calibration.json")
+    assert abs(cal.latency_ms - 60.0) < 10.0 and {"control", "statement", "unobservable"} <= set(cal.meta)
+    # locate with the written rig: the calibration beside it gives the latency and the uncertainty
+    assert main(["locate", "--rig", str(tmp / "out" / "rig.json"), "--track", str(tmp / "demo" / "track.csv"),
+                 "--clicks", str(tmp / "clicks.csv"), "--fuse", "--quiet", "--out", str(tmp / "f.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "uncertainty from" in err and "calibration.json" in err
+    f = pd.read_csv(tmp / "f.csv")
+    assert f["calibration"].str.startswith("calibrated: latency").all()
+    t = s.truth.set_index("object_id").loc[f["object_id"]]
+    e = np.hypot(f["e_utm33"].to_numpy() - t["e_utm33"].to_numpy(), f["n_utm33"].to_numpy() - t["n_utm33"])
+    assert np.percentile(e, 95) < 0.15  # uncalibrated: ~0.5 m on this drive
+
+
+@pytest.mark.parametrize("case, extra, says", [
+    ("unknown control id", ["--control", "BAD"], "is not an object of the clicks"),
+    ("too few control points", ["--control", "ONE"], "needs at least 3"),
+    ("unknown fit word", ["--fit", "pitch,zoom"], "unknown parameter"),
+    ("unknown camera", ["--cameras", "C9_nothere"], "no camera named"),
+])
+def test_cli_bad_input_is_one_line_exit_2(drive, capsys, case, extra, says):
+    tmp, s = drive
+    if "BAD" in extra:
+        bad = s.truth[s.truth["kind"] == "marker"].copy()
+        bad.loc[bad.index[1], "object_id"] = "X99"
+        bad.to_csv(tmp / "bad.csv", index=False)
+        extra = ["--control", str(tmp / "bad.csv")]
+    if "ONE" in extra:
+        s.truth[s.truth["object_id"] == "M01"].to_csv(tmp / "one.csv", index=False)
+        extra = ["--control", str(tmp / "one.csv")]
+    assert _cli(tmp, *extra, "--out", str(tmp / f"o_{case[:4]}")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and err[0].startswith("geoloc calibrate: error:")
+
+
+def test_cli_degenerate_drive_exit_2(tmp_path, rig8, capsys):
+    track = synthetic_track(duration_s=20.0, speed_mps=0.0, heading0_deg=30.0)
+    from geoloc.track import write_track
+
+    write_track(track, tmp_path / "track.csv")
+    _straight_drive_clicks(rig8, track, 3).to_csv(tmp_path / "clicks.csv", index=False)
+    from synth import RIG_8CAM
+
+    code = main(["calibrate", "--rig", str(RIG_8CAM), "--track", str(tmp_path / "track.csv"), "--clicks",
+                 str(tmp_path / "clicks.csv"), "--fit", "latency", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "degenerate drive" in err[0]
+    assert not (tmp_path / "out" / "rig.json").exists()
+
+
+def test_shared_errors_do_not_shrink_with_more_clicks(tmp_path):
+    """The fused sigma of the honest model keeps the calibration's part however many clicks there are."""
+    s, rig, clicks, _ = _exact_demo(tmp_path)
+    one = clicks[clicks["object_id"] == "S03"]
+    many = pd.concat([one] * 10, ignore_index=True)
+    noise = Noise()
+    f1 = fuse_3d(rig, s.track, locate(rig, s.track, one, noise=noise), method="ground", noise=noise).iloc[0]
+    f10 = fuse_3d(rig, s.track, locate(rig, s.track, many, noise=noise), method="ground", noise=noise).iloc[0]
+    old = fuse_3d(rig, s.track, locate(rig, s.track, many, noise=noise), method="ground", noise=noise,
+                  shared=False).iloc[0]
+    assert f10["sigma_calibration_m"] == pytest.approx(f1["sigma_calibration_m"], rel=1e-6)
+    assert f10["sigma_m"] > 0.9 * f1["sigma_m"]
+    assert old["sigma_m"] < 0.5 * f10["sigma_m"]  # independent clicks: ten times the clicks, a third of the sigma
+
+
+def test_demo_auto_does_not_lose_to_the_ground_plane(tmp_path):
+    """On a flat road with a calibration error (the demo: 0.1 deg pitch and yaw), `auto` must not do worse than
+    the ground plane (it used to pick 3D for 7 of 8 objects: median 0.196 m against 0.090 m)."""
+    s = sim.simulate("demo", tmp_path / "demo", seed=1, render=False)
+    rig = load_rig(s.out_dir / "rig.json")
+    est = locate(rig, s.track, s.clicks_truth, latency_ms=100.0)
+    t = s.truth.set_index("object_id")
+    err = {}
+    for m in ("ground", "auto"):
+        f = fuse_3d(rig, s.track, est, method=m, latency_ms=100.0)
+        tt = t.loc[f["object_id"]]
+        err[m] = np.hypot(f["e_utm33"].to_numpy() - tt["e_utm33"].to_numpy(),
+                          f["n_utm33"].to_numpy() - tt["n_utm33"].to_numpy())
+        if m == "auto":  # the stated 95 % holds the truth
+            d2 = err[m] ** 2 / (f["sigma_m"].to_numpy() ** 2 / 2)
+            assert (d2 < 5.991 * 2).all()
+    assert np.median(err["auto"]) <= np.median(err["ground"]) + 1e-3
+    assert np.percentile(err["auto"], 95) <= np.percentile(err["ground"], 95) + 1e-3
