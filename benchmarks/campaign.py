@@ -45,6 +45,8 @@ NOMINAL_LATENCY_MS = 100.0
 CLICKS_PER_SIGN = 5
 CLICK_RANGE_M = (8.0, 30.0)
 MISS_P = 0.1
+LATENCY_SPREAD_MS = 30.0  # the fleet's latency is known to this (the drives' true latency is 100 + N(0, 30) ms)
+CONTROL_SIGNS = 3  # signs of the loop surveyed as control points (CPOS), never scored
 CHI2_2DOF_95 = 5.991  # 95% of a 2D normal lies within sqrt(5.991) per-axis sigmas
 
 
@@ -96,7 +98,27 @@ def record_drive(k: int, scenario: str, seed: int, work: Path, codes: dict[str, 
     finally:
         s.close()
     return folder, {"latency_error_ms": knobs.gnss_latency_ms - NOMINAL_LATENCY_MS,
-                    "pitch_deg": knobs.calib_pitch_deg, "yaw_deg": knobs.calib_yaw_deg}
+                    "pitch_deg": knobs.calib_pitch_deg, "yaw_deg": knobs.calib_yaw_deg, "clicks": clicks, "rec": rec}
+
+
+def calibrations(facts, folders, control: pd.DataFrame, control_drives: set[int]) -> dict:
+    """Each drive's calibration for the merge: the fleet's prior (latency known to LATENCY_SPREAD_MS), or for
+    the drives in `control_drives` the fit of `geoloc.calibrate` against the control signs they clicked."""
+    from geoloc.calibrate import calibrate
+    from geoloc.calibration import Calibration
+    from geoloc.locate import Noise
+
+    out = {}
+    for k, (f, folder) in enumerate(zip(facts, folders, strict=True)):
+        rig, track = load_rig(f["rec"] / "rig.json"), load_track(f["rec"] / "track.csv")
+        noise = Noise(latency_ms=LATENCY_SPREAD_MS)
+        if k in control_drives:
+            seen = control[control["object_id"].isin(set(f["clicks"]["object_id"]))]
+            out[str(folder)] = calibrate(rig, track, f["clicks"], seen if len(seen) >= 3 else None,
+                                         latency_ms=NOMINAL_LATENCY_MS, noise=noise, loo=False).calibration
+        else:
+            out[str(folder)] = Calibration.prior(rig, NOMINAL_LATENCY_MS, noise)
+    return out
 
 
 def _errors_vs_truth(e, n, truth_ids, truth: pd.DataFrame) -> np.ndarray:
@@ -106,8 +128,10 @@ def _errors_vs_truth(e, n, truth_ids, truth: pd.DataFrame) -> np.ndarray:
     return np.hypot(np.asarray(e, float) - te, np.asarray(n, float) - tn)
 
 
-def evaluate_campaign(c: cp.Campaign, notes: dict[tuple[str, int], str], truth: pd.DataFrame) -> dict:
-    """Errors of the fused signs and of the two references over the same groups; grouping purity."""
+def evaluate_campaign(c: cp.Campaign, notes: dict[tuple[str, int], str], truth: pd.DataFrame,
+                      scored_ids=None) -> dict:
+    """Errors of the fused signs and of the two references over the same groups; grouping purity. `scored_ids`:
+    the truth signs scored (the control signs are not)."""
     m = c.members[c.members["sign_id"] != ""].copy()
     m["truth"] = [notes[(s, int(o))] for s, o in zip(m["session"], m["object_id"], strict=True)]
     tau2 = c.meta["between_drive_sigma_m"] ** 2
@@ -132,6 +156,8 @@ def evaluate_campaign(c: cp.Campaign, notes: dict[tuple[str, int], str], truth: 
     r["in95_re"] = r["err_re"] ** 2 <= CHI2_2DOF_95 * var_re
     r["in95_fe"] = r["err_fe"] ** 2 <= CHI2_2DOF_95 * r["fe_var"]
     split = int((r["truth"].value_counts() > 1).sum())
+    if scored_ids is not None:
+        r = r[r["truth"].isin(scored_ids)].reset_index(drop=True)
     return {"table": r, "pure": pure, "n_signs": len(r), "split": split}
 
 
@@ -148,6 +174,8 @@ def main(argv=None) -> int:
     ap.add_argument("--drives", type=int, default=20)
     ap.add_argument("--scenario", default="urban", choices=["urban", "highway", "demo"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--control-drives", type=int, default=5,
+                    help=f"drives calibrated against {CONTROL_SIGNS} control signs (default 5)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     import tempfile
@@ -175,14 +203,27 @@ def main(argv=None) -> int:
                                                                 est["note"][ok].tolist(), truth),
                                         "sigma_m": est["sigma_m"][ok]}))
         single = pd.concat(single, ignore_index=True)
+        signs = truth[truth["object_id"].isin(codes)].sort_values("object_id")
+        control = signs.iloc[np.linspace(0, len(signs) - 1, CONTROL_SIGNS).round().astype(int)]
+        scored_ids = set(signs["object_id"]) - set(control["object_id"])
+        control_drives = set(range(0, args.drives, max(1, args.drives // max(args.control_drives, 1)))
+                             ) if args.control_drives else set()
+        control_drives = set(sorted(control_drives)[:args.control_drives])
+        t1 = time.perf_counter()
+        cals_prior = calibrations(facts, drives, control, set())
+        cals_ctrl = calibrations(facts, drives, control, control_drives)
+        t_cal = time.perf_counter() - t1
         results = {}
         for k in sorted({min(5, args.drives), min(10, args.drives), args.drives}):
             t1 = time.perf_counter()
-            c = cp.merge(drives[:k])
+            c = cp.merge(drives[:k], calibrations={str(d): cals_prior[str(d)] for d in drives[:k]})
             t_merge = time.perf_counter() - t1
             if k == args.drives:
                 cp.write_campaign(c, work / "campaign")
-            results[k] = (c, evaluate_campaign(c, notes, truth), t_merge)
+            results[k] = (c, evaluate_campaign(c, notes, truth, scored_ids), t_merge)
+        c_ctrl = cp.merge(drives, calibrations=cals_ctrl)
+        ev_ctrl = evaluate_campaign(c_ctrl, notes, truth, scored_ids)
+        single = single[single["truth"].isin(scored_ids)]
     s1 = _stats(single["err"])
     lines = [f"# Campaign benchmark: {args.drives} drives of `{args.scenario}` (seed {args.seed})", "",
              f"{len(codes)} signs; {args.drives} drives simulated, clicked and stored in {t_sim:.1f} s. "
@@ -203,8 +244,21 @@ def main(argv=None) -> int:
             rows.append([label, st["n"], _fmt(st["median"], 3), _fmt(st["p95"], 3), _fmt(st["max"], 3),
                          f"{s1['p95'] / st['p95']:.1f}x better",
                          f"{100 * t[cover].mean():.0f}%" if cover else ""])
+    st_c = _stats(ev_ctrl["table"]["err_re"])
+    rows.append([f"campaign of {args.drives}: {len(control_drives)} drives calibrated against {CONTROL_SIGNS} control "
+                 "signs (geoloc.calibrate), the others the prior", st_c["n"], _fmt(st_c["median"], 3),
+                 _fmt(st_c["p95"], 3), _fmt(st_c["max"], 3), f"{s1['p95'] / st_c['p95']:.1f}x better",
+                 f"{100 * ev_ctrl['table']['in95_re'].mean():.0f}%"])
     lines.append(_md_table(header, rows))
     lines.append("")
+    fleet = c_ctrl.meta["calibration"]["mean_of_fitted"]
+    ctrl_names = ", ".join(sorted(control["object_id"]))
+    lines += [f"Scored: the {len(scored_ids)} signs that are not control points ({ctrl_names} are). Every drive's "
+              "objects carry its calibration's uncertainty as an error shared by all its "
+              f"clicks (the fleet's prior: pitch and yaw 0.1 deg, height 1 cm, latency {LATENCY_SPREAD_MS:g} ms; or "
+              f"the fit's); calibrating {len(control_drives)} drives took {t_cal:.1f} s. Their mean fitted "
+              "correction (campaign.json `calibration`): "
+              + ", ".join(f"{k} {v['mean']:+.3f} +- {v['standard_error']:.3f}" for k, v in fleet.items()) + ".", ""]
     c, ev, t_merge = results[args.drives]
     st = _stats(ev["table"]["err_re"])
     ratio = s1["p95"] / st["p95"]

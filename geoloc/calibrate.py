@@ -35,9 +35,9 @@ cannot see stays at about its assumption and the others' covariance includes it;
 Solver: `scipy.optimize.least_squares` (trust region reflective) with the `soft_l1` loss, three rounds: robust fit
 at the robust scale of the start; clicks whose residual exceeds OUTLIER_SIGMAS robust sigmas are dropped; the final
 fit. The covariance is (J^T J)^-1 at the solution, scaled by the reduced chi-square when that exceeds 1, plus the
-GNSS and heading errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`:
-GNSS over the whole drive; heading within each object, since a drive's mean heading error is part of its fitted
-yaw: a heading bias and a camera yaw are the same thing to every click). The observability test: a parameter whose
+GNSS and heading errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`;
+the heading's mean over the drive taken out, since it is part of the fitted yaw: a heading bias and a camera yaw
+are the same thing to every click). The observability test: a parameter whose
 1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
 observable from this drive: the fit leaves it at about its assumption (near the input value, sigma near the
 assumed), and says so. Typical cases: latency at constant speed on a straight road without control points (it
@@ -80,7 +80,8 @@ DEFAULT_FIT = ("roll", "pitch", "yaw", "height", "latency")
 CONTROL_SIGMA_M = 0.01  # CPOS: centimetre truth, 1-sigma per axis
 CONTROL_MAX_OFF_ROAD_M = 0.3  # a control point with `h` this far off the road surface is fitted as a 3D point
 FIT_PRIOR = {"deg": 2.0, "m": 0.2, "ms": 500.0}  # 1-sigma of the prior on a parameter assumed exact
-POINT_PRIOR_M = 5.0  # 1-sigma of the weak prior on a 3D point (around its start)
+POINT_PRIOR_M = 50.0  # 1-sigma of the weak prior on a 3D point (around its start): keeps a point seen over too
+# little parallax from running along its ray
 OUTLIER_SIGMAS = 5.0
 UNOBSERVABLE_FRACTION = 0.5
 MIN_CLICKS = 2  # an object without control needs this many usable clicks to say anything
@@ -464,21 +465,23 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
     dof = max(n_res - len(x), 1)
     chi2 = float(r @ r)
     scale2 = max(1.0, chi2 / dof)
-    with np.errstate(invalid="ignore"):
-        jtj_inv = np.linalg.pinv(jac.T @ jac)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        jtj = jac.T @ jac
+        d = np.sqrt(np.maximum(np.diag(jtj), 1e-300))  # equilibrated: a latency (px/ms) beside points (px/m)
+        jtj_inv = np.linalg.pinv(jtj / np.outer(d, d), rcond=1e-12) / np.outer(d, d)
         cov = jtj_inv * scale2
         white = cov.copy()
         # the pose errors (GNSS, heading) are not white but wander over seconds: their part by propagation,
-        # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time; GNSS over the
-        # whole drive, heading within each object only: the drive's mean heading error is part of the fitted yaw
-        # (a heading bias and a camera yaw are the same thing to every click), only its wander is an error
+        # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time; the heading's
+        # mean over the drive taken out: it is part of the fitted yaw (a heading bias and a camera yaw are the
+        # same thing to every click), only its wander about that mean is an error
         resp, rows = problem.pose_response(x)
         ji = jac[rows]  # (N, 2, K)
         infl = -np.einsum("kl,nrl,nrc->nkc", jtj_inv, ji, resp)
         t_s = problem.d.t_us * 1e-6
-        cov = cov + correlated_cov(np.zeros(len(resp), dtype=np.intp), 1, infl[:, :, :3], t_s)[0]
-        m = problem.m
-        cov = cov + correlated_cov(problem.d.code, m, infl[:, :, 3:], t_s).sum(axis=0)
+        zeros = np.zeros(len(resp), dtype=np.intp)
+        cov = cov + correlated_cov(zeros, 1, infl[:, :, :3], t_s)[0]
+        cov = cov + correlated_cov(zeros, 1, infl[:, :, 3:], t_s, demean=True)[0]
     rc = problem.click_residuals(x).ravel()
     rc = rc[rc != 0]
     return _Fit(x, cov, chi2, dof, scale2, float(np.sqrt(np.mean(rc**2))) if rc.size else float("nan"), white)
@@ -531,7 +534,9 @@ def _objects_model(rig, track, clicks, est, latency_ms, noise):
         # road at the base only to a few cm (crossfall, shoulders, grade changes), which is what a height or
         # pitch correction would then absorb: every object is a free 3D point
         free = set(fused["object_id"])
-    return fused.set_index("object_id"), free
+    # a free point starts at its 3D point wherever the rays cross (the ground plane can be metres off for it)
+    start = fuse_3d(rig, track, est, method="3d", latency_ms=latency_ms, noise=noise).set_index("object_id")
+    return start, free
 
 
 def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = None, cameras=None,
@@ -563,7 +568,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
     est_ok = est[ok].reset_index(drop=True)
     counts = est_ok["object_id"].value_counts()
     ctrl_src = source.get("control", "control")
-    ctrl = None if control is None or len(control) == 0 else control.reset_index(drop=True)
+    ctrl = None if control is None or len(control) == 0 else check_control(control, ctrl_src).reset_index(drop=True)
     if ctrl is not None:
         known = set(clicks["object_id"])
         bad = [i for i, o in enumerate(ctrl["object_id"].astype(str)) if o not in known]

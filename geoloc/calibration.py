@@ -369,9 +369,9 @@ def shared_errors(rig, track, estimates: pd.DataFrame, cal: Calibration | None =
     n = len(estimates)
     pose = track.pose_at(t_us, latency_ms)
     g = np.nan_to_num(pose.sigma_m if noise.gnss_m is None else np.full(n, noise.gnss_m))
-    b = np.radians(estimates["bearing_deg"].to_numpy(float))
-    d = estimates["distance_m"].to_numpy(float)
-    east, north = np.nan_to_num(d * np.sin(b)), np.nan_to_num(d * np.cos(b))
+    pix = locate_arrays(rig, track, cams, t_us, uv, "precise", latency_ms,
+                        noise=Noise.zero(pixel_px=noise.pixel_px))
+    east, north = np.nan_to_num(pix.east_m), np.nan_to_num(pix.north_m)  # offsets from the antenna
     h = np.radians(noise.heading_deg)
     pose_jac = np.zeros((n, 2, len(POSE_SOURCES)))
     pose_jac[:, 0, 0] = g
@@ -379,7 +379,5 @@ def shared_errors(rig, track, estimates: pd.DataFrame, cal: Calibration | None =
     pose_jac[:, 0, 3] = h * north  # heading is clockwise: d(e, n)/d(psi) = (n, -e)
     pose_jac[:, 1, 3] = -h * east
     pose_jac[~ok] = 0.0
-    pix = locate_arrays(rig, track, cams, t_us, uv, "precise", latency_ms,
-                        noise=Noise.zero(pixel_px=noise.pixel_px))
     indep = np.nan_to_num(np.column_stack([pix.cov_ee, pix.cov_en, pix.cov_nn]))
     return SharedErrors(jac_cal, cal.cov, indep, tuple(cal.names), pose_jac, t_us * 1e-6, POSE_SOURCES)

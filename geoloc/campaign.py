@@ -45,6 +45,13 @@ falls like tau / sqrt(k) instead of the overconfident sigma / sqrt(k) of indepen
 keeps its drive's sigma inflated by tau. What the model cannot see is an error common to all drives (the fleet's
 mean latency or calibration error): that stays in the fused position.
 
+Each drive's own variance v_ds is honest about its calibration where its recording is there (`load_drive`): the
+drive's calibration and latency (a fitted `geoloc.calibration.Calibration`, or the assumed prior) enter its
+objects' sigma as errors shared by all its clicks, so a drive calibrated against control points weighs more and
+an uncalibrated one carries its calibration's uncertainty (which averaging its clicks does not remove), instead of
+leaving it all to tau. campaign.json records each drive's calibration and, from the fitted ones, their mean
+correction (`fleet_calibration`): an error common to the fleet that no cross-drive model can see.
+
 Conflicts go to review (`status` "review", one row per conflict in review.csv):
 * `codes_disagree`: two members know their sign codes and none agree (`geoloc.vocab.codes_agree`);
 * `spread_beyond_3_sigma`: a member is farther from the fused position of the sign's OTHER drives than
@@ -115,21 +122,35 @@ class Drive:
     settings: dict
     analysts: list[str]
     estimates: pd.DataFrame
+    calibration: object = None  # the geoloc.calibration.Calibration its estimates assume (None: no recording)
 
     def meta(self) -> dict:
         n_pos = int(np.isfinite(self.estimates["e_utm33"].to_numpy(float)).sum())
+        cal = self.calibration
         return {"name": self.name, "source": self.source, "recording": self.recording, "settings": self.settings,
-                "analysts": self.analysts, "n_objects": len(self.estimates), "n_located": n_pos}
+                "analysts": self.analysts, "n_objects": len(self.estimates), "n_located": n_pos,
+                "calibration": cal.summary() if cal is not None else None,
+                "error_model": ERROR_MODEL_SHARED if cal is not None else ERROR_MODEL_INDEPENDENT}
 
 
-def load_drive(session, name: str | None = None, method: str = "ground") -> Drive:
+ERROR_MODEL_SHARED = ("the drive's calibration and latency uncertainty shared by all its clicks "
+                      "(geoloc.calibration)")
+ERROR_MODEL_INDEPENDENT = "independent clicks (no recording to propagate the calibration's uncertainty through)"
+
+
+def load_drive(session, name: str | None = None, method: str = "ground", calibration=None) -> Drive:
     """A session read read-only: a folder, its session.sqlite, what else `geoloc.session.open_session` takes, or
     an open store with the `Session` interface (used as is, left open).
 
     `method` "ground" (the default) fuses each object from its stored click estimates alone (no recording needed);
     "auto" or "3d" also uses the 3D point where the clicks allow it (`geoloc.triangulate`, as the app does), which
     needs the rig.json and track.csv of the session's recording (session.json; InputError without them). A
-    paper-mode session stays on the ground plane, as in the app."""
+    paper-mode session stays on the ground plane, as in the app.
+
+    Where the recording is there, each object's uncertainty counts the drive's calibration as an error shared by
+    all its clicks (`geoloc.calibration`): `calibration` (a `Calibration`, e.g. `read_calibration(...)` of
+    `geoloc calibrate`; its corrected rig and latency relocate the stored pixels), or the prior of the rig and the
+    session's latency. `Drive.calibration` is what was used (None without a recording)."""
     from geoloc.session import open_session, read_config, recording_path
     from geoloc.vocab import FUSE_METHODS
     from geoloc.workflow import session_estimates
@@ -151,8 +172,10 @@ def load_drive(session, name: str | None = None, method: str = "ground") -> Driv
             settings = dict(cfg["settings"])
         name = name or (folder.resolve().name or text)
     fusion = {}
-    if method != "ground" and settings.get("mode") != "paper":
-        fusion = _fusion_inputs(text, recording, settings, method)
+    if settings.get("mode") != "paper":
+        need = method != "ground" or calibration is not None
+        if need or (recording and all((Path(recording) / f).is_file() for f in ("rig.json", "track.csv"))):
+            fusion = _fusion_inputs(text, recording, settings, method, calibration)
     s = open_session(session, readonly=True) if own else session
     try:
         est = session_estimates(s, **fusion)
@@ -165,24 +188,34 @@ def load_drive(session, name: str | None = None, method: str = "ground") -> Driv
         from geoloc.session.url import redact
 
         text = redact(text)
-    return Drive(name or text, text, recording, settings, analysts, est)
+    return Drive(name or text, text, recording, settings, analysts, est, fusion.get("calibration"))
 
 
-def _fusion_inputs(source: str, recording: str, settings: dict, method: str) -> dict:
-    """The rig and track of a session's recording, for a 3D fusion (`session_estimates` keyword arguments)."""
+def _fusion_inputs(source: str, recording: str, settings: dict, method: str, calibration=None) -> dict:
+    """The rig and track of a session's recording and the calibration to assume (`session_estimates` keyword
+    arguments): the given one (its corrected rig, its latency; the stored pixels are located again), else the
+    prior of the rig with the session's latency."""
+    from geoloc.calibration import Calibration
     from geoloc.rig import load_rig
     from geoloc.track import load_track
 
+    what = f"--method {method}" if calibration is None else "a drive's calibration"
     if not recording:
-        raise InputError(f"--method {method} needs the session's recording (no session.json here); "
-                         "use --method ground", source)
+        raise InputError(f"{what} needs the session's recording (no session.json here)"
+                         + ("; use --method ground" if calibration is None else ""), source)
     rec = Path(recording)
     for f in ("rig.json", "track.csv"):
         if not (rec / f).is_file():
-            raise InputError(f"--method {method} needs the recording's {f}, which is not there; use --method "
-                             "ground", str(rec / f))
-    return {"rig": load_rig(rec / "rig.json"), "track": load_track(rec / "track.csv"), "method": method,
-            "latency_ms": float(settings.get("latency_ms", 0.0))}
+            raise InputError(f"{what} needs the recording's {f}, which is not there"
+                             + ("; use --method ground" if calibration is None else ""), str(rec / f))
+    rig, track = load_rig(rec / "rig.json"), load_track(rec / "track.csv")
+    latency = float(settings.get("latency_ms", 0.0))
+    mode = str(settings.get("mode", "precise"))
+    if calibration is None:
+        return {"rig": rig, "track": track, "method": method, "latency_ms": latency, "mode": mode,
+                "calibration": Calibration.prior(rig, latency)}
+    return {"rig": calibration.apply(rig), "track": track, "method": method, "latency_ms": calibration.latency_ms,
+            "mode": mode, "calibration": calibration, "relocate": True}
 
 
 def _source(session) -> str:
@@ -411,10 +444,13 @@ class Campaign:
 
 
 def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS, min_gate_m: float = MIN_GATE_M,
-          conflict_sigmas: float = CONFLICT_SIGMAS, name: str = "", method: str = "ground") -> Campaign:
+          conflict_sigmas: float = CONFLICT_SIGMAS, name: str = "", method: str = "ground",
+          calibrations: dict | None = None) -> Campaign:
     """Group and fuse the objects of `sessions` (at least two; see the module docstring; `method`: how each drive
-    fuses its own clicks, see `load_drive`). InputError for a session that is missing or unreadable, given twice,
-    has no located object, or shares no sign with the others."""
+    fuses its own clicks, see `load_drive`). `calibrations`: {session (as given, its folder's name, or its resolved
+    path): Calibration} for the drives that have one (the others assume the prior). InputError for a session that
+    is missing or unreadable, given twice, has no located object, or shares no sign with the others, and for a
+    calibration naming no session."""
     sessions = list(sessions)
     if len(sessions) < 2:
         raise InputError("a campaign merges at least two sessions", "campaign merge")
@@ -424,7 +460,9 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
         if key in seen:
             raise InputError("given twice", s)
         seen[key] = s
-    drives = [load_drive(s, n, method) for s, n in zip(sessions, _unique_names(sessions), strict=True)]
+    names = _unique_names(sessions)
+    cals = _calibrations_by_session(sessions, names, calibrations or {})
+    drives = [load_drive(s, n, method, c) for s, n, c in zip(sessions, names, cals, strict=True)]
     obj, other = _objects(drives)
     for d, dr in enumerate(drives):
         if not (obj.drive == d).any():
@@ -446,9 +484,54 @@ def merge(sessions, radius_m: float = RADIUS_M, gate_sigmas: float = GATE_SIGMAS
                            "fusion": "random effects: DerSimonian-Laird between-drive variance pooled over the "
                            "campaign (a sign's own where larger, from 3 drives); see geoloc/campaign.py"},
             "between_drive_sigma_m": tau,
+            "calibration": fleet_calibration(drives),
             "counts": {"signs": len(signs), **{s: int((signs["status"] == s).sum()) for s in STATUSES},
                        "review_rows": len(review), "objects": len(members)}}
     return Campaign(signs, members, review, meta)
+
+
+def fleet_calibration(drives: list[Drive]) -> dict:
+    """What the drives' calibrations say together (campaign.json `calibration`): how many were fitted, and per
+    parameter the mean of the fitted corrections with its standard error, weighted by their variances. A mean
+    well beyond its standard error is an error common to the fleet (the same car, the same mounting, the same
+    receiver), which every uncalibrated drive carries too and which no fusion across drives can see: calibrate
+    those drives, or apply it to them."""
+    fitted = [d for d in drives if d.calibration is not None and d.calibration.kind != "prior"]
+    out = {"n_drives": len(drives), "n_calibrated": len(fitted),
+           "n_prior": sum(1 for d in drives if d.calibration is not None and d.calibration.kind == "prior"),
+           "n_unmodelled": sum(1 for d in drives if d.calibration is None), "mean_of_fitted": {}}
+    names = sorted({n for d in fitted for n in d.calibration.fitted})
+    for n in names:
+        vals, var = [], []
+        for d in fitted:
+            c = d.calibration
+            if n in c.fitted:
+                vals.append(c.latency_ms if n == "latency_ms" else c.value(n))
+                var.append(max(c.sigma(n) ** 2, 1e-12))
+        w = 1.0 / np.asarray(var)
+        mean = float(np.sum(w * np.asarray(vals)) / w.sum())
+        se = float(np.sqrt(1.0 / w.sum()))
+        spread = float(np.std(vals, ddof=1)) if len(vals) > 1 else float("nan")
+        out["mean_of_fitted"][n] = {"mean": mean, "standard_error": se, "spread": spread, "n": len(vals),
+                                    "beyond_3_se": bool(n != "latency_ms" and abs(mean) > 3 * se)}
+    return out
+
+
+def _calibrations_by_session(sessions, names, calibrations: dict) -> list:
+    """Each session's calibration from {key: Calibration}, a key being the session as given, its name or its
+    resolved path."""
+    out, used = [], set()
+    for s, n in zip(sessions, names, strict=True):
+        src = _source(s)
+        keys = [src, n] + ([str(Path(src).resolve())] if "://" not in src else [])
+        hit = next((k for k in keys if k in calibrations), None)
+        out.append(calibrations.get(hit) if hit is not None else None)
+        if hit is not None:
+            used.add(hit)
+    unknown = [k for k in calibrations if k not in used]
+    if unknown:
+        raise InputError(f"a calibration is given for {unknown[0]!r}, which is none of the sessions", "--calibration")
+    return out
 
 
 def _now() -> str:

@@ -2,6 +2,7 @@
 
     geoloc campaign merge SESSION SESSION... --out CAMPAIGN [--name N] [--method ground|auto|3d] [--radius-m R]
                           [--gate-sigmas K] [--min-gate-m G] [--conflict-sigmas S]
+                          [--calibration SESSION=CALIBRATION.json ...]
     geoloc campaign report CAMPAIGN --out DIR [--nvdb DIR] [--analyst A] [--include-unreviewed] [--skriv]
                            [--capture-date YYYY-MM-DD]
 
@@ -31,13 +32,30 @@ def cmd_merge(args) -> int:
     from geoloc.io import check_output_dir
 
     inputs = [Path(s) for s in args.sessions if "://" not in str(s)]
-    check_output_dir(args.out, inputs, replaces=True)
+    cals = _calibrations(args.calibration or [])
+    check_output_dir(args.out, inputs + [Path(p) for p in cals.values()], replaces=True)
+    from geoloc.calibration import read_calibration
+
     c = campaign.merge(args.sessions, radius_m=args.radius_m, gate_sigmas=args.gate_sigmas,
                        min_gate_m=args.min_gate_m, conflict_sigmas=args.conflict_sigmas,
-                       name=args.name or Path(args.out).resolve().name, method=args.method)
+                       name=args.name or Path(args.out).resolve().name, method=args.method,
+                       calibrations={k: read_calibration(p) for k, p in cals.items()})
     campaign.write_campaign(c, args.out)
     _progress(f"campaign: {c.line()}; wrote {args.out}")
     return 0
+
+
+def _calibrations(items: list[str]) -> dict[str, str]:
+    """`--calibration SESSION=CALIBRATION.json` (repeated) -> {session: file}."""
+    out = {}
+    for item in items:
+        key, sep, path = item.rpartition("=")
+        if not sep or not key or not path:
+            raise InputError(f"{item!r}: expected SESSION=CALIBRATION.json", "--calibration")
+        if key in out:
+            raise InputError(f"{key!r} given twice", "--calibration")
+        out[key] = path
+    return out
 
 
 def cmd_report(args) -> int:
@@ -83,6 +101,9 @@ def add_commands(subparsers) -> None:
                    help="how each drive fuses its own clicks: ground (the stored click estimates; no recording "
                    "needed; the default), or auto/3d: the 3D point where the clicks allow it, as the app does "
                    "(needs each session's recording)")
+    m.add_argument("--calibration", action="append", metavar="SESSION=CALIBRATION.json",
+                   help="a drive's calibration (geoloc calibrate's calibration.json; SESSION as given, or its folder "
+                   "name); repeat per drive. The others assume the rig's prior uncertainty")
     m.add_argument("--radius-m", type=_POSITIVE, default=campaign.RADIUS_M,
                    help=f"never group objects farther apart (default {campaign.RADIUS_M:g} m)")
     m.add_argument("--gate-sigmas", type=_POSITIVE, default=campaign.GATE_SIGMAS,

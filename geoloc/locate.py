@@ -126,10 +126,12 @@ class SharedErrors:
                             self.pose_names, self.correlation_s)
 
 
-def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELATION_S) -> np.ndarray:
+def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELATION_S,
+                   demean: bool = False) -> np.ndarray:
     """sum_ij rho_ij a_i a_j^T per object (codes 0..m-1) over each source c, for influences infl (N, d, C) of
     unit-variance sources correlated in time, rho_ij = exp(-|t_i - t_j| / correlation_s): (m, d, d). Clicks within
-    correlation_s / 50 of each other are summed first (rho > 0.98 there), so an object's cost stays bounded."""
+    correlation_s / 50 of each other are summed first (rho > 0.98 there), so an object's cost stays bounded.
+    `demean`: of the process minus its mean over each object's clicks (the part a fitted constant absorbs)."""
     infl = np.asarray(infl, dtype=np.float64)
     n, d, c = infl.shape
     out = np.zeros((m, d, d))
@@ -147,27 +149,39 @@ def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELA
     flat = infl.reshape(n, -1)
     summed = np.stack([np.bincount(inv, weights=flat[:, k], minlength=len(key)) for k in range(d * c)], axis=1)
     summed = summed.reshape(len(key), d, c)
-    tc = np.bincount(inv, weights=t_s, minlength=len(key)) / np.bincount(inv, minlength=len(key))
+    count = np.bincount(inv, minlength=len(key)).astype(float)
+    tc = np.bincount(inv, weights=t_s, minlength=len(key)) / count
     starts = np.searchsorted(key[:, 0], np.arange(m + 1))
     for o in range(m):
         a, b = starts[o], starts[o + 1]
         if a < b:
-            out[o] = _pair_sum(tc[a:b], summed[a:b], correlation_s)
+            out[o] = _pair_sum(tc[a:b], summed[a:b], correlation_s, count[a:b] if demean else None)
     return out
 
 
-def _pair_sum(tc, s, correlation_s: float, block: int = 1024) -> np.ndarray:
+def _pair_sum(tc, s, correlation_s: float, count=None, block: int = 1024) -> np.ndarray:
     """sum_kl rho_kl s_k s_l^T (over the sources) for bins at times tc (sorted) with sums s (k, d, C); in blocks of
-    `block` bins against the bins within 8 correlation times (rho < 3.4e-4 beyond), so a long drive stays cheap."""
+    `block` bins against the bins within 8 correlation times (rho < 3.4e-4 beyond), so a long drive stays cheap.
+    With `count` (clicks per bin): for rho' = rho - rbar_k - rbar_l + rbarbar, the covariance of the process minus
+    its mean over the clicks (rbar_k = sum_l count_l rho_kl / N)."""
     n = len(tc)
     d = s.shape[1]
     out = np.zeros((d, d))
+    rbar = np.zeros(n)
     for a in range(0, n, block):
         b = min(a + block, n)
         lo = int(np.searchsorted(tc, tc[a] - 8 * correlation_s))
         hi = int(np.searchsorted(tc, tc[b - 1] + 8 * correlation_s, side="right"))
         rho = np.exp(-np.abs(tc[a:b, None] - tc[None, lo:hi]) / correlation_s)
         out += np.einsum("kic,kl,ljc->ij", s[a:b], rho, s[lo:hi])
+        if count is not None:
+            rbar[a:b] = rho @ count[lo:hi] / count.sum()
+    if count is not None:
+        tot = s.sum(axis=0)  # (d, C)
+        wb = np.einsum("k,kic->ic", rbar, s)
+        rr = float(rbar @ count / count.sum())
+        out += -np.einsum("ic,jc->ij", tot, wb) - np.einsum("ic,jc->ij", wb, tot) + rr * np.einsum(
+            "ic,jc->ij", tot, tot)
     return out
 
 

@@ -204,8 +204,12 @@ def write_report(
     measurement_method: str = MEASUREMENT_METHOD,
     read_time: str | None = None,
     nvdb_marks: dict[str, str] | None = None,
+    calibration: str | None = None,
 ) -> dict:
     """Match and write the report files into `out_dir` (see the module docstring); returns a summary dict.
+
+    `calibration`: the one-line label of the calibration the estimates assume (`Calibration.label()`); None takes
+    the distinct values of the estimates' `calibration` column (what `geoloc locate --fuse` writes), if any.
 
     `estimates`: fused estimates (`object_id, e_utm33, n_utm33, sigma_m, n_obs`, optional `sign_code,
     review_status, analyst, reviewed_by`). `nvdb_signs`: the parsed NVDB table (`geoloc.nvdb`). `seen_mask`:
@@ -229,6 +233,9 @@ def write_report(
     m["status"] = out.statuses
     m["note"] = out.notes
     summary = _summary(m, est, rejected, signs, points, out, ctx, seen_mask is not None, out_dir, skriv)
+    summary["calibration"] = [calibration] if calibration else (
+        sorted({str(c) for c in estimates["calibration"].dropna() if str(c)}) if "calibration" in estimates.columns
+        else [])
     _write_files(out_dir, m, out, ctx, summary, radius_m, threshold_m, skriv)
     return summary
 
@@ -624,6 +631,9 @@ def readme_text(s: dict, radius_m: float, threshold_m: float, skriv: bool) -> st
             f"Left out: {lo['version_unknown']} whose NVDB version is unknown (fetch with "
             "inkluder=metadata; Datafangst needs nvdbVersion)."
         )
+    cal = s.get("calibration") or []
+    lines.append("Calibration used: " + ("; ".join(cal) if cal else "not recorded with the estimates (geoloc "
+                                         "locate --fuse and the app record it)") + ".")
     lines += [
         f"Measured but not in NVDB ({MISSING}): {s['missing_in_nvdb']}.",
         f"In NVDB, in a camera's view, not measured ({NOT_SEEN}): {s['not_seen']}"

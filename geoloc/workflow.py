@@ -171,36 +171,51 @@ def locate_observations(rig, track, df: pd.DataFrame, mode: str, latency_ms: flo
 
 
 def fuse_objects(session: Session, object_ids: Iterable[int] | None = None, rig=None, track=None,
-                 method: str = "ground", latency_ms: float = 0.0) -> pd.DataFrame:
+                 method: str = "ground", latency_ms: float = 0.0, calibration=None, mode: str = "precise",
+                 relocate: bool = False) -> pd.DataFrame:
     """One fused row per object of its live `ok` observations (objects without any get no row): the ground-plane
     fusion (`geoloc.locate.fuse`), and with `rig`, `track` and `method` "auto" or "3d" the 3D point where the clicks
-    allow it (`geoloc.triangulate.fuse_3d`, adding `height_m, height_above_road_m, method, parallax_deg`)."""
+    allow it (`geoloc.triangulate.fuse_3d`, adding `height_m, height_above_road_m, method, parallax_deg`).
+
+    With `calibration` (a `geoloc.calibration.Calibration`; needs `rig` and `track`) the fusion's uncertainty counts
+    that calibration's as an error shared by every click of the drive (`fuse_3d`), for `method` "ground" too;
+    `rig` is then the corrected rig (`calibration.apply`) and `latency_ms` its latency. `relocate`: locate the
+    stored pixels again with `rig`, `mode` and `latency_ms` first (the stored estimates were made with another
+    calibration: a read-only reader such as a campaign cannot recompute the store)."""
     from geoloc.locate import fuse
 
     obs = session.observations_frame(object_ids)
+    if relocate and rig is not None and len(obs):
+        loc = locate_observations(rig, track, obs, mode, latency_ms)
+        for k, v in loc.items():
+            obs[k] = v
     obs = obs[obs["status"] == "ok"].reset_index(drop=True)
     if obs.empty:
         return pd.DataFrame(columns=FUSED_COLUMNS)
-    fused = fuse(obs)
-    if rig is None or method == "ground":
-        return fused
+    if rig is None or (method == "ground" and calibration is None):
+        return fuse(obs)
     from geoloc.triangulate import fuse_3d
 
-    return fuse_3d(rig, track, obs, method, fused=fused, latency_ms=latency_ms)
+    noise = calibration.noise() if calibration is not None and calibration.kind != "prior" else None
+    kw = {} if noise is None else {"noise": noise}
+    return fuse_3d(rig, track, obs, method, latency_ms=latency_ms, calibration=calibration, **kw)
 
 
-def session_estimates(session, rig=None, track=None, method: str = "ground", latency_ms: float = 0.0) -> pd.DataFrame:
+def session_estimates(session, rig=None, track=None, method: str = "ground", latency_ms: float = 0.0,
+                      calibration=None, mode: str = "precise", relocate: bool = False) -> pd.DataFrame:
     """One fused row per live object, for reports: `ESTIMATE_REPORT_COLUMNS` (plus note, review_reason,
     reviewed_at, fuse_status, method, height_m, height_above_road_m, parallax_deg, and nvdb_link: the NVDB id the
     object was linked to in the worklist, '' when none). `session` is a Session, a
     session folder or a session.sqlite path (opened read-only). Objects without a usable observation keep NaN
-    positions and n_obs 0. `rig`, `track`, `method`, `latency_ms`: as `fuse_objects` (3D where it can be)."""
+    positions and n_obs 0. `rig`, `track`, `method`, `latency_ms`, `calibration`, `mode`, `relocate`: as
+    `fuse_objects` (3D where it can be; the calibration's uncertainty; pixels located again). With a calibration
+    the rows carry `calibration` (its one-line label) and `sigma_calibration_m` (its part of `sigma_m`)."""
     own = not isinstance(session, Session)
     s = open_session(session, readonly=True) if own else session
     try:
         objs = s.live_objects()
-        fused = fuse_objects(s, None, rig, track, method, latency_ms).set_index("object_id") if objs \
-            else pd.DataFrame()
+        fused = fuse_objects(s, None, rig, track, method, latency_ms, calibration, mode, relocate
+                             ).set_index("object_id") if objs else pd.DataFrame()
         rows = []
         for o in sorted(objs, key=lambda o: o.id):
             f = fused.loc[o.id] if o.id in fused.index else None
@@ -224,7 +239,12 @@ def session_estimates(session, rig=None, track=None, method: str = "ground", lat
             })
         cols = ESTIMATE_REPORT_COLUMNS + ["note", "review_reason", "reviewed_at", "fuse_status", "method",
                                           "height_m", "height_above_road_m", "parallax_deg", "nvdb_link"]
-        return pd.DataFrame(rows, columns=cols)
+        out = pd.DataFrame(rows, columns=cols)
+        if calibration is not None:
+            sc = fused["sigma_calibration_m"] if "sigma_calibration_m" in fused.columns else pd.Series(dtype=float)
+            out["sigma_calibration_m"] = [float(sc.get(o, np.nan)) for o in out["object_id"]]
+            out["calibration"] = calibration.label()
+        return out
     finally:
         if own:
             s.close()
@@ -319,11 +339,12 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
                 seen: np.ndarray | None = None, capture_date: str | None = None, include_unreviewed: bool = False,
                 skriv: bool = False, radius_m: float = MATCH_RADIUS_M, threshold_m: float = MATCH_THRESHOLD_M,
                 plots: dict[str, bytes] | None = None, progress: Callable[[str], None] | None = None,
-                marks: dict[str, str] | None = None) -> dict:
+                marks: dict[str, str] | None = None, calibration=None) -> dict:
     """THE report pipeline (the app's download and `geoloc report` both end here): signs only, matched with the
     NVDB sign points, written by `geoloc.report.write_report` into `out_dir`, plus the error plots `plots`
-    ({file name: PNG bytes}); `marks`: the NVDB worklist's marks (`Session.nvdb_mark_map`). Returns the summary
-    (`plots` lists the plot files written)."""
+    ({file name: PNG bytes}); `marks`: the NVDB worklist's marks (`Session.nvdb_mark_map`); `calibration`: the
+    `Calibration` (or its label) the estimates assume, for README.txt (None: the estimates' `calibration` column).
+    Returns the summary (`plots` lists the plot files written)."""
     from geoloc.io import atomic_write_bytes
     from geoloc.report import write_report
 
@@ -332,7 +353,9 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
     summary = write_report(signs_only(estimates, progress), nvdb.signs, out_dir, session_name, analyst,
                            include_unreviewed=include_unreviewed, seen_mask=seen, skriv=skriv,
                            capture_date=capture_date, radius_m=radius_m, threshold_m=threshold_m,
-                           read_time=(nvdb.query or {}).get("fetched_at"), nvdb_marks=marks)
+                           read_time=(nvdb.query or {}).get("fetched_at"), nvdb_marks=marks,
+                           calibration=calibration if calibration is None or isinstance(calibration, str)
+                           else calibration.label())
     written = []
     for name in PLOT_FILES:
         if plots and name in plots:
@@ -425,7 +448,23 @@ class SessionWorkflow:
         """How objects are fused now: the 3D point where the clicks allow it, except in paper mode (the paper's
         ground plane); the keyword arguments of `fuse_objects` / `session_estimates`."""
         method = "ground" if self.mode == "paper" else self.fuse_method
-        return {"rig": self.rig, "track": self.track, "method": method, "latency_ms": self.latency_ms}
+        return {"rig": self.rig, "track": self.track, "method": method, "latency_ms": self.latency_ms,
+                "calibration": self.calibration}
+
+    @property
+    def calibration(self):
+        """The calibration the session's estimates assume (`geoloc.calibration`): the rig as the recording has it
+        and the session's latency, with the assumed uncertainty (`Calibration.prior`); None in paper mode. Its
+        uncertainty enters every fused sigma as an error shared by all clicks; its label goes into the exports and
+        the report."""
+        if self.mode == "paper":
+            return None
+        from geoloc.calibration import Calibration
+
+        key = (id(self.rig), self.latency_ms)
+        if getattr(self, "_calibration", (None, None))[0] != key:
+            self._calibration = (key, Calibration.prior(self.rig, self.latency_ms))
+        return self._calibration[1]
 
     def _key(self) -> str:
         p = Path(self.recording.path)
