@@ -67,6 +67,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.map
 	$(BIN)/python -m benchmarks.terrain
 	$(BIN)/python -m benchmarks.campaign
+	$(BIN)/python -m benchmarks.calibrate
 	$(BIN)/python -m benchmarks.store
 
 clean:

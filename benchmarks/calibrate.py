@@ -1,8 +1,8 @@
 """Calibration benchmark: injected mounting and latency errors, fitted back from the drive's own clicks.
 
-    python -m benchmarks.calibrate [--seeds 3] [--out benchmarks/out]
+    python -m benchmarks.calibrate [--seeds 3] [--scenarios demo,urban,terrain,highway] [--out benchmarks/out]
 
-For each of `demo`, `urban` and `terrain` and each seed, one drive is simulated without frames
+For each of `demo`, `urban`, `terrain` and `highway` and each seed, one drive is simulated without frames
 (`geoloc.simulate.simulate(..., render=False)`) with the simulator's realistic GNSS (RTK 2 cm, 5 Hz, heading 0.1 deg,
 both wandering over 10 s) and injected calibration errors drawn per drive: camera pitch and yaw +-U(0.1, 0.3) deg,
 roll +-0.05 deg, height +-2 cm, and the session's latency off the true 100 ms by +-U(30, 100) ms (random signs). Each
@@ -51,7 +51,7 @@ from geoloc.simulate.sensors import T0_US, true_pose
 from geoloc.triangulate import fuse_3d
 
 OUT = Path(__file__).resolve().parent / "out"
-SCENARIOS = ("demo", "urban", "terrain")
+SCENARIOS = ("demo", "urban", "terrain", "highway")
 CONTROLS = (0, 3, 5)
 CLICK_SIGMAS_PX = (0.0, 1.0)
 CLICKS_PER_OBJECT = 15
@@ -300,8 +300,8 @@ def peer_single_frame(seed: int = 0) -> list[str]:
                      f"{theirs[q] * u:+.3f}"])
     return [f"One parked pinhole frame (1920x1208, f 1000 px, 1.5 m up, 5 deg down), {k} ground landmarks 5-30 m "
             "ahead with 1 px click noise, their positions known to 1 cm; injected roll 0.05, pitch 0.2, yaw -0.15 "
-            "deg, height 2 cm. Corrections (deg; height cm; n.o.: not observable from this frame, kept at 0 with "
-            "the assumed sigma):", "",
+            "deg, height 2 cm. Corrections (deg; height cm; n.o.: not observable from this frame, it stays at about "
+            "0 with the assumed sigma):", "",
             _md_table(["parameter", "injected", "geoloc.calibrate", "cameratransform 1.2.1 fit"], rows), "",
             f"Time: geoloc {t_ours:.2f} s, cameratransform {t_ct:.2f} s (its GPS step is a sphere, 0.25-0.38 % "
             "of the distance at 63 N)."]
@@ -311,22 +311,23 @@ def peer_single_frame(seed: int = 0) -> list[str]:
 
 
 def plot(table: pd.DataFrame, path: Path) -> None:
-    fig = Figure(figsize=(13, 4.6))
+    scenarios = [x for x in SCENARIOS if x in set(table["scenario"])]
+    fig = Figure(figsize=(4.3 * len(scenarios) + 0.5, 4.6))
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, len(SCENARIOS), sharey=True)
+    axes = np.atleast_1d(fig.subplots(1, len(scenarios), sharey=True))
     colors = {"uncalibrated": PALETTE[3], "calibrated": PALETTE[1], "oracle": PALETTE[2]}
-    for ax, scen in zip(axes, SCENARIOS, strict=True):
+    for ax, scen in zip(axes, scenarios, strict=True):
         g = table[(table["scenario"] == scen) & (table["click_px"] == 1.0)]
         x = np.arange(len(CONTROLS))
         for k, (name, col) in enumerate(colors.items()):
             vals = [float(g.loc[g["n_control"] == c, name + "_p95"].iloc[0]) for c in CONTROLS]
-            ax.bar(x + (k - 1) * 0.26, vals, 0.24, color=col, label=name if scen == SCENARIOS[0] else None)
+            ax.bar(x + (k - 1) * 0.26, vals, 0.24, color=col, label=name if scen == scenarios[0] else None)
             for xi, v in zip(x, vals, strict=True):
                 ax.text(xi + (k - 1) * 0.26, v * 1.08, f"{v:.2f}", ha="center", fontsize=8, color="#282828")
         ge = table[(table["scenario"] == scen) & (table["click_px"] == 0.0)]
         ax.scatter(x, [float(ge.loc[ge["n_control"] == c, "calibrated_p95"].iloc[0]) for c in CONTROLS],
                    marker="D", color="#282828", zorder=4, s=28,
-                   label="calibrated, exact clicks" if scen == SCENARIOS[0] else None)
+                   label="calibrated, exact clicks" if scen == scenarios[0] else None)
         ax.axhline(0.05, color="#464646", linestyle="--", linewidth=1.0)
         ax.set_yscale("log")
         ax.set_ylim(0.005, 5)
@@ -337,11 +338,13 @@ def plot(table: pd.DataFrame, path: Path) -> None:
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
     axes[0].set_ylabel("fused p95 of the other objects (m, log)", fontsize=11)
-    fig.legend(loc="upper right", fontsize=9, frameon=False, ncols=4)
-    fig.suptitle("Calibration from the drive's own clicks: injected pitch/yaw 0.1-0.3 deg, roll 0.05 deg, height 2 cm, "
-                 "latency off 30-100 ms (1 px clicks; dashed: 5 cm)", x=0.01, ha="left", fontsize=12.5,
-                 fontweight="bold", color="#282828")
-    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.legend(loc="lower center", fontsize=10, frameon=False, ncols=4)
+    fig.suptitle("Calibration from a drive's own clicks: fused p95 of the objects that are not control points",
+                 x=0.01, y=0.98, ha="left", fontsize=13, fontweight="bold", color="#282828")
+    fig.text(0.01, 0.89, "injected per drive: pitch and yaw 0.1-0.3 deg, roll 0.05 deg, height 2 cm, latency off by "
+             "30-100 ms; bars: 1 px clicks, diamonds: exact clicks; dashed: 5 cm", ha="left", fontsize=10.5,
+             color="#464646")
+    fig.tight_layout(rect=(0, 0.07, 1, 0.86))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", dpi=100, facecolor="white", metadata={"Software": None})
 
@@ -349,14 +352,19 @@ def plot(table: pd.DataFrame, path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3, help="drives per scenario (default 3)")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated (default: all four)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     import tempfile
 
+    scenarios = [x for x in args.scenarios.split(",") if x]
+    if not scenarios or any(x not in SCENARIOS for x in scenarios):
+        ap.error(f"--scenarios: a comma-separated subset of {','.join(SCENARIOS)}")
+
     t_all = time.perf_counter()
     rows, exact = [], []
     with tempfile.TemporaryDirectory(prefix="bench_calibrate_") as tmp:
-        for scen in SCENARIOS:
+        for scen in scenarios:
             for seed in range(args.seeds):
                 rows += run_drive(scen, seed, Path(tmp))
                 exact += run_exact_world(scen, seed, Path(tmp))
@@ -410,7 +418,8 @@ def main(argv=None) -> int:
              "", "## Fitted against injected (1 px clicks, 3 control points)", "",
              "Corrections in the convention of geoloc.calibration (deg; height cm; latency ms, absolute); yaw is "
              "compared with the injected yaw plus the drive's mean heading error (a heading bias is a yaw to "
-             "every click). `n.o.`: not observable from this drive, kept at the input value.", ""]
+             "every click). `n.o.`: not observable from this drive (it stays at about the assumption: near the input "
+             "value, with about the assumed sigma).", ""]
     frows = []
     for r in rows:
         if r["click_px"] != 1.0 or r["n_control"] != 3:

@@ -1,4 +1,4 @@
-"""One 3D point per object from all its observations: the base of a sign off the road plane (issue 11).
+"""One 3D point per object from all its observations: the base of a sign off the road plane.
 
 The ground-plane estimate (`geoloc.locate`) assumes the base lies on the plane the car stands on; a base 0.8 m
 down in a ditch at 10 m, seen from 1.6 m up, lands at 10 x 1.6 / 2.4 = 6.7 m, and fusing many clicks repeats the
@@ -40,9 +40,13 @@ sigma_u^2 / (sigma_u^2 + road_sigma^2) of the offset, where sigma_u is the heigh
 
 The solver is Levenberg-Marquardt, batched over all objects at once (each object's 3x3 normal equations from
 bincounts, its own damping; the Jacobian by forward differences of the whole batch, 3 extra projections per
-iteration), so thousands of objects take a second rather than a `least_squares` call each. The covariance is the
-inverse of the 3x3 normal matrix at the solution (first order, whitened by S_i). The parallax is the largest
-angle between the viewing rays of an object's observations at the solution.
+iteration), so thousands of objects take a second rather than a `least_squares` call each. Without a calibration
+the covariance is the inverse of the 3x3 normal matrix at the solution (first order, whitened by S_i, the
+observations independent); with one (`fuse_3d`'s default: the drive's fit or the prior of `noise`) it is the
+honest first-order propagation of the click noise, of the calibration's parameters (errors shared by every click
+of the drive) and of each click's GNSS and heading errors (correlated in time) through the fit
+(`_shared_covariance`). The parallax is the largest angle between the viewing rays of an object's observations at
+the solution.
 """
 
 from __future__ import annotations
