@@ -564,11 +564,12 @@ def _shared_cov(codes, m: int, use, cov, w, shared: SharedErrors):
     p[:, 0, 0], p[:, 0, 1], p[:, 1, 0], p[:, 1, 1] = (shared.indep[:, 0], shared.indep[:, 1], shared.indep[:, 1],
                                                       shared.indep[:, 2])
     api = np.einsum("nij,njk,nlk->nil", a, p, a).reshape(-1, 4)
-    tot = np.stack([np.bincount(codes, weights=api[:, k], minlength=m) for k in range(4)], axis=1).reshape(m, 2, 2)
+    tot = np.stack([np.bincount(codes, weights=api[:, k], minlength=m) for k in range(4)], axis=1).reshape(
+        m, 2, 2).astype(float)
     aj = np.einsum("nij,njk->nik", a, shared.jac)  # (N, 2, K)
     kk = aj.shape[2]
-    jbar = np.stack([np.bincount(codes, weights=aj[:, r, k], minlength=m) for r in range(2) for k in range(kk)],
-                    axis=1).reshape(m, 2, kk)
+    jbar = np.stack([np.bincount(codes, weights=aj[:, r, k], minlength=m) for r in range(2) for k in range(kk)]
+                    or [np.zeros(m)], axis=1)[:, :2 * kk].reshape(m, 2, kk).astype(float)
     drive = np.einsum("mik,kl,mjl->mij", jbar, shared.cov, jbar)
     tot += drive
     infl = None

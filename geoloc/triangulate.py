@@ -520,7 +520,8 @@ def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal,
     li[:, 1, 1] = 1.0 / chol_c
     pw = noise.pixel_px**2 * np.einsum("nij,nkj->nik", li, li)
     mid = np.einsum("nki,nkl,nlj->nij", jx, pw, jx).reshape(-1, 9)
-    mid = np.stack([np.bincount(code, weights=mid[:, k], minlength=m) for k in range(9)], axis=1).reshape(m, 3, 3)
+    mid = np.stack([np.bincount(code, weights=mid[:, k], minlength=m) for k in range(9)], axis=1).reshape(
+        m, 3, 3).astype(float)
     mid += problem.q[:, :, None] * problem.q[:, None, :]
     indep = np.einsum("mij,mjk,mlk->mil", ainv, mid, ainv)
 
@@ -530,7 +531,7 @@ def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal,
         return -np.einsum("nij,nj->ni", ainv[code], gk)
 
     def summed(v):
-        return np.stack([np.bincount(code, weights=v[:, i], minlength=m) for i in range(3)], axis=1)
+        return np.stack([np.bincount(code, weights=v[:, i], minlength=m) for i in range(3)], axis=1).astype(float)
 
     g = obs.pose.sigma_m if noise.gnss_m is None else np.full(len(code), noise.gnss_m)
     gu = (g * GNSS_HEIGHT_FACTOR if gnss_height_m is None else np.full(len(code), gnss_height_m)) \
