@@ -73,6 +73,7 @@ from geoloc.calibration import (
     with_cameras,
 )
 from geoloc.errors import InputError
+from geoloc.io import json_safe
 from geoloc.locate import Noise, correlated_cov, locate, locate_arrays
 from geoloc.rig import S_RDF_TO_FLU, rotation_rpy_deg
 
@@ -690,7 +691,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
             "n_objects": len(ids), "n_free_3d_points": int(is3d.sum()), "n_control": len(control_pts),
             "rms_click_residual_sigmas": f2.rms_px, "residual_scale": float(np.sqrt(f2.scale2)),
             "control": ctab.to_dict("records")}
-    cal = replace(cal, meta=_json_safe(meta))
+    cal = replace(cal, meta=json_safe(meta))
     return CalibrationResult(cal, ctab, unobs, statement, outliers)
 
 
@@ -795,20 +796,6 @@ def _now() -> str:
     return now_iso()
 
 
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
 RIG_FILE = "rig.json"
 CALIBRATION_FILE = "calibration.json"
 
@@ -825,5 +812,5 @@ def write_calibration(result: CalibrationResult | Calibration, rig, out_dir) -> 
     out.mkdir(parents=True, exist_ok=True)
     rig_dict = corrected_rig_dict(rig.raw, cal)
     p_rig = atomic_write_text(out / RIG_FILE, json.dumps(rig_dict, indent=4) + "\n")
-    p_cal = atomic_write_text(out / CALIBRATION_FILE, json.dumps(_json_safe(cal.to_dict()), indent=2) + "\n")
+    p_cal = atomic_write_text(out / CALIBRATION_FILE, json.dumps(json_safe(cal.to_dict()), indent=2) + "\n")
     return p_rig, p_cal

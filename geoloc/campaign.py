@@ -637,27 +637,15 @@ def _rounded(df: pd.DataFrame) -> pd.DataFrame:
 def write_campaign(campaign: Campaign, out_dir) -> Path:
     """Write the campaign folder (docs/campaign-format.md): built beside `out_dir` and renamed into place, so a
     reader sees the old campaign or the complete new one (`geoloc.io.replace_dir_atomically`)."""
-    from geoloc.io import atomic_write_text, replace_dir_atomically, write_csv_atomic
+    from geoloc.io import atomic_write_text, json_safe, replace_dir_atomically, write_csv_atomic
 
     out_dir = Path(out_dir)
     with replace_dir_atomically(out_dir) as tmp:
-        atomic_write_text(tmp / CAMPAIGN_FILE, json.dumps(_json_safe(campaign.meta), indent=2) + "\n")
+        atomic_write_text(tmp / CAMPAIGN_FILE, json.dumps(json_safe(campaign.meta), indent=2) + "\n")
         write_csv_atomic(_rounded(campaign.signs), tmp / SIGNS_FILE)
         write_csv_atomic(_rounded(campaign.members), tmp / MEMBERS_FILE)
         write_csv_atomic(_rounded(campaign.review), tmp / REVIEW_FILE)
     return out_dir
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 def read_campaign(campaign_dir) -> Campaign:

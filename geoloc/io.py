@@ -346,6 +346,22 @@ def read_csv_checked(
     return df
 
 
+def json_safe(obj):
+    """A copy of a JSON-like structure with numpy scalars as Python ones and non-finite numbers as None (what
+    json.dumps of campaign.json and calibration.json takes)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def round_columns(df: pd.DataFrame, digits: dict[str, int]) -> pd.DataFrame:
     """A copy of `df` with each float column named in `digits` rounded to that many decimals (for output files)."""
     out = df.copy()
