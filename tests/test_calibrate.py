@@ -216,6 +216,14 @@ def test_cli_calibrates_and_locate_uses_it(drive, capsys):
     t = s.truth.set_index("object_id").loc[f["object_id"]]
     e = np.hypot(f["e_utm33"].to_numpy() - t["e_utm33"].to_numpy(), f["n_utm33"].to_numpy() - t["n_utm33"])
     assert np.percentile(e, 95) < 0.15  # uncalibrated: ~0.5 m on this drive
+    # the report and the exports made from that file record the calibration used
+    assert main(["report", "--estimates", str(tmp / "f.csv"), "--nvdb", str(tmp / "demo" / "nvdb"), "--out",
+                 str(tmp / "rep"), "--analyst", "a"]) == 0
+    readme = (tmp / "rep" / "README.txt").read_text()
+    assert "Calibration used: calibrated: latency" in readme and "calibration.json" in readme
+    assert main(["export-estimates", "--estimates", str(tmp / "f.csv"), "--out", str(tmp / "exp")]) == 0
+    props = json.loads((tmp / "exp" / "estimates.geojson").read_text())["features"][0]["properties"]
+    assert props["calibration"].startswith("calibrated: latency")
 
 
 @pytest.mark.parametrize("case, extra, says", [

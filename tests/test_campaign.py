@@ -315,3 +315,59 @@ def test_real_clicks_on_two_drives_ground_and_3d(tmp_path, capsys):
     bare = make_session(tmp_path / "bare", [("516", E0, N0, 0.05)])[0]
     assert "needs the session's recording" in one_error(
         capsys, ["campaign", "merge", str(ds[0]), str(bare), "--method", "auto", "--out", str(tmp_path / "c")])
+
+
+def test_a_drive_calibration_is_used_and_recorded(tmp_path, capsys):
+    """A drive calibrated against control points: its pixels are located again with the corrected rig, its
+    objects carry the calibration's uncertainty, and campaign.json records every drive's calibration."""
+    from geoloc.calibrate import calibrate, check_control, write_calibration
+    from geoloc.rig import load_rig
+    from geoloc.simulate import Knobs, get_scenario, simulate
+    from geoloc.track import load_track
+
+    rec = tmp_path / "rec"
+    simulate("demo", rec, seed=2, render=False,
+             knobs=Knobs(**{**Knobs.zero().to_dict(), "calib_pitch_deg": 0.2, "gnss_rate_hz": 50.0}))
+    codes = {o.object_id: o.code for o in get_scenario("demo").world.objects if o.kind == "sign"}
+    ds = [clicked_session(tmp_path / f"d{k}", rec, codes, 15, k * 7) for k in range(2)]
+    rig, track = load_rig(rec / "rig.json"), load_track(rec / "track.csv")
+    truth = pd.read_csv(rec / "truth.csv")
+    ct = pd.read_csv(rec / "clicks_truth.csv")
+    ct = ct[ct["frame"] % 5 == 0]
+    res = calibrate(rig, track, ct, check_control(truth[truth["kind"] == "marker"]), loo=False)
+    write_calibration(res, rig, tmp_path / "cal")
+    plain = cp.merge(ds)
+    c = cp.merge(ds, calibrations={"d0": res.calibration})
+    kinds = [m["calibration"]["kind"] for m in c.meta["sessions"]]
+    assert kinds == ["fitted", "prior"] and c.meta["calibration"]["n_calibrated"] == 1
+    assert "C3_tricam120.pitch_deg" in c.meta["calibration"]["mean_of_fitted"]
+    assert all(m["error_model"].startswith("the drive's calibration") for m in c.meta["sessions"])
+    t = truth.set_index("object_id")
+    # the calibrated drive's own objects are on the truth; the uncalibrated one's carry the 0.2 deg pitch error
+    d0 = cp.load_drive(ds[0], "d0", calibration=res.calibration).estimates
+    d1 = cp.load_drive(ds[1], "d1").estimates
+    err = {}
+    for name, est in (("d0", d0), ("d1", d1)):
+        tt = t.loc[[k for k in codes]]
+        err[name] = np.array([np.hypot(tt["e_utm33"] - r["e_utm33"], tt["n_utm33"] - r["n_utm33"]).min()
+                              for _, r in est.iterrows()])
+    assert err["d0"].max() < 0.05 < err["d1"].max()
+    assert (d0["sigma_m"] < d1["sigma_m"]).all()  # the fitted calibration is the smaller uncertainty
+    assert d0["calibration"].str.startswith("calibrated:").all() and d1["calibration"].str.startswith("uncal").all()
+    # the calibrated drive weighs more: the fused signs move towards it and are nearer the truth than without it
+    near = [np.hypot(t.loc[list(codes), "e_utm33"] - r["e_utm33"], t.loc[list(codes), "n_utm33"] - r["n_utm33"]).min()
+            for _, r in c.signs.iterrows()]
+    near0 = [np.hypot(t.loc[list(codes), "e_utm33"] - r["e_utm33"], t.loc[list(codes), "n_utm33"] - r["n_utm33"]
+                      ).min() for _, r in plain.signs.iterrows()]
+    assert np.mean(near) < np.mean(near0)
+    # the CLI takes it as SESSION=FILE and writes it into campaign.json
+    out = tmp_path / "camp"
+    assert main(["campaign", "merge", str(ds[0]), str(ds[1]), "--calibration",
+                 f"d0={tmp_path / 'cal' / 'calibration.json'}", "--out", str(out)]) == 0
+    meta = json.loads((out / "campaign.json").read_text())
+    assert meta["sessions"][0]["calibration"]["kind"] == "fitted" and meta["sessions"][1]["calibration"]["kind"] \
+        == "prior"
+    capsys.readouterr()
+    assert "calibration is given for 'nope'" in one_error(
+        capsys, ["campaign", "merge", str(ds[0]), str(ds[1]), "--calibration",
+                 f"nope={tmp_path / 'cal' / 'calibration.json'}", "--out", str(tmp_path / "c2")])
