@@ -257,9 +257,10 @@ class _Problem:
         return _corrected(self.rig, self.bases, theta_d[0])
 
     def _locate(self, theta_d, noise=None):
+        """The clicks located with the calibration `theta_d`: positions only, or with `noise` their covariance."""
         r = self.rig_at(theta_d)
         return locate_arrays(r, self.track, self.d.cams, self.d.t_us, self.d.uv, "precise", theta_d[1],
-                             noise=Noise.zero() if noise is None else noise)
+                             noise=Noise.zero() if noise is None else noise, uncertainty=noise is not None)
 
     # -- ground points ------------------------------------------------------------------------------------
     def ground_points(self, theta_d, with_control: bool = True):

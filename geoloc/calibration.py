@@ -341,7 +341,7 @@ def click_jacobians(rig, track, cams, t_us, uv, latency_ms: float, cal: Calibrat
         for sgn in (1.0, -1.0):
             r, dl = perturbed(rig, name, sgn * h)
             locs.append(locate_arrays(r, track, cams[sel], t_us[sel], uv[sel], mode, latency_ms + dl,
-                                      noise=Noise.zero()))
+                                      noise=Noise.zero(), uncertainty=False))
         with np.errstate(invalid="ignore"):
             de, dn = geodesy.enu_from_latlon(locs[1].lat, locs[1].lon, locs[0].lat, locs[0].lon)
         good = np.isfinite(de) & np.isfinite(dn)
