@@ -33,7 +33,7 @@ NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
 MAX_LIST = 30
 STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
-# Not the arrow keys or W/A/S/D/Q/E: viser moves its 3D camera with those (and the view snaps back to the frame).
+# A is ours; viser's keyboard camera (W/A/S/D/Q/E, the arrows) never sees those keys (`annotator.viser_page`).
 KEYS = [  # (label, hotkey, modifier, description, method)
     ("Next frame", "L", None, "L", "next_frame"),
     ("Previous frame", "J", None, "J", "prev_frame"),

@@ -55,7 +55,18 @@ _FIRST_FRAME = (  # the WebGL hooks are removed once the frame's upload is seen
     "if(typeof k==='string'&&k.slice(-KEY.length)===KEY)return drawnAt===null?null:String(drawnAt);"
     "return get.call(this,k);};"
     "})();")
-SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + "</script>"
+# viser's keyboard camera controls (W/A/S/D/Q/E truck, dolly and elevate; the arrows orbit) listen on `document`; its
+# command hotkeys (Mantine's `useHotkeys`) listen on `document.documentElement`, one step earlier on the way up.
+# Stopping those keys there keeps the hotkeys (A accepts all proposals) and leaves the camera where it is: the frame
+# view is a 2D tool. A key typed into a text field is left alone (viser's camera ignores those anyway).
+CAMERA_KEYS = ("KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE", "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight")
+_NO_KEY_CAMERA = (
+    "(function(){var K=" + json.dumps(dict.fromkeys(CAMERA_KEYS, 1), separators=(",", ":")) + ";"
+    "function typing(t){return !!t&&(t.isContentEditable||/^(INPUT|TEXTAREA|SELECT)$/.test(t.tagName||''));}"
+    "document.documentElement.addEventListener('keydown',function(e){"
+    "if(K[e.code]===1&&!typing(e.target))e.stopPropagation();});"
+    "})();")
+SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + _NO_KEY_CAMERA + "</script>"
 PATHS = ("/", "/index.html")
 
 _lock = threading.Lock()
