@@ -32,7 +32,9 @@ from geoloc.vocab import KINDS, MODES, STATUS_LABELS
 NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
 MAX_LIST = 30
-STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
+# two rows of two: the four in one group needed 184 px where the 1280 px window leaves 143, and "+1 s" wrapped
+STEP_BUTTONS = ("−1", "+1")
+STEP_SECONDS_BUTTONS = ("−1 s", "+1 s")
 # A is ours; viser's keyboard camera (W/A/S/D/Q/E, the arrows) never sees those keys (`annotator.viser_page`).
 KEYS = [  # (label, hotkey, modifier, description, method)
     ("Next frame", "L", None, "L", "next_frame"),
@@ -65,6 +67,11 @@ def _html_table(head: list[str], rows: list[list[str]], numeric: set[str]) -> st
     return "".join(out) + "</table>"
 
 
+def cameras_line(with_frames: int, in_rig: int) -> str:
+    """"1 of the rig's 8 cameras has frames here" (the Navigate box's one line about the others)."""
+    return f"{with_frames} of the rig's {in_rig} cameras {'has' if with_frames == 1 else 'have'} frames here"
+
+
 def _id_from_option(text: str) -> int | None:
     m = re.match(r"#(\d+)\b", text or "")
     return int(m.group(1)) if m else None
@@ -92,13 +99,17 @@ class Panel:
 
         with gui.add_folder("Navigate"):
             cams = list(ws.cameras)
-            self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera)
             missing = [n for n in ws.rig.cameras if n not in ws.cameras]
+            # said once, in one short line; the names only in the dropdown's hint (they filled four lines)
+            self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera,
+                                           hint=f"No frames in this recording for {', '.join(missing)}" if missing
+                                           else None)
             if missing:
-                gui.add_markdown("*" + md(f"No frames here for rig camera(s) {', '.join(missing)}") + "*")
+                gui.add_markdown(f"*{md(cameras_line(len(cams), len(ws.rig.cameras)))}*")
             n = ws.cameras[cs.state.camera].n_frames
             self.slider = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0)
             self.steps = gui.add_button_group("Step", STEP_BUTTONS)
+            self.steps_s = gui.add_button_group("Step 1 s", STEP_SECONDS_BUTTONS)
             self.play = gui.add_button("Play", icon=None)
             self.frame_info = gui.add_markdown("")
             self.fit = gui.add_button("Fit frame to view")
@@ -162,6 +173,7 @@ class Panel:
         self.camera.on_update(from_client(lambda e: cs.set_camera(self.camera.value)))
         self.slider.on_update(from_client(lambda e: cs.goto(int(self.slider.value), full=False, from_slider=True)))
         self.steps.on_click(from_client(lambda e: cs.step_button(self.steps.value)))
+        self.steps_s.on_click(from_client(lambda e: cs.step_button(self.steps_s.value)))
         self.play.on_click(from_client(lambda e: cs.toggle_play()))
         self.fit.on_click(from_client(lambda e: cs.fit()))
         self.select.on_update(from_client(lambda e: cs.select(_id_from_option(self.select.value), jump=True)))

@@ -98,7 +98,8 @@ class ReviewPanel:
         gui = cs.client.gui
         self.gui = gui
         self.queue_md = gui.add_markdown("")
-        self.mode = gui.add_button("Start reviewer mode: next object needing review (V)")
+        self.mode = gui.add_button("Start reviewer mode (V)", hint="The next object needing review, in its best "
+                                   "frame with every overlay")
         self.stop = gui.add_button("Stop reviewer mode", visible=False, color="gray")
         self.drafts = gui.add_checkbox("Queue includes drafts", True,
                                        hint="Reviewer mode walks objects sent for review first, then drafts")

@@ -66,7 +66,11 @@ _NO_KEY_CAMERA = (
     "document.documentElement.addEventListener('keydown',function(e){"
     "if(K[e.code]===1&&!typing(e.target))e.stopPropagation();});"
     "})();")
-SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + _NO_KEY_CAMERA + "</script>"
+# viser pads each tab of a dock strip by 0.9 em a side, so the side panel's four tabs (Review, Worklist, Analysis,
+# Export) needed 261 px of its 260 at 1280x720 and Export wrapped onto a row of its own; 0.55 em leaves them ~30 px
+# to spare. (viser sets that padding inline, hence !important.)
+STYLE = "<style>[data-dock-strip]>[role=tab]{padding-left:0.55em!important;padding-right:0.55em!important}</style>"
+SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + _NO_KEY_CAMERA + "</script>" + STYLE
 PATHS = ("/", "/index.html")
 
 _lock = threading.Lock()

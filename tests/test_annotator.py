@@ -274,9 +274,9 @@ def test_navigation_and_frame_info(running):
     p = cs.panel
     fire(cs, p.steps, "+1")
     assert cs.pump.wait_idle(5) and cs.state.frame == 1
-    fire(cs, p.steps, "+1 s")  # 10 fps
+    fire(cs, p.steps_s, "+1 s")  # 10 fps
     assert cs.pump.wait_idle(5) and cs.state.frame == 11
-    fire(cs, p.steps, "−1 s")
+    fire(cs, p.steps_s, "−1 s")
     assert cs.pump.wait_idle(5) and cs.state.frame == 1
     fire(cs, p.slider, 20)  # dragging: reduced size first, then the full frame when it stops
     assert cs.pump.wait_idle(5)
