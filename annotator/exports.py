@@ -21,6 +21,7 @@ import zipfile
 from pathlib import Path
 
 from geoloc.errors import InputError
+from geoloc.io import zip_write
 
 DOWNLOADS = [  # (name, label)
     ("nvdb-report", "NVDB correction report (zip)"),
@@ -39,7 +40,7 @@ def zip_folder(folder: Path, arc_root: str) -> bytes:
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
         for p in sorted(folder.rglob("*")):
             if p.is_file():
-                z.write(p, f"{arc_root}/{p.relative_to(folder).as_posix()}")
+                zip_write(z, p, f"{arc_root}/{p.relative_to(folder).as_posix()}")
     return buf.getvalue()
 
 

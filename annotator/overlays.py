@@ -196,8 +196,11 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             marker="cross", size_px=14, label_side="upper-left"))
     if nvdb_sl is not None:
         uv, ok = B.points(nvdb_sl)
-        labels = [f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
-                  for c, g in zip(ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok], strict=True)]
+        # the worklist's sign has the worklist's label (its id and code): one label per point, not two
+        labels = ["" if work is not None and str(i) == str(state.worklist_nvdb) else
+                  f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
+                  for i, c, g in zip(ws.nvdb["nvdb_id"][ok], ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok],
+                                     strict=True)]
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
     if work_sl is not None:

@@ -165,7 +165,7 @@ class Workspace(SessionWorkflow):
             if o is not None and o.deleted:
                 state.selected = None
             state.selected_obs = None
-        return f"Saved: {'redone' if redo else 'undone'} ({ch.message.replace('undo:', '').replace('redo:', '')})."
+        return f"Saved: {'redone' if redo else 'undone'}: {replay_text(ch)}."
 
     # -- the NVDB worklist (issue 12; the plan and the rules in geoloc.worklist / geoloc.workflow) ---------------
     def worklist_position(self, nvdb_id: str) -> tuple[float, float, str] | None:
@@ -255,6 +255,33 @@ class Workspace(SessionWorkflow):
 
     def comment(self, state: ClientState, object_id: int, text: str) -> str:
         return self.add_comment(state.analyst, object_id, text)
+
+
+def replay_text(ch) -> str:
+    """What an undo or redo took back (or did again), in the analyst's words, from its `Change`: "new object #3
+    with 1 observation", "12 observations of #3", "the edit of #3", "the NVDB mark" (never audit names)."""
+    n = dict(ch.replayed)
+    ids = sorted(ch.objects)
+    of = f"#{', #'.join(map(str, ids))}" if ids else "an object"
+
+    def count(k: int, word: str) -> str:
+        return f"{k} {word}{'s' if k != 1 else ''}"
+
+    parts = []
+    if n.get("object.create"):
+        obs = n.get("observation.create", 0)
+        parts.append(f"new object {of}" + (f" with {count(obs, 'observation')}" if obs else ""))
+    elif n.get("observation.create"):
+        parts.append(f"{count(n['observation.create'], 'observation')} of {of}")
+    if n.get("object.update"):
+        parts.append(f"the edit of {of}")
+    if n.get("object.delete"):
+        parts.append(f"the deletion of {of}")
+    if n.get("observation.delete"):
+        parts.append(f"the deletion of {count(n['observation.delete'], 'observation')} of {of}")
+    if n.get("nvdb_mark.update"):
+        parts.append("the NVDB mark")
+    return "; ".join([", ".join(parts) or "the change"] + list(ch.kept))
 
 
 def _two_fake_observations():

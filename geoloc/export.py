@@ -39,7 +39,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.io import atomic_write_bytes, csv_safe, csv_text
+from geoloc.io import atomic_write_bytes, csv_safe, csv_text, zip_write
 
 BACKUP_FORMAT = "geoloc-session-backup"
 BACKUP_FORMAT_VERSION = 1
@@ -317,7 +317,7 @@ def _stage(session, work: Path) -> tuple[list[tuple[str, Path]], dict]:
 def _zip_to(fileobj, files: list[tuple[str, Path]]) -> None:
     with zipfile.ZipFile(fileobj, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=6) as z:
         for name, p in files:
-            z.write(p, name)
+            zip_write(z, p, name)
 
 
 def backup_session(session, out_path) -> tuple[Path, dict]:

@@ -141,12 +141,38 @@ def check_output_dir(path: str | os.PathLike, inputs: Iterable = (), what: str =
     return path
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux: /proc/self/status); else set and restored once."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def new_file_mode(path: Path) -> int:
+    """The mode a written file gets: the one it replaces keeps its mode, a new one gets 0666 less the umask, as
+    `open()` gives (a temporary file is 0600: every report and CSV was readable by its owner only)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return 0o666 & ~_umask()
+    return stat.S_IMODE(st.st_mode)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write `data` to `path` via a temporary file and an atomic rename (only over a regular file)."""
+    """Write `data` to `path` via a temporary file and an atomic rename (only over a regular file). The file gets
+    `new_file_mode`."""
     path = check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    mode = new_file_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -159,6 +185,21 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+ZIP_FILE_MODE = 0o644  # what a file in one of our zips extracts with (unzip applies the stored mode)
+
+
+def zip_write(z, src: str | os.PathLike, arcname: str) -> None:
+    """Add file `src` to the open `zipfile.ZipFile` `z` as `arcname`, stored as a regular file with mode
+    `ZIP_FILE_MODE` whatever its mode on disk (a temporary copy's 0600 extracted as 0600)."""
+    import zipfile
+
+    info = zipfile.ZipInfo.from_file(src, arcname)
+    info.external_attr = (stat.S_IFREG | ZIP_FILE_MODE) << 16
+    info.compress_type = z.compression
+    with open(src, "rb") as f:
+        z.writestr(info, f.read(), compress_type=z.compression, compresslevel=z.compresslevel)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

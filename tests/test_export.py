@@ -4,6 +4,7 @@ the `export-estimates` / `backup` commands."""
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import sqlite3
@@ -106,6 +107,35 @@ def test_writes_are_atomic_and_complete(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError):
         export.export_estimates(df, tmp_path / "file")
+
+
+def test_written_files_get_the_mode_open_gives_and_zips_store_0644(tmp_path):
+    """A new file gets 0666 less the umask, as `open()` gives (its temporary file's 0600 made every report and CSV
+    unreadable to anyone else); a replaced file keeps its mode; a file in one of our zips is 0644."""
+    import os
+    import stat
+
+    from geoloc.io import atomic_write_bytes, zip_write
+
+    old = os.umask(0o027)
+    try:
+        p = atomic_write_bytes(tmp_path / "a.csv", b"x")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o640
+    p.chmod(0o604)
+    atomic_write_bytes(p, b"y")
+    assert stat.S_IMODE(p.stat().st_mode) == 0o604 and p.read_bytes() == b"y"
+    p.chmod(0o600)
+    with zipfile.ZipFile(tmp_path / "z.zip", "w", zipfile.ZIP_DEFLATED) as z:
+        zip_write(z, p, "dir/a.csv")
+    with zipfile.ZipFile(tmp_path / "z.zip") as z:
+        (info,) = z.infolist()
+        assert info.external_attr >> 16 == stat.S_IFREG | 0o644 and z.read("dir/a.csv") == b"y"
+        assert info.compress_type == zipfile.ZIP_DEFLATED
+    data, _ = export.backup_zip_bytes(make_session(tmp_path / "s"))
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        assert {i.external_attr >> 16 for i in z.infolist()} == {stat.S_IFREG | 0o644}
 
 
 # ----------------------------------------------------------------------------------------------------- backup

@@ -84,6 +84,8 @@ class Change:
     observation_id: int | None = None
     object_id: int | None = None
     message: str = ""
+    replayed: dict[str, int] = field(default_factory=dict)  # an undo / redo: audit `what` -> rows it replayed
+    kept: list[str] = field(default_factory=list)  # an undo: the objects left in place, and why
 
 
 class Session:
@@ -958,6 +960,9 @@ class Session:
                 elif entity == "observation":
                     ch.objects.add(row.object_id)
             ch.message = "; ".join([", ".join(sorted({w for w, *_ in plan}))] + kept)
+            for w, *_ in plan:
+                ch.replayed[w] = ch.replayed.get(w, 0) + 1
+            ch.kept = list(kept)
 
         return self._run(fn)
 

@@ -217,6 +217,9 @@ def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app
         data = fh.read()
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         names = {n.split("/", 1)[1]: n for n in z.namelist()}
+        # every file extracts readable (unzip applies the stored mode: they were 0600, as their temporary copies)
+        modes = {i.filename: oct((i.external_attr >> 16) & 0o7777) for i in z.infolist()}
+        assert set(modes.values()) == {oct(0o644)}, modes
         assert {"nvdb_corrections.geojson", "nvdb_review.csv", "missing_in_nvdb.geojson", "not_seen.csv",
                 "README.txt", "error_vs_distance.png"} <= set(names)
         corr = json.loads(z.read(names["nvdb_corrections.geojson"]))

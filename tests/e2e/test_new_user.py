@@ -39,3 +39,73 @@ def test_no_key_moves_the_frame_view(tab_factory, app):
     tab.next_paint()
     assert tab.canvas_png() == before_png, "a key moved the frame in the canvas"
     assert np.allclose(_camera(cs), before, atol=1e-6), f"the camera moved: {before} -> {_camera(cs)}"
+
+
+LAYOUT_PROBE = """() => {
+  const top = e => Math.round(e.getBoundingClientRect().top);
+  const tabs = ["Review", "Worklist", "Analysis", "Export"].map(n =>
+    [...document.querySelectorAll("[role=tab]")].find(t => t.innerText.trim() === n));
+  const groups = [["−1", "+1"], ["−1 s", "+1 s"]].map(g => g.map(n =>
+    [...document.querySelectorAll("button")].find(b => b.innerText.trim() === n)));
+  const rev = [...document.querySelectorAll("button")].find(b => b.innerText.includes("reviewer mode"));
+  const label = rev.querySelector(".mantine-Button-label") || rev;
+  return {tabs: tabs.map(t => t ? top(t) : null), groups: groups.map(g => g.map(b => b ? top(b) : null)),
+          reviewer: [label.scrollWidth, label.clientWidth, rev.innerText]};
+}"""
+
+
+@pytest.mark.parametrize("viewport", [(1280, 720), (1600, 900)])
+def test_tabs_step_buttons_and_reviewer_button_fit(tab_factory, viewport):
+    """The side panel's four tabs on one row, each Step group's buttons on one row, the reviewer-mode button's
+    text whole (at 1280x720 Export wrapped, "+1 s" sat alone and the button read "next object nee...")."""
+    tab = tab_factory("kari", viewport=viewport)
+    tab.text("All changes saved")
+    tab.page.get_by_role("tab", name="Export").wait_for()
+    tab.page.get_by_role("button", name="Start reviewer mode (V)").wait_for()
+    got = tab.page.evaluate(LAYOUT_PROBE)
+    assert None not in got["tabs"] and len(set(got["tabs"])) == 1, got
+    for g in got["groups"]:
+        assert None not in g and len(set(g)) == 1, got
+    width_needed, width_shown, text = got["reviewer"]
+    assert width_needed <= width_shown, got
+    assert text.strip() == "Start reviewer mode (V)"
+
+
+def _labels(cs) -> dict[str, str]:
+    return {n: h.text for n, h in cs.view._nodes.items() if cs.view._kinds.get(n) == "label"}
+
+
+def test_one_line_for_missing_cameras_one_label_per_worklist_sign_and_undo_in_words(tab_factory, app, demo_recording,
+                                                                                    e2e):
+    """The Navigate box says in one short line that the rig's other cameras have no frames (it said so in four),
+    the worklist's NVDB sign carries one label (it had "NVDB 362.50" and "NVDB 910848010 362.50"), and undo says
+    what it took back in words ("undone (object.create, observation.create)" before)."""
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    text = tab.panel_text()
+    assert "No frames here for rig camera" not in text and "C1_front60Single" not in text
+    line = tab.text("1 of the rig's 8 cameras has frames here")
+    assert line.bounding_box()["height"] < 30  # one line
+    tab.page.get_by_role("tab", name="Worklist").click()
+    first = app.ws.worklist().iloc[0]
+    _blur(tab)
+    tab.page.keyboard.press("G")
+    tab.text(f"NVDB {first['nvdb_id']} (")
+    cs = tab.cs
+    assert cs.pump.wait_idle(30)
+    want = f"NVDB {first['nvdb_id']} {first['code']}"
+    labels = wait_until(lambda: (lb := _labels(cs)) and want in lb.values() and lb, "the worklist sign's label")
+    assert [t for t in labels.values() if t == f"NVDB {first['code']}"] == [], labels  # not a second one
+    # a click on its base, then undo
+    r = e2e.clicks_truth(demo_recording, "S01")
+    r = r.iloc[int(np.argmin(np.abs(r["distance_m"].to_numpy() - 12.0)))]
+    cs.new_object()
+    tab.goto_frame(int(r["frame"]))
+    tab.wait_fitted()
+    tab.click_pixel(float(r["u"]), float(r["v"]))
+    tab.text("Saved: new object #1")
+    assert cs.wait_idle(30)
+    _blur(tab)
+    tab.page.keyboard.press("Control+z")
+    tab.text("Saved: undone: new object #1 with 1 observation.")
+    assert "object.create" not in tab.panel_text()
