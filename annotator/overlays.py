@@ -35,7 +35,8 @@ COLORS = {
     "proposals": (0, 235, 255),  # where geoloc.assist found the selected object's base in this frame
     "worklist": (255, 255, 255),  # the NVDB sign the tab's worklist is on (drawn whatever the NVDB switch says)
 }
-LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: distance, ±1σ)"),
+LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: ground distance from the camera, "
+                         "±1σ)"),
           ("obs_other", "●", "its clicks in other frames, projected here"),
           ("fused_sel", "○", "the selected object's fused position"), ("ellipse", "◯", "its 95 % uncertainty ellipse"),
           ("estimates", "●", "other objects' fused positions"), ("truth", "+", "CPOS truth"),
@@ -219,7 +220,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if here:
         layers.append(Layer(
             "obs_here", COLORS["obs_here"], np.array([[o.u, o.v] for o in here]),
-            [f"{o.distance_m:.1f} m, ±{o.sigma_m:.2f} m" if o.status == "ok" else "?" for o in here],
+            [f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m" if o.status == "ok" else "?" for o in here],  # from the camera
             marker="cross", size_px=16))
     if sel is not None and on.get("observations"):
         props = ws.proposals_of(sel)

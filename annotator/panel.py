@@ -304,7 +304,7 @@ class Panel:
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
             obs = sorted(ws.session.observations_of(obj.id), key=lambda o: -o.id)
-            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
+            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.range_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):
             self.kind.value = kind_label(kind)

@@ -653,22 +653,26 @@ class SessionWorkflow:
             if fields is None:
                 self._reopen_changed(change, analyst)
             self.refresh_fused(change.objects)
-        label = f"{est['distance_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
+        label = f"{est['range_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
         f = self.fused.get(change.object_id)
         fused_txt = f"; #{change.object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else ""
         msg = (f"Saved: {'new object ' if fields else ''}#{change.object_id} observation at "
-               f"({u:.1f}, {v:.1f}) px: {label}{fused_txt}.")
+               f"({u:.1f}, {v:.1f}) px: {est['range_m']:.1f} m from the camera, ±{float(loc.sigma_m[0]):.2f} m"
+               f"{fused_txt}.")
         seconds = time.perf_counter() - t0
         self._notify(change, f"{analyst} clicked #{change.object_id}")
         self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
         return ClickResult(True, msg, change, label, u, v, seconds)
 
     def pixel_info(self, camera: str, frame: int, u: float, v: float) -> dict:
-        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the ground distance from
-        the camera and its 1-sigma uncertainty (`distance_m`, `sigma_m`, NaN where the pixel meets no ground),
-        `status` (a `geoloc.status` code) and `text`, one line for the analyst."""
+        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the horizontal ground
+        distance from the camera (`range_m`, what a click's label shows), from the GNSS antenna (`distance_m`, what
+        the estimates CSV's `distance_m` holds in precise mode: the lever arm apart) and the 1-sigma uncertainty
+        (`sigma_m`; NaN where the pixel meets no ground), `status` (a `geoloc.status` code) and `text`, one line for
+        the analyst."""
         w, h = (m := self.rig.camera(camera).model).width, m.height
-        out = {"u": float(u), "v": float(v), "distance_m": float("nan"), "sigma_m": float("nan")}
+        out = {"u": float(u), "v": float(v), "range_m": float("nan"), "distance_m": float("nan"),
+               "sigma_m": float("nan")}
         if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
             return {**out, "status": st.OUTSIDE_IMAGE, "text": f"({u:.1f}, {v:.1f}) px: outside the image"}
         loc = locate_arrays(self.rig, self.track, camera, np.array([self.frame_t_us(camera, frame)]),
@@ -676,9 +680,9 @@ class SessionWorkflow:
         code = int(loc.status[0])
         if code != st.OK:
             return {**out, "status": code, "text": f"({u:.1f}, {v:.1f}) px: {st.NAMES[code].replace('_', ' ')}"}
-        d, s = float(loc.distance_m[0]), float(loc.sigma_m[0])
-        return {**out, "status": code, "distance_m": d, "sigma_m": s,
-                "text": f"({u:.1f}, {v:.1f}) px: ground {d:.1f} m from the camera, ±{s:.2f} m"}
+        r, d, s = float(loc.range_m[0]), float(loc.distance_m[0]), float(loc.sigma_m[0])
+        return {**out, "status": code, "range_m": r, "distance_m": d, "sigma_m": s,
+                "text": f"({u:.1f}, {v:.1f}) px: ground {r:.1f} m from the camera, ±{s:.2f} m"}
 
     @staticmethod
     def check_object_fields(fields: dict) -> dict:

@@ -177,7 +177,7 @@ def test_click_stores_locates_and_labels(running, recording):
     assert abs(o.u - u) < 1e-6 and abs(o.v - v) < 1e-6  # the exact sub-pixel, DriveWorks convention
     f = app.ws.fused[o.object_id]
     assert f.error_m < 0.02 and f.truth_id == "S1"  # the synthetic drive has no errors
-    label = f"{o.distance_m:.1f} m, ±{o.sigma_m:.2f} m"
+    label = f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m"  # from the camera
     client.wait_for(lambda: label in [m["props"]["text"] for m in client.scene.values()
                                       if m.get("type") == "LabelMessage"], 5)
     assert "All changes saved" in cs.panel.status.content and "1 observations" in cs.panel.status.content

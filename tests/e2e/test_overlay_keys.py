@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -52,8 +54,12 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     wait_until(lambda: cs.probe is not None, "the Alt+click's readout")
     (obs,) = app.ws.session.live_observations()
     assert abs(cs.probe["u"] - u) < 1.5 and abs(cs.probe["v"] - v) < 1.5  # one screen pixel is ~2-3.6 image px
-    assert abs(cs.probe["distance_m"] - obs.distance_m) < 0.3
-    assert f"ground {cs.probe['distance_m']:.1f} m from the camera" in tab.panel_text()
+    assert abs(cs.probe["range_m"] - obs.range_m) < 0.3
+    # what it says is the distance from the camera: the simulator's true camera-to-base range (it said the
+    # GNSS antenna's, 1.86 m of lever arm further)
+    shown = float(re.search(r"ground ([\d.]+) m from the camera", tab.panel_text()).group(1))
+    assert abs(shown - float(row["distance_m"])) < 0.3, (shown, float(row["distance_m"]))
+    assert f"{obs.range_m:.1f} m, ±{obs.sigma_m:.2f} m" in _labels(cs).values()  # the click's label: the same
     assert cs.wait_idle(30) and len(app.ws.session.live_observations()) == 1
 
     tab.page.keyboard.press("N")  # nothing selected: #1 is now an ordinary estimate beside truth and NVDB
