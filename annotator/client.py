@@ -95,10 +95,8 @@ class ClientSession:
             self.pump.request(place["frame"] if place is not None else 0, full=True)
         name = self.ws.default_analyst
         if not name and self._ask_name:
-            try:
-                name = (self.client.local_storage.get_item(LOCAL_STORAGE_KEY, timeout=3.0) or "").strip()
-            except (RuntimeError, TimeoutError, AttributeError):
-                name = ""
+            self.panel.set_analyst("", reading=True)
+            name = (self._browser_item(LOCAL_STORAGE_KEY) or "").strip()
         if name:
             self.set_analyst(name, remember=False)
         else:
@@ -128,12 +126,21 @@ class ClientSession:
             time.sleep(self.FIRST_FRAME_POLL_S)
         return False
 
+    def _browser_item(self, key: str) -> str | None:
+        """An item of this browser's localStorage, waited for however long the page takes to answer (a busy page
+        answered the name after the 3 s this waited, and a reload asked for the name again); None when there is
+        none, the tab closed, or there is no browser behind this client (a test double)."""
+        try:
+            return self.client.local_storage.get_item(key, timeout=None)
+        except (RuntimeError, TimeoutError, AttributeError):
+            return None
+
     def _stored_place(self) -> dict | None:
         """Where this browser was in this session before the reload (camera, frame, selection), if still valid."""
         try:
-            raw = self.client.local_storage.get_item(PLACE_KEY, timeout=3.0)
+            raw = self._browser_item(PLACE_KEY)
             p = json.loads(raw) if raw else None
-        except (RuntimeError, TimeoutError, AttributeError, ValueError):
+        except ValueError:
             return None
         if not isinstance(p, dict) or p.get("session") != str(self.ws.session_dir.resolve()):
             return None
@@ -434,6 +441,10 @@ class ClientSession:
 
     def _on_pixel(self, u: float, v: float, t0: float | None) -> None:
         t0 = time.perf_counter() if t0 is None else t0
+        if not self.state.analyst and not self.started.is_set():  # the page has not answered with the name yet
+            self.panel.set_message("Not stored: this browser has not given the app your name yet (the page is "
+                                   "busy); click again in a moment.", "refused")
+            return
         if self._pending:
             self.flush_text()
         res = None

@@ -223,8 +223,12 @@ class Panel:
         icon = {"ok": "✔", "refused": "✖", "error": "✖"}.get(kind, "•")
         self.msg.content = f"**{icon}** {md(text, 400)}"
 
-    def set_analyst(self, name: str) -> None:
-        self.who.content = f"Analyst: **{md(name, 80)}**" if name else "Analyst: *(not set: clicks are refused)*"
+    def set_analyst(self, name: str, reading: bool = False) -> None:
+        """The analyst line; `reading`: the name this browser remembers is being read (a busy page answers late)."""
+        if reading:
+            self.who.content = "Analyst: *(reading the name this browser remembers…)*"
+        else:
+            self.who.content = f"Analyst: **{md(name, 80)}**" if name else "Analyst: *(not set: clicks are refused)*"
 
     def set_frame(self, info: dict, n_frames: int) -> None:
         if self.slider.max != max(n_frames - 1, 1):

@@ -109,3 +109,26 @@ def test_one_line_for_missing_cameras_one_label_per_worklist_sign_and_undo_in_wo
     tab.page.keyboard.press("Control+z")
     tab.text("Saved: undone: new object #1 with 1 observation.")
     assert "object.create" not in tab.panel_text()
+
+
+SLOW_NAME = """(() => {  // a busy page: reading the remembered name takes 5 s (the app waited 3 s, then asked again)
+  const get = Storage.prototype.getItem;
+  Storage.prototype.getItem = function (k) {
+    if (typeof k === "string" && k.endsWith("geoloc-annotator-analyst") && sessionStorage.getItem("slow") === "1") {
+      const end = Date.now() + 5000;
+      while (Date.now() < end) {}
+    }
+    return get.call(this, k);
+  };
+})();"""
+
+
+def test_reload_keeps_the_name_however_slow_the_page(tab_factory, app):
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    tab.page.add_init_script(SLOW_NAME)
+    tab.page.evaluate("sessionStorage.setItem('slow', '1')")
+    tab.load(lambda: tab.page.reload())
+    tab.text("Analyst: kari", timeout=60)
+    assert tab.cs.state.analyst == "kari"
+    assert tab.page.get_by_text("Who is annotating?").count() == 0
