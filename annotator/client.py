@@ -30,7 +30,8 @@ if TYPE_CHECKING:
     from annotator.side_panel import SidePanel
 
 LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
-PLACE_KEY = "geoloc-annotator-place"  # {"session", "camera", "frame", "selected"}: a reload comes back there
+PLACE_KEY = "geoloc-annotator-place"  # {"session", "camera", "frame", "selected", "map_view"}: a reload comes back
+MAP_ZOOM_RANGE = (5.0, 22.0)  # a remembered map view outside these zooms is not restored
 
 
 class ClientSession:
@@ -52,6 +53,8 @@ class ClientSession:
         # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
         self.side: SidePanel | None = None
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
+        self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
+        self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
         cam = client.camera
         self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
@@ -79,13 +82,18 @@ class ClientSession:
 
     def _start(self, after_frame) -> None:
         self.wait_first_frame()
+        # before the map: its page then opens on the view this tab's map had (`annotator.map_features`)
+        place = self._stored_place() if self._ask_name else None
+        if place is not None:
+            self.restored_map_view = self.map_view = place["map_view"]
+            if self._navigated:
+                place = None
         if after_frame is not None:
             after_frame()
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")
         self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
-        place = self._stored_place() if self._ask_name and not self._navigated else None
         if place is not None:  # a reload: the frame and the selection it had
             if place["camera"] != self.state.camera:
                 self.set_camera(place["camera"])
@@ -150,14 +158,20 @@ class ClientSession:
         frame = max(0, min(p["frame"], self.ws.cameras[cam].n_frames - 1))
         sel = p.get("selected")
         o = self.ws.session.objects.get(sel) if isinstance(sel, int) else None
-        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None}
+        mv = p.get("map_view")
+        ok = isinstance(mv, list) and len(mv) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x)
+                                                           for x in mv)
+        view = tuple(float(x) for x in mv) if ok and MAP_ZOOM_RANGE[0] <= mv[2] <= MAP_ZOOM_RANGE[1] else None
+        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None,
+                "map_view": view}
 
     def remember_place(self) -> None:
         """Keep the tab's camera, frame and selection in the browser (localStorage) for a reload; sent only when
         they changed."""
         st = self.state
         value = json.dumps({"session": str(self.ws.session_dir.resolve()), "camera": st.camera, "frame": st.frame,
-                            "selected": st.selected})
+                            "selected": st.selected,
+                            "map_view": None if self.map_view is None else [round(x, 7) for x in self.map_view]})
         if value == getattr(self, "_place_sent", None) or self._closed:
             return
         self._place_sent = value
@@ -165,6 +179,12 @@ class ClientSession:
             self.client.local_storage.set_item(PLACE_KEY, value)
         except AttributeError:
             pass
+
+    def map_viewed(self, lat: float, lon: float, zoom: float) -> None:
+        """The side panel's map was moved there (`annotator.map_data`): kept with the place, for a reload."""
+        self.map_view = (float(lat), float(lon), float(zoom))
+        if self.started.is_set():
+            self.remember_place()
 
     def ask_name(self) -> None:
         gui = self.client.gui

@@ -136,6 +136,12 @@ class SessionMapData:
         else:
             cs.select(oid, jump=True)
 
+    def on_map_view(self, client_id: str | None, lat: float, lon: float, zoom: float) -> None:
+        """Where the analyst left the tab's map: kept with the tab's place for a reload."""
+        cs = self._client(client_id)
+        if cs is not None:
+            cs.map_viewed(lat, lon, zoom)
+
     # -- helpers --------------------------------------------------------------------------------------------
     def _client(self, client_id):
         if client_id is None:

@@ -43,6 +43,9 @@ targets, is 404; paths are compared exactly, never decoded or joined onto a fold
                                               (data null = unchanged since the hash the page named, or a delta
                                               from it: only the features that changed, by `id`)
     POST /api/select                          JSON {"client": ID | null, "object_id": int | str} -> on_map_select
+    POST /api/view                            JSON {"client": ID, "lat": x, "lon": y, "zoom": z}: where the
+                                              analyst left the map in the app's panel -> on_map_view, if the
+                                              provider has it (the app keeps it for a reload of the tab)
     GET  /download/<name>[?client=ID]         a registered export, with Content-Disposition: attachment
 
 `register_download(name, producer, label=None, pass_client=False)`: `producer()` (or `producer(client_id)` with
@@ -121,6 +124,7 @@ class InMemoryMapData:
         self._per_client: dict[str, dict[str, dict]] = {}
         self._version = 1
         self.selections: list[tuple[str | None, object]] = []
+        self.views: list[tuple[str | None, float, float, float]] = []  # what on_map_view heard
         self.on_select = on_select
         self.layer_calls = 0
 
@@ -149,6 +153,10 @@ class InMemoryMapData:
             self.selections.append((client_id, object_id))
         if self.on_select is not None:
             self.on_select(client_id, object_id)
+
+    def on_map_view(self, client_id: str | None, lat: float, lon: float, zoom: float) -> None:
+        with self._lock:
+            self.views.append((client_id, lat, lon, zoom))
 
 
 class _Download:
@@ -685,7 +693,7 @@ class _Handler(BaseHTTPRequestHandler):
             if d is None:
                 return self._not_found()
             return self._download(d, params)
-        if path == "/api/select":
+        if path in ("/api/select", "/api/view"):
             return self._text(405, "POST only")
         return self._not_found()
 
@@ -789,7 +797,7 @@ class _Handler(BaseHTTPRequestHandler):
     def _post(self):
         r = self._route()
         length = self._length()
-        if r is None or r[0] != "/api/select":
+        if r is None or r[0] not in ("/api/select", "/api/view"):
             self._drain(length)
             return self._not_found()
         if length > MAX_POST_BYTES:
@@ -811,11 +819,24 @@ class _Handler(BaseHTTPRequestHandler):
             raise _BadRequest("body is not JSON (or nested too deeply)") from None
         if not isinstance(msg, dict):
             raise _BadRequest("body must be a JSON object")
+        if r[0] == "/api/view":
+            return self._view(msg)
         oid = msg.get("object_id")
         if isinstance(oid, bool) or not (isinstance(oid, int) or (isinstance(oid, str) and 0 < len(oid) <= 64)):
             raise _BadRequest("object_id must be an integer or a short string")
         client = self._resolve(msg.get("client"))
         self.ms.provider.on_map_select(client, oid)
+        self._json({"ok": True})
+
+    def _view(self, msg: dict):
+        vals = [msg.get(k) for k in ("lat", "lon", "zoom")]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals) \
+                or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180 and 0 <= vals[2] <= map_page.MAX_ZOOM):
+            raise _BadRequest("lat, lon and zoom must be finite numbers in range")
+        client = self._resolve(msg.get("client"))
+        fn = getattr(self.ms.provider, "on_map_view", None)
+        if client is not None and fn is not None:
+            fn(client, float(vals[0]), float(vals[1]), float(vals[2]))
         self._json({"ok": True})
 
     def _drain(self, length: int) -> None:

@@ -381,6 +381,26 @@ def test_select_calls_the_provider(server, data):
     assert data.selections == [("3", 5), (None, "S01"), ("3", 6)]
 
 
+def test_view_reports_reach_the_provider(server, data):
+    """POST /api/view: where the analyst left a tab's map (the app keeps it for a reload), checked like a select."""
+    t3 = tok(server, 3)
+    h = {"Content-Type": "application/json"}
+
+    def view(obj, headers=None):
+        return request(server, "POST", "/api/view", json.dumps(obj).encode(), {**h, **(headers or {})})[0]
+
+    assert view({"client": t3, "lat": 63.43, "lon": 10.4, "zoom": 18.5}) == 200
+    assert view({"client": None, "lat": 63.43, "lon": 10.4, "zoom": 18}) == 200  # no tab: nobody to tell
+    assert data.views == [("3", 63.43, 10.4, 18.5)]
+    assert view({"client": t3, "lat": 63.43, "lon": 10.4, "zoom": 18}, {"Origin": "http://evil.example"}) == 403
+    for bad in ({"lat": 91, "lon": 10.4, "zoom": 18}, {"lat": 63, "lon": 10.4, "zoom": 99},
+                {"lat": 63, "lon": "10", "zoom": 18}, {"lat": 63, "lon": 10.4}, {"lat": True, "lon": 1, "zoom": 1}):
+        assert view({"client": t3, **bad}) == 400, bad
+    assert view({"client": "3", "lat": 63.43, "lon": 10.4, "zoom": 18}) == 403  # a bare id is not a token
+    assert get(server, "/api/view")[0] == 405
+    assert data.views == [("3", 63.43, 10.4, 18.5)]
+
+
 def test_provider_errors_do_not_kill_the_server(data):
     class Broken(InMemoryMapData):
         def on_map_select(self, client_id, object_id):

@@ -118,9 +118,19 @@
       if (!map.getPane("geoloc-" + k)) map.createPane("geoloc-" + k).style.zIndex = String(401 + i);
     });
     Object.keys(groups).forEach(function (k) { self.items[k] = {}; });
-    if (cfg.bounds) {  // the first view: the whole track, set at once (an animated fit would swallow early setView)
-      map.fitBounds(L.latLngBounds(cfg.bounds).pad(0.03), { animate: false, maxZoom: 19 });
+    // The first view: the whole track (or, after a reload, where the analyst left the map: the app sends that as
+    // the page's first focus). The page often starts in a panel that has no size yet (0 x 0 px): a fit then is
+    // zoom 0, the whole world, and Leaflet keeps it when the panel gets its size. So the view is placed once the
+    // map has a size, and the container's size is watched (Leaflet itself only hears the window's resize).
+    this.placed = false;
+    this.firstBounds = cfg.bounds ? L.latLngBounds(cfg.bounds).pad(0.03) : null;
+    this.viewTimer = null;
+    this._place();
+    if (window.ResizeObserver) {
+      new ResizeObserver(function () { map.invalidateSize({ animate: false }); self._place(); }).observe(map.getContainer());
     }
+    map.on("resize", function () { self._place(); });
+    map.on("moveend", function () { self._remember(); });
     var legend = document.getElementById("geoloc-legend");
     if (legend && (window.innerWidth < 560 || window.innerHeight < 420)) legend.open = false;  // small panel iframe
     this.statusBox = this._statusControl();
@@ -130,6 +140,47 @@
     window.geolocLiveMap = this;  // for tests and the benchmark
     if (!this._initial()) this._tick();
   }
+
+  var MIN_SIZE_PX = 20;  // below this the map has no real size yet: no view is placed
+  var MIN_REMEMBERED_ZOOM = 5;  // a view zoomed out further than this is not kept for a reload
+
+  LiveMap.prototype._sized = function () {
+    var s = this.map.getSize();
+    return s.x >= MIN_SIZE_PX && s.y >= MIN_SIZE_PX;
+  };
+
+  /* The first view, once the map has a size: the track's bounds (else the first data's, `_fit`), unless the app's
+     focus placed it already. An animated fit would swallow an early setView, so none is animated. */
+  LiveMap.prototype._place = function () {
+    if (this.placed || !this._sized()) return;
+    if (this.firstBounds) {
+      this.map.fitBounds(this.firstBounds, { animate: false, maxZoom: 19 });
+    } else {
+      this.fitted = false;
+      this._fit();
+      if (!this.fitted) return;  // no data yet: the first layers fit it
+    }
+    this.placed = true;
+  };
+
+  var VIEW_REPORT_MS = 600;  // the view is reported once the analyst stopped moving the map for this long
+
+  /* Tell the app where the map is (the side panel's map only: a map in a tab of its own is another view), so a
+     reload of the app's tab opens the map there again. */
+  LiveMap.prototype._remember = function () {
+    if (!this.placed || !this._sized() || !this.cfg.client || window.self === window.top) return;
+    var self = this;
+    clearTimeout(this.viewTimer);
+    this.viewTimer = setTimeout(function () {
+      var c = self.map.getCenter();
+      var z = self.map.getZoom();
+      if (z < MIN_REMEMBERED_ZOOM) return;
+      fetch(self.cfg.api + "/view", {
+        method: "POST", headers: { "Content-Type": "application/json" },
+        body: JSON.stringify({ client: self.cfg.client, lat: c.lat, lon: c.lng, zoom: z })
+      }).catch(function () { /* the app keeps the last view it heard */ });
+    }, VIEW_REPORT_MS);
+  };
 
   /* The layers the page came with (map_page.INITIAL_ID): drawn now, the polling starts after one interval. */
   LiveMap.prototype._initial = function () {
@@ -213,6 +264,7 @@
       var z = (f.zoom === null || f.zoom === undefined) ? this.map.getZoom() : f.zoom;
       this.map.setView([f.lat, f.lon], z, { animate: false });  // an animated view change can be dropped mid-zoom
       this.fitted = true;
+      if (f.zoom !== null && f.zoom !== undefined) this.placed = true;  // the app's view wins over the first one
     }
   };
 
@@ -249,7 +301,10 @@
         if (gb.isValid()) b = gb;
       }
     }
-    if (b) { this.map.fitBounds(b.pad(0.05), { maxZoom: 19, animate: false }); this.fitted = true; }
+    if (b && this._sized()) {
+      this.map.fitBounds(b.pad(0.05), { maxZoom: 19, animate: false });
+      this.fitted = this.placed = true;
+    }
   };
 
   /* res = {version, layers: {name: {hash, data | null}}}; data null = unchanged. Returns whether anything changed. */

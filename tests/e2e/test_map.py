@@ -140,6 +140,71 @@ def test_map_shows_track_and_objects_offline(tab, env):
     assert page.locator("path.geoloc-truth").count() == N_OBJECTS
 
 
+TRACK_IN_VIEW = """() => { const m = geolocLiveMap.map, b = m.getBounds();
+  const t = Object.values(geolocLiveMap.items.track).map(i => i.layer.getBounds());
+  return [m.getZoom(), t.length > 0 && t.every(x => b.contains(x))]; }"""
+
+
+def test_a_map_that_starts_without_size_opens_on_the_track_and_reports_its_view(browser, env):
+    """In the app the map page often starts in a panel that has no size yet: it fitted the track into 0 x 0 px,
+    zoom 0, and stayed on the whole world when the panel got its size. Now the first view waits for a size. A map
+    moved in a frame tells the server where it is (the app keeps that for a reload: tests/e2e/test_new_user.py)."""
+    srv, data = env
+    # a page on a loopback server of its own holds the map, as the app's page does (Chromium lets only a local
+    # page frame a loopback one)
+    host = _serve_html(f'<iframe id="m" src="{srv.map_url(CLIENT)}" style="width:320px;height:0;border:0"></iframe>')
+    ctx = browser.new_context(viewport={"width": 800, "height": 600})
+    try:
+        page = ctx.new_page()
+        page.goto(f"http://127.0.0.1:{host.server_address[1]}/")
+
+        def live_frame():
+            for f in page.frames:
+                if "/map?client=" in f.url:
+                    try:
+                        if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
+                            return f
+                    except Exception:  # still loading
+                        pass
+            return None
+
+        frame = wait_until(live_frame, "the map drawn in its 0 px high frame")
+        page.evaluate("document.getElementById('m').style.height = '300px'")
+        frame.wait_for_function("() => geolocLiveMap.map.getSize().y === 300")
+        zoom, inside = frame.evaluate(TRACK_IN_VIEW)
+        assert zoom >= 12 and inside, (zoom, inside)  # not the whole world (zoom 0)
+        frame.evaluate("() => geolocLiveMap.map.setView([63.4190, 10.4035], 18, {animate: false})")
+        got = wait_until(lambda: [v for v in data.views if v[3] == 18], "the view reported to the server")
+        assert got[-1][0] == CLIENT and abs(got[-1][1] - 63.4190) < 1e-6 and abs(got[-1][2] - 10.4035) < 1e-6
+    finally:
+        ctx.close()
+        host.shutdown()
+        host.server_close()
+
+
+def _serve_html(text: str):
+    """A loopback HTTP server answering every GET with `text` (HTML), in a thread; shut it down when done."""
+    import http.server
+    import threading
+
+    body = text.encode("utf-8")
+
+    class Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - the name http.server calls
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html; charset=utf-8")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv
+
+
 def test_new_object_appears_within_1s_and_the_view_stays(tab, env):
     srv, data = env
     layers = data.layers(CLIENT)

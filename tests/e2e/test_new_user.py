@@ -132,3 +132,46 @@ def test_reload_keeps_the_name_however_slow_the_page(tab_factory, app):
     tab.text("Analyst: kari", timeout=60)
     assert tab.cs.state.analyst == "kari"
     assert tab.page.get_by_text("Who is annotating?").count() == 0
+
+
+def _live_map(tab):
+    def drawn():
+        for f in tab.page.frames:
+            if "/map?client=" in f.url:
+                try:
+                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.liveAt && "
+                                  "geolocLiveMap.placed && !window.__seen)"):
+                        return f
+                except Exception:  # still loading
+                    pass
+        return None
+
+    return wait_until(drawn, "the live map drawn and placed", 60, interval_s=0.1)
+
+
+def _map_view(frame):
+    return frame.evaluate("""() => { const m = geolocLiveMap.map, b = m.getBounds(), c = m.getCenter();
+      const t = Object.values(geolocLiveMap.items.track).map(i => i.layer.getBounds());
+      window.__seen = true;
+      return {zoom: m.getZoom(), lat: c.lat, lon: c.lng, size: [m.getSize().x, m.getSize().y],
+              track_inside: t.length > 0 && t.every(x => b.contains(x))}; }""")
+
+
+def test_the_map_opens_on_the_drive_and_a_reload_keeps_its_view(tab_factory):
+    """The side panel's map opened on the whole world (zoom 0, "5000 km") on most loads: it fitted the track into
+    a panel that had no size yet. A load now shows the drive, and a reload the view the analyst left."""
+    tab = tab_factory("kari", viewport=(1280, 720))
+    tab.text("All changes saved")
+    frame = _live_map(tab)
+    v = _map_view(frame)
+    assert v["zoom"] >= 14 and v["track_inside"] and min(v["size"]) > 100, v
+    frame.evaluate("() => geolocLiveMap.map.setZoom(geolocLiveMap.map.getZoom() + 2, {animate: false})")
+    want = _map_view(frame)
+    stored = """() => { const k = Object.keys(localStorage).find(k => k.endsWith("geoloc-annotator-place"));
+      const p = k ? JSON.parse(localStorage.getItem(k)) : null; return p && p.map_view; }"""
+    wait_until(lambda: (mv := tab.page.evaluate(stored)) and mv[2] == want["zoom"], "the view kept in the browser")
+    tab.load(lambda: tab.page.reload())
+    tab.text("Analyst: kari")
+    got = _map_view(_live_map(tab))
+    assert got["zoom"] == want["zoom"] and abs(got["lat"] - want["lat"]) < 1e-6, (want, got)
+    assert abs(got["lon"] - want["lon"]) < 1e-6 and min(got["size"]) > 100, (want, got)
