@@ -55,6 +55,8 @@ class ClientSession:
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
         self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
         self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
+        self._told_run: dict[int, int] = {}  # object id -> the proposals run whose "none found" was said
+        self._runs_before = ws.proposal_runs  # runs that ended before this tab opened are not news to it
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
         cam = client.camera
         self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
@@ -681,6 +683,19 @@ class ClientSession:
         if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms)) is not None:
             self.refresh()
 
+    def _tell_no_proposals(self) -> None:
+        """Once per proposals run of the selected object that found nothing: say so in the message line, and why
+        (the click's message said nothing of proposals, and only A later said there were none to accept)."""
+        sel = self.state.selected
+        run = self.ws.proposal_outcome(sel)
+        if run is None or run["proposed"] or self._told_run.get(sel) == run["run"] \
+                or run["run"] <= self._runs_before or run.get("analyst") != self.state.analyst:
+            return
+        self._told_run[sel] = run["run"]
+        text = self.ws.no_proposals_text(sel)
+        if text:
+            self.panel.set_message(text, "info")
+
     # -- refresh ------------------------------------------------------------------------------------------
     def refresh(self) -> None:
         """Lists, fields, status and overlays from the shared state (after anyone's change)."""
@@ -692,6 +707,7 @@ class ClientSession:
             self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
             self._settled()
             self.redraw_overlays()
+            self._tell_no_proposals()
             if self.side is not None:
                 self.side.refresh()
         if self.started.is_set():

@@ -336,6 +336,9 @@ class Panel:
         line = cs.ws.proposals_line(cs.state) if cs.state.selected is not None else ""
         text = (f"**{md(line)}** (accept all: **A**; in a frame with a ring: accept it **Enter**, reject it "
                 "**Del**)") if line else ""
+        if not line and cs.state.selected is not None:  # the run found nothing: say so, and why
+            none = cs.ws.no_proposals_text(cs.state.selected)
+            text = f"**{md(none.split(':', 1)[0])}**:{md(none.split(':', 1)[1], 600)}" if none else ""
         if self.proposals.content != text:
             self.proposals.content = text
         self.set_auto_accept(cs.ws.auto_accept)

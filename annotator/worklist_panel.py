@@ -81,8 +81,9 @@ class WorklistPanel:
             self.map_server.set_focus(str(cs.state.client_id), float(row["lat"]), float(row["lon"]), zoom=FOCUS_ZOOM)
         what = (f"#{int(row['object_id'])} is linked to it: click to add observations"
                 if row["status"] == "linked" else "click its base to start an object linked to it")
+        whose = "its linked object's own estimate is" if row.get("from_estimate") else "NVDB's position is"
         cs.panel.set_message((said + " " if said else "") + f"NVDB {row['nvdb_id']} ({plain(row['code'], 30)}), "
-                             f"{STATUS_TEXT[row['status']]}, best seen in frame {int(row['frame'])} of "
+                             f"{STATUS_TEXT[row['status']]}: {whose} best seen in frame {int(row['frame'])} of "
                              f"{row['camera']} at {row['range_m']:.0f} m: {what}. P not present · O skip · G next.",
                              "info")
         cs.refresh()
@@ -129,9 +130,15 @@ class WorklistPanel:
         if len(row):
             r = row.iloc[0]
             link = f" · linked to **#{int(r['object_id'])}**" if r["status"] == "linked" else ""
+            seen = self.ws.linked_view(int(r["object_id"])) if r["status"] == "linked" else {}
+            if seen:  # after the first click: where the click's own estimate is seen best, not NVDB's position
+                frames = [(seen["camera"], seen["frame"], seen["range_m"])] + seen["others"]
+                where = (" · click it again in frame " + ", ".join(f"{f} ({m:.0f} m)" for _c, f, m in frames)
+                         + f" ({md(seen['camera'])}, from its own estimate)")
+            else:
+                where = f" · best frame {int(r['frame'])} ({md(r['camera'])}, {r['range_m']:.0f} m)"
             self.current_md.content = (f"On **NVDB {md(r['nvdb_id'])}** {md(r['code'])}: "
-                                       f"{STATUS_ICON[r['status']]} {STATUS_TEXT[r['status']]}{link} · best frame "
-                                       f"{int(r['frame'])} ({md(r['camera'])}, {r['range_m']:.0f} m)")
+                                       f"{STATUS_ICON[r['status']]} {STATUS_TEXT[r['status']]}{link}{where}")
         else:
             self.current_md.content = "*Not on the worklist: press G for the next NVDB sign along the drive.*"
         lines = ["| | NVDB id | code | frame | status |", "|---|---|---|---|---|"]

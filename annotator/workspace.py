@@ -16,6 +16,7 @@ import pandas as pd
 
 from annotator.state import ClientState
 from annotator.text import plain
+from geoloc.assist import MAX_RANGE_M
 from geoloc.errors import InputError
 from geoloc.session import ReviewedUndo, UndoError
 from geoloc.workflow import ClickResult, SessionWorkflow
@@ -193,11 +194,25 @@ class Workspace(SessionWorkflow):
             row = items.iloc[k].to_dict()
         else:
             row = self.worklist_item(nvdb_id)
+        if not pd.isna(row["object_id"]):  # found already: where its own estimate is seen best, not NVDB's
+            row = {**row, **self.linked_view(int(row["object_id"]))}
         with state.lock:
             state.worklist_nvdb = str(row["nvdb_id"])
             state.selected = None if pd.isna(row["object_id"]) else int(row["object_id"])
             state.selected_obs = None
         return row
+
+    def linked_view(self, object_id: int) -> dict:
+        """{"camera", "frame", "range_m", "from_estimate": True, "others": [(frame, range_m), ...]} of the frame in
+        which to click a worklist sign's linked object again, from its own estimate; {} when there is none."""
+        sug = self.suggest_frames(object_id)
+        if not len(sug):
+            return {}
+        r = sug.iloc[0]
+        return {"camera": str(r["camera"]), "frame": int(r["frame"]), "range_m": float(r["range_m"]),
+                "from_estimate": True, "others": [(str(c), int(f), float(m)) for c, f, m in
+                                                  zip(sug["camera"][1:], sug["frame"][1:], sug["range_m"][1:],
+                                                      strict=True)]}
 
     def worklist_mark(self, state: ClientState, mark: str) -> str:
         """Mark the tab's worklist sign (`not_present` / `skipped`)."""
@@ -229,6 +244,35 @@ class Workspace(SessionWorkflow):
         return "; ".join(f"{len(g)} proposed in frames {int(g['frame'].min())}-{int(g['frame'].max())} of {c}"
                          for c in order for g in [p[p["camera"] == c]])
 
+    def no_proposals_text(self, object_id: int | None) -> str:
+        """Why the last proposals run of `object_id` found nothing, and where to click it instead (from its own
+        estimate); "" when it found some or has not run."""
+        from geoloc.assist import CLOSE_RANGE_M
+
+        o = self.proposal_outcome(object_id)
+        if o is None or o["proposed"]:
+            return ""
+        if not o["examined"]:
+            why = f"its estimate is in no other frame within {MAX_RANGE_M:g} m of the camera"
+        else:
+            parts = [f"{NO_PROPOSAL_WHY.get(k, k)} in {n}"
+                     for k, n in sorted(o["rejected"].items(), key=lambda kv: -kv[1])]
+            why = (f"in the {o['examined']} other frame{'s' if o['examined'] != 1 else ''} tried, "
+                   + ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1])
+        near = min((r for _c, _f, r in o.get("clicks", []) if np.isfinite(r)), default=np.nan)
+        close = (f" A base {near:.1f} m away, this close to the bonnet, is hard to follow." if near < CLOSE_RANGE_M
+                 else "")
+        sug = self.suggest_frames(int(object_id))
+        where = ""
+        if len(sug):
+            cams = set(sug["camera"])
+            frames = [f"{int(r.frame)} ({r.range_m:.0f} m" + ("" if len(cams) == 1 else f", {r.camera}") + ")"
+                      for r in sug.itertuples()]
+            where = (" Click its base in frame " + ", ".join(frames[:-1]) + (" or " if len(frames) > 1 else "")
+                     + frames[-1] + (f" of {next(iter(cams))}" if len(cams) == 1 else "")
+                     + ": where your click's estimate is seen best.")
+        return f"No proposals for #{int(object_id)}: {why}.{close}{where}"
+
     def accept_all(self, state: ClientState) -> str:
         if state.selected is None:
             raise InputError("select an object first: its proposals are accepted")
@@ -255,6 +299,13 @@ class Workspace(SessionWorkflow):
 
     def comment(self, state: ClientState, object_id: int, text: str) -> str:
         return self.add_comment(state.analyst, object_id, text)
+
+
+# why a frame got no proposal (`geoloc.assist.STATUSES`), as "... in 4 (frames)"
+NO_PROPOSAL_WHY = {"lost": "the tracker lost the base", "fb_error": "it failed the forward-backward check",
+                   "car_mask": "it was on the car's bonnet", "leaves_image": "it was at the image's edge",
+                   "far_from_prediction": "it strayed from where the estimate puts it",
+                   "out_of_range": f"it was beyond {MAX_RANGE_M:g} m"}
 
 
 def replay_text(ch) -> str:

@@ -56,6 +56,10 @@ _JAC_STEP_M = 0.05  # finite-difference step of the projection Jacobian
 CROSS_TRIES = 5  # frames of a camera without a click tried for its first point (nearest the click's time first)
 PREFETCH = 3  # frames decoded ahead of a chain, in a pool of DECODE_THREADS
 DECODE_THREADS = 2
+MAX_RANGE_M = 20.0  # proposals only where the estimate is this close to the camera (horizontal range)
+# a click nearer than this sits at the bonnet's edge of a forward camera: the base leaves the image or goes under the
+# car mask within a frame or two, and backwards it shrinks fast; chains from it mostly fail (the demo's S01 at 4 m)
+CLOSE_RANGE_M = 6.0
 
 
 @dataclass(frozen=True)
@@ -604,7 +608,7 @@ def _cross_camera_rows(c0: _Camera, seed0: _Seed, c1: _Camera) -> list[dict]:
 
 
 def propose(recording, observations: pd.DataFrame, estimate: Estimate | None = None, latency_ms: float = 0.0,
-            mode: str = "precise", max_range_m: float = 20.0, params: TrackParams = TrackParams(),
+            mode: str = "precise", max_range_m: float = MAX_RANGE_M, params: TrackParams = TrackParams(),
             cancel: Callable[[], bool] | None = None, object_id=None, other_cameras: bool = True) -> pd.DataFrame:
     """Proposals for ONE object from its observations (`camera, t_us, u, v` [, `frame`, `object_id`]).
 
@@ -649,8 +653,18 @@ def propose(recording, observations: pd.DataFrame, estimate: Estimate | None = N
     return out.drop(columns="_keep").reset_index(drop=True)
 
 
+def proposal_summary(rows: pd.DataFrame) -> dict:
+    """What one `propose` run found: {"examined": frames examined, "proposed": frames kept, "rejected": {reason:
+    frames}} with the reasons in `STATUSES` order (only those that occurred). No examined frame means the estimate
+    is in no other frame within range."""
+    status = rows["status"].astype(str) if len(rows) else pd.Series([], dtype=str)
+    counts = status.value_counts()
+    return {"examined": int(len(status)), "proposed": int(counts.get(PROPOSED, 0)),
+            "rejected": {k: int(counts[k]) for k in STATUSES[1:] if counts.get(k, 0)}}
+
+
 def propose_all(recording, clicks: pd.DataFrame, latency_ms: float = 0.0, mode: str = "precise",
-                max_range_m: float = 20.0, params: TrackParams = TrackParams(),
+                max_range_m: float = MAX_RANGE_M, params: TrackParams = TrackParams(),
                 other_cameras: bool = True) -> pd.DataFrame:
     """`propose` for every object of a clicks table (`object_id, camera, t_us, u, v`), concatenated."""
     if "object_id" not in clicks.columns:

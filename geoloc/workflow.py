@@ -381,6 +381,9 @@ class SessionWorkflow:
         # (camera, frame) pairs rejected per object; computed by one background worker
         self._proposals: dict[int, pd.DataFrame] = {}
         self._rejected: dict[int, set[tuple[str, int]]] = {}
+        self._proposal_runs: dict[int, dict] = {}  # object id -> its last run's `geoloc.assist.proposal_summary`
+        self._suggested: dict[tuple, pd.DataFrame] = {}  # `suggest_frames` per estimate, the newest last
+        self._runs = 0
         self._proposer = _Proposer(self._propose_now)
         self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
@@ -735,7 +738,7 @@ class SessionWorkflow:
 
     def _propose_now(self, object_id: int, analyst: str, cancel: Callable[[], bool]) -> None:
         """The worker's run for one object: from its clicks (not its tracked observations) and its fused estimate."""
-        from geoloc.assist import PROPOSED, Estimate, propose
+        from geoloc.assist import PROPOSED, Estimate, proposal_summary, propose
 
         with self.lock:
             o = self.session.objects.get(object_id)
@@ -756,9 +759,13 @@ class SessionWorkflow:
                      object_id=object_id)
         if cancel():
             return  # a newer request for this object is queued: its run replaces this one
+        summary = proposal_summary(df)
         df = df[df["status"] == PROPOSED][["camera", "frame", "t_us", "u", "v", "score"]].reset_index(drop=True)
         with self.lock:
             self._proposals[object_id] = df
+            self._runs += 1
+            self._proposal_runs[object_id] = {**summary, "run": self._runs, "analyst": analyst,
+                                              "clicks": [(b.camera, b.frame, b.range_m) for b in clicks]}
         n = len(self.proposals_of(object_id))
         self._notify(None, f"{n} proposals for #{object_id}", data=False)
         if self.auto_accept and n and analyst:
@@ -779,6 +786,43 @@ class SessionWorkflow:
             taken |= self._rejected.get(int(object_id), set())
         keep = [(c, int(fr)) not in taken for c, fr in zip(df["camera"], df["frame"], strict=True)]
         return df[keep].reset_index(drop=True)
+
+    def proposal_outcome(self, object_id: int | None) -> dict | None:
+        """What the last proposals run of `object_id` found (`geoloc.assist.proposal_summary`, plus `run`, a number
+        that grows with every run, `analyst`, whose click started it, and `clicks`, the (camera, frame, range_m) of
+        the clicks it started from); None before its first run ends."""
+        with self.lock:
+            return None if object_id is None else self._proposal_runs.get(int(object_id))
+
+    @property
+    def proposal_runs(self) -> int:
+        """How many proposals runs have ended so far (the `run` number of the latest)."""
+        return self._runs
+
+    def suggest_frames(self, object_id: int, ranges_m=None) -> pd.DataFrame:
+        """Frames in which to click `object_id` again, from its own estimate (`geoloc.worklist.suggest_frames`; its
+        3D point where it has one), leaving out the frames it has an observation in. Empty without an estimate."""
+        from geoloc.worklist import SUGGEST_COLUMNS, SUGGEST_RANGES_M, suggest_frames
+
+        with self.lock:
+            f = self.fused.get(int(object_id))
+            taken = [(b.camera, b.frame) for b in self.session.observations_of(int(object_id))]
+        if f is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
+            return pd.DataFrame(columns=SUGGEST_COLUMNS)
+        dz = f.height_above_road_m if f.method == "3d" and np.isfinite(f.height_above_road_m) else 0.0
+        ranges = tuple(ranges_m or SUGGEST_RANGES_M)
+        key = (int(object_id), f.lat, f.lon, float(dz), self.latency_ms, ranges, tuple(sorted(taken)))
+        with self.lock:
+            hit = self._suggested.get(key)
+        if hit is not None:
+            return hit
+        out = suggest_frames(self.rig, self.track, self.cameras, f.lat, f.lon, self.latency_ms, float(dz), ranges,
+                             exclude=taken)
+        with self.lock:  # a tab's panel asks on every redraw: computed once per estimate
+            self._suggested[key] = out
+            while len(self._suggested) > 64:
+                self._suggested.pop(next(iter(self._suggested)))
+        return out
 
     def wait_proposals(self, timeout_s: float = 60.0) -> bool:
         """Block until no proposal run is queued or running (tests, scripts); False on time-out."""

@@ -95,6 +95,43 @@ def _view_score(rig, track, camera: str, t_us: int, lat, lon, latency_ms: float,
     return np.where(ok, score, np.inf)
 
 
+SUGGEST_RANGES_M = (12.0, 8.0, 18.0)  # where to click an object again: the best range first, then nearer, farther
+SUGGEST_COLUMNS = ["camera", "frame", "t_us", "u", "v", "range_m"]
+
+
+def suggest_frames(rig, track, cameras: dict, lat: float, lon: float, latency_ms: float = 0.0,
+                   z_ground_m: float = 0.0, ranges_m=SUGGEST_RANGES_M, exclude=()) -> pd.DataFrame:
+    """Frames in which to click the base of an object whose estimate is (lat, lon) (`z_ground_m` above the ground
+    plane): for each wanted range in `ranges_m`, in that order, the frame of any camera where the point is in the
+    image, off the car mask, within [MIN_RANGE_M, MAX_RANGE_M], with the least `|range - wanted| + CENTRE_WEIGHT_M
+    * r` (as `plan_worklist`); no frame twice and none of `exclude` ((camera, frame) pairs, e.g. those already
+    clicked). `SUGGEST_COLUMNS`, one row per wanted range that has a frame (fewer when the object is seen in few)."""
+    rows, taken = [], {(str(c), int(f)) for c, f in exclude}
+    cand = []
+    for name, src in cameras.items():
+        t = np.asarray(src.t_us, dtype=np.int64)
+        if not len(t):
+            continue
+        cam = rig.camera(name)
+        uv, status, rng = world_to_pixel(rig, track, name, t, np.full(len(t), float(lat)), np.full(len(t), float(lon)),
+                                         z_ground_m, latency_ms)
+        ok = (status == st.OK) & (rng >= MIN_RANGE_M) & (rng <= MAX_RANGE_M)
+        if ok.any():
+            ok[ok] = ~on_car_mask(cam, uv[ok])
+        w, h = cam.model.width, cam.model.height
+        r = np.hypot(uv[:, 0] - (w - 1) / 2, uv[:, 1] - (h - 1) / 2) / (0.5 * np.hypot(w, h))
+        for j in np.flatnonzero(ok):
+            if (str(name), int(j)) not in taken:
+                cand.append((str(name), int(j), int(t[j]), float(uv[j, 0]), float(uv[j, 1]), float(rng[j]),
+                             float(r[j])))
+    for want in ranges_m:
+        if not cand:
+            break
+        k = int(np.argmin([abs(c[5] - want) + CENTRE_WEIGHT_M * c[6] for c in cand]))
+        rows.append(cand.pop(k)[:6])
+    return pd.DataFrame(rows, columns=SUGGEST_COLUMNS)
+
+
 def worklist_status(plan: pd.DataFrame, links: dict[str, int], marks: dict[str, str]) -> pd.DataFrame:
     """The plan with `status` (STATUSES) and `object_id` (the linked live object, or <NA>).
 

@@ -15,7 +15,7 @@ from geoloc.project import world_to_pixel
 from geoloc.recording import open_recording
 from geoloc.session import DEFAULT_SETTINGS, Session
 from geoloc.workflow import SessionWorkflow
-from geoloc.worklist import next_item, plan_worklist, progress_text, worklist_status
+from geoloc.worklist import next_item, plan_worklist, progress_text, suggest_frames, worklist_status
 
 
 @pytest.fixture(scope="module")
@@ -166,3 +166,35 @@ def test_cli_prints_and_writes_the_worklist_with_the_session_marks(rec, tmp_path
     bad = subprocess.run([sys.executable, "-m", "geoloc.cli", "nvdb", "worklist", "--session", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no such session" in bad.stderr
+
+
+def test_suggested_frames_see_the_point_at_the_wanted_ranges_and_skip_the_clicked_ones(rec):
+    """Where to click an object again, from its own estimate: one frame per wanted range, best range first, each
+    showing the point inside the image at about that range; frames already clicked are never suggested."""
+    row = plan_worklist(rec.rig, rec.track, rec.cameras, flow_points(rec)).iloc[0]
+    sug = suggest_frames(rec.rig, rec.track, rec.cameras, row["lat"], row["lon"], ranges_m=(12.0, 8.0))
+    assert len(sug) == 2 and len(set(sug["frame"])) == 2
+    for (_, r), want in zip(sug.iterrows(), (12.0, 8.0), strict=True):
+        uv, status, rng = world_to_pixel(rec.rig, rec.track, r["camera"], int(r["t_us"]), row["lat"], row["lon"])
+        assert status[0] == 0 and np.allclose(uv[0], [r["u"], r["v"]]) and abs(rng[0] - r["range_m"]) < 1e-9
+        assert abs(r["range_m"] - want) < 2.0
+    again = suggest_frames(rec.rig, rec.track, rec.cameras, row["lat"], row["lon"], ranges_m=(12.0,),
+                           exclude=[(sug["camera"].iloc[0], int(sug["frame"].iloc[0]))])
+    assert int(again["frame"].iloc[0]) != int(sug["frame"].iloc[0])
+    far = suggest_frames(rec.rig, rec.track, rec.cameras, row["lat"] + 1.0, row["lon"])  # 111 km away
+    assert len(far) == 0
+
+
+def flow_points(rec):
+    from geoloc.workflow import load_nvdb
+
+    return load_nvdb(rec.nvdb_dir).points
+
+
+def test_proposal_summary_counts_the_reasons():
+    from geoloc.assist import proposal_summary
+
+    rows = pd.DataFrame({"status": ["proposed", "lost", "lost", "car_mask", "proposed", "fb_error"]})
+    assert proposal_summary(rows) == {"examined": 6, "proposed": 2,
+                                      "rejected": {"fb_error": 1, "car_mask": 1, "lost": 2}}
+    assert proposal_summary(rows.iloc[:0]) == {"examined": 0, "proposed": 0, "rejected": {}}

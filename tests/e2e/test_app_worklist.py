@@ -3,6 +3,8 @@ an object to the NVDB id; P marks "not present", O skips; undo takes a mark back
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -82,3 +84,40 @@ def test_worklist_link_not_present_skip_and_undo(tab_factory, app, demo_recordin
     tab.text("Saved: undone")
     tab.text(f"{n} NVDB signs: 1 found, 1 not present, 0 skipped, {n - 2} to do")
     assert app.ws.session.nvdb_mark_map() == {second["nvdb_id"]: "not_present"}
+
+
+def test_a_click_without_proposals_says_why_and_the_worklist_then_suggests_frames_from_it(tab_factory, app,
+                                                                                           demo_recording, e2e):
+    """NVDB has S01 8 m off (the demo's displaced sign): its best frame by NVDB's position shows the real base 4 m
+    away at the bonnet's edge. A click there gets no proposals: the app says so and why, and from then on the
+    worklist sends the analyst to frames chosen from the click's own estimate, where the real base is ~12 m away."""
+    plan = app.ws.worklist()
+    item = plan[plan["nvdb_id"] == "910848010"].iloc[0]
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    tab.wait_fitted()
+    tab.page.get_by_role("tab", name="Worklist").click()
+    tab.page.get_by_role("tab", name="Worklist").wait_for()
+    assert plan.iloc[0]["nvdb_id"] == "910848010"  # the first along the drive
+    _blur(tab)
+    tab.page.keyboard.press("G")
+    tab.text("NVDB 910848010 (362.50), to do: NVDB's position is best seen in frame")
+    assert tab.cs.pump.wait_idle(30) and tab.cs.state.frame == int(item["frame"])
+    c = e2e.clicks_truth(demo_recording, "S01")
+    base = c[c["frame"] == int(item["frame"])].iloc[0]
+    assert base["distance_m"] < 6  # the real base is at the bonnet's edge in NVDB's best frame
+    tab.click_pixel(float(base["u"]), float(base["v"]))
+    tab.text("Saved: new object #1")
+    said = tab.text("No proposals for #1: in the").inner_text()
+    assert "the tracker lost the base" in said or "forward-backward" in said, said
+    m = re.search(r"Click its base in frame (\d+) \((\d+) m\)", said)
+    assert m, said
+    frame = int(m.group(1))
+    assert frame != int(item["frame"])
+    true_range = float(c[c["frame"] == frame]["distance_m"].iloc[0])
+    assert abs(true_range - 12.0) < 2.5, (frame, true_range)  # chosen from the click's estimate, not NVDB's
+    tab.text(f"click it again in frame {frame} (")  # the worklist tab says the same
+    # going to the sign again ("Go to NVDB sign") goes there, not to NVDB's best frame
+    tab.cs.side.worklist.go("910848010")
+    tab.text(f"found: its linked object's own estimate is best seen in frame {frame} of")
+    wait_until(lambda: tab.cs.state.frame == frame, "the tab on the suggested frame")
