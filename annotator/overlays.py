@@ -1,10 +1,12 @@
 """What to draw on top of a frame, in image pixels: computed through `geoloc.project.world_to_pixel`.
 
 Each layer is a set of pixel points (with optional labels) and pixel line segments, in the DriveWorks
-convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (CPOS truth,
-NVDB signs, fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above
-the local ground) and projected through the camera model at the frame's pose, so a misplaced NVDB sign visibly
-stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are drawn.
+convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (NVDB signs,
+fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above the local
+ground; a 3D estimate at its height), CPOS truth on the road under it at its height above the road
+(`geoloc.triangulate.surveyed_z_ground_m_at`), and projected through the camera model at the frame's pose, so a
+misplaced NVDB sign visibly stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are
+drawn.
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ class _Batch:
         self._lon: list[np.ndarray] = []
         self._h: list[np.ndarray] = []
         self._n = 0
+        self._z: dict[int, np.ndarray] = {}  # first index -> z_ground_m of points added by `add_surveyed`
         self.uv = self.status = self.rng = None
 
     def add(self, lat, lon, height_m=None) -> slice:
@@ -95,6 +98,21 @@ class _Batch:
         self._n += lat.size
         return sl
 
+    def add_surveyed(self, lat, lon, height_m, height_above_road_m=None) -> slice:
+        """Surveyed points (CPOS truth): standing on the road under them at their height above it, as the car sees
+        them (`geoloc.triangulate.surveyed_z_ground_m_at`), not through the track's heights at this frame."""
+        from geoloc.triangulate import surveyed_z_ground_m_at
+
+        lat = np.atleast_1d(np.asarray(lat, float))
+        if height_m is None and height_above_road_m is None:
+            return self.add(lat, lon)
+        h = np.full(lat.size, np.nan) if height_m is None else np.asarray(height_m, float)
+        z = surveyed_z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, lat, lon, h, height_above_road_m,
+                                   self.ws.latency_ms)
+        sl = self.add(lat, lon)
+        self._z[sl.start] = z
+        return sl
+
     def add_offsets(self, lat0, lon0, east, north) -> slice:
         lat, lon = geodesy.destination_local(np.broadcast_to(lat0, np.shape(east)),
                                              np.broadcast_to(lon0, np.shape(east)), east, north)
@@ -106,7 +124,9 @@ class _Batch:
             return
         lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
         z = z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, h, self.ws.latency_ms) if np.isfinite(h).any() \
-            else 0.0
+            else np.zeros(len(h))
+        for start, zs in self._z.items():  # surveyed points: their own heights above the road
+            z[start:start + len(zs)] = zs
         self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
                                                         z, self.ws.latency_ms)
 
@@ -146,8 +166,9 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if on.get("rings") and have_pose:
         ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
         rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
-    truth_sl = B.add(ws.truth["lat"], ws.truth["lon"], ws.truth.get("h")) if on.get("truth") and ws.truth is not None \
-        else None
+    truth = ws.truth if on.get("truth") else None
+    truth_sl = B.add_surveyed(truth["lat"], truth["lon"], truth.get("h"), truth.get("height_above_road_m")) \
+        if truth is not None else None
     nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
     work = ws.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
     work_sl = B.add(work[0], work[1]) if work is not None else None

@@ -518,6 +518,41 @@ def _observation_rows(estimates: pd.DataFrame, fused: pd.DataFrame):
     return estimates[use], code[use].to_numpy(np.intp)
 
 
+ROAD_LEVEL_M = 0.25  # a surveyed point this close to the road (or 6 track sigmas, if more) is drawn on it
+VERTICAL_SIGMAS = 6.0  # GNSS vertical error ~2x the horizontal sigma, 3 sigma of it
+
+
+def surveyed_z_ground_m_at(rig, track, t_us, lat_deg, lon_deg, height_m, height_above_road_m=None,
+                           latency_ms: float = 0.0) -> np.ndarray:
+    """`z_ground_m` (as `z_ground_m_at`) for surveyed points such as CPOS truth (`height_m`: their surveyed
+    heights; `height_above_road_m`: their heights above the road, where known), seen at time `t_us`.
+
+    The camera sees the scene relative to the car on the road; the track's heights carry the GNSS vertical error
+    (RTK: a few cm, correlated over seconds; metres without RTK). `height_m - track height at t_us` puts that error
+    into the picture: the demo's track is 0.11 m high near S01, which drew its truth 0.11 m below the road, 23 px
+    under the base at 4 m. Instead each point stands on the road surface under it as the track gives it
+    (`road_planes`: the rig's ground plane at the nearest fix, tilted by its pitch and roll), at its height above
+    that road: `height_above_road_m` where known, else `height_m` minus that road, taken as 0 when within the
+    track's vertical uncertainty (`ROAD_LEVEL_M`, or `VERTICAL_SIGMAS` track sigmas if more). The road and the
+    car's own height then carry the same (slowly varying) GNSS error, which cancels. NaN heights (and no known
+    height above the road) give 0, as `z_ground_m_at`."""
+    lat = np.atleast_1d(np.asarray(lat_deg, dtype=np.float64))
+    lon = np.atleast_1d(np.asarray(lon_deg, dtype=np.float64))
+    h = np.broadcast_to(np.asarray(height_m, dtype=np.float64), lat.shape)
+    har = np.full(lat.shape, np.nan) if height_above_road_m is None else \
+        np.broadcast_to(np.asarray(height_above_road_m, dtype=np.float64), lat.shape)
+    if not track.has_height or not lat.size:
+        return np.where(np.isfinite(har), har, 0.0)
+    pose = track.pose_at(np.atleast_1d(np.asarray(t_us, dtype=np.int64)), latency_ms)
+    road = road_planes(rig, track, lat, lon).height_at(0.0, 0.0)  # the road surface under each point
+    sigma = np.where(np.isfinite(pose.sigma_m), pose.sigma_m, 0.0)
+    above = h - road
+    above = np.where(np.abs(above) <= np.maximum(ROAD_LEVEL_M, VERTICAL_SIGMAS * sigma), 0.0, above)
+    above = np.where(np.isfinite(har), har, above)
+    z = road + above - rig_origin_height_m(rig, pose, True)
+    return np.where(np.isfinite(z), z, 0.0)
+
+
 def fuse_3d(rig, track, estimates: pd.DataFrame, method: str = DEFAULT_METHOD, fused: pd.DataFrame | None = None,
             latency_ms: float = 0.0, noise: Noise = DEFAULT_NOISE, road_sigma_m: float = ROAD_SIGMA_M,
             min_parallax_deg: float = MIN_PARALLAX_DEG, gnss_height_m: float | None = None,

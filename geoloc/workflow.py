@@ -234,7 +234,8 @@ def session_estimates(session, rig=None, track=None, method: str = "ground", lat
 
 
 def load_truth(recording) -> pd.DataFrame | None:
-    """The recording's CPOS truth with WGS84 positions: `object_id, kind, lat, lon` (None without truth)."""
+    """The recording's CPOS truth with WGS84 positions: `object_id, kind, lat, lon` and, where the recording has
+    them, `h` and `height_above_road_m` (None without truth)."""
     t = recording.truth
     if t is None or len(t) == 0:
         return None
@@ -243,6 +244,8 @@ def load_truth(recording) -> pd.DataFrame | None:
                         "lat": lat, "lon": lon})
     if "h" in t.columns and recording.track.has_height:  # the base's height, in the track's height system
         out["h"] = pd.to_numeric(t["h"], errors="coerce").to_numpy(float)
+    if "height_above_road_m" in t.columns:  # known (a simulated terrain): how the overlay stands it on the road
+        out["height_above_road_m"] = pd.to_numeric(t["height_above_road_m"], errors="coerce").to_numpy(float)
     return out
 
 

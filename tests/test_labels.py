@@ -143,15 +143,16 @@ def test_alt_click_shows_the_pixel_and_its_ground_distance_and_stores_nothing(re
             msg = cs.panel.msg.content.replace("\\", "")
             assert f"({u:.1f}, {v:.1f}) px" in msg and "not stored" in msg
             if ground:
-                assert 3 < info["distance_m"] < 30 and f"ground {info['distance_m']:.1f} m" in msg
+                assert 3 < info["range_m"] < 30 and f"ground {info['range_m']:.1f} m from the camera" in msg
                 probed = info
             else:
-                assert np.isnan(info["distance_m"]) and ("horizon" in msg or "outside the image" in msg)
+                assert np.isnan(info["range_m"]) and ("horizon" in msg or "outside the image" in msg)
         assert app.ws.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
         # a plain click on the same pixel stores the distance the probe showed
         cs.view.handle_click(ev.__class__(**{**ev.__dict__, "ray_direction": _ray(cs, *base), "modifier": None}))
         (obs,) = app.ws.session.live_observations()
-        assert abs(obs.distance_m - probed["distance_m"]) < 1e-9 and abs(obs.sigma_m - probed["sigma_m"]) < 1e-9
+        assert abs(obs.range_m - probed["range_m"]) < 1e-9 and abs(obs.distance_m - probed["distance_m"]) < 1e-9
+        assert abs(obs.sigma_m - probed["sigma_m"]) < 1e-9
     finally:
         client.close()
         app.stop()

@@ -175,3 +175,32 @@ def test_the_map_opens_on_the_drive_and_a_reload_keeps_its_view(tab_factory):
     got = _map_view(_live_map(tab))
     assert got["zoom"] == want["zoom"] and abs(got["lat"] - want["lat"]) < 1e-6, (want, got)
     assert abs(got["lon"] - want["lon"]) < 1e-6 and min(got["size"]) > 100, (want, got)
+
+
+def _crosses_px(cs, layer: str) -> np.ndarray:
+    """Centres (DriveWorks pixels) of the crosses the tab's frame view holds for `layer` (what the browser draws)."""
+    h = cs.view._nodes.get(f"/frame/ov_{layer}/marks")
+    if h is None:
+        return np.zeros((0, 2))
+    segs = np.asarray(h.points, float).reshape(-1, 2, 2, 3)  # per cross: a horizontal and a vertical segment
+    centre = segs[:, 0].mean(axis=1)[:, :2]
+    g = cs.view.geom
+    return np.stack([(centre[:, 0] + g.rw / 2) / g.rw * g.width - 0.5,
+                     (centre[:, 1] + g.rh / 2) / g.rh * g.height - 0.5], axis=1)
+
+
+def test_the_truth_cross_stands_on_the_pole_base_in_a_close_frame(tab_factory, app, demo_recording, e2e):
+    """Demo S01 in frame 12, 4 m away: the CPOS truth cross was drawn 8 px left and 23 px below the base, since its
+    surveyed height (the road, 90.0 m) was taken against the track's GNSS height there (0.11 m high: the simulated
+    RTK vertical error). It stands on the road under it now, within a few pixels of the true base."""
+    tab = tab_factory("kari")
+    tab.text("All changes saved")
+    c = e2e.clicks_truth(demo_recording, "S01")
+    base = c[c["frame"] == 12].iloc[0]
+    assert base["distance_m"] < 5
+    tab.goto_frame(12)
+    cs = tab.cs
+    wait_until(lambda: "truth S01" in _labels(cs).values(), "the truth label of S01")
+    crosses = _crosses_px(cs, "truth")
+    d = np.hypot(*(crosses - [base["u"], base["v"]]).T)
+    assert d.min() < 6.0, (d.min(), crosses[np.argmin(d)], (base["u"], base["v"]))
