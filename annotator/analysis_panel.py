@@ -143,7 +143,7 @@ class AnalysisPanel:
             self.cs.panel.set_message("Estimate the latency first (it must be observable).", "refused")
             return
         value = round(float(est.latency_ms), 1)
-        self.cs.apply_settings(self.ws.mode, value)
+        self.cs.apply_settings(self.ws.mode, value, latency_source="estimated")
         if abs(self.ws.latency_ms - value) < 1e-9:
             self.lat_md.content = (f"Applied: the session's latency is now **{value:g} ms**; every estimate was "
                                    "recomputed from the stored pixels. Refresh the plots to see the effect.")

@@ -46,12 +46,17 @@ DEMO_FRAME_STEP = 6
 BROADCAST_DEBOUNCE_S = 0.15
 
 
-def _initial_latency(meta: dict) -> tuple[float, str]:
+def _initial_latency(meta: dict) -> tuple[float, str, str]:
     """The GNSS latency a new session starts with: the recording's declared `gnss_latency_ms` (the car's
-    calibrated latency; the simulator writes one estimated from its own clicks, never its truth), else 0."""
-    if isinstance(meta.get("gnss_latency_ms"), (int, float)):
-        return float(meta["gnss_latency_ms"]), "from recording.json"
-    return 0.0, "default"
+    calibrated latency; the simulator writes one estimated from its own clicks, never its truth), else 0 ms, unset:
+    (latency_ms, `geoloc.latency.LATENCY_SOURCES` entry, why in words)."""
+    from geoloc.latency import declared_latency
+
+    declared, observable, _ = declared_latency(meta)
+    if declared is not None:
+        return declared, "recording", "from recording.json"
+    return 0.0, "unset", ("NOT SET: the recording says this drive cannot tell it; 0 ms assumed" if observable is False
+                          else "NOT SET: the recording declares none; 0 ms assumed")
 
 
 def simulate_demo(dest: Path, say=print) -> None:
@@ -205,8 +210,9 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
             h = lock.took_over
             say(f"annotator: note: took over a stale lock (PID {h.get('pid')} on {h.get('host')} is gone)")
         if cfg is None:
-            latency, why = _initial_latency(rec.meta)
-            cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency})
+            latency, source, why = _initial_latency(rec.meta)
+            cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency,
+                                                      "latency_source": source})
             say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
         session = Session(db or sqlite_path(session_dir))
         if db:

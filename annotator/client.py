@@ -676,11 +676,12 @@ class ClientSession:
         self.state.overlays[key] = bool(on)
         self.redraw_overlays()
 
-    def apply_settings(self, mode: str, latency_ms: float) -> None:
+    def apply_settings(self, mode: str, latency_ms: float, latency_source: str = "analyst") -> None:
         if not self.state.analyst:
             self.panel.set_message("Enter your name first.", "refused")
             return
-        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms)) is not None:
+        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms,
+                                                      latency_source)) is not None:
             self.refresh()
 
     def _tell_no_proposals(self) -> None:

@@ -239,9 +239,13 @@ def compute(ws, state: ClientState) -> list[Layer]:
             segs = [B.closed_polyline(sl) for sl in other_ell]
             layers.append(Layer("ellipses", COLORS["ellipse"], segments=np.concatenate(segs), marker="none"))
     if here:
+        # from the camera; the ground plane's answer, which for a base off the road the 3D fit contradicts
+        dz = f_sel.height_above_road_m if f_sel is not None and f_sel.disagrees else np.nan
+        off = f" (ground plane; 3D: {abs(dz):.2f} m {'below' if dz < 0 else 'above'} the road)" \
+            if np.isfinite(dz) else ""
         layers.append(Layer(
             "obs_here", COLORS["obs_here"], np.array([[o.u, o.v] for o in here]),
-            [f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m" if o.status == "ok" else "?" for o in here],  # from the camera
+            [f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m{off}" if o.status == "ok" else "?" for o in here],
             marker="cross", size_px=16))
     if sel is not None and on.get("observations"):
         props = ws.proposals_of(sel)

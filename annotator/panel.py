@@ -94,6 +94,7 @@ class Panel:
         gui.set_panel_label("geoloc annotator")
 
         self.status = gui.add_markdown("**Starting…**")
+        self.latency_warning = gui.add_markdown("")  # while the GNSS latency is unset or this drive cannot tell it
         self.who = gui.add_markdown("Analyst: *(not set)*")
         self.msg = gui.add_markdown(md(f"Recording: {ws.recording.name}"))
 
@@ -145,6 +146,7 @@ class Panel:
         with gui.add_folder("Settings", expand_by_default=False):
             self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.mode)
             self.latency = gui.add_number("GNSS latency (ms)", float(ws.latency_ms), step=1.0)
+            self.latency_from = gui.add_markdown("")
             self.apply = gui.add_button("Apply and recompute estimates")
             gui.add_markdown("Changing these recomputes every estimate from the stored pixels (the pixels are "
                              "never changed). Shared by all analysts of this session.")
@@ -348,6 +350,36 @@ class Panel:
             self.mode.value = mode
         if float(self.latency.value) != float(latency):
             self.latency.value = float(latency)
+        status = self.cs.ws.latency_status()
+        warning, source = latency_texts(status)
+        if self.latency_warning.content != warning:
+            self.latency_warning.content = warning
+        if self.latency_from.content != source:
+            self.latency_from.content = source
+
+
+LATENCY_FROM = {"recording": "declared by the recording (recording.json)", "estimated": "estimated from the clicks",
+                "calibration": "from the calibration", "analyst": "typed in here",
+                "unset": "**not set** (0 ms assumed)"}
+
+
+def latency_texts(status) -> tuple[str, str]:
+    """(the warning under the status line, "" when the latency is trusted; the Settings line saying where it
+    comes from) for a `geoloc.latency.LatencyStatus`."""
+    source = f"*Latency {status.latency_ms:g} ms: {LATENCY_FROM.get(status.source, status.source)}.*"
+    if not status.doubtful:
+        return "", source
+    why = ("not set: 0 ms is assumed" if status.unset else f"{status.latency_ms:g} ms, {LATENCY_FROM[status.source]}")
+    cannot = " This drive cannot tell it from the clicks (no acceleration or turns while signs are in view)." \
+        if status.observable is False else ""
+    cost = ""
+    if status.speed_mps > 0:
+        cost = (f" Each 100 ms of latency error moves every estimate {status.shift_m(100.0):.1f} m along the drive "
+                f"(its median speed, {status.speed_mps * 3.6:.0f} km/h), all clicks alike: more clicks do not "
+                "reduce it, and their ± leaves it out.")
+    fix = " Set it under *Settings* from the car's calibration" + ("." if status.observable is False
+                                                                     else ", or estimate it under *Analysis*.")
+    return f"**⚠ GNSS latency {why}.**{cost}{cannot}{fix}", source
 
 
 __all__ = ["Panel", "NEW_OBJECT", "NO_OBS", "OTHER_CODE", "KEYS"]

@@ -39,6 +39,78 @@ class LatencyEstimate:
     message: str
 
 
+# Where a session's GNSS latency comes from: declared by the recording (recording.json `gnss_latency_ms`, the car's
+# calibrated value), estimated from the session's clicks (`estimate_latency`), from a calibration, typed by an
+# analyst in Settings, or nothing at all (0 ms assumed).
+LATENCY_SOURCES = ("recording", "estimated", "calibration", "analyst", "unset")
+MOVING_MPS = 1.0  # the drive's speed is its median above this (a parked car's latency costs nothing)
+
+
+@dataclass(frozen=True)
+class LatencyStatus:
+    """What a session's GNSS latency rests on and what an error in it costs: every estimate of the drive moves by
+    the same `speed_mps * error` along the direction of travel (an error shared by all clicks, not noise). The app
+    says so while it is `unset` or not `observable`; a calibration plugs in as `source="calibration"`."""
+
+    latency_ms: float
+    source: str  # LATENCY_SOURCES
+    observable: bool | None = None  # False: this drive cannot tell it (the recording or an estimate said so)
+    speed_mps: float = float("nan")  # the drive's median speed while moving
+    note: str = ""  # the recording's or the estimate's own words
+
+    @property
+    def unset(self) -> bool:
+        return self.source == "unset"
+
+    @property
+    def doubtful(self) -> bool:
+        """Worth a warning: nothing sets it, or the drive cannot tell it and no calibration or recording does."""
+        return self.unset or (self.observable is False and self.source not in ("calibration", "recording"))
+
+    def shift_m(self, error_ms: float = 100.0) -> float:
+        """How far every estimate moves along the drive for `error_ms` of latency error, at the drive's speed."""
+        return float(self.speed_mps) * float(error_ms) / 1000.0
+
+
+def declared_latency(meta: dict | None) -> tuple[float | None, bool | None, str]:
+    """(latency_ms or None, observable, note) as a recording.json declares it: `gnss_latency_ms` a number is the
+    car's value; present but null means the recording says it could not be told (observable False); absent says
+    nothing (None)."""
+    meta = meta or {}
+    v = meta.get("gnss_latency_ms")
+    note = str(meta.get("gnss_latency_note") or "")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
+        return float(v), True, note
+    return None, (False if "gnss_latency_ms" in meta else None), note
+
+
+def latency_source(settings: dict, meta: dict | None = None) -> str:
+    """The source of a session's latency: its settings' `latency_source`; for a session written before there was
+    one, "recording" when it equals the recording's declared value, "unset" at 0 ms, else "analyst"."""
+    src = settings.get("latency_source")
+    if src in LATENCY_SOURCES:
+        return src
+    lat = float(settings.get("latency_ms", 0.0))
+    declared, _, _ = declared_latency(meta)
+    if declared is not None and abs(declared - lat) < 1e-9:
+        return "recording"
+    return "unset" if lat == 0.0 else "analyst"
+
+
+def latency_status(latency_ms: float, source: str, track, meta: dict | None = None,
+                   estimate: LatencyEstimate | None = None) -> LatencyStatus:
+    """The `LatencyStatus` of a session: its latency and source, whether the drive can tell it (the recording's
+    declaration, else an `estimate` made from the clicks), and the drive's median moving speed from `track`."""
+    if source not in LATENCY_SOURCES:
+        raise InputError(f"latency source must be one of {', '.join(LATENCY_SOURCES)}", where="latency_source")
+    _, observable, note = declared_latency(meta)
+    if estimate is not None:
+        observable, note = bool(estimate.observable), estimate.message
+    spd = np.asarray(getattr(track, "speed_mps", np.array([])), dtype=float)
+    moving = spd[np.isfinite(spd) & (spd > MOVING_MPS)]
+    return LatencyStatus(float(latency_ms), source, observable, float(np.median(moving)) if moving.size else 0.0, note)
+
+
 def _deviations(rig, track, cams, t_us, uv, codes, n_obj, latency_ms, weight):
     """Weighted deviations of each click's estimate from its object's mean (stacked east, north), and the ok mask."""
     loc = locate_arrays(rig, track, cams, t_us, uv, latency_ms=latency_ms, noise=Noise(latency_ms=0.0))

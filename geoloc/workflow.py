@@ -384,6 +384,7 @@ class SessionWorkflow:
         # (camera, frame) pairs rejected per object; computed by one background worker
         self._proposals: dict[int, pd.DataFrame] = {}
         self._rejected: dict[int, set[tuple[str, int]]] = {}
+        self._latency_estimate = None  # the last `estimate_latency`, if any (observable or not)
         self._proposal_runs: dict[int, dict] = {}  # object id -> its last run's `geoloc.assist.proposal_summary`
         self._suggested: dict[tuple, pd.DataFrame] = {}  # `suggest_frames` per estimate, the newest last
         self._runs = 0
@@ -423,6 +424,21 @@ class SessionWorkflow:
         return float(self.settings["latency_ms"])
 
     @property
+    def latency_source(self) -> str:
+        """Where the latency comes from (`geoloc.latency.LATENCY_SOURCES`)."""
+        from geoloc.latency import latency_source
+
+        return latency_source(self.settings, getattr(self.recording, "meta", None))
+
+    def latency_status(self):
+        """`geoloc.latency.LatencyStatus` of the session: what its latency rests on and what an error in it costs
+        (the app warns while it is doubtful)."""
+        from geoloc.latency import latency_status
+
+        return latency_status(self.latency_ms, self.latency_source, self.track, getattr(self.recording, "meta", None),
+                              estimate=self._latency_estimate)
+
+    @property
     def session_name(self) -> str:
         return self.session_dir.resolve().name or "session"
 
@@ -449,17 +465,25 @@ class SessionWorkflow:
             return False
         return self.session.recompute(analyst, fn, self._key(), reason) is not None
 
-    def apply_settings(self, analyst: str, mode: str, latency_ms: float) -> str:
+    def apply_settings(self, analyst: str, mode: str, latency_ms: float, latency_source: str = "analyst") -> str:
+        """Store the mode and the latency (`latency_source`: where that latency comes from, `geoloc.latency.
+        LATENCY_SOURCES`; kept as it was when the latency does not change) and recompute every estimate."""
+        from geoloc.latency import LATENCY_SOURCES
+
         if mode not in MODES:
             raise InputError(f"mode must be one of {', '.join(MODES)}")
+        if latency_source not in LATENCY_SOURCES:
+            raise InputError(f"latency source must be one of {', '.join(LATENCY_SOURCES)}")
         latency_ms = float(latency_ms)
         if not np.isfinite(latency_ms) or abs(latency_ms) > MAX_LATENCY_MS:
             raise InputError(f"latency must be a number of milliseconds between -{MAX_LATENCY_MS:g} and "
                              f"{MAX_LATENCY_MS:g}")
         with self.writing():
             old = dict(self.settings)
-            new = {"mode": mode, "latency_ms": latency_ms}
-            if old == new:
+            same = latency_ms == float(old.get("latency_ms", 0.0))
+            new = {"mode": mode, "latency_ms": latency_ms,
+                   "latency_source": self.latency_source if same else latency_source}
+            if {k: old.get(k) for k in ("mode", "latency_ms")} == {"mode": mode, "latency_ms": latency_ms}:
                 return "Settings unchanged."
             write_config(self.session_dir, self.recording.path, new)
             self.settings = new
@@ -981,12 +1005,16 @@ class SessionWorkflow:
                 "spread": spread_table(obs)}
 
     def estimate_latency(self):
-        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`)."""
+        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`); kept for
+        `latency_status` (whether the drive can tell it)."""
         from geoloc.analysis import session_latency
 
         with self.lock:
             obs = self.session.observations_frame()
-        return session_latency(self.rig, self.track, obs)
+        est = session_latency(self.rig, self.track, obs)
+        self._latency_estimate = est
+        self._notify(None, "latency estimated", data=False)
+        return est
 
     def live_estimates(self) -> pd.DataFrame:
         """One row per live object with a fused position, in memory (the map's estimates): object fields, fused

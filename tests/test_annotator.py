@@ -354,7 +354,7 @@ def test_settings_change_recomputes_from_stored_pixels(running, recording):
     fire(cs, cs.panel.apply)
     o = app.ws.session.live_observations()[0]
     assert o.lat != lat0 and (o.u, o.v) == (pytest.approx(u), pytest.approx(v))
-    assert app.ws.settings == {"mode": "precise", "latency_ms": 200.0}
+    assert app.ws.settings == {"mode": "precise", "latency_ms": 200.0, "latency_source": "analyst"}
     assert "recomputed" in cs.panel.msg.content
     from geoloc.session import read_config
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 from synth import pixels_of_ground_points, synthetic_track
 
 from geoloc import geodesy
+from geoloc.errors import InputError
 from geoloc.latency import estimate_latency
 from geoloc.track import Track
 
@@ -86,3 +88,32 @@ def test_parked_car_is_unobservable_not_an_artefact(rig8):
     track, clicks = drive_with_latency(rig8, 0.0, speed_mps=0.0, noise_px=0.3)
     est = estimate_latency(rig8, track, clicks)
     assert not est.observable
+
+
+def test_latency_status_says_where_it_comes_from_and_what_it_costs():
+    """The status the app shows: a recording's declared value is trusted; none (or null: the recording says the
+    drive cannot tell) is unset, 0 ms; older sessions without a source are read as well as can be; the cost is the
+    drive's median moving speed times the error."""
+    from types import SimpleNamespace
+
+    from geoloc.latency import declared_latency, latency_source, latency_status
+
+    track = SimpleNamespace(speed_mps=np.array([0.0, 0.2, 10.0, 12.0, 14.0]))
+    assert declared_latency({"gnss_latency_ms": 101.2}) == (101.2, True, "")
+    assert declared_latency({"gnss_latency_ms": None, "gnss_latency_note": "unobservable"}) == \
+        (None, False, "unobservable")
+    assert declared_latency({}) == (None, None, "")
+    assert latency_source({"latency_ms": 101.2}, {"gnss_latency_ms": 101.2}) == "recording"
+    assert latency_source({"latency_ms": 0.0}, {}) == "unset"
+    assert latency_source({"latency_ms": 80.0}, {"gnss_latency_ms": 101.2}) == "analyst"
+    assert latency_source({"latency_ms": 0.0, "latency_source": "calibration"}, {}) == "calibration"
+    s = latency_status(0.0, "unset", track, {"gnss_latency_ms": None})
+    assert s.unset and s.doubtful and s.observable is False and s.speed_mps == 12.0
+    assert s.shift_m(100.0) == pytest.approx(1.2)
+    ok = latency_status(101.2, "recording", track, {"gnss_latency_ms": 101.2})
+    assert not ok.doubtful and ok.observable
+    guessed = latency_status(100.0, "analyst", track, {"gnss_latency_ms": None})
+    assert guessed.doubtful  # typed in, but the drive cannot tell whether it is right
+    assert not latency_status(100.0, "calibration", track, {"gnss_latency_ms": None}).doubtful
+    with pytest.raises(InputError):
+        latency_status(0.0, "guess", track)

@@ -4,6 +4,8 @@ things (one line about missing cameras, one label per NVDB sign, undo in words).
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from waiting import wait_until
@@ -204,3 +206,79 @@ def test_the_truth_cross_stands_on_the_pole_base_in_a_close_frame(tab_factory, a
     crosses = _crosses_px(cs, "truth")
     d = np.hypot(*(crosses - [base["u"], base["v"]]).T)
     assert d.min() < 6.0, (d.min(), crosses[np.argmin(d)], (base["u"], base["v"]))
+
+
+@pytest.fixture
+def unset_latency_app(demo_recording, tmp_path):
+    """The demo drive as a recording that declares no GNSS latency it could tell (recording.json's
+    `gnss_latency_ms: null`, as the terrain drive's): its frames and files linked, not copied."""
+    import json
+
+    from annotator.app import start
+
+    rec = tmp_path / "recording"
+    rec.mkdir()
+    for p in demo_recording.iterdir():
+        if p.name != "recording.json":
+            (rec / p.name).symlink_to(p)
+    meta = json.loads((demo_recording / "recording.json").read_text())
+    meta.update(gnss_latency_ms=None, gnss_latency_note="latency is unobservable on this drive")
+    (rec / "recording.json").write_text(json.dumps(meta))
+    a = start(tmp_path / "session", rec, port=0, say=lambda m: None)
+    yield a
+    a.stop()
+
+
+def test_unset_latency_is_said_with_its_cost_and_an_off_road_point_is_said_in_its_label(browser, unset_latency_app,
+                                                                                      demo_recording, e2e):
+    """The session started at 0 ms (the recording declares none) and only the server console said so: the panel
+    warns now, with what an error costs on this drive; the warning goes once a latency is set. A point clicked
+    0.6 m above the road in three frames gets a 3D answer that disagrees with the ground plane: its label says
+    so (the ground plane's distance and ± alone were a confident wrong answer)."""
+    from geoloc.project import world_to_pixel
+
+    app = unset_latency_app
+    tab = e2e.Tab(browser, app, "kari")
+    try:
+        tab.text("All changes saved")
+        st = app.ws.latency_status()
+        assert st.unset and st.speed_mps > 3
+        tab.text("GNSS latency not set: 0 ms is assumed.")
+        warn = tab.panel_text()
+        assert f"moves every estimate {0.1 * st.speed_mps:.1f} m along the drive" in warn, warn[:600]
+        tab.page.locator("div").filter(has_text=re.compile(r"^Settings$")).last.click()  # the folder opens
+        tab.text("Latency 0 ms: not set (0 ms assumed).")
+        # three clicks on S02's pole, 0.6 m above its base, from 15, 11 and 7 m
+        cs = tab.cs
+        t = e2e.truth_of(demo_recording, "S02")
+        from geoloc import geodesy
+
+        lat, lon = geodesy.latlon_from_utm33(np.array([t["e_utm33"]]), np.array([t["n_utm33"]]))
+        c = e2e.clicks_truth(demo_recording, "S02")
+        for d in (15.0, 11.0, 7.0):
+            r = c.iloc[int(np.argmin(np.abs(c["distance_m"].to_numpy() - d)))]
+            uv, status, _ = world_to_pixel(app.ws.rig, app.ws.track, r["camera"], int(r["t_us"]), lat, lon, 0.6,
+                                           app.ws.latency_ms)
+            assert status[0] == 0
+            tab.goto_frame(int(r["frame"]))
+            tab.wait_fitted()
+            n = len(app.ws.session.live_observations())
+            tab.click_pixel(float(uv[0, 0]), float(uv[0, 1]))
+            wait_until(lambda n=n: len(app.ws.session.live_observations()) == n + 1, "the click stored")
+            assert cs.wait_idle(30)
+        assert app.ws.wait_3d()
+        f = app.ws.fused[1]
+        assert f.method == "3d" and f.disagrees and f.height_above_road_m > 0.3, f
+        want = f"(ground plane; 3D: {f.height_above_road_m:.2f} m above the road)"
+        wait_until(lambda: any(want in x for x in _labels(cs).values()), f"the click's label saying {want}")
+        # a latency set in Settings: no warning
+        box = tab.row_input("GNSS latency (ms)")
+        box.fill("100")
+        box.press("Enter")
+        tab.page.get_by_role("button", name="Apply and recompute estimates").click()
+        tab.text("Settings saved (precise, latency 100 ms)")
+        tab.text("Latency 100 ms: typed in here.")
+        wait_until(lambda: "GNSS latency not set" not in tab.panel_text(), "the warning gone")
+        assert not tab.errors, tab.errors
+    finally:
+        tab.close()
