@@ -22,9 +22,16 @@ $(STAMP): $(LOCK) pyproject.toml
 
 SHARED_RIG := ../shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json
 
-# the web app on the demo drive (simulated into sessions/demo/recording/ on first use)
+# the web app on the demo drive (simulated into sessions/demo/recording/ on first use):
+#   make run PORT=8150                 the app on 8150, its live map on 8151 (the next port)
+#   make run PORT=8150 MAP_PORT=8160   the map on a port of its own choosing
+#   make run SESSION=sessions/mine ARGS="--recording /path/to/recording"
+PORT ?= 8080
+MAP_PORT ?=
+SESSION ?= sessions/demo
+ARGS ?=
 run: $(STAMP)
-	$(BIN)/annotator sessions/demo
+	$(BIN)/annotator $(SESSION) --port $(PORT) $(if $(MAP_PORT),--map-port $(MAP_PORT)) $(ARGS)
 
 # the CLI on the small bundled example: clicks -> fused positions -> errors against truth
 example: $(STAMP)

@@ -282,3 +282,47 @@ def test_unset_latency_is_said_with_its_cost_and_an_off_road_point_is_said_in_it
         assert not tab.errors, tab.errors
     finally:
         tab.close()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("own_map_port", [False, True])
+def test_make_run_takes_a_port_and_the_map_port_goes_with_it(browser, demo_recording, tmp_path, own_map_port):
+    """`make run PORT=...` serves the app there and its live map on the next port (or on MAP_PORT=...): it could
+    only ever use 8080, where someone else's app may already run."""
+    import os
+    import signal
+    import subprocess
+    import threading
+    from pathlib import Path
+
+    port = _free_port()
+    map_port = _free_port() if own_map_port else port + 1
+    cmd = ["make", "--no-print-directory", "run", f"PORT={port}", f"SESSION={tmp_path / 's'}",
+           f"ARGS=--recording {demo_recording} --analyst kari"] + ([f"MAP_PORT={map_port}"] if own_map_port else [])
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
+    ctx = browser.new_context(viewport={"width": 1280, "height": 720})
+    try:
+        wait_until(lambda: any(f"open http://127.0.0.1:{port} " in x for x in lines) or proc.poll() is not None,
+                   "the app's address printed", 120)
+        assert proc.poll() is None, "".join(lines)
+        assert any(f"live map at http://127.0.0.1:{map_port}/map" in x for x in lines), "".join(lines)
+        page = ctx.new_page()
+        page.goto(f"http://127.0.0.1:{port}/")
+        page.get_by_text("Analyst: kari").first.wait_for(timeout=60000)
+        wait_until(lambda: any(f.url.startswith(f"http://localhost:{map_port}/map?client=") for f in page.frames),
+                   "the side panel's map from the map port", 60)
+    finally:
+        ctx.close()
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(30)
+    assert any("every change is saved" in x for x in lines), "".join(lines)
