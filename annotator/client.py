@@ -55,6 +55,7 @@ class ClientSession:
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
         self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
         self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
+        self.focus_map = None  # focus_map(lat, lon, zoom): centre this tab's map there once (`MapFeatures`)
         self._told_run: dict[int, int] = {}  # object id -> the proposals run whose "none found" was said
         self._runs_before = ws.proposal_runs  # runs that ended before this tab opened are not news to it
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
@@ -84,14 +85,15 @@ class ClientSession:
 
     def _start(self, after_frame) -> None:
         self.wait_first_frame()
-        # before the map: its page then opens on the view this tab's map had (`annotator.map_features`)
+        if after_frame is not None:
+            after_frame()  # the side panel's map starts loading now, while the place is read
         place = self._stored_place() if self._ask_name else None
         if place is not None:
             self.restored_map_view = self.map_view = place["map_view"]
+            if self.restored_map_view is not None and self.focus_map is not None:
+                self.focus_map(*self.restored_map_view)  # the map opens there (its page asks for the focus)
             if self._navigated:
                 place = None
-        if after_frame is not None:
-            after_frame()
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")

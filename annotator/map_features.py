@@ -71,9 +71,9 @@ class MapFeatures:
         loading while the tab's controls are built."""
         from annotator.side_panel import SidePanel
 
-        view = getattr(cs, "restored_map_view", None)
-        if view is not None and self.server is not None:  # a reload: the map opens where this tab left it
-            self.server.set_focus(str(cs.state.client_id), view[0], view[1], zoom=view[2])
+        if self.server is not None:  # a reload: the map opens where this tab left it (ClientSession.start)
+            server, cid = self.server, str(cs.state.client_id)
+            cs.focus_map = lambda lat, lon, zoom: server.set_focus(cid, lat, lon, zoom=zoom)
         return SidePanel(cs, self.server, self.data)
 
     def attach(self, cs, side=None):
