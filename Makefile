@@ -71,6 +71,7 @@ bench: $(STAMP)
 	$(BIN)/python -m benchmarks.frames
 	$(BIN)/python -m benchmarks.nvdb
 	$(BIN)/python -m benchmarks.annotator
+	$(BIN)/python -m benchmarks.worklist
 	$(BIN)/python -m benchmarks.map
 	$(BIN)/python -m benchmarks.terrain
 	$(BIN)/python -m benchmarks.campaign
