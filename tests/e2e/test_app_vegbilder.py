@@ -61,7 +61,7 @@ def test_app_opens_road_images_and_locates_a_ground_click(browser, veg_app, vegb
         assert m, tab.panel_text()
         e, n = float(m.group(1)), float(m.group(2))
         assert np.hypot(e - want_e[0], n - want_n[0]) < 0.3  # the library's answer for that pixel
-        s = re.search(r"\d+\.\d m, ±(\d\.\d\d) m", tab.panel_text())
+        s = re.search(r"\d+\.\d m from the camera, ±(\d\.\d\d) m", tab.panel_text())
         assert s, tab.panel_text()
         assert 2.1 < float(s.group(1)) < 2.6  # 1.5 m per axis (road reference) + the calibration's pitch/yaw
         shot = tmp_path / "vegbilder.png"

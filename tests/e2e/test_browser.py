@@ -32,7 +32,7 @@ def test_demo_click_known_base_pixel_then_reload(tab_factory, app, demo_recordin
     tab.goto_frame(int(row["frame"]))
     tab.wait_canvas_changed(before, f"frame {int(row['frame'])} on the screen")
     t_label = tab.click_and_time(float(row["u"]), float(row["v"]), "Saved: new object #1")
-    assert re.search(r"\d+\.\d m, ±\d\.\d\d m", tab.panel_text())
+    assert re.search(r"\d+\.\d m from the camera, ±\d\.\d\d m", tab.panel_text())
     print(f"\nclick to label: {t_label:.2f} s")  # target 0.5 s, measured by benchmarks/annotator.py (no timed asserts)
     obs = app.ws.session.live_observations()
     assert len(obs) == 1 and obs[0].analyst == "kari"
