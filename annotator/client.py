@@ -56,6 +56,7 @@ class ClientSession:
         self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
         self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
         self.focus_map = None  # focus_map(lat, lon, zoom): centre this tab's map there once (`MapFeatures`)
+        self.wait_map_asked = None  # wait_map_asked(timeout_s): until the browser asked for the map's page
         self._told_run: dict[int, int] = {}  # object id -> the proposals run whose "none found" was said
         self._runs_before = ws.proposal_runs  # runs that ended before this tab opened are not news to it
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
@@ -94,6 +95,8 @@ class ClientSession:
                 self.focus_map(*self.restored_map_view)  # the map opens there (its page asks for the focus)
             if self._navigated:
                 place = None
+        if self.wait_map_asked is not None:  # the map's frame is in the page: it loads in a process of its own
+            self.wait_map_asked(self.MAP_ASKED_TIMEOUT_S)  # while the browser's main thread builds the controls
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")
@@ -117,6 +120,7 @@ class ClientSession:
                 self.ask_name()
 
     FIRST_FRAME_TIMEOUT_S = 8.0  # a browser that never reports the frame drawn gets its panel after this anyway
+    MAP_ASKED_TIMEOUT_S = 2.0  # the controls wait at most this long for the map's frame to be in the page
     FIRST_FRAME_POLL_S = 0.05
 
     def wait_first_frame(self, timeout_s: float | None = None) -> bool:

@@ -12,6 +12,8 @@ the downloads (`annotator.exports.Exports`).
 
 from __future__ import annotations
 
+import threading
+
 from annotator.exports import Exports
 from annotator.map_data import SessionMapData
 from annotator.map_server import MapServer
@@ -60,6 +62,8 @@ class MapFeatures:
             raise InputError(f"cannot start the map server on {self.host}:{self.port} "
                              f"({getattr(last, 'strerror', None) or last})", where="--map-port")
         self.exports.register(self.server)
+        # the map page's template (folium renders it in ~0.3 s) made now, not on the first tab's load
+        threading.Thread(target=self.server.warm_up, name="map-page-warm-up", daemon=True).start()
         return self
 
     @property
@@ -74,6 +78,7 @@ class MapFeatures:
         if self.server is not None:  # a reload: the map opens where this tab left it (ClientSession.start)
             server, cid = self.server, str(cs.state.client_id)
             cs.focus_map = lambda lat, lon, zoom: server.set_focus(cid, lat, lon, zoom=zoom)
+            cs.wait_map_asked = lambda timeout_s: server.wait_page_asked(cid, timeout_s)
         return SidePanel(cs, self.server, self.data)
 
     def attach(self, cs, side=None):

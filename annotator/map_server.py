@@ -332,6 +332,7 @@ class MapServer:
         self._downloads: dict[str, _Download] = {}
         self._focus: dict[str | None, dict] = {}
         self._focus_seq = 0
+        self._asked: dict[str, threading.Event] = {}  # client id -> set once its map page was asked for
         self._rev = 0
         self._lock = threading.Lock()
         self._cache: collections.OrderedDict = collections.OrderedDict()
@@ -433,6 +434,7 @@ class MapServer:
     def forget_client(self, client_id) -> None:
         """The tab is gone: its token no longer works."""
         with self._lock:
+            self._asked.pop(str(client_id), None)
             tok = self._token_of.pop(str(client_id), None)
             if tok is not None:
                 self._tokens.pop(tok, None)
@@ -469,6 +471,23 @@ class MapServer:
     def downloads(self) -> list[tuple[str, str]]:
         with self._lock:
             return [(d.name, d.label or d.name) for d in self._downloads.values()]
+
+    def warm_up(self) -> None:
+        """Render the map page's template for the provider's current bounds (what the first page asks for)."""
+        try:
+            _, _, fcs = self._layers(None)
+            self._page_html(None, map_page.layer_bounds(fcs))
+        except Exception as exc:  # the first page renders it then
+            log.warning("map page warm-up failed: %s", exc)
+
+    def _page_asked(self, client_id: str) -> threading.Event:
+        with self._lock:
+            return self._asked.setdefault(str(client_id), threading.Event())
+
+    def wait_page_asked(self, client_id, timeout_s: float) -> bool:
+        """Wait until the browser has asked for that client's map page (its iframe is in the page): the app builds
+        the tab's controls after that, so the browser's main thread does not make the map wait for them."""
+        return self._page_asked(_check_client(str(client_id))).wait(timeout_s)
 
     def set_focus(self, client_id, lat: float, lon: float, zoom: float | None = 20) -> None:
         """Make that client's map (None: pages without a client) centre on (lat, lon) once, at `zoom` (None keeps
@@ -712,6 +731,8 @@ class _Handler(BaseHTTPRequestHandler):
         """The map page, with this client's current layers in it (`map_page.INITIAL_ID`): the page draws them as
         soon as its scripts have run, without waiting for two API round trips first."""
         client = self._client(params)
+        if client is not None:
+            self.ms._page_asked(client).set()
         _, _, fcs = self.ms._layers(client)
         page = self.ms._page_html(params.get("client") or None, map_page.layer_bounds(fcs))
         focus = json.dumps(self.ms._focus_for(client)).encode()

@@ -27,7 +27,10 @@ from pathlib import Path
 
 FIRST_FRAME_KEY = "geoloc-annotator-first-frame-drawn"  # the page answers it: ms since 1970 when it drew the frame
 MIN_FRAME_PX = 200  # an uploaded image at least this wide and high is the frame
-FRAMES_AFTER_UPLOAD = 2  # the animation frame that uploads the texture draws it; the next one starts once it is out
+# the animation frame that uploads the texture draws it: the server hears of it then and sends the map's panel,
+# whose messages the page handles after that frame's rendering. Two frames later, as it was, cost the map two
+# software-rendered frames (0.1-0.5 s each on a busy machine) and did not show the frame any sooner.
+FRAMES_AFTER_UPLOAD = 0
 
 _PASSIVE_POINTERDOWN = (
     "(function(){var P=EventTarget.prototype,add=P.addEventListener,rm=P.removeEventListener,"

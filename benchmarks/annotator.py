@@ -198,12 +198,18 @@ class Screencast:
         self.cdp = context.new_cdp_session(page)
         self.frames: list[tuple[float, str]] = []
         self.scale = 800 / width
+        self.stopped = False
         self.cdp.on("Page.screencastFrame", self._on)
         self.cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 60, "maxWidth": 800, "maxHeight": 800})
 
     def _on(self, ev) -> None:
+        if self.stopped:  # a frame still on its way when the page closed: acking it raised TargetClosedError
+            return
         self.frames.append((ev["metadata"]["timestamp"], ev["data"]))
-        self.cdp.send("Page.screencastFrameAck", {"sessionId": ev["sessionId"]})
+        try:
+            self.cdp.send("Page.screencastFrameAck", {"sessionId": ev["sessionId"]})
+        except Exception:  # the page is closing (Playwright's TargetClosedError): nothing more to ack
+            self.stopped = True
 
     def image(self, k: int):
         import base64
@@ -226,7 +232,13 @@ class Screencast:
         return None, k
 
     def stop(self) -> None:
-        self.cdp.send("Page.stopScreencast")
+        """Stop the screencast and detach, so that no frame arrives for a page about to close."""
+        self.stopped = True
+        try:
+            self.cdp.send("Page.stopScreencast")
+            self.cdp.detach()
+        except Exception:  # the page is gone already
+            pass
 
 
 def bare_viser(rec: Path, environment_map: bool = True):
