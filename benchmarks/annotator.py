@@ -431,11 +431,12 @@ def main(argv=None) -> int:
     ap.add_argument("--observations", type=int, default=10_000)
     ap.add_argument("--no-browser", action="store_true")
     ap.add_argument("--page-load-only", action="store_true", help="only the page-load rows (app vs bare viser)")
+    ap.add_argument("--loads", type=int, default=5, help="page loads of each page timed (after one warm-up)")
     a = ap.parse_args(argv)
     rec = find_recording(a.recording)
     print(f"recording: {rec}")
     if a.page_load_only:
-        r = bench_page_load(rec)
+        r = bench_page_load(rec, a.loads)
         print(f"app loads {r['load_app_s']}, bare viser {r['load_bare_s']}, bare viser without environment "
               f"map {r['load_bare_flat_s']}, map live {r['load_map_s']}")
         _print_rows(_load_rows(r))
@@ -443,7 +444,7 @@ def main(argv=None) -> int:
     r = bench_clicks_and_frames(rec, a.clicks, a.frames)
     r.update(bench_big_session(rec, a.observations))
     if not a.no_browser:
-        r.update(bench_page_load(rec))
+        r.update(bench_page_load(rec, a.loads))
         r.update(bench_browser(rec))
     rows = [
         ("click, server side (p50 / p95 / max)",

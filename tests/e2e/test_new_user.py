@@ -326,3 +326,20 @@ def test_make_run_takes_a_port_and_the_map_port_goes_with_it(browser, demo_recor
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(30)
     assert any("every change is saved" in x for x in lines), "".join(lines)
+
+
+def test_the_page_load_benchmark_ends_cleanly(demo_recording):
+    """`python -m benchmarks.annotator --page-load-only` printed a Playwright TargetClosedError traceback at the
+    end (a screencast frame acked after its page had closed): one load of each page, then a clean exit. (Its
+    timings are the benchmark's, not asserted here.)"""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    r = subprocess.run([sys.executable, "-m", "benchmarks.annotator", "--page-load-only", "--loads", "1",
+                        "--recording", str(demo_recording)], cwd=Path(__file__).resolve().parents[2],
+                       capture_output=True, text=True, timeout=600)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out
+    assert "Traceback" not in out and "TargetClosedError" not in out and "Error" not in out, out
+    assert "| Chromium: page load to the side panel's map drawn (median / max of 1) |" in out, out
