@@ -376,7 +376,7 @@ def latency_texts(status) -> tuple[str, str]:
     if status.speed_mps > 0:
         cost = (f" Each 100 ms of latency error moves every estimate {status.shift_m(100.0):.1f} m along the drive "
                 f"(its median speed, {status.speed_mps * 3.6:.0f} km/h), all clicks alike: more clicks do not "
-                "reduce it, and their ± leaves it out.")
+                "reduce it" + (" (the fused ± counts ±100 ms of it)." if status.unset else "."))
     fix = " Set it under *Settings* from the car's calibration" + ("." if status.observable is False
                                                                      else ", or estimate it under *Analysis*.")
     return f"**⚠ GNSS latency {why}.**{cost}{cannot}{fix}", source

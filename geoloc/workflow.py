@@ -476,16 +476,24 @@ class SessionWorkflow:
     @property
     def calibration(self):
         """The calibration the session's estimates assume (`geoloc.calibration`): the rig as the recording has it
-        and the session's latency, with the assumed uncertainty (`Calibration.prior`); None in paper mode. Its
-        uncertainty enters every fused sigma as an error shared by all clicks; its label goes into the exports and
-        the report."""
+        and the session's latency, with the assumed uncertainty (`Calibration.prior`; a latency nobody set counts
+        `UNSET_LATENCY_SIGMA_MS`); None in paper mode. Its uncertainty enters every fused sigma as an error shared
+        by all clicks; its label goes into the exports and the report."""
         if self.mode == "paper":
             return None
-        from geoloc.calibration import Calibration
+        from geoloc.calibration import UNSET_LATENCY_SIGMA_MS, Calibration
 
-        key = (id(self.rig), self.latency_ms)
+        source = self.latency_source
+        key = (id(self.rig), self.latency_ms, source)
         if getattr(self, "_calibration", (None, None))[0] != key:
-            self._calibration = (key, Calibration.prior(self.rig, self.latency_ms))
+            noise = None
+            if source == "unset":  # nobody set the latency: the 0 ms assumed is uncertain by what receivers are late
+                from dataclasses import replace
+
+                from geoloc.locate import Noise
+
+                noise = replace(Noise.for_rig(self.rig), latency_ms=UNSET_LATENCY_SIGMA_MS)
+            self._calibration = (key, Calibration.prior(self.rig, self.latency_ms, noise=noise))
         return self._calibration[1]
 
     def _key(self) -> str:
