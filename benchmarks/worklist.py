@@ -11,9 +11,11 @@ clicks alike (typing a frame number and Enter is one).
 Per sign it reports the inputs and the seconds spent waiting for the app: from each input until the page shows the
 app's answer (the sign's frame and message after G; "Saved" and then the proposals line after the click; the
 accepted message after A; "confirmed" after C), split into the server's share (the time the app's handlers,
-frame pump, proposal tracker and 3D fit ran within that wait) and the rest (the browser: transport, rendering).
-The reference in the same run: a bare viser page's round trip (a button click until its markdown shows the
-server's answer), median of 20. Target: at most 4 inputs and under 3 s of waiting per verified sign.
+frame pump, proposal tracker and 3D fit ran within that wait; the tracker starts `settle_s`, 0.5 s, after the
+last click on purpose, so that a burst of clicks costs one run, and that wait counts as the server's) and the
+rest (the browser: transport and rendering, and the app's 0.15 s debounce before it redraws every tab). The
+reference in the same run: a bare viser page's round trip (a button click until its markdown shows the server's
+answer), median of 20. Target: at most 4 inputs and under 3 s of waiting per verified sign.
 Report: benchmarks/out/worklist.md.
 """
 
@@ -84,6 +86,30 @@ class ServerTime:
         setattr(cls, name, timed)
         self._undo.append((cls, name, fn))
 
+    def wrap_proposals(self, cls) -> None:
+        """The proposals of a click count from the click's request (`propose`) to the end of their run
+        (`_propose_now`): the tracker waits `settle_s` after the last click on purpose, and that is the app's time."""
+        queued: dict[int, float] = {}
+        propose, run = cls.propose, cls._propose_now
+        spans, lock = self.spans, self._lock
+
+        @functools.wraps(propose)
+        def timed_propose(wf, object_id, *a, **kw):
+            queued.setdefault(int(object_id), time.time())
+            return propose(wf, object_id, *a, **kw)
+
+        @functools.wraps(run)
+        def timed_run(wf, object_id, *a, **kw):
+            t0 = queued.pop(int(object_id), time.time())
+            try:
+                return run(wf, object_id, *a, **kw)
+            finally:
+                with lock:
+                    spans.append((t0, time.time()))
+
+        cls.propose, cls._propose_now = timed_propose, timed_run
+        self._undo += [(cls, "propose", propose), (cls, "_propose_now", run)]
+
     def restore(self) -> None:
         for cls, name, fn in reversed(self._undo):
             setattr(cls, name, fn)
@@ -112,8 +138,8 @@ def instrument() -> ServerTime:
         s.wrap(WorklistPanel, name)
     for name in ("act", "refresh"):
         s.wrap(ReviewPanel, name)
-    for name in ("_propose_now", "_refine_3d"):
-        s.wrap(SessionWorkflow, name)
+    s.wrap(SessionWorkflow, "_refine_3d")
+    s.wrap_proposals(SessionWorkflow)
     return s
 
 
