@@ -14,6 +14,7 @@ import zipfile
 import numpy as np
 import pandas as pd
 import pytest
+from live_map import live_map_frame
 from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
@@ -26,17 +27,7 @@ def _pick(e2e, recording, object_id, near_m=10.0):
 
 def map_frame(tab, timeout_s=30.0):
     """The Playwright Frame of the live map in the tab's side panel, once its first data is drawn."""
-    def drawn():
-        for f in tab.page.frames:
-            if "/map?client=" in f.url:
-                try:
-                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
-                        return f
-                except Exception:  # still loading
-                    pass
-        return None
-
-    return wait_until(drawn, "the live map in the app to draw its track", timeout_s, interval_s=0.1)
+    return live_map_frame(tab.page, "the live map in the app to draw its track", timeout_s)
 
 
 def props_js(layer: str) -> str:

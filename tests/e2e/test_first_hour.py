@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+from live_map import live_map_frame
 from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
@@ -90,17 +91,7 @@ def test_reload_comes_back_to_the_frame_and_the_selection(tab_factory, app, demo
 
 
 def _map_frame(tab):
-    def drawn():
-        for f in tab.page.frames:
-            if "/map?client=" in f.url:
-                try:
-                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
-                        return f
-                except Exception:  # still loading
-                    pass
-        return None
-
-    return wait_until(drawn, "the live map in the app", 30, interval_s=0.1)
+    return live_map_frame(tab.page, "the live map in the app")
 
 
 def _annotate(cs, recording, e2e, object_id, distances=(9.0, 14.0)):

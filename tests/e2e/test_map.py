@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from live_map import live_map_frame
 from map_demo import demo_layers
 from waiting import wait_until
 
@@ -158,17 +159,7 @@ def test_a_map_that_starts_without_size_opens_on_the_track_and_reports_its_view(
         page = ctx.new_page()
         page.goto(f"http://127.0.0.1:{host.server_address[1]}/")
 
-        def live_frame():
-            for f in page.frames:
-                if "/map?client=" in f.url:
-                    try:
-                        if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
-                            return f
-                    except Exception:  # still loading
-                        pass
-            return None
-
-        frame = wait_until(live_frame, "the map drawn in its 0 px high frame")
+        frame = live_map_frame(page, "the map drawn in its 0 px high frame")
         page.evaluate("document.getElementById('m').style.height = '300px'")
         frame.wait_for_function("() => geolocLiveMap.map.getSize().y === 300")
         zoom, inside = frame.evaluate(TRACK_IN_VIEW)

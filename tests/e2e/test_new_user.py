@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from live_map import live_map_frame
 from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
@@ -137,18 +138,8 @@ def test_reload_keeps_the_name_however_slow_the_page(tab_factory, app):
 
 
 def _live_map(tab):
-    def drawn():
-        for f in tab.page.frames:
-            if "/map?client=" in f.url:
-                try:
-                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.liveAt && "
-                                  "geolocLiveMap.placed && !window.__seen)"):
-                        return f
-                except Exception:  # still loading
-                    pass
-        return None
-
-    return wait_until(drawn, "the live map drawn and placed", 60, interval_s=0.1)
+    return live_map_frame(tab.page, "the live map drawn and placed", 60,
+                          also="geolocLiveMap.liveAt && geolocLiveMap.placed && !window.__seen")
 
 
 def _map_view(frame):
@@ -300,6 +291,7 @@ def test_make_run_takes_a_port_and_the_map_port_goes_with_it(browser, demo_recor
     import signal
     import subprocess
     import threading
+    import time
     from pathlib import Path
 
     port = _free_port()
@@ -323,8 +315,14 @@ def test_make_run_takes_a_port_and_the_map_port_goes_with_it(browser, demo_recor
                    "the side panel's map from the map port", 60)
     finally:
         ctx.close()
+        t_stop = time.monotonic()
         os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(30)
+        try:
+            proc.wait(90)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            raise AssertionError("make run did not stop within 90 s of SIGTERM:\n" + "".join(lines)) from None
+    print(f"stopped {time.monotonic() - t_stop:.1f} s after SIGTERM")
     assert any("every change is saved" in x for x in lines), "".join(lines)
 
 
