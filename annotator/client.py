@@ -31,7 +31,8 @@ if TYPE_CHECKING:
     from annotator.side_panel import SidePanel
 
 LOCAL_STORAGE_KEY = "geoloc-annotator-analyst"
-PLACE_KEY = "geoloc-annotator-place"  # {"session", "camera", "frame", "selected"}: a reload comes back there
+PLACE_KEY = "geoloc-annotator-place"  # {"session", "camera", "frame", "selected", "map_view"}: a reload comes back
+MAP_ZOOM_RANGE = (5.0, 22.0)  # a remembered map view outside these zooms is not restored
 
 
 class ClientSession:
@@ -54,6 +55,12 @@ class ClientSession:
         self.side: SidePanel | None = None
         self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
         self.clicks = SerialQueue(f"clicks-{client.client_id}")  # this tab's clicks, one at a time, in order
+        self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
+        self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
+        self.focus_map = None  # focus_map(lat, lon, zoom): centre this tab's map there once (`MapFeatures`)
+        self.wait_map_asked = None  # wait_map_asked(timeout_s): until the browser asked for the map's page
+        self._told_run: dict[int, int] = {}  # object id -> the proposals run whose "none found" was said
+        self._runs_before = ws.proposal_runs  # runs that ended before this tab opened are not news to it
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
         cam = client.camera
         self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
@@ -83,12 +90,20 @@ class ClientSession:
     def _start(self, after_frame) -> None:
         self.wait_first_frame()
         if after_frame is not None:
-            after_frame()
+            after_frame()  # the side panel's map starts loading now, while the place is read
+        place = self._stored_place() if self._ask_name else None
+        if place is not None:
+            self.restored_map_view = self.map_view = place["map_view"]
+            if self.restored_map_view is not None and self.focus_map is not None:
+                self.focus_map(*self.restored_map_view)  # the map opens there (its page asks for the focus)
+            if self._navigated:
+                place = None
+        if self.wait_map_asked is not None:  # the map's frame is in the page: it loads in a process of its own
+            self.wait_map_asked(self.MAP_ASKED_TIMEOUT_S)  # while the browser's main thread builds the controls
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")
         self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
-        place = self._stored_place() if self._ask_name and not self._navigated else None
         if place is not None:  # a reload: the frame and the selection it had
             if place["camera"] != self.state.camera:
                 self.set_camera(place["camera"])
@@ -98,10 +113,8 @@ class ClientSession:
             self.pump.request(place["frame"] if place is not None else 0, full=True)
         name = self.ws.default_analyst
         if not name and self._ask_name:
-            try:
-                name = (self.client.local_storage.get_item(LOCAL_STORAGE_KEY, timeout=3.0) or "").strip()
-            except (RuntimeError, TimeoutError, AttributeError):
-                name = ""
+            self.panel.set_analyst("", reading=True)
+            name = (self._browser_item(LOCAL_STORAGE_KEY) or "").strip()
         if name:
             self.set_analyst(name, remember=False)
         else:
@@ -110,6 +123,7 @@ class ClientSession:
                 self.ask_name()
 
     FIRST_FRAME_TIMEOUT_S = 8.0  # a browser that never reports the frame drawn gets its panel after this anyway
+    MAP_ASKED_TIMEOUT_S = 2.0  # the controls wait at most this long for the map's frame to be in the page
     FIRST_FRAME_POLL_S = 0.05
 
     def wait_first_frame(self, timeout_s: float | None = None) -> bool:
@@ -131,12 +145,21 @@ class ClientSession:
             time.sleep(self.FIRST_FRAME_POLL_S)
         return False
 
+    def _browser_item(self, key: str) -> str | None:
+        """An item of this browser's localStorage, waited for however long the page takes to answer (a busy page
+        answered the name after the 3 s this waited, and a reload asked for the name again); None when there is
+        none, the tab closed, or there is no browser behind this client (a test double)."""
+        try:
+            return self.client.local_storage.get_item(key, timeout=None)
+        except (RuntimeError, TimeoutError, AttributeError):
+            return None
+
     def _stored_place(self) -> dict | None:
         """Where this browser was in this session before the reload (camera, frame, selection), if still valid."""
         try:
-            raw = self.client.local_storage.get_item(PLACE_KEY, timeout=3.0)
+            raw = self._browser_item(PLACE_KEY)
             p = json.loads(raw) if raw else None
-        except (RuntimeError, TimeoutError, AttributeError, ValueError):
+        except ValueError:
             return None
         if not isinstance(p, dict) or p.get("session") != str(self.ws.session_dir.resolve()):
             return None
@@ -146,14 +169,20 @@ class ClientSession:
         frame = max(0, min(p["frame"], self.ws.cameras[cam].n_frames - 1))
         sel = p.get("selected")
         o = self.ws.session.objects.get(sel) if isinstance(sel, int) else None
-        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None}
+        mv = p.get("map_view")
+        ok = isinstance(mv, list) and len(mv) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x)
+                                                           for x in mv)
+        view = tuple(float(x) for x in mv) if ok and MAP_ZOOM_RANGE[0] <= mv[2] <= MAP_ZOOM_RANGE[1] else None
+        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None,
+                "map_view": view}
 
     def remember_place(self) -> None:
         """Keep the tab's camera, frame and selection in the browser (localStorage) for a reload; sent only when
         they changed."""
         st = self.state
         value = json.dumps({"session": str(self.ws.session_dir.resolve()), "camera": st.camera, "frame": st.frame,
-                            "selected": st.selected})
+                            "selected": st.selected,
+                            "map_view": None if self.map_view is None else [round(x, 7) for x in self.map_view]})
         if value == getattr(self, "_place_sent", None) or self._closed:
             return
         self._place_sent = value
@@ -161,6 +190,12 @@ class ClientSession:
             self.client.local_storage.set_item(PLACE_KEY, value)
         except AttributeError:
             pass
+
+    def map_viewed(self, lat: float, lon: float, zoom: float) -> None:
+        """The side panel's map was moved there (`annotator.map_data`): kept with the place, for a reload."""
+        self.map_view = (float(lat), float(lon), float(zoom))
+        if self.started.is_set():
+            self.remember_place()
 
     def ask_name(self) -> None:
         gui = self.client.gui
@@ -454,6 +489,10 @@ class ClientSession:
 
     def _on_pixel(self, u: float, v: float, t0: float | None, where: tuple[str, int] | None = None) -> None:
         t0 = time.perf_counter() if t0 is None else t0
+        if not self.state.analyst and not self.started.is_set():  # the page has not answered with the name yet
+            self.panel.set_message("Not stored: this browser has not given the app your name yet (the page is "
+                                   "busy); click again in a moment.", "refused")
+            return
         if self._pending:
             self.flush_text()
         res = None
@@ -666,12 +705,26 @@ class ClientSession:
         self.state.overlays[key] = bool(on)
         self.redraw_overlays()
 
-    def apply_settings(self, mode: str, latency_ms: float) -> None:
+    def apply_settings(self, mode: str, latency_ms: float, latency_source: str = "analyst") -> None:
         if not self.state.analyst:
             self.panel.set_message("Enter your name first.", "refused")
             return
-        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms)) is not None:
+        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms,
+                                                      latency_source)) is not None:
             self.refresh()
+
+    def _tell_no_proposals(self) -> None:
+        """Once per proposals run of the selected object that found nothing: say so in the message line, and why
+        (the click's message said nothing of proposals, and only A later said there were none to accept)."""
+        sel = self.state.selected
+        run = self.ws.proposal_outcome(sel)
+        if run is None or run["proposed"] or self._told_run.get(sel) == run["run"] \
+                or run["run"] <= self._runs_before or run.get("analyst") != self.state.analyst:
+            return
+        self._told_run[sel] = run["run"]
+        text = self.ws.no_proposals_text(sel)
+        if text:
+            self.panel.set_message(text, "info")
 
     # -- refresh ------------------------------------------------------------------------------------------
     def refresh(self) -> None:
@@ -684,6 +737,7 @@ class ClientSession:
             self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
             self._settled()
             self.redraw_overlays()
+            self._tell_no_proposals()
             if self.side is not None:
                 self.side.refresh()
         if self.started.is_set():

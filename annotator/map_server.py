@@ -43,6 +43,9 @@ targets, is 404; paths are compared exactly, never decoded or joined onto a fold
                                               (data null = unchanged since the hash the page named, or a delta
                                               from it: only the features that changed, by `id`)
     POST /api/select                          JSON {"client": ID | null, "object_id": int | str} -> on_map_select
+    POST /api/view                            JSON {"client": ID, "lat": x, "lon": y, "zoom": z}: where the
+                                              analyst left the map in the app's panel -> on_map_view, if the
+                                              provider has it (the app keeps it for a reload of the tab)
     GET  /download/<name>[?client=ID]         a registered export, with Content-Disposition: attachment
 
 `register_download(name, producer, label=None, pass_client=False)`: `producer()` (or `producer(client_id)` with
@@ -121,6 +124,7 @@ class InMemoryMapData:
         self._per_client: dict[str, dict[str, dict]] = {}
         self._version = 1
         self.selections: list[tuple[str | None, object]] = []
+        self.views: list[tuple[str | None, float, float, float]] = []  # what on_map_view heard
         self.on_select = on_select
         self.layer_calls = 0
 
@@ -149,6 +153,10 @@ class InMemoryMapData:
             self.selections.append((client_id, object_id))
         if self.on_select is not None:
             self.on_select(client_id, object_id)
+
+    def on_map_view(self, client_id: str | None, lat: float, lon: float, zoom: float) -> None:
+        with self._lock:
+            self.views.append((client_id, lat, lon, zoom))
 
 
 class _Download:
@@ -324,6 +332,7 @@ class MapServer:
         self._downloads: dict[str, _Download] = {}
         self._focus: dict[str | None, dict] = {}
         self._focus_seq = 0
+        self._asked: dict[str, threading.Event] = {}  # client id -> set once its map page was asked for
         self._rev = 0
         self._lock = threading.Lock()
         self._cache: collections.OrderedDict = collections.OrderedDict()
@@ -425,6 +434,7 @@ class MapServer:
     def forget_client(self, client_id) -> None:
         """The tab is gone: its token no longer works."""
         with self._lock:
+            self._asked.pop(str(client_id), None)
             tok = self._token_of.pop(str(client_id), None)
             if tok is not None:
                 self._tokens.pop(tok, None)
@@ -461,6 +471,23 @@ class MapServer:
     def downloads(self) -> list[tuple[str, str]]:
         with self._lock:
             return [(d.name, d.label or d.name) for d in self._downloads.values()]
+
+    def warm_up(self) -> None:
+        """Render the map page's template for the provider's current bounds (what the first page asks for)."""
+        try:
+            _, _, fcs = self._layers(None)
+            self._page_html(None, map_page.layer_bounds(fcs))
+        except Exception as exc:  # the first page renders it then
+            log.warning("map page warm-up failed: %s", exc)
+
+    def _page_asked(self, client_id: str) -> threading.Event:
+        with self._lock:
+            return self._asked.setdefault(str(client_id), threading.Event())
+
+    def wait_page_asked(self, client_id, timeout_s: float) -> bool:
+        """Wait until the browser has asked for that client's map page (its iframe is in the page): the app builds
+        the tab's controls after that, so the browser's main thread does not make the map wait for them."""
+        return self._page_asked(_check_client(str(client_id))).wait(timeout_s)
 
     def set_focus(self, client_id, lat: float, lon: float, zoom: float | None = 20) -> None:
         """Make that client's map (None: pages without a client) centre on (lat, lon) once, at `zoom` (None keeps
@@ -685,7 +712,7 @@ class _Handler(BaseHTTPRequestHandler):
             if d is None:
                 return self._not_found()
             return self._download(d, params)
-        if path == "/api/select":
+        if path in ("/api/select", "/api/view"):
             return self._text(405, "POST only")
         return self._not_found()
 
@@ -704,6 +731,8 @@ class _Handler(BaseHTTPRequestHandler):
         """The map page, with this client's current layers in it (`map_page.INITIAL_ID`): the page draws them as
         soon as its scripts have run, without waiting for two API round trips first."""
         client = self._client(params)
+        if client is not None:
+            self.ms._page_asked(client).set()
         _, _, fcs = self.ms._layers(client)
         page = self.ms._page_html(params.get("client") or None, map_page.layer_bounds(fcs))
         focus = json.dumps(self.ms._focus_for(client)).encode()
@@ -789,7 +818,7 @@ class _Handler(BaseHTTPRequestHandler):
     def _post(self):
         r = self._route()
         length = self._length()
-        if r is None or r[0] != "/api/select":
+        if r is None or r[0] not in ("/api/select", "/api/view"):
             self._drain(length)
             return self._not_found()
         if length > MAX_POST_BYTES:
@@ -811,12 +840,25 @@ class _Handler(BaseHTTPRequestHandler):
             raise _BadRequest("body is not JSON (or nested too deeply)") from None
         if not isinstance(msg, dict):
             raise _BadRequest("body must be a JSON object")
+        if r[0] == "/api/view":
+            return self._view(msg)
         oid = msg.get("object_id")
         if isinstance(oid, bool) or not (isinstance(oid, int) or (isinstance(oid, str) and 0 < len(oid) <= 64
                                                                    and oid.isprintable())):
             raise _BadRequest("object_id must be an integer or a short string (no NUL or other control character)")
         client = self._resolve(msg.get("client"))
         self.ms.provider.on_map_select(client, oid)
+        self._json({"ok": True})
+
+    def _view(self, msg: dict):
+        vals = [msg.get(k) for k in ("lat", "lon", "zoom")]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals) \
+                or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180 and 0 <= vals[2] <= map_page.MAX_ZOOM):
+            raise _BadRequest("lat, lon and zoom must be finite numbers in range")
+        client = self._resolve(msg.get("client"))
+        fn = getattr(self.ms.provider, "on_map_view", None)
+        if client is not None and fn is not None:
+            fn(client, float(vals[0]), float(vals[1]), float(vals[2]))
         self._json({"ok": True})
 
     def _drain(self, length: int) -> None:

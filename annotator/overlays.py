@@ -1,10 +1,12 @@
 """What to draw on top of a frame, in image pixels: computed through `geoloc.project.world_to_pixel`.
 
 Each layer is a set of pixel points (with optional labels) and pixel line segments, in the DriveWorks
-convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (CPOS truth,
-NVDB signs, fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above
-the local ground) and projected through the camera model at the frame's pose, so a misplaced NVDB sign visibly
-stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are drawn.
+convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (NVDB signs,
+fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above the local
+ground; a 3D estimate at its height), CPOS truth on the road under it at its height above the road
+(`geoloc.triangulate.surveyed_z_ground_m_at`), and projected through the camera model at the frame's pose, so a
+misplaced NVDB sign visibly stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are
+drawn.
 """
 
 from __future__ import annotations
@@ -37,7 +39,8 @@ COLORS = {
     "proposals": (0, 235, 255),  # where geoloc.assist found the selected object's base in this frame
     "worklist": (255, 255, 255),  # the NVDB sign the tab's worklist is on (drawn whatever the NVDB switch says)
 }
-LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: distance, ±1σ)"),
+LEGEND = [("obs_here", "+", "clicks of the selected object in this frame (label: ground distance from the camera, "
+                         "±1σ)"),
           ("obs_other", "●", "its clicks in other frames, projected here"),
           ("fused_sel", "○", "the selected object's fused position"), ("ellipse", "◯", "its 95 % uncertainty ellipse"),
           ("estimates", "●", "other objects' fused positions"), ("truth", "+", "CPOS truth"),
@@ -82,6 +85,7 @@ class _Batch:
         self._lon: list[np.ndarray] = []
         self._h: list[np.ndarray] = []
         self._n = 0
+        self._z: dict[int, np.ndarray] = {}  # first index -> z_ground_m of points added by `add_surveyed`
         self.uv = self.status = self.rng = None
 
     def add(self, lat, lon, height_m=None) -> slice:
@@ -96,6 +100,21 @@ class _Batch:
         self._n += lat.size
         return sl
 
+    def add_surveyed(self, lat, lon, height_m, height_above_road_m=None) -> slice:
+        """Surveyed points (CPOS truth): standing on the road under them at their height above it, as the car sees
+        them (`geoloc.triangulate.surveyed_z_ground_m_at`), not through the track's heights at this frame."""
+        from geoloc.triangulate import surveyed_z_ground_m_at
+
+        lat = np.atleast_1d(np.asarray(lat, float))
+        if height_m is None and height_above_road_m is None:
+            return self.add(lat, lon)
+        h = np.full(lat.size, np.nan) if height_m is None else np.asarray(height_m, float)
+        z = surveyed_z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, lat, lon, h, height_above_road_m,
+                                   self.ws.latency_ms)
+        sl = self.add(lat, lon)
+        self._z[sl.start] = z
+        return sl
+
     def add_offsets(self, lat0, lon0, east, north) -> slice:
         lat, lon = geodesy.destination_local(np.broadcast_to(lat0, np.shape(east)),
                                              np.broadcast_to(lon0, np.shape(east)), east, north)
@@ -107,7 +126,9 @@ class _Batch:
             return
         lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
         z = z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, h, self.ws.latency_ms) if np.isfinite(h).any() \
-            else 0.0
+            else np.zeros(len(h))
+        for start, zs in self._z.items():  # surveyed points: their own heights above the road
+            z[start:start + len(zs)] = zs
         self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
                                                         z, self.ws.latency_ms)
 
@@ -147,8 +168,9 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if on.get("rings") and have_pose:
         ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
         rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
-    truth_sl = B.add(ws.truth["lat"], ws.truth["lon"], ws.truth.get("h")) if on.get("truth") and ws.truth is not None \
-        else None
+    truth = ws.truth if on.get("truth") else None
+    truth_sl = B.add_surveyed(truth["lat"], truth["lon"], truth.get("h"), truth.get("height_above_road_m")) \
+        if truth is not None else None
     nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
     work = ws.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
     work_sl = B.add(work[0], work[1]) if work is not None else None
@@ -169,7 +191,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
         obs = ws.session.observation_columns(sel)  # numpy columns: no loop over the object's observations
         at = (obs["camera"] == cam) & (obs["frame"] == frame)
         here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
-        here = {k: obs[k][here_i] for k in ("u", "v", "status", "distance_m", "cov_ee", "cov_nn")}
+        here = {k: obs[k][here_i] for k in ("u", "v", "status", "range_m", "cov_ee", "cov_nn")}
         elsewhere = np.flatnonzero(~at & (obs["status"] == "ok"))
         if len(elsewhere) > MAX_OTHER_DOTS:  # evenly thinned: they sit on one base, and each costs every redraw
             elsewhere = elsewhere[np.linspace(0, len(elsewhere) - 1, MAX_OTHER_DOTS).round().astype(int)]
@@ -202,8 +224,11 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             marker="cross", size_px=14, label_side="upper-left"))
     if nvdb_sl is not None:
         uv, ok = B.points(nvdb_sl)
-        labels = [f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
-                  for c, g in zip(ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok], strict=True)]
+        # the worklist's sign has the worklist's label (its id and code): one label per point, not two
+        labels = ["" if work is not None and str(i) == str(state.worklist_nvdb) else
+                  f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
+                  for i, c, g in zip(ws.nvdb["nvdb_id"][ok], ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok],
+                                     strict=True)]
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
     if work_sl is not None:
@@ -221,7 +246,11 @@ def compute(ws, state: ClientState) -> list[Layer]:
             layers.append(Layer("ellipses", COLORS["ellipse"], segments=np.concatenate(segs), marker="none"))
     if here is not None and len(here["u"]):
         sigma = np.sqrt(here["cov_ee"] + here["cov_nn"])
-        labels = [(f"{here['distance_m'][i]:.1f} m, ±{sigma[i]:.2f} m" if here["status"][i] == "ok" else "?")
+        # from the camera; the ground plane's answer, which for a base off the road the 3D fit contradicts
+        dz = f_sel.height_above_road_m if f_sel is not None and f_sel.disagrees else np.nan
+        off = f" (ground plane; 3D: {abs(dz):.2f} m {'below' if dz < 0 else 'above'} the road)" \
+            if np.isfinite(dz) else ""
+        labels = [(f"{here['range_m'][i]:.1f} m, ±{sigma[i]:.2f} m{off}" if here["status"][i] == "ok" else "?")
                   if i < MAX_LABELS_PER_LAYER else "" for i in range(len(here["u"]))]
         layers.append(Layer("obs_here", COLORS["obs_here"], np.stack([here["u"], here["v"]], axis=1), labels,
                             marker="cross", size_px=16))

@@ -33,8 +33,10 @@ NEW_OBJECT = "(new object: the next click starts one)"
 NO_OBS = "(no observation)"
 MAX_LIST = 30
 MAX_OBS_OPTIONS = 100  # the selected object's observations listed for deletion: the newest (all cost every click)
-STEP_BUTTONS = ("−1 s", "−1", "+1", "+1 s")
-# Not the arrow keys or W/A/S/D/Q/E: viser moves its 3D camera with those (and the view snaps back to the frame).
+# two rows of two: the four in one group needed 184 px where the 1280 px window leaves 143, and "+1 s" wrapped
+STEP_BUTTONS = ("−1", "+1")
+STEP_SECONDS_BUTTONS = ("−1 s", "+1 s")
+# A is ours; viser's keyboard camera (W/A/S/D/Q/E, the arrows) never sees those keys (`annotator.viser_page`).
 KEYS = [  # (label, hotkey, modifier, description, method)
     ("Next frame", "L", None, "L", "next_frame"),
     ("Previous frame", "J", None, "J", "prev_frame"),
@@ -66,6 +68,11 @@ def _html_table(head: list[str], rows: list[list[str]], numeric: set[str]) -> st
     return "".join(out) + "</table>"
 
 
+def cameras_line(with_frames: int, in_rig: int) -> str:
+    """"1 of the rig's 8 cameras has frames here" (the Navigate box's one line about the others)."""
+    return f"{with_frames} of the rig's {in_rig} cameras {'has' if with_frames == 1 else 'have'} frames here"
+
+
 def _id_from_option(text: str) -> int | None:
     m = re.match(r"#(\d+)\b", text or "")
     return int(m.group(1)) if m else None
@@ -88,18 +95,23 @@ class Panel:
         gui.set_panel_label("geoloc annotator")
 
         self.status = gui.add_markdown("**Starting…**")
+        self.latency_warning = gui.add_markdown("")  # while the GNSS latency is unset or this drive cannot tell it
         self.who = gui.add_markdown("Analyst: *(not set)*")
         self.msg = gui.add_markdown(md(f"Recording: {ws.recording.name}"))
 
         with gui.add_folder("Navigate"):
             cams = list(ws.cameras)
-            self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera)
             missing = [n for n in ws.rig.cameras if n not in ws.cameras]
+            # said once, in one short line; the names only in the dropdown's hint (they filled four lines)
+            self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera,
+                                           hint=f"No frames in this recording for {', '.join(missing)}" if missing
+                                           else None)
             if missing:
-                gui.add_markdown("*" + md(f"No frames here for rig camera(s) {', '.join(missing)}") + "*")
+                gui.add_markdown(f"*{md(cameras_line(len(cams), len(ws.rig.cameras)))}*")
             n = ws.cameras[cs.state.camera].n_frames
             self.slider = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0)
             self.steps = gui.add_button_group("Step", STEP_BUTTONS)
+            self.steps_s = gui.add_button_group("Step 1 s", STEP_SECONDS_BUTTONS)
             self.play = gui.add_button("Play", icon=None)
             self.frame_info = gui.add_markdown("")
             self.fit = gui.add_button("Fit frame to view")
@@ -135,6 +147,7 @@ class Panel:
         with gui.add_folder("Settings", expand_by_default=False):
             self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.mode)
             self.latency = gui.add_number("GNSS latency (ms)", float(ws.latency_ms), step=1.0)
+            self.latency_from = gui.add_markdown("")
             self.apply = gui.add_button("Apply and recompute estimates")
             gui.add_markdown("Changing these recomputes every estimate from the stored pixels (the pixels are "
                              "never changed). Shared by all analysts of this session.")
@@ -163,6 +176,7 @@ class Panel:
         self.camera.on_update(from_client(lambda e: cs.set_camera(self.camera.value)))
         self.slider.on_update(from_client(lambda e: cs.goto(int(self.slider.value), full=False, from_slider=True)))
         self.steps.on_click(from_client(lambda e: cs.step_button(self.steps.value)))
+        self.steps_s.on_click(from_client(lambda e: cs.step_button(self.steps_s.value)))
         self.play.on_click(from_client(lambda e: cs.toggle_play()))
         self.fit.on_click(from_client(lambda e: cs.fit()))
         self.select.on_update(from_client(lambda e: cs.select(_id_from_option(self.select.value), jump=True)))
@@ -212,8 +226,12 @@ class Panel:
         icon = {"ok": "✔", "refused": "✖", "error": "✖"}.get(kind, "•")
         self.msg.content = f"**{icon}** {md(text, 400)}"
 
-    def set_analyst(self, name: str) -> None:
-        self.who.content = f"Analyst: **{md(name, 80)}**" if name else "Analyst: *(not set: clicks are refused)*"
+    def set_analyst(self, name: str, reading: bool = False) -> None:
+        """The analyst line; `reading`: the name this browser remembers is being read (a busy page answers late)."""
+        if reading:
+            self.who.content = "Analyst: *(reading the name this browser remembers…)*"
+        else:
+            self.who.content = f"Analyst: **{md(name, 80)}**" if name else "Analyst: *(not set: clicks are refused)*"
 
     def set_frame(self, info: dict, n_frames: int) -> None:
         if self.slider.max != max(n_frames - 1, 1):
@@ -293,7 +311,7 @@ class Panel:
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
             obs = ws.session.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
-            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.distance_m, 1)} m ±{fmt_m(o.sigma_m)}"
+            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.range_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):
             self.kind.value = kind_label(kind)
@@ -321,6 +339,9 @@ class Panel:
         line = cs.ws.proposals_line(cs.state) if cs.state.selected is not None else ""
         text = (f"**{md(line)}** (accept all: **A**; in a frame with a ring: accept it **Enter**, reject it "
                 "**Del**)") if line else ""
+        if not line and cs.state.selected is not None:  # the run found nothing: say so, and why
+            none = cs.ws.no_proposals_text(cs.state.selected)
+            text = f"**{md(none.split(':', 1)[0])}**:{md(none.split(':', 1)[1], 600)}" if none else ""
         if self.proposals.content != text:
             self.proposals.content = text
         self.set_auto_accept(cs.ws.auto_accept)
@@ -330,6 +351,36 @@ class Panel:
             self.mode.value = mode
         if float(self.latency.value) != float(latency):
             self.latency.value = float(latency)
+        status = self.cs.ws.latency_status()
+        warning, source = latency_texts(status)
+        if self.latency_warning.content != warning:
+            self.latency_warning.content = warning
+        if self.latency_from.content != source:
+            self.latency_from.content = source
+
+
+LATENCY_FROM = {"recording": "declared by the recording (recording.json)", "estimated": "estimated from the clicks",
+                "calibration": "from the calibration", "analyst": "typed in here",
+                "unset": "**not set** (0 ms assumed)"}
+
+
+def latency_texts(status) -> tuple[str, str]:
+    """(the warning under the status line, "" when the latency is trusted; the Settings line saying where it
+    comes from) for a `geoloc.latency.LatencyStatus`."""
+    source = f"*Latency {status.latency_ms:g} ms: {LATENCY_FROM.get(status.source, status.source)}.*"
+    if not status.doubtful:
+        return "", source
+    why = ("not set: 0 ms is assumed" if status.unset else f"{status.latency_ms:g} ms, {LATENCY_FROM[status.source]}")
+    cannot = " This drive cannot tell it from the clicks (no acceleration or turns while signs are in view)." \
+        if status.observable is False else ""
+    cost = ""
+    if status.speed_mps > 0:
+        cost = (f" Each 100 ms of latency error moves every estimate {status.shift_m(100.0):.1f} m along the drive "
+                f"(its median speed, {status.speed_mps * 3.6:.0f} km/h), all clicks alike: more clicks do not "
+                "reduce it" + (" (the fused ± counts ±100 ms of it)." if status.unset else "."))
+    fix = " Set it under *Settings* from the car's calibration" + ("." if status.observable is False
+                                                                     else ", or estimate it under *Analysis*.")
+    return f"**⚠ GNSS latency {why}.**{cost}{cannot}{fix}", source
 
 
 __all__ = ["Panel", "NEW_OBJECT", "NO_OBS", "OTHER_CODE", "KEYS"]

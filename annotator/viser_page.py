@@ -27,7 +27,10 @@ from pathlib import Path
 
 FIRST_FRAME_KEY = "geoloc-annotator-first-frame-drawn"  # the page answers it: ms since 1970 when it drew the frame
 MIN_FRAME_PX = 200  # an uploaded image at least this wide and high is the frame
-FRAMES_AFTER_UPLOAD = 2  # the animation frame that uploads the texture draws it; the next one starts once it is out
+# the animation frame that uploads the texture draws it: the server hears of it then and sends the map's panel,
+# whose messages the page handles after that frame's rendering. Two frames later, as it was, cost the map two
+# software-rendered frames (0.1-0.5 s each on a busy machine) and did not show the frame any sooner.
+FRAMES_AFTER_UPLOAD = 0
 
 _PASSIVE_POINTERDOWN = (
     "(function(){var P=EventTarget.prototype,add=P.addEventListener,rm=P.removeEventListener,"
@@ -55,7 +58,22 @@ _FIRST_FRAME = (  # the WebGL hooks are removed once the frame's upload is seen
     "if(typeof k==='string'&&k.slice(-KEY.length)===KEY)return drawnAt===null?null:String(drawnAt);"
     "return get.call(this,k);};"
     "})();")
-SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + "</script>"
+# viser's keyboard camera controls (W/A/S/D/Q/E truck, dolly and elevate; the arrows orbit) listen on `document`; its
+# command hotkeys (Mantine's `useHotkeys`) listen on `document.documentElement`, one step earlier on the way up.
+# Stopping those keys there keeps the hotkeys (A accepts all proposals) and leaves the camera where it is: the frame
+# view is a 2D tool. A key typed into a text field is left alone (viser's camera ignores those anyway).
+CAMERA_KEYS = ("KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE", "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight")
+_NO_KEY_CAMERA = (
+    "(function(){var K=" + json.dumps(dict.fromkeys(CAMERA_KEYS, 1), separators=(",", ":")) + ";"
+    "function typing(t){return !!t&&(t.isContentEditable||/^(INPUT|TEXTAREA|SELECT)$/.test(t.tagName||''));}"
+    "document.documentElement.addEventListener('keydown',function(e){"
+    "if(K[e.code]===1&&!typing(e.target))e.stopPropagation();});"
+    "})();")
+# viser pads each tab of a dock strip by 0.9 em a side, so the side panel's four tabs (Review, Worklist, Analysis,
+# Export) needed 261 px of its 260 at 1280x720 and Export wrapped onto a row of its own; 0.55 em leaves them ~30 px
+# to spare. (viser sets that padding inline, hence !important.)
+STYLE = "<style>[data-dock-strip]>[role=tab]{padding-left:0.55em!important;padding-right:0.55em!important}</style>"
+SCRIPT = "<script>" + _PASSIVE_POINTERDOWN + _FIRST_FRAME + _NO_KEY_CAMERA + "</script>" + STYLE
 PATHS = ("/", "/index.html")
 
 _lock = threading.Lock()

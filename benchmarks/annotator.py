@@ -306,12 +306,18 @@ class Screencast:
         self.cdp = context.new_cdp_session(page)
         self.frames: list[tuple[float, str]] = []
         self.scale = 800 / width
+        self.stopped = False
         self.cdp.on("Page.screencastFrame", self._on)
         self.cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 60, "maxWidth": 800, "maxHeight": 800})
 
     def _on(self, ev) -> None:
+        if self.stopped:  # a frame still on its way when the page closed: acking it raised TargetClosedError
+            return
         self.frames.append((ev["metadata"]["timestamp"], ev["data"]))
-        self.cdp.send("Page.screencastFrameAck", {"sessionId": ev["sessionId"]})
+        try:
+            self.cdp.send("Page.screencastFrameAck", {"sessionId": ev["sessionId"]})
+        except Exception:  # the page is closing (Playwright's TargetClosedError): nothing more to ack
+            self.stopped = True
 
     def image(self, k: int):
         import base64
@@ -334,7 +340,13 @@ class Screencast:
         return None, k
 
     def stop(self) -> None:
-        self.cdp.send("Page.stopScreencast")
+        """Stop the screencast and detach, so that no frame arrives for a page about to close."""
+        self.stopped = True
+        try:
+            self.cdp.send("Page.stopScreencast")
+            self.cdp.detach()
+        except Exception:  # the page is gone already
+            pass
 
 
 def bare_viser(rec: Path, environment_map: bool = True):
@@ -530,6 +542,7 @@ def main(argv=None) -> int:
     ap.add_argument("--object-sizes-only", action="store_true",
                     help="only the rows of clicks into an object with 10, 100, 1000 observations")
     ap.add_argument("--object-sizes", default="10,100,1000", help="the object sizes (observations), comma separated")
+    ap.add_argument("--loads", type=int, default=5, help="page loads of each page timed (after one warm-up)")
     a = ap.parse_args(argv)
     rec = find_recording(a.recording)
     print(f"recording: {rec}")
@@ -539,7 +552,7 @@ def main(argv=None) -> int:
         _print_rows(_object_rows(r, sizes))
         return 0
     if a.page_load_only:
-        r = bench_page_load(rec)
+        r = bench_page_load(rec, a.loads)
         print(f"app loads {r['load_app_s']}, bare viser {r['load_bare_s']}, bare viser without environment "
               f"map {r['load_bare_flat_s']}, map live {r['load_map_s']}")
         _print_rows(_load_rows(r))
@@ -548,7 +561,7 @@ def main(argv=None) -> int:
     r.update(bench_big_session(rec, a.observations))
     r.update(bench_click_cost(rec, sizes))
     if not a.no_browser:
-        r.update(bench_page_load(rec))
+        r.update(bench_page_load(rec, a.loads))
         r.update(bench_browser(rec))
     rows = [
         ("click, server side (p50 / p95 / max)",

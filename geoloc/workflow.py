@@ -254,7 +254,8 @@ def session_estimates(session, rig=None, track=None, method: str = "ground", lat
 
 
 def load_truth(recording) -> pd.DataFrame | None:
-    """The recording's CPOS truth with WGS84 positions: `object_id, kind, lat, lon` (None without truth)."""
+    """The recording's CPOS truth with WGS84 positions: `object_id, kind, lat, lon` and, where the recording has
+    them, `h` and `height_above_road_m` (None without truth)."""
     t = recording.truth
     if t is None or len(t) == 0:
         return None
@@ -263,6 +264,8 @@ def load_truth(recording) -> pd.DataFrame | None:
                         "lat": lat, "lon": lon})
     if "h" in t.columns and recording.track.has_height:  # the base's height, in the track's height system
         out["h"] = pd.to_numeric(t["h"], errors="coerce").to_numpy(float)
+    if "height_above_road_m" in t.columns:  # known (a simulated terrain): how the overlay stands it on the road
+        out["height_above_road_m"] = pd.to_numeric(t["height_above_road_m"], errors="coerce").to_numpy(float)
     return out
 
 
@@ -404,6 +407,10 @@ class SessionWorkflow:
         # (camera, frame) pairs rejected per object; computed by one background worker
         self._proposals: dict[int, pd.DataFrame] = {}
         self._rejected: dict[int, set[tuple[str, int]]] = {}
+        self._latency_estimate = None  # the last `estimate_latency`, if any (observable or not)
+        self._proposal_runs: dict[int, dict] = {}  # object id -> its last run's `geoloc.assist.proposal_summary`
+        self._suggested: dict[tuple, pd.DataFrame] = {}  # `suggest_frames` per estimate, the newest last
+        self._runs = 0
         self._proposer = _Proposer(self._propose_now)
         self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
@@ -440,6 +447,21 @@ class SessionWorkflow:
         return float(self.settings["latency_ms"])
 
     @property
+    def latency_source(self) -> str:
+        """Where the latency comes from (`geoloc.latency.LATENCY_SOURCES`)."""
+        from geoloc.latency import latency_source
+
+        return latency_source(self.settings, getattr(self.recording, "meta", None))
+
+    def latency_status(self):
+        """`geoloc.latency.LatencyStatus` of the session: what its latency rests on and what an error in it costs
+        (the app warns while it is doubtful)."""
+        from geoloc.latency import latency_status
+
+        return latency_status(self.latency_ms, self.latency_source, self.track, getattr(self.recording, "meta", None),
+                              estimate=self._latency_estimate)
+
+    @property
     def session_name(self) -> str:
         return self.session_dir.resolve().name or "session"
 
@@ -454,16 +476,24 @@ class SessionWorkflow:
     @property
     def calibration(self):
         """The calibration the session's estimates assume (`geoloc.calibration`): the rig as the recording has it
-        and the session's latency, with the assumed uncertainty (`Calibration.prior`); None in paper mode. Its
-        uncertainty enters every fused sigma as an error shared by all clicks; its label goes into the exports and
-        the report."""
+        and the session's latency, with the assumed uncertainty (`Calibration.prior`; a latency nobody set counts
+        `UNSET_LATENCY_SIGMA_MS`); None in paper mode. Its uncertainty enters every fused sigma as an error shared
+        by all clicks; its label goes into the exports and the report."""
         if self.mode == "paper":
             return None
-        from geoloc.calibration import Calibration
+        from geoloc.calibration import UNSET_LATENCY_SIGMA_MS, Calibration
 
-        key = (id(self.rig), self.latency_ms)
+        source = self.latency_source
+        key = (id(self.rig), self.latency_ms, source)
         if getattr(self, "_calibration", (None, None))[0] != key:
-            self._calibration = (key, Calibration.prior(self.rig, self.latency_ms))
+            noise = None
+            if source == "unset":  # nobody set the latency: the 0 ms assumed is uncertain by what receivers are late
+                from dataclasses import replace
+
+                from geoloc.locate import Noise
+
+                noise = replace(Noise.for_rig(self.rig), latency_ms=UNSET_LATENCY_SIGMA_MS)
+            self._calibration = (key, Calibration.prior(self.rig, self.latency_ms, noise=noise))
         return self._calibration[1]
 
     def _key(self) -> str:
@@ -482,17 +512,25 @@ class SessionWorkflow:
             return False
         return self.session.recompute(analyst, fn, self._key(), reason) is not None
 
-    def apply_settings(self, analyst: str, mode: str, latency_ms: float) -> str:
+    def apply_settings(self, analyst: str, mode: str, latency_ms: float, latency_source: str = "analyst") -> str:
+        """Store the mode and the latency (`latency_source`: where that latency comes from, `geoloc.latency.
+        LATENCY_SOURCES`; kept as it was when the latency does not change) and recompute every estimate."""
+        from geoloc.latency import LATENCY_SOURCES
+
         if mode not in MODES:
             raise InputError(f"mode must be one of {', '.join(MODES)}")
+        if latency_source not in LATENCY_SOURCES:
+            raise InputError(f"latency source must be one of {', '.join(LATENCY_SOURCES)}")
         latency_ms = float(latency_ms)
         if not np.isfinite(latency_ms) or abs(latency_ms) > MAX_LATENCY_MS:
             raise InputError(f"latency must be a number of milliseconds between -{MAX_LATENCY_MS:g} and "
                              f"{MAX_LATENCY_MS:g}")
         with self.writing():
             old = dict(self.settings)
-            new = {"mode": mode, "latency_ms": latency_ms}
-            if old == new:
+            same = latency_ms == float(old.get("latency_ms", 0.0))
+            new = {"mode": mode, "latency_ms": latency_ms,
+                   "latency_source": self.latency_source if same else latency_source}
+            if {k: old.get(k) for k in ("mode", "latency_ms")} == {"mode": mode, "latency_ms": latency_ms}:
                 return "Settings unchanged."
             write_config(self.session_dir, self.recording.path, new)
             self.settings = new
@@ -692,22 +730,26 @@ class SessionWorkflow:
             if fields is None:
                 self._reopen_changed(change, analyst)
             self.refresh_fused(change.objects)
-        label = f"{est['distance_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
+        label = f"{est['range_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
         f = self.fused.get(change.object_id)
         fused_txt = f"; #{change.object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else ""
         msg = (f"Saved: {'new object ' if fields else ''}#{change.object_id} observation at "
-               f"({u:.1f}, {v:.1f}) px: {label}{fused_txt}.")
+               f"({u:.1f}, {v:.1f}) px: {est['range_m']:.1f} m from the camera, ±{float(loc.sigma_m[0]):.2f} m"
+               f"{fused_txt}.")
         seconds = time.perf_counter() - t0
         self._notify(change, f"{analyst} clicked #{change.object_id}")
         self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
         return ClickResult(True, msg, change, label, u, v, seconds)
 
     def pixel_info(self, camera: str, frame: int, u: float, v: float) -> dict:
-        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the ground distance from
-        the camera and its 1-sigma uncertainty (`distance_m`, `sigma_m`, NaN where the pixel meets no ground),
-        `status` (a `geoloc.status` code) and `text`, one line for the analyst."""
+        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the horizontal ground
+        distance from the camera (`range_m`, what a click's label shows), from the GNSS antenna (`distance_m`, what
+        the estimates CSV's `distance_m` holds in precise mode: the lever arm apart) and the 1-sigma uncertainty
+        (`sigma_m`; NaN where the pixel meets no ground), `status` (a `geoloc.status` code) and `text`, one line for
+        the analyst."""
         w, h = (m := self.rig.camera(camera).model).width, m.height
-        out = {"u": float(u), "v": float(v), "distance_m": float("nan"), "sigma_m": float("nan")}
+        out = {"u": float(u), "v": float(v), "range_m": float("nan"), "distance_m": float("nan"),
+               "sigma_m": float("nan")}
         if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
             return {**out, "status": st.OUTSIDE_IMAGE, "text": f"({u:.1f}, {v:.1f}) px: outside the image"}
         loc = locate_arrays(self.rig, self.track, camera, np.array([self.frame_t_us(camera, frame)]),
@@ -715,9 +757,9 @@ class SessionWorkflow:
         code = int(loc.status[0])
         if code != st.OK:
             return {**out, "status": code, "text": f"({u:.1f}, {v:.1f}) px: {st.NAMES[code].replace('_', ' ')}"}
-        d, s = float(loc.distance_m[0]), float(loc.sigma_m[0])
-        return {**out, "status": code, "distance_m": d, "sigma_m": s,
-                "text": f"({u:.1f}, {v:.1f}) px: ground {d:.1f} m from the camera, ±{s:.2f} m"}
+        r, d, s = float(loc.range_m[0]), float(loc.distance_m[0]), float(loc.sigma_m[0])
+        return {**out, "status": code, "range_m": r, "distance_m": d, "sigma_m": s,
+                "text": f"({u:.1f}, {v:.1f}) px: ground {r:.1f} m from the camera, ±{s:.2f} m"}
 
     @staticmethod
     def check_object_fields(fields: dict) -> dict:
@@ -770,7 +812,7 @@ class SessionWorkflow:
 
     def _propose_now(self, object_id: int, analyst: str, cancel: Callable[[], bool]) -> None:
         """The worker's run for one object: from its clicks (not its tracked observations) and its fused estimate."""
-        from geoloc.assist import PROPOSED, Estimate, propose
+        from geoloc.assist import PROPOSED, Estimate, proposal_summary, propose
 
         with self.lock:
             o = self.session.objects.get(object_id)
@@ -791,9 +833,13 @@ class SessionWorkflow:
                      object_id=object_id)
         if cancel():
             return  # a newer request for this object is queued: its run replaces this one
+        summary = proposal_summary(df)
         df = df[df["status"] == PROPOSED][["camera", "frame", "t_us", "u", "v", "score"]].reset_index(drop=True)
         with self.lock:
             self._proposals[object_id] = df
+            self._runs += 1
+            self._proposal_runs[object_id] = {**summary, "run": self._runs, "analyst": analyst,
+                                              "clicks": [(b.camera, b.frame, b.range_m) for b in clicks]}
         n = len(self.proposals_of(object_id))
         self._notify(None, f"{n} proposals for #{object_id}", data=False)
         if self.auto_accept and n and analyst:
@@ -814,6 +860,43 @@ class SessionWorkflow:
             taken |= self._rejected.get(int(object_id), set())
         keep = [(c, int(fr)) not in taken for c, fr in zip(df["camera"], df["frame"], strict=True)]
         return df[keep].reset_index(drop=True)
+
+    def proposal_outcome(self, object_id: int | None) -> dict | None:
+        """What the last proposals run of `object_id` found (`geoloc.assist.proposal_summary`, plus `run`, a number
+        that grows with every run, `analyst`, whose click started it, and `clicks`, the (camera, frame, range_m) of
+        the clicks it started from); None before its first run ends."""
+        with self.lock:
+            return None if object_id is None else self._proposal_runs.get(int(object_id))
+
+    @property
+    def proposal_runs(self) -> int:
+        """How many proposals runs have ended so far (the `run` number of the latest)."""
+        return self._runs
+
+    def suggest_frames(self, object_id: int, ranges_m=None) -> pd.DataFrame:
+        """Frames in which to click `object_id` again, from its own estimate (`geoloc.worklist.suggest_frames`; its
+        3D point where it has one), leaving out the frames it has an observation in. Empty without an estimate."""
+        from geoloc.worklist import SUGGEST_COLUMNS, SUGGEST_RANGES_M, suggest_frames
+
+        with self.lock:
+            f = self.fused.get(int(object_id))
+            taken = [(b.camera, b.frame) for b in self.session.observations_of(int(object_id))]
+        if f is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
+            return pd.DataFrame(columns=SUGGEST_COLUMNS)
+        dz = f.height_above_road_m if f.method == "3d" and np.isfinite(f.height_above_road_m) else 0.0
+        ranges = tuple(ranges_m or SUGGEST_RANGES_M)
+        key = (int(object_id), f.lat, f.lon, float(dz), self.latency_ms, ranges, tuple(sorted(taken)))
+        with self.lock:
+            hit = self._suggested.get(key)
+        if hit is not None:
+            return hit
+        out = suggest_frames(self.rig, self.track, self.cameras, f.lat, f.lon, self.latency_ms, float(dz), ranges,
+                             exclude=taken)
+        with self.lock:  # a tab's panel asks on every redraw: computed once per estimate
+            self._suggested[key] = out
+            while len(self._suggested) > 64:
+                self._suggested.pop(next(iter(self._suggested)))
+        return out
 
     def wait_proposals(self, timeout_s: float = 60.0) -> bool:
         """Block until no proposal run is queued or running (tests, scripts); False on time-out."""
@@ -969,12 +1052,16 @@ class SessionWorkflow:
                 "spread": spread_table(obs)}
 
     def estimate_latency(self):
-        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`)."""
+        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`); kept for
+        `latency_status` (whether the drive can tell it)."""
         from geoloc.analysis import session_latency
 
         with self.lock:
             obs = self.session.observations_frame()
-        return session_latency(self.rig, self.track, obs)
+        est = session_latency(self.rig, self.track, obs)
+        self._latency_estimate = est
+        self._notify(None, "latency estimated", data=False)
+        return est
 
     def live_estimates(self) -> pd.DataFrame:
         """One row per live object with a fused position, in memory (the map's estimates): object fields, fused

@@ -177,7 +177,7 @@ def test_click_stores_locates_and_labels(running, recording):
     assert abs(o.u - u) < 1e-6 and abs(o.v - v) < 1e-6  # the exact sub-pixel, DriveWorks convention
     f = app.ws.fused[o.object_id]
     assert f.error_m < 0.02 and f.truth_id == "S1"  # the synthetic drive has no errors
-    label = f"{o.distance_m:.1f} m, ±{o.sigma_m:.2f} m"
+    label = f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m"  # from the camera
     client.wait_for(lambda: label in [m["props"]["text"] for m in client.scene.values()
                                       if m.get("type") == "LabelMessage"], 5)
     assert "All changes saved" in cs.panel.status.content and "1 observations" in cs.panel.status.content
@@ -275,9 +275,9 @@ def test_navigation_and_frame_info(running):
     p = cs.panel
     fire(cs, p.steps, "+1")
     assert cs.pump.wait_idle(5) and cs.state.frame == 1
-    fire(cs, p.steps, "+1 s")  # 10 fps
+    fire(cs, p.steps_s, "+1 s")  # 10 fps
     assert cs.pump.wait_idle(5) and cs.state.frame == 11
-    fire(cs, p.steps, "−1 s")
+    fire(cs, p.steps_s, "−1 s")
     assert cs.pump.wait_idle(5) and cs.state.frame == 1
     fire(cs, p.slider, 20)  # dragging: reduced size first, then the full frame when it stops
     assert cs.pump.wait_idle(5)
@@ -355,7 +355,7 @@ def test_settings_change_recomputes_from_stored_pixels(running, recording):
     fire(cs, cs.panel.apply)
     o = app.ws.session.live_observations()[0]
     assert o.lat != lat0 and (o.u, o.v) == (pytest.approx(u), pytest.approx(v))
-    assert app.ws.settings == {"mode": "precise", "latency_ms": 200.0}
+    assert app.ws.settings == {"mode": "precise", "latency_ms": 200.0, "latency_source": "analyst"}
     assert "recomputed" in cs.panel.msg.content
     from geoloc.session import read_config
 

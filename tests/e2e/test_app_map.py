@@ -14,6 +14,7 @@ import zipfile
 import numpy as np
 import pandas as pd
 import pytest
+from live_map import live_map_frame
 from waiting import wait_until
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
@@ -26,17 +27,7 @@ def _pick(e2e, recording, object_id, near_m=10.0):
 
 def map_frame(tab, timeout_s=30.0):
     """The Playwright Frame of the live map in the tab's side panel, once its first data is drawn."""
-    def drawn():
-        for f in tab.page.frames:
-            if "/map?client=" in f.url:
-                try:
-                    if f.evaluate("() => !!(window.geolocLiveMap && geolocLiveMap.count('track') > 0)"):
-                        return f
-                except Exception:  # still loading
-                    pass
-        return None
-
-    return wait_until(drawn, "the live map in the app to draw its track", timeout_s, interval_s=0.1)
+    return live_map_frame(tab.page, "the live map in the app to draw its track", timeout_s)
 
 
 def props_js(layer: str) -> str:
@@ -217,6 +208,9 @@ def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app
         data = fh.read()
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         names = {n.split("/", 1)[1]: n for n in z.namelist()}
+        # every file extracts readable (unzip applies the stored mode: they were 0600, as their temporary copies)
+        modes = {i.filename: oct((i.external_attr >> 16) & 0o7777) for i in z.infolist()}
+        assert set(modes.values()) == {oct(0o644)}, modes
         assert {"nvdb_corrections.geojson", "nvdb_review.csv", "missing_in_nvdb.geojson", "not_seen.csv",
                 "README.txt", "error_vs_distance.png"} <= set(names)
         corr = json.loads(z.read(names["nvdb_corrections.geojson"]))
