@@ -57,6 +57,7 @@ class LatencyStatus:
     observable: bool | None = None  # False: this drive cannot tell it (the recording or an estimate said so)
     speed_mps: float = float("nan")  # the drive's median speed while moving
     note: str = ""  # the recording's or the estimate's own words
+    told_by: str = ""  # who said whether it is observable: "recording", "estimate", "calibration" (or nobody)
 
     @property
     def unset(self) -> bool:
@@ -64,8 +65,10 @@ class LatencyStatus:
 
     @property
     def doubtful(self) -> bool:
-        """Worth a warning: nothing sets it, or the drive cannot tell it and no calibration or recording does."""
-        return self.unset or (self.observable is False and self.source not in ("calibration", "recording"))
+        """Worth a warning: nothing sets it, or the drive cannot tell it and no calibration or recording does
+        (a calibration that could not tell it either only kept its assumption: `told_by` "calibration")."""
+        return self.unset or (self.observable is False and (self.source not in ("calibration", "recording")
+                                                            or self.told_by == "calibration"))
 
     def shift_m(self, error_ms: float = 100.0) -> float:
         """How far every estimate moves along the drive for `error_ms` of latency error, at the drive's speed."""
@@ -98,17 +101,25 @@ def latency_source(settings: dict, meta: dict | None = None) -> str:
 
 
 def latency_status(latency_ms: float, source: str, track, meta: dict | None = None,
-                   estimate: LatencyEstimate | None = None) -> LatencyStatus:
+                   estimate: LatencyEstimate | None = None, calibration=None) -> LatencyStatus:
     """The `LatencyStatus` of a session: its latency and source, whether the drive can tell it (the recording's
-    declaration, else an `estimate` made from the clicks), and the drive's median moving speed from `track`."""
+    declaration, else an `estimate` made from the clicks, else, for source "calibration", whether the fitted
+    `calibration` (`geoloc.calibration.Calibration`) could: its `unobservable` list), and the drive's median
+    moving speed from `track`."""
     if source not in LATENCY_SOURCES:
         raise InputError(f"latency source must be one of {', '.join(LATENCY_SOURCES)}", where="latency_source")
     _, observable, note = declared_latency(meta)
+    told_by = "" if observable is None else "recording"
     if estimate is not None:
-        observable, note = bool(estimate.observable), estimate.message
+        observable, note, told_by = bool(estimate.observable), estimate.message, "estimate"
+    if source == "calibration" and calibration is not None and calibration.kind != "prior":
+        why = [u for u in calibration.meta.get("unobservable") or () if u.get("parameter") == "latency_ms"]
+        observable, note = (False, str(why[0].get("reason", ""))) if why else (True, "fitted by the calibration")
+        told_by = "calibration"
     spd = np.asarray(getattr(track, "speed_mps", np.array([])), dtype=float)
     moving = spd[np.isfinite(spd) & (spd > MOVING_MPS)]
-    return LatencyStatus(float(latency_ms), source, observable, float(np.median(moving)) if moving.size else 0.0, note)
+    return LatencyStatus(float(latency_ms), source, observable, float(np.median(moving)) if moving.size else 0.0, note,
+                         told_by)
 
 
 def _deviations(rig, track, cams, t_us, uv, codes, n_obj, latency_ms, weight):

@@ -141,8 +141,9 @@ def estimate_record(loc, k: int = 0) -> dict:
     return rec
 
 
-def estimates_key(rig_path, track_path, mode: str, latency_ms: float) -> str:
-    """What observation estimates depend on besides their pixels: the calibration, the track and the settings."""
+def estimates_key(rig_path, track_path, mode: str, latency_ms: float, calibration: dict | None = None) -> str:
+    """What observation estimates depend on besides their pixels: the calibration, the track and the settings
+    (`calibration`: the session's stored one, `Calibration.to_dict()`; its corrected rig's fingerprint counts)."""
     h = hashlib.sha256()
     for p in (rig_path, track_path):
         try:
@@ -150,6 +151,8 @@ def estimates_key(rig_path, track_path, mode: str, latency_ms: float) -> str:
         except OSError:
             h.update(b"-")
     h.update(f"{mode}|{float(latency_ms):.6f}|v1".encode())
+    if calibration:
+        h.update(f"|calibration:{calibration.get('rig_sha256', '')}".encode())
     return h.hexdigest()[:32]
 
 
@@ -393,6 +396,8 @@ class SessionWorkflow:
         self.version = 0
         self.data_version = 0
         self.messages: list[str] = []  # problems worth showing everyone (recording warnings, NVDB)
+        self.rig = self._calibrated_rig()  # the recording's rig with the session's calibration, if any
+        self._calibration_runner = None  # geoloc.session_calibration.FitRunner, made on the first fit
         self.truth = load_truth(recording)
         self.nvdb_data = load_nvdb(recording.nvdb_dir)
         if recording.nvdb_dir is not None and not self.nvdb_data.available:
@@ -459,7 +464,7 @@ class SessionWorkflow:
         from geoloc.latency import latency_status
 
         return latency_status(self.latency_ms, self.latency_source, self.track, getattr(self.recording, "meta", None),
-                              estimate=self._latency_estimate)
+                              estimate=self._latency_estimate, calibration=self.calibration)
 
     @property
     def session_name(self) -> str:
@@ -484,7 +489,10 @@ class SessionWorkflow:
         from geoloc.calibration import UNSET_LATENCY_SIGMA_MS, Calibration
 
         source = self.latency_source
-        key = (id(self.rig), self.latency_ms, source)
+        stored = self.settings.get("calibration")
+        key = (id(self.rig), self.latency_ms, source, id(stored))
+        if getattr(self, "_calibration", (None, None))[0] != key and stored and self.rig is not self.recording.rig:
+            self._calibration = (key, self._stored_calibration())
         if getattr(self, "_calibration", (None, None))[0] != key:
             noise = None
             if source == "unset":  # nobody set the latency: the 0 ms assumed is uncertain by what receivers are late
@@ -498,7 +506,8 @@ class SessionWorkflow:
 
     def _key(self) -> str:
         p = Path(self.recording.path)
-        return estimates_key(p / "rig.json", p / "track.csv", self.mode, self.latency_ms)
+        return estimates_key(p / "rig.json", p / "track.csv", self.mode, self.latency_ms,
+                             self.settings.get("calibration") if self.rig is not self.recording.rig else None)
 
     def ensure_estimates(self, analyst: str, reason: str = "calibration, track or settings changed") -> bool:
         """Recompute every stored click's estimate when what they depend on changed (pixels stay as stored)."""
@@ -529,7 +538,8 @@ class SessionWorkflow:
             old = dict(self.settings)
             same = latency_ms == float(old.get("latency_ms", 0.0))
             new = {"mode": mode, "latency_ms": latency_ms,
-                   "latency_source": self.latency_source if same else latency_source}
+                   "latency_source": self.latency_source if same else latency_source,
+                   **{k: old[k] for k in ("calibration", "latency_before_calibration") if old.get(k)}}
             if {k: old.get(k) for k in ("mode", "latency_ms")} == {"mode": mode, "latency_ms": latency_ms}:
                 return "Settings unchanged."
             write_config(self.session_dir, self.recording.path, new)
@@ -551,6 +561,135 @@ class SessionWorkflow:
                f"recomputed from the stored pixels in {dt * 1000:.0f} ms.")
         self._notify(None, f"{analyst} changed the settings: estimates recomputed")
         return msg
+
+    # -- the drive's calibration (`geoloc.session_calibration`: the fit's inputs, its read model, the state) -----
+    def _stored_calibration(self):
+        """session.json's calibration, its latency the session's (an analyst may have typed another since)."""
+        from dataclasses import replace
+
+        from geoloc.session_calibration import stored_calibration
+
+        cal = stored_calibration(self.settings)
+        return cal if cal.latency_ms == self.latency_ms else replace(cal, latency_ms=self.latency_ms)
+
+    def _calibrated_rig(self):
+        """The rig every click is located with: the recording's, corrected by the session's calibration (a
+        calibration fitted on another rig.json is not used, and the session says so)."""
+        if not self.settings.get("calibration"):
+            return self.recording.rig
+        try:
+            return self._stored_calibration().apply(self.recording.rig)
+        except InputError as exc:
+            self.messages.append(f"the session's calibration is not used: {exc}")
+            return self.recording.rig
+
+    @property
+    def calibration_fit(self):
+        """The last calibration fit of this session (`geoloc.session_calibration.FitOutcome`), or None."""
+        return None if self._calibration_runner is None else self._calibration_runner.outcome
+
+    def calibration_controls(self) -> pd.DataFrame:
+        """The control points seen in the session (`geoloc.session_calibration.control_points`)."""
+        from geoloc.session_calibration import control_points
+
+        with self.lock:
+            return control_points(self)
+
+    def start_calibration_fit(self, analyst: str = "") -> bool:
+        """Fit the drive's calibration from the session's clicks and control markers on a thread of its own
+        (`calibration_fit` says how it went; the listeners hear when it ends). False, nothing started, while a fit
+        runs (a second one is refused, not queued: it would fit the same clicks)."""
+        from geoloc.session_calibration import FitRunner, fit_inputs
+
+        with self.lock:
+            if self._calibration_runner is None:
+                self._calibration_runner = FitRunner(lambda out: self._notify(None, "calibration fitted", False))
+            if self._calibration_runner.running:
+                return False
+            inputs = fit_inputs(self)
+            return self._calibration_runner.start(inputs, self.recording.rig, self.track, analyst)
+
+    def wait_calibration_fit(self, timeout_s: float = 120.0) -> bool:
+        return self._calibration_runner is None or self._calibration_runner.wait(timeout_s)
+
+    def apply_calibration(self, analyst: str, calibration=None) -> Change:
+        """Store `calibration` (default: the last fit's) with the session, in session.json, audited
+        (`calibration.apply`, undoable), and recompute every estimate from its stored pixel with it."""
+        from geoloc.session_calibration import applied_state
+
+        self._need_analyst(analyst)
+        if calibration is None:
+            fit = self.calibration_fit
+            if fit is None or not fit.done:
+                raise InputError("no calibration to apply: run the fit first")
+            calibration = fit.calibration
+        calibration.apply(self.recording.rig)  # InputError now for a calibration of another rig
+        with self.lock:
+            state = applied_state(self.settings, self.latency_source, calibration)
+        return self._set_calibration_state(analyst, state, "calibration.apply",
+                                           f"{analyst} applied a calibration: estimates recomputed")
+
+    def revert_calibration(self, analyst: str) -> Change:
+        """Drop the session's calibration (audited, `calibration.revert`, undoable): the recording's rig and the
+        latency from before it again, every estimate recomputed."""
+        from geoloc.session_calibration import reverted_state
+
+        self._need_analyst(analyst)
+        with self.lock:
+            if not self.settings.get("calibration"):
+                raise InputError("the session has no calibration to revert")
+            state = reverted_state(self.settings, self.latency_source)
+        return self._set_calibration_state(analyst, state, "calibration.revert",
+                                           f"{analyst} reverted the calibration: estimates recomputed")
+
+    def _replay_calibration(self, analyst: str, redo: bool) -> Change | None:
+        """Undo (redo) the analyst's last change when it was a calibration change; None when it was not."""
+        from geoloc.session import UndoError
+        from geoloc.session.undo import next_session_replay
+        from geoloc.session_calibration import same_state, state_of
+
+        with self.lock:
+            nxt = next_session_replay(self.session, analyst, forward=redo)
+            if nxt is None:
+                return None
+            action_id, what, old, new = nxt
+            if not same_state(state_of(self.settings), old if redo else new):
+                raise UndoError(f"cannot {'redo' if redo else 'undo'}: the calibration was changed since")
+        tag = "redo" if redo else "undo"
+        return self._set_calibration_state(analyst, new if redo else old, f"{tag}:{what}",
+                                           f"{analyst} {tag}did a calibration change: estimates recomputed",
+                                           **{f"{tag}_of": action_id})
+
+    def _set_calibration_state(self, analyst: str, state: dict, what: str, text: str, undo_of=None,
+                               redo_of=None) -> Change:
+        """Write the calibration state to session.json, audit it, locate with it, recompute every estimate."""
+        from geoloc.session.undo import log_session_change
+        from geoloc.session_calibration import settings_with, state_of
+
+        with self.writing():
+            old = dict(self.settings)
+            new = settings_with(old, state)
+            write_config(self.session_dir, self.recording.path, new)
+            self.settings, old_rig = new, self.rig
+            try:
+                ch = log_session_change(self.session, analyst, what, state_of(old), state_of(new), undo_of,
+                                        redo_of)
+                self.rig = self._calibrated_rig()
+                self._worklist_plan, self._seen, self._suggested = None, None, {}
+                t0 = time.perf_counter()
+                self.ensure_estimates(analyst, reason=f"calibration changed by {analyst}")
+            except StoreError:  # back to what the estimates in the store were computed with
+                self.settings, self.rig = old, old_rig
+                try:
+                    write_config(self.session_dir, self.recording.path, old)
+                except StoreError:
+                    pass
+                raise
+            self.refresh_fused()
+            ch.message = f"{len(self.session.observations)} estimates recomputed in " \
+                         f"{(time.perf_counter() - t0) * 1000:.0f} ms"
+        self._notify(ch, text)
+        return ch
 
     # -- fused estimates ----------------------------------------------------------------------------------------
     def refresh_fused(self, object_ids=None, wait_3d: bool = False) -> None:
@@ -797,6 +936,9 @@ class SessionWorkflow:
         `geoloc.session.ReviewedUndo` when it would change a confirmed or rejected object (unless `force`: the
         app asks the analyst first)."""
         self._need_analyst(analyst)
+        ch = self._replay_calibration(analyst, redo)  # the analyst's last change was of the calibration
+        if ch is not None:
+            return ch
         with self.writing():
             ch = (self.session.redo(analyst, force=force) if redo
                   else self.session.undo(analyst, force=force))

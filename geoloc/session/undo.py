@@ -18,8 +18,11 @@ from geoloc.session.errors import UndoError
 if TYPE_CHECKING:
     from geoloc.session.store import Session
 
+# changes of session.json (the drive's calibration) are undone by the session workflow, which rewrites the file
+# and recomputes the estimates: `next_session_replay` finds them, `log_session_change` records them
+SESSION_UNDOABLE = ("calibration.apply", "calibration.revert")
 UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete",
-            "nvdb_mark.update")
+            "nvdb_mark.update") + SESSION_UNDOABLE
 REVIEWED = ("confirmed", "rejected")  # an undo that would change such an object asks first (ReviewedUndo)
 
 
@@ -57,6 +60,8 @@ def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[t
     rows = db.execute(
         "SELECT what, entity, entity_id, old, new FROM audit WHERE action_id = ? ORDER BY id",
         (action_id,)).fetchall()
+    if any(entity == "session" for _w, entity, *_ in rows):
+        raise UndoError("that change is of the session's settings: undo it in the app or its workflow")
     created_obs = {int(eid) for what, entity, eid, _o, _n in rows if what.endswith("observation.create")}
     plan, kept = [], []
     for what, entity, eid, old, new in (rows if forward else reversed(rows)):
@@ -106,3 +111,33 @@ def reviewed_in_plan(session: Session, plan: list[tuple]) -> list[tuple[int, str
             ids.add(row.object_id)
     return [(i, session.objects[i].review_status) for i in sorted(ids)
             if i in session.objects and session.objects[i].review_status in REVIEWED]
+
+
+def next_session_replay(session: Session, analyst: str, forward: bool) -> tuple[int, str, dict, dict] | None:
+    """(action id, what, old, new) of the action `analyst` would undo (or, `forward`, redo) next when it is a
+    change of session.json (`SESSION_UNDOABLE`); None when that action is of the store's rows (or there is none)."""
+    done, undone = undo_stacks(session._db, analyst)
+    stack = undone if forward else done
+    if not stack:
+        return None
+    row = session._db.execute("SELECT what, old, new FROM audit WHERE action_id = ? ORDER BY id LIMIT 1",
+                              (stack[-1],)).fetchone()
+    if row is None or row[0] not in SESSION_UNDOABLE:
+        return None
+    return stack[-1], row[0], json.loads(row[1]) if row[1] else {}, json.loads(row[2]) if row[2] else {}
+
+
+def log_session_change(session: Session, analyst: str, what: str, old: dict, new: dict, undo_of: int | None = None,
+                       redo_of: int | None = None):
+    """Record a change of session.json (`SESSION_UNDOABLE`, or its undo / redo, "undo:" / "redo:" + what, naming
+    the action it reverts or repeats) as one action of the audit log; returns its `Change`."""
+    analyst = session._analyst(analyst)
+
+    def fn(ch, at):
+        session._audit(ch, at, analyst, what, "session", None, old, new, undo_of=undo_of, redo_of=redo_of)
+        base = what.split(":")[-1]
+        if undo_of is not None or redo_of is not None:
+            ch.replayed[base] = 1
+        ch.message = base
+
+    return session._run(fn)

@@ -1,0 +1,223 @@
+"""geoloc.session_calibration and the workflow's calibration (the app's Calibration tab without a browser): on an
+exact synthetic drive whose camera and latency are off by a known amount, the session's own clicks and control
+markers give back the injected correction; Apply recomputes every estimate with it (audited, in session.json),
+Revert and undo restore them bit for bit; the reports record the calibration used."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from geoloc import simulate as sim
+from geoloc.errors import InputError
+from geoloc.locate import locate_arrays
+from geoloc.recording import open_recording
+from geoloc.session import DEFAULT_SETTINGS, Session, UndoError
+from geoloc.session_calibration import FitRunner, fit_inputs, residuals_png, run_fit
+from geoloc.workflow import SessionWorkflow, estimate_record
+
+pytestmark = pytest.mark.shared  # the NAPLab rig in ../shared/reference/rigs: fails (never skips) without it
+
+CAM = "C3_tricam120"
+INJECTED = {"calib_roll_deg": 0.0, "calib_pitch_deg": 0.2, "calib_yaw_deg": -0.15, "cam_height_m": 0.0,
+            "gnss_latency_ms": 60.0}
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    """The demo drive, exact but for the injected camera pitch and yaw and the GNSS latency (50 Hz fixes)."""
+    k = sim.Knobs(**{**sim.Knobs.zero().to_dict(), "gnss_rate_hz": 50.0, **INJECTED})
+    s = sim.simulate("demo", tmp_path_factory.mktemp("demo") / "rec", seed=1, knobs=k, frame_step=6,
+                     jpeg_quality=50)
+    return s
+
+
+def _session(drive, tmp_path, settings=None) -> SessionWorkflow:
+    """A session of the drive with every frame's (5 fps) exact click on every object (markers as markers), stored
+    as an analyst's observations, opened as the app and the CLI open it."""
+    rec = open_recording(drive.out_dir)
+    folder = tmp_path / "session"
+    folder.mkdir()
+    store = Session(folder / "session.sqlite")
+    clicks = drive.clicks_truth
+    kinds = drive.truth.set_index("object_id")["kind"]
+    for name, g in clicks.groupby("object_id"):
+        loc = locate_arrays(rec.rig, rec.track, g["camera"].to_numpy(), g["t_us"].to_numpy(np.int64),
+                            g[["u", "v"]].to_numpy(float))
+        oid = None
+        for k, r in enumerate(g.itertuples()):
+            ch = store.add_observation("kari", oid, r.camera, int(r.frame), int(r.t_us), float(r.u), float(r.v),
+                                       estimate_record(loc, k),
+                                       None if oid else {"kind": kinds[name], "sign_code": "", "note": name})
+            oid = ch.object_id
+    from geoloc.session import write_config
+
+    settings = dict(settings or DEFAULT_SETTINGS)
+    write_config(folder, drive.out_dir, settings)
+    return SessionWorkflow(folder, rec, store, settings)
+
+
+def _fit(flow, analyst="kari"):
+    assert flow.start_calibration_fit(analyst)
+    assert flow.wait_calibration_fit(300)
+    return flow.calibration_fit
+
+
+def _positions(flow):
+    flow.wait_3d(120)
+    return {o.id: (o.lat, o.lon) for o in flow.session.live_observations()}, \
+        {i: (f.lat, f.lon, f.sigma_m) for i, f in flow.fused.items()}
+
+
+def test_the_tab_fit_recovers_the_injected_correction_and_apply_revert_undo_restore(drive, tmp_path):
+    flow = _session(drive, tmp_path)
+    try:
+        pts = flow.calibration_controls()
+        assert sorted(pts["truth_id"]) == ["M01", "M02", "M03"] and (pts["n_clicks"] > 10).all()
+        assert flow.calibration.kind == "prior"
+        before_obs, before_fused = _positions(flow)
+        fit = _fit(flow)
+        assert fit.state == "done", fit.problem
+        cal = fit.calibration
+        # the injected mounting error and latency, as the correction of the camera (exact clicks: to 0.01 deg)
+        assert abs(cal.value(f"{CAM}.pitch_deg") - 0.2) < 0.01 and abs(cal.value(f"{CAM}.yaw_deg") + 0.15) < 0.01
+        assert abs(cal.latency_ms - 60.0) < 2.0 and not fit.latency_unobservable
+        assert fit.cameras[CAM]["pitch_sigma_deg"] > 0 and fit.lines[0].startswith("latency_ms=")
+        assert (fit.control["residual_before_m"] > 0.1).all() and (fit.control["residual_after_m"] < 0.02).all()
+        assert sorted(fit.control["truth_id"]) == ["M01", "M02", "M03"] and fit.n_control == 3
+        assert fit.png[:8] == b"\x89PNG\r\n\x1a\n"
+        # the fit changed nothing
+        assert _positions(flow) == (before_obs, before_fused) and flow.calibration.kind == "prior"
+
+        flow.apply_calibration("kari")
+        saved = json.loads((flow.session_dir / "session.json").read_text())["settings"]
+        assert saved["calibration"]["rig_sha256"] == cal.rig_out and saved["latency_source"] == "calibration"
+        assert saved["latency_ms"] == pytest.approx(cal.latency_ms)
+        assert flow.calibration.kind == "fitted" and flow.latency_ms == pytest.approx(cal.latency_ms)
+        assert flow.rig is not flow.recording.rig
+        applied_obs, applied_fused = _positions(flow)
+        assert set(applied_obs) == set(before_obs) and all(applied_obs[k] != before_obs[k] for k in before_obs)
+        # calibrated: every marker within a few cm of its truth (they were 0.1-0.4 m off)
+        errs = {flow.fused[i].truth_id: flow.fused[i].error_m for i in pts["object_id"]}
+        assert max(errs.values()) < 0.03, errs
+        assert not flow.latency_status().doubtful
+        # reports record it
+        est = flow.estimates_frame()
+        assert set(est["calibration"]) == {flow.calibration.label()} and "calibrated" in est["calibration"].iloc[0]
+
+        flow.revert_calibration("kari")
+        assert "calibration" not in json.loads((flow.session_dir / "session.json").read_text())["settings"]
+        assert _positions(flow) == (before_obs, before_fused)  # bit for bit
+        assert flow.calibration.kind == "prior" and flow.latency_source == "unset"
+
+        flow.undo_last("kari")  # undo the revert: calibrated again
+        assert _positions(flow) == (applied_obs, applied_fused)
+        flow.undo_last("kari")  # undo the apply: as before
+        assert _positions(flow) == (before_obs, before_fused)
+        flow.undo_last("kari", redo=True)
+        assert _positions(flow) == (applied_obs, applied_fused)
+        log = flow.session.audit_log()
+        whats = list(log["what"])
+        for w in ("calibration.apply", "calibration.revert", "undo:calibration.revert", "undo:calibration.apply",
+                  "redo:calibration.apply"):
+            assert w in whats
+        assert (log["what"] == "estimates.recompute").sum() >= 6
+        row = log[log["what"] == "calibration.apply"].iloc[0]
+        assert row["analyst"] == "kari"
+    finally:
+        flow.close()
+
+
+def test_a_reopened_session_keeps_its_calibration_and_the_cli_reads_it(drive, tmp_path):
+    from geoloc.workflow import open_workflow
+
+    flow = _session(drive, tmp_path)
+    try:
+        fit = _fit(flow)
+        flow.apply_calibration("kari")
+        obs, fused = _positions(flow)
+        label = flow.calibration.label()
+    finally:
+        flow.close()
+    again = open_workflow(tmp_path / "session", readonly=True)
+    try:
+        assert again.calibration.kind == "fitted" and again.calibration.label() == label
+        assert again.rig.cameras[CAM].R_cam2rig.tolist() == fit.calibration.apply(again.recording.rig) \
+            .cameras[CAM].R_cam2rig.tolist()
+        assert not again.messages  # the stored estimates are current: no recompute needed
+        assert _positions(again) == (obs, fused)
+    finally:
+        again.close()
+
+
+def test_undo_of_an_apply_after_other_work_goes_back_in_order(drive, tmp_path):
+    flow = _session(drive, tmp_path)
+    try:
+        _fit(flow)
+        flow.apply_calibration("kari")
+        oid = next(iter(flow.session.objects))
+        flow.update_object("kari", oid, note="edited after calibrating")
+        flow.undo_last("kari")  # the edit first
+        assert flow.session.objects[oid].note != "edited after calibrating" and flow.calibration.kind == "fitted"
+        flow.undo_last("kari")  # then the calibration
+        assert flow.calibration.kind == "prior"
+        with pytest.raises(InputError, match="no calibration"):
+            flow.revert_calibration("kari")
+        # someone else changed the calibration since: the redo is refused, nothing changes
+        flow.apply_calibration("ola")
+        with pytest.raises(UndoError, match="changed since"):
+            flow.undo_last("kari", redo=True)
+    finally:
+        flow.close()
+
+
+def test_latency_unobservable_is_said_not_silently_zero(drive, tmp_path):
+    """Without control points and without the latency's signal (fit only the camera) the status still says what
+    the latency rests on; a calibration whose latency was not observable says so in the status."""
+    flow = _session(drive, tmp_path)
+    try:
+        st = flow.latency_status()
+        assert st.unset and st.doubtful  # 0 ms assumed: said
+        inputs = fit_inputs(flow)
+        assert inputs.latency_source == "unset" and inputs.noise.latency_ms == 100.0
+        none = type(inputs)(inputs.clicks, inputs.control.iloc[0:0], inputs.points.iloc[0:0], 0.0, "unset",
+                            inputs.noise, 0)
+        out = run_fit(none, flow.recording.rig, flow.track)
+        assert out.state == "done"
+        from dataclasses import replace
+
+        fake = replace(out.calibration, meta={**out.calibration.meta, "unobservable": [
+            {"parameter": "latency_ms", "sigma": 90.0, "assumed": 100.0, "reason": "constant speed"}]})
+        flow.apply_calibration("kari", fake)
+        st = flow.latency_status()
+        assert st.source == "calibration" and st.observable is False and st.doubtful and "constant" in st.note
+    finally:
+        flow.close()
+
+
+def test_a_second_run_while_one_runs_is_refused_and_bad_input_is_a_refusal(drive, tmp_path):
+    flow = _session(drive, tmp_path)
+    try:
+        inputs = fit_inputs(flow)
+        gate = __import__("threading").Event()
+        r = FitRunner(on_done=lambda out: gate.set())
+        assert r.start(inputs, flow.recording.rig, flow.track)
+        assert not r.start(inputs, flow.recording.rig, flow.track)  # refused, not queued
+        assert r.wait(300) and gate.wait(5) and r.outcome.done
+        empty = type(inputs)(inputs.clicks.iloc[0:0], inputs.control.iloc[0:0], inputs.points.iloc[0:0], 0.0, "unset",
+                             inputs.noise, 0)
+        out = run_fit(empty, flow.recording.rig, flow.track)
+        assert out.state == "refused" and "no usable click" in out.problem
+    finally:
+        flow.close()
+
+
+def test_residual_plot_without_control_points_says_so():
+    png = residuals_png(pd.DataFrame())
+    assert png[:4] == b"\x89PNG"
+    ctab = pd.DataFrame({"object_id": [1, 2], "truth_id": ["M01", "M02"], "residual_before_m": [0.3, 0.2],
+                         "residual_after_m": [0.001, np.nan], "loo_error_m": [0.002, 0.003]})
+    assert residuals_png(ctab) == residuals_png(ctab)  # deterministic bytes
