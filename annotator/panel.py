@@ -12,6 +12,7 @@ import re
 import numpy as np
 
 from annotator import overlays as ov
+from annotator.calibration_panel import status_word
 from annotator.events import add_key_commands
 from annotator.events import from_client as _from_client
 from annotator.state import OVERLAYS
@@ -218,8 +219,9 @@ class Panel:
         else:
             c = self.cs.ws.session.counts()
             when = self.cs.ws.session.last_saved[11:19] or "—"
+            cal = status_word(self.cs.ws)
             text = (f"**✔ All changes saved** (last {when} UTC) · {c['objects']} objects, "
-                    f"{c['observations']} observations")
+                    f"{c['observations']} observations" + (f" · {cal}" if cal else ""))
         self.status.content = text
 
     def set_message(self, text: str, kind: str = "info") -> None:
@@ -373,6 +375,9 @@ def latency_texts(status) -> tuple[str, str]:
     why = ("not set: 0 ms is assumed" if status.unset else f"{status.latency_ms:g} ms, {LATENCY_FROM[status.source]}")
     cannot = " This drive cannot tell it from the clicks (no acceleration or turns while signs are in view)." \
         if status.observable is False else ""
+    if status.told_by == "calibration" and status.observable is False:
+        cannot = (" The calibration could not tell it from this drive: it is its assumption, not a measurement "
+                  "(control points, or speed changes and turns while objects are in view, make it observable).")
     cost = ""
     if status.speed_mps > 0:
         cost = (f" Each 100 ms of latency error moves every estimate {status.shift_m(100.0):.1f} m along the drive "

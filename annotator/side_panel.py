@@ -8,6 +8,7 @@ minimise it to a rail, float it or dock it elsewhere like any viser panel.
 * Review: `annotator.review_panel.ReviewPanel` (status, comments, reviewer mode, filters).
 * Worklist: `annotator.worklist_panel.WorklistPanel` (the NVDB signs along the drive: found, not present, skipped).
 * Analysis: `annotator.analysis_panel.AnalysisPanel` (error plots, spread, latency).
+* Calibration: `annotator.calibration_panel.CalibrationPanel` (fit the drive's calibration, apply, revert).
 * Export: links to the map server's `/download/...` routes (plain HTTP downloads, see `annotator.exports`).
 
 Only our own URLs go into the HTML here, and they are escaped anyway.
@@ -20,6 +21,7 @@ import threading
 import time
 
 from annotator.analysis_panel import AnalysisPanel
+from annotator.calibration_panel import CalibrationPanel
 from annotator.exports import DOWNLOADS
 from annotator.review_panel import ReviewPanel
 from annotator.worklist_panel import WorklistPanel
@@ -91,7 +93,8 @@ class SidePanel:
                 gui.add_markdown("*The map is not available (no map server).*")
             # the tabs now, their contents in add_tabs: a tab group added to this tab later remounted the map
             self.tabs = gui.add_tab_group()
-            self._tab = {name: self.tabs.add_tab(name) for name in ("Review", "Worklist", "Analysis", "Export")}
+            self._tab = {name: self.tabs.add_tab(name) for name in ("Review", "Worklist", "Analysis", "Calibration",
+                                                                     "Export")}
         self._filled = False
         self._dirty = threading.Event()
 
@@ -107,6 +110,8 @@ class SidePanel:
             self.worklist = WorklistPanel(self.cs, self.map_server)
         with self._tab["Analysis"]:
             self.analysis = AnalysisPanel(self.cs)
+        with self._tab["Calibration"]:
+            self.calibration = CalibrationPanel(self.cs)
         with self._tab["Export"]:
             self._exports(gui, self.map_server, cid)
         self._worker = threading.Thread(target=self._refresher, name=f"side-panel-{cid}", daemon=True)
@@ -146,6 +151,7 @@ class SidePanel:
             try:
                 self.review.refresh()
                 self.worklist.refresh()
+                self.calibration.refresh()
             except Exception as exc:  # a failed redraw must not stop the next ones
                 if not self.cs.closed:
                     print(f"annotator: side panel refresh failed: {exc!r}")

@@ -335,6 +335,8 @@ def replay_text(ch) -> str:
         parts.append(f"the deletion of {count(n['observation.delete'], 'observation')} of {of}")
     if n.get("nvdb_mark.update"):
         parts.append("the NVDB mark")
+    if n.get("calibration.apply") or n.get("calibration.revert"):
+        parts.append("applying the calibration" if n.get("calibration.apply") else "reverting the calibration")
     return "; ".join([", ".join(parts) or "the change"] + list(ch.kept))
 
 

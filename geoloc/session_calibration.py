@@ -24,6 +24,7 @@ What lives here (codes and values; the app words them):
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -131,6 +132,8 @@ class FitOutcome:
     n_objects: int = 0
     n_control: int = 0
     n_outliers: int = 0
+    control_unused: int = 0  # control points seen but fewer than the fit needs (`control_needed`): not used
+    control_needed: int = 0
     start_latency_ms: float = 0.0
     start_latency_source: str = ""
     session_version: int = 0
@@ -155,10 +158,14 @@ def run_fit(inputs: FitInputs, rig, track, run: int = 0, analyst: str = "") -> F
                      start_latency_ms=inputs.latency_ms, start_latency_source=inputs.latency_source,
                      session_version=inputs.session_version)
     t0 = time.perf_counter()
+    control = inputs.control
+    out.control_needed = control_needed()
+    if 0 < len(control) < out.control_needed:  # too few to fit everything against: the clicks' consistency only
+        out.control_unused, out.n_control, control = len(control), 0, control.iloc[0:0]
     try:
         if not len(inputs.clicks):
             raise InputError("no usable click in the session yet")
-        res = calibrate(rig, track, inputs.clicks, inputs.control if len(inputs.control) else None,
+        res = calibrate(rig, track, inputs.clicks, control if len(control) else None,
                         latency_ms=inputs.latency_ms, noise=inputs.noise,
                         source={"clicks": "the session's clicks", "control": "the session's control markers"})
     except InputError as exc:
@@ -184,6 +191,15 @@ def run_fit(inputs: FitInputs, rig, track, run: int = 0, analyst: str = "") -> F
     out.png = residuals_png(ctab)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def control_needed(fit=None) -> int:
+    """How many control points `geoloc.calibrate.calibrate` needs for `fit` (default: all five parameters): each
+    gives two horizontal constraints, so the largest number of one camera's parameters plus the latency, halved."""
+    from geoloc.calibrate import DEFAULT_FIT
+
+    words = DEFAULT_FIT if fit is None else tuple(fit)
+    return max(1, math.ceil((sum(1 for w in words if w != "latency") + ("latency" in words)) / 2))
 
 
 def residuals_png(control: pd.DataFrame, width: int = PLOT_WIDTH, height: int = PLOT_HEIGHT) -> bytes:

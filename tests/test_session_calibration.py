@@ -221,3 +221,43 @@ def test_residual_plot_without_control_points_says_so():
     ctab = pd.DataFrame({"object_id": [1, 2], "truth_id": ["M01", "M02"], "residual_before_m": [0.3, 0.2],
                          "residual_after_m": [0.001, np.nan], "loo_error_m": [0.002, 0.003]})
     assert residuals_png(ctab) == residuals_png(ctab)  # deterministic bytes
+
+
+def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
+    """The app's Calibration tab driven through viser's protocol: it lists the markers with truth, Run fits in the
+    background (a second Run meanwhile is refused), Apply recomputes the estimates and the status line says
+    "calibrated", the tab's undo takes it back."""
+    from annotator.app import start
+    from annotator.testing import WsClient
+    from waiting import wait_until
+
+    _session(drive, tmp_path).close()
+    app = start(tmp_path / "session", None, port=0, say=lambda m: None, analyst="kari")
+    client = WsClient(app.url)
+    try:
+        client.ready(60)
+        client.wait_for(lambda: client.markdown("Control points seen") and client.markdown("uncalibrated"), 60)
+        table = client.markdown("Control points seen")
+        assert all(m in table for m in ("M01", "M02", "M03"))
+        before = {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()}
+        client.press("Run the calibration fit")
+        client.press("Run the calibration fit")  # while the first runs: refused, said in the message line
+        client.wait_for(lambda: client.markdown("**Fitted**"), 300)
+        assert client.saw_markdown("A calibration fit is running already") or app.ws.calibration_fit.run == 1
+        assert app.ws.calibration_fit.run == 1  # the second press started nothing
+        client.wait_for(lambda: client.markdown("leave-one-out") and client.markdown("latency_ms="), 30)
+        assert app.ws.calibration.kind == "prior"  # nothing changes until Apply
+        client.wait_for(lambda: not client.gui[client.uuid("Apply the calibration to the session")]["disabled"], 30)
+        client.press("Apply the calibration to the session")
+        client.wait_for(lambda: client.markdown("calibration applied"), 120)
+        client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("calibrated"), 60)
+        after = {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()}
+        assert all(after[k] != before[k] for k in before) and app.ws.calibration.kind == "fitted"
+        client.set("My changes", "Undo (Ctrl+Z)")
+        client.wait_for(lambda: client.markdown("undone: applying the calibration"), 120)
+        wait_until(lambda: app.ws.calibration.kind == "prior", "the calibration undone")
+        assert {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()} == before
+        client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("uncalibrated"), 60)
+    finally:
+        client.close()
+        app.stop()
