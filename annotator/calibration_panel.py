@@ -77,12 +77,15 @@ class CalibrationPanel:
         self.run_btn = gui.add_button("Run the calibration fit")
         self.fit_md = gui.add_markdown("*No fit yet: Run fits the calibration in the background.*")
         self.image = gui.add_image(np.full((40, 100, 3), 255, np.uint8), label=None, format="png", visible=False)
+        self.enlarge_btn = gui.add_button("Enlarge the panel to read the fit", color="gray")
+        self.enlarged = False
         self.result_md = gui.add_markdown("")
         self.apply_btn = gui.add_button("Apply the calibration to the session", disabled=True)
         self.revert_btn = gui.add_button("Revert to the rig as given", color="gray", disabled=True)
         self.run_btn.on_click(from_client(self.run))
         self.apply_btn.on_click(from_client(self.apply))
         self.revert_btn.on_click(from_client(self.revert))
+        self.enlarge_btn.on_click(from_client(self.toggle_enlarged))
         self.refresh()
 
     # -- actions ----------------------------------------------------------------------------------------------
@@ -119,6 +122,15 @@ class CalibrationPanel:
         if cs._write(do) is not None:
             cs.refresh()
         self.refresh()
+
+    def toggle_enlarged(self) -> None:
+        """Widen the side panel over most of the window (the plot and tables readable), or back to its width."""
+        side = self.cs.side
+        if side is None:
+            return
+        self.enlarged = not self.enlarged
+        side.enlarge(self.enlarged)
+        self.enlarge_btn.label = "Narrow the panel again" if self.enlarged else "Enlarge the panel to read the fit"
 
     # -- drawing ----------------------------------------------------------------------------------------------
     def refresh(self) -> None:

@@ -93,8 +93,9 @@ class SidePanel:
                 gui.add_markdown("*The map is not available (no map server).*")
             # the tabs now, their contents in add_tabs: a tab group added to this tab later remounted the map
             self.tabs = gui.add_tab_group()
-            self._tab = {name: self.tabs.add_tab(name) for name in ("Review", "Worklist", "Analysis", "Calibration",
-                                                                     "Export")}
+            self._tab = {name: self.tabs.add_tab(name) for name in ("Review", "Worklist", "Analysis", "Export")}
+        # the Calibration tab beside the map, in the panel's own strip (the inner strip is full at 1280 px)
+        self._tab["Calibration"] = self.panel.add_tab("Calibration")
         self._filled = False
         self._dirty = threading.Event()
 

@@ -228,7 +228,16 @@ def residuals_png(control: pd.DataFrame, width: int = PLOT_WIDTH, height: int = 
             if np.isfinite(vi):
                 ax.text(xi, vi * 1.08, f"{vi:.1f}" if vi >= 1 else f"{vi:.2f}", ha="center", va="bottom",
                         fontsize=8.5, color="#282828")
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
+
     ax.set_yscale("log")
+    lo, hi = ax.get_ylim()
+    hi *= 1.4  # room for the top bar's value under the legend
+    ax.set_ylim(lo, hi)
+    ticks = [t for t in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if lo <= t <= hi]
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
     ax.set_xticks(x, names, fontsize=10)
     _legend(ax, handles)
     return _png(fig)

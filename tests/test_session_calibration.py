@@ -227,9 +227,10 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
     """The app's Calibration tab driven through viser's protocol: it lists the markers with truth, Run fits in the
     background (a second Run meanwhile is refused), Apply recomputes the estimates and the status line says
     "calibrated", the tab's undo takes it back."""
+    from waiting import wait_until
+
     from annotator.app import start
     from annotator.testing import WsClient
-    from waiting import wait_until
 
     _session(drive, tmp_path).close()
     app = start(tmp_path / "session", None, port=0, say=lambda m: None, analyst="kari")
