@@ -301,14 +301,37 @@ def test_cli_report_export_and_backup_on_a_session_made_by_the_app(recording, tm
     assert verify_backup(tmp_path / "backup.zip")["tables"]["observations"] == 6
 
 
-def test_the_cli_and_the_app_write_byte_identical_reports(world, recording, tmp_path):
+def _a_calibration(rig, pitch_deg=0.05, latency_ms=40.0):
+    """A fitted calibration of the recording's rig (as the Calibration tab applies one): the camera pitched."""
+    from dataclasses import replace
+
+    from geoloc.calibration import Calibration, corrected_rig_dict, rig_fingerprint
+    from geoloc.rig import rig_from_dict
+
+    cal = Calibration.prior(rig, latency_ms, cameras=[CAM])
+    vals = cal.values.copy()
+    vals[cal.index(f"{CAM}.pitch_deg")] = pitch_deg
+    cal = replace(cal, values=vals, kind="fitted", fitted=(f"{CAM}.pitch_deg", "latency_ms"))
+    return replace(cal, rig_out=rig_fingerprint(rig_from_dict(corrected_rig_dict(rig.raw, cal), rig.source)))
+
+
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_the_cli_and_the_app_write_byte_identical_reports(world, recording, tmp_path, calibrated):
     """One session, one report: `geoloc report --session` writes exactly the files of the app's download (same
-    capture date from the track, same camera-view check, same plots)."""
+    capture date from the track, same camera-view check, same plots), with the session's calibration or without;
+    README.txt and the estimates' GeoJSON say which calibration the estimates assume."""
     from annotator.exports import Exports
 
     ws, md, (a, b) = world
     ids = {k: click_truth(ws, a, recording, k) for k in ("S1", "M1", "S2", "S3")}
     ws.session.set_review("kari", ids["S1"], "confirmed")
+    if calibrated:
+        ws.apply_calibration("kari", _a_calibration(ws.recording.rig))
+        assert ws.calibration.kind == "fitted"
+    label = ws.calibration.label()
+    assert label.startswith("calibrated" if calibrated else "uncalibrated")
+    _, gj, _ = Exports(ws, md.clients).estimates_geojson("0")
+    assert {f["properties"]["calibration"] for f in json.loads(gj)["features"]} == {label}
     _, data, _ = Exports(ws, md.clients).report("0")
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         app_files = {Path(n).name: z.read(n) for n in z.namelist()}
@@ -318,6 +341,7 @@ def test_the_cli_and_the_app_write_byte_identical_reports(world, recording, tmp_
     assert set(app_files) == set(cli_files)
     assert {"nvdb_corrections.geojson", "nvdb_review.csv", "error_vs_distance.png"} <= set(cli_files)
     assert [n for n in sorted(app_files) if app_files[n] != cli_files[n]] == []
+    assert f"Calibration used: {label}." in cli_files["README.txt"].decode()
 
 
 def test_tiles_option_and_the_map_server_beside_the_app(recording, tmp_path):
