@@ -714,8 +714,9 @@ class ClientSession:
             self.refresh()
 
     def _tell_no_proposals(self) -> None:
-        """Once per proposals run of the selected object that found nothing: say so in the message line, and why
-        (the click's message said nothing of proposals, and only A later said there were none to accept)."""
+        """Once per proposals run of the selected object that found nothing: say so under the message line, and why
+        (the click's message said nothing of proposals, and only A later said there were none to accept); the
+        click's own "Saved" line stays above it."""
         sel = self.state.selected
         run = self.ws.proposal_outcome(sel)
         if run is None or run["proposed"] or self._told_run.get(sel) == run["run"] \
@@ -724,7 +725,7 @@ class ClientSession:
         self._told_run[sel] = run["run"]
         text = self.ws.no_proposals_text(sel)
         if text:
-            self.panel.set_message(text, "info")
+            self.panel.add_notice(text)
 
     # -- refresh ------------------------------------------------------------------------------------------
     def refresh(self) -> None:

@@ -98,6 +98,7 @@ class Panel:
         self.latency_warning = gui.add_markdown("")  # while the GNSS latency is unset or this drive cannot tell it
         self.who = gui.add_markdown("Analyst: *(not set)*")
         self.msg = gui.add_markdown(md(f"Recording: {ws.recording.name}"))
+        self._msg_line = ""  # the message line without the notice under it (`add_notice`)
 
         with gui.add_folder("Navigate"):
             cams = list(ws.cameras)
@@ -224,7 +225,14 @@ class Panel:
 
     def set_message(self, text: str, kind: str = "info") -> None:
         icon = {"ok": "✔", "refused": "✖", "error": "✖"}.get(kind, "•")
-        self.msg.content = f"**{icon}** {md(text, 400)}"
+        self._msg_line = f"**{icon}** {md(text, 400)}"
+        self.msg.content = self._msg_line
+
+    def add_notice(self, text: str) -> None:
+        """A second line under the message (a background result about the last action, e.g. no proposals found):
+        the message it follows, often the click's "Saved", stays readable; a later notice replaces this one."""
+        line = self._msg_line
+        self.msg.content = f"{line}\n\n**•** {md(text, 400)}" if line else f"**•** {md(text, 400)}"
 
     def set_analyst(self, name: str, reading: bool = False) -> None:
         """The analyst line; `reading`: the name this browser remembers is being read (a busy page answers late)."""

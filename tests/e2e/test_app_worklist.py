@@ -109,6 +109,7 @@ def test_a_click_without_proposals_says_why_and_the_worklist_then_suggests_frame
     tab.click_pixel(float(base["u"]), float(base["v"]))
     tab.text("Saved: new object #1")
     said = tab.text("No proposals for #1: in the").inner_text()
+    assert "Saved: new object #1" in tab.panel_text()  # the notice goes under the click's line, not over it
     assert "the tracker lost the base" in said or "forward-backward" in said, said
     m = re.search(r"Click its base in frame (\d+) \((\d+) m\)", said)
     assert m, said
