@@ -223,6 +223,7 @@ def test_residual_plot_without_control_points_says_so():
     assert residuals_png(ctab) == residuals_png(ctab)  # deterministic bytes
 
 
+@pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")  # the tab's last redraw after the stop
 def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
     """The app's Calibration tab driven through viser's protocol: it lists the markers with truth, Run fits in the
     background (a second Run meanwhile is refused), Apply recomputes the estimates and the status line says
