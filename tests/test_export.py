@@ -323,7 +323,7 @@ def test_simplify_track_splits_at_gaps():
 
 
 def run_cli(argv):
-    from geoloc import cli_export
+    from geoloc.cli import export as cli_export
 
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command", required=True)

@@ -388,7 +388,7 @@ def test_simulated_drive_end_to_end(tmp_path, rig8):
 
 def test_run_report_leaves_markers_out(tmp_path, capsys):
     """`run_report` (the `--estimates` path): a table with a `kind` column is matched on its signs only."""
-    from geoloc import cli_nvdb
+    from geoloc.cli import nvdb as cli_nvdb
 
     signs, est = scene()
     nv = tmp_path / "rec" / "nvdb"

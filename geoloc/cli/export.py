@@ -4,7 +4,7 @@
                             [--truth TRUTH.csv]
     geoloc backup --session S --out FILE.zip|DIR
 
-`add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
+`add_commands(subparsers)` registers both with the `geoloc` parser (`geoloc.cli`). Handlers raise `InputError`
 for bad input; `geoloc.cli.main` turns that into one line and exit status 2.
 
 `export-estimates` writes `DIR/STEM.geojson` (RFC 7946, WGS84) and `DIR/STEM.csv` (WGS84 and UTM33 columns); with
@@ -18,17 +18,13 @@ the fused estimates with `error_m` against CPOS truth and `nvdb_offset_m`).
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from geoloc.cli.common import progress
 from geoloc.errors import InputError
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _load_estimates(args) -> tuple[pd.DataFrame, str]:
@@ -48,7 +44,7 @@ def _load_estimates(args) -> tuple[pd.DataFrame, str]:
     flow = open_workflow(Path(args.session), readonly=True, db=args.db)
     try:
         for m in flow.messages:
-            _progress(f"export-estimates: note: {m}")
+            progress(f"export-estimates: note: {m}")
         return flow.estimates_frame(), str(args.session)
     finally:
         flow.close()
@@ -100,7 +96,7 @@ def cmd_export_estimates(args) -> int:
 
     lat, lon, _, _ = positions(df, src)
     n_geo = int((np.isfinite(lat) & np.isfinite(lon)).sum())
-    _progress(f"{len(df)} objects ({n_geo} with a position): wrote " + ", ".join(str(p) for p in paths))
+    progress(f"{len(df)} objects ({n_geo} with a position): wrote " + ", ".join(str(p) for p in paths))
     return 0
 
 
@@ -120,7 +116,7 @@ def cmd_backup(args) -> int:
     out, manifest = backup_session(Path(args.session), Path(args.out))
     files = ", ".join(f"{f['name']} ({f['size']} bytes)" for f in manifest["files"])
     tables = ", ".join(f"{k}={v}" for k, v in manifest["tables"].items())
-    _progress(f"backup of {args.session}: {out} [{files}]; schema {manifest['schema_version']}; rows: {tables}")
+    progress(f"backup of {args.session}: {out} [{files}]; schema {manifest['schema_version']}; rows: {tables}")
     return 0
 
 

@@ -8,7 +8,7 @@ for the clicks, `proposed` for the proposals), then `frame, u_pred, v_pred, fb_e
 clicks and the proposed rows are written, so the file is itself a clicks CSV for `geoloc locate --fuse`; `--all`
 adds the rejected frames with their reason (`fb_error`, `leaves_image`, `car_mask`, `far_from_prediction`,
 `out_of_range`, `lost`). `--latency-ms` defaults to the recording's `gnss_latency_ms` (recording.json), else 0.
-`add_commands(subparsers)` registers it with the `geoloc` parser (geoloc/cli.py).
+`add_commands(subparsers)` registers it with the `geoloc` parser (`geoloc.cli`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import sys
 import numpy as np
 import pandas as pd
 
+from geoloc.cli.common import LATENCY_MS, number
 from geoloc.errors import InputError
 from geoloc.io import round_floats
 
@@ -84,7 +85,6 @@ def cmd_track(args) -> int:
 
 def add_commands(subparsers) -> None:
     """Register `track`."""
-    from geoloc.cli import _LATENCY_MS, _number
     from geoloc.vocab import DEFAULT_MODE, MODES
 
     q = subparsers.add_parser("track", help="propose observations of every clicked object in its other frames",
@@ -93,8 +93,8 @@ def add_commands(subparsers) -> None:
     q.add_argument("--recording", required=True, help="recording folder (rig.json, track.csv, cameras/)")
     q.add_argument("--clicks", required=True, help="clicks CSV: object_id, camera, t_us, u, v")
     q.add_argument("--out", required=True, help="proposals CSV")
-    q.add_argument("--max-range", type=_number(0.5, 500.0), default=20.0, help="metres from the camera (20)")
-    q.add_argument("--latency-ms", type=_LATENCY_MS, default=None,
+    q.add_argument("--max-range", type=number(0.5, 500.0), default=20.0, help="metres from the camera (20)")
+    q.add_argument("--latency-ms", type=LATENCY_MS, default=None,
                    help="GNSS latency (default: the recording's gnss_latency_ms, else 0)")
     q.add_argument("--mode", choices=MODES, default=DEFAULT_MODE, help="how the clicks are located")
     q.add_argument("--all", action="store_true", help="also write the rejected frames with their reason")

@@ -6,7 +6,7 @@
                   [--include-unreviewed] [--skriv]
                   [--session-name N] [--analyst A] [--recording R] [--capture-date YYYY-MM-DD]
 
-`add_commands(subparsers)` registers both with the `geoloc` parser (geoloc/cli.py). Handlers raise `InputError`
+`add_commands(subparsers)` registers both with the `geoloc` parser (`geoloc.cli`). Handlers raise `InputError`
 for bad input and failed fetches; `geoloc.cli.main` turns that into one line and exit status 2.
 
 Both ways end in the one report pipeline, `geoloc.workflow.nvdb_report`: `--session S` opens the session's workflow
@@ -18,23 +18,18 @@ else no view check and today's date).
 
 from __future__ import annotations
 
-import getpass
 import os
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
+from geoloc.cli.common import progress, user
 from geoloc.errors import InputError
 from geoloc.vocab import MATCH_RADIUS_M, MATCH_THRESHOLD_M
 
 DEFAULT_MARGIN_M = 50.0
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def parse_types(text: str) -> list[int]:
@@ -86,26 +81,26 @@ def cmd_nvdb_fetch(args) -> int:
         contact=args.contact,
         timeout_s=args.timeout,
         max_retries=args.retries,
-        notify=_progress,
+        notify=progress,
         deadline_s=args.deadline,
         retry_wait_s=args.retry_wait,
         max_body_bytes=args.max_body_mb * 1024 * 1024,  # the client refuses NaN, inf and <= 0
     )
-    _progress(
+    progress(
         f"nvdb: kartutsnitt {nvdb.format_bbox(bbox)} (EPSG:25833), types {','.join(map(str, types))}, "
         f"from {client.base_url}"
     )
     try:
         info = nvdb.fetch_to_cache(
-            client, out, types=types, bbox=bbox, refresh=args.refresh, antall=args.page_size, progress=_progress
+            client, out, types=types, bbox=bbox, refresh=args.refresh, antall=args.page_size, progress=progress
         )
     except OSError as exc:  # writing the cache (disk full, read-only folder): the old cache stays as it was
         raise InputError(f"cannot write the NVDB cache ({exc.strerror or exc})", exc.filename or str(out)) from None
     counts = ", ".join(f"{n} of type {t}" for t, n in info["n_objects"].items())
     if info["reused"]:
-        _progress(f"nvdb: {counts} from the cache in {out} (no request sent)")
+        progress(f"nvdb: {counts} from the cache in {out} (no request sent)")
     else:
-        _progress(
+        progress(
             f"nvdb: {counts}; wrote {info['n_pages']} pages, signs.csv and query.json to {out} "
             f"({info['requests']} requests, {info['seconds']:.1f} s)"
         )
@@ -156,7 +151,7 @@ def run_report(
     capture_date: str | None = None,
     radius_m: float = MATCH_RADIUS_M,
     threshold_m: float = MATCH_THRESHOLD_M,
-    progress: Callable[[str], None] | None = _progress,
+    progress: Callable[[str], None] | None = progress,
 ) -> dict:
     """`geoloc report --estimates`: a fused-estimates table through the one report pipeline
     (`geoloc.workflow.nvdb_report`); `recording` gives the seen-mask and the capture date (else today)."""
@@ -203,10 +198,10 @@ def report_session(args, analyst: str) -> dict:
         if args.nvdb is not None:
             flow.nvdb_data = workflow.load_nvdb(args.nvdb)
         for m in flow.messages:
-            _progress(f"report: note: {m}")
+            progress(f"report: note: {m}")
         return flow.write_report(args.out, analyst, args.session_name, capture_date_iso=args.capture_date,
                                  include_unreviewed=args.include_unreviewed, skriv=args.skriv, radius_m=args.radius,
-                                 threshold_m=args.threshold, progress=_progress)
+                                 threshold_m=args.threshold, progress=progress)
     finally:
         flow.close()
 
@@ -221,7 +216,7 @@ def cmd_report(args) -> int:
     for name in (report.CORRECTIONS, report.REVIEW, report.MISSING, report.NOT_SEEN, report.ENDRINGSSETT,
                  report.README, *PLOT_FILES):
         check_output_file(Path(args.out) / name, inputs)
-    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or _user()
+    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or user()
     if args.session:
         report_session(args, analyst)
         return 0
@@ -260,20 +255,13 @@ def cmd_nvdb_worklist(args) -> int:
         items = flow.worklist()[WORKLIST_OUT]
     finally:
         flow.close()
-    _progress(f"worklist: {progress_text(items)}")
+    progress(f"worklist: {progress_text(items)}")
     if args.out:
         write_csv_atomic(items, args.out, float_format="%.3f")
-        _progress(f"worklist: wrote {args.out}")
+        progress(f"worklist: wrote {args.out}")
     else:
         print(items.drop(columns=["lat", "lon", "e_utm33", "n_utm33"]).to_string(index=False))
     return 0
-
-
-def _user() -> str:
-    try:
-        return getpass.getuser()
-    except (KeyError, OSError):
-        return "unknown"
 
 
 def add_commands(subparsers) -> None:

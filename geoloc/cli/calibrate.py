@@ -15,6 +15,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from geoloc.cli.common import LATENCY_MS, POSITIVE, load_rig_track_clicks
 from geoloc.errors import InputError
 
 
@@ -22,7 +23,6 @@ def cmd_calibrate(args) -> int:
     from dataclasses import replace
 
     from geoloc.calibrate import CALIBRATION_FILE, RIG_FILE, calibrate, parse_fit, read_control, write_calibration
-    from geoloc.cli import _load_rig_track_clicks
     from geoloc.io import check_output_dir, check_output_file
     from geoloc.locate import Noise
 
@@ -31,7 +31,7 @@ def cmd_calibrate(args) -> int:
     for name in (RIG_FILE, CALIBRATION_FILE):
         check_output_file(Path(args.out) / name, inputs)
     fit = parse_fit(args.fit)
-    rig, track, clicks = _load_rig_track_clicks(args)
+    rig, track, clicks = load_rig_track_clicks(args)
     control = read_control(args.control) if args.control else None
     cameras = [c.strip() for c in args.cameras.split(",") if c.strip()] if args.cameras else None
     if args.cameras is not None and not cameras:
@@ -56,7 +56,6 @@ def cmd_calibrate(args) -> int:
 
 def add_commands(subparsers) -> None:
     from geoloc.calibrate import DEFAULT_FIT
-    from geoloc.cli import _LATENCY_MS, _POSITIVE
 
     q = subparsers.add_parser(
         "calibrate", help="fit the cameras' roll/pitch/yaw/height corrections and the GNSS latency of a drive",
@@ -73,8 +72,8 @@ def add_commands(subparsers) -> None:
     q.add_argument("--cameras", help="comma-separated cameras to correct (default: every camera with clicks)")
     q.add_argument("--fit", default=",".join(DEFAULT_FIT),
                    help=f"comma-separated subset of {','.join(DEFAULT_FIT)} (default: all)")
-    q.add_argument("--latency-ms", type=_LATENCY_MS, default=0.0,
+    q.add_argument("--latency-ms", type=LATENCY_MS, default=0.0,
                    help="the latency the clicks are located with, the start of the fit (and kept when not fitted)")
-    q.add_argument("--pixel-sigma-px", type=_POSITIVE, default=1.0, help="click noise, 1 sigma (default 1 px)")
+    q.add_argument("--pixel-sigma-px", type=POSITIVE, default=1.0, help="click noise, 1 sigma (default 1 px)")
     q.add_argument("--out", required=True, help="folder for rig.json and calibration.json (written atomically)")
     q.set_defaults(func=cmd_calibrate)

@@ -6,7 +6,7 @@
     geoloc campaign report CAMPAIGN --out DIR [--nvdb DIR] [--analyst A] [--include-unreviewed] [--skriv]
                            [--capture-date YYYY-MM-DD]
 
-`add_commands(subparsers)` registers `campaign` with the `geoloc` parser (geoloc/cli.py). The work is in
+`add_commands(subparsers)` registers `campaign` with the `geoloc` parser (`geoloc.cli`). The work is in
 `geoloc.campaign` (grouping, the random-effects fusion, the folder format of docs/campaign-format.md); handlers
 raise `InputError` for bad input and `geoloc.cli.main` turns that into one line and exit status 2.
 
@@ -17,14 +17,10 @@ raise `InputError` for bad input and `geoloc.cli.main` turns that into one line 
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
+from geoloc.cli.common import POSITIVE, SIGMA, progress, user
 from geoloc.errors import InputError
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def cmd_merge(args) -> int:
@@ -41,7 +37,7 @@ def cmd_merge(args) -> int:
                        name=args.name or Path(args.out).resolve().name, method=args.method,
                        calibrations={k: read_calibration(p) for k, p in cals.items()})
     campaign.write_campaign(c, args.out)
-    _progress(f"campaign: {c.line()}; wrote {args.out}")
+    progress(f"campaign: {c.line()}; wrote {args.out}")
     return 0
 
 
@@ -60,7 +56,6 @@ def _calibrations(items: list[str]) -> dict[str, str]:
 
 def cmd_report(args) -> int:
     from geoloc import campaign, report
-    from geoloc.cli_nvdb import _user
     from geoloc.io import check_output_dir, check_output_file
     from geoloc.workflow import report_line
 
@@ -73,16 +68,15 @@ def cmd_report(args) -> int:
     for name in (report.CORRECTIONS, report.REVIEW, report.MISSING, report.NOT_SEEN, report.ENDRINGSSETT,
                  report.README):
         check_output_file(Path(args.out) / name, inputs)
-    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or _user()
+    analyst = args.analyst or os.environ.get("GEOLOC_ANALYST") or user()
     summary = campaign.campaign_report(c, nvdb_dir, args.out, analyst, include_unreviewed=args.include_unreviewed,
-                                       skriv=args.skriv, capture_date=args.capture_date, progress=_progress)
-    _progress(report_line(summary, args.out))
+                                       skriv=args.skriv, capture_date=args.capture_date, progress=progress)
+    progress(report_line(summary, args.out))
     return 0
 
 
 def add_commands(subparsers) -> None:
     from geoloc import campaign
-    from geoloc.cli import _POSITIVE, _SIGMA
     from geoloc.vocab import FUSE_METHODS
 
     q = subparsers.add_parser("campaign", help="merge several drives' sessions into one fused answer per sign",
@@ -104,13 +98,13 @@ def add_commands(subparsers) -> None:
     m.add_argument("--calibration", action="append", metavar="SESSION=CALIBRATION.json",
                    help="a drive's calibration (geoloc calibrate's calibration.json; SESSION as given, or its folder "
                    "name); repeat per drive. The others assume the rig's prior uncertainty")
-    m.add_argument("--radius-m", type=_POSITIVE, default=campaign.RADIUS_M,
+    m.add_argument("--radius-m", type=POSITIVE, default=campaign.RADIUS_M,
                    help=f"never group objects farther apart (default {campaign.RADIUS_M:g} m)")
-    m.add_argument("--gate-sigmas", type=_POSITIVE, default=campaign.GATE_SIGMAS,
+    m.add_argument("--gate-sigmas", type=POSITIVE, default=campaign.GATE_SIGMAS,
                    help=f"nor beyond this many combined sigmas (default {campaign.GATE_SIGMAS:g})")
-    m.add_argument("--min-gate-m", type=_SIGMA, default=campaign.MIN_GATE_M,
+    m.add_argument("--min-gate-m", type=SIGMA, default=campaign.MIN_GATE_M,
                    help=f"but always group within this (default {campaign.MIN_GATE_M:g} m)")
-    m.add_argument("--conflict-sigmas", type=_POSITIVE, default=campaign.CONFLICT_SIGMAS,
+    m.add_argument("--conflict-sigmas", type=POSITIVE, default=campaign.CONFLICT_SIGMAS,
                    help=f"a drive farther from the fused sign goes to review (default {campaign.CONFLICT_SIGMAS:g})")
     m.set_defaults(func=cmd_merge)
 

@@ -1,6 +1,6 @@
 """`geoloc simulate SCENARIO --out DIR [--seed N] [--camera NAME] [knobs...]`: write a simulated recording.
 
-Registered into the `geoloc` CLI by `add_commands(subparsers)` (geoloc/cli.py imports this module when present).
+Registered into the `geoloc` CLI by `add_commands(subparsers)` (`geoloc.cli` imports it to build the parser).
 The scenarios and knobs are described in docs/simulator.md.
 """
 
