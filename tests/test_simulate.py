@@ -234,7 +234,7 @@ def test_demo_renders_and_opens(demo_rendered):
 def test_rendered_pole_stands_on_its_clicks_truth_pixel(demo_rendered):
     """Where clicks_truth puts a sign's base, the frame shows the pole: just above the base the frame differs
     from the same view rendered without objects, a pole's width to the side it does not."""
-    from geoloc.render import Renderer, build_textures
+    from geoloc.simulate.render import Renderer, build_textures
 
     out, summary = demo_rendered
     sc = sim.get_scenario("demo")

@@ -179,7 +179,7 @@ def test_rendered_terrain_frame_draws_the_pole_at_its_3d_base(tmp_path):
     objects there."""
     import cv2
 
-    from geoloc.render import Renderer, build_textures
+    from geoloc.simulate.render import Renderer, build_textures
 
     s = sim.simulate("terrain", tmp_path / "r", seed=1, frame_step=45)
     sc = sim.get_scenario("terrain")

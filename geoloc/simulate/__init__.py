@@ -23,8 +23,9 @@ One concept per module:
     sensors.py      Knobs, the true (perturbed) rig, the noisy late GNSS track, frame times, clicks_truth,
                     click noise, the seeded random streams
     nvdb_out.py     the simulated NVDB set (ok / displaced / centreline / missing / extra) as a cache folder
-    writer.py       the frames (through geoloc.render), recording.json (the folder is built aside and swapped in
-                    by geoloc.io.replace_dir_atomically)
+    render.py       the renderer: the world drawn through each camera model (terrain, roads, sign faces)
+    writer.py       the frames (through render.py), recording.json (the folder is built aside and swapped in by
+                    geoloc.io.replace_dir_atomically)
     __init__.py     this driver, `simulate`, and the public names
 
 Truth versus what the recording says

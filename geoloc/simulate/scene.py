@@ -2,7 +2,7 @@
 
 The world is a plane: a local ENU frame anchored at `ANCHOR_LAT, ANCHOR_LON` (near NTNU, Trondheim) at
 ellipsoidal height `GROUND_H_M`. Everything here is in that plane (metres east, north); a terrain scenario adds
-heights above it (`geoloc.simulate.terrain`, and each object's `base_z_m`). `geoloc.render` draws a `World` and
+heights above it (`geoloc.simulate.terrain`, and each object's `base_z_m`). `geoloc.simulate.render` draws a `World` and
 `geoloc.simulate.scenarios` builds one per scenario.
 """
 

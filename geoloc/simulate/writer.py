@@ -2,7 +2,7 @@
 
 The driver (`geoloc.simulate.simulate`) computes the drive, builds the folder aside and swaps it in
 (`geoloc.io.replace_dir_atomically`), and calls these: `format_clicks` (clicks_truth.csv's rounding), `write_frames`
-(cameras/<name>/: JPEG frames through `geoloc.render` and frames.csv; or, with `video="h264"`, a true H.264 Annex-B
+(cameras/<name>/: JPEG frames through `render` and frames.csv; or, with `video="h264"`, a true H.264 Annex-B
 stream cameras/<name>.h264 written by ffmpeg/libx264 with its DriveWorks .timestamps, as a NAPLab car records)
 and `recording_meta` (recording.json). The JPEG folder stays the default: it needs no ffmpeg (`make run` on a
 machine without it), and the pinned simulator outputs (tests/test_simulate.py) are JPEG drives.
@@ -45,7 +45,7 @@ def write_frames(cameras_dir: Path, sc: Scenario, rig_true, t_us: np.ndarray, se
                  threads: int, say, video: str | None = None, fps: float = 30.0) -> dict:
     """Render every camera of `sc` at the frame times `t_us` into cameras_dir/<name>/ (JPEG), or into
     cameras_dir/<name>.h264 + .timestamps (`video="h264"`); {camera: frames written}."""
-    from geoloc.render import build_textures
+    from geoloc.simulate.render import build_textures
 
     say(f"{sc.name}: building textures")
     textures = build_textures(sc.world, seed, terrain=sc.terrain)
@@ -61,7 +61,7 @@ def write_frames(cameras_dir: Path, sc: Scenario, rig_true, t_us: np.ndarray, se
 
 def _rendered(sc: Scenario, cam, textures, t_us: np.ndarray, threads: int):
     """The camera's frames as BGR arrays, in order (rendered `threads` at a time)."""
-    from geoloc.render import Renderer
+    from geoloc.simulate.render import Renderer
 
     renderer = Renderer(sc.world, cam, textures, sc.terrain)
     t_s = (t_us - T0_US) * 1e-6
@@ -96,7 +96,7 @@ def _render_video(sc: Scenario, cam, textures, t_us: np.ndarray, cameras_dir: Pa
 
 def _render_camera(sc: Scenario, cam, textures, t_us: np.ndarray, folder: Path, quality: int, threads: int) -> int:
     """One camera's JPEG frames (rendered `threads` at a time, in order of submission) and its frames.csv."""
-    from geoloc.render import Renderer
+    from geoloc.simulate.render import Renderer
 
     folder.mkdir(parents=True, exist_ok=True)
     renderer = Renderer(sc.world, cam, textures, sc.terrain)
