@@ -297,7 +297,7 @@ class _Problem:
 
     # -- 3D points ------------------------------------------------------------------------------------------
     def _init_3d(self):
-        from geoloc.triangulate import _Obs, rig_origin_height_m
+        from geoloc.triangulate import ObservationSet, rig_origin_height_m
 
         sel = np.flatnonzero(self.rows3d)
         names, inv = np.unique(self.d.cams[sel], return_inverse=True)
@@ -306,7 +306,7 @@ class _Problem:
         self._sel3d = sel
         self._code3d = np.searchsorted(self.idx3d, self.d.code[sel])
         pose = self.track.pose_at(self.d.t_us[sel], self.latency0)
-        self._obs3d = _Obs(self._code3d, [(self.rig.cameras[n], g) for n, g in zip(names, self._groups3d,
+        self._obs3d = ObservationSet(self._code3d, [(self.rig.cameras[n], g) for n, g in zip(names, self._groups3d,
                                                                                     strict=True)],
                            self.d.uv[sel], self.d.t_us[sel], pose,
                            rig_origin_height_m(self.rig, pose, self.track.has_height),
@@ -314,14 +314,14 @@ class _Problem:
 
     def pixels_3d(self, theta_d, x3d):
         """Pixels (n3, 2) of the 3D points x3d (M3, 3) at the corrected rig and latency."""
-        from geoloc.triangulate import _project, rig_origin_height_m
+        from geoloc.triangulate import project_observations, rig_origin_height_m
 
         r = self.rig_at(theta_d)
         obs = self._obs3d
         pose = self.track.pose_at(obs.t_us, theta_d[1])
         obs = replace(obs, groups=[(r.cameras[n], g) for n, g in zip(self._names3d, self._groups3d, strict=True)],
                       pose=pose, origin_u_m=rig_origin_height_m(r, pose, self.track.has_height))
-        return _project(r, obs, x3d[self._code3d])
+        return project_observations(r, obs, x3d[self._code3d])
 
     # -- residuals --------------------------------------------------------------------------------------------
     def split(self, x):
@@ -381,7 +381,7 @@ class _Problem:
         `geoloc.calibration.POSE_SOURCES` (GNSS east, north, up; heading), and the residual rows of each click
         (N, 2)."""
         from geoloc.calibration import POSE_SOURCES
-        from geoloc.triangulate import _param_pixel_jacobian
+        from geoloc.triangulate import param_pixel_jacobian
 
         theta, x3d = self.split(x)
         td = self._theta_dict(theta)
@@ -417,7 +417,7 @@ class _Problem:
                 h = self.noise.heading_deg if name == "heading_deg" else 1.0
                 if h <= 0:
                     continue
-                kp = _param_pixel_jacobian(r, self.track, obs, xo, td[1], name, h, g3, gu)
+                kp = param_pixel_jacobian(r, self.track, obs, xo, td[1], name, h, g3, gu)
                 resp[self._sel3d, :, k] = kp * (h if name == "heading_deg" else 1.0) / max(self.noise.pixel_px,
                                                                                            1e-3)
             start = self._start3d()
@@ -792,7 +792,7 @@ def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, 
 
 
 def _now() -> str:
-    from geoloc.session import now_iso
+    from geoloc.io import now_iso
 
     return now_iso()
 

@@ -310,7 +310,9 @@ def corrected_rig_dict(raw: dict, cal: Calibration) -> dict:
 # --------------------------------------------------------------------------------------- the shared errors
 
 
-def _step(name: str, sigma: float) -> float:
+def difference_step(name: str, sigma: float) -> float:
+    """The central-difference step for parameter `name`: its 1-sigma, clipped to [_MIN_STEP, STEP_CAP] of its
+    unit (the secant over the range that matters, never a step lost in rounding)."""
     u = unit_of(name)
     return float(np.clip(sigma, _MIN_STEP[u], STEP_CAP[u]))
 
@@ -336,7 +338,7 @@ def click_jacobians(rig, track, cams, t_us, uv, latency_ms: float, cal: Calibrat
         sel = ok & ((cams == name.split(".", 1)[0]) if name != LATENCY else True)
         if not sel.any() or cal.cov[k, k] <= 0:
             continue
-        h = _step(name, np.sqrt(cal.cov[k, k]))
+        h = difference_step(name, np.sqrt(cal.cov[k, k]))
         locs = []
         for sgn in (1.0, -1.0):
             r, dl = perturbed(rig, name, sgn * h)

@@ -16,8 +16,8 @@ Each drive contributes its live objects with a position that no reviewer rejecte
 with `method` "auto" the 3D point where the clicks allow it; `sigma_m` = sqrt(cov_ee + cov_nn)). Drives are taken
 one at a time (the one with the most objects first, then in the order given); the first drive's objects are the
 first signs. Every later drive's objects are assigned one-to-one to the signs so far with the Hungarian assignment
-of `geoloc.matching` (its `_candidates` and `_assign`: as many pairs as possible, then the least total cost, per
-connected group of candidates), where a pair is a candidate when
+of `geoloc.matching` (its `match_candidates` and `assign_matches`: as many pairs as possible, then the least
+total cost, per connected group of candidates), where a pair is a candidate when
 * both are of the same kind,
 * the distance is within `radius_m` and within the combined uncertainty
   max(`min_gate_m`, `gate_sigmas` * sqrt(sigma_obj^2 + sigma_sign^2 + spread_sign^2)) (spread_sign: the RMS
@@ -78,7 +78,7 @@ import pandas as pd
 
 from geoloc import geodesy
 from geoloc.errors import InputError
-from geoloc.matching import _assign, _candidates
+from geoloc.matching import assign_matches, match_candidates
 from geoloc.vocab import codes_agree, normalize_codes
 
 CAMPAIGN_FORMAT = "geoloc-campaign"
@@ -351,7 +351,7 @@ def group_drives(obj: _Obj, n_drives: int, radius_m: float = RADIUS_M, gate_sigm
             sspread = np.array([s[3] for s in state])
             scodes = [s[4] for s in state]
             skind = np.array([obj.kind[m[0]] for m in signs], dtype=object)
-            ei, pj, cost, agree = _candidates(obj.e, obj.n, se, sn, idx, np.arange(len(signs)), radius_m,
+            ei, pj, cost, agree = match_candidates(obj.e, obj.n, se, sn, idx, np.arange(len(signs)), radius_m,
                                               obj.codes, scodes, penalty, False)
             keep = []
             for k, (i, j) in enumerate(zip(ei, pj, strict=True)):
@@ -360,7 +360,7 @@ def group_drives(obj: _Obj, n_drives: int, radius_m: float = RADIUS_M, gate_sigm
                                                                      + sspread[j] ** 2)))
                 if obj.kind[i] == skind[j] and dist <= gate:
                     keep.append(k)
-            pairs = _assign([ei[k] for k in keep], [pj[k] for k in keep], [cost[k] for k in keep],
+            pairs = assign_matches([ei[k] for k in keep], [pj[k] for k in keep], [cost[k] for k in keep],
                             [agree[k] for k in keep], len(obj.e), len(signs))
             for i, j, _ in pairs:
                 label[i] = j

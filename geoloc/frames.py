@@ -87,7 +87,7 @@ def check_jpeg(data: bytes) -> str | None:
     return None
 
 
-def _listed(rows: list, describe: Callable[[object], str], cap: int = MAX_LISTED) -> list[str]:
+def listed_problems(rows: list, describe: Callable[[object], str], cap: int = MAX_LISTED) -> list[str]:
     """Messages for the first `cap` items, then one line saying how many more there are."""
     out = [describe(r) for r in rows[:cap]]
     if len(rows) > cap:
@@ -306,7 +306,7 @@ class JpegFolderSource(_SourceBase):
         for rows, why in kinds:
             for r in rows:
                 self.unreadable.add(r)
-            self.problems += _listed(rows, lambda r, why=why: self.describe(r, why))
+            self.problems += listed_problems(rows, lambda r, why=why: self.describe(r, why))
 
     def describe(self, i: int, why: str) -> str:
         return f"{self.label}: row {i + 2}: file {self.files[i]} {why}"

@@ -244,7 +244,7 @@ class ImportReport:
         return out
 
 
-def _link_or_copy(src: Path, dst: Path, copy: bool) -> bool:
+def link_or_copy(src: Path, dst: Path, copy: bool) -> bool:
     """Hard link src to dst (True), or copy it (False) when asked or when linking is not possible."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     if not copy:
@@ -438,8 +438,8 @@ def _write_recording(tmp: Path, trip: Path, track, videos: dict[str, tuple[Path,
     for name, (vp, tp, _) in videos.items():
         suffix = vp.suffix.lower() if vp.suffix.lower() in (".mp4", ".h265") else ".h264"
         dst = dsts[name] = tmp / "cameras" / f"{name}{suffix}"
-        linked_all &= _link_or_copy(vp, dst, copy)
-        _link_or_copy(tp, Path(str(dst) + ".timestamps"), copy=True)  # small; never shared
+        linked_all &= link_or_copy(vp, dst, copy)
+        link_or_copy(tp, Path(str(dst) + ".timestamps"), copy=True)  # small; never shared
     (tmp / "recording.json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
     return dsts, linked_all
 

@@ -19,10 +19,12 @@ The output rules live here too, so every command applies the same ones:
 * `csv_text(df)` is the one way the project turns a table into CSV: text cells a spreadsheet would run as a formula
   (`= + - @`, tab or CR at the start, and not a number) get a leading `'`; NaN and +-inf are written as empty
   cells (the row's `status` says why there is no value).
+* `now_iso()` is the one format of a stored time (UTC, ISO 8601 with milliseconds): sessions, calibrations.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
 import math
 import os
 import re
@@ -47,6 +49,11 @@ MAX_ABS_T_US = 2**53
 
 _KIND = {stat.S_IFLNK: "a symbolic link", stat.S_IFIFO: "a FIFO (named pipe)", stat.S_IFSOCK: "a socket",
          stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device", stat.S_IFDIR: "a folder"}
+
+
+def now_iso() -> str:
+    """UTC time, ISO 8601 with milliseconds."""
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 def _kind(mode: int) -> str:

@@ -272,8 +272,9 @@ def _pair(est: pd.DataFrame, est_codes: list, pts: pd.DataFrame, radius_m: float
     for k, (r_m, need_agree) in enumerate(passes):
         eidx = np.flatnonzero(ok_est & (pair_of_est < 0))
         pidx = np.flatnonzero(ok_pt & ~used)
-        ei, pj, cost, agree = _candidates(me, mn, pe, pn, eidx, pidx, r_m, est_codes, pt_codes, penalty, need_agree)
-        for i, j, a in _assign(ei, pj, cost, agree, len(est), len(pts)):
+        ei, pj, cost, agree = match_candidates(me, mn, pe, pn, eidx, pidx, r_m, est_codes, pt_codes, penalty,
+                                               need_agree)
+        for i, j, a in assign_matches(ei, pj, cost, agree, len(est), len(pts)):
             pair_of_est[i] = j
             agree_of_est[i] = a
             used[j] = True
@@ -424,7 +425,7 @@ def _match_frame(records: list[dict], extra_out: list[str]) -> pd.DataFrame:
     return res
 
 
-def _candidates(me, mn, pe, pn, eidx, pidx, radius_m, est_codes, pt_codes, penalty, need_agree):
+def match_candidates(me, mn, pe, pn, eidx, pidx, radius_m, est_codes, pt_codes, penalty, need_agree):
     """Candidate (estimate, point) pairs within `radius_m`, their costs and code agreement."""
     ei, pj, cost, agree = [], [], [], []
     if len(eidx) == 0 or len(pidx) == 0:
@@ -445,7 +446,7 @@ def _candidates(me, mn, pe, pn, eidx, pidx, radius_m, est_codes, pt_codes, penal
     return ei, pj, cost, agree
 
 
-def _assign(ei, pj, cost, agree, ne, npt):
+def assign_matches(ei, pj, cost, agree, ne, npt):
     """One-to-one pairs (i, j, agree): per connected group of candidates, as many pairs as possible, then the
     least total cost (Hungarian)."""
     if not ei:

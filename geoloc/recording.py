@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
-from geoloc.frames import MAX_LISTED, FrameSource, JpegFolderSource, VideoSource, _listed, runs
+from geoloc.frames import MAX_LISTED, FrameSource, JpegFolderSource, VideoSource, listed_problems, runs
 from geoloc.io import read_csv_checked
 
 __all__ = ["Recording", "open_recording", "summary", "write_frames_csv", "VIDEO_SUFFIXES", "TRUTH_KINDS",
@@ -232,7 +232,7 @@ def _load_truth(path: Path, track, problems: list[str]) -> pd.DataFrame:
         te, tn = np.asarray(te)[::step], np.asarray(tn)[::step]
         d = np.sqrt(np.min((e[:, None] - te[None, :]) ** 2 + (n[:, None] - tn[None, :]) ** 2, axis=1))
         far = np.flatnonzero(d > TRUTH_FAR_M)
-        problems += _listed(list(far), lambda i: f"{src}: row {i + 2}: object {df['object_id'].iloc[i]} is "
+        problems += listed_problems(list(far), lambda i: f"{src}: row {i + 2}: object {df['object_id'].iloc[i]} is "
                             f"{d[i] / 1000:.1f} km from the nearest track fix")
     return df
 
@@ -248,7 +248,7 @@ def _load_clicks_truth(path: Path, cameras: dict[str, FrameSource], truth, probl
     df["camera"] = df["camera"].str.strip()
     known = df["camera"].isin(list(cameras)).to_numpy()
     unknown = np.flatnonzero(~known)
-    problems += _listed(list(unknown), lambda i: f"{src}: row {i + 2}: camera {df['camera'].iloc[i]!r} has no "
+    problems += listed_problems(list(unknown), lambda i: f"{src}: row {i + 2}: camera {df['camera'].iloc[i]!r} has no "
                         "frames in this recording")
     bad_frame, bad_time = [], []
     for cam, rows in df[known].groupby("camera").groups.items():
@@ -260,13 +260,13 @@ def _load_clicks_truth(path: Path, cameras: dict[str, FrameSource], truth, probl
         ok = rows[~out]
         mism = df.loc[ok, "t_us"].to_numpy(np.int64) != s.t_us[df.loc[ok, "frame"].to_numpy(np.int64)]
         bad_time += list(ok[mism])
-    problems += _listed(sorted(bad_frame), lambda i: f"{src}: row {i + 2}: frame {df['frame'].iloc[i]} is not a "
-                        f"frame of camera {df['camera'].iloc[i]}")
-    problems += _listed(sorted(bad_time), lambda i: f"{src}: row {i + 2}: t_us {df['t_us'].iloc[i]} is not the "
+    problems += listed_problems(sorted(bad_frame), lambda i: f"{src}: row {i + 2}: frame {df['frame'].iloc[i]} is "
+                                f"not a frame of camera {df['camera'].iloc[i]}")
+    problems += listed_problems(sorted(bad_time), lambda i: f"{src}: row {i + 2}: t_us {df['t_us'].iloc[i]} is not the "
                         f"time of frame {df['frame'].iloc[i]} of camera {df['camera'].iloc[i]}")
     if truth is not None:
         stray = np.flatnonzero(~df["object_id"].isin(set(truth["object_id"])).to_numpy())
-        problems += _listed(list(stray), lambda i: f"{src}: row {i + 2}: object_id {df['object_id'].iloc[i]!r} "
+        problems += listed_problems(list(stray), lambda i: f"{src}: row {i + 2}: object_id {df['object_id'].iloc[i]!r} "
                             "is not in truth.csv")
     return df
 

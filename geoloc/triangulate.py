@@ -134,7 +134,7 @@ class Triangulated:
 
 
 @dataclass(frozen=True)
-class _Obs:
+class ObservationSet:
     """The observations being fitted (arrays (N,)), fixed during the fit."""
 
     code: np.ndarray  # object index 0..M-1
@@ -204,7 +204,7 @@ def road_planes(rig, track, lat_deg, lon_deg) -> RoadPlane:
     return RoadPlane(ae - de + nan, an - dn + nan, origin_u + nan, -ne / nz + nan, -nn / nz + nan, k)
 
 
-def _project(rig, obs: _Obs, x_obs, pose=None, origin_u_m=None, turn=None):
+def project_observations(rig, obs: ObservationSet, x_obs, pose=None, origin_u_m=None, turn=None):
     """Pixels (N, 2) of points x_obs (N, 3: e, n, u in each observation's object frame); NaN where one does not
     project. `pose`/`origin_u_m` replace the observations' own; `turn` = (axis_rig (N, 3), angle_rad) turns each
     camera about that axis through its centre."""
@@ -221,29 +221,29 @@ def _project(rig, obs: _Obs, x_obs, pose=None, origin_u_m=None, turn=None):
     return uv
 
 
-def _pixel_jacobian(rig, obs: _Obs, x_obs, uv):
+def _pixel_jacobian(rig, obs: ObservationSet, x_obs, uv):
     """d pixel / d point (N, 2, 3) by forward differences."""
     jac = np.empty((len(uv), 2, 3))
     for j in range(3):
         xp = x_obs.copy()
         xp[:, j] += _STEP_M
-        jac[:, :, j] = (_project(rig, obs, xp) - uv) / _STEP_M
+        jac[:, :, j] = (project_observations(rig, obs, xp) - uv) / _STEP_M
     return jac
 
 
-def _pixel_cov(rig, track, obs: _Obs, x_obs, latency_ms, noise: Noise, gnss_height_m):
+def _pixel_cov(rig, track, obs: ObservationSet, x_obs, latency_ms, noise: Noise, gnss_height_m):
     """Each observation's 2x2 pixel covariance (N, 2, 2): click noise plus the pose noise mapped into pixels."""
-    uv = _project(rig, obs, x_obs)
+    uv = project_observations(rig, obs, x_obs)
     jpos = _pixel_jacobian(rig, obs, x_obs, uv)  # an antenna error moves the point by minus that, same spread
     pose_t = track.pose_at(obs.t_us, latency_ms + _STEP_MS)
-    jt = (_project(rig, obs, x_obs, pose_t, rig_origin_height_m(rig, pose_t, track.has_height)) - uv) / (
+    jt = (project_observations(rig, obs, x_obs, pose_t, rig_origin_height_m(rig, pose_t, track.has_height)) - uv) / (
         _STEP_MS * 1e-3)
     pitch_axis = np.empty((len(uv), 3))
     for cam, sel in obs.groups:
         pitch_axis[sel] = cam.R_cam2rig[:, 0]
-    jp = (_project(rig, obs, x_obs, turn=(pitch_axis, _STEP_RAD)) - uv) / _STEP_RAD
+    jp = (project_observations(rig, obs, x_obs, turn=(pitch_axis, _STEP_RAD)) - uv) / _STEP_RAD
     up = np.stack(level_to_rig(0.0, 0.0, 1.0, obs.pose.pitch_deg, obs.pose.roll_deg), axis=-1)
-    jy = (_project(rig, obs, x_obs, turn=(up, _STEP_RAD)) - uv) / _STEP_RAD
+    jy = (project_observations(rig, obs, x_obs, turn=(up, _STEP_RAD)) - uv) / _STEP_RAD
     g = obs.pose.sigma_m if noise.gnss_m is None else np.full(len(uv), noise.gnss_m)
     if not track.has_height:
         gh = np.zeros(len(uv))
@@ -277,7 +277,7 @@ def _whiten(d, chol):
 class _Problem:
     """The batched least-squares problem: residuals, cost and normal equations of every object at once."""
 
-    def __init__(self, rig, obs: _Obs, plane: RoadPlane, road_sigma_m: float, chol):
+    def __init__(self, rig, obs: ObservationSet, plane: RoadPlane, road_sigma_m: float, chol):
         self.rig, self.obs, self.plane, self.chol = rig, obs, plane, chol
         self.sigma = np.broadcast_to(np.asarray(road_sigma_m, dtype=np.float64), (obs.m,))  # one per object
         # d prior / d (e, n, u): the plane is linear in (e, n)
@@ -285,7 +285,7 @@ class _Problem:
 
     def residuals(self, x):
         """Whitened pixel residuals (N, 2), the prior residual (M,) and the cost (M,) at points x (M, 3)."""
-        uv = _project(self.rig, self.obs, x[self.obs.code])
+        uv = project_observations(self.rig, self.obs, x[self.obs.code])
         w = _whiten(uv - self.obs.uv_px, self.chol)
         prior = (x[:, 2] - self.plane.height_at(x[:, 0], x[:, 1])) / self.sigma
         cost = np.bincount(self.obs.code, weights=(w * w).sum(axis=1), minlength=self.obs.m) + prior**2
@@ -294,7 +294,7 @@ class _Problem:
     def normal(self, x, w, prior):
         """The normal matrix A (M, 3, 3) and gradient g (M, 3) of the cost / 2 at x."""
         xo = x[self.obs.code]
-        uv = _project(self.rig, self.obs, xo)
+        uv = project_observations(self.rig, self.obs, xo)
         jac = _whiten(_pixel_jacobian(self.rig, self.obs, xo, uv), self.chol)  # (N, 2, 3)
         jtj = np.einsum("nki,nkj->nij", jac, jac).reshape(-1, 9)
         jtw = np.einsum("nki,nk->ni", jac, w)
@@ -334,7 +334,7 @@ def _levenberg_marquardt(problem: _Problem, x0):
     return x, done & np.isfinite(cost) & (lam < 1e12)
 
 
-def _parallax_deg(rig, obs: _Obs, x_obs):
+def _parallax_deg(rig, obs: ObservationSet, x_obs):
     """The largest angle between the viewing rays of each object's observations (M,); 0 for one observation."""
     lat, lon = geodesy.latlon_from_enu(obs.lat0, obs.lon0, x_obs[:, 0], x_obs[:, 1])
     p_rig = pose_points_to_rig(rig, obs.pose, lat, lon, x_obs[:, 2] - obs.origin_u_m)
@@ -355,7 +355,7 @@ def _parallax_deg(rig, obs: _Obs, x_obs):
 
 
 def _observations(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, start_lon_deg, latency_ms):
-    """The checked inputs of `triangulate` as an `_Obs`."""
+    """The checked inputs of `triangulate` as an `ObservationSet`."""
     code = np.asarray(object_index, dtype=np.intp).reshape(-1)
     t_us = np.asarray(t_us, dtype=np.int64).reshape(-1)
     uv_px = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
@@ -372,26 +372,26 @@ def _observations(rig, track, object_index, camera, t_us, uv_px, start_lat_deg, 
     names, inv = np.unique(cams, return_inverse=True)
     groups = [(rig.camera(name), np.flatnonzero(inv == k)) for k, name in enumerate(names)]
     pose = track.pose_at(t_us, latency_ms)
-    return _Obs(code, groups, uv_px, t_us, pose, rig_origin_height_m(rig, pose, track.has_height),
+    return ObservationSet(code, groups, uv_px, t_us, pose, rig_origin_height_m(rig, pose, track.has_height),
                 lat0[code], lon0[code], m)
 
 
-def _start_points(rig, track, obs: _Obs, plane: RoadPlane):
+def _start_points(rig, track, obs: ObservationSet, plane: RoadPlane):
     """The start of the fit (M, 3): the ground-plane position on the road surface; and the observations that
     project there (finite pixel, a pose)."""
     x0 = np.column_stack([np.zeros(obs.m), np.zeros(obs.m), plane.height_at(0.0, 0.0)])
-    uv = _project(rig, obs, x0[obs.code])
+    uv = project_observations(rig, obs, x0[obs.code])
     return x0, np.isfinite(uv).all(axis=1) & (obs.pose.status == 0)
 
 
-def _subset(obs: _Obs, keep) -> _Obs:
+def _subset(obs: ObservationSet, keep) -> ObservationSet:
     idx = np.flatnonzero(keep)
     pos = np.full(len(keep), -1)
     pos[idx] = np.arange(len(idx))
     groups = [(cam, pos[sel[keep[sel]]]) for cam, sel in obs.groups if keep[sel].any()]
     pose = type(obs.pose)(**{k: (v[idx] if isinstance(v, np.ndarray) else v) for k, v in vars(obs.pose).items()})
-    return _Obs(obs.code[idx], groups, obs.uv_px[idx], obs.t_us[idx], pose, obs.origin_u_m[idx], obs.lat0[idx],
-                obs.lon0[idx], obs.m)
+    return ObservationSet(obs.code[idx], groups, obs.uv_px[idx], obs.t_us[idx], pose, obs.origin_u_m[idx],
+                          obs.lat0[idx], obs.lon0[idx], obs.m)
 
 
 @np.errstate(invalid="ignore", divide="ignore")
@@ -481,7 +481,7 @@ def _inverse(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _param_pixel_jacobian(rig, track, obs: _Obs, x_obs, latency_ms, name: str, h: float, gnss, gnss_u):
+def param_pixel_jacobian(rig, track, obs: ObservationSet, x_obs, latency_ms, name: str, h: float, gnss, gnss_u):
     """d pixel / d(assumed parameter `name`) (N, 2) by central differences of step h (`geoloc.calibration`
     names; the per-object ones move the antenna or turn the heading)."""
     from geoloc.calibration import LATENCY, perturbed
@@ -489,25 +489,25 @@ def _param_pixel_jacobian(rig, track, obs: _Obs, x_obs, latency_ms, name: str, h
     def proj(delta):
         if name == LATENCY:
             pose = track.pose_at(obs.t_us, latency_ms + delta)
-            return _project(rig, obs, x_obs, pose, rig_origin_height_m(rig, pose, track.has_height))
+            return project_observations(rig, obs, x_obs, pose, rig_origin_height_m(rig, pose, track.has_height))
         if name == "heading_deg":
             pose = replace(obs.pose, heading_deg=obs.pose.heading_deg + delta)
-            return _project(rig, obs, x_obs, pose)
+            return project_observations(rig, obs, x_obs, pose)
         if name in ("gnss_e_m", "gnss_n_m", "gnss_u_m"):  # the antenna assumed elsewhere: the point relative to it
             k = ("gnss_e_m", "gnss_n_m", "gnss_u_m").index(name)
             xp = x_obs.copy()
             xp[:, k] -= delta * (gnss_u if k == 2 else gnss)
-            return _project(rig, obs, xp)
+            return project_observations(rig, obs, xp)
         r, _ = perturbed(rig, name, delta)
         cam_name = name.split(".", 1)[0]
         groups = [(r.cameras[cam_name] if cam.name == cam_name else cam, sel) for cam, sel in obs.groups]
-        return _project(r, replace(obs, groups=groups), x_obs)
+        return project_observations(r, replace(obs, groups=groups), x_obs)
 
     with np.errstate(invalid="ignore"):
         return np.nan_to_num((proj(h) - proj(-h)) / (2 * h))
 
 
-def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal, noise: Noise, gnss_height_m,
+def _shared_covariance(rig, track, obs: ObservationSet, x, problem, good, latency_ms, cal, noise: Noise, gnss_height_m,
                        plane: RoadPlane):
     """The honest covariance of the fitted points x (M, 3): first-order propagation through the estimator (the
     weighted least squares of the fit, normal matrix A) of
@@ -518,14 +518,14 @@ def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal,
       the GNSS height of the fix the road prior was taken from, which moves the prior's surface.
     Returns (cov, jac (M, 3, K), cov of the click noise, cov of the calibration alone, pose influences (N, 3, C),
     their times (s))."""
-    from geoloc.calibration import POSE_SOURCES, _step
+    from geoloc.calibration import POSE_SOURCES, difference_step
     from geoloc.locate import correlated_cov
 
     m, code = obs.m, obs.code
     cams = sorted({cam.name for cam, _ in obs.groups})
     cal = cal.for_cameras(sorted(set(cams) | set(cal.cameras)), noise)
     xo = x[code]
-    uv = _project(rig, obs, xo)
+    uv = project_observations(rig, obs, xo)
     jx = _whiten(_pixel_jacobian(rig, obs, xo, uv), problem.chol)  # (N, 2, 3)
     a, _ = problem.normal(x, *problem.residuals(x)[:2])
     ainv = np.zeros((m, 3, 3))
@@ -559,17 +559,17 @@ def _shared_covariance(rig, track, obs: _Obs, x, problem, good, latency_ms, cal,
     for k, name in enumerate(cal.names):
         if cal.cov[k, k] <= 0 or (name != "latency_ms" and name.split(".", 1)[0] not in cams):
             continue
-        h = _step(name, np.sqrt(cal.cov[k, k]))
-        jac[:, :, k] = summed(influence(_param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, h, g, gu)))
+        h = difference_step(name, np.sqrt(cal.cov[k, k]))
+        jac[:, :, k] = summed(influence(param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, h, g, gu)))
     pose = np.zeros((len(code), 3, len(POSE_SOURCES)))
     for c, name in enumerate(POSE_SOURCES):
         if name == "heading_deg":
             if noise.heading_deg <= 0:
                 continue
-            kp = _param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, noise.heading_deg, g, gu) \
+            kp = param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, noise.heading_deg, g, gu) \
                 * noise.heading_deg
         else:  # one sigma moves the antenna by g (gu)
-            kp = _param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, 1.0, g, gu)
+            kp = param_pixel_jacobian(rig, track, obs, xo, latency_ms, name, 1.0, g, gu)
         pose[:, :, c] = influence(kp)
     t_s = obs.t_us * 1e-6
     # the road prior's surface is the GNSS height of one fix minus the lever arm: its error is that fix's

@@ -554,7 +554,7 @@ def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False
                      ) -> VegbilderReport:
     """Import every Vegbilder JPEG of `folder` (not its subfolders) as a recording in `out_dir` (see the module
     docstring). Every check runs before anything is written; the folder is built aside and renamed into place."""
-    from geoloc.importer import _link_or_copy
+    from geoloc.importer import link_or_copy
     from geoloc.io import atomic_write_text, replace_dir_atomically
     from geoloc.recording import open_recording, write_frames_csv
     from geoloc.track import write_track
@@ -598,7 +598,7 @@ def import_vegbilder(folder, out_dir, position: str = "gnss", copy: bool = False
         cam_dir = tmp / "cameras" / CAMERA
         cam_dir.mkdir(parents=True)
         for im in images:
-            _link_or_copy(im.path, cam_dir / im.name, copy)
+            link_or_copy(im.path, cam_dir / im.name, copy)
         write_frames_csv(cam_dir, np.array([im.t_us for im in images], dtype=np.int64), [im.name for im in images])
         meta = {
             "name": folder.resolve().name,

@@ -384,12 +384,12 @@ def test_a_page_with_egenskaper_not_a_list_is_refused():
 )
 def test_every_part_the_parser_reads_is_shape_checked(change, problem):
     o = dict(nvdb.build_v4_objects(poles(1))[1], **change)
-    assert nvdb.parse._object_problem(o) == problem or nvdb.parse._object_problem(o).startswith(problem)
+    assert nvdb.parse.object_problem(o) == problem or nvdb.parse.object_problem(o).startswith(problem)
     with pytest.raises(InputError, match=re.escape(problem)):
         nvdb.parse_objects([o])
     page = {"objekter": [o], "metadata": {"returnert": 1}}
     with pytest.raises(nvdb.NvdbError, match=re.escape(problem)):
-        nvdb.client._check_page(page, "http://x/", "page 1")
+        nvdb.client.check_page(page, "http://x/", "page 1")
 
 
 def test_a_huge_retry_after_is_not_waited_and_the_error_says_so():
@@ -444,7 +444,7 @@ def test_ids_that_are_no_nvdb_ids_are_input_errors_of_one_short_line(raw):
         assert raw == "9" * 100_000
         return
     with pytest.raises((InputError, nvdb.NvdbError)) as ei:
-        nvdb.client._check_page(page, "http://x/", "page 1")
+        nvdb.client.check_page(page, "http://x/", "page 1")
     with pytest.raises(InputError) as ei2:
         nvdb.parse_objects(page["objekter"])
     for e in (ei.value, ei2.value):

@@ -26,8 +26,8 @@ import pandas as pd
 
 from geoloc.errors import InputError
 from geoloc.io import atomic_write_bytes, atomic_write_text
-from geoloc.nvdb.client import DEFAULT_INKLUDER, NvdbClient, Page, _check_page, _first_line, _utc_now_iso
-from geoloc.nvdb.parse import SIGN_COLUMNS, _link_relations, parse_objects, split_ids
+from geoloc.nvdb.client import DEFAULT_INKLUDER, NvdbClient, Page, check_page, first_line, utc_now_iso
+from geoloc.nvdb.parse import SIGN_COLUMNS, link_relations, parse_objects, split_ids
 from geoloc.nvdb.schema import DEFAULT_SRID
 from geoloc.vocab import TYPE_SKILTPLATE, TYPE_SKILTPUNKT
 
@@ -108,8 +108,8 @@ def _signs_from_pages(out_dir: Path, q: dict) -> pd.DataFrame:
         try:
             data = json.loads(f.read_bytes())
         except (OSError, ValueError, RecursionError) as exc:
-            raise InputError(f"cached page is unreadable ({_first_line(exc)})", str(f)) from None
-        by_type.setdefault(int(p["type_id"]), []).extend(_check_page(data, str(f), p["file"]))
+            raise InputError(f"cached page is unreadable ({first_line(exc)})", str(f)) from None
+        by_type.setdefault(int(p["type_id"]), []).extend(check_page(data, str(f), p["file"]))
     frames = [parse_objects(objs, type_id=t, source=str(out_dir)) for t, objs in by_type.items()]
     return _merge_types(frames)
 
@@ -121,7 +121,7 @@ def _merge_types(frames: list[pd.DataFrame]) -> pd.DataFrame:
     df = pd.concat(frames, ignore_index=True)
     # Relations across types (plates' parents, points' children) are only known once both are in one table.
     kids = [split_ids(c) for c in df["child_ids"]]
-    _link_relations(df, kids)
+    link_relations(df, kids)
     return df
 
 
@@ -172,7 +172,7 @@ def fetch_to_cache(
 
     t0 = time.perf_counter()
     sent0 = client.requests_sent
-    fetched_at = _utc_now_iso()
+    fetched_at = utc_now_iso()
     pages: list[Page] = []
     frames = []
     for t in types:

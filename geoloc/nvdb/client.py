@@ -27,7 +27,7 @@ Bounds (each a `NvdbClient` argument; a fetch ends with an `NvdbError` saying wh
 * shape: every object part the parser reads is checked (`egenskaper` a list of objects with integer ids,
   `geometri` an object with a string `wkt`, relation lists, ...); a page with a badly shaped object is refused.
 
-Pages are checked before they are handed on (`_check_page`: an `objekter` list as long as
+Pages are checked before they are handed on (`check_page`: an `objekter` list as long as
 `metadata.returnert`, every object shaped as `geoloc.nvdb.parse` reads it).
 """
 
@@ -52,7 +52,7 @@ import urllib3
 
 from geoloc.errors import InputError
 from geoloc.nvdb.deadline import Watchdog, new_session
-from geoloc.nvdb.parse import _is_int, _object_problem, _srid_code, nvdb_object_id, shown
+from geoloc.nvdb.parse import is_int, nvdb_object_id, object_problem, shown, srid_code
 from geoloc.nvdb.schema import DEFAULT_SRID, TYPE_NAMES
 
 DEFAULT_BASE_URL = "https://nvdbapiles.atlas.vegvesen.no"
@@ -175,11 +175,11 @@ def _parse_retry_after(value: str | None) -> float | None:
     return max(0.0, (when - _dt.datetime.now(_dt.UTC)).total_seconds())
 
 
-def _utc_now_iso() -> str:
+def utc_now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
-def _first_line(exc) -> str:
+def first_line(exc) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
 
@@ -195,7 +195,7 @@ def _loads_answer(body: bytes, url: str, what: str, status=None, request_id=None
         ) from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise NvdbError(
-            f"NVDB answer is not valid JSON ({_first_line(exc)}; {len(body)} bytes, {what})", url, status,
+            f"NVDB answer is not valid JSON ({first_line(exc)}; {len(body)} bytes, {what})", url, status,
             request_id=request_id,
         ) from None
 
@@ -343,7 +343,7 @@ class NvdbClient:
         try:
             full = requests.Request("GET", url, params=params).prepare().url
         except requests.RequestException as exc:
-            raise NvdbError(f"not a usable URL ({type(exc).__name__}: {_first_line(exc)})", url) from None
+            raise NvdbError(f"not a usable URL ({type(exc).__name__}: {first_line(exc)})", url) from None
         attempts = self.max_retries + 1
         waited = 0.0
         last = _Transient("no attempt made")
@@ -400,9 +400,9 @@ class NvdbClient:
                 except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
                     if wd.expired:
                         raise self._deadline_error(url) from None
-                    return _Transient(f"connection failed ({type(exc).__name__}: {_first_line(exc)[:160]})")
+                    return _Transient(f"connection failed ({type(exc).__name__}: {first_line(exc)[:160]})")
                 except requests.RequestException as exc:
-                    raise NvdbError(f"request failed ({type(exc).__name__}: {_first_line(exc)[:160]})", url) from None
+                    raise NvdbError(f"request failed ({type(exc).__name__}: {first_line(exc)[:160]})", url) from None
                 if resp.is_redirect:
                     loc = resp.headers.get("Location", "")
                     resp.close()
@@ -472,7 +472,7 @@ class NvdbClient:
         except urllib3.exceptions.DecodeError as exc:
             if wd.expired:
                 raise self._deadline_error(url) from None
-            why = next((str(a) for a in exc.args if isinstance(a, Exception)), _first_line(exc))
+            why = next((str(a) for a in exc.args if isinstance(a, Exception)), first_line(exc))
             raise NvdbError(
                 f"the answer is not valid {enc or 'encoded'} data (Content-Encoding {enc or 'none'}: "
                 f"{why[:120]}; {rid_txt})",
@@ -486,7 +486,7 @@ class NvdbClient:
             if isinstance(exc, urllib3.exceptions.ReadTimeoutError | TimeoutError):
                 return _Transient(f"no answer within the {self.timeout_s:g} s timeout", resp.status_code, rid)
             return _Transient(
-                f"connection failed while reading the answer ({type(exc).__name__}: {_first_line(exc)[:160]})",
+                f"connection failed while reading the answer ({type(exc).__name__}: {first_line(exc)[:160]})",
                 resp.status_code,
                 rid,
             )
@@ -540,7 +540,7 @@ class NvdbClient:
             data, resp = self.get_json(url, q)
             rid = resp.headers.get("X-REQUEST-ID")
             where = f"type {type_id} page {page_no} (X-REQUEST-ID {rid or 'not given'})"
-            objs = _check_page(data, resp.url, where)
+            objs = check_page(data, resp.url, where)
             if page_no == 1:
                 budget.first_page(data["metadata"], len(objs))
             token = _next_cursor(data) if objs else None
@@ -564,7 +564,7 @@ class NvdbClient:
                     resp.url,
                     request_id=rid,
                 )
-            page = Page(int(type_id), resp.url, q, _utc_now_iso(), resp.content, data, rid)
+            page = Page(int(type_id), resp.url, q, utc_now_iso(), resp.content, data, rid)
             if progress is not None:
                 progress(
                     f"nvdb: type {type_id} ({TYPE_NAMES.get(int(type_id), '?')}) page {page_no}: "
@@ -608,7 +608,7 @@ def _bbox_area_km2(bbox: Sequence[float], srid) -> float:
     b = [float(v) for v in bbox]
     w, h = abs(b[2] - b[0]), abs(b[3] - b[1])
     try:
-        code = _srid_code(srid)
+        code = srid_code(srid)
     except ValueError:
         code = DEFAULT_SRID
     if code == 4326:
@@ -644,10 +644,10 @@ class _Budget:
 
     def first_page(self, md: dict, n: int) -> None:
         size = md.get("sidestørrelse", md.get("sidestorrelse"))
-        if self.per_page is None and _is_int(size) and size > 0:
+        if self.per_page is None and is_int(size) and size > 0:
             self.per_page = int(size)
         total = md.get("antall")
-        if _is_int(total) and total >= 0:
+        if is_int(total) and total >= 0:
             slack = max(self.per_page or n, 10)  # objects added while paging
             if total + slack < self.objects:
                 self.objects = int(total) + slack
@@ -682,7 +682,7 @@ def parse_bbox(text: str) -> tuple[float, float, float, float]:
 
 
 
-def _check_page(data, url: str, where: str) -> list[dict]:
+def check_page(data, url: str, where: str) -> list[dict]:
     if not isinstance(data, dict):
         raise NvdbError(f"{where}: the answer is a JSON {type(data).__name__}, not an object with 'objekter'", url)
     objs = data.get("objekter")
@@ -698,12 +698,12 @@ def _check_page(data, url: str, where: str) -> list[dict]:
     if md["returnert"] != len(objs):
         raise NvdbError(f"{where}: metadata.returnert is {md['returnert']} but the page holds {len(objs)} objects", url)
     for i, o in enumerate(objs):
-        if not isinstance(o, dict) or not _is_int(o.get("id")):
+        if not isinstance(o, dict) or not is_int(o.get("id")):
             raise NvdbError(f"{where}: object #{i + 1} has no integer 'id'", url)
         if nvdb_object_id(o["id"]) is None:
             raise NvdbError(f"{where}: object #{i + 1} has the id {shown(o['id'])}, not an NVDB id (1 .. 2**63 - 1)",
                             url)
-        problem = _object_problem(o)
+        problem = object_problem(o)
         if problem:
             raise NvdbError(f"{where}: object {o['id']} (#{i + 1}): {problem}; refused", url)
     return objs

@@ -6,7 +6,7 @@
 code) go through `geodesy.latlon_from_crs`. Plates (96) point to their sign point (95) through relation 220004
 (`parent_id`); points list their plates (`child_ids`, ids joined by ";", read back with `split_ids`).
 
-Every object part the parser reads is shape-checked first (`_object_problem`: `egenskaper` a list of objects
+Every object part the parser reads is shape-checked first (`object_problem`: `egenskaper` a list of objects
 with integer ids, `geometri` an object with a string `wkt`, relation lists, ...); keys may be missing or null.
 Heights stay in NN2000 (EPSG:5973's vertical part); no geoid model is applied.
 """
@@ -66,7 +66,7 @@ def nvdb_object_id(v) -> int | None:
         if not (v.isascii() and v.isdigit() and len(v) <= MAX_ID_DIGITS):
             return None
         v = int(v)
-    if not _is_int(v) or not 0 < v < 2**63:
+    if not is_int(v) or not 0 < v < 2**63:
         return None
     return int(v)
 
@@ -80,7 +80,7 @@ def shown(v, n: int = 40) -> str:
     return r if len(r) <= n else r[: n - 3] + "..."
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -91,7 +91,7 @@ def _kind(v) -> str:
 _VALUE_PROPS = (PROP_SKILTNUMMER, PROP_TEKST, PROP_ANSIKTSSIDE, *PROP_GEOM.values())
 
 
-def _object_problem(o: dict) -> str | None:
+def object_problem(o: dict) -> str | None:
     """What is wrong with the shape of the parts of one object that `parse_objects` reads, or None.
 
     Keys may be missing or null; when present they must have the V4 shape (egenskaper a list of objects with
@@ -108,7 +108,7 @@ def _object_problem(o: dict) -> str | None:
         return bad
     md = md or {}
     t = md.get("type")
-    if t is not None and not (isinstance(t, dict) and _is_int(t.get("id"))):
+    if t is not None and not (isinstance(t, dict) and is_int(t.get("id"))):
         return f"'metadata.type' is {_kind(t)} without an integer 'id'"
     if (bad := want(md.get("versjon"), int, "metadata.versjon", "an integer")) or (
         bad := want(md.get("sist_modifisert"), str, "metadata.sist_modifisert", "a string")
@@ -120,7 +120,7 @@ def _object_problem(o: dict) -> str | None:
     if bad := want(eg, list, "egenskaper", "a list"):
         return bad
     for j, p in enumerate(eg or []):
-        if not isinstance(p, dict) or not _is_int(p.get("id")):
+        if not isinstance(p, dict) or not is_int(p.get("id")):
             return f"'egenskaper[{j}]' is {_kind(p)}, not an object with an integer 'id'"
         verdi = p.get("verdi")
         if p["id"] in _VALUE_PROPS and (bad := want(verdi, str | int | float, f"egenskaper[{j}].verdi", "text")):
@@ -161,7 +161,7 @@ def _object_problem(o: dict) -> str | None:
                 return bad
             for v in vo or []:
                 vid = v.get("id") if isinstance(v, dict) else v
-                if not _is_int(vid):
+                if not is_int(vid):
                     return f"'{name}.vegobjekter' holds {_kind(v)}, not an object id"
                 if nvdb_object_id(vid) is None:
                     return f"'{name}.vegobjekter' holds {shown(vid)}, not an NVDB id (1 .. 2**63 - 1)"
@@ -201,7 +201,7 @@ def parse_wkt_point(wkt: str) -> tuple[float, float, float]:
     return a, b, h
 
 
-def _srid_code(srid) -> int:
+def srid_code(srid) -> int:
     if srid is None:
         return DEFAULT_SRID
     s = str(srid).strip().upper()
@@ -266,7 +266,7 @@ def parse_objects(objects: Iterable[dict], type_id: int | None = None, source: s
     rows = [_object_row(o, i, type_id, source) for i, o in enumerate(objects)]
     e, n, lat, lon = _positions(rows, source)
     df = _sign_frame(rows, e, n, lat, lon)
-    _link_relations(df, [r.children for r in rows])
+    link_relations(df, [r.children for r in rows])
     return df
 
 
@@ -278,7 +278,7 @@ def _object_row(o, i: int, type_id: int | None, source: str) -> _Row:
     if oid is None:
         raise InputError(f"object id {shown(o['id'])} is not an NVDB id (a whole number from 1 to 2**63 - 1)",
                          source, f"object #{i + 1}")
-    problem = _object_problem(o)
+    problem = object_problem(o)
     if problem:
         raise InputError(problem, source, f"id {oid}")
     md = o.get("metadata") or {}
@@ -338,7 +338,7 @@ def _point(o: dict, props: dict, tid: int, source: str, oid: int) -> tuple[float
         raise InputError("object has no geometry (ask for inkluder=geometri)", source, f"id {oid}")
     try:
         a, b, h = parse_wkt_point(wkt)
-        code = _srid_code(srid)
+        code = srid_code(srid)
     except ValueError as exc:
         raise InputError(f"geometry: {exc}", source, f"id {oid}") from None
     return a, b, h, code, egen
@@ -389,7 +389,7 @@ def _positions(rows: list[_Row], source: str) -> tuple[np.ndarray, np.ndarray, n
 
 
 def _sign_frame(rows: list[_Row], e, n, lat, lon) -> pd.DataFrame:
-    """The `SIGN_COLUMNS` table of the rows (child_ids still empty: `_link_relations` fills them)."""
+    """The `SIGN_COLUMNS` table of the rows (child_ids still empty: `link_relations` fills them)."""
     return pd.DataFrame(
         {
             "nvdb_id": np.asarray([r.nvdb_id for r in rows], dtype=np.int64),
@@ -411,7 +411,7 @@ def _sign_frame(rows: list[_Row], e, n, lat, lon) -> pd.DataFrame:
     )
 
 
-def _link_relations(df: pd.DataFrame, children: list[list[int]]) -> None:
+def link_relations(df: pd.DataFrame, children: list[list[int]]) -> None:
     """Plates' parent_id from points' child lists, points' child_ids from plates' parent_id (in place)."""
     ids = df["nvdb_id"].to_numpy()
     types = df["type_id"].to_numpy()

@@ -1,17 +1,19 @@
 """The session file format: the SQLite tables, their migrations, and the rows the store mirrors in memory.
 
 Schema version `SCHEMA_VERSION` is kept in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date
-(see the package docstring, `geoloc.session`, for what each table holds). Every stored time is `now_iso()`.
+(see the package docstring, `geoloc.session`, for what each table holds). Every stored time is `now_iso()`
+(`geoloc.io`, re-exported here).
 The PostgreSQL store has the same steps in its dialect (`geoloc.session.pg.PG_MIGRATIONS`): a new step goes into
 both (tests/test_session_pg.py checks that they match).
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 from dataclasses import dataclass
 
 import numpy as np
+
+from geoloc.io import now_iso  # noqa: F401 (re-exported: every stored time has this one format)
 
 SCHEMA_VERSION = 5
 OBJECT_FIELDS = ("kind", "sign_code", "note", "nvdb_id")  # what analysts edit
@@ -112,11 +114,6 @@ MIGRATIONS: dict[int, list[str]] = {
 }
 OBSERVATION_SOURCES = ("clicked", "tracked")
 NVDB_MARKS = ("not_present", "skipped")  # what the worklist can say of an NVDB sign besides linking an object
-
-
-def now_iso() -> str:
-    """UTC time, ISO 8601 with milliseconds."""
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 # ------------------------------------------------------------------------------------------ rows in memory
