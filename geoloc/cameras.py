@@ -296,15 +296,33 @@ class CameraModel:
         return x, y, z, status
 
     def pixel_to_ray(self, uv_px: np.ndarray) -> np.ndarray:
+        """`unproject` without the status: the unit rays (NaN where a pixel has none).
+
+        >>> cam = PinholeCamera(1920, 1080, 959.5, 539.5, 1000.0, 1000.0)
+        >>> print(cam.pixel_to_ray(np.array([[959.5, 539.5], [2500.0, 0.0]])))  # the axis; outside the image
+        [[ 0.  0.  1.]
+         [nan nan nan]]
+        """
         return self.unproject(uv_px)[0]
 
     def ray_to_pixel(self, ray_cam: np.ndarray) -> np.ndarray:
+        """`project` without the status: the pixels (NaN for a ray beyond the model's field).
+
+        >>> cam = PinholeCamera(1920, 1080, 959.5, 539.5, 1000.0, 1000.0)
+        >>> print(cam.ray_to_pixel(np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])))  # the axis; behind the lens
+        [[959.5 539.5]
+         [  nan   nan]]
+        """
         return self.project(ray_cam)[0]
 
     def in_image(self, uv_px: np.ndarray, tol_px: float = 0.0) -> np.ndarray:
         """True where a pixel lies inside the image rectangle [-0.5, W-0.5] x [-0.5, H-0.5] (edges included).
 
         `project` uses tol_px = 1e-9 so that a ray through an edge pixel is not flagged by rounding.
+
+        >>> cam = PinholeCamera(1920, 1080, 959.5, 539.5, 1000.0, 1000.0)
+        >>> cam.in_image(np.array([[-0.5, 0.0], [1919.5, 1079.5], [1919.6, 0.0], [np.nan, 0.0]])).tolist()
+        [True, True, False, False]
         """
         uv = np.asarray(uv_px, dtype=float)
         return self._inside(uv[..., 0], uv[..., 1], tol_px)
@@ -414,6 +432,18 @@ class FThetaCamera(CameraModel):
     derivative must be strictly positive from 0 out to the largest image radius (the image corner farthest
     from the principal point, measured in A^-1 space), else `InputError` naming the polynomial key and
     where it fails.
+
+    Pixel -> ray -> pixel and ray -> pixel -> ray are round trips (the tests hold them to < 1e-6 px on a dense
+    grid of every model):
+
+    >>> cam = FThetaCamera(3848, 2168, 1927.0, 1081.5, [0.0, 5.35e-4, 0.0, 2.0e-11], "backward")
+    >>> print(cam.ray_to_pixel(cam.pixel_to_ray(np.array([[100.25, 2000.75]]))))
+    [[ 100.25 2000.75]]
+    >>> ray = np.array([[0.2, 0.1, 1.0]]) / np.linalg.norm([0.2, 0.1, 1.0])
+    >>> uv, status = cam.project(ray)
+    >>> ray_back, status_back = cam.unproject(uv)
+    >>> bool(np.allclose(ray_back, ray, atol=1e-12)), status.tolist(), status_back.tolist()
+    (True, [0], [0])
     """
 
     model_name = "ftheta"
@@ -784,6 +814,21 @@ class PinholeCamera(CameraModel):
     The distorted radius D(r) = r (1 + k1 r^2 + k2 r^4 + k3 r^6) (normalised units) must increase strictly up
     to the image corner farthest from the principal point, else `InputError`. Unprojection solves D(r) = r_d
     by a bracketed Newton iteration (iterative undistortion), exact to ~1e-15 in normalised units.
+
+    The optical axis meets the principal point; a ray behind the lens has no pixel (status BEHIND_CAMERA):
+
+    >>> from geoloc.status import BEHIND_CAMERA, OK
+    >>> cam = PinholeCamera(1920, 1080, 959.5, 539.5, 1000.0, 1000.0, k1=-0.1)
+    >>> uv, status = cam.project(np.array([[0.0, 0.0, 1.0], [0.3, -0.1, 1.0], [0.0, 0.0, -1.0]]))
+    >>> print(uv)
+    [[ 959.5  539.5]
+     [1256.5  440.5]
+     [   nan    nan]]
+    >>> status.tolist() == [OK, OK, BEHIND_CAMERA]
+    True
+    >>> ray, _ = cam.unproject(uv[:2])  # and back: the unit rays of the same directions
+    >>> print(np.round(ray[1] / ray[1, 2], 12))
+    [ 0.3 -0.1  1. ]
     """
 
     model_name = "pinhole"
@@ -1055,6 +1100,16 @@ def camera_from_properties(
 
     Values are strings as DriveWorks writes them. Errors name `source`, `where` and the key, e.g.
     "rig.json: rig.sensors[2] (C3_tricam120): properties.cx: 'abc' is not a number".
+
+    >>> props = {"Model": "pinhole", "width": "1920", "height": "1080", "cx": "959.5", "cy": "539.5",
+    ...          "fx": "1000", "fy": "1000", "distortion": "-0.1 0.01"}
+    >>> cam = camera_from_properties(props)
+    >>> type(cam).__name__, cam.width, cam.height, round(cam.hfov_deg, 2)
+    ('PinholeCamera', 1920, 1080, 93.76)
+    >>> camera_from_properties(dict(props, cx="abc"), source="rig.json", where="rig.sensors[0] (C1)")
+    Traceback (most recent call last):
+    ...
+    geoloc.errors.InputError: rig.json: rig.sensors[0] (C1): properties.cx: 'abc' is not a number
     """
     ctx = ErrorContext(source=None if source is None else str(source), where=where, prefix="properties.")
     if not isinstance(properties, Mapping):

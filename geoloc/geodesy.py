@@ -122,6 +122,10 @@ def inverse_haversine(lat_deg, lon_deg, azimuth_deg, distance_m, radius_m=EARTH_
     Exactly those two equations, nothing else: the longitude is not wrapped into [-180, 180]. Off from the
     WGS84 answer by ~0.25-0.38 % of the distance in Norway (see the module docstring); use `destination` for
     accurate work.
+
+    >>> lat, lon = inverse_haversine(63.4305, 10.3951, 90.0, 1000.0)  # 1 km due east in Trondheim
+    >>> print(f"{lat:.6f} {lon:.6f}")
+    63.430499 10.415206
     """
     phi1 = np.radians(lat_deg)
     lam1 = np.radians(lon_deg)
@@ -135,7 +139,13 @@ def inverse_haversine(lat_deg, lon_deg, azimuth_deg, distance_m, radius_m=EARTH_
 
 
 def haversine_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m=EARTH_RADIUS_M):
-    """Great-circle distance on a sphere of radius `radius_m` (the haversine formula), metres."""
+    """Great-circle distance on a sphere of radius `radius_m` (the haversine formula), metres.
+
+    One degree of latitude on the mean-radius sphere (the WGS84 geodesic says 111469.54 m there):
+
+    >>> print(f"{haversine_distance_m(63.0, 10.0, 64.0, 10.0):.2f}")
+    111195.08
+    """
     phi1, phi2 = np.radians(lat1_deg), np.radians(lat2_deg)
     dphi = phi2 - phi1
     dlam = np.radians(np.asarray(lon2_deg, dtype=np.float64) - lon1_deg)
@@ -147,7 +157,12 @@ def haversine_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg, radius_m=EARTH_
 
 
 def radii_m(lat_deg):
-    """WGS84 radii of curvature at `lat_deg`: (M meridian, N prime vertical), metres."""
+    """WGS84 radii of curvature at `lat_deg`: (M meridian, N prime vertical), metres.
+
+    >>> m, n = radii_m(63.0)
+    >>> print(f"{m:.1f} {n:.1f}")
+    6386282.6 6395153.5
+    """
     s = np.sin(np.radians(lat_deg))
     w2 = 1.0 - _E2 * s * s
     n = WGS84_A_M / np.sqrt(w2)
@@ -159,6 +174,12 @@ def local_step_terms(lat0_deg):
     """Per-origin coefficients of the second-order geodesic step (see `destination_local`).
 
     dphi = n/M - kee e^2 - knn n^2,   dlam = e (1/(N cos phi) + ken n)   (radians)
+
+    Precomputed once per origin, they give the very step `destination_local` computes:
+
+    >>> terms = local_step_terms(63.4305)
+    >>> destination_local(63.4305, 10.3951, 30.0, 40.0, terms) == destination_local(63.4305, 10.3951, 30.0, 40.0)
+    True
     """
     phi = np.radians(lat0_deg)
     s, c = np.sin(phi), np.cos(phi)
@@ -188,6 +209,13 @@ def destination_local(lat_deg, lon_deg, east_m, north_m, terms=None):
     `terms` may carry `local_step_terms(lat0)` precomputed for a nearby latitude (e.g. the GNSS fix before an
     interpolated pose): with fixes 3 m apart the step then changes by < 0.05 mm at 25 m (mostly in longitude,
     relative error tan(lat) * dlat).
+
+    >>> lat, lon = destination_local(63.4305, 10.3951, 30.0, 40.0)  # 30 m east, 40 m north
+    >>> print(f"{lat:.9f} {lon:.9f}")
+    63.430858845 10.395700907
+    >>> east, north = enu_from_latlon(63.4305, 10.3951, lat, lon)  # the exact inverse
+    >>> print(f"{east:.9f} {north:.9f}")
+    30.000000000 40.000000000
     """
     lat, lon, e, n = _f64(lat_deg, lon_deg, east_m, north_m)
     return _local_step(lat, lon, e, n, local_step_terms(lat) if terms is None else terms)
@@ -205,6 +233,10 @@ def latlon_from_enu(lat0_deg, lon0_deg, east_m, north_m):
     """Local tangent-plane (east_m, north_m) at origin (lat0, lon0) -> (lat_deg, lon_deg).
 
     The same map as `destination_local`; `enu_from_latlon` is its exact inverse.
+
+    >>> lat, lon = latlon_from_enu(63.4305, 10.3951, 30.0, 40.0)
+    >>> print(f"{lat:.9f} {lon:.9f}")
+    63.430858845 10.395700907
     """
     return destination_local(lat0_deg, lon0_deg, east_m, north_m)
 
@@ -215,6 +247,10 @@ def enu_from_latlon(lat0_deg, lon0_deg, lat_deg, lon_deg):
     Inverts `latlon_from_enu` by fixed-point iteration (each step gains a factor ~s/R, i.e. ~1e-5 at 100 m),
     so latlon_from_enu(enu_from_latlon(p)) == p to float64 rounding (< 1e-9 m in Norway). Accurate to ~1e-7 m
     against the WGS84 geodesic within 100 m (see `destination_local`). Longitude differences wrap across 180.
+
+    >>> east, north = enu_from_latlon(0.0, 179.9999, 0.0, -179.9999)  # across the antimeridian: 0.0002 deg east
+    >>> print(f"{east:.3f} {north:.3f}")
+    22.264 0.000
     """
     lat0, lon0, lat, lon = _f64(lat0_deg, lon0_deg, lat_deg, lon_deg)
     inv_m, inv_nc, kee, knn, ken = local_step_terms(lat0)
@@ -240,6 +276,15 @@ def destination(lat_deg, lon_deg, azimuth_deg, distance_m):
     fast `destination_local` step (miss < 10 um there, ~0.1 um at 100 m); all others go through
     pyproj.Geod(ellps="WGS84").fwd (GeographicLib, exact to ~10 nm at any distance). Negative distances step
     backwards. Longitudes are returned in [-180, 180].
+
+    Either way the geodesic back (`geodesic_inverse`) finds the azimuth and the distance again:
+
+    >>> for distance_m in (50.0, 5000.0):  # the local step, then pyproj
+    ...     lat, lon = destination(63.4305, 10.3951, 30.0, distance_m)
+    ...     az, back_az, d = geodesic_inverse(63.4305, 10.3951, lat, lon)
+    ...     print(f"{az:.6f} {d:.6f}")
+    30.000000 50.000000
+    30.000000 5000.000000
     """
     lat, lon, az, dist = _f64(lat_deg, lon_deg, azimuth_deg, distance_m)
     local = (np.abs(dist) <= LOCAL_STEP_MAX_M) & (np.abs(lat) <= LOCAL_STEP_MAX_LAT_DEG)
@@ -260,7 +305,12 @@ def destination(lat_deg, lon_deg, azimuth_deg, distance_m):
 
 def geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
     """WGS84 inverse problem (pyproj.Geod.inv): (azimuth_deg at 1 towards 2, back_azimuth_deg at 2 towards 1,
-    distance_m). Azimuths in (-180, 180]."""
+    distance_m). Azimuths in (-180, 180].
+
+    >>> az, back_az, d = geodesic_inverse(63.0, 10.0, 64.0, 10.0)  # due north along a meridian
+    >>> print(f"{az:.1f} {back_az:.1f} {d:.2f}")
+    0.0 180.0 111469.54
+    """
     lat1, lon1, lat2, lon2 = _f64(lat1_deg, lon1_deg, lat2_deg, lon2_deg)
     shape = lat1.shape
     az, baz, dist = _geod().inv(lon1.ravel(), lat1.ravel(), lon2.ravel(), lat2.ravel())
@@ -268,7 +318,15 @@ def geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
 
 
 def geodesic_distance_m(lat1_deg, lon1_deg, lat2_deg, lon2_deg):
-    """WGS84 geodesic distance between two points, metres (the paper's error measure, via pyproj.Geod)."""
+    """WGS84 geodesic distance between two points, metres (the paper's error measure, via pyproj.Geod).
+
+    Vectorised like every function here: arrays in, arrays out.
+
+    >>> d = geodesic_distance_m(np.array([63.0, 63.0]), np.array([10.0, 10.0]), np.array([64.0, 63.0]),
+    ...                         np.array([10.0, 11.0]))
+    >>> print(np.round(d, 2))
+    [111469.54  50672.31]
+    """
     return geodesic_inverse(lat1_deg, lon1_deg, lat2_deg, lon2_deg)[2]
 
 
@@ -287,7 +345,15 @@ def _transform(src: str, dst: str, x, y):
 
 
 def utm33_from_latlon(lat_deg, lon_deg):
-    """EPSG:4326 (taken as ETRS89, see the module docstring) -> EPSG:25833: (e_utm33, n_utm33) in metres."""
+    """EPSG:4326 (taken as ETRS89, see the module docstring) -> EPSG:25833: (e_utm33, n_utm33) in metres.
+
+    >>> e, n = utm33_from_latlon(63.4305, 10.3951)
+    >>> print(f"{e:.3f} {n:.3f}")
+    270340.023 7041816.280
+    >>> lat, lon = latlon_from_utm33(e, n)  # and back
+    >>> print(f"{lat:.7f} {lon:.7f}")
+    63.4305000 10.3951000
+    """
     return _transform("EPSG:4326", "EPSG:25833", lon_deg, lat_deg)
 
 
@@ -301,6 +367,10 @@ def latlon_from_crs(crs: str, x, y):
     """Horizontal coordinates (x, y) in any projected CRS pyproj knows ("EPSG:25832", ...) -> (lat_deg, lon_deg).
 
     pyproj's own error (`pyproj.exceptions.CRSError`) is raised for a CRS it does not know.
+
+    >>> lat, lon = latlon_from_crs("EPSG:25832", 569618.629, 7034313.849)  # UTM zone 32, as Vegbilder may give
+    >>> print(f"{lat:.6f} {lon:.6f}")
+    63.430500 10.395100
     """
     lon, lat = _transform(crs, "EPSG:4326", x, y)
     return lat, lon
@@ -312,6 +382,13 @@ def epsg5973_from_latlon(lat_deg, lon_deg, height_m):
     Horizontally EPSG:5973 is EPSG:25833. The height is passed through unchanged: no geoid model is applied,
     so it is NN2000 only if the input height already is (ellipsoidal and NN2000 heights differ by the geoid
     undulation, ~40 m in Norway).
+
+    >>> e, n, h = epsg5973_from_latlon(63.4305, 10.3951, 12.5)
+    >>> print(f"{e:.3f} {n:.3f} {h:.3f}")
+    270340.023 7041816.280 12.500
+    >>> lat, lon, h = latlon_from_epsg5973(e, n, h)
+    >>> print(f"{lat:.7f} {lon:.7f} {h:.3f}")
+    63.4305000 10.3951000 12.500
     """
     e, n = utm33_from_latlon(lat_deg, lon_deg)
     return e, n, _out(np.broadcast_to(np.asarray(height_m, dtype=np.float64), np.shape(e)).copy())
