@@ -1,4 +1,4 @@
-"""The annotator against its targets (issue 4), with a real server, a real websocket client and headless Chromium.
+"""The annotator against its targets, with a real server, a real websocket client and headless Chromium.
 
     python -m benchmarks.annotator [--recording DIR] [--clicks 200] [--frames 200] [--no-browser]
 
@@ -9,7 +9,7 @@
 - frame change, server side (stored JPEG bytes -> image node, overlays, frame info): p95 < 33 ms for 1920x1208
   frames; while the slider is dragged reduced-size frames ("latest wins"), then the full frame when it stops.
 - a session with 10,000 observations opens in < 2 s (store + fusion + warm-up, then the first tab's panel).
-- headless Chromium (software rendering): page load to first frame < 3 s median (issue 13: beside a bare viser
+- headless Chromium (software rendering): page load to first frame < 3 s median (measured beside a bare viser
   page with one image, loaded in turn in the same run), the side panel's map drawn < 4 s; click to label
   visible < 500 ms.
 

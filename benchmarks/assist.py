@@ -1,4 +1,4 @@
-"""Proposals from one click (issue 12): `python -m benchmarks.assist [--demo DIR] [--urban DIR] [--seed 0]`.
+"""Proposals from one click: `python -m benchmarks.assist [--demo DIR] [--urban DIR] [--seed 0]`.
 
 On simulated recordings WITH frames (demo at 30 fps; urban every 2nd frame, 15 fps, so it renders in ~3 min;
 both with their calibration error and GNSS latency), one click per object at a random frame of its visible span

@@ -20,7 +20,7 @@ Figures (printed and written to `benchmarks/out/campaign.md`):
   (inverse-variance, no between-drive term) fusion, with how often truth lies within the 95% circle of the stated
   sigma (the random-effects sigma should hold it, the fixed-effect one is overconfident);
 - grouping: signs whose members are all the same truth sign, and truth signs split over several campaign signs.
-Target (issue 15): campaign fused p95 at least 2x lower than a single drive's p95.
+Target (what several drives are for): campaign fused p95 at least 2x lower than a single drive's p95.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ the cache takes to build, and after. Reference in the same run: cv2.imdecode of 
 (no file, no bookkeeping) and, for videos, cv2.VideoCapture reading sequentially and seeking. Ratios are ours /
 reference. "cold" reads drop each file from the page cache first (posix_fadvise DONTNEED).
 
-Targets (issue 3): random access < 30 ms, sequential >= 30 fps, at 1920x1208 on this 2-core machine.
+Targets (stepping feels instant): random access < 30 ms, sequential >= 30 fps, at 1920x1208 on this 2-core machine.
 """
 
 from __future__ import annotations

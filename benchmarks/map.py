@@ -11,7 +11,7 @@ signs with estimates, 1-sigma circles, CPOS truth, NVDB points and match lines) 
   400 ms poll interval), and the time the page spends applying the update (`lastApplyMs`, JS main thread);
 * smoothness: the time a zoom step and a pan take to render (until the next animation frame) with all objects.
 
-No assertion: it prints figures (issue 6 target: map update after a click under 1 s end to end, no full redraw).
+No assertion: it prints figures (the target: map update after a click under 1 s end to end, no full redraw).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 
 10,000 objects (2,500 sign points of type 95 with three plates each of type 96) are served by
 `tests/nvdb_server.py` and fetched with `geoloc.nvdb.NvdbClient` at 40 objects per page: 250 full pages plus one
-end page per type. Targets (issue 5): the fetch under 10 s (so the client adds no delay of its own beyond the
+end page per type. Targets: the fetch under 10 s (so the client adds no delay of its own beyond the
 rate limiter: 250 pages at 40/s need about 6 s), parsing under 1 s. Also prints the most requests the server saw
 in any 1 s window (must be <= 40) and the time of a complete `fetch_to_cache` into a temporary folder.
 """

@@ -1,4 +1,4 @@
-"""The session store on SQLite and on PostgreSQL (issue 15): commits per second and commit latency with 1, 4 and 16
+"""The session store on SQLite and on PostgreSQL (for a team): commits per second and commit latency with 1, 4 and 16
 concurrent analysts, how fast a change reaches another process (NOTIFY), and opening a 100,000-observation session.
 
     python -m benchmarks.store [--db postgresql://...] [--seconds 5] [--observations 100000]

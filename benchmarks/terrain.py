@@ -1,4 +1,4 @@
-"""Off the road plane (issue 11): the `terrain` drive and its flat twin, ground-plane against 3D fusion.
+"""Off the road plane: the `terrain` drive and its flat twin, ground-plane against 3D fusion.
 
     python -m benchmarks.terrain [--seed N] [--out benchmarks/out]
 
@@ -19,7 +19,7 @@ object (fused) unless said otherwise:
 Horizontal error = geodesic distance to `truth.csv`; height error = |height_m - h| (truth's ellipsoidal height of
 the base; the ground plane puts the base on the road surface under its estimate). Printed and written to
 `benchmarks/out/terrain.md`, with the plot `benchmarks/out/terrain_error_vs_height.png` (horizontal error per
-object against its height above the road, one marker per method). Targets (issue 11): on `terrain`, 3D p95 < 0.3 m
+object against its height above the road, one marker per method). Targets: on `terrain`, 3D p95 < 0.3 m
 where ground-plane p95 > 1.5 m; on the flat twin, 3D p95 no worse than ground-plane's (within 5 %); 3D height
 error p95 < 0.3 m. Exit status 0 when all are met. A few seconds.
 """
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
     sources = {"own": "latency estimated from this drive's own clicks",
                "calib": f"latency estimated on the highway drive: {_lat_text(calib)}"}
 
-    lines = ["# Terrain benchmark: bases off the road plane (simulated, issue 11)", ""]
+    lines = ["# Terrain benchmark: bases off the road plane (simulated)", ""]
     lines.append(f"Seed {args.seed}. Knobs (both drives, every method): " +
                  ", ".join(f"{k}={v:g}" for k, v in knobs.to_dict().items()) + ". Each object clicked in "
                  f"{MIN_CLICKS}-{MAX_CLICKS} frames within {RANGE_M:g} m, spread over its visible span. Errors "

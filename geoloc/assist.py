@@ -1,4 +1,4 @@
-"""Proposals from one click (issue 12): where an object's base is in the other frames, found in the image.
+"""Proposals from one click: where an object's base is in the other frames, found in the image.
 
 After a click on a base in frame k, the current estimate of the object (ground plane, or a 3D point given as a
 height above the ground) is projected through the camera model and pose into every frame of the camera where it is

@@ -1,4 +1,4 @@
-"""Run a command N times while two busy processes load both cores (issue 9: a suite that stays green under load).
+"""Run a command N times while two busy processes load both cores (CI shares 2 cores: the suite must stay green).
 
     python tests/cpu_load.py --runs 3 -- .venv/bin/python -m pytest -q
 

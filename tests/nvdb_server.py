@@ -18,7 +18,7 @@ Every answer has an `X-REQUEST-ID`. Without `X-Client` the answer is 400 with a 
 
 Fault modes (`Faults`): answer the first requests with given statuses (429 bursts with `Retry-After`, any
 value, e.g. "100000"; 5xx), every request with one status, slow answers, malformed JSON or a page without
-`objekter` on request k, a cursor that repeats forever, and the broken servers of issue 16:
+`objekter` on request k, a cursor that repeats forever, and broken servers that a client must survive:
 * `drip="body"` / `drip="headers"`: a real page whose body (or whose status line and headers) leaves one byte
   every `drip_interval_s`;
 * `endless_cursors`: every page holds `antall` new objects and a new cursor, forever (`report_antall`: also

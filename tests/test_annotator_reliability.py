@@ -158,7 +158,7 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
 
 
 def test_disk_full_mid_session_shows_the_cause_keeps_the_view_in_step_and_resumes(tmp_path, recording):
-    """Issue 16.3: on a real full disk each click says "disk full: not saved", what the app holds stays what the
+    """On a real full disk each click says "disk full: not saved", what the app holds stays what the
     store holds (no phantom observations), and once there is room again clicks are saved without a restart."""
     with small_fs(tmp_path / "disk", "2m") as disk:
         session = disk.path / "session"

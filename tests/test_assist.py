@@ -1,4 +1,4 @@
-"""geoloc.assist (proposals from one click, issue 12) and `geoloc track`, on short rendered stretches of the demo.
+"""geoloc.assist (proposals from one click) and `geoloc track`, on short rendered stretches of the demo.
 
 The stretches are the demo drive simulated without frames (clicks_truth at every 30 fps frame), then only a window
 of frames rendered through the true camera, so the fixtures take seconds, not the 40 s of the whole drive.

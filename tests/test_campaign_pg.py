@@ -1,4 +1,4 @@
-"""Campaigns over sessions kept in PostgreSQL (issue 15: "and the same over a PostgreSQL database"): each drive's
+"""Campaigns over sessions kept in PostgreSQL (a team's drives live there as well as in folders): each drive's
 session is a schema of the shared database, named by its URL on the command line like a session folder."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 16, points 2 and 5: no command overwrites its own input or replaces a non-regular file, and hostile
+"""Hostile files and paths: no command overwrites its own input or replaces a non-regular file, and hostile
 inputs (huge times, deep JSON, huge cameras, pole tracks, formula-like ids, empty ids) end in one line, exit 2, or
 in an honest status, never in a traceback, a warning or silent corruption."""
 

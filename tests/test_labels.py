@@ -14,7 +14,7 @@ W, H = 1920, 1208
 
 def _crowded(base=(960.0, 700.0)) -> list[Layer]:
     """Truth, NVDB and an estimate within a few pixels of one base, a click on it and the fused ring, plus a ring
-    label running through the base: the first-use test's crowded pole (issue 13, point 3)."""
+    label running through the base: the first-use test's crowded pole, where labels once hid the base."""
     b = np.array(base)
     inward = np.sign(np.array([W, H]) / 2 - b)  # the second estimate lies 40 px towards the image's middle
     C = overlays.COLORS

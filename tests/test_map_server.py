@@ -157,7 +157,7 @@ def test_static_whitelist_is_the_vendored_files_and_ours():
     assert keys == files - {"README.md"}
     assert {"leaflet/leaflet.js", "leaflet/leaflet.css", "leaflet/LICENSE", "leaflet/images/layers.png",
             "geoloc/livemap.js", "geoloc/livemap.css"} <= keys
-    assert not any(k.startswith("jquery/") for k in keys)  # nothing on the page uses it (issue 13: load time)
+    assert not any(k.startswith("jquery/") for k in keys)  # nothing on the page uses it, and it costs load time
 
 
 def test_vendored_files_match_the_npm_packages():

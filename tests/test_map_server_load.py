@@ -1,4 +1,4 @@
-"""The map side server under load and abuse (issue 16, point 6): a burst of 500 connections, slow headers, bad
+"""The map side server under load and abuse : a burst of 500 connections, slow headers, bad
 Content-Length, deeply nested JSON, `Origin: null`, downloads without or with someone else's client id."""
 
 from __future__ import annotations

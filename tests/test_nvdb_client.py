@@ -270,7 +270,7 @@ def test_client_rejects_bad_settings():
         nvdb.NvdbClient("http://127.0.0.1:1", timeout_s=0)
 
 
-# ------------------------------------------------------------------ bounds (issue 16, point 4): broken servers
+# ---------------------------------------------------------------- bounds: broken and hostile servers
 
 
 SMALL_BOX = (270000.0, 7040000.0, 271000.0, 7041000.0)  # 1 km2

@@ -1,4 +1,4 @@
-"""Issue 12, in the app: tracked observations in the store (schema 4), proposals in the workflow (background,
+"""Proposals in the app: tracked observations in the store (schema 4), proposals in the workflow (background,
 per object, accepted / rejected, undone), and the app's overlay, panel line and keys."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The 3D estimate of an object from all its observations (geoloc.triangulate, issue 11).
+"""The 3D estimate of an object from all its observations (geoloc.triangulate).
 
 Observations are made with geoloc.project.world_to_pixel (the forward model) on synthetic tracks through the real
 NAPLab rig; the estimator inverts it through its own least-squares fit.

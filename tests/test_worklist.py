@@ -1,4 +1,4 @@
-"""The NVDB worklist (issue 12): NVDB signs in driving order with their best frame, clicks linked to an NVDB id,
+"""The NVDB worklist: NVDB signs in driving order with their best frame, clicks linked to an NVDB id,
 "not present" / "skipped" marks, and what the report makes of them."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`geoloc track`: observations proposed for every clicked object from its clicks (issue 12, `geoloc.assist`).
+"""`geoloc track`: observations proposed for every clicked object from its clicks (`geoloc.assist`).
 
     geoloc track --recording R --clicks CLICKS.csv --out PROPOSALS.csv [--max-range 20] [--latency-ms L]
                  [--mode precise|paper] [--all]

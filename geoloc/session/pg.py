@@ -26,6 +26,7 @@ Several processes (annotators on several machines) write one session:
 from __future__ import annotations
 
 import functools
+import logging
 import re
 import threading
 import time
@@ -36,6 +37,8 @@ from psycopg import pq
 
 from geoloc.errors import InputError
 from geoloc.session.url import is_db_url, redact  # noqa: F401 (re-exported)
+
+log = logging.getLogger(__name__)
 
 RECONNECT_S = 0.25
 PING_S = 0.5
@@ -344,7 +347,7 @@ class Listener(threading.Thread):
                     self.on_lost()
                 self.stopping.wait(RECONNECT_S)
             except Exception as exc:  # a bug in a callback must not end the listening
-                print(f"geoloc: session listener: {exc!r}")
+                log.exception("session listener: %r", exc)
                 self.stopping.wait(RECONNECT_S)
             finally:
                 if self._conn is not None:

@@ -92,7 +92,7 @@ MIGRATIONS: dict[int, list[str]] = {
         """CREATE TRIGGER comments_append_only_delete BEFORE DELETE ON comments
             BEGIN SELECT RAISE(ABORT, 'comments are never deleted'); END""",
     ],
-    4: [  # proposals (issue 12): an observation is clicked by the analyst or tracked from a click and accepted
+    4: [  # proposals (geoloc.assist): an observation is clicked by the analyst or tracked from a click and accepted
         """ALTER TABLE observations ADD COLUMN source TEXT NOT NULL DEFAULT 'clicked'
             CHECK (source IN ('clicked', 'tracked'))""",
         """ALTER TABLE observations ADD COLUMN score REAL""",
@@ -100,7 +100,7 @@ MIGRATIONS: dict[int, list[str]] = {
             WHEN NEW.source IS NOT OLD.source OR NEW.score IS NOT OLD.score
             BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
     ],
-    5: [  # the NVDB worklist (issue 12): an object linked to the NVDB sign it is, and NVDB signs marked
+    5: [  # the NVDB worklist (geoloc.worklist): an object linked to the NVDB sign it is, and NVDB signs marked
         # "not present" (looked for in the frames, not there) or "skipped"; '' is no mark (a mark undone)
         """ALTER TABLE objects ADD COLUMN nvdb_id TEXT NOT NULL DEFAULT ''""",
         """CREATE TABLE nvdb_marks (

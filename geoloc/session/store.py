@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
 import sqlite3
 import threading
@@ -42,6 +43,8 @@ from geoloc.session.schema import (
 from geoloc.session.undo import plan_replay, reviewed_in_plan, undo_stacks
 from geoloc.session.url import is_db_url
 from geoloc.vocab import KINDS, REVIEW_STATUSES
+
+log = logging.getLogger(__name__)
 
 _FRAME_ORDER = ("observation_id", "object_id", "camera", "frame", "t_us", "u", "v", "analyst", "status", "source",
                 "score", *ESTIMATE_FIELDS[1:])  # the columns of `Session.observations_frame`, in order
@@ -619,7 +622,7 @@ class Session:
             try:
                 fn(changed)
             except Exception as exc:  # a broken listener must not break the store
-                print(f"geoloc: session listener failed: {exc!r}")
+                log.exception("session listener failed: %r", exc)
 
     def _on_notice(self) -> None:
         """The listener heard another process commit: follow it now (a write under way syncs by itself)."""

@@ -75,7 +75,7 @@ class Tab:
         self.app = app
         self.context = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
         self.page = self.context.new_page()
-        self.errors: list[str] = []  # the tab_factory fixture fails the test on any of these (issue 13 point 9)
+        self.errors: list[str] = []  # the tab_factory fixture fails the test on any of these
         self.page.on("pageerror", lambda e: self.errors.append(str(e)))
         self.page.on("console", self._console)
         self.page.on("requestfailed", lambda r: self.errors.append(

@@ -1,4 +1,4 @@
-"""End to end in headless Chromium: the live map inside the app (issue 6) on the demo drive. The map in the side
+"""End to end in headless Chromium: the live map inside the app on the demo drive. The map in the side
 panel shows the track, the truth and the NVDB signs; a new click in the frame reaches the map within 1 s without
 moving the map's view; clicking an estimate on the map selects it in the app; reviewer mode confirms with the
 keyboard; the NVDB correction report and the estimates download from the Export tab and parse. Screenshots of the
@@ -217,7 +217,7 @@ def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app
         review = pd.read_csv(io.BytesIO(z.read(names["nvdb_review.csv"])))
         raw_ids = pd.read_csv(io.BytesIO(z.read(names["nvdb_review.csv"])), dtype=str)["object_id"].dropna()
         missing = json.loads(z.read(names["missing_in_nvdb.geojson"]))
-    # object ids as written: 3, not 3.0 (issue 13 point 10)
+    # object ids as written: 3, not 3.0 (a float id is not the analyst's id)
     assert len(raw_ids) >= 3 and raw_ids.str.fullmatch(r"\d+").all(), list(raw_ids)
     assert all(isinstance(f["properties"]["object_id"], int) for f in missing["features"])
     assert corr["type"] == "FeatureCollection" and corr["crs"]["properties"]["name"].endswith("25833")

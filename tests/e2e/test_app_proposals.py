@@ -1,4 +1,4 @@
-"""Issue 12 in the browser: one click, the proposals appear (panel line, rings in the frame), A accepts them all."""
+"""Proposals in the browser: one click, the proposals appear (panel line, rings in the frame), A accepts them all."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 12 in the browser: the NVDB worklist walks the NVDB signs in driving order; a click on the real base links
+"""In the browser: the NVDB worklist walks the NVDB signs in driving order; a click on the real base links
 an object to the NVDB id; P marks "not present", O skips; undo takes a mark back."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 13 in the browser: what stood in a new analyst's way in the first hour (undo across review, a new object's
+"""In the browser: what stood in a new analyst's way in the first hour (undo across review, a new object's
 sign code, the place after a reload, the small things), each checked through the page as an analyst meets it."""
 
 from __future__ import annotations
