@@ -40,7 +40,7 @@ import pandas as pd
 from geoloc import geodesy
 from geoloc.errors import InputError
 from geoloc.io import atomic_write_bytes, csv_safe, csv_text, round_floats, zip_write
-from geoloc.session.store import check_store, readonly_uri
+from geoloc.session.store_sqlite import check_store, readonly_uri
 
 BACKUP_FORMAT = "geoloc-session-backup"
 BACKUP_FORMAT_VERSION = 1

@@ -46,10 +46,12 @@ Where each part lives (every name is re-exported here, so `from geoloc.session i
     lock.py     session.lock: SessionLock, SessionBusy
     schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow,
                 NvdbMarkRow)
-    store.py    Session (the store and its writes), Change, open_session, check_store (refusals that touch
-                nothing), readonly_uri
+    store.py    Session (the one interface: the mirror, every write and query), Change, open_session;
+                `Session(path or URL)` is the dialect's class:
+    store_sqlite.py   SqliteSession (session.sqlite), check_store (refusals that touch nothing), readonly_uri
+    store_pg.py       PgSession (PostgreSQL: several writers, the mirror following them, reconnecting)
     undo.py     undo/redo replay from the audit log
-    pg.py       the PostgreSQL dialect: PG_MIGRATIONS, PgConnection, the NOTIFY Listener, the PostGIS views
+    pg.py       the PostgreSQL SQL and driver: PG_MIGRATIONS, PgConnection, the NOTIFY Listener, the PostGIS views
     url.py      is_db_url, check_db_url, redact (no psycopg import: SQLite never loads it)
     errors.py   StoreError (store_error, store_problem), UndoError
 """
@@ -76,7 +78,9 @@ from geoloc.session.schema import (
     ObservationRow,
     now_iso,
 )
-from geoloc.session.store import Change, Session, check_store, open_session, readonly_uri
+from geoloc.session.store import Change, Session, open_session
+from geoloc.session.store_pg import PgSession
+from geoloc.session.store_sqlite import SqliteSession, check_store, readonly_uri
 from geoloc.session.url import check_db_url, is_db_url, redact
 
 __all__ = [
@@ -94,10 +98,12 @@ __all__ = [
     "NvdbMarkRow",
     "ObjectRow",
     "ObservationRow",
+    "PgSession",
     "ReviewedUndo",
     "Session",
     "SessionBusy",
     "SessionLock",
+    "SqliteSession",
     "StoreError",
     "UndoError",
     "check_db_url",

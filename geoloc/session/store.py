@@ -1,9 +1,21 @@
-"""The session store: `Session`, an open session.sqlite with its in-memory mirror, and every write to it.
+"""The session store: `Session`, an open store with its in-memory mirror, and every write to it.
 
-Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when the method returns; callers show
-"saved" only after that; a failed write raises `StoreError` and reloads the mirror from the file. Deleting is a
-flag (`deleted = 1`), so every delete can be undone (`geoloc.session.undo`). Each write also appends its audit
-rows; `Change` says what a write did. The tables are in `geoloc.session.schema`.
+Every change is one transaction and is on disk when the method returns; callers show "saved" only after that; a
+failed write raises `StoreError` and reloads the mirror from the store. Deleting is a flag (`deleted = 1`), so
+every delete can be undone (`geoloc.session.undo`). Each write also appends its audit rows; `Change` says what a
+write did. The tables are in `geoloc.session.schema`.
+
+`Session` is the one interface, and everything both dialects share: the mirror, the checks, every write and
+query. What differs between the dialects is a handful of hooks (open, migrate, begin, commit, recover, ...),
+implemented once per dialect beside the class:
+
+    store_sqlite.py   SqliteSession: a session.sqlite file, one writing process (SessionLock), WAL readers;
+                      check_store and readonly_uri (refusals and read-only opens that touch nothing)
+    store_pg.py       PgSession: a PostgreSQL database, several writing processes, the mirror following the
+                      others' commits (LISTEN/NOTIFY), reconnecting, the PostGIS match table
+
+`Session(path_or_url, readonly)` returns the dialect's class (a postgresql:// URL: PgSession; else SqliteSession),
+so callers never name a dialect.
 """
 
 from __future__ import annotations
@@ -11,8 +23,6 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import os
-import sqlite3
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -23,10 +33,9 @@ import pandas as pd
 
 from geoloc.errors import InputError
 from geoloc.session.config import sqlite_path
-from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error, store_problem
+from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error
 from geoloc.session.schema import (
     ESTIMATE_FIELDS,
-    MIGRATIONS,
     NVDB_MARK_COLUMNS,
     NVDB_MARKS,
     OBJECT_COLUMNS,
@@ -55,27 +64,16 @@ def _json(d) -> str | None:
 
 
 def _writer(method):
-    """A write whose checks read the mirror before `_run` (update_object, undo, ...). In a PostgreSQL store other
-    processes write too, so the transaction (with the session's advisory lock: such writes go one at a time over
-    all processes, and the mirror brought up to date) starts before those checks, and `_run` inside goes on in it;
-    a method that then writes nothing (a no-op, a refused input) ends it. Writes that only add rows (clicks, new
-    objects) take no lock: they run side by side. In a SQLite store (the only writer is this process) it changes
-    nothing."""
+    """A write whose checks read the mirror before `_run` (update_object, undo, ...): the dialect's
+    `_checked_write` runs it. In a PostgreSQL store other processes write too, so the transaction (with the
+    session's advisory lock: such writes go one at a time over all processes, and the mirror brought up to date)
+    starts before those checks, and `_run` inside goes on in it; a method that then writes nothing (a no-op, a
+    refused input) ends it. Writes that only add rows (clicks, new objects) take no lock: they run side by side.
+    In a SQLite store (the only writer is this process) the method just runs."""
 
     @functools.wraps(method)
     def wrapper(self, *args, **kwargs):
-        if not self._pg or self.readonly or self._tx_open:
-            return method(self, *args, **kwargs)
-        with self._lock:
-            try:
-                self._begin_pg(locked=True)
-            except BaseException as exc:
-                self._failed(exc)
-            try:
-                return method(self, *args, **kwargs)
-            finally:
-                if self._tx_open:
-                    self._end_read()
+        return self._checked_write(method, *args, **kwargs)
 
     return wrapper
 
@@ -138,7 +136,23 @@ class Change:
 
 
 class Session:
-    """An open session store. All writes are serialised and committed before they return."""
+    """An open session store. All writes are serialised and committed before they return.
+
+    `Session(db_path, readonly)` opens a session.sqlite (`SqliteSession`) or, for a postgresql:// URL, a
+    database (`PgSession`); the hooks below are what each dialect implements."""
+
+    _dialects: list[type[Session]] = []  # the dialect classes, registered by defining them (store_sqlite, store_pg)
+    #: the StoreError (kind, text) of a write while the mirror could not be re-read after a failed one
+    STALE: tuple[str, str] = ("io", "the session store could not be re-read after a failed write")
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        Session._dialects.append(cls)
+
+    def __new__(cls, db_path=None, readonly: bool = False):
+        if cls is Session:  # the dialect of this store (geoloc.session imports both modules, so both are here)
+            cls = next(d for d in Session._dialects if d.handles(db_path))
+        return super().__new__(cls)
 
     def __init__(self, db_path, readonly: bool = False):
         self.readonly = readonly
@@ -154,112 +168,81 @@ class Session:
         self.external_listeners: list[Callable[[set[int]], None]] = []
         self.connection_state = ""  # PostgreSQL: "connected" or "reconnecting"; SQLite: ""
         self.gis_problem = ""  # PostgreSQL: why the PostGIS views could not be made ('' when they were)
-        self._pg = is_db_url(db_path)
-        self._tx_open = False  # PostgreSQL: a write transaction is open (see _writer)
-        self._untold: set[int] = set()  # PostgreSQL: objects others changed, not yet told to external_listeners
-        self._errors: tuple = (sqlite3.Error, OSError)
-        if self._pg:
-            from geoloc.session import pg
+        self._tx_open = False  # a write transaction is open before `_run` (PostgreSQL, see _writer)
+        self._errors: tuple = (OSError,)  # the exceptions of a failing store (the dialect adds its driver's)
+        self._open(db_path)
 
-            self._pgmod = pg
-            self._errors = (pg.psycopg.Error, OSError)
-            self.url = str(db_path)
-            self.path = pg.redact(self.url)
-            self._open_pg()
-            return
-        self.path = Path(db_path)
-        # before connecting: a refused store gets no -wal, -shm or new file beside it
-        check_store(self.path, must_exist=readonly)
-        if readonly:
-            try:
-                self._db = sqlite3.connect(readonly_uri(self.path), uri=True, check_same_thread=False)
-            except sqlite3.Error as exc:
-                raise self._open_error(exc) from None
-        else:
-            try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-            except (OSError, sqlite3.Error) as exc:
-                raise self._open_error(exc) from None
-        self._db.row_factory = sqlite3.Row
-        try:
-            if not readonly:
-                self._db.execute("PRAGMA journal_mode=WAL")
-                self._db.execute("PRAGMA synchronous=FULL")
-                self._db.execute("PRAGMA foreign_keys=ON")
-            self._migrate()
-            self._load()
-        except (sqlite3.Error, OSError) as exc:
-            self._db.close()
-            raise self._open_error(exc) from None
+    # -- what each dialect implements -------------------------------------------------------------------------
+    @classmethod
+    def handles(cls, db_path) -> bool:
+        """Whether this dialect opens `db_path` (a path or a URL)."""
+        raise NotImplementedError
+
+    def _open(self, db_path) -> None:
+        """Connect (`self._db`, `self.path`), bring the schema up to date (`_migrate`) and fill the mirror."""
+        raise NotImplementedError
 
     @property
     def location(self):
         """What to open this store again with: the session.sqlite path, or the PostgreSQL URL (with its password;
         `path` is the URL without it, for messages)."""
-        return self.url if self._pg else self.path
+        raise NotImplementedError
 
     @property
     def shared(self) -> bool:
         """A PostgreSQL store (several processes write it), not a session.sqlite file."""
-        return self._pg
+        raise NotImplementedError
 
-    def _open_pg(self) -> None:
-        pg = self._pgmod
-        try:
-            self._db = pg.PgConnection(self.url, self.readonly)
-        except pg.psycopg.Error as exc:
-            raise InputError(f"cannot connect to the session database ({pg.first_line(exc)})", self.path) from None
-        try:
-            self._migrate()
-            self._load()
-            if not self.readonly:
-                self.gis_problem = pg.create_gis_views(self._db)
-        except pg.psycopg.Error as exc:
-            self._db.close()
-            raise InputError(f"not a usable session database ({pg.first_line(exc)})", self.path) from None
-        self.connection_state = "connected"
-        self._token = f"{os.getpid()}.{id(self)}"
-        self._listener = None
-        if not self.readonly:
-            self._listener = pg.Listener(self.url, self._db.schema, self._token, self._on_notice, self._on_lost,
-                                         self._on_back)
-            self._listener.start()
-            self._listener.listening.wait(10)
+    @property
+    def schema_version(self) -> int:
+        raise NotImplementedError
 
-    def _open_error(self, exc: BaseException) -> InputError:
-        """Opening for writing failed: say why in one line (disk full, read-only folder, not a store)."""
-        if not self.readonly and store_error(exc).kind in ("full", "readonly"):
-            return InputError(f"cannot open the session store for writing: {store_problem(exc)}", str(self.path))
-        if not self.readonly and "unable to open database file" in str(exc):
-            if self.path.parent.is_dir() and not os.access(self.path.parent, os.W_OK):
-                return InputError("cannot open the session store for writing: the session folder is read-only",
-                                  str(self.path))
-            return InputError(f"cannot open the session store for writing ({exc})", str(self.path))
-        return InputError(f"not a readable session store ({exc})", str(self.path))
-
-    # -- schema ---------------------------------------------------------------------------------------
     def _migrate(self) -> None:
-        if self._pg:
-            return self._migrate_pg()
-        have = self._db.execute("PRAGMA user_version").fetchone()[0]
-        if not self._needs_migration(have):
-            return
-        with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                for v in range(have + 1, SCHEMA_VERSION + 1):
-                    for stmt in MIGRATIONS[v]:
-                        self._db.execute(stmt)
-                    self._db.execute(f"PRAGMA user_version = {v}")
-                if have == 0:
-                    self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
-                self._put_meta("schema_version", str(SCHEMA_VERSION))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
+        raise NotImplementedError
 
+    def _put_meta(self, key: str, value: str) -> None:
+        raise NotImplementedError
+
+    def _begin_write(self) -> None:
+        """Start the transaction of one write."""
+        raise NotImplementedError
+
+    def _next_action(self) -> int:
+        """The action id of the write under way."""
+        raise NotImplementedError
+
+    def _commit_write(self, ch: Change | None) -> None:
+        raise NotImplementedError
+
+    def _recover(self) -> None:
+        """After a failed write: end the transaction, and make the mirror what the store holds (or set _stale)."""
+        raise NotImplementedError
+
+    def audit_log(self) -> pd.DataFrame:
+        """Every audit row, in order (the columns of the audit table)."""
+        raise NotImplementedError
+
+    def _checked_write(self, method, *args, **kwargs):
+        """Run a `_writer` method (see there); the single writer of a SQLite store just runs it."""
+        return method(self, *args, **kwargs)
+
+    def _missing_object(self, object_id: int) -> ObjectRow | None:
+        """An object the mirror does not hold: made by another process a moment ago (PostgreSQL), else None."""
+        return None
+
+    def _hold_object(self, object_id: int) -> None:
+        """A click on an existing object: keep it from being deleted by another writer until COMMIT (PostgreSQL;
+        a SQLite store has no other writer)."""
+
+    def _wrote(self) -> None:
+        """A write was committed (PostgreSQL: the connection is known good again)."""
+
+    def publish_nvdb_matches(self, matches: pd.DataFrame) -> bool:
+        """Replace the NVDB matches a GIS reads beside the store (PostgreSQL with PostGIS, `PgSession`). False
+        when there is nowhere to publish, as for every SQLite store."""
+        return False
+
+    # -- schema and the mirror ---------------------------------------------------------------------------
     def _needs_migration(self, have: int) -> bool:
         """Whether a store at schema `have` must be brought up to date (both stores): refused when it is newer
         than this program, or older and open read-only."""
@@ -273,55 +256,7 @@ class Session:
                              "upgrade it", str(self.path))
         return True
 
-    def _pg_have(self) -> int:
-        """PostgreSQL: the schema version in `geoloc_schema` (0: a database without the session's tables)."""
-        t = self._db.execute("SELECT to_regclass(quote_ident(current_schema()) || '.geoloc_schema')").fetchone()[0]
-        if t is None:
-            return 0
-        return int(self._db.execute("SELECT COALESCE(MAX(version), 0) FROM geoloc_schema").fetchone()[0])
-
-    def _migrate_pg(self) -> None:
-        pg = self._pgmod
-        have = self._pg_have()
-        if not self._needs_migration(have):
-            return
-        with self._lock:
-            self._db.execute("BEGIN")
-            try:
-                self._db.execute(pg.LOCK_SQL)  # two processes opening a new database at once: one migrates
-                self._db.execute(pg.SCHEMA_TABLE)
-                have = self._pg_have()
-                for v in range(have + 1, SCHEMA_VERSION + 1):
-                    for stmt in pg.PG_MIGRATIONS[v]:
-                        self._db.execute(stmt)
-                if have < SCHEMA_VERSION:
-                    self._db.execute("DELETE FROM geoloc_schema")
-                    self._db.execute("INSERT INTO geoloc_schema VALUES (?)", (SCHEMA_VERSION,))
-                    if have == 0:
-                        self._db.execute("INSERT INTO meta VALUES ('created', ?)", (now_iso(),))
-                    self._put_meta("schema_version", str(SCHEMA_VERSION))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-
-    def _put_meta(self, key: str, value: str) -> None:
-        if self._pg:
-            self._db.execute("INSERT INTO meta VALUES (?, ?) ON CONFLICT (key) DO UPDATE SET value = EXCLUDED.value",
-                             (key, value))
-        else:
-            self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, value))
-
-    @property
-    def schema_version(self) -> int:
-        if self._pg:
-            return self._pg_have()
-        return int(self._db.execute("PRAGMA user_version").fetchone()[0])
-
     def _load(self) -> None:
-        if self._pg:  # first: rows changed while reading below are read again by the next _sync (idempotent)
-            self._sync_xmin = self._db.execute("SELECT pg_snapshot_xmin(pg_current_snapshot())::text").fetchone()[0]
-            self._seen_ids: dict[int, int] = {}
         self._counts = None
         self._last_action = None
         self._n_audit = int(self._db.execute("SELECT COUNT(*) FROM audit").fetchone()[0])
@@ -349,8 +284,6 @@ class Session:
             self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
 
     def close(self) -> None:
-        if self._pg and self._listener is not None:
-            self._listener.stop()
         with self._lock:
             self._db.close()
 
@@ -370,16 +303,7 @@ class Session:
         self._audit_pending = 0
         if self.readonly:
             raise InputError("the session is open read-only", str(self.path))
-        if self._pg:
-            return self._begin_pg(locked=False)
-        self._db.execute("BEGIN IMMEDIATE")
-
-    def _next_action(self) -> int:
-        if self._pg:  # several processes write: the database hands out action ids (taken at BEGIN)
-            return self._next_action_id
-        if self._last_action is None:  # one scan per open; we are the only writer (SessionLock)
-            self._last_action = int(self._db.execute("SELECT COALESCE(MAX(action_id), 0) FROM audit").fetchone()[0])
-        return self._last_action + 1
+        self._begin_write()
 
     def _audit(self, ch: Change, at: str, analyst: str, what: str, entity: str, entity_id, old, new,
                undo_of=None, redo_of=None) -> None:
@@ -391,28 +315,23 @@ class Session:
         self._audit_pending += 1
 
     def _commit(self, ch: Change | None = None) -> None:
-        if self._pg:
-            self._commit_pg(ch)
-        else:
-            self._db.execute("COMMIT")
+        self._commit_write(ch)
         self._n_audit += self._audit_pending
         self._audit_pending = 0
         self.version += 1
         self.last_saved = now_iso()
 
     def _run(self, fn: Callable[[Change, str], None]) -> Change:
-        """Run `fn(change, now)` inside one IMMEDIATE transaction. On any error: roll back (SQLite may have done so
-        itself, e.g. on SQLITE_FULL), reload the mirror from the file, and raise; a failed write of the store
-        (disk full, read-only, I/O) raises `StoreError` naming the real cause, and `write_problem` holds it until
-        a write succeeds again."""
+        """Run `fn(change, now)` inside one write transaction. On any error: roll back (SQLite may have done so
+        itself, e.g. on SQLITE_FULL), reload the mirror from the store, and raise; a failed write of the store
+        (disk full, read-only, I/O, the database gone) raises `StoreError` naming the real cause, and
+        `write_problem` holds it until a write succeeds again."""
         with self._lock:
             try:
                 if self._stale:
                     self._recover()
                     if self._stale:
-                        if self._pg:
-                            raise StoreError("offline", "the session database cannot be read now")
-                        raise StoreError("io", "the session store could not be re-read after a failed write")
+                        raise StoreError(*self.STALE)
                 self._begin()
                 ch = Change(self._next_action())
                 fn(ch, now_iso())
@@ -421,8 +340,7 @@ class Session:
                 self._failed(exc)
             self._last_action = ch.action_id
             self.write_problem = None
-            if self._pg:
-                self.connection_state = "connected"
+            self._wrote()
             return ch
 
     def _failed(self, exc: BaseException):
@@ -439,221 +357,13 @@ class Session:
             raise self.write_problem from exc
         raise exc
 
-    def _recover(self) -> None:
-        """After a failed write: end the transaction if SQLite has not, and make the mirror what the file holds."""
-        if self._pg:
-            return self._recover_pg()
-        try:
-            if self._db.in_transaction:
-                self._db.execute("ROLLBACK")
-        except sqlite3.Error:
-            pass  # the file is still what was last committed; reloading below reads that
-        try:
-            self._load()
-            self._stale = False
-        except (sqlite3.Error, OSError):
-            self._stale = True  # reloaded before the next write
-        self.version += 1  # the mirror changed back: UIs that poll redraw
-
-    # -- PostgreSQL: several writers, the mirror following the others, reconnecting -------------------------------
-    def _begin_pg(self, locked: bool) -> None:
-        """BEGIN and the action id this write will use, in one round trip; `locked` (writes that check the mirror
-        first, see `_writer`): with the session's advisory lock, and the mirror brought up to date with what others
-        committed. A connection found dead is reopened once (nothing was sent yet)."""
-        pg = self._pgmod
-        if self._tx_open:
-            return
-        for attempt in (0, 1):
-            try:
-                if self._db.broken:
-                    self._reconnect()
-                self._next_action_id = int(self._db.execute(pg.BEGIN_LOCKED_SQL if locked else pg.BEGIN_SQL)
-                                           .fetchone()[0])
-                break
-            except pg.psycopg.Error as exc:
-                if attempt or not pg.is_connection_error(exc):
-                    raise
-                self._reconnect()
-        self._tx_open = True
-        if locked:
-            self._sync()  # what it brings in is told by the listener (it hears the NOTIFY of those changes too)
-
-    def _commit_pg(self, ch: Change | None) -> None:
-        pg = self._pgmod
-        try:
-            if ch is not None and ch.audit_ids:  # the NOTIFY reaches the other processes' listeners at COMMIT
-                self._db.execute(self._db.notify_commit(self._token))
-            else:
-                self._db.execute("COMMIT")
-        except pg.psycopg.Error as exc:
-            self._tx_open = False
-            if ch is None or not pg.is_connection_error(exc):
-                raise
-            # the answer to COMMIT was lost: it may have been saved. Look, once connected again.
-            self._reconnect()
-            r = self._db.execute("SELECT 1 FROM audit WHERE action_id = ? LIMIT 1", (ch.action_id,)).fetchone()
-            if r is None:
-                raise
-        self._tx_open = False
-        if ch is not None and ch.audit_ids and self._db.last_xid is not None:  # not to be read back by _sync
-            for aid in ch.audit_ids:
-                self._seen_ids[aid] = self._db.last_xid
-
-    def _hold_object(self, object_id: int) -> None:
-        """PostgreSQL, a click on an existing object (no advisory lock): the object row is held FOR SHARE until
-        COMMIT, so a delete in another process waits for the click, or came first and the click is refused."""
-        r = self._db.execute("SELECT deleted FROM objects WHERE id = ? FOR SHARE", (int(object_id),)).fetchone()
-        if r is None or r[0]:
-            raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
-
-    def _end_read(self) -> None:
-        """End a write transaction in which nothing was written (a no-op or a refused input)."""
-        self._tx_open = False
-        try:
-            self._db.execute("ROLLBACK")
-        except self._pgmod.psycopg.Error:
-            pass
-
-    def _recover_pg(self) -> None:
-        pg = self._pgmod
-        self._tx_open = False
-        try:
-            if self._db.in_transaction and not self._db.broken:
-                self._db.execute("ROLLBACK")
-        except pg.psycopg.Error:
-            pass
-        try:
-            if self._db.broken:
-                self._reconnect()
-            self._load()
-            self._stale = False
-        except (pg.psycopg.Error, StoreError):
-            self._stale = True
-        self.version += 1
-
-    def _reconnect(self) -> None:
-        """A new connection for the writes, or StoreError("offline") while the server cannot be reached."""
-        pg = self._pgmod
-        self._db.close()
-        self._tx_open = False
-        try:
-            self._db = pg.PgConnection(self.url, self.readonly)
-        except pg.psycopg.Error as exc:
-            self.connection_state = "reconnecting"
-            raise StoreError("offline", pg.first_line(exc)) from None
-
-    def _sync(self) -> set[int]:
-        """Bring the mirror up to date with what others committed since the last look: reload the rows their audit
-        rows name. Returns the ids of the objects concerned.
-
-        Writers run side by side, so audit ids do not arrive in order; each audit row carries the id of the
-        transaction that wrote it (`xid`), and every transaction older than a snapshot's xmin has ended: rows of
-        such transactions that were not there at the last look never come. So: read the rows with xid >= the last
-        look's xmin, skip those already seen, and remember the new xmin."""
-        got = self._db.execute(
-            "WITH s AS (SELECT pg_snapshot_xmin(pg_current_snapshot()) AS xmin) "
-            "SELECT s.xmin::text, a.id, a.what, a.entity, a.entity_id, a.xid::text "
-            "FROM s LEFT JOIN audit a ON a.xid >= ?::xid8 ORDER BY a.id", (self._sync_xmin,)).fetchall()
-        xmin = int(got[0][0])
-        seen = self._seen_ids
-        rows = [r[1:5] for r in got if r[1] is not None and r[1] not in seen]
-        self._n_audit += len(rows)
-        for r in got:
-            if r[1] is not None:
-                seen[r[1]] = int(r[5])
-        self._seen_ids = {i: x for i, x in seen.items() if x >= xmin}
-        self._sync_xmin = str(xmin)
-        if not rows:
-            return set()
-        if any(r[1] == "estimates.recompute" for r in rows):
-            self._load()
-            self.version += 1
-            self._untold |= set(self.objects)
-            return set(self.objects)
-        ids: dict[str, set[int]] = {"object": set(), "observation": set(), "comment": set(), "nvdb_mark": set()}
-        for _id, _what, entity, eid in rows:
-            if entity in ids and eid is not None:
-                ids[entity].add(int(eid))
-        changed: set[int] = set()
-        if ids["object"]:
-            for r in self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE id = ANY(?)",
-                                      (sorted(ids["object"]),)):
-                row = ObjectRow(*r)
-                have = self.objects.get(row.id)
-                if have is None:
-                    self.objects[row.id] = row
-                    self._by_object.setdefault(row.id, [])
-                else:
-                    have.__dict__.update(row.__dict__)
-                changed.add(row.id)
-        if ids["observation"]:
-            nan = float("nan")
-            for r in self._db.execute(
-                    f"SELECT {', '.join(OBSERVATION_COLUMNS)} FROM observations WHERE id = ANY(?)",
-                    (sorted(ids["observation"]),)):
-                row = ObservationRow(*[nan if (x is None and i >= 11) else x for i, x in enumerate(r)])
-                have = self.observations.get(row.id)
-                if have is None:
-                    self.observations[row.id] = row
-                    self._by_object.setdefault(row.object_id, []).append(row.id)
-                else:
-                    have.__dict__.update(row.__dict__)
-                self._drop_columns(row.object_id)
-                changed.add(row.object_id)
-        if ids["comment"]:
-            for r in self._db.execute("SELECT id, object_id, at, author, kind, text FROM comments WHERE id = ANY(?)",
-                                      (sorted(ids["comment"]),)):
-                thread = self.comments.setdefault(int(r[1]), [])
-                if all(c.id != r[0] for c in thread):
-                    thread.append(CommentRow(*r))
-                    thread.sort(key=lambda c: (c.at, c.id))
-                changed.add(int(r[1]))
-        if ids["nvdb_mark"]:
-            for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks WHERE id = ANY(?)",
-                                      (sorted(ids["nvdb_mark"]),)):
-                self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
-        self._counts = None
-        self.version += 1
-        self._untold |= changed
-        return changed
-
     def _tell(self, changed: set[int]) -> None:
+        """Call the external listeners with the objects another process changed (a PostgreSQL store)."""
         for fn in list(self.external_listeners):
             try:
                 fn(changed)
             except Exception as exc:  # a broken listener must not break the store
                 log.exception("session listener failed: %r", exc)
-
-    def _on_notice(self) -> None:
-        """The listener heard another process commit: follow it now (a write under way syncs by itself)."""
-        with self._lock:
-            if not self._tx_open and not self._db.broken:
-                try:
-                    self._sync()
-                except self._pgmod.psycopg.Error:
-                    pass
-            told, self._untold = self._untold, set()
-        if told:
-            self._tell(told)
-
-    def _on_lost(self) -> None:
-        self.connection_state = "reconnecting"
-        self.write_problem = StoreError("offline", "the connection to the session database was lost")
-        self.version += 1
-        self._tell(set())
-
-    def _on_back(self) -> None:
-        with self._lock:
-            try:
-                self._reconnect()
-                self._load()
-                self._stale = False
-            except (StoreError, self._pgmod.psycopg.Error):
-                return
-            self.connection_state = "connected"
-            self.write_problem = None
-            self.version += 1
-        self._tell(set(self.objects))
 
     @staticmethod
     def _analyst(analyst: str) -> str:
@@ -704,9 +414,8 @@ class Session:
 
     def _live_object(self, object_id: int) -> ObjectRow:
         obj = self.objects.get(int(object_id))
-        if self._pg and obj is None and self._tx_open:  # made by another process a moment ago
-            self._sync()
-            obj = self.objects.get(int(object_id))
+        if obj is None:
+            obj = self._missing_object(object_id)
         if obj is None or obj.deleted:
             raise InputError(f"object #{object_id} does not exist (or was deleted)", where="object_id")
         return obj
@@ -888,8 +597,7 @@ class Session:
                                           no.get("note", ""), no.get("nvdb_id", ""))
             else:
                 self._live_object(oid)
-                if self._pg:
-                    self._hold_object(oid)
+                self._hold_object(oid)
             self._insert_observation(ch, at, analyst, oid, camera, frame, t_us, u, v, est)
 
         return self._run(fn)
@@ -915,8 +623,7 @@ class Session:
 
         def fn(ch, at):
             self._live_object(object_id)
-            if self._pg:
-                self._hold_object(object_id)
+            self._hold_object(object_id)
             ids = [self._insert_observation(ch, at, analyst, object_id, *c) for c in clean]
             ch.observation_id = ids[-1]
             ch.message = f"{len(ids)} observation(s) of #{int(object_id)}"
@@ -1106,49 +813,6 @@ class Session:
         return self._run(lambda ch, at: self._audit(ch, at, analyst, "settings.update", "session", None, old,
                                                     new))
 
-    # -- derived data for GIS (PostgreSQL) ------------------------------------------------------------------------
-    def publish_nvdb_matches(self, matches: pd.DataFrame) -> bool:
-        """PostgreSQL with PostGIS views: replace the table behind `gis_nvdb_matches` with `matches` (the
-        `matched` and `missing_in_nvdb` rows of `geoloc.matching.match_estimates`). Derived data, not audited; a
-        failure is left for the next publish. False when there is nowhere to publish."""
-        if not self._pg or self.readonly or self.gis_problem:
-            return False
-        pg = self._pgmod
-        at = now_iso()
-
-        def val(r, k):
-            x = r.get(k)
-            if x is None or (isinstance(x, float) and not np.isfinite(x)) or x is pd.NA:
-                return None
-            if k == "nvdb_codes" and not isinstance(x, str):
-                return " + ".join(sorted(str(c) for c in x)) if hasattr(x, "__iter__") else str(x)
-            if k in ("nvdb_id", "sign_code"):
-                return str(x)
-            if k == "code_match":
-                return bool(x)
-            if k in ("object_id", "n_obs"):
-                return int(x)
-            return float(x) if k not in ("outcome",) else str(x)
-
-        rows = []
-        for r in matches.to_dict("records"):
-            if val(r, "object_id") is None or val(r, "measured_e") is None or val(r, "measured_n") is None:
-                continue
-            rows.append(tuple(val(r, k) for k in pg.MATCH_COLUMNS[:-1]) + (at,))
-        cols = ", ".join(pg.MATCH_COLUMNS)
-        with self._lock:
-            try:
-                self._db.execute("BEGIN; LOCK TABLE gis_nvdb_match_rows IN EXCLUSIVE MODE; "
-                                 "DELETE FROM gis_nvdb_match_rows")
-                if rows:
-                    self._db.executemany(f"INSERT INTO gis_nvdb_match_rows ({cols}) VALUES "
-                                         f"({', '.join('?' * len(pg.MATCH_COLUMNS))})", rows)
-                self._db.execute("COMMIT")
-                return True
-            except pg.psycopg.Error:
-                self._end_read()
-                return False
-
     # -- queries ----------------------------------------------------------------------------------------------
     def live_objects(self) -> list[ObjectRow]:
         return [o for o in self.objects.values() if not o.deleted]
@@ -1219,14 +883,6 @@ class Session:
         r = self._db.execute("SELECT analyst FROM audit WHERE id = ?", (int(audit_id),)).fetchone()
         return None if r is None else str(r[0])
 
-    def audit_log(self) -> pd.DataFrame:
-        if self._pg:  # pandas reads only sqlite3 and SQLAlchemy connections; the columns of SQLite's audit table
-            cur = self._db.execute("SELECT id, action_id, at, analyst, what, entity, entity_id, old, new, undo_of, "
-                                   "redo_of FROM audit ORDER BY id")
-            return pd.DataFrame.from_records(cur.fetchall(), columns=[d.name for d in cur.description],
-                                             coerce_float=True)
-        return pd.read_sql_query("SELECT * FROM audit ORDER BY id", self._db)
-
     def counts(self) -> dict:
         """Live objects, live observations and audit rows of what is committed, from the mirror (cached until the
         next change). Never a query, and never a wait for the store's lock: a status line asks for them, and it
@@ -1257,64 +913,6 @@ class Session:
 
 
 # ------------------------------------------------------------------------------------------------ opening
-
-
-SQLITE_HEADER = b"SQLite format 3\x00"
-
-
-def readonly_uri(path) -> str:
-    """The `file:` URI that opens an SQLite store read-only and creates nothing beside it. With no -wal or -shm
-    beside it (a store closed cleanly: all of it is in the file) `immutable`; with them (a store in use, or one
-    whose writer was killed, its last commits still in the WAL) `mode=ro`, which reads through them. Plain
-    `mode=ro` on a WAL store creates the -wal and -shm it lacks."""
-    p = Path(path).resolve()
-    if p.with_name(p.name + "-wal").exists() or p.with_name(p.name + "-shm").exists():
-        return f"{p.as_uri()}?mode=ro"
-    return f"{p.as_uri()}?mode=ro&immutable=1"
-
-
-def check_store(path, must_exist: bool = True) -> None:
-    """Refuse, with an `InputError` of one line, a session.sqlite that cannot be opened as a session store:
-    missing (`must_exist`; beside a session.json that is a damaged session), empty (0 bytes), not an SQLite file,
-    truncated or damaged (SQLite's quick_check), or written by a newer program. Reads only: a refusal leaves the
-    folder exactly as it was (the annotator checks before it takes the session lock)."""
-    path = Path(path)
-    if not path.exists():
-        if not must_exist:
-            return
-        if path.with_name("session.json").is_file():
-            raise InputError("damaged session: session.json is here but its store session.sqlite is missing "
-                             "(restore it from a backup; a session kept in PostgreSQL is opened with --db)",
-                             str(path))
-        raise InputError("no session store here", str(path))
-    if not path.is_file():
-        raise InputError("not a session store (not a regular file)", str(path))
-    try:
-        with open(path, "rb") as f:
-            head = f.read(len(SQLITE_HEADER))
-    except OSError as exc:
-        raise InputError(f"cannot read the session store: {store_problem(exc)}", str(path)) from None
-    if not head:
-        raise InputError("damaged session: session.sqlite is empty (0 bytes: a copy or a disk that failed?); "
-                         "restore it from a backup", str(path))
-    if head != SQLITE_HEADER:
-        raise InputError("not a readable session store (not an SQLite database)", str(path))
-    try:
-        con = sqlite3.connect(readonly_uri(path), uri=True)
-        try:
-            have = int(con.execute("PRAGMA user_version").fetchone()[0])
-            if have > SCHEMA_VERSION:
-                raise InputError(f"written by a newer program (schema {have}, this one knows up to "
-                                 f"{SCHEMA_VERSION}); update geoloc", str(path))
-            problem = con.execute("PRAGMA quick_check(1)").fetchone()[0]
-        finally:
-            con.close()
-    except sqlite3.Error as exc:
-        problem = str(exc)
-    if problem != "ok":
-        problem = " ".join(str(problem).split())  # quick_check's report has several lines
-        raise InputError(f"damaged session store ({problem[:200]}: truncated or corrupted?); restore it from a "
-                         "backup", str(path))
 
 
 def open_session(session, readonly: bool = False, db: str | None = None) -> Session:
