@@ -1,4 +1,4 @@
-"""examples/*.py: each runs with the venv's python from a foreign working directory, exits 0, and prints the
+"""examples/<topic>/*.py: each runs with the venv's python from a foreign working directory, exits 0, and prints the
 numbers its docstring promises (checked here against independent data: truth.csv, the stored NVDB page)."""
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from geoloc.track import load_track
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
-SCRIPTS = sorted(p.name for p in EXAMPLES.glob("[0-9][0-9]_*.py"))
+SCRIPTS = sorted(p.relative_to(EXAMPLES).as_posix() for p in EXAMPLES.glob("[0-9][0-9]_*/[0-9][0-9]_*.py"))
 RIG = ROOT.parent / "shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json"
 PAGE1 = ROOT.parent / "shared/reference/nvdb/v4_vegobjekter_96_kommune1151_srid4326_page1.json"
 _OUT: dict[str, str] = {}
@@ -49,9 +49,10 @@ def truth_latlon(object_id: str):
     return geodesy.latlon_from_utm33(t["e_utm33"], t["n_utm33"])
 
 
-def test_the_five_examples_are_there():
-    assert SCRIPTS == ["01_click_to_position.py", "02_paper_vs_precise.py", "03_nvdb_sign_in_frame.py",
-                       "04_fetch_nvdb_bbox.py", "05_report_from_a_session.py"]
+def test_the_examples_are_there_grouped_by_topic():
+    assert SCRIPTS == ["01_geometry/01_click_to_position.py", "01_geometry/02_paper_vs_precise.py",
+                       "02_nvdb/01_nvdb_sign_in_frame.py", "02_nvdb/02_fetch_nvdb_bbox.py",
+                       "03_sessions/01_report_from_a_session.py", "03_sessions/02_workflow_end_to_end.py"]
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -60,13 +61,14 @@ def test_example_is_short_with_a_docstring_and_runs(name, tmp_path_factory):
     tree = ast.parse(src)
     assert len(src.splitlines()) < 60
     assert len(ast.get_docstring(tree) or "") > 80, "the docstring says what the example shows"
+    assert "`geoloc." in (ast.get_docstring(tree) or "").splitlines()[0], "its first line names the API it shows"
     assert any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in tree.body)
     assert 'if __name__ == "__main__":' in src
     assert len(run_example(name, tmp_path_factory).splitlines()) >= 3
 
 
 def test_click_to_position_lands_on_the_clicked_sign(tmp_path_factory):
-    out = run_example("01_click_to_position.py", tmp_path_factory)
+    out = run_example("01_geometry/01_click_to_position.py", tmp_path_factory)
     assert "status: ok" in out
     lat, lon = number(out, "lat"), number(out, "lon")
     error_m = float(geodesy.geodesic_distance_m(lat, lon, *truth_latlon("S01")))
@@ -76,7 +78,7 @@ def test_click_to_position_lands_on_the_clicked_sign(tmp_path_factory):
 
 
 def test_paper_is_worse_than_precise_on_the_same_click(tmp_path_factory):
-    out = run_example("02_paper_vs_precise.py", tmp_path_factory)
+    out = run_example("01_geometry/02_paper_vs_precise.py", tmp_path_factory)
     paper = re.search(r"^paper: .*error_m=([0-9.]+)", out, re.M)
     precise = re.search(r"^precise: .*error_m=([0-9.]+)", out, re.M)
     assert paper and precise, out
@@ -87,7 +89,7 @@ def test_paper_is_worse_than_precise_on_the_same_click(tmp_path_factory):
 
 
 def test_nvdb_sign_projects_inside_the_frame_and_back(tmp_path_factory):
-    out = run_example("03_nvdb_sign_in_frame.py", tmp_path_factory)
+    out = run_example("02_nvdb/01_nvdb_sign_in_frame.py", tmp_path_factory)
     assert "status: ok" in out
     u, v = number(out, "u"), number(out, "v")
     rig, track = load_rig(RIG), load_track(EXAMPLES / "small" / "track.csv")
@@ -100,7 +102,7 @@ def test_nvdb_sign_projects_inside_the_frame_and_back(tmp_path_factory):
 
 
 def test_fetch_from_the_local_server_returns_the_stored_page(tmp_path_factory):
-    out = run_example("04_fetch_nvdb_bbox.py", tmp_path_factory)
+    out = run_example("02_nvdb/02_fetch_nvdb_bbox.py", tmp_path_factory)
     n_page = len(json.loads(PAGE1.read_text(encoding="utf-8"))["objekter"])
     assert number(out, "objects") == n_page == 32
     assert number(out, "requests") == 2  # the page, then the end page its cursor leads to
@@ -108,9 +110,19 @@ def test_fetch_from_the_local_server_returns_the_stored_page(tmp_path_factory):
 
 
 def test_report_from_a_session_writes_the_corrections_it_counts(tmp_path_factory):
-    out = run_example("05_report_from_a_session.py", tmp_path_factory)
+    out = run_example("03_sessions/01_report_from_a_session.py", tmp_path_factory)
     m = re.search(r"^(\d+) corrections for Datafangst in (.+)$", out, re.M)
     assert m, out
     corrections = json.loads((Path(m.group(2)) / "nvdb_corrections.geojson").read_text(encoding="utf-8"))
     assert int(m.group(1)) == len(corrections["features"]) >= 2  # the demo's displaced NVDB signs, confirmed
     assert corrections["crs"]["properties"]["name"].endswith("25833")
+
+
+def test_the_workflow_end_to_end_fuses_every_sign_near_its_truth_and_reports(tmp_path_factory):
+    out = run_example("03_sessions/02_workflow_end_to_end.py", tmp_path_factory)
+    assert number(out, "objects") >= 3
+    assert number(out, "median_error_m") < 0.3  # two clicks per sign from the simulator's exact base pixels
+    m = re.search(r"^(\d+) corrections for Datafangst in (.+)$", out, re.M)
+    assert m, out
+    corrections = json.loads((Path(m.group(2)) / "nvdb_corrections.geojson").read_text(encoding="utf-8"))
+    assert int(m.group(1)) == len(corrections["features"]) >= 2  # the demo's displaced NVDB signs

@@ -1,12 +1,12 @@
-"""Fetch one NVDB bounding box (from a local server)
+"""Fetch one NVDB bounding box: `geoloc.nvdb.NvdbClient` against a local stand-in for NVDB API Les.
 
-`geoloc.nvdb.NvdbClient` fetching the signs in one kartutsnitt from a local stand-in for NVDB API Les V4.
+The client fetches the signs in one kartutsnitt, as it would from the real V4 API.
 
 A tiny stdlib HTTP server on 127.0.0.1 (a free port) answers `GET /vegobjekter/api/v4/vegobjekter/96` with the
 stored real V4 page of Skiltplater (Utsira, geometries in srid 4326) from ../shared/reference/nvdb/ and, asked for
 the next cursor, the stored end page (no objects); it ignores the box. Nothing leaves the machine.
 
-    .venv/bin/python examples/04_fetch_nvdb_bbox.py
+    .venv/bin/python examples/02_nvdb/02_fetch_nvdb_bbox.py
 """
 
 import threading
@@ -16,7 +16,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from geoloc.nvdb import NvdbClient
 
-NVDB = Path(__file__).resolve().parents[2] / "shared/reference/nvdb"
+NVDB = Path(__file__).resolve().parents[3] / "shared/reference/nvdb"
 FIRST = (NVDB / "v4_vegobjekter_96_kommune1151_srid4326_page1.json").read_bytes()
 END = (NVDB / "v4_vegobjekter_96_kommune1151_page2_end.json").read_bytes()
 BOX_UTM33 = (-76000.0, 6615000.0, -72000.0, 6621000.0)  # minE, minN, maxE, maxN (m) around Utsira

@@ -1,4 +1,4 @@
-"""Click to position
+"""Click to position: `geoloc.locate.locate_arrays`, one pixel to latitude/longitude, distance and sigma.
 
 One click on the base of a sign -> its latitude/longitude, distance and 1-sigma uncertainty.
 
@@ -7,7 +7,7 @@ The pixel (u, v) is in the frame of camera C3_tricam120 of the real NAPLab rig (
 ray meets the ground plane, and the offset from the GNSS antenna moves the interpolated vehicle position
 (`geoloc.locate.locate_arrays`, precise mode, the default).
 
-    .venv/bin/python examples/01_click_to_position.py
+    .venv/bin/python examples/01_geometry/01_click_to_position.py
 """
 
 from pathlib import Path
@@ -17,7 +17,7 @@ from geoloc.locate import locate_arrays
 from geoloc.rig import load_rig
 from geoloc.track import load_track
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # examples/
 RIG = HERE.parents[1] / "shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json"
 CAMERA = "C3_tricam120"
 T_US = 1_000_000  # the frame 1 s into the drive

@@ -1,4 +1,4 @@
-"""Paper vs precise
+"""Paper vs precise: `geoloc.locate.locate(mode="paper" | "precise")` on one click, against CPOS truth.
 
 The paper's method and the precise one on the same click, and how far each lands from the CPOS truth.
 
@@ -7,7 +7,7 @@ the spherical inverse haversine. `mode="precise"` (the default) uses the exact r
 pose interpolated at the frame time and a WGS84 step. The click is a real base pixel of sign S01 from
 `examples/small/clicks.csv`; its truth is in `examples/small/truth.csv` (EPSG:25833).
 
-    .venv/bin/python examples/02_paper_vs_precise.py
+    .venv/bin/python examples/01_geometry/02_paper_vs_precise.py
 """
 
 from pathlib import Path
@@ -19,7 +19,7 @@ from geoloc.locate import locate
 from geoloc.rig import load_rig
 from geoloc.track import load_track
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # examples/
 RIG = HERE.parents[1] / "shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json"
 OBJECT_ID, T_US = "S01", 1_000_000
 

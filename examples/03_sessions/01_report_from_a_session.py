@@ -1,4 +1,6 @@
-"""A report from a session: clicks go into an annotator session, a reviewer confirms, NVDB corrections come out.
+"""A report from a session: `geoloc.workflow.SessionWorkflow` add_click, review_object and write_report.
+
+Clicks go into an annotator session, a reviewer confirms, NVDB corrections come out.
 
 Simulates the `demo` drive at one frame a second (a few seconds), opens a new session on it through
 `geoloc.workflow` (the same workflow the app runs), stores two clicks of every sign from the simulator's own base

@@ -1,4 +1,4 @@
-"""NVDB sign in a frame
+"""NVDB sign in a frame: `geoloc.nvdb.parse_objects` and `geoloc.project.world_to_pixel`.
 
 Where an NVDB sign appears in a camera frame: its record's position projected into the pixels of C3_tricam120.
 
@@ -7,7 +7,7 @@ the record here is MADE UP: one type 96 Skiltplate in the V4 shape, placed besid
 `examples/small/track.csv`. `geoloc.nvdb.parse_objects` reads it as it reads real pages (e_utm33, n_utm33, lat,
 lon), and `geoloc.project.world_to_pixel` puts its base (height 0 above the ground) into the frame at t_us.
 
-    .venv/bin/python examples/03_nvdb_sign_in_frame.py
+    .venv/bin/python examples/02_nvdb/01_nvdb_sign_in_frame.py
 """
 
 from pathlib import Path
@@ -18,7 +18,7 @@ from geoloc.project import world_to_pixel
 from geoloc.rig import load_rig
 from geoloc.track import load_track
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # examples/
 RIG = HERE.parents[1] / "shared/reference/rigs/naplab_ntnu_kia_niro_8cam_rig.json"
 CAMERA = "C3_tricam120"
 T_US = 2_000_000  # the frame 2 s into the drive
