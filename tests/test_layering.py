@@ -1,6 +1,7 @@
 """The import structure of `geoloc`, read from the source with `ast` (nothing is imported, so nothing is hidden by
 import order): no import circle among its modules, no module importing a layer above its own, no private name
-imported across modules, and never `annotator` (the app stands above the whole library).
+imported from another unit (module, or package taken whole), and never `annotator` (the app stands above the
+whole library).
 
 Every import counts, at module level and inside functions: a function-level import is still a dependency, only a
 later one, and a circle through it is a circle a reader must untangle all the same. Imports under
@@ -203,11 +204,13 @@ def test_geoloc_never_imports_annotator():
     assert wrong == [], f"the library imports the app: {wrong}"
 
 
-def test_no_private_name_is_imported_from_another_module():
-    """`from geoloc.x import _name` couples a module to another's internals: what two modules share is public."""
+def test_no_private_name_is_imported_from_another_unit():
+    """`from geoloc.x import _name` couples a module to another's internals: what two units share is public. A
+    package is one unit (as in LAYERS): its own modules may share its internals, which nothing outside it sees."""
     wrong = [f"{m} line {line}: {name} from {target}" for m, t in EDGES.items() for target, uses in t.items()
+             if target != "annotator" and unit_of(target) != unit_of(m)
              for line, name in uses if name.startswith("_") and not name.startswith("__")]
-    assert wrong == [], "private names imported across modules:\n" + "\n".join(wrong)
+    assert wrong == [], "private names imported across units:\n" + "\n".join(wrong)
 
 
 @pytest.mark.parametrize("package", ["workflow"])
