@@ -147,7 +147,8 @@ class Session:
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
-        Session._dialects.append(cls)
+        if Session in cls.__bases__:  # a dialect; a subclass of one (a test double, ...) is not another
+            Session._dialects.append(cls)
 
     def __new__(cls, db_path=None, readonly: bool = False):
         if cls is Session:  # the dialect of this store (geoloc.session imports both modules, so both are here)
