@@ -1,17 +1,19 @@
 """The session file format: the SQLite tables, their migrations, and the rows the store mirrors in memory.
 
 Schema version `SCHEMA_VERSION` is kept in `PRAGMA user_version`; `MIGRATIONS` bring older files up to date
-(see the package docstring, `geoloc.session`, for what each table holds). Every stored time is `now_iso()`.
+(see the package docstring, `geoloc.session`, for what each table holds). Every stored time is `now_iso()`
+(`geoloc.io`, re-exported here).
 The PostgreSQL store has the same steps in its dialect (`geoloc.session.pg.PG_MIGRATIONS`): a new step goes into
 both (tests/test_session_pg.py checks that they match).
 """
 
 from __future__ import annotations
 
-import datetime as _dt
 from dataclasses import dataclass
 
 import numpy as np
+
+from geoloc.io import now_iso  # noqa: F401 (re-exported: every stored time has this one format)
 
 SCHEMA_VERSION = 5
 OBJECT_FIELDS = ("kind", "sign_code", "note", "nvdb_id")  # what analysts edit
@@ -90,7 +92,7 @@ MIGRATIONS: dict[int, list[str]] = {
         """CREATE TRIGGER comments_append_only_delete BEFORE DELETE ON comments
             BEGIN SELECT RAISE(ABORT, 'comments are never deleted'); END""",
     ],
-    4: [  # proposals (issue 12): an observation is clicked by the analyst or tracked from a click and accepted
+    4: [  # proposals (geoloc.assist): an observation is clicked by the analyst or tracked from a click and accepted
         """ALTER TABLE observations ADD COLUMN source TEXT NOT NULL DEFAULT 'clicked'
             CHECK (source IN ('clicked', 'tracked'))""",
         """ALTER TABLE observations ADD COLUMN score REAL""",
@@ -98,7 +100,7 @@ MIGRATIONS: dict[int, list[str]] = {
             WHEN NEW.source IS NOT OLD.source OR NEW.score IS NOT OLD.score
             BEGIN SELECT RAISE(ABORT, 'stored clicks are never altered'); END""",
     ],
-    5: [  # the NVDB worklist (issue 12): an object linked to the NVDB sign it is, and NVDB signs marked
+    5: [  # the NVDB worklist (geoloc.worklist): an object linked to the NVDB sign it is, and NVDB signs marked
         # "not present" (looked for in the frames, not there) or "skipped"; '' is no mark (a mark undone)
         """ALTER TABLE objects ADD COLUMN nvdb_id TEXT NOT NULL DEFAULT ''""",
         """CREATE TABLE nvdb_marks (
@@ -112,11 +114,6 @@ MIGRATIONS: dict[int, list[str]] = {
 }
 OBSERVATION_SOURCES = ("clicked", "tracked")
 NVDB_MARKS = ("not_present", "skipped")  # what the worklist can say of an NVDB sign besides linking an object
-
-
-def now_iso() -> str:
-    """UTC time, ISO 8601 with milliseconds."""
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 # ------------------------------------------------------------------------------------------ rows in memory
