@@ -38,7 +38,7 @@ class AnalysisPanel:
         self.pngs: dict[str, bytes] = {}
         self.latency = None
         self._busy = threading.Lock()
-        has_truth = self.ws.truth is not None
+        has_truth = self.ws.flow.truth is not None
         opts = list(PLOTS) if has_truth else ["spread of repeated observations"]
         self.summary = gui.add_markdown("*Press Refresh to compute the plots from the session as it is now.*")
         self.which = gui.add_dropdown("Plot", opts, initial_value=opts[0])
@@ -55,7 +55,7 @@ class AnalysisPanel:
         self.enlarged = False
         gui.add_markdown("**GNSS latency** (from the spread of repeated observations: the latency at which each "
                          "object's clicks agree best)")
-        self.lat_md = gui.add_markdown(f"Session latency now: **{self.ws.latency_ms:g} ms**.")
+        self.lat_md = gui.add_markdown(f"Session latency now: **{self.ws.flow.latency_ms:g} ms**.")
         self.estimate_btn = gui.add_button("Estimate latency from the clicks")
         self.apply_btn = gui.add_button("Apply the estimated latency to the session", disabled=True)
 
@@ -69,7 +69,7 @@ class AnalysisPanel:
     def refresh_plots(self) -> None:
         ws = self.ws
         t0 = time.perf_counter()
-        result = ws.error_analysis()
+        result = ws.flow.error_analysis()
         self.pngs = result["pngs"]
         lines = []
         if result["errors"] is not None:
@@ -85,8 +85,8 @@ class AnalysisPanel:
                          f"{float(worst['rms_m']):.2f} m")
         else:
             lines.append("- Spread: no object observed twice yet.")
-        lines.append(f"*Computed in {(time.perf_counter() - t0) * 1000:.0f} ms at latency {ws.latency_ms:g} ms "
-                     f"({ws.mode} mode).*")
+        lines.append(f"*Computed in {(time.perf_counter() - t0) * 1000:.0f} ms at latency {ws.flow.latency_ms:g} ms "
+                     f"({ws.flow.mode} mode).*")
         self.summary.content = "\n".join(lines)
         self.show()
 
@@ -119,17 +119,17 @@ class AnalysisPanel:
             try:
                 ws = self.ws
                 t0 = time.perf_counter()
-                est = ws.estimate_latency()
+                est = ws.flow.estimate_latency()
                 self.latency = est
                 dt = time.perf_counter() - t0
                 if est.observable:
                     self.lat_md.content = (f"Estimated: **{est.latency_ms:.0f} ± {est.sigma_ms:.0f} ms** from "
                                            f"{est.n_objects} objects, {est.n_obs} observations (RMS spread "
                                            f"{est.rms_spread_zero_m:.3f} m at 0 ms → {est.rms_spread_m:.3f} m); "
-                                           f"session now {ws.latency_ms:g} ms. ({dt:.1f} s)")
+                                           f"session now {ws.flow.latency_ms:g} ms. ({dt:.1f} s)")
                     self.apply_btn.disabled = False
                 else:
-                    self.lat_md.content = f"Not applied: {md(est.message, 500)}. Session now {ws.latency_ms:g} ms."
+                    self.lat_md.content = f"Not applied: {md(est.message, 500)}. Session now {ws.flow.latency_ms:g} ms."
             except Exception as exc:  # a failed estimate must not break the tab
                 self.lat_md.content = f"Latency estimate failed: {md(str(exc), 300)}"
             finally:
@@ -143,8 +143,8 @@ class AnalysisPanel:
             self.cs.panel.set_message("Estimate the latency first (it must be observable).", "refused")
             return
         value = round(float(est.latency_ms), 1)
-        self.cs.apply_settings(self.ws.mode, value, latency_source="estimated")
-        if abs(self.ws.latency_ms - value) < 1e-9:
+        self.cs.apply_settings(self.ws.flow.mode, value, latency_source="estimated")
+        if abs(self.ws.flow.latency_ms - value) < 1e-9:
             self.lat_md.content = (f"Applied: the session's latency is now **{value:g} ms**; every estimate was "
                                    "recomputed from the stored pixels. Refresh the plots to see the effect.")
             self.apply_btn.disabled = True

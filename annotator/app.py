@@ -39,6 +39,7 @@ from geoloc.session import (
     store_problem,
     write_config,
 )
+from geoloc.workflow import SessionWorkflow
 
 DEFAULT_SESSION = "sessions/demo"
 # `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
@@ -83,7 +84,7 @@ class App:
     def __post_init__(self):
         self._dirty = threading.Event()
         self._stop = threading.Event()
-        self.ws.listeners.append(lambda change, text: self._dirty.set())
+        self.ws.flow.listeners.append(lambda change, text: self._dirty.set())
         self._thread = threading.Thread(target=self._broadcast, name="annotator-broadcast", daemon=True)
         self._thread.start()
         self.server.on_client_connect(self._connect)
@@ -143,7 +144,7 @@ class App:
                 continue
             time.sleep(BROADCAST_DEBOUNCE_S)
             self._dirty.clear()
-            v = self.ws.version
+            v = self.ws.flow.version
             for cs in self.clients.all():
                 if cs.state.seen_version < v:
                     try:
@@ -162,7 +163,7 @@ class App:
         self.server.stop()
         if self.features is not None:
             self.features.stop()
-        self.ws.session.close()
+        self.ws.close()
         if self.lock is not None:
             self.lock.release()
 
@@ -226,7 +227,8 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
             say(f"annotator: store {session.path} (PostgreSQL, shared"
                 + (f"; no PostGIS views: {session.gis_problem})" if session.gis_problem else "; PostGIS views)"))
         t0 = time.perf_counter()
-        ws = Workspace(session_dir, rec, session, dict(cfg["settings"]), default_analyst=default_analyst)
+        ws = Workspace(SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]),
+                                       default_analyst=default_analyst))
         ws.stats.add("open_workspace", time.perf_counter() - t0)
     except BaseException:
         lock.release()
@@ -250,11 +252,11 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
         server = start_viser(policy, host=host, port=port, label="geoloc annotator", verbose=False)
     except OSError as exc:
         lock.release()
-        ws.session.close()
+        ws.close()
         raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc})", where="--host/--port") from None
     from annotator.frame_view import VIEW_DISTANCE, FrameGeometry, fit_fov
 
-    cam = ws.rig.camera(next(iter(ws.cameras))).model
+    cam = ws.flow.rig.camera(next(iter(ws.flow.cameras))).model
     server.initial_camera.up = (0.0, -1.0, 0.0)
     server.initial_camera.position = (0.0, 0.0, -VIEW_DISTANCE)
     server.initial_camera.look_at = (0.0, 0.0, 0.0)
@@ -323,9 +325,9 @@ def main(argv=None) -> int:
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    c = app.ws.session.counts()
+    c = app.ws.flow.counts()
     print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
-          f"recording {app.ws.recording.path}")
+          f"recording {app.ws.flow.recording.path}")
     if app.features is not None:
         print(f"annotator: live map at {app.features.url} (also in the side panel of every browser tab)")
     print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)

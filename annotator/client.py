@@ -39,7 +39,7 @@ class ClientSession:
     def __init__(self, ws: Workspace, client: viser.ClientHandle, ask_name: bool = True):
         self.ws = ws
         self.client = client
-        first_cam = next(iter(ws.cameras))
+        first_cam = next(iter(ws.flow.cameras))
         self.state = ClientState(client.client_id, camera=first_cam)
         self._ask_name = ask_name
         self.started = threading.Event()  # set when start() is done (the frame drawn, the panel built, name asked)
@@ -60,11 +60,11 @@ class ClientSession:
         self.focus_map = None  # focus_map(lat, lon, zoom): centre this tab's map there once (`MapFeatures`)
         self.wait_map_asked = None  # wait_map_asked(timeout_s): until the browser asked for the map's page
         self._told_run: dict[int, int] = {}  # object id -> the proposals run whose "none found" was said
-        self._runs_before = ws.proposal_runs  # runs that ended before this tab opened are not news to it
+        self._runs_before = ws.flow.proposal_runs  # runs that ended before this tab opened are not news to it
         # at connect the canvas is the whole window (no panel docked yet): the panels are sized from it
         cam = client.camera
         self.layout = layout_for(getattr(cam, "image_width", None), getattr(cam, "image_height", None))
-        model = ws.rig.camera(first_cam).model
+        model = ws.flow.rig.camera(first_cam).model
         self.geom = FrameGeometry(model.width, model.height)
         data, _ = self._frame_bytes(first_cam, 0, full=True)
         self.view = FrameView(client, self.geom, data, self.on_pixel, self.on_probe,  # the frame before the panel
@@ -73,7 +73,7 @@ class ClientSession:
         client.flush()
         self.panel: Panel | None = None  # built by start(), once the browser has drawn the frame
         self.pump = FramePump(self._render, name=f"frames-{client.client_id}")
-        self.player = Player(ws.cameras[first_cam].t_us, self._play_frame, self._play_end)
+        self.player = Player(ws.flow.cameras[first_cam].t_us, self._play_frame, self._play_end)
         client.camera.on_update(lambda cam: self._camera_moved())
 
     # -- start-up ----------------------------------------------------------------------------------------
@@ -103,7 +103,7 @@ class ClientSession:
         self.panel = Panel(self)
         self.view.fit()
         self.panel.set_status("saved")
-        self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
+        self.panel.set_modes(self.ws.flow.mode, self.ws.flow.latency_ms)
         if place is not None:  # a reload: the frame and the selection it had
             if place["camera"] != self.state.camera:
                 self.set_camera(place["camera"])
@@ -111,7 +111,7 @@ class ClientSession:
         self.refresh()
         if not self._navigated:  # frame info and overlays (the same JPEG bytes are not sent twice)
             self.pump.request(place["frame"] if place is not None else 0, full=True)
-        name = self.ws.default_analyst
+        name = self.ws.flow.default_analyst
         if not name and self._ask_name:
             self.panel.set_analyst("", reading=True)
             name = (self._browser_item(LOCAL_STORAGE_KEY) or "").strip()
@@ -161,26 +161,26 @@ class ClientSession:
             p = json.loads(raw) if raw else None
         except ValueError:
             return None
-        if not isinstance(p, dict) or p.get("session") != str(self.ws.session_dir.resolve()):
+        if not isinstance(p, dict) or p.get("session") != str(self.ws.flow.session_dir.resolve()):
             return None
         cam = p.get("camera")
-        if cam not in self.ws.cameras or not isinstance(p.get("frame"), int):
+        if cam not in self.ws.flow.cameras or not isinstance(p.get("frame"), int):
             return None
-        frame = max(0, min(p["frame"], self.ws.cameras[cam].n_frames - 1))
+        frame = max(0, min(p["frame"], self.ws.flow.cameras[cam].n_frames - 1))
         sel = p.get("selected")
-        o = self.ws.session.objects.get(sel) if isinstance(sel, int) else None
+        o = self.ws.flow.live_object(sel) if isinstance(sel, int) else None
         mv = p.get("map_view")
         ok = isinstance(mv, list) and len(mv) == 3 and all(isinstance(x, (int, float)) and math.isfinite(x)
                                                            for x in mv)
         view = tuple(float(x) for x in mv) if ok and MAP_ZOOM_RANGE[0] <= mv[2] <= MAP_ZOOM_RANGE[1] else None
-        return {"camera": cam, "frame": frame, "selected": sel if o is not None and not o.deleted else None,
+        return {"camera": cam, "frame": frame, "selected": sel if o is not None else None,
                 "map_view": view}
 
     def remember_place(self) -> None:
         """Keep the tab's camera, frame and selection in the browser (localStorage) for a reload; sent only when
         they changed."""
         st = self.state
-        value = json.dumps({"session": str(self.ws.session_dir.resolve()), "camera": st.camera, "frame": st.frame,
+        value = json.dumps({"session": str(self.ws.flow.session_dir.resolve()), "camera": st.camera, "frame": st.frame,
                             "selected": st.selected,
                             "map_view": None if self.map_view is None else [round(x, 7) for x in self.map_view]})
         if value == getattr(self, "_place_sent", None) or self._closed:
@@ -287,17 +287,17 @@ class ClientSession:
         st = self.state
         with st.lock:
             cam = st.camera
-            frame = max(0, min(int(frame), self.ws.cameras[cam].n_frames - 1))
+            frame = max(0, min(int(frame), self.ws.flow.cameras[cam].n_frames - 1))
             st.frame = frame
         data, readable = self._frame_bytes(cam, frame, full)
-        if readable and full and frame in self.ws.cameras[cam].unreadable:
+        if readable and full and frame in self.ws.flow.cameras[cam].unreadable:
             readable = False
         st.frame_readable = readable
         self.view.show(data)
         self.redraw_overlays()
-        info = self.ws.frame_info(cam, frame)
+        info = self.ws.flow.frame_info(cam, frame)
         info["readable"] = readable
-        self.panel.set_frame(info, self.ws.cameras[cam].n_frames)
+        self.panel.set_frame(info, self.ws.flow.cameras[cam].n_frames)
         if not readable:
             why = self.ws.frame_problem(cam, frame)
             self.panel.set_message(f"Frame {frame} cannot be read ({why}); the app works on, step to another "
@@ -316,7 +316,7 @@ class ClientSession:
     def redraw_overlays(self) -> None:
         t0 = time.perf_counter()
         st = self.state
-        layers = overlays.compute(self.ws, st) if st.frame_readable and not st.overlays_hidden else []
+        layers = overlays.compute(self.ws.flow, st) if st.frame_readable and not st.overlays_hidden else []
         overlays.place_labels(layers, st.label_scale, (self.geom.width, self.geom.height))
         self.view.draw(layers)
         self.ws.stats.add("overlays", time.perf_counter() - t0)
@@ -326,7 +326,7 @@ class ClientSession:
         stops), full size otherwise. A frame beyond either end shows the end, and says so."""
         self._navigated = True
         cam = self.state.camera
-        n = self.ws.cameras[cam].n_frames
+        n = self.ws.flow.cameras[cam].n_frames
         if not 0 <= frame < n:
             shown = max(0, min(frame, n - 1))
             self.panel.set_message(f"There is no frame {frame}: {cam} has frames 0-{n - 1}. Showing frame {shown}.",
@@ -337,10 +337,10 @@ class ClientSession:
     def step(self, frames: int = 0, seconds: float = 0.0) -> None:
         st = self.state
         if seconds:
-            target = self.ws.step_frames(st.camera, st.frame, seconds)
+            target = self.ws.flow.step_frames(st.camera, st.frame, seconds)
         else:
             target = st.frame + frames
-        target = max(0, min(target, self.ws.cameras[st.camera].n_frames - 1))
+        target = max(0, min(target, self.ws.flow.cameras[st.camera].n_frames - 1))
         self._navigated = True
         self.pump.request(target, full=True)
 
@@ -361,19 +361,19 @@ class ClientSession:
         self.step(seconds=-1.0)
 
     def set_camera(self, name: str) -> None:
-        if name not in self.ws.cameras or name == self.state.camera:
+        if name not in self.ws.flow.cameras or name == self.state.camera:
             return
         was_playing = self.player.playing
         self.player.stop()
         st = self.state
         with st.lock:
-            t = self.ws.frame_t_us(st.camera, st.frame)
+            t = self.ws.flow.frame_t_us(st.camera, st.frame)
             st.camera = name
-            st.frame = self.ws.frame_at_time(name, t)
-        model = self.ws.rig.camera(name).model
+            st.frame = self.ws.flow.frame_at_time(name, t)
+        model = self.ws.flow.rig.camera(name).model
         self.geom = FrameGeometry(model.width, model.height)
         self.view.set_geometry(self.geom)
-        self.player = Player(self.ws.cameras[name].t_us, self._play_frame, self._play_end)
+        self.player = Player(self.ws.flow.cameras[name].t_us, self._play_frame, self._play_end)
         if self.panel.camera.value != name:
             self.panel.camera.value = name
         self.pump.request(st.frame, full=True)
@@ -414,7 +414,7 @@ class ClientSession:
 
     def _settled(self) -> None:
         """The status line after an action: all saved, or, while the store refuses writes, why not."""
-        problem = self.ws.write_problem
+        problem = self.ws.flow.write_problem
         if problem is not None:
             self.panel.set_status("error", str(problem))
         else:
@@ -481,7 +481,7 @@ class ClientSession:
             return
         try:
             st = self.state
-            info = self.ws.pixel_info(st.camera, st.frame, u, v)
+            info = self.ws.flow.pixel_info(st.camera, st.frame, u, v)
             self.probe = info
             self.panel.set_message(f"Under the pointer {info['text']} (Alt+click: not stored).", "info")
         finally:
@@ -534,7 +534,7 @@ class ClientSession:
             self.panel.set_status("saved")
             self.panel.set_message(res.message, "ok")
             self.panel.refresh_objects()
-        self.state.seen_version = self.ws.version
+        self.state.seen_version = self.ws.flow.version
         self.ws.stats.add("click", time.perf_counter() - t0)
         self.remember_place()
         if self.side is not None:  # the Review tab (after the click is shown: not on its latency path)
@@ -590,8 +590,7 @@ class ClientSession:
     def select(self, object_id: int | None, jump: bool = False) -> None:
         self.flush_text()
         st = self.state
-        if object_id is not None and (object_id not in self.ws.session.objects
-                                      or self.ws.session.objects[object_id].deleted):
+        if self.ws.flow.live_object(object_id) is None:
             object_id = None
         st.selected = object_id
         st.selected_obs = None
@@ -605,7 +604,7 @@ class ClientSession:
         if self.state.selected is None:
             self.panel.set_message("Select an object first.", "refused")
             return
-        best = self.ws.best_frame(self.state.selected)
+        best = self.ws.flow.best_frame(self.state.selected)
         if best is None:
             self.panel.set_message(f"#{self.state.selected} has no usable observation yet.", "info")
             self.redraw_overlays()
@@ -690,7 +689,7 @@ class ClientSession:
 
     def set_auto_accept(self, on: bool) -> None:
         if self._write(lambda: self.ws.auto_accept_to(self.state, on)) is None:
-            self.panel.set_auto_accept(self.ws.auto_accept)  # refused (no name yet): the box shows the truth
+            self.panel.set_auto_accept(self.ws.flow.auto_accept)  # refused (no name yet): the box shows the truth
 
     def toggle_overlays_hidden(self) -> None:
         """H: hide every overlay (to see the base under the markers), H again shows them (viser 1.1.1 tells the
@@ -709,7 +708,7 @@ class ClientSession:
         if not self.state.analyst:
             self.panel.set_message("Enter your name first.", "refused")
             return
-        if self._write(lambda: self.ws.apply_settings(self.state.analyst, mode, latency_ms,
+        if self._write(lambda: self.ws.flow.apply_settings(self.state.analyst, mode, latency_ms,
                                                       latency_source)) is not None:
             self.refresh()
 
@@ -717,7 +716,7 @@ class ClientSession:
         """Once per proposals run of the selected object that found nothing: say so in the message line, and why
         (the click's message said nothing of proposals, and only A later said there were none to accept)."""
         sel = self.state.selected
-        run = self.ws.proposal_outcome(sel)
+        run = self.ws.flow.proposal_outcome(sel)
         if run is None or run["proposed"] or self._told_run.get(sel) == run["run"] \
                 or run["run"] <= self._runs_before or run.get("analyst") != self.state.analyst:
             return
@@ -732,9 +731,9 @@ class ClientSession:
         if self._closed or self.panel is None:
             return
         with self.client.atomic():
-            self.state.seen_version = self.ws.version
+            self.state.seen_version = self.ws.flow.version
             self.panel.refresh_objects()
-            self.panel.set_modes(self.ws.mode, self.ws.latency_ms)
+            self.panel.set_modes(self.ws.flow.mode, self.ws.flow.latency_ms)
             self._settled()
             self.redraw_overlays()
             self._tell_no_proposals()

@@ -48,8 +48,8 @@ class Exports:
     def __init__(self, ws, clients):
         self.ws = ws
         self.clients = clients
-        if ws.nvdb_data.available:  # the drive's seen-mask takes a few seconds: compute it before it is asked for
-            threading.Thread(target=ws.seen_mask, name="nvdb-seen-mask", daemon=True).start()
+        if ws.flow.nvdb_data.available:  # the drive's seen-mask takes a few seconds: compute it before it is asked for
+            threading.Thread(target=ws.flow.seen_mask, name="nvdb-seen-mask", daemon=True).start()
 
     def register(self, server) -> None:
         producers = {"nvdb-report": self.report, "estimates.geojson": self.estimates_geojson,
@@ -64,7 +64,7 @@ class Exports:
                 cs = self.clients.get(int(client_id))
             except (TypeError, ValueError):
                 cs = None
-        name = (cs.state.analyst if cs is not None else "") or self.ws.default_analyst
+        name = (cs.state.analyst if cs is not None else "") or self.ws.flow.default_analyst
         if required and not name:
             raise InputError("enter your name in the app first (it goes into the report)")
         return name
@@ -73,37 +73,37 @@ class Exports:
     def estimates_geojson(self, client_id=None):
         from geoloc.export import estimates_geojson, geojson_bytes
 
-        df = self.ws.estimates_frame()
+        df = self.ws.flow.estimates_frame()
         data = geojson_bytes(estimates_geojson(df))
-        self.ws.log_export(self.analyst(client_id, required=False), "export.estimates",
+        self.ws.flow.log_export(self.analyst(client_id, required=False), "export.estimates",
                            {"format": "geojson", "objects": len(df)})
-        return f"{self.ws.session_name}_estimates_{_stamp()}.geojson", data, "application/geo+json"
+        return f"{self.ws.flow.session_name}_estimates_{_stamp()}.geojson", data, "application/geo+json"
 
     def estimates_csv(self, client_id=None):
         from geoloc.export import estimates_csv
 
-        df = self.ws.estimates_frame()
+        df = self.ws.flow.estimates_frame()
         data = estimates_csv(df)
-        self.ws.log_export(self.analyst(client_id, required=False), "export.estimates",
+        self.ws.flow.log_export(self.analyst(client_id, required=False), "export.estimates",
                            {"format": "csv", "objects": len(df)})
-        return f"{self.ws.session_name}_estimates_{_stamp()}.csv", data, "text/csv; charset=utf-8"
+        return f"{self.ws.flow.session_name}_estimates_{_stamp()}.csv", data, "text/csv; charset=utf-8"
 
     def backup(self, client_id=None):
         from geoloc.export import backup_filename, backup_zip_bytes
 
-        if self.ws.session.shared:
+        if self.ws.flow.shared:
             raise InputError("this session is kept in PostgreSQL: back the database up with pg_dump")
-        data, manifest = backup_zip_bytes(self.ws.session_dir)
-        self.ws.log_export(self.analyst(client_id, required=False), "export.backup",
+        data, manifest = backup_zip_bytes(self.ws.flow.session_dir)
+        self.ws.flow.log_export(self.analyst(client_id, required=False), "export.backup",
                            {"bytes": len(data), "tables": manifest.get("tables", {})})
-        return backup_filename(self.ws.session_dir), data, "application/zip"
+        return backup_filename(self.ws.flow.session_dir), data, "application/zip"
 
     def report(self, client_id=None):
         """The NVDB correction report zip (see the module docstring)."""
         analyst = self.analyst(client_id)
-        folder = f"nvdb_report_{self.ws.session_name}_{_stamp()}"
+        folder = f"nvdb_report_{self.ws.flow.session_name}_{_stamp()}"
         with tempfile.TemporaryDirectory(prefix="geoloc-report-") as tmp:
             out = Path(tmp) / folder
-            self.ws.write_report(out, analyst)
+            self.ws.flow.write_report(out, analyst)
             data = zip_folder(out, folder)
         return f"{folder}.zip", data, "application/zip"

@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from annotator import map_page
+from geoloc.workflow.view import LIVE_COLUMNS
 
 WEDGE_RANGE_M = 30.0  # as far as the frame overlays go
 EMPTY = {"type": "FeatureCollection", "features": []}
@@ -76,21 +77,21 @@ class SessionMapData:
 
     @property
     def nvdb_problem(self) -> str:
-        return self.ws.nvdb_data.problem
+        return self.ws.flow.nvdb_data.problem
 
     @property
     def nvdb_available(self) -> bool:
-        return self.ws.nvdb_data.available
+        return self.ws.flow.nvdb_data.available
 
     # -- fixed layers -------------------------------------------------------------------------------------
     def _static_layers(self) -> dict:
-        tr = self.ws.track
+        tr = self.ws.flow.track
         out = {"track": map_page.track_layer(np.asarray(tr.lat_deg), np.asarray(tr.lon_deg)), "truth": EMPTY,
                "nvdb": EMPTY}
-        t = self.ws.recording.truth
+        t = self.ws.flow.recording.truth
         if t is not None and len(t):
             out["truth"] = map_page.truth_layer(t)
-        points = self.ws.nvdb_data.points
+        points = self.ws.flow.nvdb_data.points
         if points is not None and len(points):
             out["nvdb"] = map_page.nvdb_layer(points)
         return out
@@ -103,7 +104,7 @@ class SessionMapData:
             if st is not None:
                 per.append((st.client_id, st.camera, st.frame, st.selected))
         per.sort(key=lambda x: x[0])
-        return (*self.ws.state_key(), tuple(per))
+        return (*self.ws.flow.state_key(), tuple(per))
 
     def version(self) -> int:
         sig = self._signature()
@@ -156,11 +157,11 @@ class SessionMapData:
 
         ws = self.ws
         cam, frame = st.camera, int(st.frame)
-        src = ws.cameras.get(cam)
+        src = ws.flow.cameras.get(cam)
         if src is None or not (0 <= frame < src.n_frames):
             return EMPTY
         t_us = int(src.t_us[frame])
-        v = camera_view(ws.rig, ws.track, cam, t_us, ws.latency_ms)
+        v = camera_view(ws.flow.rig, ws.flow.track, cam, t_us, ws.flow.latency_ms)
         if v is None:
             return EMPTY
         return map_page.vehicle_layer(v["lat"], v["lon"], v["heading_deg"], hfov_deg=v["hfov_deg"],
@@ -169,15 +170,16 @@ class SessionMapData:
 
     def snapshot(self) -> Snapshot:
         """The shared layers and the NVDB match at the current session state (rebuilt only after a change)."""
-        key = self.ws.state_key()
+        view = self.ws.flow.view()
         with self._snap_lock:
-            if self._snap is not None and self._snap.key == key:
+            if self._snap is not None and self._snap.key == view.key:
                 return self._snap
-            est = self.ws.live_estimates()
-            matches = self.ws.nvdb_matches(est)
-            offsets = self.ws.nvdb_offsets(matches)
-            base = map_page.estimates_layer(est, matches)
-            self._snap = Snapshot(key, est, matches, offsets, base, map_page.matches_layer(matches))
+            matches = view.matches
+            cols = LIVE_COLUMNS + (["nvdb_offset_m"] if len(matches) else [])  # the offset the view joined
+            est = view.placed()[cols].reset_index(drop=True)
+            offsets = self.ws.flow.nvdb_offsets()
+            base = map_page.estimates_layer(est)
+            self._snap = Snapshot(view.key, est, matches, offsets, base, map_page.matches_layer(matches))
             return self._snap
 
     def offsets(self) -> dict[int, float]:
@@ -186,7 +188,7 @@ class SessionMapData:
 
     def focus_of(self, object_id) -> tuple[float, float] | None:
         """(lat, lon) of an object's fused position, for reviewer mode's map focus."""
-        f = self.ws.fused.get(int(object_id)) if object_id is not None else None
+        f = self.ws.flow.view().fused.get(int(object_id)) if object_id is not None else None
         if f is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
             return None
         return float(f.lat), float(f.lon)

@@ -33,7 +33,7 @@ class MapFeatures:
             self._make = lambda p: MapServer(self.data, host=host, port=p, tiles_url=tiles_url,
                                              tiles_attribution=tiles_attribution, poll_ms=POLL_MS,
                                              allowed_hosts=allowed_hosts,
-                                             title=f"geoloc map: {app.ws.session_dir.name}")
+                                             title=f"geoloc map: {app.ws.flow.session_dir.name}")
             self._make(0)  # checks the tile URL template now, with a clear message
         except ValueError as exc:
             raise InputError(str(exc), where="--tiles") from None

@@ -79,8 +79,8 @@ class Layer:
 class _Batch:
     """All ground points of one frame's overlays, projected with ONE `world_to_pixel` call."""
 
-    def __init__(self, ws, camera, t_us):
-        self.ws, self.camera, self.t_us = ws, camera, t_us
+    def __init__(self, flow, camera, t_us):
+        self.flow, self.camera, self.t_us = flow, camera, t_us
         self._lat: list[np.ndarray] = []
         self._lon: list[np.ndarray] = []
         self._h: list[np.ndarray] = []
@@ -109,8 +109,8 @@ class _Batch:
         if height_m is None and height_above_road_m is None:
             return self.add(lat, lon)
         h = np.full(lat.size, np.nan) if height_m is None else np.asarray(height_m, float)
-        z = surveyed_z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, lat, lon, h, height_above_road_m,
-                                   self.ws.latency_ms)
+        z = surveyed_z_ground_m_at(self.flow.rig, self.flow.track, self.t_us, lat, lon, h, height_above_road_m,
+                                   self.flow.latency_ms)
         sl = self.add(lat, lon)
         self._z[sl.start] = z
         return sl
@@ -125,12 +125,13 @@ class _Batch:
             self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
             return
         lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
-        z = z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, h, self.ws.latency_ms) if np.isfinite(h).any() \
+        flow = self.flow
+        z = z_ground_m_at(flow.rig, flow.track, self.t_us, h, flow.latency_ms) if np.isfinite(h).any() \
             else np.zeros(len(h))
         for start, zs in self._z.items():  # surveyed points: their own heights above the road
             z[start:start + len(zs)] = zs
-        self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
-                                                        z, self.ws.latency_ms)
+        self.uv, self.status, self.rng = world_to_pixel(flow.rig, flow.track, self.camera, self.t_us, lat, lon, z,
+                                                        flow.latency_ms)
 
     def points(self, sl: slice, near=NEAR_M):
         """(uv, ok): ok = in the image, finite, within `near` metres of the camera."""
@@ -148,19 +149,19 @@ class _Batch:
         return np.stack([uv[a[keep]], uv[b[keep]]], axis=1)
 
 
-def compute(ws, state: ClientState) -> list[Layer]:
-    """All enabled layers for `state`'s current camera and frame.
+def compute(flow, state: ClientState) -> list[Layer]:
+    """All enabled layers for `state`'s current camera and frame, from `flow` (the `SessionWorkflow`).
 
     One function on purpose (~90 lines): phase 1 collects every ground point of the frame so that one
     `world_to_pixel` call projects them all, phase 2 reads the slices back into layers; split, the dozen slices and
     objects would travel between the halves as arguments."""
     cam, frame = state.camera, state.frame
-    t_us = ws.frame_t_us(cam, frame)
+    t_us = flow.frame_t_us(cam, frame)
     on = state.overlays
-    sel = state.selected if state.selected in ws.session.objects and not ws.session.objects[state.selected].deleted \
-        else None
-    B = _Batch(ws, cam, t_us)
-    pose = ws.track.pose_at(np.array([t_us]), ws.latency_ms)
+    view = flow.view()
+    sel = state.selected if view.object(state.selected) is not None else None
+    B = _Batch(flow, cam, t_us)
+    pose = flow.track.pose_at(np.array([t_us]), flow.latency_ms)
     have_pose = pose.status[0] == st.OK
 
     # -- phase 1: every ground point to project -------------------------------------------------------
@@ -168,13 +169,13 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if on.get("rings") and have_pose:
         ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
         rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
-    truth = ws.truth if on.get("truth") else None
+    truth = flow.truth if on.get("truth") else None
     truth_sl = B.add_surveyed(truth["lat"], truth["lon"], truth.get("h"), truth.get("height_above_road_m")) \
         if truth is not None else None
-    nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
-    work = ws.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
+    nvdb_sl = B.add(flow.nvdb["lat"], flow.nvdb["lon"]) if on.get("nvdb") and flow.nvdb is not None else None
+    work = flow.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
     work_sl = B.add(work[0], work[1]) if work is not None else None
-    others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
+    others = [f for f in view.fused.values() if f.object_id != sel] if on.get("estimates") else []
     others_sl = B.add([f.lat for f in others], [f.lon for f in others], [f.height_m for f in others]) if others \
         else None
     other_ell = []
@@ -184,11 +185,11 @@ def compute(ws, state: ClientState) -> list[Layer]:
         for f, d in zip(others, np.hypot(e, n), strict=True):
             if d <= NEAR_M + 5:
                 other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_outline_enu(*f.cov)))
-    f_sel = ws.fused.get(sel) if sel is not None else None
+    f_sel = view.fused.get(sel) if sel is not None else None
     here = None
     other_sl = fused_sl = ell_sl = None
     if sel is not None and on.get("observations"):
-        obs = ws.session.observation_columns(sel)  # numpy columns: no loop over the object's observations
+        obs = flow.observation_columns(sel)  # numpy columns: no loop over the object's observations
         at = (obs["camera"] == cam) & (obs["frame"] == frame)
         here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
         here = {k: obs[k][here_i] for k in ("u", "v", "status", "range_m", "cov_ee", "cov_nn")}
@@ -206,7 +207,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
     # -- phase 2: layers --------------------------------------------------------------------------------
     layers: list[Layer] = []
     if rings:
-        width = ws.rig.camera(cam).model.width
+        width = flow.rig.camera(cam).model.width
         segs, pts, labels = [], [], []
         for r, sl in rings:
             sg = B.closed_polyline(sl)
@@ -219,16 +220,16 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             label_side="centre"))
     if truth_sl is not None:
         uv, ok = B.points(truth_sl)
-        ids = ws.truth["object_id"].to_numpy()
+        ids = flow.truth["object_id"].to_numpy()
         layers.append(Layer("truth", COLORS["truth"], uv[ok], [f"truth {plain(i, 20)}" for i in ids[ok]],
                             marker="cross", size_px=14, label_side="upper-left"))
     if nvdb_sl is not None:
+        nvdb = flow.nvdb
         uv, ok = B.points(nvdb_sl)
         # the worklist's sign has the worklist's label (its id and code): one label per point, not two
         labels = ["" if work is not None and str(i) == str(state.worklist_nvdb) else
                   f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
-                  for i, c, g in zip(ws.nvdb["nvdb_id"][ok], ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok],
-                                     strict=True)]
+                  for i, c, g in zip(nvdb["nvdb_id"][ok], nvdb["code"][ok], nvdb["own_geometry"][ok], strict=True)]
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
     if work_sl is not None:
@@ -238,7 +239,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             marker="ring", size_px=30, label_side="upper-right"))
     if others_sl is not None:
         uv, ok = B.points(others_sl)
-        labels = [f"#{f.object_id} {plain(ws.session.objects[f.object_id].sign_code, 12)}".strip()
+        labels = [f"#{f.object_id} {plain(view.objects[f.object_id].sign_code, 12)}".strip()
                   for f, good in zip(others, ok, strict=True) if good]
         layers.append(Layer("estimates", COLORS["estimates"], uv[ok], labels, marker="dot", size_px=9))
         if other_ell:
@@ -255,7 +256,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
         layers.append(Layer("obs_here", COLORS["obs_here"], np.stack([here["u"], here["v"]], axis=1), labels,
                             marker="cross", size_px=16))
     if sel is not None and on.get("observations"):
-        props = ws.proposals_of(sel)
+        props = flow.proposals_of(sel)
         props = props[(props["camera"] == cam) & (props["frame"] == frame)]
         if len(props):  # image pixels already: nothing to project
             layers.append(Layer("proposals", COLORS["proposals"], props[["u", "v"]].to_numpy(float), [],

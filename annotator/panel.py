@@ -97,18 +97,18 @@ class Panel:
         self.status = gui.add_markdown("**Starting…**")
         self.latency_warning = gui.add_markdown("")  # while the GNSS latency is unset or this drive cannot tell it
         self.who = gui.add_markdown("Analyst: *(not set)*")
-        self.msg = gui.add_markdown(md(f"Recording: {ws.recording.name}"))
+        self.msg = gui.add_markdown(md(f"Recording: {ws.flow.recording.name}"))
 
         with gui.add_folder("Navigate"):
-            cams = list(ws.cameras)
-            missing = [n for n in ws.rig.cameras if n not in ws.cameras]
+            cams = list(ws.flow.cameras)
+            missing = [n for n in ws.flow.rig.cameras if n not in ws.flow.cameras]
             # said once, in one short line; the names only in the dropdown's hint (they filled four lines)
             self.camera = gui.add_dropdown("Camera", cams, initial_value=cs.state.camera,
                                            hint=f"No frames in this recording for {', '.join(missing)}" if missing
                                            else None)
             if missing:
-                gui.add_markdown(f"*{md(cameras_line(len(cams), len(ws.rig.cameras)))}*")
-            n = ws.cameras[cs.state.camera].n_frames
+                gui.add_markdown(f"*{md(cameras_line(len(cams), len(ws.flow.rig.cameras)))}*")
+            n = ws.flow.cameras[cs.state.camera].n_frames
             self.slider = gui.add_slider("Frame", 0, max(n - 1, 1), 1, 0)
             self.steps = gui.add_button_group("Step", STEP_BUTTONS)
             self.steps_s = gui.add_button_group("Step 1 s", STEP_SECONDS_BUTTONS)
@@ -127,7 +127,7 @@ class Panel:
             self.jump = gui.add_button("Jump to best frame")
             self.proposals = gui.add_markdown("")  # "12 proposed in frames 31-58 (accept all: A ...)"
             self.accept_all = gui.add_button("Accept all proposals (A)")
-            self.auto_accept = gui.add_checkbox("Accept proposals automatically", bool(ws.auto_accept))
+            self.auto_accept = gui.add_checkbox("Accept proposals automatically", bool(ws.flow.auto_accept))
             self.del_object = gui.add_button("Delete object", color="red")
 
         with gui.add_folder("Observations and undo"):
@@ -145,8 +145,8 @@ class Panel:
             gui.add_markdown(ov.legend_markdown())
 
         with gui.add_folder("Settings", expand_by_default=False):
-            self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.mode)
-            self.latency = gui.add_number("GNSS latency (ms)", float(ws.latency_ms), step=1.0)
+            self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.flow.mode)
+            self.latency = gui.add_number("GNSS latency (ms)", float(ws.flow.latency_ms), step=1.0)
             self.latency_from = gui.add_markdown("")
             self.apply = gui.add_button("Apply and recompute estimates")
             gui.add_markdown("Changing these recomputes every estimate from the stored pixels (the pixels are "
@@ -158,7 +158,7 @@ class Panel:
                              + "\n- **Ctrl/Cmd + K**: all commands")
             self.change_name = gui.add_button("Change analyst name")
 
-        problems = ws.recording.problems + ws.messages
+        problems = ws.flow.recording.problems + ws.flow.messages
         if problems:
             with gui.add_folder("Recording problems", expand_by_default=False):
                 gui.add_markdown("\n".join(f"- {md(p, 300)}" for p in problems[:30]))
@@ -216,8 +216,8 @@ class Panel:
         elif state == "error":
             text = f"**✖ NOT SAVED**: {md(detail, 300)}"
         else:
-            c = self.cs.ws.session.counts()
-            when = self.cs.ws.session.last_saved[11:19] or "—"
+            c = self.cs.ws.flow.counts()
+            when = self.cs.ws.flow.last_saved[11:19] or "—"
             text = (f"**✔ All changes saved** (last {when} UTC) · {c['objects']} objects, "
                     f"{c['observations']} observations")
         self.status.content = text
@@ -251,7 +251,7 @@ class Panel:
         """Object list, selection dropdown, the selected object's fields and its observations."""
         cs = self.cs
         ws = cs.ws
-        rows = ws.object_rows()
+        rows = ws.flow.object_rows()
         sel = cs.state.selected
         opts = [NEW_OBJECT] + [f"#{r['id']} {r['kind']} {plain(r['code'], 12)}".rstrip() for r in rows]
         if list(self.select.options) != opts:
@@ -259,7 +259,7 @@ class Panel:
         want = next((o for o in opts if _id_from_option(o) == sel), NEW_OBJECT)
         if self.select.value != want:
             self.select.value = want
-        has_truth = ws.truth is not None
+        has_truth = ws.flow.truth is not None
         # an HTML table with padded, right-aligned figures: a markdown table ran narrow columns together
         # ("0.230.09") in a 1280 px window
         head = ["", "#", "kind", "code", "obs", "σ m"] + (["err m"] if has_truth else []) + ["review", "by"]
@@ -291,8 +291,9 @@ class Panel:
         cs = self.cs
         ws = cs.ws
         sel = cs.state.selected
-        obj = ws.session.objects.get(sel) if sel is not None else None
-        if obj is None or obj.deleted:
+        view = ws.flow.view()
+        obj = view.object(sel)
+        if obj is None:
             kind, code, note = cs.state.new_kind, cs.state.new_code, cs.state.new_note
             last = cs.state.last_code
             self.editing.content = ("*Nothing selected: the next click starts a **new object** with these values.*"
@@ -301,7 +302,7 @@ class Panel:
             obs_opts = [NO_OBS]
         else:
             kind, code, note = obj.kind, obj.sign_code, obj.note
-            f = ws.fused.get(obj.id)
+            f = view.fused.get(obj.id)
             fused = (f"fused ±{fmt_m(f.sigma_m)} m from {f.n_obs} obs"
                      + (f", {f.where_text()}" if f.where_text() else "")
                      + (f", {fmt_m(f.error_m)} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
@@ -310,7 +311,7 @@ class Panel:
                      f"N **{f.n_utm33:.2f}**") if f else ""
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
-            obs = ws.session.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
+            obs = ws.flow.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
             obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.range_m, 1)} m ±{fmt_m(o.sigma_m)}"
                         f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):
@@ -344,14 +345,14 @@ class Panel:
             text = f"**{md(none.split(':', 1)[0])}**:{md(none.split(':', 1)[1], 600)}" if none else ""
         if self.proposals.content != text:
             self.proposals.content = text
-        self.set_auto_accept(cs.ws.auto_accept)
+        self.set_auto_accept(cs.ws.flow.auto_accept)
 
     def set_modes(self, mode: str, latency: float) -> None:
         if self.mode.value != mode:
             self.mode.value = mode
         if float(self.latency.value) != float(latency):
             self.latency.value = float(latency)
-        status = self.cs.ws.latency_status()
+        status = self.cs.ws.flow.latency_status()
         warning, source = latency_texts(status)
         if self.latency_warning.content != warning:
             self.latency_warning.content = warning

@@ -192,7 +192,7 @@ class ReviewPanel:
 
     # -- reviewer mode ----------------------------------------------------------------------------------------
     def items(self) -> list[ReviewItem]:
-        return self.ws.review_items()
+        return self.ws.flow.review_items()
 
     def start_reviewing(self) -> None:
         self.reviewing = True
@@ -240,7 +240,7 @@ class ReviewPanel:
         if changed:
             cs.redraw_overlays()
         pos, n = queue_position(items if items is not None else self.items(), oid, bool(self.drafts.value))
-        o = self.ws.session.objects.get(oid)
+        o = self.ws.flow.live_object(oid)
         what = STATUS_LABELS.get(o.review_status, "") if o else ""
         cs.panel.set_message((said + " " if said else "") + f"Reviewing #{oid} ({what}; {pos} of {n} waiting): "
                              "C confirm · X reject · B send back · V skip.", "info")
@@ -266,12 +266,7 @@ class ReviewPanel:
 
     def rows(self) -> list[dict]:
         """The object list's rows with `nvdb_offset_m` and `review`, filtered."""
-        with self.ws.lock:
-            rows = self.ws.object_rows()
-        offsets = self.map_data.offsets() if self.map_data is not None else {}
-        for r in rows:
-            r["nvdb_offset_m"] = offsets.get(r["id"], float("nan"))
-        return self.filter.apply(rows)
+        return self.filter.apply(self.ws.flow.object_rows())
 
     def filter_rows(self, rows: list[dict]) -> list[dict]:
         """For the main object list: keep the rows the filter keeps."""
@@ -307,12 +302,13 @@ class ReviewPanel:
         ws = self.ws
         cs = self.cs
         oid = cs.state.selected
-        obj = ws.session.objects.get(oid) if oid is not None else None
-        if obj is None or obj.deleted:
+        view = ws.flow.view()
+        obj = view.object(oid)
+        if obj is None:
             self.object_md.content = "*No object selected: pick one, click one on the map, or press V.*"
             self.thread_md.content = ""
             return
-        f = ws.fused.get(obj.id)
+        f = view.fused.get(obj.id)
         s = obj.review_status
         who = f" by {md(obj.reviewed_by)} at {md(obj.reviewed_at[:19].replace('T', ' '))} UTC" if obj.reviewed_by \
             else ""
@@ -327,7 +323,7 @@ class ReviewPanel:
         self.object_md.content = (f"**#{obj.id}** {md(obj.kind)} {md(obj.sign_code)} · {pos}{nv}  \n"
                                   f"Status: **{STATUS_ICON[s]} {STATUS_LABELS[s]}**{who}{reason}{own}  \n"
                                   f"Allowed: {allowed}")
-        comments = ws.session.comments_of(obj.id)
+        comments = ws.flow.comments_of(obj.id)
         if comments:
             lines = [f"**Comments on #{obj.id}** (oldest first)"]
             for c in comments:
@@ -339,7 +335,7 @@ class ReviewPanel:
 
     def _draw_filter(self) -> None:
         rows = self.rows()
-        has_truth = self.ws.truth is not None
+        has_truth = self.ws.flow.truth is not None
         head = f"**{len(rows)}** shown: {md(self.filter.describe())}"
         lines = [head, "", "| # | status | kind | code | obs | σ m |" + (" err m |" if has_truth else "")
                  + " NVDB m |", "|---|---|---|---|---|---|" + ("---|" if has_truth else "") + "---|"]

@@ -59,8 +59,8 @@ class WorklistPanel:
 
     def go(self, nvdb_id: str | None, said: str = "") -> None:
         cs = self.cs
-        if not self.ws.nvdb_data.available:
-            cs.panel.set_message(f"No NVDB worklist: {self.ws.nvdb_data.problem or 'no NVDB data'}.", "refused")
+        if not self.ws.flow.nvdb_data.available:
+            cs.panel.set_message(f"No NVDB worklist: {self.ws.flow.nvdb_data.problem or 'no NVDB data'}.", "refused")
             return
         cs.flush_text()
         row = self.ws.worklist_go(cs.state, nvdb_id)
@@ -119,10 +119,10 @@ class WorklistPanel:
         from geoloc.worklist import progress_text
 
         ws = self.ws
-        if not ws.nvdb_data.available:
-            self.progress_md.content = f"*No NVDB worklist: {md(ws.nvdb_data.problem or 'no NVDB data')}.*"
+        if not ws.flow.nvdb_data.available:
+            self.progress_md.content = f"*No NVDB worklist: {md(ws.flow.nvdb_data.problem or 'no NVDB data')}.*"
             return
-        items = ws.worklist()
+        items = ws.flow.worklist()
         self.progress_md.content = f"**{md(progress_text(items))}**"
         cur = self.cs.state.worklist_nvdb
         self.leave.visible = cur is not None

@@ -42,17 +42,23 @@ class Stats:
             self._d.clear()
 
 
-class Workspace(SessionWorkflow):
-    def __init__(self, session_dir, recording, session, settings: dict, default_analyst: str = ""):
+class Workspace:
+    """A browser tab's adapter onto the session: holds the workflow (`flow`, a `geoloc.workflow.SessionWorkflow`
+    shared by every tab) and does two jobs, turning a tab's state into workflow calls and delivering frames."""
+
+    def __init__(self, flow: SessionWorkflow):
+        self.flow = flow
         self.stats = Stats()
         self._decodable: set[tuple[str, int]] = set()
-        super().__init__(session_dir, recording, session, settings, default_analyst)
         self._warm_up()
+
+    def close(self) -> None:
+        self.flow.close()
 
     def _warm_up(self) -> None:
         """The first click pays for imports, caches and car-mask decoding (~0.4 s): pay it at start-up instead."""
-        for name in self.cameras:
-            cam = self.rig.camera(name)
+        for name in self.flow.cameras:
+            cam = self.flow.rig.camera(name)
             cam.car_mask()
             self._warm_click(name, cam.model.width / 2, cam.model.height * 0.75)
 
@@ -60,9 +66,10 @@ class Workspace(SessionWorkflow):
         from geoloc.locate import fuse, locate_arrays
         from geoloc.project import world_to_pixel
 
-        t = np.array([int(self.cameras[camera].t_us[0])])
-        loc = locate_arrays(self.rig, self.track, camera, t, np.array([[u, v]]), self.mode, self.latency_ms)
-        world_to_pixel(self.rig, self.track, camera, int(t[0]), loc.lat, loc.lon, 0.0, self.latency_ms)
+        t = np.array([int(self.flow.cameras[camera].t_us[0])])
+        f = self.flow
+        loc = locate_arrays(f.rig, f.track, camera, t, np.array([[u, v]]), f.mode, f.latency_ms)
+        world_to_pixel(f.rig, f.track, camera, int(t[0]), loc.lat, loc.lon, 0.0, f.latency_ms)
         fuse(_two_fake_observations())
 
     # -- frames ----------------------------------------------------------------------------------------------
@@ -72,7 +79,7 @@ class Workspace(SessionWorkflow):
         marks it unreadable with the reason in `problems`."""
         from annotator.jpeg import decodable
 
-        src = self.cameras[camera]
+        src = self.flow.cameras[camera]
         data = src.jpeg_bytes(frame)
         if data is None:
             return None
@@ -85,7 +92,7 @@ class Workspace(SessionWorkflow):
         return data
 
     def frame_problem(self, camera: str, frame: int) -> str:
-        src = self.cameras[camera]
+        src = self.flow.cameras[camera]
         for p in reversed(src.problems):
             if f"frame {frame}:" in p or f"row {frame + 2}:" in p:
                 return p
@@ -104,9 +111,9 @@ class Workspace(SessionWorkflow):
         if here and not state.frame_readable and state.analyst:
             return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
         if nvdb_id is not None and target is None:  # on a worklist sign, nothing selected: the click is its base
-            r = self.worklist_click(state.analyst, nvdb_id, camera, frame, u, v)
+            r = self.flow.worklist_click(state.analyst, nvdb_id, camera, frame, u, v)
         else:
-            r = self.add_click(state.analyst, camera, frame, u, v, target, new_object)
+            r = self.flow.add_click(state.analyst, camera, frame, u, v, target, new_object)
         if r.ok:
             with state.lock:
                 if target is None:  # the next new object starts empty (issue 13): this code is only offered
@@ -119,7 +126,7 @@ class Workspace(SessionWorkflow):
 
     def edit_object(self, state: ClientState, target: int | None | str = "selected", **fields) -> str:
         """Edit object `target` (default: the selected one; None: what the next new object gets)."""
-        fields = self.check_object_fields(fields)
+        fields = self.flow.check_object_fields(fields)
         with state.lock:
             if target == "selected":
                 target = state.selected
@@ -127,29 +134,29 @@ class Workspace(SessionWorkflow):
                 for k, v in fields.items():
                     setattr(state, f"new_{'code' if k == 'sign_code' else k}", v)
                 return "The next click starts a new object with these values."
-        if self.update_object(state.analyst, target, **fields) is None:
+        if self.flow.update_object(state.analyst, target, **fields) is None:
             return ""
         return f"Saved: #{target} " + ", ".join(f"{k} = {plain(v, 40)!r}" for k, v in fields.items()) + "."
 
     def delete_observation(self, state: ClientState, observation_id: int | None = None) -> str:
-        self._need_analyst(state.analyst)
+        self.flow._need_analyst(state.analyst)
         oid = observation_id if observation_id is not None else state.selected_obs
         if oid is None:
-            obs = self.session.observations_of(state.selected) if state.selected is not None else []
+            obs = self.flow.observations_of(state.selected) if state.selected is not None else []
             if not obs:
                 raise InputError("no observation selected to delete")
             oid = obs[-1].id
-        self.remove_observation(state.analyst, oid)
+        self.flow.remove_observation(state.analyst, oid)
         with state.lock:
             state.selected_obs = None
         return f"Saved: observation {oid} deleted (undo brings it back)."
 
     def delete_object(self, state: ClientState) -> str:
-        self._need_analyst(state.analyst)
+        self.flow._need_analyst(state.analyst)
         if state.selected is None:
             raise InputError("no object selected")
         oid = state.selected
-        self.remove_object(state.analyst, oid)
+        self.flow.remove_object(state.analyst, oid)
         with state.lock:
             state.selected = None
             state.selected_obs = None
@@ -159,44 +166,34 @@ class Workspace(SessionWorkflow):
         """Undo (redo) the analyst's last change. Raises `geoloc.session.ReviewedUndo` when it would change a
         confirmed or rejected object (the tab asks; `force=True` does it, audited as `review.overridden`)."""
         try:
-            ch = self.undo_last(state.analyst, redo, force=force)
+            ch = self.flow.undo_last(state.analyst, redo, force=force)
         except ReviewedUndo:
             raise
         except UndoError as exc:
             return f"{'Redo' if redo else 'Undo'}: {exc.problem}."
         with state.lock:
-            o = self.session.objects.get(state.selected) if state.selected is not None else None
-            if o is not None and o.deleted:
+            if self.flow.live_object(state.selected) is None:
                 state.selected = None
             state.selected_obs = None
         return f"Saved: {'redone' if redo else 'undone'}: {replay_text(ch)}."
 
     # -- the NVDB worklist (issue 12; the plan and the rules in geoloc.worklist / geoloc.workflow) ---------------
-    def worklist_position(self, nvdb_id: str) -> tuple[float, float, str] | None:
-        """(lat, lon, code) of a worklist sign, for the overlay (None when it is not on the worklist)."""
-        items = self.worklist()
-        row = items[items["nvdb_id"] == str(nvdb_id)]
-        if not len(row):
-            return None
-        r = row.iloc[0]
-        return float(r["lat"]), float(r["lon"]), str(r["code"])
-
     def worklist_go(self, state: ClientState, nvdb_id: str | None = None) -> dict | None:
         """Put the tab on worklist sign `nvdb_id` (default: the next one to do after the tab's current time, in
         driving order): its row, and the tab's selection set to its linked object (or none: the next click starts
         the linked object). None when nothing is left to do."""
         from geoloc.worklist import next_item
 
-        items = self.worklist()
+        items = self.flow.worklist()
         if nvdb_id is None:
             with state.lock:
-                after = self.frame_t_us(state.camera, state.frame) if state.worklist_nvdb is not None else None
+                after = self.flow.frame_t_us(state.camera, state.frame) if state.worklist_nvdb is not None else None
             k = next_item(items, after)
             if k is None:
                 return None
             row = items.iloc[k].to_dict()
         else:
-            row = self.worklist_item(nvdb_id)
+            row = self.flow.worklist_item(nvdb_id)
         if not pd.isna(row["object_id"]):  # found already: where its own estimate is seen best, not NVDB's
             row = {**row, **self.linked_view(int(row["object_id"]))}
         with state.lock:
@@ -208,7 +205,7 @@ class Workspace(SessionWorkflow):
     def linked_view(self, object_id: int) -> dict:
         """{"camera", "frame", "range_m", "from_estimate": True, "others": [(frame, range_m), ...]} of the frame in
         which to click a worklist sign's linked object again, from its own estimate; {} when there is none."""
-        sug = self.suggest_frames(object_id)
+        sug = self.flow.suggest_frames(object_id)
         if not len(sug):
             return {}
         r = sug.iloc[0]
@@ -221,7 +218,7 @@ class Workspace(SessionWorkflow):
         """Mark the tab's worklist sign (`not_present` / `skipped`)."""
         if state.worklist_nvdb is None:
             raise InputError("no NVDB sign on the worklist yet: press G for the next one")
-        self.mark_nvdb(state.analyst, state.worklist_nvdb, mark)
+        self.flow.mark_nvdb(state.analyst, state.worklist_nvdb, mark)
         label = {"not_present": "not present", "skipped": "skipped"}[mark]
         return f"Saved: NVDB {state.worklist_nvdb} marked {label} (undo takes it back)."
 
@@ -230,13 +227,13 @@ class Workspace(SessionWorkflow):
         """The selected object's kept proposals in the tab's current frame (camera, frame, t_us, u, v, score)."""
         with state.lock:
             sel, cam, frame = state.selected, state.camera, state.frame
-        p = self.proposals_of(sel)
+        p = self.flow.proposals_of(sel)
         return p[(p["camera"] == cam) & (p["frame"] == frame)]
 
     def proposals_line(self, state: ClientState) -> str:
         """"12 proposed in frames 31-58" for the selected object ("" when it has none); with proposals in several
         cameras one such part per camera, the tab's camera first ("... of C3_tricam120; 9 proposed ... of C1...")."""
-        p = self.proposals_of(state.selected)
+        p = self.flow.proposals_of(state.selected)
         if not len(p):
             return ""
         cams = p.groupby("camera", sort=False)
@@ -252,7 +249,7 @@ class Workspace(SessionWorkflow):
         estimate); "" when it found some or has not run."""
         from geoloc.assist import CLOSE_RANGE_M
 
-        o = self.proposal_outcome(object_id)
+        o = self.flow.proposal_outcome(object_id)
         if o is None or o["proposed"]:
             return ""
         if not o["examined"]:
@@ -265,7 +262,7 @@ class Workspace(SessionWorkflow):
         near = min((r for _c, _f, r in o.get("clicks", []) if np.isfinite(r)), default=np.nan)
         close = (f" A base {near:.1f} m away, this close to the bonnet, is hard to follow." if near < CLOSE_RANGE_M
                  else "")
-        sug = self.suggest_frames(int(object_id))
+        sug = self.flow.suggest_frames(int(object_id))
         where = ""
         if len(sug):
             cams = set(sug["camera"])
@@ -279,29 +276,29 @@ class Workspace(SessionWorkflow):
     def accept_all(self, state: ClientState) -> str:
         if state.selected is None:
             raise InputError("select an object first: its proposals are accepted")
-        return self.accept_proposals(state.analyst, state.selected).message
+        return self.flow.accept_proposals(state.analyst, state.selected).message
 
     def accept_here(self, state: ClientState) -> str:
         if state.selected is None:
             raise InputError("select an object first: its proposals are accepted")
-        return self.accept_proposals(state.analyst, state.selected, frames=[(state.camera, state.frame)]).message
+        return self.flow.accept_proposals(state.analyst, state.selected, frames=[(state.camera, state.frame)]).message
 
     def reject_here(self, state: ClientState) -> str:
-        self._need_analyst(state.analyst)
-        n = 0 if state.selected is None else self.reject_proposal(state.selected, state.camera, state.frame,
+        self.flow._need_analyst(state.analyst)
+        n = 0 if state.selected is None else self.flow.reject_proposal(state.selected, state.camera, state.frame,
                                                                   analyst=state.analyst)
         if not n:
             raise InputError("no proposal in this frame to reject")
         return f"Proposal of #{state.selected} in frame {state.frame} rejected (nothing was stored)."
 
     def auto_accept_to(self, state: ClientState, on: bool) -> str:
-        return self.set_auto_accept(state.analyst, on)
+        return self.flow.set_auto_accept(state.analyst, on)
 
     def review(self, state: ClientState, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
-        return self.review_object(state.analyst, object_id, action, reason, comment)
+        return self.flow.review_object(state.analyst, object_id, action, reason, comment)
 
     def comment(self, state: ClientState, object_id: int, text: str) -> str:
-        return self.add_comment(state.analyst, object_id, text)
+        return self.flow.add_comment(state.analyst, object_id, text)
 
 
 # why a frame got no proposal (`geoloc.assist.STATUSES`), as "... in 4 (frames)"

@@ -92,7 +92,7 @@ def bench_clicks_and_frames(rec: Path, n_clicks: int, n_frames: int) -> dict:
 
         # frame changes: step through frames one by one and by seeking (the first look at each frame included)
         stats.clear()
-        n_src = app.ws.cameras[cs.state.camera].n_frames
+        n_src = app.ws.flow.cameras[cs.state.camera].n_frames
         c.set("Frame", 0)
         cs.pump.wait_idle(10)
         rng = np.random.default_rng(0)
@@ -181,7 +181,7 @@ def bench_big_session(rec: Path, n_obs: int) -> dict:
             c.ready()
             c.wait_for(lambda: c.markdown(f"{n_obs} observations"), 20)
             out["big_first_tab_s"] = time.perf_counter() - t1
-            out["big_n_objects"] = app.ws.session.counts()["objects"]
+            out["big_n_objects"] = app.ws.flow.session.counts()["objects"]
             c.close()
         finally:
             app.stop()

@@ -220,7 +220,7 @@ class _Shown:
 
     def search(self, body: str) -> bool:
         ws = self.s.cs.ws
-        out = ws.proposal_outcome(self.obj)
+        out = ws.flow.proposal_outcome(self.obj)
         if out is None or out["run"] <= self.run:
             return False
         if not out["proposed"]:
@@ -290,7 +290,7 @@ def run(rec: Path, viewport=(1600, 900)) -> dict:
     app = start(tmp / "session", rec, port=0, analyst="bench", say=lambda m: None)
     rows = []
     try:
-        plan = app.ws.worklist()
+        plan = app.ws.flow.worklist()
         with sync_playwright() as p:
             b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             bare = bare_round_trip(b)
@@ -336,13 +336,13 @@ def one_sign(s: Session, rec: Path, item) -> dict:
             out["outcome"] = "base not in view"
             return _finish(s, out)
         ws = s.cs.ws
-        obj = s.cs.state.selected if s.cs.state.selected is not None else max(ws.session.objects, default=0) + 1
-        n_obs = len(ws.session.observations_of(obj)) if obj in ws.session.objects else 0
-        run = (ws.proposal_outcome(obj) or {}).get("run", 0)
+        obj = s.cs.state.selected if s.cs.state.selected is not None else max(ws.flow.session.objects, default=0) + 1
+        n_obs = len(ws.flow.session.observations_of(obj)) if obj in ws.flow.session.objects else 0
+        run = (ws.flow.proposal_outcome(obj) or {}).get("run", 0)
         s.act("click on the base", lambda b=base: s.click_base(float(b["u"]), float(b["v"])),
               f"#{obj} now {n_obs + 1} obs")
         clicks += 1
-        assert s.cs.state.selected == obj and len(ws.session.observations_of(obj)) == n_obs + 1
+        assert s.cs.state.selected == obj and len(ws.flow.session.observations_of(obj)) == n_obs + 1
         s.wait_for("  (the proposals shown)", _proposals_shown(s, obj, run))
         said = s.page.inner_text("body")
         m = re.search(rf"No proposals for #{obj}:.*?Click its base in frame (\d+)", said, re.S)
@@ -353,11 +353,11 @@ def one_sign(s: Session, rec: Path, item) -> dict:
         s.settled()
         base, _ = real_base(rec, item, s.cs.state.frame, s.cs.state.camera)
     s.blur()
-    if len(s.cs.ws.proposals_of(obj)):
+    if len(s.cs.ws.flow.proposals_of(obj)):
         s.act("A: accept the proposals", lambda: s.page.keyboard.press("A"), f"accepted as observations of #{obj}")
     s.blur()
     s.act("C: confirm", lambda: s.page.keyboard.press("C"), f"#{obj} confirm → confirmed")
-    f = s.cs.ws.fused.get(s.cs.state.selected) if s.cs.state.selected else None
+    f = s.cs.ws.flow.fused.get(s.cs.state.selected) if s.cs.state.selected else None
     if f is not None:
         t = pd.read_csv(rec / "truth.csv").set_index("object_id").loc[oid]
         out["error_m"] = float(np.hypot(f.e_utm33 - t["e_utm33"], f.n_utm33 - t["n_utm33"]))

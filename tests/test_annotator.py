@@ -170,12 +170,12 @@ def test_click_stores_locates_and_labels(running, recording):
     frame, u, v = base_pixel(recording, "S1")
     goto(cs, frame)
     cs.view.handle_click(click_event(cs, u, v))  # (its speed is benchmarks/annotator.py's: no timed asserts here)
-    obs = app.ws.session.live_observations()
+    obs = app.ws.flow.session.live_observations()
     assert len(obs) == 1
     o = obs[0]
     assert (o.camera, o.frame, o.analyst) == ("C3_tricam120", frame, "kari")
     assert abs(o.u - u) < 1e-6 and abs(o.v - v) < 1e-6  # the exact sub-pixel, DriveWorks convention
-    f = app.ws.fused[o.object_id]
+    f = app.ws.flow.fused[o.object_id]
     assert f.error_m < 0.02 and f.truth_id == "S1"  # the synthetic drive has no errors
     label = f"{o.range_m:.1f} m, ±{o.sigma_m:.2f} m"  # from the camera
     client.wait_for(lambda: label in [m["props"]["text"] for m in client.scene.values()
@@ -186,17 +186,17 @@ def test_click_stores_locates_and_labels(running, recording):
     frame2, u2, v2 = base_pixel(recording, "S1", frame + 3)
     goto(cs, frame2)
     cs.view.handle_click(click_event(cs, u2, v2))
-    assert app.ws.fused[o.object_id].n_obs == 2
-    assert app.ws.fused[o.object_id].sigma_m < f.sigma_m
+    assert app.ws.flow.fused[o.object_id].n_obs == 2
+    assert app.ws.flow.fused[o.object_id].sigma_m < f.sigma_m
 
 
 @pytest.mark.parametrize("where,why", [((960.0, 100.0), "above the horizon"), ((1800.0, 1190.0), "bonnet"),
                                        ((2500.0, 600.0), "outside the image")])
 def test_refused_clicks_are_stored_nowhere(running, where, why):
     app, cs, client = running
-    n_audit = app.ws.session.counts()["audit"]
+    n_audit = app.ws.flow.session.counts()["audit"]
     cs.view.handle_click(click_event(cs, *where))
-    assert app.ws.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
+    assert app.ws.flow.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
     assert why in cs.panel.msg.content.replace("\\", "")
     assert "Not stored" in cs.panel.msg.content
 
@@ -207,7 +207,7 @@ def test_no_name_no_click(running, recording):
     frame, u, v = base_pixel(recording, "S1")
     goto(cs, frame)
     cs.view.handle_click(click_event(cs, u, v))
-    assert app.ws.session.counts()["observations"] == 0
+    assert app.ws.flow.session.counts()["observations"] == 0
     assert "name" in cs.panel.msg.content
 
 
@@ -220,7 +220,7 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     goto(cs, frame)
     cs.view.handle_click(click_event(cs, u, v))
     oid = cs.state.selected
-    obj = app.ws.session.objects[oid]
+    obj = app.ws.flow.session.objects[oid]
     assert (obj.kind, obj.sign_code) == ("marker", "FREE-1")
     fire(cs, p.code, option_for_code("302"))
     assert obj.sign_code == "302" and p.code_text.value == "302"
@@ -230,7 +230,7 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     wait_until(lambda: obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content
                and "Note: &lt;script&gt;" in p.editing.content,  # the panel is refreshed just after the status
                f"the note saved once typing settled ({cs.TYPING_SETTLE_S} s), and shown")
-    assert (app.ws.session.audit_log()["what"] == "object.update").sum() == 2  # code + note, not per key
+    assert (app.ws.flow.session.audit_log()["what"] == "object.update").sum() == 2  # code + note, not per key
     # every text reaching HTML is escaped
     for h in (p.editing, p.table, p.msg):
         assert "<script>" not in h.content
@@ -241,12 +241,12 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     assert obj.note == "<script>alert(1)</script>"
     # delete the observation, then undo it
     fire(cs, p.del_obs)
-    assert app.ws.session.counts()["observations"] == 0
+    assert app.ws.flow.session.counts()["observations"] == 0
     assert "deleted" in p.msg.content
     cs.undo()
-    assert app.ws.session.counts()["observations"] == 1
+    assert app.ws.flow.session.counts()["observations"] == 1
     fire(cs, p.del_object)
-    assert app.ws.session.counts()["objects"] == 0 and cs.state.selected is None
+    assert app.ws.flow.session.counts()["objects"] == 0 and cs.state.selected is None
     assert p.select.value == NEW_OBJECT
 
 
@@ -315,14 +315,14 @@ def test_unreadable_frame_placeholder_and_app_keeps_working(running, recording):
     assert "cannot be read" in cs.panel.msg.content and "unreadable" in cs.panel.frame_info.content
     assert cs.view.image._impl.props._data == jpeg.placeholder_jpeg(f"Frame {BROKEN} of C3_tricam120\n"
                                                                      "cannot be read")
-    assert BROKEN in app.ws.cameras["C3_tricam120"].unreadable
+    assert BROKEN in app.ws.flow.cameras["C3_tricam120"].unreadable
     cs.view.handle_click(click_event(cs, 960.0, 900.0))
-    assert app.ws.session.counts()["observations"] == 0
+    assert app.ws.flow.session.counts()["observations"] == 0
     frame, u, v = base_pixel(recording, "S1", BROKEN + 1)
     goto(cs, frame)
     assert cs.state.frame_readable
     cs.view.handle_click(click_event(cs, u, v))
-    assert app.ws.session.counts()["observations"] == 1
+    assert app.ws.flow.session.counts()["observations"] == 1
 
 
 def test_overlays_project_truth_onto_its_pixel(running, recording):
@@ -330,14 +330,14 @@ def test_overlays_project_truth_onto_its_pixel(running, recording):
     frame, u, v = base_pixel(recording, "S1", 2)
     goto(cs, frame)
     cs.state.overlays.update({k: True for k in cs.state.overlays})
-    layers = {L.name: L for L in ov.compute(app.ws, cs.state)}
+    layers = {L.name: L for L in ov.compute(app.ws.flow, cs.state)}
     truth = layers["truth"]
     i = truth.labels.index("truth S1")
     assert np.hypot(*(truth.points[i] - (u, v))) < 0.05
     assert "NVDB 302" in layers["nvdb"].labels
     assert len(layers["rings"].segments) > 20 and layers["rings"].labels[:1] == ["5 m"]
     cs.view.handle_click(click_event(cs, u, v))
-    layers = {L.name: L for L in ov.compute(app.ws, cs.state)}
+    layers = {L.name: L for L in ov.compute(app.ws.flow, cs.state)}
     assert layers["obs_here"].labels[0].endswith(" m") and "±" in layers["obs_here"].labels[0]
     assert len(layers["ellipse"].segments) > 10
     n = cs.view.draw(list(layers.values()))
@@ -349,18 +349,18 @@ def test_settings_change_recomputes_from_stored_pixels(running, recording):
     frame, u, v = base_pixel(recording, "S1")
     goto(cs, frame)
     cs.view.handle_click(click_event(cs, u, v))
-    o = app.ws.session.live_observations()[0]
+    o = app.ws.flow.session.live_observations()[0]
     lat0 = o.lat
     fire(cs, cs.panel.latency, 200.0)
     fire(cs, cs.panel.apply)
-    o = app.ws.session.live_observations()[0]
+    o = app.ws.flow.session.live_observations()[0]
     assert o.lat != lat0 and (o.u, o.v) == (pytest.approx(u), pytest.approx(v))
-    assert app.ws.settings == {"mode": "precise", "latency_ms": 200.0, "latency_source": "analyst"}
+    assert app.ws.flow.settings == {"mode": "precise", "latency_ms": 200.0, "latency_source": "analyst"}
     assert "recomputed" in cs.panel.msg.content
     from geoloc.session import read_config
 
-    assert read_config(app.ws.session_dir)["settings"]["latency_ms"] == 200.0
-    log = app.ws.session.audit_log()
+    assert read_config(app.ws.flow.session_dir)["settings"]["latency_ms"] == 200.0
+    log = app.ws.flow.session.audit_log()
     assert {"settings.update", "estimates.recompute"} <= set(log["what"])
 
 
@@ -378,7 +378,7 @@ def test_two_clients_have_their_own_frame_and_see_each_others_objects(running, r
         # the other tab's list follows (the 2 s target is benchmarks/annotator.py's: no timed asserts here)
         c2.wait_for(lambda: any(g["markdown"] and "1 objects" in g["markdown"] for g in c2.gui.values()), 30)
         assert cs2.state.frame == 3 and cs1.state.frame == frame and cs2.state.selected is None
-        assert app.ws.session.live_observations()[0].analyst == "kari"
+        assert app.ws.flow.session.live_observations()[0].analyst == "kari"
     finally:
         c2.close()
 
@@ -460,7 +460,7 @@ def test_estimates_follow_a_calibration_change(recording, tmp_path):
         frame, u, v = base_pixel(rec, "S1")
         goto(cs, frame)
         cs.view.handle_click(click_event(cs, u, v))
-        before = app.ws.session.live_observations()[0]
+        before = app.ws.flow.session.live_observations()[0]
         lat0, lon0 = before.lat, before.lon
         client.close()
     finally:
@@ -472,10 +472,10 @@ def test_estimates_follow_a_calibration_change(recording, tmp_path):
     (rec / "rig.json").write_text(json.dumps(rig))
     app = start(tmp_path / "session", None, port=0, say=lambda m: None)
     try:
-        o = app.ws.session.live_observations()[0]
+        o = app.ws.flow.session.live_observations()[0]
         assert (o.u, o.v) == (before.u, before.v)
         assert (o.lat, o.lon) != (lat0, lon0)
-        log = app.ws.session.audit_log()
+        log = app.ws.flow.session.audit_log()
         assert (log["what"] == "estimates.recompute").sum() == 2  # first open, then after the change
     finally:
         app.stop()
@@ -498,22 +498,22 @@ def test_a_base_in_a_ditch_gets_its_3d_point_shown_in_the_panel_and_on_the_frame
         for r in picks.itertuples():
             goto(cs, int(r.frame))
             cs.view.handle_click(click_event(cs, float(r.u), float(r.v)))
-        assert app.ws.wait_3d()  # the clicks answered at once on the ground plane; the 3D point follows
-        f = app.ws.fused[cs.state.selected]
+        assert app.ws.flow.wait_3d()  # the clicks answered at once on the ground plane; the 3D point follows
+        f = app.ws.flow.fused[cs.state.selected]
         assert f.n_obs == 5 and f.method == "3d"
         assert f.height_above_road_m == pytest.approx(-1.0, abs=0.05)
         assert f.where_text().endswith("m below the road (3D)")
-        assert f.disagrees and ObjectFilter(disagreeing=True).apply(app.ws.object_rows())[0]["id"] == f.object_id
+        assert f.disagrees and ObjectFilter(disagreeing=True).apply(app.ws.flow.object_rows())[0]["id"] == f.object_id
         assert f.error_m < 0.05 and f.truth_id == "S2"
         cs.panel.refresh_objects()
         assert "below the road (3D)" in cs.panel.editing.content
         last = c.iloc[-1]  # a frame not clicked: the estimate is drawn on the base
         goto(cs, int(last["frame"]))
-        layers = {L.name: L for L in ov.compute(app.ws, cs.state)}
+        layers = {L.name: L for L in ov.compute(app.ws.flow, cs.state)}
         assert np.hypot(*(layers["fused_sel"].points[0] - (last["u"], last["v"]))) < 2.0
         from geoloc.project import world_to_pixel  # the same point drawn on the road plane would miss the base
 
-        flat, _, _ = world_to_pixel(app.ws.rig, app.ws.track, "C3_tricam120", int(last["t_us"]), f.lat, f.lon)
+        flat, _, _ = world_to_pixel(app.ws.flow.rig, app.ws.flow.track, "C3_tricam120", int(last["t_us"]), f.lat, f.lon)
         assert np.hypot(*(flat[0] - (last["u"], last["v"]))) > 20.0
     finally:
         client.close()

@@ -56,27 +56,27 @@ def test_a_click_in_one_annotator_reaches_the_other_ones_browser(two, recording)
     goto(csa, frame)
     goto(csb, frame)
     csa.view.handle_click(click_event(csa, u, v))
-    o = a.ws.session.live_observations()[0]
+    o = a.ws.flow.session.live_observations()[0]
     # the other annotator's store, fused estimates and browser follow, without anyone clicking there
-    wait_until(lambda: o.object_id in b.ws.fused and b.ws.fused[o.object_id].n_obs == 1,
+    wait_until(lambda: o.object_id in b.ws.flow.fused and b.ws.flow.fused[o.object_id].n_obs == 1,
                "the click in the other annotator's fused estimates")
-    assert b.ws.session.observations[o.id].analyst == "kari"
+    assert b.ws.flow.session.observations[o.id].analyst == "kari"
     wait_until(lambda: "1 observations" in csb.panel.status.content, "the other annotator's status line")
     cb.wait_for(lambda: cb.saw_markdown("1 observations"), 10)  # in its browser
     # and back: an edit in the second reaches the first
-    b.ws.session.update_object("ola", o.object_id, sign_code="362")
-    wait_until(lambda: a.ws.session.objects[o.object_id].sign_code == "362", "the edit in the first annotator")
-    log = a.ws.session.audit_log()
+    b.ws.flow.session.update_object("ola", o.object_id, sign_code="362")
+    wait_until(lambda: a.ws.flow.session.objects[o.object_id].sign_code == "362", "the edit in the first annotator")
+    log = a.ws.flow.session.audit_log()
     assert list(log["analyst"]) == ["system", "kari", "kari", "ola"]  # one estimates key for both annotators
     # QGIS: the annotators publish their NVDB matches (the report's matching of their fused estimates)
     def published():
-        with psycopg.connect(a.ws.session.location) as c:
+        with psycopg.connect(a.ws.flow.session.location) as c:
             return c.execute("SELECT outcome, nvdb_id, offset_m, ST_SRID(geom_25833), ST_SRID(nvdb_geom_25833), "
                              "ST_NPoints(link_25833) FROM gis_nvdb_matches WHERE object_id = %s",
                              (o.object_id,)).fetchall()
 
     rows = wait_until(published, "the object's NVDB match in gis_nvdb_matches")
-    want = a.ws.nvdb_matches().set_index("object_id").loc[o.object_id]
+    want = a.ws.flow.nvdb_matches().set_index("object_id").loc[o.object_id]
     (outcome, nvdb_id, offset_m, srid, nvdb_srid, n_points), = rows
     assert outcome == want["outcome"] == "matched" and nvdb_id == str(want["nvdb_id"])
     assert offset_m == pytest.approx(float(want["offset_m"]), abs=1e-6) and (srid, nvdb_srid, n_points) == (
@@ -95,18 +95,18 @@ def test_the_store_going_away_shows_reconnecting_and_comes_back(two, recording, 
     (a, _b), ((csa, ca), _) = two
     pg_cluster.stop()
     try:
-        wait_until(lambda: a.ws.session.connection_state == "reconnecting", "the reconnecting state")
+        wait_until(lambda: a.ws.flow.session.connection_state == "reconnecting", "the reconnecting state")
         wait_until(lambda: "reconnecting" in csa.panel.status.content, "reconnecting in the status line")
         frame, u, v = base_pixel(recording, "S1")
         goto(csa, frame)
         csa.view.handle_click(click_event(csa, u, v))  # refused, said so, nothing shown
-        assert a.ws.session.live_observations() == []
+        assert a.ws.flow.session.live_observations() == []
         assert "NOT saved" in csa.panel.msg.content and "reconnecting" in csa.panel.msg.content
     finally:
         pg_cluster.start()
-    wait_until(lambda: a.ws.session.connection_state == "connected", "the store back")
+    wait_until(lambda: a.ws.flow.session.connection_state == "connected", "the store back")
     csa.view.handle_click(click_event(csa, u, v))
-    assert len(a.ws.session.live_observations()) == 1
+    assert len(a.ws.flow.session.live_observations()) == 1
     wait_until(lambda: "All changes saved" in csa.panel.status.content, "saved in the status line")
 
 

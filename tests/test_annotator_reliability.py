@@ -121,10 +121,10 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
             cs.set_analyst(f"analyst{k}", remember=False)
             cs.pump.request(3)
             assert cs.pump.wait_idle(30)
-            ch = app.ws.session.create_object(f"analyst{k}", "marker")
+            ch = app.ws.flow.session.create_object(f"analyst{k}", "marker")
             cs.state.selected = ch.object_id
             objs.append(ch.object_id)
-        audit0 = app.ws.session.counts()["audit"]
+        audit0 = app.ws.flow.session.counts()["audit"]
 
         def burst(c, k):
             for i in range(200):
@@ -137,15 +137,15 @@ def test_two_clients_200_clicks_each_at_once(tmp_path, recording):
             t.start()
         for t in threads:
             t.join()
-        wait_until(lambda: app.ws.session.counts()["observations"] >= 400, "the 400 clicks stored", timeout_s=120)
+        wait_until(lambda: app.ws.flow.session.counts()["observations"] >= 400, "the 400 clicks stored", timeout_s=120)
         elapsed = time.perf_counter() - t0
-        s = app.ws.session
+        s = app.ws.flow.session
         assert s.counts()["observations"] == 400, s.counts()
         assert s.counts()["audit"] - audit0 == 400
         for k, oid in enumerate(objs):
             obs = s.observations_of(oid)
             assert len(obs) == 200 and {o.analyst for o in obs} == {f"analyst{k}"}
-        assert app.ws.fused[objs[0]].n_obs + app.ws.fused[objs[1]].n_obs <= 400
+        assert app.ws.flow.fused[objs[0]].n_obs + app.ws.flow.fused[objs[1]].n_obs <= 400
         print(f"400 concurrent clicks stored in {elapsed:.1f} s")
         for c in clients:
             c.close()
@@ -174,17 +174,17 @@ def test_disk_full_mid_session_shows_the_cause_keeps_the_view_in_step_and_resume
             disk.fill()
             refused = 0
             for i in range(200):  # the WAL may still take a few: click until the disk says no, three times
-                v0 = app.ws.session.version  # bumped by every commit and by every reload after a failed write
+                v0 = app.ws.flow.session.version  # bumped by every commit and by every reload after a failed write
                 c.click(720.0 + i, 770.0)
-                wait_until(lambda v0=v0: app.ws.session.version > v0, "the click saved or refused")
-                if app.ws.session.write_problem is None:
+                wait_until(lambda v0=v0: app.ws.flow.session.version > v0, "the click saved or refused")
+                if app.ws.flow.session.write_problem is None:
                     continue
                 refused += 1
                 c.wait_for(lambda: c.markdown("NOT SAVED") and c.markdown("disk full: not saved"), 30)
                 assert "cannot rollback" not in c.markdown("NOT SAVED")
                 stored = count(db, "SELECT COUNT(*) FROM observations WHERE deleted = 0")
-                assert app.ws.session.counts()["observations"] == stored  # the live view = the store
-                assert sum(f.n_obs for f in app.ws.fused.values()) <= stored
+                assert app.ws.flow.session.counts()["observations"] == stored  # the live view = the store
+                assert sum(f.n_obs for f in app.ws.flow.fused.values()) <= stored
                 if refused == 3:
                     break
             assert refused == 3, "the full disk never refused a click"
@@ -245,7 +245,7 @@ def test_rapid_clicks_of_one_tab_under_load_make_one_object_in_click_order(tmp_p
                     c.click(650.0 + 40 * i, 760.0 + 2 * i + 20 * k)
                     time.sleep(0.03)
                 c.wait_for(lambda k=k: 7 * (k + 1) in c.saved_counts(), 60)
-        s = app.ws.session
+        s = app.ws.flow.session
         objs = sorted(s.live_objects(), key=lambda o: o.id)
         assert [len(s.observations_of(o.id)) for o in objs] == [7, 7, 7]
         for o in objs:
@@ -281,10 +281,10 @@ def test_two_tabs_clicking_at_once_stay_concurrent(tmp_path, recording):
         wait_until(held.is_set, "tab A's click running")
         cb.click(900.0, 780.0)
         cb.wait_for(lambda: 1 in cb.saved_counts(), 60)
-        assert len(app.ws.session.live_observations()) == 1  # B's, while A's are still waiting
+        assert len(app.ws.flow.session.live_observations()) == 1  # B's, while A's are still waiting
         release.set()
         ca.wait_for(lambda: 3 in ca.saved_counts(), 60)
-        us = [o.u for o in sorted(app.ws.session.live_observations(), key=lambda o: o.id)]
+        us = [o.u for o in sorted(app.ws.flow.session.live_observations(), key=lambda o: o.id)]
         assert abs(us[0] - 900) < 1 and abs(us[1] - 700) < 1 and abs(us[2] - 720) < 1, us
         for c in (ca, cb):
             c.close()
@@ -323,7 +323,7 @@ def test_a_burst_of_clicks_costs_one_redraw_not_one_per_click(tmp_path, recordin
         release.set()
         c.wait_for(lambda: 21 in c.saved_counts(), 60)
         assert cs.wait_idle(30)
-        s = app.ws.session
+        s = app.ws.flow.session
         assert [len(s.observations_of(o.id)) for o in s.live_objects()] == [21]
         assert len(drawn) <= 6, len(drawn)  # its own last click, and the other tabs' debounced refresh (0.15 s)
         assert "#1 now 21 obs" in (c.markdown("Saved:") or "")

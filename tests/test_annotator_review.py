@@ -124,21 +124,21 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
     ids = [annotate(cs, recording, k) for k in ("S1", "S2", "S3")]
     cs.select(ids[1])
     cs.side.review.submit()  # S2 goes to the reviewer first
-    assert app.ws.session.objects[ids[1]].review_status == "needs_review"
+    assert app.ws.flow.session.objects[ids[1]].review_status == "needs_review"
     cs.select(None)
     for k in cs.state.overlays:
         cs.state.overlays[k] = False
     client.wait_for(lambda: "Next object needing review" in client.commands)
     client.command("Next object needing review")
-    best = app.ws.best_frame(ids[1])
+    best = app.ws.flow.best_frame(ids[1])
     until(lambda: cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == best)  # its best frame
     until(lambda: all(cs.state.overlays.values()))  # every overlay on for the reviewer
     focus = until(lambda: app.features.server._focus_for(str(cs.state.client_id)))
-    f = app.ws.fused[ids[1]]
+    f = app.ws.flow.fused[ids[1]]
     assert focus["zoom"] == 19 and abs(focus["lat"] - f.lat) < 1e-9 and abs(focus["lon"] - f.lon) < 1e-9
     client.command("Confirm the object")
-    until(lambda: app.ws.session.objects[ids[1]].review_status == "confirmed")
-    assert app.ws.session.objects[ids[1]].reviewed_by == "kari"
+    until(lambda: app.ws.flow.session.objects[ids[1]].review_status == "confirmed")
+    assert app.ws.flow.session.objects[ids[1]].reviewed_by == "kari"
     until(lambda: cs.state.selected == ids[2])  # then the drafts, on along the drive from S2: S3
     # the selection changes first, the "Reviewing #3" line comes last: a key pressed before it runs alongside the
     # confirm's tail, whose later message update replaces the refusal before viser sends it (viser keeps only the
@@ -146,23 +146,23 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
     until(lambda: client.markdown(escaped(f"Reviewing #{ids[2]} (")), what=f"the 'Reviewing #{ids[2]}' line")
     client.command("Reject the object (reason in Reason)")
     until(lambda: client.saw_markdown("needs a reason"))  # the refusal (a later status line may replace it)
-    assert app.ws.session.objects[ids[2]].review_status == "draft"
+    assert app.ws.flow.session.objects[ids[2]].review_status == "draft"
     client.set("Reason", "<script>x</script> not a sign")
     until(lambda: cs.side.review.reason.value.startswith("<script>"))
     client.command("Reject the object (reason in Reason)")
-    until(lambda: app.ws.session.objects[ids[2]].review_status == "rejected")
+    until(lambda: app.ws.flow.session.objects[ids[2]].review_status == "rejected")
     until(lambda: cs.state.selected == ids[0])  # the end of the drive: back to its start, S1
     until(lambda: client.markdown(escaped(f"Reviewing #{ids[0]} (")), what=f"the 'Reviewing #{ids[0]}' line")
     client.set("Comment", "the base is behind the kerb: click where the pole meets the road")
     until(lambda: cs.side.review.comment.value.startswith("the base"))
     client.command("Send the object back (what to fix in Comment)")
-    until(lambda: [c.kind for c in app.ws.session.comments_of(ids[0])] == ["send_back"])
-    assert app.ws.session.objects[ids[0]].review_status == "draft"
+    until(lambda: [c.kind for c in app.ws.flow.session.comments_of(ids[0])] == ["send_back"])
+    assert app.ws.flow.session.objects[ids[0]].review_status == "draft"
     # the rejection reason shows in the thread, escaped
     cs.select(ids[2])
     md = client.wait_for(lambda: client.markdown(f"Comments on #{ids[2]}"))
     assert "&lt;script&gt;" in md and "<script>" not in md
-    rows = app.ws.session.audit_log()
+    rows = app.ws.flow.session.audit_log()
     assert (rows["what"] == "object.review").sum() == 4 and set(rows[rows["what"] == "object.review"]["analyst"]) == {
         "kari"}
     # the keys are listed in the UI
@@ -178,9 +178,9 @@ def test_a_confirmed_object_changed_later_goes_back_to_review(running, recording
     cs.pump.request(int(r["frame"]), full=True)
     assert cs.pump.wait_idle(10)
     cs.on_pixel(float(r["u"]), float(r["v"]))
-    o = app.ws.session.objects[oid]
+    o = app.ws.flow.session.objects[oid]
     assert o.review_status == "needs_review" and o.reviewed_by == "kari"
-    assert "after it was confirmed" in app.ws.session.comments_of(oid)[-1].text
+    assert "after it was confirmed" in app.ws.flow.session.comments_of(oid)[-1].text
 
 
 def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
@@ -194,7 +194,7 @@ def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
     req = urllib.request.Request(srv.url + "/api/select", data=json.dumps(
         {"client": tok, "object_id": s1}).encode(), headers={"Content-Type": "application/json"})
     assert json.loads(urllib.request.urlopen(req, timeout=5).read()) == {"ok": True}
-    until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.best_frame(s1))
+    until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(s1))
     # the map page of this tab is in the side panel, and the exports carry the tab's token
     cid = tok
     # on the server's other loopback name (a browser process of its own, MapServer.frame_host)
@@ -255,9 +255,9 @@ def test_analysis_plots_and_latency(running, recording):
     assert est is not None
     if not est.observable:
         assert an.apply_btn.disabled
-    before = len(app.ws.session.observations)
+    before = len(app.ws.flow.session.observations)
     an.latency = type(est)(40.0, 5.0, True, 3, 9, 0.1, 0.2, "test")  # as if observable: apply it
     client.press("Apply the estimated latency to the session")
-    until(lambda: app.ws.latency_ms == 40.0, timeout=10)
-    assert len(app.ws.session.observations) == before  # estimates recomputed from the same stored pixels
-    assert (app.ws.session.audit_log()["what"] == "settings.update").any()
+    until(lambda: app.ws.flow.latency_ms == 40.0, timeout=10)
+    assert len(app.ws.flow.session.observations) == before  # estimates recomputed from the same stored pixels
+    assert (app.ws.flow.session.audit_log()["what"] == "settings.update").any()

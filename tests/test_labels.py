@@ -130,7 +130,7 @@ def test_alt_click_shows_the_pixel_and_its_ground_distance_and_stores_nothing(re
         row = pd.read_csv(recording / "clicks_truth.csv").iloc[0]
         cs.pump.request(int(row["frame"]), full=True)
         assert cs.pump.wait_idle(10)
-        n_audit = app.ws.session.counts()["audit"]
+        n_audit = app.ws.flow.session.counts()["audit"]
         base = (float(row["u"]), float(row["v"]))
         for (u, v), ground in [(base, True), ((960.0, 100.0), False), ((2500.0, 600.0), False)]:
             ev = SceneNodePointerEvent(client=cs.client, client_id=cs.client.client_id, event="click",
@@ -147,10 +147,10 @@ def test_alt_click_shows_the_pixel_and_its_ground_distance_and_stores_nothing(re
                 probed = info
             else:
                 assert np.isnan(info["range_m"]) and ("horizon" in msg or "outside the image" in msg)
-        assert app.ws.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
+        assert app.ws.flow.session.counts() == {"objects": 0, "observations": 0, "audit": n_audit}
         # a plain click on the same pixel stores the distance the probe showed
         cs.view.handle_click(ev.__class__(**{**ev.__dict__, "ray_direction": _ray(cs, *base), "modifier": None}))
-        (obs,) = app.ws.session.live_observations()
+        (obs,) = app.ws.flow.session.live_observations()
         assert abs(obs.range_m - probed["range_m"]) < 1e-9 and abs(obs.distance_m - probed["distance_m"]) < 1e-9
         assert abs(obs.sigma_m - probed["sigma_m"]) < 1e-9
     finally:

@@ -53,7 +53,7 @@ def world(recording, tmp_path):
         clients.add(t.state.client_id, t)
     md = SessionMapData(ws, clients)
     yield ws, md, tabs
-    ws.session.close()
+    ws.flow.session.close()
     lock.release()
 
 
@@ -125,7 +125,7 @@ def test_version_bumps_on_commits_and_on_frame_camera_selection_changes(world, r
     a.state.selected = None
     v3 = md.version()
     assert v3 > v2
-    ws.session.set_review("kari", oid, "confirmed")  # a committed review change
+    ws.flow.session.set_review("kari", oid, "confirmed")  # a committed review change
     assert md.version() > v3
     layers = md.layers("0")
     assert layers["estimates"]["features"][0]["properties"]["review_status"] == "confirmed"
@@ -164,7 +164,7 @@ def test_rejected_signs_are_not_matched_and_shared_part_is_cached(world, recordi
     assert md.snapshot() is snap  # nothing changed: nothing recomputed
     a.state.frame += 1  # a frame change does not touch the shared part either
     assert md.snapshot() is snap
-    ws.session.set_review("kari", s1, "rejected", "not a sign")
+    ws.flow.session.set_review("kari", s1, "rejected", "not a sign")
     assert md.snapshot() is not snap
     assert s1 not in md.offsets()
     assert md.layers("0")["matches"]["features"] == []
@@ -208,7 +208,7 @@ def test_exports_from_the_browser_parse(world, recording, tmp_path):
 
     ws, md, (a, b) = world
     ids = {k: click_truth(ws, a, recording, k) for k in ("S1", "M1", "S2", "S3")}
-    ws.session.set_review("kari", ids["S1"], "confirmed")
+    ws.flow.session.set_review("kari", ids["S1"], "confirmed")
     ex = Exports(ws, md.clients)
     name, data, ctype = ex.estimates_geojson("0")
     fc = json.loads(data)
@@ -245,7 +245,7 @@ def test_exports_from_the_browser_parse(world, recording, tmp_path):
     assert manifest["tables"]["objects"] == 4 and manifest["tables"]["observations"] == 8
 
     # every export is in the audit log, under the analyst of the tab
-    audit = ws.session.audit_log()
+    audit = ws.flow.session.audit_log()
     ev = audit[audit["what"].str.startswith("export.")]
     assert list(ev["what"]) == ["export.estimates", "export.estimates", "export.report", "export.backup"]
     assert set(ev["analyst"]) == {"kari"}
@@ -278,7 +278,7 @@ def test_cli_report_export_and_backup_on_a_session_made_by_the_app(recording, tm
     try:
         tab = FakeTab(5)
         ids = {k: click_truth(app.ws, tab, recording, k) for k in ("S1", "M1", "S2")}
-        app.ws.session.set_review("kari", ids["S1"], "confirmed")
+        app.ws.flow.session.set_review("kari", ids["S1"], "confirmed")
         # while the app runs (WAL: readers do not wait for it)
         r = geoloc_cli("backup", "--session", str(session), "--out", str(tmp_path / "backup.zip"))
         assert r.returncode == 0, r.stderr
@@ -308,11 +308,11 @@ def test_the_cli_and_the_app_write_byte_identical_reports(world, recording, tmp_
 
     ws, md, (a, b) = world
     ids = {k: click_truth(ws, a, recording, k) for k in ("S1", "M1", "S2", "S3")}
-    ws.session.set_review("kari", ids["S1"], "confirmed")
+    ws.flow.session.set_review("kari", ids["S1"], "confirmed")
     _, data, _ = Exports(ws, md.clients).report("0")
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         app_files = {Path(n).name: z.read(n) for n in z.namelist()}
-    r = geoloc_cli("report", "--session", str(ws.session_dir), "--out", str(tmp_path / "cli"), "--analyst", "kari")
+    r = geoloc_cli("report", "--session", str(ws.flow.session_dir), "--out", str(tmp_path / "cli"), "--analyst", "kari")
     assert r.returncode == 0, r.stderr
     cli_files = {p.name: p.read_bytes() for p in (tmp_path / "cli").iterdir()}
     assert set(app_files) == set(cli_files)

@@ -152,9 +152,9 @@ def test_cli_prints_and_writes_the_worklist_with_the_session_marks(rec, tmp_path
 
     ws, lock = open_workspace(tmp_path / "s", rec.path, say=lambda m: None)
     try:
-        ws.mark_nvdb("kari", "1001", "not_present")
+        ws.flow.mark_nvdb("kari", "1001", "not_present")
     finally:
-        ws.close()
+        ws.flow.close()
         lock.release()
     out = tmp_path / "wl.csv"
     run = subprocess.run([sys.executable, "-m", "geoloc.cli", "nvdb", "worklist", "--session", str(tmp_path / "s"),

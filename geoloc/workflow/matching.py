@@ -26,16 +26,16 @@ class NvdbCommands:
 
     def nvdb_matches(self, estimates: pd.DataFrame | None = None) -> pd.DataFrame:
         """`geoloc.matching.match_estimates` of the signs not rejected against the NVDB sign points, with the
-        report's radius and threshold: the `matched` and `missing_in_nvdb` rows (cached per `state_key`)."""
+        report's radius and threshold: the `matched` and `missing_in_nvdb` rows (`outcome, object_id, offset_m`,
+        ...). Without `estimates`: those of `view()` (computed once per view)."""
+        if estimates is None:
+            return self.view().matches
+        return self._match(estimates)
+
+    def _match(self, est: pd.DataFrame) -> pd.DataFrame:
         from geoloc.matching import match_estimates
 
-        key = self.state_key()
-        cached = self._matches
-        if estimates is None and cached is not None and cached[0] == key:
-            return cached[1]
-        est = self.live_estimates() if estimates is None else estimates
-        empty = pd.DataFrame(columns=["outcome", "object_id", "offset_m"])
-        m = empty
+        m = pd.DataFrame(columns=["outcome", "object_id", "offset_m"])
         if self.nvdb_data.available and len(est):
             use = est[(est["kind"] == "sign") & (est["review_status"] != "rejected")]
             if len(use):
@@ -43,16 +43,15 @@ class NvdbCommands:
                 m = match_estimates(use, self.nvdb_data.points, radius_m=MATCH_RADIUS_M,
                                     threshold_m=MATCH_THRESHOLD_M)
                 m = m[m["outcome"].isin(["matched", "missing_in_nvdb"])].reset_index(drop=True)
-        if estimates is None:
-            self._matches = (key, m)
         return m
 
     def nvdb_offsets(self, matches: pd.DataFrame | None = None) -> dict[int, float]:
         """object_id -> metres to its matched NVDB sign (objects without a match are absent)."""
-        m = self.nvdb_matches() if matches is None else matches
-        if not len(m):
-            return {}
-        m = m[m["outcome"] == "matched"]
+        if matches is None:
+            e = self.view().estimates
+            e = e[np.isfinite(e["nvdb_offset_m"].to_numpy(float))]
+            return dict(zip(e["object_id"].astype(int), e["nvdb_offset_m"].astype(float), strict=True))
+        m = matches[matches["outcome"] == "matched"]
         return {int(o): float(x) for o, x in zip(m["object_id"], m["offset_m"], strict=True)}
 
     def worklist(self) -> pd.DataFrame:
@@ -73,6 +72,15 @@ class NvdbCommands:
             links = {o.nvdb_id: o.id for o in sorted(self.session.live_objects(), key=lambda o: o.id) if o.nvdb_id}
             marks = self.session.nvdb_mark_map()
         return worklist_status(plan, links, marks)
+
+    def worklist_position(self, nvdb_id: str) -> tuple[float, float, str] | None:
+        """(lat, lon, code) of a worklist sign, for the overlay (None when it is not on the worklist)."""
+        items = self.worklist()
+        row = items[items["nvdb_id"] == str(nvdb_id)]
+        if not len(row):
+            return None
+        r = row.iloc[0]
+        return float(r["lat"]), float(r["lon"]), str(r["code"])
 
     def worklist_item(self, nvdb_id) -> dict:
         """One row of `worklist()` as a dict; InputError when the NVDB sign is not on it."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from geoloc.workflow.fusion import session_estimates
+from geoloc.workflow.view import LIVE_COLUMNS, SESSION_ESTIMATE_COLUMNS, SessionView, build_view, live_object
 
 
 class Queries:
@@ -41,23 +41,80 @@ class Queries:
                                     returned=o.review_status == "draft" and bool(o.reviewed_by)))
         return items
 
+    # -- the read model (`geoloc.workflow.view`) ---------------------------------------------------------------
+    def view(self) -> SessionView:
+        """The session's state as one immutable `SessionView`: built on the first read after a change (the fused
+        estimates, the store, the settings or the NVDB data), then shared by every reader until the next one."""
+        with self.lock:  # a consistent copy of the state; the view is built outside the lock (clicks go on)
+            key = self._key_now()
+            v = self._view
+            if v is not None and v.key == key:
+                return v
+            objects, fused, proposals = dict(self.session.objects), dict(self.fused), dict(self._proposals)
+        v = build_view(key, objects, fused, self._match, proposals)
+        with self.lock:
+            if v.key == self._key_now():
+                self._view = v
+        return v
+
+    def _key_now(self) -> tuple:
+        return (self.data_version, self.session.version, self._fused_gen, self.mode, self.latency_ms,
+                id(self.nvdb_data))
+
+    def live_object(self, object_id):
+        """The live object `object_id`, or None (deleted, unknown, or None given): `geoloc.workflow.view.live_object`
+        over the store's mirror as it is now."""
+        with self.lock:
+            return live_object(self.session.objects, object_id)
+
+    def counts(self) -> dict:
+        """How many objects, observations, ... the store holds (`Session.counts`)."""
+        with self.lock:
+            return self.session.counts()
+
+    @property
+    def last_saved(self) -> str:
+        """ISO time of the store's last committed write ("" before any)."""
+        return self.session.last_saved or ""
+
+    @property
+    def shared(self) -> bool:
+        """Whether the store is a PostgreSQL database shared with other annotators."""
+        return bool(getattr(self.session, "shared", False))
+
+    def observations_of(self, object_id: int) -> list:
+        with self.lock:
+            return self.session.observations_of(int(object_id))
+
+    def latest_observations_of(self, object_id: int, n: int) -> list:
+        with self.lock:
+            return self.session.latest_observations_of(int(object_id), n)
+
+    def observation_columns(self, object_id: int) -> dict[str, np.ndarray]:
+        """The object's observations as numpy columns (`Session.observation_columns`: grown with each click)."""
+        with self.lock:
+            return self.session.observation_columns(int(object_id))
+
+    def comments_of(self, object_id: int) -> list:
+        with self.lock:
+            return self.session.comments_of(int(object_id))
+
     def object_rows(self) -> list[dict]:
-        """One dict per live object, newest first: id, kind, code, note, n_obs, sigma, error vs truth, by."""
-        out = []
-        for o in sorted(self.session.live_objects(), key=lambda o: -o.id):
-            f = self.fused.get(o.id)
-            out.append({"id": o.id, "kind": o.kind, "code": o.sign_code, "note": o.note,
-                        "n_obs": f.n_obs if f else 0, "sigma_m": f.sigma_m if f else float("nan"),
-                        "error_m": f.error_m if f else float("nan"), "truth_id": f.truth_id if f else "",
-                        "by": o.created_by, "review": o.review_status, "disagrees": bool(f and f.disagrees)})
-        return out
+        """One dict per live object, newest first (the object list): id, kind, code, note, n_obs, sigma, error vs
+        truth, by, review, disagrees, nvdb_offset_m; a projection of `view().estimates`."""
+        e = self.view().estimates.iloc[::-1]
+        return [{"id": int(i), "kind": k, "code": c, "note": no, "n_obs": int(n), "sigma_m": float(s),
+                 "error_m": float(er), "truth_id": ti, "by": by, "review": rv, "disagrees": bool(d),
+                 "nvdb_offset_m": float(off)}
+                for i, k, c, no, n, s, er, ti, by, rv, d, off in zip(
+                    e["object_id"], e["kind"], e["sign_code"], e["note"], e["n_obs"], e["sigma_m"], e["error_m"],
+                    e["truth_id"], e["analyst"], e["review_status"], e["disagrees"], e["nvdb_offset_m"],
+                    strict=True)]
 
     def fused_frame(self) -> pd.DataFrame:
         """`object_id, error_m, truth_id` of every fused object (what the error analysis needs of them)."""
-        with self.lock:
-            fused = list(self.fused.values())
-        return pd.DataFrame({"object_id": [f.object_id for f in fused], "error_m": [f.error_m for f in fused],
-                             "truth_id": [f.truth_id for f in fused]}, columns=["object_id", "error_m", "truth_id"])
+        e = self.view().estimates
+        return e.loc[e["n_obs"] > 0, ["object_id", "error_m", "truth_id"]].reset_index(drop=True)
 
     def analysis_pngs(self) -> dict[str, bytes]:
         """The error-analysis PNGs of the session as it is now (also what the report carries)."""
@@ -97,39 +154,31 @@ class Queries:
         return est
 
     def live_estimates(self) -> pd.DataFrame:
-        """One row per live object with a fused position, in memory (the map's estimates): object fields, fused
-        position and 1-sigma, review status, error against truth."""
-        cols = ["object_id", "kind", "sign_code", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs",
-                "review_status", "error_m", "truth_id", "note", "analyst", "reviewed_by", "method",
-                "height_above_road_m", "nvdb_link"]
-        with self.lock:
-            fused = list(self.fused.values())
-            objs = {o.id: o for o in self.session.live_objects()}
-        rows = []
-        for f in fused:
-            o = objs.get(f.object_id)
-            if o is None or not (np.isfinite(f.lat) and np.isfinite(f.lon)):
-                continue
-            rows.append({"object_id": o.id, "kind": o.kind, "sign_code": o.sign_code, "lat": f.lat, "lon": f.lon,
-                         "e_utm33": f.e_utm33, "n_utm33": f.n_utm33, "sigma_m": f.sigma_m, "n_obs": f.n_obs,
-                         "review_status": o.review_status, "error_m": f.error_m, "truth_id": f.truth_id,
-                         "note": o.note, "analyst": o.created_by, "reviewed_by": o.reviewed_by,
-                         "method": f.method, "height_above_road_m": f.height_above_road_m, "nvdb_link": o.nvdb_id})
-        df = pd.DataFrame(rows, columns=cols)
-        return df.sort_values("object_id", kind="stable").reset_index(drop=True)
+        """The rows of `view().estimates` with a fused position (the map's estimates), in `LIVE_COLUMNS`."""
+        return self.view().placed()[LIVE_COLUMNS].reset_index(drop=True)
 
     def state_key(self) -> tuple:
         """Changes whenever anything the estimates, the matches or the map show may have changed."""
         return (self.data_version, self.session.version, self.mode, self.latency_ms)
 
+    def report_estimates(self) -> pd.DataFrame:
+        """`view().estimates` in the columns of `session_estimates` (what `session_estimates` of the committed
+        store gives, from memory: the store is not read again and nothing is fused again), once the queued 3D
+        steps are done. With a calibration: `sigma_calibration_m` and `calibration` (its label) too."""
+        self.wait_3d()
+        e = self.view().estimates
+        out = e[SESSION_ESTIMATE_COLUMNS].reset_index(drop=True)
+        cal = self.fusion["calibration"]
+        if cal is not None:
+            out["sigma_calibration_m"] = e["sigma_calibration_m"].to_numpy(float)
+            out["calibration"] = cal.label()
+        return out
+
     def estimates_frame(self) -> pd.DataFrame:
-        """`session_estimates` of the committed store, with `error_m`, `truth_id` and `nvdb_offset_m`: what every
-        export of the estimates starts from."""
-        df = session_estimates(self.session.location, **self.fusion)
-        with self.lock:
-            fused = dict(self.fused)
-        df["error_m"] = [fused[o].error_m if o in fused else np.nan for o in df["object_id"]]
-        df["truth_id"] = [fused[o].truth_id if o in fused else "" for o in df["object_id"]]
-        offsets = self.nvdb_offsets()
-        df["nvdb_offset_m"] = [offsets.get(int(o), np.nan) for o in df["object_id"]]
-        return df
+        """`report_estimates` with `error_m`, `truth_id` and `nvdb_offset_m`: what every export of the estimates
+        starts from."""
+        out = self.report_estimates()
+        e = self.view().estimates
+        for c in ("error_m", "truth_id", "nvdb_offset_m"):
+            out[c] = e[c].to_numpy()
+        return out

@@ -61,6 +61,7 @@ class Fused:
     height_above_road_m: float = float("nan")  # below the road < 0 (3d only)
     parallax_deg: float = float("nan")
     disagrees: bool = False  # ground-plane and 3D estimates more than 3 sigma apart (geoloc.triangulate)
+    sigma_calibration_m: float = float("nan")  # the drive calibration's part of sigma_m (with a calibration)
 
     def where_text(self) -> str:
         """"base 0.80 m below the road (3D)" for a 3D estimate, "" for a ground-plane one."""

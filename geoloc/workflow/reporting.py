@@ -14,7 +14,6 @@ from geoloc.vocab import (
     MATCH_RADIUS_M,
     MATCH_THRESHOLD_M,
 )
-from geoloc.workflow.fusion import session_estimates
 from geoloc.workflow.recording_data import NvdbData, capture_date
 from geoloc.workflow.records import PLOT_FILES
 
@@ -86,7 +85,7 @@ class ReportCommands:
         seen = self.seen_mask()
         if progress and seen is not None:
             progress(f"report: {int(seen.sum())} of {len(seen)} NVDB objects were in a camera's view")
-        summary = nvdb_report(session_estimates(self.session.location, **self.fusion), self.nvdb_data, out_dir,
+        summary = nvdb_report(self.report_estimates(), self.nvdb_data, out_dir,
                               session_name or self.session_name, analyst, seen=seen, progress=progress,
                               capture_date=capture_date_iso or capture_date(self.track),
                               include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m,

@@ -69,6 +69,8 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         self.cameras = dict(recording.cameras)
         self.lock = threading.RLock()
         self.fused: dict[int, Fused] = {}
+        self._fused_gen = 0
+        self._view = None  # the last `view()`, rebuilt on first read after a change
         self.listeners: list[Callable] = []
         self.version = 0
         self.data_version = 0
@@ -81,7 +83,6 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         self._seen: np.ndarray | None = None
         self._seen_lock = threading.Lock()
         self._worklist_plan: tuple[float, pd.DataFrame] | None = None  # (latency_ms, geoloc.worklist plan)
-        self._matches: tuple[tuple, pd.DataFrame] | None = None
         self._refiner = _Refiner(self._refine_3d)
         # proposals (`geoloc.assist`): object id -> the "proposed" rows of its last run, and the
         # (camera, frame) pairs rejected per object; computed by one background worker
@@ -252,6 +253,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
 
     def _put_fused(self, df: pd.DataFrame, ids) -> None:
         """Replace the fused entries of `ids` (None: all) with the rows of `df` (a `fuse_objects` table)."""
+        self._fused_gen += 1  # the view's key: a new view after every change of the fused estimates
         if ids is None:
             self.fused = {}
         else:
@@ -264,12 +266,13 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
                                    TRUTH_MATCH_M)
         for c, default in (("method", "ground"), ("height_m", np.nan), ("height_above_road_m", np.nan),
-                           ("parallax_deg", np.nan), ("ground_3d_flag", False)):
+                           ("parallax_deg", np.nan), ("ground_3d_flag", False), ("sigma_calibration_m", np.nan)):
             if c not in df.columns:
                 df = df.assign(**{c: default})
         col = {c: df[c].to_numpy() for c in ("object_id", "lat", "lon", "sigma_m", "n_obs", "cov_ee", "cov_en",
                                               "cov_nn", "status", "e_utm33", "n_utm33", "method", "height_m",
-                                              "height_above_road_m", "parallax_deg", "ground_3d_flag")}
+                                              "height_above_road_m", "parallax_deg", "ground_3d_flag",
+                                              "sigma_calibration_m")}
         for k in range(len(df)):
             oid = int(col["object_id"][k])
             self.fused[oid] = Fused(
@@ -278,7 +281,8 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                 str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
                 float(col["n_utm33"][k]), str(col["method"][k]), float(col["height_m"][k]),
                 float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]),
-                bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1))
+                bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1),
+                float(col["sigma_calibration_m"][k]))
 
     def wait_3d(self, timeout_s: float = 30.0) -> bool:
         """Block until every queued 3D step is done (tests, scripts); False on time-out."""

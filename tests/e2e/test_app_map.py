@@ -101,7 +101,7 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
     fr.wait_for_function("() => window.__seenAt !== null", timeout=5000, polling=20)
     elapsed = (fr.evaluate("() => window.__seenAt") - t0) / 1000.0
     import datetime as _dt
-    saved = _dt.datetime.fromisoformat(app.ws.session.last_saved).timestamp() * 1000 - t0
+    saved = _dt.datetime.fromisoformat(app.ws.flow.session.last_saved).timestamp() * 1000 - t0
     print(f"\nclick in the frame -> estimate on the map: {elapsed * 1000:.0f} ms (committed after {saved:.0f} ms)")
     # the 1 s target is measured by benchmarks/map.py: a test on a loaded machine asserts no time
     assert map_view(fr) == before  # zoom and centre untouched
@@ -120,7 +120,7 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
         annotate(tab.cs, demo_recording, e2e, k)
     fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=30000)
     tab.cs.select(1, jump=True)
-    best = app.ws.best_frame(1)
+    best = app.ws.flow.best_frame(1)
     wait_until(lambda: (tab.cs.state.camera, tab.cs.state.frame) == best, f"the jump to #1's best frame {best}")
     assert tab.cs.pump.wait_idle(30)
     veh = fr.evaluate(f"() => {props_js('vehicle')}.length")
@@ -129,7 +129,7 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
     v = fr.evaluate("() => { const it = Object.values(geolocLiveMap.items.vehicle).find(i => i.layer.getLatLng); "
                     "const ll = it.layer.getLatLng(); return [ll.lat, ll.lng]; }")
     # the view: the vehicle and the three objects
-    pts = [[v[0], v[1]]] + [[f.lat, f.lon] for f in app.ws.fused.values()]
+    pts = [[v[0], v[1]]] + [[f.lat, f.lon] for f in app.ws.flow.fused.values()]
     fr.evaluate(f"() => geolocLiveMap.map.fitBounds({json.dumps(pts)}, {{padding: [18, 18], animate: false}})")
     shot = tmp_path / "app_map.png"
     shot.write_bytes(tab.wait_screen_settled())  # software rendering draws a few frames per second
@@ -148,32 +148,33 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=30000)
 
     # click estimate #2 on the map: the app selects it and jumps to its best frame
-    f2 = app.ws.fused[ids[1]]
+    f2 = app.ws.flow.fused[ids[1]]
     fr.evaluate(f"() => geolocLiveMap.map.setView([{f2.lat}, {f2.lon}], 20, {{animate: false}})")
     fr.wait_for_function("() => geolocLiveMap.map.getZoom() === 20", timeout=30000)
     x, y = estimate_screen_xy(tab, fr, ids[1])
     tab.page.mouse.click(x, y)
     tab.text(f"Editing #{ids[1]}")
-    wait_until(lambda: (cs.state.camera, cs.state.frame) == app.ws.best_frame(ids[1]), "the jump to its best frame")
-    assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.best_frame(ids[1])
+    wait_until(lambda: (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(ids[1]),
+               "the jump to its best frame")
+    assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(ids[1])
 
     # reviewer mode: V shows the next object needing review, C confirms it and moves on
     app.ws.review(cs.state, ids[2], "submit")  # S03 was sent for review: it comes first
     tab.page.get_by_role("tab", name="Review").click()
     tab.page.get_by_role("button", name=re.compile("^Start reviewer mode")).click()
     tab.text(f"Reviewing #{ids[2]}")
-    f3 = app.ws.fused[ids[2]]
+    f3 = app.ws.flow.fused[ids[2]]
     fr.wait_for_function(f"() => geolocLiveMap.map.getZoom() === 19 && "
                          f"Math.abs(geolocLiveMap.map.getCenter().lat - {f3.lat}) < 1e-7", timeout=30000)
     assert all(cs.state.overlays.values())
     tab.page.evaluate("() => document.activeElement && document.activeElement.blur()")  # keys go to the app
     tab.page.keyboard.press("c")
-    wait_until(lambda: app.ws.session.objects[ids[2]].review_status == "confirmed", "the C key's confirmation")
-    o = app.ws.session.objects[ids[2]]
+    wait_until(lambda: app.ws.flow.session.objects[ids[2]].review_status == "confirmed", "the C key's confirmation")
+    o = app.ws.flow.session.objects[ids[2]]
     assert o.review_status == "confirmed" and o.reviewed_by == "ola"
     tab.text(f"#{ids[2]} confirm → confirmed")
     tab.text(f"Reviewing #{ids[0]}")  # the next one, a draft, along the drive from S03: back to the start
-    audit = app.ws.session.audit_log()
+    audit = app.ws.flow.session.audit_log()
     row = audit[audit["what"] == "object.review"].iloc[-1]
     assert row["analyst"] == "ola" and json.loads(row["new"])["review_status"] == "confirmed"
     # the map colours it as confirmed
@@ -230,5 +231,5 @@ def test_nvdb_report_and_estimates_download_from_the_export_tab(tab_factory, app
     assert fc["type"] == "FeatureCollection" and "crs" not in fc and len(fc["features"]) == 3
     assert all(f["properties"]["review_status"] == "confirmed" for f in fc["features"])
     assert all(f["properties"]["error_m"] < 0.5 for f in fc["features"])
-    audit = app.ws.session.audit_log()
+    audit = app.ws.flow.session.audit_log()
     assert {"export.report", "export.estimates"} <= set(audit["what"])

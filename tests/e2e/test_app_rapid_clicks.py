@@ -28,13 +28,13 @@ def test_seven_quick_clicks_with_nothing_selected_are_one_object_of_seven(tab_fa
     tab.goto_frame(int(row["frame"]))
     tab.wait_fitted()
     u, v = float(row["u"]), float(row["v"])
-    fast = app.ws.add_click
+    fast = app.ws.flow.add_click
 
     def slow_click(*args, **kw):
         time.sleep(0.3)
         return fast(*args, **kw)
 
-    app.ws.add_click = slow_click
+    app.ws.flow.add_click = slow_click
     arrived = []
 
     async def count(event) -> None:  # viser runs it on its event loop as each click message arrives
@@ -48,7 +48,7 @@ def test_seven_quick_clicks_with_nothing_selected_are_one_object_of_seven(tab_fa
             wait_until(lambda i=i: len(arrived) > i, f"click {i + 1} at the server")
         tab.text("#1 now 7 obs", timeout=60)
         assert tab.cs.wait_idle(60)
-    s = app.ws.session
+    s = app.ws.flow.session
     objs = s.live_objects()
     assert [len(s.observations_of(o.id)) for o in objs] == [7], [len(s.observations_of(o.id)) for o in objs]
     us = [o.u for o in sorted(s.observations_of(objs[0].id), key=lambda o: o.id)]

@@ -53,7 +53,7 @@ def test_app_opens_road_images_and_locates_a_ground_click(browser, veg_app, vegb
         tab.wait_canvas_changed(before, f"frame {frame} on the screen")
         tab.click_pixel(u, v)
         tab.text("Saved: new object #1")
-        obs = veg_app.ws.session.live_observations()
+        obs = veg_app.ws.flow.session.live_observations()
         assert len(obs) == 1 and obs[0].frame == frame
         ou, ov = obs[0].u, obs[0].v
         assert abs(ou - u) < 3 and abs(ov - v) < 3  # one screen pixel is ~2 image pixels here

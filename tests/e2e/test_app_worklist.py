@@ -29,7 +29,7 @@ def _truth_base(recording, ws, item):
 
 @pytest.mark.screenshot
 def test_worklist_link_not_present_skip_and_undo(tab_factory, app, demo_recording, e2e, tmp_path):
-    plan = app.ws.worklist()
+    plan = app.ws.flow.worklist()
     n = len(plan)
     assert n >= 3
     tab = tab_factory("kari")
@@ -54,10 +54,11 @@ def test_worklist_link_not_present_skip_and_undo(tab_factory, app, demo_recordin
         tab.goto_frame(int(base["frame"]))
     tab.click_pixel(float(base["u"]), float(base["v"]))
     tab.text("Saved: new object #1")
-    obj = app.ws.session.objects[1]
+    obj = app.ws.flow.session.objects[1]
     assert obj.nvdb_id == first["nvdb_id"]
     tab.text(f"{n} NVDB signs: 1 found, 0 not present, 0 skipped, {n - 1} to do")
-    assert np.hypot(app.ws.fused[1].e_utm33 - truth["e_utm33"], app.ws.fused[1].n_utm33 - truth["n_utm33"]) < 1.0
+    f = app.ws.flow.fused[1]
+    assert np.hypot(f.e_utm33 - truth["e_utm33"], f.n_utm33 - truth["n_utm33"]) < 1.0
 
     # G goes on to the next sign; P marks it not present and moves on; O skips that one
     _blur(tab)
@@ -72,7 +73,7 @@ def test_worklist_link_not_present_skip_and_undo(tab_factory, app, demo_recordin
     tab.page.keyboard.press("O")
     tab.text(f"NVDB {third['nvdb_id']} marked skipped")
     tab.text(f"{n} NVDB signs: 1 found, 1 not present, 1 skipped, {n - 3} to do")
-    assert app.ws.session.nvdb_mark_map() == {second["nvdb_id"]: "not_present", third["nvdb_id"]: "skipped"}
+    assert app.ws.flow.session.nvdb_mark_map() == {second["nvdb_id"]: "not_present", third["nvdb_id"]: "skipped"}
     tab.next_paint()
     shot = tmp_path / "worklist.png"
     tab.page.screenshot(path=str(shot))
@@ -83,7 +84,7 @@ def test_worklist_link_not_present_skip_and_undo(tab_factory, app, demo_recordin
     tab.page.keyboard.press("Control+z")
     tab.text("Saved: undone")
     tab.text(f"{n} NVDB signs: 1 found, 1 not present, 0 skipped, {n - 2} to do")
-    assert app.ws.session.nvdb_mark_map() == {second["nvdb_id"]: "not_present"}
+    assert app.ws.flow.session.nvdb_mark_map() == {second["nvdb_id"]: "not_present"}
 
 
 def test_a_click_without_proposals_says_why_and_the_worklist_then_suggests_frames_from_it(tab_factory, app,
@@ -91,7 +92,7 @@ def test_a_click_without_proposals_says_why_and_the_worklist_then_suggests_frame
     """NVDB has S01 8 m off (the demo's displaced sign): its best frame by NVDB's position shows the real base 4 m
     away at the bonnet's edge. A click there gets no proposals: the app says so and why, and from then on the
     worklist sends the analyst to frames chosen from the click's own estimate, where the real base is ~12 m away."""
-    plan = app.ws.worklist()
+    plan = app.ws.flow.worklist()
     item = plan[plan["nvdb_id"] == "910848010"].iloc[0]
     tab = tab_factory("kari")
     tab.text("All changes saved")

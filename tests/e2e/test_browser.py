@@ -34,7 +34,7 @@ def test_demo_click_known_base_pixel_then_reload(tab_factory, app, demo_recordin
     t_label = tab.click_and_time(float(row["u"]), float(row["v"]), "Saved: new object #1")
     assert re.search(r"\d+\.\d m from the camera, ±\d\.\d\d m", tab.panel_text())
     print(f"\nclick to label: {t_label:.2f} s")  # target 0.5 s, measured by benchmarks/annotator.py (no timed asserts)
-    obs = app.ws.session.live_observations()
+    obs = app.ws.flow.session.live_observations()
     assert len(obs) == 1 and obs[0].analyst == "kari"
     assert abs(obs[0].u - row["u"]) < 1.5 and abs(obs[0].v - row["v"]) < 1.5  # screen pixel = 1.6 image px
     truth = e2e.truth_of(demo_recording, "S02")
@@ -67,7 +67,7 @@ def test_demo_click_known_base_pixel_then_reload(tab_factory, app, demo_recordin
     tab.row_input("Sign code").click()
     tab.page.get_by_role("option", name="142 Barn").click()
     tab.text("Saved: #1 sign_code = '142'")
-    assert app.ws.session.objects[1].sign_code == "142"
+    assert app.ws.flow.session.objects[1].sign_code == "142"
     tab.page.get_by_text("Overlays", exact=True).click()  # fold it again: the screenshot shows the top
     tab.text("All changes saved").scroll_into_view_if_needed()
     shot = tmp_path / "annotator.png"
@@ -93,7 +93,7 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
     bo.page.get_by_role("option", name=re.compile(r"^#1 sign")).click()
     # selecting jumps to the object's best frame: let that land before typing another frame (else the jump can
     # arrive after the typed frame and win)
-    bo.text(f"Frame {app.ws.best_frame(1)[1]} /")
+    bo.text(f"Frame {app.ws.flow.best_frame(1)[1]} /")
     row2 = _pick(e2e, demo_recording, "S01", near_m=14.0)
     bo.goto_frame(int(row2["frame"]))
     bo.wait_fitted()
@@ -107,19 +107,19 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
         wait_until(lambda k=k: abs(float(bo.cs.client.camera.position[2]) - z0 / 2**k) < 1e-3, f"the {2**k}x zoom")
     # the zoom is the shift-click's outcome: once it landed and bo's callbacks are done, nothing was stored
     assert bo.cs.wait_idle(30)
-    assert len(app.ws.session.live_observations()) == 1
+    assert len(app.ws.flow.session.live_observations()) == 1
     bo.click_pixel(float(row2["u"]), float(row2["v"]))
     bo.text("#1 now 2 obs")
-    mine = [o for o in app.ws.session.live_observations() if o.analyst == "bo"][0]
+    mine = [o for o in app.ws.flow.session.live_observations() if o.analyst == "bo"][0]
     assert abs(mine.u - row2["u"]) < 0.5 and abs(mine.v - row2["v"]) < 0.5  # zoomed 4x: sub-pixel clicks
     bo.page.keyboard.press("F")  # fit the whole frame again
     wait_until(lambda: abs(float(bo.cs.client.camera.position[2]) - z0) < 1e-3, "the frame fitted again (F)")
-    assert sorted(o.analyst for o in app.ws.session.live_observations()) == ["ana", "bo"]
+    assert sorted(o.analyst for o in app.ws.flow.session.live_observations()) == ["ana", "bo"]
     assert ana.cs.state.frame == int(row["frame"])
     # undo is per analyst: ana's undo removes ana's click only
     ana.page.get_by_role("button", name="Undo (Ctrl+Z)").click()
     ana.text("Saved: undone")
-    assert [o.analyst for o in app.ws.session.live_observations()] == ["bo"]
+    assert [o.analyst for o in app.ws.flow.session.live_observations()] == ["bo"]
 
 
 def test_script_in_a_note_is_shown_as_text(tab_factory, app, demo_recording, e2e):
@@ -132,7 +132,7 @@ def test_script_in_a_note_is_shown_as_text(tab_factory, app, demo_recording, e2e
     evil = "<img src=x onerror=window.__pwned=1><script>window.__pwned=2</script>"
     tab.row_input("Note").fill(evil)
     tab.text("All changes saved", timeout=5)
-    wait_until(lambda: app.ws.session.objects[1].note == evil, "the note stored")
+    wait_until(lambda: app.ws.flow.session.objects[1].note == evil, "the note stored")
     tab.text("Note: <img src=x onerror")  # shown literally
     assert tab.page.evaluate("window.__pwned === undefined")
     assert tab.page.locator("img[src='x']").count() == 0

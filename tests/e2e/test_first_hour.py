@@ -36,14 +36,14 @@ def test_new_object_starts_without_the_previous_code(tab_factory, app, demo_reco
     cs.edit(sign_code="142")  # what choosing a code in the dropdown does while nothing is selected
     wait_until(lambda: tab.row_input("Sign code").input_value() == "142 Barn", "the code in the field")
     _click_base(tab, e2e, demo_recording, "S01", want="Saved: new object #1")
-    assert app.ws.session.objects[1].sign_code == "142"
+    assert app.ws.flow.session.objects[1].sign_code == "142"
     tab.page.keyboard.press("N")
     tab.text("The next click starts a new object")
     tab.text("The last new object had sign code")
     wait_until(lambda: tab.row_input("Sign code").input_value() == "(none)", "the Sign code field to be empty")
     assert tab.row_input("Code (free text)").input_value() == ""
     _click_base(tab, e2e, demo_recording, "S02", want="Saved: new object #2")
-    assert app.ws.session.objects[2].sign_code == ""
+    assert app.ws.flow.session.objects[2].sign_code == ""
 
 
 def test_undo_of_reviewed_work_asks_and_undo_anyway_is_audited(tab_factory, app, demo_recording, e2e):
@@ -55,7 +55,7 @@ def test_undo_of_reviewed_work_asks_and_undo_anyway_is_audited(tab_factory, app,
     cs = tab.cs
     app.ws.review(cs.state, 1, "submit")
     app.ws.review(cs.state, 1, "confirm")
-    assert app.ws.session.objects[1].review_status == "confirmed"
+    assert app.ws.flow.session.objects[1].review_status == "confirmed"
     tab.page.keyboard.press("Control+z")
     dialog = tab.page.get_by_role("dialog")
     dialog.get_by_text("Undo a reviewed change?").wait_for()
@@ -63,13 +63,13 @@ def test_undo_of_reviewed_work_asks_and_undo_anyway_is_audited(tab_factory, app,
     tab.text("Undo not done: it would change reviewed work")
     dialog.get_by_role("button", name="Keep it as reviewed").click()
     tab.text("Undo cancelled: the reviewed work is kept.")
-    assert not app.ws.session.objects[1].deleted and app.ws.session.objects[1].review_status == "confirmed"
+    assert not app.ws.flow.session.objects[1].deleted and app.ws.flow.session.objects[1].review_status == "confirmed"
 
     tab.page.keyboard.press("Control+z")
     tab.page.get_by_role("dialog").get_by_role("button", name="Undo anyway").click()
     tab.text("Saved: undone")
-    wait_until(lambda: app.ws.session.objects[1].deleted, "the forced undo")
-    log = app.ws.session.audit_log()
+    wait_until(lambda: app.ws.flow.session.objects[1].deleted, "the forced undo")
+    log = app.ws.flow.session.audit_log()
     over = log[log["what"] == "review.overridden"]
     assert len(over) == 1 and int(over["entity_id"].iloc[0]) == 1 and over["analyst"].iloc[0] == "kari"
 
@@ -118,7 +118,7 @@ def test_first_map_click_opens_a_whole_popup_with_the_panels_figures(tab_factory
     oid = _annotate(cs, demo_recording, e2e, "S02")
     app.ws.review(cs.state, oid, "submit")
     cs.select(None)
-    offsets = app.ws.nvdb_offsets()
+    offsets = app.ws.flow.nvdb_offsets()
     assert oid in offsets
     fr = _map_frame(tab)
     fr.wait_for_function(f"() => Object.values(geolocLiveMap.items.estimates).some(i => "
@@ -147,7 +147,7 @@ def test_first_map_click_opens_a_whole_popup_with_the_panels_figures(tab_factory
     assert f"Object {oid}" in text
     assert "needs review" in text and "needs_review" not in text
     assert f"NVDB offset\t{fmt_m(offsets[oid])} m" in text, text
-    f = app.ws.fused[oid]
+    f = app.ws.flow.fused[oid]
     assert f"sigma\t{fmt_m(f.sigma_m)} m" in text
     assert f"±{fmt_m(f.sigma_m)} m from {f.n_obs} obs" in tab.panel_text()
     # the whole popup is inside the map and clear of the zoom buttons
@@ -193,12 +193,12 @@ def test_small_things(browser, app, demo_recording, e2e):
         wait_until(lambda: cs.state.new_kind == "marker" and cs.state.frame == 40, "the kind and the frame")
 
         r = _click_base(tab, e2e, demo_recording, "M01", want="Saved: new object #1")
-        assert app.ws.session.objects[1].kind == "marker"
+        assert app.ws.flow.session.objects[1].kind == "marker"
         table = tab.page.locator("table").filter(has_text="review").first
         table.wait_for(timeout=30000)
         assert "draft" in table.inner_text()
 
-        n = app.ws.cameras[cs.state.camera].n_frames
+        n = app.ws.flow.cameras[cs.state.camera].n_frames
         box.fill("99999")
         box.press("Enter")
         tab.text(f"There is no frame 99999: {cs.state.camera} has frames 0-{n - 1}. Showing frame {n - 1}.")
@@ -213,7 +213,7 @@ def test_small_things(browser, app, demo_recording, e2e):
         wait_until(lambda: cs.side.review.comment.value == "the base is the other pole", "the comment typed")
         tab.page.evaluate("() => document.activeElement && document.activeElement.blur()")
         tab.page.keyboard.press("b")
-        wait_until(lambda: app.ws.session.objects[1].review_status == "draft", "the send back")
+        wait_until(lambda: app.ws.flow.session.objects[1].review_status == "draft", "the send back")
         tab.text("1 draft remains: 1 sent back to its annotator")
         assert "every object is confirmed" not in tab.panel_text()
         assert int(r["frame"]) >= 0
@@ -257,7 +257,7 @@ def test_layout_leaves_the_frame_room_and_the_table_readable(tab_factory, app, d
     from annotator import overlays as ov
 
     st = cs.state
-    layers = ov.compute(app.ws, st)
+    layers = ov.compute(app.ws.flow, st)
     ov.place_labels(layers, st.label_scale, (cs.geom.width, cs.geom.height))
     base = np.array([float(r["u"]), float(r["v"])])
     clear = ov.CLEAR_PX * st.label_scale

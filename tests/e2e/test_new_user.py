@@ -90,7 +90,7 @@ def test_one_line_for_missing_cameras_one_label_per_worklist_sign_and_undo_in_wo
     line = tab.text("1 of the rig's 8 cameras has frames here")
     assert line.bounding_box()["height"] < 30  # one line
     tab.page.get_by_role("tab", name="Worklist").click()
-    first = app.ws.worklist().iloc[0]
+    first = app.ws.flow.worklist().iloc[0]
     _blur(tab)
     tab.page.keyboard.press("G")
     tab.text(f"NVDB {first['nvdb_id']} (")
@@ -232,7 +232,7 @@ def test_unset_latency_is_said_with_its_cost_and_an_off_road_point_is_said_in_it
     tab = e2e.Tab(browser, app, "kari")
     try:
         tab.text("All changes saved")
-        st = app.ws.latency_status()
+        st = app.ws.flow.latency_status()
         assert st.unset and st.speed_mps > 3
         tab.text("GNSS latency not set: 0 ms is assumed.")
         warn = tab.panel_text()
@@ -248,17 +248,18 @@ def test_unset_latency_is_said_with_its_cost_and_an_off_road_point_is_said_in_it
         c = e2e.clicks_truth(demo_recording, "S02")
         for d in (15.0, 11.0, 7.0):
             r = c.iloc[int(np.argmin(np.abs(c["distance_m"].to_numpy() - d)))]
-            uv, status, _ = world_to_pixel(app.ws.rig, app.ws.track, r["camera"], int(r["t_us"]), lat, lon, 0.6,
-                                           app.ws.latency_ms)
+            flow = app.ws.flow
+            uv, status, _ = world_to_pixel(flow.rig, flow.track, r["camera"], int(r["t_us"]), lat, lon, 0.6,
+                                           flow.latency_ms)
             assert status[0] == 0
             tab.goto_frame(int(r["frame"]))
             tab.wait_fitted()
-            n = len(app.ws.session.live_observations())
+            n = len(app.ws.flow.session.live_observations())
             tab.click_pixel(float(uv[0, 0]), float(uv[0, 1]))
-            wait_until(lambda n=n: len(app.ws.session.live_observations()) == n + 1, "the click stored")
+            wait_until(lambda n=n: len(app.ws.flow.session.live_observations()) == n + 1, "the click stored")
             assert cs.wait_idle(30)
-        assert app.ws.wait_3d()
-        f = app.ws.fused[1]
+        assert app.ws.flow.wait_3d()
+        f = app.ws.flow.fused[1]
         assert f.method == "3d" and f.disagrees and f.height_above_road_m > 0.3, f
         want = f"(ground plane; 3D: {f.height_above_road_m:.2f} m above the road)"
         wait_until(lambda: any(want in x for x in _labels(cs).values()), f"the click's label saying {want}")

@@ -52,7 +52,7 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     tab.page.keyboard.up("Alt")
     tab.text("Under the pointer (")
     wait_until(lambda: cs.probe is not None, "the Alt+click's readout")
-    (obs,) = app.ws.session.live_observations()
+    (obs,) = app.ws.flow.session.live_observations()
     assert abs(cs.probe["u"] - u) < 1.5 and abs(cs.probe["v"] - v) < 1.5  # one screen pixel is ~2-3.6 image px
     assert abs(cs.probe["range_m"] - obs.range_m) < 0.3
     # what it says is the distance from the camera: the simulator's true camera-to-base range (it said the
@@ -60,7 +60,7 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     shown = float(re.search(r"ground ([\d.]+) m from the camera", tab.panel_text()).group(1))
     assert abs(shown - float(row["distance_m"])) < 0.3, (shown, float(row["distance_m"]))
     assert f"{obs.range_m:.1f} m, ±{obs.sigma_m:.2f} m" in _labels(cs).values()  # the click's label: the same
-    assert cs.wait_idle(30) and len(app.ws.session.live_observations()) == 1
+    assert cs.wait_idle(30) and len(app.ws.flow.session.live_observations()) == 1
 
     tab.page.keyboard.press("N")  # nothing selected: #1 is now an ordinary estimate beside truth and NVDB
     wait_until(lambda: any(t.startswith("#1") for n, t in _labels(cs).items() if "ov_estimates" in n),
