@@ -77,12 +77,11 @@ class AnalysisPanel:
                 lines.append(f"- Error {label}: n = **{s['n']}**" + (
                     f", median **{s['median']:.2f} m**, p95 **{s['p95']:.2f} m**, max {s['max']:.2f} m"
                     if s["n"] else " (no object matched to CPOS truth yet)"))
-        sp = result["spread"]
-        if len(sp):
-            worst = sp.sort_values("rms_m").iloc[-1]
-            lines.append(f"- Spread of repeated observations: {len(sp)} objects observed 2+ times, median RMS "
-                         f"**{float(np.median(sp['rms_m'])):.2f} m**, widest #{md(worst['object_id'])} "
-                         f"{float(worst['rms_m']):.2f} m")
+        sp = result["spread_summary"]
+        if sp["n"]:
+            lines.append(f"- Spread of repeated observations: {sp['n']} objects observed 2+ times, median RMS "
+                         f"**{sp['median_rms_m']:.2f} m**, widest #{md(sp['widest_object_id'])} "
+                         f"{sp['widest_rms_m']:.2f} m")
         else:
             lines.append("- Spread: no object observed twice yet.")
         lines.append(f"*Computed in {(time.perf_counter() - t0) * 1000:.0f} ms at latency {ws.flow.latency_ms:g} ms "

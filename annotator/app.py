@@ -25,6 +25,7 @@ from pathlib import Path
 
 from annotator.origins import AllowedOrigins, is_loopback, start_viser
 from annotator.state import Clients
+from annotator.text import NEW_SESSION_LATENCY
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
 from geoloc.session import (
@@ -39,7 +40,7 @@ from geoloc.session import (
     store_problem,
     write_config,
 )
-from geoloc.workflow import SessionWorkflow
+from geoloc.workflow import new_session_settings, open_workflow
 
 DEFAULT_SESSION = "sessions/demo"
 # `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
@@ -48,17 +49,6 @@ DEMO_FRAME_STEP = 6
 BROADCAST_DEBOUNCE_S = 0.15
 
 
-def _initial_latency(meta: dict) -> tuple[float, str, str]:
-    """The GNSS latency a new session starts with: the recording's declared `gnss_latency_ms` (the car's
-    calibrated latency; the simulator writes one estimated from its own clicks, never its truth), else 0 ms, unset:
-    (latency_ms, `geoloc.latency.LATENCY_SOURCES` entry, why in words)."""
-    from geoloc.latency import declared_latency
-
-    declared, observable, _ = declared_latency(meta)
-    if declared is not None:
-        return declared, "recording", "from recording.json"
-    return 0.0, "unset", ("NOT SET: the recording says this drive cannot tell it; 0 ms assumed" if observable is False
-                          else "NOT SET: the recording declares none; 0 ms assumed")
 
 
 def simulate_demo(dest: Path, say=print) -> None:
@@ -215,20 +205,19 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
             say(f"annotator: note: took over a stale lock (PID {h.get('pid')} on {h.get('host')} is gone)")
         session = Session(db or sqlite_path(session_dir))
         if cfg is None:  # after the store: a session.json always has its store beside it
-            latency, source, why = _initial_latency(rec.meta)
+            settings, why = new_session_settings(rec.meta)
             try:
-                cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency,
-                                                          "latency_source": source})
+                cfg = write_config(session_dir, rec_dir, settings)
             except BaseException:
                 session.close()
                 raise
-            say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
+            say(f"annotator: new session in {session_dir} (GNSS latency {settings['latency_ms']:g} ms: "
+                f"{NEW_SESSION_LATENCY[why]})")
         if db:
             say(f"annotator: store {session.path} (PostgreSQL, shared"
                 + (f"; no PostGIS views: {session.gis_problem})" if session.gis_problem else "; PostGIS views)"))
         t0 = time.perf_counter()
-        ws = Workspace(SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]),
-                                       default_analyst=default_analyst))
+        ws = Workspace(open_workflow(session_dir, default_analyst=default_analyst, recording=rec, session=session))
         ws.stats.add("open_workspace", time.perf_counter() - t0)
     except BaseException:
         lock.release()

@@ -21,7 +21,7 @@ from annotator.layout import layout_for
 from annotator.panel import Panel
 from annotator.player import FramePump, Player
 from annotator.state import ClientState
-from annotator.text import md
+from annotator.text import click_text, md
 from annotator.viser_page import FIRST_FRAME_KEY
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
@@ -518,9 +518,9 @@ class ClientSession:
             raise
         if not res.ok:
             self._settled()
-            self.panel.set_message(res.message, "refused")
+            self.panel.set_message(click_text(res), "refused")
             try:
-                self.client.add_notification("Click not stored", res.message, auto_close_seconds=4.0,
+                self.client.add_notification("Click not stored", click_text(res), auto_close_seconds=4.0,
                                              color="red")
             except (AttributeError, TypeError):
                 pass
@@ -532,7 +532,7 @@ class ClientSession:
         with self.client.atomic():
             self.redraw_overlays()
             self.panel.set_status("saved")
-            self.panel.set_message(res.message, "ok")
+            self.panel.set_message(click_text(res), "ok")
             self.panel.refresh_objects()
         self.state.seen_version = self.ws.flow.version
         self.ws.stats.add("click", time.perf_counter() - t0)

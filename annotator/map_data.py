@@ -28,9 +28,10 @@ import numpy as np
 import pandas as pd
 
 from annotator import map_page
+from geoloc.overlay import NEAR_M
 from geoloc.workflow.view import LIVE_COLUMNS
 
-WEDGE_RANGE_M = 30.0  # as far as the frame overlays go
+WEDGE_RANGE_M = NEAR_M  # as far as the frame overlays go (`geoloc.overlay.NEAR_M`)
 EMPTY = {"type": "FeatureCollection", "features": []}
 
 

@@ -1,12 +1,12 @@
-"""What to draw on top of a frame, in image pixels: computed through `geoloc.project.world_to_pixel`.
+"""What to draw on top of a frame, in image pixels: projected by `geoloc.overlay.ProjectionBatch` (one call per frame).
 
 Each layer is a set of pixel points (with optional labels) and pixel line segments, in the DriveWorks
 convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (NVDB signs,
 fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above the local
 ground; a 3D estimate at its height), CPOS truth on the road under it at its height above the road
 (`geoloc.triangulate.surveyed_z_ground_m_at`), and projected through the camera model at the frame's pose, so a
-misplaced NVDB sign visibly stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are
-drawn.
+misplaced NVDB sign visibly stands off its pole. Only points within `geoloc.overlay.NEAR_M` of the camera, inside
+the image, are drawn.
 """
 
 from __future__ import annotations
@@ -17,16 +17,20 @@ import numpy as np
 
 from annotator.state import ClientState
 from annotator.text import plain
-from geoloc import geodesy
 from geoloc import status as st
 from geoloc.locate import ellipse_outline_enu
-from geoloc.project import ground_rings_latlon, world_to_pixel
-from geoloc.triangulate import z_ground_m_at
+from geoloc.overlay import (
+    ELLIPSE_NEAR_M,
+    MAX_HERE_MARKERS,
+    MAX_OTHER_DOTS,
+    RINGS_M,
+    SELECTED_NEAR_M,
+    ProjectionBatch,
+    thin_evenly,
+    within_m,
+)
+from geoloc.project import ground_rings_latlon
 
-NEAR_M = 30.0
-MAX_OTHER_DOTS = 400  # the selected object's clicks in other frames drawn at most (evenly chosen beyond)
-MAX_HERE_MARKERS = 200  # its clicks in this frame drawn at most (the newest)
-RINGS_M = (5.0, 10.0, 15.0)
 COLORS = {
     "obs_here": (255, 220, 0),  # this frame's clicks of the selected object
     "obs_other": (255, 170, 60),  # the selected object's clicks in other frames, projected
@@ -76,79 +80,6 @@ class Layer:
     label_anchors: list[str] = field(default_factory=list)  # the box's corner/edge at the leader's end (viser's)
 
 
-class _Batch:
-    """All ground points of one frame's overlays, projected with ONE `world_to_pixel` call."""
-
-    def __init__(self, flow, camera, t_us):
-        self.flow, self.camera, self.t_us = flow, camera, t_us
-        self._lat: list[np.ndarray] = []
-        self._lon: list[np.ndarray] = []
-        self._h: list[np.ndarray] = []
-        self._n = 0
-        self._z: dict[int, np.ndarray] = {}  # first index -> z_ground_m of points added by `add_surveyed`
-        self.uv = self.status = self.rng = None
-
-    def add(self, lat, lon, height_m=None) -> slice:
-        """Points on the ground plane, or at `height_m` in the track's height system (NaN: on the ground plane)."""
-        lat = np.atleast_1d(np.asarray(lat, float))
-        lon = np.atleast_1d(np.asarray(lon, float))
-        sl = slice(self._n, self._n + lat.size)
-        self._lat.append(lat)
-        self._lon.append(lon)
-        self._h.append(np.full(lat.size, np.nan) if height_m is None else
-                       np.broadcast_to(np.asarray(height_m, float), lat.shape).astype(float))
-        self._n += lat.size
-        return sl
-
-    def add_surveyed(self, lat, lon, height_m, height_above_road_m=None) -> slice:
-        """Surveyed points (CPOS truth): standing on the road under them at their height above it, as the car sees
-        them (`geoloc.triangulate.surveyed_z_ground_m_at`), not through the track's heights at this frame."""
-        from geoloc.triangulate import surveyed_z_ground_m_at
-
-        lat = np.atleast_1d(np.asarray(lat, float))
-        if height_m is None and height_above_road_m is None:
-            return self.add(lat, lon)
-        h = np.full(lat.size, np.nan) if height_m is None else np.asarray(height_m, float)
-        z = surveyed_z_ground_m_at(self.flow.rig, self.flow.track, self.t_us, lat, lon, h, height_above_road_m,
-                                   self.flow.latency_ms)
-        sl = self.add(lat, lon)
-        self._z[sl.start] = z
-        return sl
-
-    def add_offsets(self, lat0, lon0, east, north) -> slice:
-        lat, lon = geodesy.destination_local(np.broadcast_to(lat0, np.shape(east)),
-                                             np.broadcast_to(lon0, np.shape(east)), east, north)
-        return self.add(lat, lon)
-
-    def run(self) -> None:
-        if self._n == 0:
-            self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
-            return
-        lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
-        flow = self.flow
-        z = z_ground_m_at(flow.rig, flow.track, self.t_us, h, flow.latency_ms) if np.isfinite(h).any() \
-            else np.zeros(len(h))
-        for start, zs in self._z.items():  # surveyed points: their own heights above the road
-            z[start:start + len(zs)] = zs
-        self.uv, self.status, self.rng = world_to_pixel(flow.rig, flow.track, self.camera, self.t_us, lat, lon, z,
-                                                        flow.latency_ms)
-
-    def points(self, sl: slice, near=NEAR_M):
-        """(uv, ok): ok = in the image, finite, within `near` metres of the camera."""
-        uv = self.uv[sl]
-        ok = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1) & (self.rng[sl] <= near)
-        return uv, ok
-
-    def closed_polyline(self, sl: slice) -> np.ndarray:
-        """Segments between consecutive (closed) points that are both in the image."""
-        uv = self.uv[sl]
-        good = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1)
-        a = np.arange(len(uv))
-        b = (a + 1) % len(uv)
-        keep = good[a] & good[b]
-        return np.stack([uv[a[keep]], uv[b[keep]]], axis=1)
-
-
 def compute(flow, state: ClientState) -> list[Layer]:
     """All enabled layers for `state`'s current camera and frame, from `flow` (the `SessionWorkflow`).
 
@@ -160,7 +91,7 @@ def compute(flow, state: ClientState) -> list[Layer]:
     on = state.overlays
     view = flow.view()
     sel = state.selected if view.object(state.selected) is not None else None
-    B = _Batch(flow, cam, t_us)
+    B = ProjectionBatch(flow.rig, flow.track, cam, t_us, flow.latency_ms)
     pose = flow.track.pose_at(np.array([t_us]), flow.latency_ms)
     have_pose = pose.status[0] == st.OK
 
@@ -180,10 +111,10 @@ def compute(flow, state: ClientState) -> list[Layer]:
         else None
     other_ell = []
     if others and on.get("ellipse") and sel is None and have_pose:
-        e, n = geodesy.enu_from_latlon(pose.lat_deg[0], pose.lon_deg[0], np.array([f.lat for f in others]),
-                                       np.array([f.lon for f in others]))
-        for f, d in zip(others, np.hypot(e, n), strict=True):
-            if d <= NEAR_M + 5:
+        near = within_m(pose.lat_deg[0], pose.lon_deg[0], [f.lat for f in others], [f.lon for f in others],
+                        ELLIPSE_NEAR_M)
+        for f, ok in zip(others, near, strict=True):
+            if ok:
                 other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_outline_enu(*f.cov)))
     f_sel = view.fused.get(sel) if sel is not None else None
     here = None
@@ -194,8 +125,7 @@ def compute(flow, state: ClientState) -> list[Layer]:
         here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
         here = {k: obs[k][here_i] for k in ("u", "v", "status", "range_m", "cov_ee", "cov_nn")}
         elsewhere = np.flatnonzero(~at & (obs["status"] == "ok"))
-        if len(elsewhere) > MAX_OTHER_DOTS:  # evenly thinned: they sit on one base, and each costs every redraw
-            elsewhere = elsewhere[np.linspace(0, len(elsewhere) - 1, MAX_OTHER_DOTS).round().astype(int)]
+        elsewhere = thin_evenly(elsewhere, MAX_OTHER_DOTS)  # they sit on one base, and each costs every redraw
         if len(elsewhere):
             other_sl = B.add(obs["lat"][elsewhere], obs["lon"][elsewhere])
         if f_sel is not None:
@@ -233,7 +163,7 @@ def compute(flow, state: ClientState) -> list[Layer]:
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
     if work_sl is not None:
-        uv, ok = B.points(work_sl, near=200.0)
+        uv, ok = B.points(work_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("worklist", COLORS["worklist"], uv[ok],
                             [f"NVDB {plain(state.worklist_nvdb, 12)} {plain(work[2], 16)}".strip()] if ok.any() else [],
                             marker="ring", size_px=30, label_side="upper-right"))
@@ -262,10 +192,10 @@ def compute(flow, state: ClientState) -> list[Layer]:
             layers.append(Layer("proposals", COLORS["proposals"], props[["u", "v"]].to_numpy(float), [],
                                 marker="ring", size_px=14))
     if other_sl is not None:
-        uv, ok = B.points(other_sl, near=200.0)
+        uv, ok = B.points(other_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("obs_other", COLORS["obs_other"], uv[ok], [], marker="dot", size_px=5))
     if fused_sl is not None:
-        uv, ok = B.points(fused_sl, near=200.0)
+        uv, ok = B.points(fused_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("fused_sel", COLORS["fused_sel"], uv[ok],
                             [f"#{sel} fused ±{f_sel.sigma_m:.2f} m ({f_sel.n_obs} obs)"] if ok.any() else [],
                             marker="ring", size_px=20, label_side="lower-right"))

@@ -1,4 +1,5 @@
-"""Text that reaches the browser: escaping, and the common Norwegian sign numbers for the sign-code dropdown.
+"""Text that reaches the browser: escaping, the sign-code dropdown (its codes: `geoloc.vocab.SIGN_CODES`), and
+the sentences that phrase the library's codes (a refused click, a new session's latency).
 
 viser renders markdown with raw HTML enabled (and `add_html` is raw HTML), so every text that comes from a person or
 a file (notes, sign codes, analyst names, NVDB texts, file names) goes through `md()` before it is put into markdown:
@@ -12,24 +13,39 @@ from __future__ import annotations
 import html
 import re
 
-from geoloc.vocab import NO_CODE
+from geoloc.vocab import NO_CODE, SIGN_CODES
 
-# Skiltnummer (Skiltforskriften / NVDB "Skiltnummer") of signs often met on a drive; free text is allowed too.
-SIGN_CODES: list[tuple[str, str]] = [
-    ("100.1", "Farlig høyresving"), ("100.2", "Farlig venstresving"), ("102.1", "Farlige svinger (høyre)"),
-    ("102.2", "Farlige svinger (venstre)"), ("104.1", "Bratt bakke, stigning"), ("104.2", "Bratt bakke, fall"),
-    ("106.1", "Smalere veg"), ("108", "Ujevn veg"), ("109", "Fartshump"), ("110", "Vegarbeid"),
-    ("142", "Barn"),
-    ("202", "Vikeplikt"), ("204", "Stopp"), ("206", "Forkjørsveg"), ("208", "Slutt på forkjørsveg"),
-    ("210", "Forkjørskryss"), ("212", "Vikeplikt overfor møtende"), ("214", "Møtende har vikeplikt"),
-    ("302", "Innkjøring forbudt"), ("306.0", "Forbudt for alle kjøretøy"), ("362", "Fartsgrense"),
-    ("366", "Fartsgrensesone"), ("368", "Slutt på fartsgrensesone"), ("370", "Stans forbudt"),
-    ("372", "Parkering forbudt"), ("516", "Gangfelt"), ("600", "Serviceskilt"),
-    ("701.1", "Tabellorienteringstavle"), ("802", "Avstand (underskilt)"),
-]
 OTHER_CODE = "(other: type below)"
+# why a new session starts with its latency (`geoloc.workflow.new_session_settings`), in the start-up line
+NEW_SESSION_LATENCY = {"declared": "from recording.json",
+                       "unobservable": "NOT SET: the recording says this drive cannot tell it; 0 ms assumed",
+                       "undeclared": "NOT SET: the recording declares none; 0 ms assumed"}
 # what the Kind dropdown shows for each stored kind (geoloc.vocab.KINDS), the words of the user guide
 KIND_LABELS = {"sign": "sign", "marker": "control marker"}
+
+
+# a refused click (`geoloc.workflow.ClickResult.refusal`), in the analyst's words
+REFUSAL_TEXT = {
+    "no_analyst": "Not stored: enter your name first (Analyst, top of the panel).",
+    "unreadable_frame": "Not stored: this frame could not be read, so there is nothing to click on.",
+    "outside_image": "Not stored: the click is outside the image.",
+    "outside_field": "Not stored: that pixel is outside the camera model's valid field of view.",
+    "above_horizon": "Not stored: that point is above the horizon (its ray meets no ground within 500 m). "
+                     "Click where the pole meets the ground.",
+    "no_pose": "Not stored: there is no GNSS position at this frame's time.",
+    "car_mask": "Not stored: that is the car's bonnet (the rig's car-mask). Click on the road.",
+    "behind_camera": "Not stored: that point is behind the camera.",
+}
+
+
+def click_text(r) -> str:
+    """What the panel says of a click (`geoloc.workflow.ClickResult`): why it was not stored, or what it stored."""
+    if not r.ok:
+        return REFUSAL_TEXT.get(r.refusal, f"Not stored: {r.refusal}")
+    oid = r.change.object_id
+    fused = f"; #{oid} now {r.n_obs} obs, ±{r.fused_sigma_m:.2f} m" if r.n_obs else ""
+    return (f"Saved: {'new object ' if r.new_object else ''}#{oid} observation at ({r.u:.1f}, {r.v:.1f}) px: "
+            f"{r.range_m:.1f} m from the camera, ±{r.sigma_m:.2f} m{fused}.")
 
 
 def kind_label(kind: str) -> str:

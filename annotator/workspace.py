@@ -19,7 +19,7 @@ from annotator.text import plain
 from geoloc.assist import MAX_RANGE_M
 from geoloc.errors import InputError
 from geoloc.session import ReviewedUndo, UndoError
-from geoloc.workflow import ClickResult, SessionWorkflow
+from geoloc.workflow import UNREADABLE_FRAME, ClickResult, SessionWorkflow
 
 
 class Stats:
@@ -109,7 +109,7 @@ class Workspace:
             new_object = {"kind": state.new_kind, "sign_code": state.new_code, "note": state.new_note}
             nvdb_id = state.worklist_nvdb
         if here and not state.frame_readable and state.analyst:
-            return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
+            return ClickResult(False, UNREADABLE_FRAME)
         if nvdb_id is not None and target is None:  # on a worklist sign, nothing selected: the click is its base
             r = self.flow.worklist_click(state.analyst, nvdb_id, camera, frame, u, v)
         else:

@@ -24,7 +24,7 @@ from geoloc import geodesy
 from geoloc.export import positions
 
 OBS_COLUMNS = ["observation_id", "object_id", "camera", "t_us", "range_m", "speed_mps", "error_m"]
-FUSED_COLUMNS = ["object_id", "n_obs", "mean_range_m", "mean_speed_mps", "error_m"]
+PER_OBJECT_COLUMNS = ["object_id", "n_obs", "mean_range_m", "mean_speed_mps", "error_m"]  # error_tables' 2nd
 
 
 def _ok(observations: pd.DataFrame) -> pd.DataFrame:
@@ -91,7 +91,7 @@ def error_tables(observations: pd.DataFrame, fused: pd.DataFrame, truth: pd.Data
                      "mean_speed_mps": float(np.nanmean(g["speed_mps"])) if np.isfinite(g["speed_mps"]).any()
                      else np.nan,
                      "error_m": fused_err.get(int(oid), np.nan)})
-    per_obj = pd.DataFrame(rows, columns=FUSED_COLUMNS)
+    per_obj = pd.DataFrame(rows, columns=PER_OBJECT_COLUMNS)
     for c in ("mean_range_m", "mean_speed_mps", "error_m"):
         per_obj[c] = pd.to_numeric(per_obj[c], errors="coerce").astype(float)
     return per_obs, per_obj
@@ -121,6 +121,16 @@ def spread_table(observations: pd.DataFrame) -> pd.DataFrame:
     obs = _ok(observations)
     e, n = _utm(obs)
     return observation_spread(obs["object_id"].to_numpy() if len(obs) else [], e, n)
+
+
+def spread_summary(spread: pd.DataFrame) -> dict:
+    """What a `spread_table` says in one line: `n` objects observed 2+ times, the median of their RMS spreads
+    (`median_rms_m`) and the widest (`widest_object_id`, `widest_rms_m`); n 0 and NaN when there is none."""
+    if not len(spread):
+        return {"n": 0, "median_rms_m": float("nan"), "widest_object_id": None, "widest_rms_m": float("nan")}
+    worst = spread.sort_values("rms_m").iloc[-1]
+    return {"n": len(spread), "median_rms_m": float(np.median(spread["rms_m"])),
+            "widest_object_id": worst["object_id"], "widest_rms_m": float(worst["rms_m"])}
 
 
 def analysis_pngs(observations: pd.DataFrame, fused: pd.DataFrame, truth: pd.DataFrame | None, track=None,

@@ -60,7 +60,12 @@ ESTIMATE_COLUMNS = [
     "object_id", "camera", "t_us", "u", "v", "lat", "lon", "e_utm33", "n_utm33", "distance_m", "bearing_deg",
     "sigma_m", "status",
 ]
+# THE fused-estimate schema of `fuse`: `FUSED_COLUMNS` lead (the fused CSV of `geoloc locate --fuse` keeps exactly
+# these, in this order), `FUSE_COLUMNS` is every column `fuse` returns (plus `sigma_calibration_m` with shared
+# errors). The session's one estimates table (`geoloc.workflow.view.ESTIMATE_COLUMNS`) is built from these.
 FUSED_COLUMNS = ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status"]
+FUSE_COLUMNS = FUSED_COLUMNS + ["n_outliers", "chi2", "sigma_major_m", "sigma_minor_m", "ellipse_azimuth_deg",
+                                "cov_ee", "cov_en", "cov_nn", "mean_range_m"]
 
 
 @dataclass(frozen=True)

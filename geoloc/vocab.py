@@ -64,3 +64,18 @@ def codes_agree(a: frozenset[str], b: frozenset[str]) -> bool | None:
             if x == y or y.startswith(x + ".") or x.startswith(y + "."):
                 return True
     return False
+
+
+# Skiltnummer (Skiltforskriften / NVDB "Skiltnummer") of signs often met on a drive; free text is allowed too.
+SIGN_CODES: list[tuple[str, str]] = [
+    ("100.1", "Farlig høyresving"), ("100.2", "Farlig venstresving"), ("102.1", "Farlige svinger (høyre)"),
+    ("102.2", "Farlige svinger (venstre)"), ("104.1", "Bratt bakke, stigning"), ("104.2", "Bratt bakke, fall"),
+    ("106.1", "Smalere veg"), ("108", "Ujevn veg"), ("109", "Fartshump"), ("110", "Vegarbeid"),
+    ("142", "Barn"),
+    ("202", "Vikeplikt"), ("204", "Stopp"), ("206", "Forkjørsveg"), ("208", "Slutt på forkjørsveg"),
+    ("210", "Forkjørskryss"), ("212", "Vikeplikt overfor møtende"), ("214", "Møtende har vikeplikt"),
+    ("302", "Innkjøring forbudt"), ("306.0", "Forbudt for alle kjøretøy"), ("362", "Fartsgrense"),
+    ("366", "Fartsgrensesone"), ("368", "Slutt på fartsgrensesone"), ("370", "Stans forbudt"),
+    ("372", "Parkering forbudt"), ("516", "Gangfelt"), ("600", "Serviceskilt"),
+    ("701.1", "Tabellorienteringstavle"), ("802", "Avstand (underskilt)"),
+]

@@ -12,7 +12,7 @@ lives here, in data-path order:
 
 1. settings: `mode` (`geoloc.vocab.MODES`) and GNSS `latency_ms`, stored in session.json; changing them recomputes
    every stored click's estimate from its stored pixel (`recompute`, keyed by `estimates_key`);
-2. a click -> `geoloc.locate.locate_arrays` -> refused with a reason (`REFUSALS`) or stored as an observation with
+2. a click -> `geoloc.locate.locate_arrays` -> refused with a reason code (`REFUSALS`) or stored as an observation with
    its estimate record (`estimate_record`) -> the object's fused position (`geoloc.locate.fuse`) -> compared with the
    nearest CPOS truth of its kind (`geoloc.evaluate.nearest_truth`);
 3. edits, deletes, undo/redo, review actions and comments, each committed by `geoloc.session.Session` before the
@@ -48,18 +48,24 @@ from geoloc.workflow.records import (
     DEFAULT_FUSE_METHOD,
     ESTIMATE_REPORT_COLUMNS,
     FUSED_COLUMNS,
+    NO_ANALYST,
+    PLOT_FILES,
     REFUSALS,
+    UNREADABLE_FRAME,
     ClickResult,
     Fused,
     estimate_record,
 )
-from geoloc.workflow.reporting import PLOT_FILES, nvdb_report, report_line, signs_only
-from geoloc.workflow.session_workflow import SessionWorkflow, open_workflow
+from geoloc.workflow.reporting import nvdb_report, report_line, signs_only
+from geoloc.workflow.session_workflow import DEFAULT_MODE, SessionWorkflow, new_session_settings, open_workflow
+from geoloc.workflow.view import ESTIMATE_COLUMNS, SessionView, build_view, live_object
 from geoloc.workflow.workers import _Proposer, _Publisher, _Refiner, _Worker
 
 __all__ = [
-    "DEFAULT_FUSE_METHOD", "ESTIMATE_REPORT_COLUMNS", "FUSED_COLUMNS", "PLOT_FILES", "REFUSALS", "ClickResult",
-    "Fused", "NvdbData", "SessionWorkflow", "capture_date", "estimate_record", "estimates_key", "fuse_objects",
-    "load_nvdb", "load_truth", "locate_observations", "nvdb_report", "open_workflow", "report_line",
-    "seen_mask", "session_estimates", "signs_only", "_Proposer", "_Publisher", "_Refiner", "_Worker",
+    "DEFAULT_FUSE_METHOD", "DEFAULT_MODE", "ESTIMATE_COLUMNS", "ESTIMATE_REPORT_COLUMNS", "FUSED_COLUMNS",
+    "NO_ANALYST", "PLOT_FILES", "REFUSALS", "UNREADABLE_FRAME", "ClickResult", "Fused", "NvdbData", "SessionView",
+    "SessionWorkflow", "build_view", "capture_date", "estimate_record", "estimates_key", "fuse_objects",
+    "live_object", "load_nvdb", "load_truth", "locate_observations", "new_session_settings", "nvdb_report",
+    "open_workflow", "report_line", "seen_mask", "session_estimates", "signs_only",
+    "_Proposer", "_Publisher", "_Refiner", "_Worker",
 ]

@@ -20,10 +20,12 @@ from geoloc.vocab import (
     STATUS_LABELS,
 )
 from geoloc.workflow.records import (
-    REFUSALS,
+    NO_ANALYST,
+    UNREADABLE_FRAME,
     ClickResult,
     estimate_record,
 )
+from geoloc.workflow.view import live_object
 
 
 class WriteCommands:
@@ -41,21 +43,20 @@ class WriteCommands:
         fused; or refused with the reason, stored nowhere."""
         t0 = time.perf_counter()
         if not analyst:
-            return ClickResult(False, "Not stored: enter your name first (Analyst, top of the panel).")
+            return ClickResult(False, NO_ANALYST)
         cam = self.rig.camera(camera)
         if frame in self.cameras[camera].unreadable:
-            return ClickResult(False, "Not stored: this frame could not be read, so there is nothing to click on.")
-        w, h = cam.model.width, cam.model.height
-        if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
-            return ClickResult(False, REFUSALS[st.OUTSIDE_IMAGE], u=u, v=v)
+            return ClickResult(False, UNREADABLE_FRAME)
+        if not cam.model.in_image(np.array([u, v], float)):  # NaN is outside too
+            return ClickResult(False, str(st.NAMES[st.OUTSIDE_IMAGE]), u=u, v=v)
         t_us = self.frame_t_us(camera, frame)
         loc = locate_arrays(self.rig, self.track, camera, np.array([t_us]), np.array([[u, v]]), self.mode,
                             self.latency_ms)
         code = int(loc.status[0])
         if code != st.OK:
-            return ClickResult(False, REFUSALS.get(code, f"Not stored: {st.NAMES[code]}"), u=u, v=v)
+            return ClickResult(False, str(st.NAMES[code]), u=u, v=v)
         est = estimate_record(loc)
-        if object_id is not None and (object_id not in self.session.objects or self.session.objects[object_id].deleted):
+        if live_object(self.session.objects, object_id) is None:
             object_id = None
         fields = None
         if object_id is None:
@@ -65,16 +66,12 @@ class WriteCommands:
             if fields is None:
                 self._reopen_changed(change, analyst)
             self.refresh_fused(change.objects)
-        label = f"{est['range_m']:.1f} m, ±{float(loc.sigma_m[0]):.2f} m"
         f = self.fused.get(change.object_id)
-        fused_txt = f"; #{change.object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else ""
-        msg = (f"Saved: {'new object ' if fields else ''}#{change.object_id} observation at "
-               f"({u:.1f}, {v:.1f}) px: {est['range_m']:.1f} m from the camera, ±{float(loc.sigma_m[0]):.2f} m"
-               f"{fused_txt}.")
         seconds = time.perf_counter() - t0
         self._notify(change, f"{analyst} clicked #{change.object_id}")
         self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
-        return ClickResult(True, msg, change, label, u, v, seconds)
+        return ClickResult(True, "", change, u, v, seconds, float(est["range_m"]), float(loc.sigma_m[0]),
+                           fields is not None, f.n_obs if f else 0, f.sigma_m if f else float("nan"))
 
     def pixel_info(self, camera: str, frame: int, u: float, v: float) -> dict:
         """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the horizontal ground
@@ -82,10 +79,9 @@ class WriteCommands:
         the estimates CSV's `distance_m` holds in precise mode: the lever arm apart) and the 1-sigma uncertainty
         (`sigma_m`; NaN where the pixel meets no ground), `status` (a `geoloc.status` code) and `text`, one line for
         the analyst."""
-        w, h = (m := self.rig.camera(camera).model).width, m.height
         out = {"u": float(u), "v": float(v), "range_m": float("nan"), "distance_m": float("nan"),
                "sigma_m": float("nan")}
-        if not (np.isfinite(u) and np.isfinite(v)) or not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+        if not self.rig.camera(camera).model.in_image(np.array([u, v], float)):
             return {**out, "status": st.OUTSIDE_IMAGE, "text": f"({u:.1f}, {v:.1f}) px: outside the image"}
         loc = locate_arrays(self.rig, self.track, camera, np.array([self.frame_t_us(camera, frame)]),
                             np.array([[u, v]]), self.mode, self.latency_ms)

@@ -21,6 +21,7 @@ from geoloc.session import (
 from geoloc.workflow.records import (
     estimate_record,
 )
+from geoloc.workflow.view import live_object
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +40,7 @@ class ProposalCommands:
         from geoloc.assist import PROPOSED, Estimate, proposal_summary, propose
 
         with self.lock:
-            o = self.session.objects.get(object_id)
-            if o is None or o.deleted:
+            if live_object(self.session.objects, object_id) is None:
                 return
             clicks = [b for b in self.session.observations_of(object_id)
                       if b.source == "clicked" and b.status == "ok" and b.camera in self.cameras]

@@ -127,8 +127,9 @@ class Queries:
     def error_analysis(self) -> dict:
         """The session's error analysis as it is now: `pngs` (as `analysis_pngs`), `errors` ({"per observation":
         summary, "fused objects": summary} of `geoloc.analysis.error_summary`, None without truth) and `spread`
-        (`geoloc.analysis.spread_table`: objects observed twice or more)."""
-        from geoloc.analysis import analysis_pngs, error_summary, error_tables, spread_table
+        (`geoloc.analysis.spread_table`: objects observed twice or more) with `spread_summary` (its
+        `geoloc.analysis.spread_summary`)."""
+        from geoloc.analysis import analysis_pngs, error_summary, error_tables, spread_summary, spread_table
 
         with self.lock:
             obs = self.session.observations_frame()
@@ -138,8 +139,9 @@ class Queries:
             per_obs, per_obj = error_tables(obs, fused, self.truth, self.track, self.latency_ms)
             errors = {"per observation": error_summary(per_obs["error_m"]),
                       "fused objects": error_summary(per_obj["error_m"])}
+        spread = spread_table(obs)
         return {"pngs": analysis_pngs(obs, fused, self.truth, self.track, self.latency_ms), "errors": errors,
-                "spread": spread_table(obs)}
+                "spread": spread, "spread_summary": spread_summary(spread)}
 
     def estimate_latency(self):
         """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`); kept for

@@ -9,24 +9,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from geoloc import status as st
+from geoloc.locate import FUSE_COLUMNS
 from geoloc.session import (
     ESTIMATE_FIELDS,
     Change,
 )
 
-REFUSALS = {
-    st.OUTSIDE_IMAGE: "Not stored: the click is outside the image.",
-    st.OUTSIDE_FIELD: "Not stored: that pixel is outside the camera model's valid field of view.",
-    st.ABOVE_HORIZON: "Not stored: that point is above the horizon (its ray meets no ground within 500 m). "
-                      "Click where the pole meets the ground.",
-    st.NO_POSE: "Not stored: there is no GNSS position at this frame's time.",
-    st.CAR_MASK: "Not stored: that is the car's bonnet (the rig's car-mask). Click on the road.",
-    st.BEHIND_CAMERA: "Not stored: that point is behind the camera.",
-}
+# why a click is not stored (`ClickResult.refusal`): no analyst name, a frame that could not be read, or the
+# `geoloc.status` name of what the pixel's ray does (outside the image, above the horizon, on the car's mask, ...);
+# the app and the CLI phrase them
+NO_ANALYST = "no_analyst"
+UNREADABLE_FRAME = "unreadable_frame"
+REFUSALS = (NO_ANALYST, UNREADABLE_FRAME) + tuple(st.NAMES[c] for c in (
+    st.OUTSIDE_IMAGE, st.OUTSIDE_FIELD, st.ABOVE_HORIZON, st.NO_POSE, st.CAR_MASK, st.BEHIND_CAMERA))
 DEFAULT_FUSE_METHOD = "auto"  # the 3D point where the clicks span enough parallax, else the ground plane
 PLOT_FILES = ("error_vs_distance.png", "error_vs_speed.png")  # what a report carries when the drive has truth
-FUSED_COLUMNS = ["object_id", "lat", "lon", "e_utm33", "n_utm33", "sigma_m", "n_obs", "status", "sigma_major_m",
-                 "sigma_minor_m", "ellipse_azimuth_deg", "cov_ee", "cov_en", "cov_nn", "mean_range_m"]
+FUSED_COLUMNS = FUSE_COLUMNS  # a `fuse_objects` table: `geoloc.locate.fuse`'s schema, defined there once
 ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
                            "review_status", "analyst", "reviewed_by"]
 
@@ -34,13 +32,20 @@ ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33
 
 @dataclass
 class ClickResult:
+    """What became of a click: stored (`ok`, `change`; the click's `range_m` from the camera and `sigma_m`, and its
+    object's fused `n_obs` and `fused_sigma_m` after it) or not (`refusal`, one of `REFUSALS`)."""
+
     ok: bool
-    message: str
+    refusal: str = ""
     change: Change | None = None
-    label: str = ""
     u: float = float("nan")
     v: float = float("nan")
     seconds: float = 0.0  # how long locating, storing and fusing took
+    range_m: float = float("nan")  # horizontal ground distance from the camera
+    sigma_m: float = float("nan")  # the click's 1-sigma
+    new_object: bool = False
+    n_obs: int = 0  # the object's fused estimate after the click: observations used (0: none)
+    fused_sigma_m: float = float("nan")
 
 
 @dataclass

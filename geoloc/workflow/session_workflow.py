@@ -46,6 +46,7 @@ from geoloc.workflow.records import (
     Fused,
 )
 from geoloc.workflow.reporting import ReportCommands
+from geoloc.workflow.view import live_object
 from geoloc.workflow.workers import _Proposer, _Refiner
 
 log = logging.getLogger(__name__)
@@ -337,8 +338,8 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         """A confirmed object whose observations or fields changed goes back to "needs review" (a review action of
         its own, with a comment saying why): what the reviewer confirmed is no longer what is stored."""
         for oid in sorted(change.objects):
-            o = self.session.objects.get(oid)
-            if o is None or o.deleted or o.review_status != "confirmed":
+            o = live_object(self.session.objects, oid)
+            if o is None or o.review_status != "confirmed":
                 continue
             who = analyst
             if who is None and change.audit_ids:
@@ -386,16 +387,36 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
 
 
 
-def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "",
-                  db: str | None = None) -> SessionWorkflow:
-    """The workflow of an existing session folder (its recording from session.json), for the CLI; `db`: the
-    session's store is this PostgreSQL database (postgresql://...) instead of the folder's session.sqlite."""
+DEFAULT_MODE = "precise"  # a new session's mode (`geoloc.vocab.MODES`): the paper's method is opt-in
+
+
+def new_session_settings(meta: dict | None) -> tuple[dict, str]:
+    """A new session's settings (`mode`, `latency_ms`, `latency_source`) and why that latency, as a code:
+    `declared` (the recording's `gnss_latency_ms`: the car's calibrated latency; the simulator writes one estimated
+    from its own clicks, never its truth), else 0 ms unset: `unobservable` (the recording says this drive cannot
+    tell it) or `undeclared`."""
+    from geoloc.latency import declared_latency
+
+    declared, observable, _ = declared_latency(meta or {})
+    if declared is not None:
+        return {"mode": DEFAULT_MODE, "latency_ms": declared, "latency_source": "recording"}, "declared"
+    return ({"mode": DEFAULT_MODE, "latency_ms": 0.0, "latency_source": "unset"},
+            "unobservable" if observable is False else "undeclared")
+
+
+def open_workflow(session_dir, readonly: bool = False, default_analyst: str = "", db: str | None = None, *,
+                  recording=None, session: Session | None = None) -> SessionWorkflow:
+    """The workflow of an existing session folder (its recording from session.json); `db`: the session's store is
+    this PostgreSQL database (postgresql://...) instead of the folder's session.sqlite. `recording` / `session`:
+    an open `Recording` / `Session` to use (the app opens them itself, with its frame cache and its lock); by
+    default the session's own recording is opened without a frame cache (the CLI)."""
     from geoloc.recording import open_recording
 
     session_dir = Path(session_dir)
     cfg = read_config(session_dir)
     if cfg is None:
         raise InputError("not an annotator session (no session.json)", str(session_dir))
-    rec = open_recording(recording_path(session_dir, cfg), cache="off")
-    session = Session(check_db_url(db) if db else sqlite_path(session_dir), readonly=readonly)
+    rec = recording if recording is not None else open_recording(recording_path(session_dir, cfg), cache="off")
+    if session is None:
+        session = Session(check_db_url(db) if db else sqlite_path(session_dir), readonly=readonly)
     return SessionWorkflow(session_dir, rec, session, dict(cfg["settings"]), default_analyst)
