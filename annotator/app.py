@@ -16,6 +16,7 @@ Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annota
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
@@ -41,6 +42,8 @@ from geoloc.session import (
     write_config,
 )
 from geoloc.workflow import new_session_settings, open_workflow
+
+log = logging.getLogger(__name__)
 
 DEFAULT_SESSION = "sessions/demo"
 # `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
@@ -101,7 +104,7 @@ class App:
     def _start_client(self, cs) -> None:
         """Once the frame is drawn: the side panel with its map (the map page loads meanwhile, in a browser
         process of its own), the controls (`ClientSession.start`), then the side panel's tabs. Built together
-        with the frame, they kept the browser busy until it showed 2-3 s late (issue 13 point 1)."""
+        with the frame, they kept the browser busy until it showed 2-3 s late (measured on 2 cores)."""
         side = None
 
         def map_first() -> None:
@@ -110,7 +113,7 @@ class App:
                 try:
                     side = self.features.map_panel(cs)
                 except Exception as exc:  # the frame and the controls work without the side panel
-                    print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
+                    log.warning("the map panel of client %s failed: %r", cs.state.client_id, exc)
 
         cs.start(after_frame=map_first)
         if self.features is None or cs.closed:
@@ -118,7 +121,7 @@ class App:
         try:
             self.features.attach(cs, side)
         except Exception as exc:
-            print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
+            log.warning("the map panel of client %s failed: %r", cs.state.client_id, exc)
 
     def _disconnect(self, client) -> None:
         cs = self.clients.remove(client.client_id)
@@ -140,7 +143,7 @@ class App:
                     try:
                         cs.refresh()
                     except Exception as exc:  # one broken tab must not stop the others' updates
-                        print(f"annotator: refreshing client {cs.state.client_id} failed: {exc!r}")
+                        log.warning("refreshing client %s failed: %r", cs.state.client_id, exc)
 
     def stop(self) -> None:
         """Stop serving: no new callbacks, wait for those in flight (their changes are committed), close."""
@@ -252,7 +255,7 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
     server.initial_camera.fov = fit_fov(FrameGeometry(cam.width, cam.height), 16 / 9)
     # Nothing in the scene is lit (the frame, points, lines, labels), so no environment map: with one, viser keeps
     # the canvas at 5 % opacity until the map's HDR image has loaded and fades it in over 5 frames, which hid the
-    # frame for 0.5-1.5 s after it was drawn (issue 13 point 1, measured with the screencast).
+    # frame for 0.5-1.5 s after it was drawn (measured with a screencast).
     server.scene.configure_environment_map(None)
     app = App(ws, server, lock, ask_name=ask_name)
     if with_map:

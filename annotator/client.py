@@ -80,7 +80,7 @@ class ClientSession:
     def start(self, after_frame=None) -> None:
         """The controls, the stored place and the analyst's name, once the browser has drawn the first frame:
         built together with it, the panel kept the browser's main thread busy and the frame showed a second
-        late (issue 13 point 1). `after_frame()` runs once the frame is drawn, before the panel is built (the app
+        late. `after_frame()` runs once the frame is drawn, before the panel is built (the app
         puts the live map there). Clicks on the frame meanwhile wait for this (`_enter`)."""
         try:
             self._start(after_frame)
@@ -666,7 +666,7 @@ class ClientSession:
     def redo(self) -> None:
         self.undo(redo=True)
 
-    # -- proposals (issue 12): where the workflow found the selected object's base in other frames ---------------
+    # -- proposals: where the workflow found the selected object's base in other frames ---------------
     def accept_all_proposals(self) -> None:
         """A: every proposal of the selected object becomes an observation (one action: one undo)."""
         self.flush_text()

@@ -1,4 +1,5 @@
-"""How wide the two docked panels are and how tall the map is, from the browser window's size (issue 13 point 6).
+"""How wide the two docked panels are and how tall the map is, from the browser window's size (no fixed sizes:
+the map and the frame share any window).
 
 At connect viser reports the canvas size before any panel is docked: the window's size. The frame gets what the
 panels leave: 1280x720 -> panels 260 + 280 px, frame 740 px wide (it was 528 px with fixed 360 + 370 px panels);

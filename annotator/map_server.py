@@ -396,7 +396,7 @@ class MapServer:
         name than the app's own address (`localhost` beside `127.0.0.1`). A page from another site gets a
         browser process of its own (Chromium's site isolation), so the map's scripts and layout run beside the
         frame's canvas instead of taking turns with it on one main thread: on 2 cores with software WebGL the
-        map was live 0.5-1 s sooner (issue 13 point 1). Any other server keeps its own name."""
+        map was live 0.5-1 s sooner. Any other server keeps its own name."""
         h = self.host.strip("[]").lower()
         other = {"": "localhost", "0.0.0.0": "localhost", "127.0.0.1": "localhost",  # the app shows 127.0.0.1
                  "localhost": "127.0.0.1", "::": "127.0.0.1", "::1": "127.0.0.1"}.get(h)

@@ -7,9 +7,12 @@ request (slider being dragged, or playback) is followed by the full-size frame o
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
+
+log = logging.getLogger(__name__)
 
 
 class FramePump:
@@ -51,7 +54,7 @@ class FramePump:
             try:
                 self._render(frame, full)
             except Exception as exc:  # keep serving frames whatever one render did
-                print(f"annotator: rendering frame {frame} failed: {exc!r}")
+                log.warning("rendering frame %s failed: %r", frame, exc)
             finally:
                 with self._cv:
                     self._busy = False

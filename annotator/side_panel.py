@@ -16,6 +16,7 @@ Only our own URLs go into the HTML here, and they are escaped anyway.
 from __future__ import annotations
 
 import html
+import logging
 import threading
 import time
 
@@ -23,6 +24,8 @@ from annotator.analysis_panel import AnalysisPanel
 from annotator.exports import DOWNLOADS
 from annotator.review_panel import ReviewPanel
 from annotator.worklist_panel import WorklistPanel
+
+log = logging.getLogger(__name__)
 
 MAP_HEIGHT_PX = 320
 PANEL_WIDTH_PX = 360
@@ -61,8 +64,8 @@ def exports_html(map_server, client_id: str, unavailable: dict[str, str] | None 
 
 
 class SidePanel:
-    """Made in two steps (issue 13 point 1): the panel with its live map as soon as the tab has drawn its first
-    frame, so the map page loads while the controls are built; `add_tabs` (Review, Worklist, Analysis, Export)
+    """Made in two steps, so that the frame shows first: the panel with its live map as soon as the tab has drawn its
+    first frame, so the map page loads while the controls are built; `add_tabs` (Review, Worklist, Analysis, Export)
     after the controls."""
 
     def __init__(self, cs, map_server=None, map_data=None):
@@ -148,7 +151,7 @@ class SidePanel:
                 self.worklist.refresh()
             except Exception as exc:  # a failed redraw must not stop the next ones
                 if not self.cs.closed:
-                    print(f"annotator: side panel refresh failed: {exc!r}")
+                    log.warning("side panel refresh failed: %r", exc)
             time.sleep(0.05)
 
     def filter_rows(self, rows: list[dict]) -> list[dict]:

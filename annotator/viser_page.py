@@ -3,12 +3,12 @@
 Why: viser 1.1.1 calls `preventDefault()` in its `pointerdown` handler on scene nodes with a drag binding (the
 frame's no-op left drag that keeps the view from orbiting, `annotator.frame_view`), and react-three-fiber registers
 that handler as a *passive* listener, so Chromium logs "Unable to preventDefault inside passive event listener
-invocation" as a console error on every click in the frame (issue 13 point 9). In a passive listener that call
+invocation" as a console error on every click in the frame, which buries real errors. In a passive listener that call
 does nothing anyway, so the script makes it do nothing silently: passive `pointerdown` listeners get an event whose
 `preventDefault` is a no-op while they run (focus and everything else behave exactly as before); the rest of the
 page is viser's, byte for byte. If viser's page has no `<head>` the page is served unchanged.
 
-The same script tells the server when the first frame is on the screen (issue 13 point 1: the frame first, the
+The same script tells the server when the first frame is on the screen (the frame first, the
 controls and the map after it, not competing with it for the browser's one main thread). WebGL uploads the frame's
 image as a texture in the animation frame that draws it; the script notes the first upload of an image of at least
 `MIN_FRAME_PX` (the frame, not the 2x2 surround or a 1x1 placeholder) and, `FRAMES_AFTER_UPLOAD` animation frames

@@ -116,7 +116,8 @@ class Workspace:
             r = self.flow.add_click(state.analyst, camera, frame, u, v, target, new_object)
         if r.ok:
             with state.lock:
-                if target is None:  # the next new object starts empty (issue 13): this code is only offered
+                # the next new object starts empty (a code carried over went unnoticed): this code is only offered
+                if target is None:
                     state.last_code = state.new_code or state.last_code
                     state.new_code = state.new_note = ""
                 state.selected = r.change.object_id
@@ -163,7 +164,7 @@ class Workspace:
         return f"Saved: object #{oid} deleted (undo brings it back)."
 
     def undo(self, state: ClientState, redo: bool = False, force: bool = False) -> str:
-        """Undo (redo) the analyst's last change. Raises `geoloc.session.ReviewedUndo` when it would change a
+        """Undo (redo) the analyst's last change. Raises `ReviewedUndo` (of the session store) when it would change a
         confirmed or rejected object (the tab asks; `force=True` does it, audited as `review.overridden`)."""
         try:
             ch = self.flow.undo_last(state.analyst, redo, force=force)
@@ -177,7 +178,7 @@ class Workspace:
             state.selected_obs = None
         return f"Saved: {'redone' if redo else 'undone'}: {replay_text(ch)}."
 
-    # -- the NVDB worklist (issue 12; the plan and the rules in geoloc.worklist / geoloc.workflow) ---------------
+    # -- the NVDB worklist (the plan and the rules in geoloc.worklist / geoloc.workflow) -------------------------
     def worklist_go(self, state: ClientState, nvdb_id: str | None = None) -> dict | None:
         """Put the tab on worklist sign `nvdb_id` (default: the next one to do after the tab's current time, in
         driving order): its row, and the tab's selection set to its linked object (or none: the next click starts
@@ -222,7 +223,7 @@ class Workspace:
         label = {"not_present": "not present", "skipped": "skipped"}[mark]
         return f"Saved: NVDB {state.worklist_nvdb} marked {label} (undo takes it back)."
 
-    # -- proposals (issue 12; the rules in geoloc.workflow) ---------------------------------------------------
+    # -- proposals (the rules in geoloc.workflow) --------------------------------------------------------------
     def proposals_here(self, state: ClientState):
         """The selected object's kept proposals in the tab's current frame (camera, frame, t_us, u, v, score)."""
         with state.lock:

@@ -68,8 +68,8 @@ class NvdbCommands:
                 self._worklist_plan = (lat_ms, plan_worklist(self.rig, self.track, self.cameras,
                                                              self.nvdb_data.points, lat_ms))
             plan = self._worklist_plan[1]
+        links = {o.nvdb_id: o.id for o in self.view().objects.values() if o.nvdb_id}  # in id order
         with self.lock:
-            links = {o.nvdb_id: o.id for o in sorted(self.session.live_objects(), key=lambda o: o.id) if o.nvdb_id}
             marks = self.session.nvdb_mark_map()
         return worklist_status(plan, links, marks)
 
