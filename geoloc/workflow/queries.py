@@ -50,7 +50,8 @@ class Queries:
             v = self._view
             if v is not None and v.key == key:
                 return v
-            objects, fused, proposals = dict(self.session.objects), dict(self.fused), dict(self._proposals)
+            objects, fused, proposals = dict(self.session.objects), self.fused, dict(self._proposals)  # fused: never
+            # changed in place (`_put_fused` replaces it)
         v = build_view(key, objects, fused, self._match, proposals)
         with self.lock:
             if v.key == self._key_now():

@@ -254,14 +254,13 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
 
     def _put_fused(self, df: pd.DataFrame, ids) -> None:
         """Replace the fused entries of `ids` (None: all) with the rows of `df` (a `fuse_objects` table)."""
+        # copy on write: a reader without the lock (a view, a test) sees the old dict or the new, never a half
+        drop = set(ids or ())
+        fused = {} if ids is None else {k: f for k, f in self.fused.items() if k not in drop}
         self._fused_gen += 1  # the view's key: a new view after every change of the fused estimates
-        if ids is None:
-            self.fused = {}
-        else:
-            for i in ids:
-                self.fused.pop(i, None)
         df = df[df["n_obs"] > 0]
         if len(df) == 0:
+            self.fused = fused
             return
         kinds = [self.session.objects[int(i)].kind for i in df["object_id"]]
         errs, tids = nearest_truth(df["lat"].to_numpy(float), df["lon"].to_numpy(float), kinds, self.truth,
@@ -276,7 +275,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                                               "sigma_calibration_m")}
         for k in range(len(df)):
             oid = int(col["object_id"][k])
-            self.fused[oid] = Fused(
+            fused[oid] = Fused(
                 oid, float(col["lat"][k]), float(col["lon"][k]), float(col["sigma_m"][k]), int(col["n_obs"][k]),
                 (float(col["cov_ee"][k]), float(col["cov_en"][k]), float(col["cov_nn"][k])),
                 str(col["status"][k]), float(errs[k]), tids[k], float(col["e_utm33"][k]),
@@ -284,6 +283,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                 float(col["height_above_road_m"][k]), float(col["parallax_deg"][k]),
                 bool(col["ground_3d_flag"][k] is True or col["ground_3d_flag"][k] == 1),
                 float(col["sigma_calibration_m"][k]))
+        self.fused = fused
 
     def wait_3d(self, timeout_s: float = 30.0) -> bool:
         """Block until every queued 3D step is done (tests, scripts); False on time-out."""
