@@ -20,9 +20,10 @@ PARAMETER_WORDS = {"roll_deg": "roll", "pitch_deg": "pitch", "yaw_deg": "yaw", "
 MAX_POINTS = 20
 
 
-def status_word(ws) -> str:
-    """The status line's word on the session's calibration: "uncalibrated" or "calibrated" ("" in paper mode)."""
-    cal = ws.calibration
+def status_word(flow) -> str:
+    """The status line's word on the session's calibration (`flow`: the `SessionWorkflow`): "uncalibrated" or
+    "calibrated" ("" in paper mode)."""
+    cal = flow.calibration
     if cal is None:
         return ""
     return "uncalibrated" if cal.kind == "prior" else "calibrated"
@@ -94,7 +95,7 @@ class CalibrationPanel:
         if not cs.state.analyst:
             cs.panel.set_message("Enter your name first.", "refused")
             return
-        if self.ws.start_calibration_fit(cs.state.analyst):
+        if self.ws.flow.start_calibration_fit(cs.state.analyst):
             cs.panel.set_message("Calibration fit started: it runs in the background, keep annotating.", "info")
         else:
             cs.panel.set_message("A calibration fit is running already: its result comes here when it ends "
@@ -105,7 +106,7 @@ class CalibrationPanel:
         cs = self.cs
 
         def do() -> str:
-            ch = self.ws.apply_calibration(cs.state.analyst)
+            ch = self.ws.flow.apply_calibration(cs.state.analyst)
             return f"Saved: calibration applied; {ch.message} from the stored pixels (undo takes it back)."
 
         if cs._write(do) is not None:
@@ -116,7 +117,7 @@ class CalibrationPanel:
         cs = self.cs
 
         def do() -> str:
-            ch = self.ws.revert_calibration(cs.state.analyst)
+            ch = self.ws.flow.revert_calibration(cs.state.analyst)
             return f"Saved: calibration reverted to the rig as given; {ch.message} (undo takes it back)."
 
         if cs._write(do) is not None:
@@ -134,19 +135,19 @@ class CalibrationPanel:
 
     # -- drawing ----------------------------------------------------------------------------------------------
     def refresh(self) -> None:
-        ws = self.ws
-        cal = ws.calibration
+        flow = self.ws.flow
+        cal = flow.calibration
         if cal is None:
             now = "*Paper mode: the paper's method, no calibration model.*"
         elif cal.kind == "prior":
-            st = ws.latency_status()
+            st = flow.latency_status()
             lat = "not set: 0 ms assumed" if st.unset else f"{st.latency_ms:g} ms"
             now = f"Session now: **uncalibrated** (the rig as the recording has it; latency {lat})."
         else:
             now = f"Session now: **calibrated**: {md(cal.label(), 600)}."
         self._set(self.now_md, now)
-        self.revert_btn.disabled = not ws.settings.get("calibration")
-        pts = ws.calibration_controls()
+        self.revert_btn.disabled = not flow.calibration_applied
+        pts = flow.calibration_controls()
         if len(pts):
             lines = [f"**Control points seen** ({len(pts)}: markers with CPOS truth)", "",
                      "| object | truth | clicks | error now |", "|---|---|---|---|"]
@@ -157,7 +158,7 @@ class CalibrationPanel:
             points = ("**No control points seen yet**: click CPOS markers (kind *marker*) to use them; without "
                       "them the fit uses the clicks' own consistency, and says what that leaves unobservable.")
         self._set(self.points_md, points)
-        fit = ws.calibration_fit
+        fit = flow.calibration_fit
         running = fit is not None and fit.state == "running"
         self.run_btn.disabled = running
         self.run_btn.label = "Fitting…" if running else "Run the calibration fit"

@@ -9,6 +9,7 @@
 * `error_figure`, `spread_figure`: the same charts as a matplotlib `Figure` (the PNG functions save these).
 * `observation_spread(object_id, e_m, n_m)`: the numbers behind the spread plot, one row per object.
 * `error_plots(observations, fused)`: the session's standard set, `{"error_vs_distance.png": ..., ...}`.
+* `control_residuals_png(control)`: a calibration's control points, their error before and after it and left out.
 
 Only matplotlib's object-oriented API is used (a `Figure` per call on its own `FigureCanvasAgg`, styles set on the
 artists, never pyplot or `rcParams`), so charts can be drawn from several threads of the app at once. The PNG bytes
@@ -28,7 +29,7 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import FixedLocator, FuncFormatter, MaxNLocator, NullLocator
 
 WIDTH, HEIGHT = 1000, 600
 DPI = 100
@@ -302,3 +303,42 @@ def error_plots(observations: pd.DataFrame | None = None, fused: pd.DataFrame | 
         if xs:
             out[key] = error_plot_png(np.concatenate(xs), np.concatenate(es), gs, title, xlabel, "error (m)")
     return out
+
+
+def control_residuals_png(control: pd.DataFrame, width: int = 900, height: int = 520) -> bytes:
+    """Per control point, the error of its own fused position before the fit, after it, and with the fit made
+    without its truth (leave-one-out), in cm on a log axis (before is decimetres, after millimetres): `control` is
+    `geoloc.calibrate.CalibrationResult.control` (object_id, residual_before_m, residual_after_m, loo_error_m),
+    optionally with truth_id (the app's Calibration tab)."""
+    fig, ax = _figure(width, height, "Control points: error before and after the calibration", "control point",
+                      "error of its own fused position (cm, log scale)")
+    if control is None or not len(control):
+        _no_data(ax, "no control points: the fit used the clicks' own consistency")
+        return _png(fig)
+    names = [f"#{o}" + (f" ({t})" if t else "") for o, t in
+             zip(control["object_id"], control.get("truth_id", [""] * len(control)), strict=True)]
+    x = np.arange(len(control))
+    series = [("before (rig as given)", "residual_before_m", PALETTE[3]),
+              ("after (calibrated)", "residual_after_m", PALETTE[2]),
+              ("leave-one-out (fit without its truth)", "loo_error_m", PALETTE[0])]
+    w = 0.27
+    handles = []
+    for k, (label, col, color) in enumerate(series):
+        v = np.maximum(control[col].to_numpy(float) * 100.0, 0.01)  # cm; floor for the log axis
+        bars = ax.bar(x + (k - 1) * w, v, w, color=color, label=label)
+        handles.append(bars)
+        for xi, vi in zip(x + (k - 1) * w, v, strict=True):
+            if np.isfinite(vi):
+                ax.text(xi, vi * 1.08, f"{vi:.1f}" if vi >= 1 else f"{vi:.2f}", ha="center", va="bottom",
+                        fontsize=8.5, color="#282828")
+    ax.set_yscale("log")
+    lo, hi = ax.get_ylim()
+    hi *= 1.4  # room for the top bar's value under the legend
+    ax.set_ylim(lo, hi)
+    ticks = [t for t in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if lo <= t <= hi]
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_minor_locator(NullLocator())
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.set_xticks(x, names, fontsize=10)
+    _legend(ax, handles)
+    return _png(fig)

@@ -13,8 +13,9 @@ What lives here (codes and values; the app words them):
   the stored one is relative to it) and the assumed uncertainty (`Noise.for_rig`, the latency's
   `UNSET_LATENCY_SIGMA_MS` when nobody set it);
 - the result's read model (`FitOutcome`: `geoloc.calibrate.CalibrationResult`'s control table, camera table,
-  lines, statement and unobservable parameters, a residual plot as PNG bytes), and the background runner
-  (`FitRunner`: one fit at a time; a second start while one runs is refused);
+  lines, statement and unobservable parameters, a residual plot as PNG bytes by
+  `geoloc.plots.control_residuals_png`), and the background runner (`FitRunner`: one fit at a time; a second
+  start while one runs is refused);
 - the calibration state stored in session.json (`SETTINGS_KEYS`): `calibration` (`Calibration.to_dict()`) and
   `latency_before_calibration` (the latency and its source to go back to), with `latency_ms` the calibration's
   and `latency_source` "calibration" while it is applied; `applied_state`, `reverted_state`, `settings_with`.
@@ -36,12 +37,12 @@ import pandas as pd
 from geoloc.calibration import LATENCY, UNSET_LATENCY_SIGMA_MS, Calibration
 from geoloc.errors import InputError
 from geoloc.io import json_safe
+from geoloc.plots import control_residuals_png
 
 CONTROL_KIND = "marker"  # the session objects that can be control points (CPOS markers)
 SETTINGS_KEYS = ("latency_ms", "latency_source", "calibration", "latency_before_calibration")
 ACTIONS = ("calibration.apply", "calibration.revert")  # the audit log's names of a change of the state
 CONTROL_COLUMNS = ["object_id", "truth_id", "n_clicks", "error_m", "lat", "lon", "h"]
-PLOT_WIDTH, PLOT_HEIGHT = 900, 520
 
 
 # ------------------------------------------------------------------------------------------------ the inputs
@@ -188,7 +189,7 @@ def run_fit(inputs: FitInputs, rig, track, run: int = 0, analyst: str = "") -> F
     out.statement = res.statement
     out.unobservable = list(res.unobservable)
     out.n_outliers = len(res.outliers)
-    out.png = residuals_png(ctab)
+    out.png = control_residuals_png(ctab)
     out.seconds = time.perf_counter() - t0
     return out
 
@@ -200,47 +201,6 @@ def control_needed(fit=None) -> int:
 
     words = DEFAULT_FIT if fit is None else tuple(fit)
     return max(1, math.ceil((sum(1 for w in words if w != "latency") + ("latency" in words)) / 2))
-
-
-def residuals_png(control: pd.DataFrame, width: int = PLOT_WIDTH, height: int = PLOT_HEIGHT) -> bytes:
-    """Per control point, the error of its own fused position before the fit, after it, and with the fit made
-    without its truth (leave-one-out), in cm on a log axis (before is decimetres, after millimetres)."""
-    from geoloc.plots import PALETTE, _figure, _legend, _no_data, _png
-
-    fig, ax = _figure(width, height, "Control points: error before and after the calibration", "control point",
-                      "error of its own fused position (cm, log scale)")
-    if control is None or not len(control):
-        _no_data(ax, "no control points: the fit used the clicks' own consistency")
-        return _png(fig)
-    names = [f"#{o}" + (f" ({t})" if t else "") for o, t in
-             zip(control["object_id"], control.get("truth_id", [""] * len(control)), strict=True)]
-    x = np.arange(len(control))
-    series = [("before (rig as given)", "residual_before_m", PALETTE[3]),
-              ("after (calibrated)", "residual_after_m", PALETTE[2]),
-              ("leave-one-out (fit without its truth)", "loo_error_m", PALETTE[0])]
-    w = 0.27
-    handles = []
-    for k, (label, col, color) in enumerate(series):
-        v = np.maximum(control[col].to_numpy(float) * 100.0, 0.01)  # cm; floor for the log axis
-        bars = ax.bar(x + (k - 1) * w, v, w, color=color, label=label)
-        handles.append(bars)
-        for xi, vi in zip(x + (k - 1) * w, v, strict=True):
-            if np.isfinite(vi):
-                ax.text(xi, vi * 1.08, f"{vi:.1f}" if vi >= 1 else f"{vi:.2f}", ha="center", va="bottom",
-                        fontsize=8.5, color="#282828")
-    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
-
-    ax.set_yscale("log")
-    lo, hi = ax.get_ylim()
-    hi *= 1.4  # room for the top bar's value under the legend
-    ax.set_ylim(lo, hi)
-    ticks = [t for t in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000) if lo <= t <= hi]
-    ax.yaxis.set_major_locator(FixedLocator(ticks))
-    ax.yaxis.set_minor_locator(NullLocator())
-    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
-    ax.set_xticks(x, names, fontsize=10)
-    _legend(ax, handles)
-    return _png(fig)
 
 
 # ------------------------------------------------------------------------------------------------ the runner

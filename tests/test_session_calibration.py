@@ -14,9 +14,10 @@ import pytest
 from geoloc import simulate as sim
 from geoloc.errors import InputError
 from geoloc.locate import locate_arrays
+from geoloc.plots import control_residuals_png
 from geoloc.recording import open_recording
 from geoloc.session import DEFAULT_SETTINGS, Session, UndoError
-from geoloc.session_calibration import FitRunner, fit_inputs, residuals_png, run_fit
+from geoloc.session_calibration import FitRunner, fit_inputs, run_fit
 from geoloc.workflow import SessionWorkflow, estimate_record
 
 pytestmark = pytest.mark.shared  # the NAPLab rig in ../shared/reference/rigs: fails (never skips) without it
@@ -216,11 +217,11 @@ def test_a_second_run_while_one_runs_is_refused_and_bad_input_is_a_refusal(drive
 
 
 def test_residual_plot_without_control_points_says_so():
-    png = residuals_png(pd.DataFrame())
+    png = control_residuals_png(pd.DataFrame())
     assert png[:4] == b"\x89PNG"
     ctab = pd.DataFrame({"object_id": [1, 2], "truth_id": ["M01", "M02"], "residual_before_m": [0.3, 0.2],
                          "residual_after_m": [0.001, np.nan], "loo_error_m": [0.002, 0.003]})
-    assert residuals_png(ctab) == residuals_png(ctab)  # deterministic bytes
+    assert control_residuals_png(ctab) == control_residuals_png(ctab)  # deterministic bytes
 
 
 @pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")  # the tab's last redraw after the stop
@@ -241,24 +242,24 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
         client.wait_for(lambda: client.markdown("Control points seen") and client.markdown("uncalibrated"), 60)
         table = client.markdown("Control points seen")
         assert all(m in table for m in ("M01", "M02", "M03"))
-        before = {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()}
+        before = {o.id: (o.lat, o.lon) for o in app.ws.flow.session.live_observations()}
         client.press("Run the calibration fit")
         client.press("Run the calibration fit")  # while the first runs: refused, said in the message line
         client.wait_for(lambda: client.markdown("**Fitted**"), 300)
-        assert client.saw_markdown("A calibration fit is running already") or app.ws.calibration_fit.run == 1
-        assert app.ws.calibration_fit.run == 1  # the second press started nothing
+        assert client.saw_markdown("A calibration fit is running already") or app.ws.flow.calibration_fit.run == 1
+        assert app.ws.flow.calibration_fit.run == 1  # the second press started nothing
         client.wait_for(lambda: client.markdown("leave-one-out") and client.markdown("latency_ms="), 30)
-        assert app.ws.calibration.kind == "prior"  # nothing changes until Apply
+        assert app.ws.flow.calibration.kind == "prior"  # nothing changes until Apply
         client.wait_for(lambda: not client.gui[client.uuid("Apply the calibration to the session")]["disabled"], 30)
         client.press("Apply the calibration to the session")
         client.wait_for(lambda: client.markdown("calibration applied"), 120)
         client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("calibrated"), 60)
-        after = {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()}
-        assert all(after[k] != before[k] for k in before) and app.ws.calibration.kind == "fitted"
+        after = {o.id: (o.lat, o.lon) for o in app.ws.flow.session.live_observations()}
+        assert all(after[k] != before[k] for k in before) and app.ws.flow.calibration.kind == "fitted"
         client.set("My changes", "Undo (Ctrl+Z)")
         client.wait_for(lambda: client.markdown("undone: applying the calibration"), 120)
-        wait_until(lambda: app.ws.calibration.kind == "prior", "the calibration undone")
-        assert {o.id: (o.lat, o.lon) for o in app.ws.session.live_observations()} == before
+        wait_until(lambda: app.ws.flow.calibration.kind == "prior", "the calibration undone")
+        assert {o.id: (o.lat, o.lon) for o in app.ws.flow.session.live_observations()} == before
         client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("uncalibrated"), 60)
     finally:
         client.close()
