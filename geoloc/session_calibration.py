@@ -50,15 +50,17 @@ CONTROL_COLUMNS = ["object_id", "truth_id", "n_clicks", "error_m", "lat", "lon",
 
 def control_points(flow) -> pd.DataFrame:
     """The session's control points: live objects of kind `CONTROL_KIND` matched to a CPOS truth object of that
-    kind (`Fused.truth_id`), with their usable clicks, current error and the truth's position (CONTROL_COLUMNS)."""
+    kind (`Fused.truth_id`), with their usable clicks, current error and the truth's position (CONTROL_COLUMNS);
+    read from the workflow's read model (`flow.view()`: one consistent state, no lock needed)."""
     truth = flow.truth
     if truth is None or not len(truth):
         return pd.DataFrame(columns=CONTROL_COLUMNS)
     by_id = truth.assign(object_id=truth["object_id"].astype(str)).set_index("object_id")
     rows = []
-    for oid, f in sorted(dict(flow.fused).items()):
-        o = flow.session.objects.get(oid)
-        if o is None or o.deleted or o.kind != CONTROL_KIND or not f.truth_id or f.truth_id not in by_id.index:
+    view = flow.view()
+    for oid, f in sorted(view.fused.items()):
+        o = view.object(oid)
+        if o is None or o.kind != CONTROL_KIND or not f.truth_id or f.truth_id not in by_id.index:
             continue
         t = by_id.loc[f.truth_id]
         rows.append({"object_id": int(oid), "truth_id": str(f.truth_id), "n_clicks": int(f.n_obs),

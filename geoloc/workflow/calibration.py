@@ -60,9 +60,8 @@ class CalibrationCommands:
         return None if self._calibration_runner is None else self._calibration_runner.outcome
 
     def calibration_controls(self) -> pd.DataFrame:
-        """The control points seen in the session (`geoloc.session_calibration.control_points`)."""
-        with self.lock:
-            return control_points(self)
+        """The control points seen in the session (`geoloc.session_calibration.control_points`, from `view()`)."""
+        return control_points(self)
 
     def start_calibration_fit(self, analyst: str = "") -> bool:
         """Fit the drive's calibration from the session's clicks and control markers on a thread of its own
