@@ -16,6 +16,7 @@ Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annota
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 import threading
@@ -25,6 +26,7 @@ from pathlib import Path
 
 from annotator.origins import AllowedOrigins, is_loopback, start_viser
 from annotator.state import Clients
+from annotator.text import NEW_SESSION_LATENCY
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
 from geoloc.session import (
@@ -39,6 +41,9 @@ from geoloc.session import (
     store_problem,
     write_config,
 )
+from geoloc.workflow import new_session_settings, open_workflow
+
+log = logging.getLogger(__name__)
 
 DEFAULT_SESSION = "sessions/demo"
 # `make run`'s demo drive at 5 fps (every 6th 30 fps frame, as the browser tests use): the same drive, signs,
@@ -47,17 +52,6 @@ DEMO_FRAME_STEP = 6
 BROADCAST_DEBOUNCE_S = 0.15
 
 
-def _initial_latency(meta: dict) -> tuple[float, str, str]:
-    """The GNSS latency a new session starts with: the recording's declared `gnss_latency_ms` (the car's
-    calibrated latency; the simulator writes one estimated from its own clicks, never its truth), else 0 ms, unset:
-    (latency_ms, `geoloc.latency.LATENCY_SOURCES` entry, why in words)."""
-    from geoloc.latency import declared_latency
-
-    declared, observable, _ = declared_latency(meta)
-    if declared is not None:
-        return declared, "recording", "from recording.json"
-    return 0.0, "unset", ("NOT SET: the recording says this drive cannot tell it; 0 ms assumed" if observable is False
-                          else "NOT SET: the recording declares none; 0 ms assumed")
 
 
 def simulate_demo(dest: Path, say=print) -> None:
@@ -83,7 +77,7 @@ class App:
     def __post_init__(self):
         self._dirty = threading.Event()
         self._stop = threading.Event()
-        self.ws.listeners.append(lambda change, text: self._dirty.set())
+        self.ws.flow.listeners.append(lambda change, text: self._dirty.set())
         self._thread = threading.Thread(target=self._broadcast, name="annotator-broadcast", daemon=True)
         self._thread.start()
         self.server.on_client_connect(self._connect)
@@ -110,7 +104,7 @@ class App:
     def _start_client(self, cs) -> None:
         """Once the frame is drawn: the side panel with its map (the map page loads meanwhile, in a browser
         process of its own), the controls (`ClientSession.start`), then the side panel's tabs. Built together
-        with the frame, they kept the browser busy until it showed 2-3 s late (issue 13 point 1)."""
+        with the frame, they kept the browser busy until it showed 2-3 s late (measured on 2 cores)."""
         side = None
 
         def map_first() -> None:
@@ -119,7 +113,7 @@ class App:
                 try:
                     side = self.features.map_panel(cs)
                 except Exception as exc:  # the frame and the controls work without the side panel
-                    print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
+                    log.warning("the map panel of client %s failed: %r", cs.state.client_id, exc)
 
         cs.start(after_frame=map_first)
         if self.features is None or cs.closed:
@@ -127,7 +121,7 @@ class App:
         try:
             self.features.attach(cs, side)
         except Exception as exc:
-            print(f"annotator: the map panel of client {cs.state.client_id} failed: {exc!r}")
+            log.warning("the map panel of client %s failed: %r", cs.state.client_id, exc)
 
     def _disconnect(self, client) -> None:
         cs = self.clients.remove(client.client_id)
@@ -143,13 +137,13 @@ class App:
                 continue
             time.sleep(BROADCAST_DEBOUNCE_S)
             self._dirty.clear()
-            v = self.ws.version
+            v = self.ws.flow.version
             for cs in self.clients.all():
                 if cs.state.seen_version < v:
                     try:
                         cs.refresh()
                     except Exception as exc:  # one broken tab must not stop the others' updates
-                        print(f"annotator: refreshing client {cs.state.client_id} failed: {exc!r}")
+                        log.warning("refreshing client %s failed: %r", cs.state.client_id, exc)
 
     def stop(self) -> None:
         """Stop serving: no new callbacks, wait for those in flight (their changes are committed), close."""
@@ -162,7 +156,7 @@ class App:
         self.server.stop()
         if self.features is not None:
             self.features.stop()
-        self.ws.session.close()
+        self.ws.close()
         if self.lock is not None:
             self.lock.release()
 
@@ -214,19 +208,19 @@ def open_workspace(session_dir, recording=None, say=print, simulate_missing_demo
             say(f"annotator: note: took over a stale lock (PID {h.get('pid')} on {h.get('host')} is gone)")
         session = Session(db or sqlite_path(session_dir))
         if cfg is None:  # after the store: a session.json always has its store beside it
-            latency, source, why = _initial_latency(rec.meta)
+            settings, why = new_session_settings(rec.meta)
             try:
-                cfg = write_config(session_dir, rec_dir, {"mode": "precise", "latency_ms": latency,
-                                                          "latency_source": source})
+                cfg = write_config(session_dir, rec_dir, settings)
             except BaseException:
                 session.close()
                 raise
-            say(f"annotator: new session in {session_dir} (GNSS latency {latency:g} ms: {why})")
+            say(f"annotator: new session in {session_dir} (GNSS latency {settings['latency_ms']:g} ms: "
+                f"{NEW_SESSION_LATENCY[why]})")
         if db:
             say(f"annotator: store {session.path} (PostgreSQL, shared"
                 + (f"; no PostGIS views: {session.gis_problem})" if session.gis_problem else "; PostGIS views)"))
         t0 = time.perf_counter()
-        ws = Workspace(session_dir, rec, session, dict(cfg["settings"]), default_analyst=default_analyst)
+        ws = Workspace(open_workflow(session_dir, default_analyst=default_analyst, recording=rec, session=session))
         ws.stats.add("open_workspace", time.perf_counter() - t0)
     except BaseException:
         lock.release()
@@ -250,18 +244,18 @@ def start(session_dir, recording=None, host: str = "127.0.0.1", port: int = 8080
         server = start_viser(policy, host=host, port=port, label="geoloc annotator", verbose=False)
     except OSError as exc:
         lock.release()
-        ws.session.close()
+        ws.close()
         raise InputError(f"cannot listen on {host}:{port} ({exc.strerror or exc})", where="--host/--port") from None
     from annotator.frame_view import VIEW_DISTANCE, FrameGeometry, fit_fov
 
-    cam = ws.rig.camera(next(iter(ws.cameras))).model
+    cam = ws.flow.rig.camera(next(iter(ws.flow.cameras))).model
     server.initial_camera.up = (0.0, -1.0, 0.0)
     server.initial_camera.position = (0.0, 0.0, -VIEW_DISTANCE)
     server.initial_camera.look_at = (0.0, 0.0, 0.0)
     server.initial_camera.fov = fit_fov(FrameGeometry(cam.width, cam.height), 16 / 9)
     # Nothing in the scene is lit (the frame, points, lines, labels), so no environment map: with one, viser keeps
     # the canvas at 5 % opacity until the map's HDR image has loaded and fades it in over 5 frames, which hid the
-    # frame for 0.5-1.5 s after it was drawn (issue 13 point 1, measured with the screencast).
+    # frame for 0.5-1.5 s after it was drawn (measured with a screencast).
     server.scene.configure_environment_map(None)
     app = App(ws, server, lock, ask_name=ask_name)
     if with_map:
@@ -323,9 +317,9 @@ def main(argv=None) -> int:
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    c = app.ws.session.counts()
+    c = app.ws.flow.counts()
     print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
-          f"recording {app.ws.recording.path}")
+          f"recording {app.ws.flow.recording.path}")
     if app.features is not None:
         print(f"annotator: live map at {app.features.url} (also in the side panel of every browser tab)")
     print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)

@@ -1,12 +1,12 @@
-"""What to draw on top of a frame, in image pixels: computed through `geoloc.project.world_to_pixel`.
+"""What to draw on top of a frame, in image pixels: projected by `geoloc.overlay.ProjectionBatch` (one call per frame).
 
 Each layer is a set of pixel points (with optional labels) and pixel line segments, in the DriveWorks
 convention. `annotator.frame_view` turns them into viser nodes under the image node. World points (NVDB signs,
 fused estimates, the uncertainty ellipse, the ground rings) are placed on the ground (height 0 above the local
 ground; a 3D estimate at its height), CPOS truth on the road under it at its height above the road
 (`geoloc.triangulate.surveyed_z_ground_m_at`), and projected through the camera model at the frame's pose, so a
-misplaced NVDB sign visibly stands off its pole. Only points within `NEAR_M` of the camera, inside the image, are
-drawn.
+misplaced NVDB sign visibly stands off its pole. Only points within `geoloc.overlay.NEAR_M` of the camera, inside
+the image, are drawn.
 """
 
 from __future__ import annotations
@@ -17,16 +17,20 @@ import numpy as np
 
 from annotator.state import ClientState
 from annotator.text import plain
-from geoloc import geodesy
 from geoloc import status as st
 from geoloc.locate import ellipse_outline_enu
-from geoloc.project import ground_rings_latlon, world_to_pixel
-from geoloc.triangulate import z_ground_m_at
+from geoloc.overlay import (
+    ELLIPSE_NEAR_M,
+    MAX_HERE_MARKERS,
+    MAX_OTHER_DOTS,
+    RINGS_M,
+    SELECTED_NEAR_M,
+    ProjectionBatch,
+    thin_evenly,
+    within_m,
+)
+from geoloc.project import ground_rings_latlon
 
-NEAR_M = 30.0
-MAX_OTHER_DOTS = 400  # the selected object's clicks in other frames drawn at most (evenly chosen beyond)
-MAX_HERE_MARKERS = 200  # its clicks in this frame drawn at most (the newest)
-RINGS_M = (5.0, 10.0, 15.0)
 COLORS = {
     "obs_here": (255, 220, 0),  # this frame's clicks of the selected object
     "obs_other": (255, 170, 60),  # the selected object's clicks in other frames, projected
@@ -76,91 +80,19 @@ class Layer:
     label_anchors: list[str] = field(default_factory=list)  # the box's corner/edge at the leader's end (viser's)
 
 
-class _Batch:
-    """All ground points of one frame's overlays, projected with ONE `world_to_pixel` call."""
-
-    def __init__(self, ws, camera, t_us):
-        self.ws, self.camera, self.t_us = ws, camera, t_us
-        self._lat: list[np.ndarray] = []
-        self._lon: list[np.ndarray] = []
-        self._h: list[np.ndarray] = []
-        self._n = 0
-        self._z: dict[int, np.ndarray] = {}  # first index -> z_ground_m of points added by `add_surveyed`
-        self.uv = self.status = self.rng = None
-
-    def add(self, lat, lon, height_m=None) -> slice:
-        """Points on the ground plane, or at `height_m` in the track's height system (NaN: on the ground plane)."""
-        lat = np.atleast_1d(np.asarray(lat, float))
-        lon = np.atleast_1d(np.asarray(lon, float))
-        sl = slice(self._n, self._n + lat.size)
-        self._lat.append(lat)
-        self._lon.append(lon)
-        self._h.append(np.full(lat.size, np.nan) if height_m is None else
-                       np.broadcast_to(np.asarray(height_m, float), lat.shape).astype(float))
-        self._n += lat.size
-        return sl
-
-    def add_surveyed(self, lat, lon, height_m, height_above_road_m=None) -> slice:
-        """Surveyed points (CPOS truth): standing on the road under them at their height above it, as the car sees
-        them (`geoloc.triangulate.surveyed_z_ground_m_at`), not through the track's heights at this frame."""
-        from geoloc.triangulate import surveyed_z_ground_m_at
-
-        lat = np.atleast_1d(np.asarray(lat, float))
-        if height_m is None and height_above_road_m is None:
-            return self.add(lat, lon)
-        h = np.full(lat.size, np.nan) if height_m is None else np.asarray(height_m, float)
-        z = surveyed_z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, lat, lon, h, height_above_road_m,
-                                   self.ws.latency_ms)
-        sl = self.add(lat, lon)
-        self._z[sl.start] = z
-        return sl
-
-    def add_offsets(self, lat0, lon0, east, north) -> slice:
-        lat, lon = geodesy.destination_local(np.broadcast_to(lat0, np.shape(east)),
-                                             np.broadcast_to(lon0, np.shape(east)), east, north)
-        return self.add(lat, lon)
-
-    def run(self) -> None:
-        if self._n == 0:
-            self.uv, self.status, self.rng = np.zeros((0, 2)), np.zeros(0, np.uint8), np.zeros(0)
-            return
-        lat, lon, h = np.concatenate(self._lat), np.concatenate(self._lon), np.concatenate(self._h)
-        z = z_ground_m_at(self.ws.rig, self.ws.track, self.t_us, h, self.ws.latency_ms) if np.isfinite(h).any() \
-            else np.zeros(len(h))
-        for start, zs in self._z.items():  # surveyed points: their own heights above the road
-            z[start:start + len(zs)] = zs
-        self.uv, self.status, self.rng = world_to_pixel(self.ws.rig, self.ws.track, self.camera, self.t_us, lat, lon,
-                                                        z, self.ws.latency_ms)
-
-    def points(self, sl: slice, near=NEAR_M):
-        """(uv, ok): ok = in the image, finite, within `near` metres of the camera."""
-        uv = self.uv[sl]
-        ok = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1) & (self.rng[sl] <= near)
-        return uv, ok
-
-    def closed_polyline(self, sl: slice) -> np.ndarray:
-        """Segments between consecutive (closed) points that are both in the image."""
-        uv = self.uv[sl]
-        good = (self.status[sl] == st.OK) & np.isfinite(uv).all(axis=1)
-        a = np.arange(len(uv))
-        b = (a + 1) % len(uv)
-        keep = good[a] & good[b]
-        return np.stack([uv[a[keep]], uv[b[keep]]], axis=1)
-
-
-def compute(ws, state: ClientState) -> list[Layer]:
-    """All enabled layers for `state`'s current camera and frame.
+def compute(flow, state: ClientState) -> list[Layer]:
+    """All enabled layers for `state`'s current camera and frame, from `flow` (the `SessionWorkflow`).
 
     One function on purpose (~90 lines): phase 1 collects every ground point of the frame so that one
     `world_to_pixel` call projects them all, phase 2 reads the slices back into layers; split, the dozen slices and
     objects would travel between the halves as arguments."""
     cam, frame = state.camera, state.frame
-    t_us = ws.frame_t_us(cam, frame)
+    t_us = flow.frame_t_us(cam, frame)
     on = state.overlays
-    sel = state.selected if state.selected in ws.session.objects and not ws.session.objects[state.selected].deleted \
-        else None
-    B = _Batch(ws, cam, t_us)
-    pose = ws.track.pose_at(np.array([t_us]), ws.latency_ms)
+    view = flow.view()
+    sel = state.selected if view.object(state.selected) is not None else None
+    B = ProjectionBatch(flow.rig, flow.track, cam, t_us, flow.latency_ms)
+    pose = flow.track.pose_at(np.array([t_us]), flow.latency_ms)
     have_pose = pose.status[0] == st.OK
 
     # -- phase 1: every ground point to project -------------------------------------------------------
@@ -168,33 +100,32 @@ def compute(ws, state: ClientState) -> list[Layer]:
     if on.get("rings") and have_pose:
         ring_lat, ring_lon = ground_rings_latlon(pose.lat_deg[0], pose.lon_deg[0], RINGS_M)
         rings = [(r, B.add(la, lo)) for r, la, lo in zip(RINGS_M, ring_lat, ring_lon, strict=True)]
-    truth = ws.truth if on.get("truth") else None
+    truth = flow.truth if on.get("truth") else None
     truth_sl = B.add_surveyed(truth["lat"], truth["lon"], truth.get("h"), truth.get("height_above_road_m")) \
         if truth is not None else None
-    nvdb_sl = B.add(ws.nvdb["lat"], ws.nvdb["lon"]) if on.get("nvdb") and ws.nvdb is not None else None
-    work = ws.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
+    nvdb_sl = B.add(flow.nvdb["lat"], flow.nvdb["lon"]) if on.get("nvdb") and flow.nvdb is not None else None
+    work = flow.worklist_position(state.worklist_nvdb) if state.worklist_nvdb else None
     work_sl = B.add(work[0], work[1]) if work is not None else None
-    others = [f for f in ws.fused.values() if f.object_id != sel] if on.get("estimates") else []
+    others = [f for f in view.fused.values() if f.object_id != sel] if on.get("estimates") else []
     others_sl = B.add([f.lat for f in others], [f.lon for f in others], [f.height_m for f in others]) if others \
         else None
     other_ell = []
     if others and on.get("ellipse") and sel is None and have_pose:
-        e, n = geodesy.enu_from_latlon(pose.lat_deg[0], pose.lon_deg[0], np.array([f.lat for f in others]),
-                                       np.array([f.lon for f in others]))
-        for f, d in zip(others, np.hypot(e, n), strict=True):
-            if d <= NEAR_M + 5:
+        near = within_m(pose.lat_deg[0], pose.lon_deg[0], [f.lat for f in others], [f.lon for f in others],
+                        ELLIPSE_NEAR_M)
+        for f, ok in zip(others, near, strict=True):
+            if ok:
                 other_ell.append(B.add_offsets(f.lat, f.lon, *ellipse_outline_enu(*f.cov)))
-    f_sel = ws.fused.get(sel) if sel is not None else None
+    f_sel = view.fused.get(sel) if sel is not None else None
     here = None
     other_sl = fused_sl = ell_sl = None
     if sel is not None and on.get("observations"):
-        obs = ws.session.observation_columns(sel)  # numpy columns: no loop over the object's observations
+        obs = flow.observation_columns(sel)  # numpy columns: no loop over the object's observations
         at = (obs["camera"] == cam) & (obs["frame"] == frame)
         here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
         here = {k: obs[k][here_i] for k in ("u", "v", "status", "range_m", "cov_ee", "cov_nn")}
         elsewhere = np.flatnonzero(~at & (obs["status"] == "ok"))
-        if len(elsewhere) > MAX_OTHER_DOTS:  # evenly thinned: they sit on one base, and each costs every redraw
-            elsewhere = elsewhere[np.linspace(0, len(elsewhere) - 1, MAX_OTHER_DOTS).round().astype(int)]
+        elsewhere = thin_evenly(elsewhere, MAX_OTHER_DOTS)  # they sit on one base, and each costs every redraw
         if len(elsewhere):
             other_sl = B.add(obs["lat"][elsewhere], obs["lon"][elsewhere])
         if f_sel is not None:
@@ -206,7 +137,7 @@ def compute(ws, state: ClientState) -> list[Layer]:
     # -- phase 2: layers --------------------------------------------------------------------------------
     layers: list[Layer] = []
     if rings:
-        width = ws.rig.camera(cam).model.width
+        width = flow.rig.camera(cam).model.width
         segs, pts, labels = [], [], []
         for r, sl in rings:
             sg = B.closed_polyline(sl)
@@ -219,26 +150,26 @@ def compute(ws, state: ClientState) -> list[Layer]:
                             label_side="centre"))
     if truth_sl is not None:
         uv, ok = B.points(truth_sl)
-        ids = ws.truth["object_id"].to_numpy()
+        ids = flow.truth["object_id"].to_numpy()
         layers.append(Layer("truth", COLORS["truth"], uv[ok], [f"truth {plain(i, 20)}" for i in ids[ok]],
                             marker="cross", size_px=14, label_side="upper-left"))
     if nvdb_sl is not None:
+        nvdb = flow.nvdb
         uv, ok = B.points(nvdb_sl)
         # the worklist's sign has the worklist's label (its id and code): one label per point, not two
         labels = ["" if work is not None and str(i) == str(state.worklist_nvdb) else
                   f"NVDB {plain(c, 20)}" + ("" if g else " (road centre)")
-                  for i, c, g in zip(ws.nvdb["nvdb_id"][ok], ws.nvdb["code"][ok], ws.nvdb["own_geometry"][ok],
-                                     strict=True)]
+                  for i, c, g in zip(nvdb["nvdb_id"][ok], nvdb["code"][ok], nvdb["own_geometry"][ok], strict=True)]
         layers.append(Layer("nvdb", COLORS["nvdb"], uv[ok], labels, marker="dot", size_px=12,
                             label_side="lower-left"))
     if work_sl is not None:
-        uv, ok = B.points(work_sl, near=200.0)
+        uv, ok = B.points(work_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("worklist", COLORS["worklist"], uv[ok],
                             [f"NVDB {plain(state.worklist_nvdb, 12)} {plain(work[2], 16)}".strip()] if ok.any() else [],
                             marker="ring", size_px=30, label_side="upper-right"))
     if others_sl is not None:
         uv, ok = B.points(others_sl)
-        labels = [f"#{f.object_id} {plain(ws.session.objects[f.object_id].sign_code, 12)}".strip()
+        labels = [f"#{f.object_id} {plain(view.objects[f.object_id].sign_code, 12)}".strip()
                   for f, good in zip(others, ok, strict=True) if good]
         layers.append(Layer("estimates", COLORS["estimates"], uv[ok], labels, marker="dot", size_px=9))
         if other_ell:
@@ -255,16 +186,16 @@ def compute(ws, state: ClientState) -> list[Layer]:
         layers.append(Layer("obs_here", COLORS["obs_here"], np.stack([here["u"], here["v"]], axis=1), labels,
                             marker="cross", size_px=16))
     if sel is not None and on.get("observations"):
-        props = ws.proposals_of(sel)
+        props = flow.proposals_of(sel)
         props = props[(props["camera"] == cam) & (props["frame"] == frame)]
         if len(props):  # image pixels already: nothing to project
             layers.append(Layer("proposals", COLORS["proposals"], props[["u", "v"]].to_numpy(float), [],
                                 marker="ring", size_px=14))
     if other_sl is not None:
-        uv, ok = B.points(other_sl, near=200.0)
+        uv, ok = B.points(other_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("obs_other", COLORS["obs_other"], uv[ok], [], marker="dot", size_px=5))
     if fused_sl is not None:
-        uv, ok = B.points(fused_sl, near=200.0)
+        uv, ok = B.points(fused_sl, near=SELECTED_NEAR_M)
         layers.append(Layer("fused_sel", COLORS["fused_sel"], uv[ok],
                             [f"#{sel} fused ±{f_sel.sigma_m:.2f} m ({f_sel.n_obs} obs)"] if ok.any() else [],
                             marker="ring", size_px=20, label_side="lower-right"))
