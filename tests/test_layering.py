@@ -28,7 +28,7 @@ LAYERS: list[tuple[str, set[str]]] = [
     ("sensors and recordings: camera models, rigs, tracks, frames, the ground",
      {"cameras", "rig", "track", "ground", "project", "annexb", "frames", "recording", "importer", "vegbilder",
       "evaluate", "review"}),
-    ("estimation: one click, many clicks, calibration, tracking, matching, ground points over a frame",
+    ("estimation: one click, many clicks, calibration, tracking, matching, what a frame shows of them",
      {"locate", "latency", "triangulate", "calibration", "calibrate", "assist", "matching", "worklist", "overlay"}),
     ("stores and outside data: sessions, NVDB, reports, exports, plots, a session's calibration",
      {"session", "nvdb", "report", "export", "analysis", "plots", "session_calibration"}),
