@@ -149,6 +149,7 @@ class Panel:
         with gui.add_folder("Settings", expand_by_default=False):
             self.mode = gui.add_dropdown("Mode", list(MODES), initial_value=ws.flow.mode)
             self.latency = gui.add_number("GNSS latency (ms)", float(ws.flow.latency_ms), step=1.0)
+            self._modes_shown = (ws.flow.mode, float(ws.flow.latency_ms))
             self.latency_from = gui.add_markdown("")
             self.apply = gui.add_button("Apply and recompute estimates")
             gui.add_markdown("Changing these recomputes every estimate from the stored pixels (the pixels are "
@@ -358,10 +359,16 @@ class Panel:
         self.set_auto_accept(cs.ws.flow.auto_accept)
 
     def set_modes(self, mode: str, latency: float) -> None:
-        if self.mode.value != mode:
-            self.mode.value = mode
-        if float(self.latency.value) != float(latency):
-            self.latency.value = float(latency)
+        """Show the session's mode and latency. The inputs are set only when the session's values change (someone
+        applied settings), not on every refresh: an analyst half-way through typing a latency would otherwise see
+        it reset by another tab's click, and Apply would then apply the old value."""
+        shown = (mode, float(latency))
+        if shown != self._modes_shown:
+            self._modes_shown = shown
+            if self.mode.value != mode:
+                self.mode.value = mode
+            if float(self.latency.value) != float(latency):
+                self.latency.value = float(latency)
         status = self.cs.ws.flow.latency_status()
         warning, source = latency_texts(status)
         if self.latency_warning.content != warning:

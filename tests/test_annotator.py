@@ -364,6 +364,31 @@ def test_settings_change_recomputes_from_stored_pixels(running, recording):
     assert {"settings.update", "estimates.recompute"} <= set(log["what"])
 
 
+def test_a_latency_being_typed_survives_other_changes_and_follows_an_applied_one(running, recording):
+    """A latency typed but not yet applied is not reset by the refreshes that anyone's click causes (Apply would
+    then apply the old value); once someone applies settings, every tab's inputs show them."""
+    app, cs1, _ = running
+    c2 = WsClient(app.url)
+    try:
+        c2.ready()
+        cs2 = wait_session(app, 2)
+        cs2.set_analyst("bo", remember=False)
+        fire(cs1, cs1.panel.latency, 150.0)  # typed, not applied
+        frame, u, v = base_pixel(recording, "S1")
+        goto(cs2, frame)
+        cs2.view.handle_click(click_event(cs2, u, v))
+        wait_until(lambda: cs1.state.seen_version == app.ws.flow.version, "tab 1 refreshed after tab 2's click")
+        cs1.refresh()
+        assert cs1.panel.latency.value == 150.0
+        fire(cs1, cs1.panel.apply)
+        assert app.ws.flow.latency_ms == 150.0
+        fire(cs2, cs2.panel.latency, 250.0)
+        fire(cs2, cs2.panel.apply)
+        wait_until(lambda: cs1.panel.latency.value == 250.0, "tab 1's input showing tab 2's applied latency")
+    finally:
+        c2.close()
+
+
 def test_two_clients_have_their_own_frame_and_see_each_others_objects(running, recording):
     app, cs1, c1 = running
     c2 = WsClient(app.url)
