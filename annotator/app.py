@@ -16,6 +16,8 @@ Wiring only: per-tab behaviour is in `annotator.client`, shared state in `annota
 from __future__ import annotations
 
 import argparse
+import atexit
+import faulthandler
 import logging
 import signal
 import sys
@@ -299,6 +301,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+STOP_REPORT_AFTER_S = 30.0  # every thread's stack goes to stderr when stopping takes longer than this
+STOP_POLL_S = 0.2  # how often the main thread looks for a stop request
+
+
+class StopRequest:
+    """The signal handler that asks the app to stop, and whether one was asked (`bool(stop)`).
+
+    It only appends to a list: a handler takes no lock. `make run` stopped by SIGTERM to its process group gives the
+    app two SIGTERMs (the group's, then the one make forwards), and a signal that lands while the previous handler
+    runs runs its handler inside it; a handler calling `threading.Event.set` then waited for the Event's lock that
+    its own thread held, and the app never stopped."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+
+    def __call__(self, signum, frame) -> None:
+        self.signals.append(signum)
+
+    def __bool__(self) -> bool:
+        return bool(self.signals)
+
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if not is_loopback(args.host):
@@ -315,8 +340,10 @@ def main(argv=None) -> int:
     except (StoreError, OSError) as exc:  # a full disk or read-only folder at start-up: one line, no traceback
         print(f"annotator: error: {args.session}: cannot start: {store_problem(exc)}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = StopRequest()
+    signal.signal(signal.SIGTERM, stop)
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID`: every thread's stack on stderr, even if Python is stuck
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     c = app.ws.flow.counts()
     print(f"annotator: session {args.session}: {c['objects']} objects, {c['observations']} observations; "
           f"recording {app.ws.flow.recording.path}")
@@ -324,13 +351,18 @@ def main(argv=None) -> int:
         print(f"annotator: live map at {app.features.url} (also in the side panel of every browser tab)")
     print(f"annotator: open {app.url} in a browser (Ctrl+C stops)", flush=True)
     try:
-        while not stop.wait(0.5):
-            pass
+        while not stop:
+            time.sleep(STOP_POLL_S)
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGINT, stop)  # a second Ctrl+C does not cut the stop short
+        # a stop that hangs says where, on stderr, instead of leaving a silent process: armed until the interpreter
+        # has joined its threads (atexit runs after that), so a thread that never ends is named too
+        faulthandler.dump_traceback_later(STOP_REPORT_AFTER_S, exit=False)
+        atexit.register(faulthandler.cancel_dump_traceback_later)
         app.stop()
-        print("annotator: stopped; every change is saved.")
+        print("annotator: stopped; every change is saved.", flush=True)
     return 0
 
 

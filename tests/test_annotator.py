@@ -408,6 +408,33 @@ def test_two_clients_have_their_own_frame_and_see_each_others_objects(running, r
         c2.close()
 
 
+STORM = """
+import signal, sys, time
+from annotator.app import StopRequest
+
+stop = StopRequest()
+signal.signal(signal.SIGALRM, stop)
+signal.setitimer(signal.ITIMER_REAL, 1e-5, 1e-5)  # a signal every 10 us: many land inside the previous handler
+end = time.monotonic() + 1.0
+while time.monotonic() < end:
+    pass
+signal.setitimer(signal.ITIMER_REAL, 0)
+print("handled", len(stop.signals), bool(stop))
+"""
+
+
+def test_the_stop_signal_handler_survives_signals_landing_inside_it():
+    """`make run` stopped by SIGTERM to its process group gives the app two SIGTERMs (the group's and the one make
+    forwards); one landing while the first handler ran re-entered it. The handler set a threading.Event, and the
+    re-entered `set()` waited for the lock its own thread held: the app never stopped (a browser test saw "did not
+    stop within 90 s" under load). The handler must take no lock: a storm of signals (SIGALRM every 10 us, which
+    deadlocks or overflows the stack with an Event-setting handler) is survived."""
+    r = subprocess.run([sys.executable, "-c", STORM], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    n = int(r.stdout.split()[1])
+    assert n > 10 and r.stdout.split()[2] == "True", r.stdout
+
+
 def test_cli_errors_are_one_line_with_status_2(tmp_path, recording):
     bad = tmp_path / "bad"
     bad.mkdir()

@@ -276,6 +276,21 @@ def test_unset_latency_is_said_with_its_cost_and_an_off_road_point_is_said_in_it
         tab.close()
 
 
+def _group(pgid: int) -> list[int]:
+    """The processes of process group `pgid` (Linux /proc)."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[2]) == pgid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
 def _free_port() -> int:
     import socket
 
@@ -321,8 +336,14 @@ def test_make_run_takes_a_port_and_the_map_port_goes_with_it(browser, demo_recor
         try:
             proc.wait(90)
         except subprocess.TimeoutExpired:
+            for pid in _group(proc.pid):  # the app dumps every thread's stack on SIGUSR1 (annotator.app.main)
+                if pid != proc.pid:
+                    os.kill(pid, signal.SIGUSR1)
+            time.sleep(3)  # the dump is written by the app's signal handler; give it a moment to reach the pipe
+            tree = subprocess.run(["ps", "-o", "pid,ppid,stat,etime,args", "-g", str(proc.pid)], capture_output=True,
+                                  text=True).stdout
             os.killpg(proc.pid, signal.SIGKILL)
-            raise AssertionError("make run did not stop within 90 s of SIGTERM:\n" + "".join(lines)) from None
+            raise AssertionError("make run did not stop within 90 s of SIGTERM:\n" + tree + "".join(lines)) from None
     print(f"stopped {time.monotonic() - t_stop:.1f} s after SIGTERM")
     assert any("every change is saved" in x for x in lines), "".join(lines)
 
