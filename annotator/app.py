@@ -26,7 +26,7 @@ from pathlib import Path
 
 from annotator.origins import AllowedOrigins, is_loopback, start_viser
 from annotator.state import Clients
-from annotator.text import NEW_SESSION_LATENCY
+from annotator.text import NEW_SESSION_LATENCY, outcome_text
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
 from geoloc.session import (
@@ -77,11 +77,18 @@ class App:
     def __post_init__(self):
         self._dirty = threading.Event()
         self._stop = threading.Event()
-        self.ws.flow.listeners.append(lambda change, text: self._dirty.set())
+        self.ws.flow.listeners.append(self._heard)
         self._thread = threading.Thread(target=self._broadcast, name="annotator-broadcast", daemon=True)
         self._thread.start()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+
+    def _heard(self, change, notice) -> None:
+        """A listener of the workflow: every tab redraws from the read model (the broadcast thread); the notice
+        goes to the log, phrased."""
+        self._dirty.set()
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("%s", outcome_text(notice))
 
     @property
     def url(self) -> str:

@@ -21,7 +21,7 @@ from annotator.layout import layout_for
 from annotator.panel import Panel
 from annotator.player import FramePump, Player
 from annotator.state import ClientState
-from annotator.text import click_text, md
+from annotator.text import click_text, md, outcome_text
 from annotator.viser_page import FIRST_FRAME_KEY
 from annotator.workspace import Workspace
 from geoloc.errors import InputError
@@ -53,7 +53,7 @@ class ClientSession:
         self._idle = threading.Condition()
         # Map / Review / Analysis / Export (annotator.side_panel), given by `MapFeatures.attach`; None without a map
         self.side: SidePanel | None = None
-        self.probe: dict | None = None  # the last Alt+click's `SessionWorkflow.pixel_info`
+        self.probe: dict | None = None  # the values of the last Alt+click's `SessionWorkflow.pixel_info`
         self.clicks = SerialQueue(f"clicks-{client.client_id}")  # this tab's clicks, one at a time, in order
         self.map_view: tuple[float, float, float] | None = None  # (lat, lon, zoom) where the side panel's map is
         self.restored_map_view: tuple[float, float, float] | None = None  # the one before a reload, if any
@@ -482,8 +482,8 @@ class ClientSession:
         try:
             st = self.state
             info = self.ws.flow.pixel_info(st.camera, st.frame, u, v)
-            self.probe = info
-            self.panel.set_message(f"Under the pointer {info['text']} (Alt+click: not stored).", "info")
+            self.probe = dict(info.values)
+            self.panel.set_message(f"Under the pointer {outcome_text(info)} (Alt+click: not stored).", "info")
         finally:
             self._leave()
 
@@ -708,8 +708,7 @@ class ClientSession:
         if not self.state.analyst:
             self.panel.set_message("Enter your name first.", "refused")
             return
-        if self._write(lambda: self.ws.flow.apply_settings(self.state.analyst, mode, latency_ms,
-                                                      latency_source)) is not None:
+        if self._write(lambda: self.ws.apply_settings(self.state, mode, latency_ms, latency_source)) is not None:
             self.refresh()
 
     def _tell_no_proposals(self) -> None:

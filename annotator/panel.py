@@ -27,6 +27,7 @@ from annotator.text import (
     md,
     option_for_code,
     plain,
+    where_text,
 )
 from geoloc.vocab import KINDS, MODES, STATUS_LABELS
 
@@ -315,7 +316,7 @@ class Panel:
             kind, code, note = obj.kind, obj.sign_code, obj.note
             f = view.fused.get(obj.id)
             fused = (f"fused ±{fmt_m(f.sigma_m)} m from {f.n_obs} obs"
-                     + (f", {f.where_text()}" if f.where_text() else "")
+                     + (f", {where_text(f)}" if where_text(f) else "")
                      + (f", {fmt_m(f.error_m)} m from truth {md(f.truth_id)}" if np.isfinite(f.error_m) else "")
                      ) if f else "no usable observation"
             where = (f"  \nPosition: lat **{f.lat:.7f}**, lon **{f.lon:.7f}** · UTM33 E **{f.e_utm33:.2f}** "

@@ -20,7 +20,7 @@ import numpy as np
 
 from annotator.events import add_key_commands, from_client
 from annotator.state import OVERLAYS
-from annotator.text import fmt_m, md, plain
+from annotator.text import fmt_m, md, plain, where_text
 from geoloc.errors import InputError
 from geoloc.review import (
     ACTION_LABELS,
@@ -313,7 +313,7 @@ class ReviewPanel:
         who = f" by {md(obj.reviewed_by)} at {md(obj.reviewed_at[:19].replace('T', ' '))} UTC" if obj.reviewed_by \
             else ""
         reason = f" · reason: *{md(obj.review_reason)}*" if s == "rejected" and obj.review_reason else ""
-        pos = (f"±{fmt_m(f.sigma_m)} m from {f.n_obs} obs" + (f", {f.where_text()}" if f.where_text() else "")
+        pos = (f"±{fmt_m(f.sigma_m)} m from {f.n_obs} obs" + (f", {where_text(f)}" if where_text(f) else "")
                + (f", {fmt_m(f.error_m)} m from truth" if np.isfinite(f.error_m) else "")
                ) if f else "no usable observation"
         off = self.map_data.offsets().get(obj.id) if self.map_data is not None else None

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from annotator.state import ClientState
-from annotator.text import plain
+from annotator.text import outcome_text, plain
 from geoloc.assist import MAX_RANGE_M
 from geoloc.errors import InputError
 from geoloc.session import ReviewedUndo, UndoError
@@ -277,12 +277,13 @@ class Workspace:
     def accept_all(self, state: ClientState) -> str:
         if state.selected is None:
             raise InputError("select an object first: its proposals are accepted")
-        return self.flow.accept_proposals(state.analyst, state.selected).message
+        return outcome_text(self.flow.accept_proposals(state.analyst, state.selected))
 
     def accept_here(self, state: ClientState) -> str:
         if state.selected is None:
             raise InputError("select an object first: its proposals are accepted")
-        return self.flow.accept_proposals(state.analyst, state.selected, frames=[(state.camera, state.frame)]).message
+        return outcome_text(self.flow.accept_proposals(state.analyst, state.selected,
+                                                       frames=[(state.camera, state.frame)]))
 
     def reject_here(self, state: ClientState) -> str:
         self.flow._need_analyst(state.analyst)
@@ -293,13 +294,17 @@ class Workspace:
         return f"Proposal of #{state.selected} in frame {state.frame} rejected (nothing was stored)."
 
     def auto_accept_to(self, state: ClientState, on: bool) -> str:
-        return self.flow.set_auto_accept(state.analyst, on)
+        return outcome_text(self.flow.set_auto_accept(state.analyst, on))
 
     def review(self, state: ClientState, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
-        return self.flow.review_object(state.analyst, object_id, action, reason, comment)
+        return outcome_text(self.flow.review_object(state.analyst, object_id, action, reason, comment))
 
     def comment(self, state: ClientState, object_id: int, text: str) -> str:
-        return self.flow.add_comment(state.analyst, object_id, text)
+        return outcome_text(self.flow.add_comment(state.analyst, object_id, text))
+
+    def apply_settings(self, state: ClientState, mode: str, latency_ms: float,
+                       latency_source: str = "analyst") -> str:
+        return outcome_text(self.flow.apply_settings(state.analyst, mode, latency_ms, latency_source))
 
 
 # why a frame got no proposal (`geoloc.assist.STATUSES`), as "... in 4 (frames)"
@@ -335,7 +340,8 @@ def replay_text(ch) -> str:
         parts.append("the NVDB mark")
     if n.get("calibration.apply") or n.get("calibration.revert"):
         parts.append("applying the calibration" if n.get("calibration.apply") else "reverting the calibration")
-    return "; ".join([", ".join(parts) or "the change"] + list(ch.kept))
+    kept = [f"#{oid} stays: it has {n} other observation(s)" for oid, n in ch.kept]
+    return "; ".join([", ".join(parts) or "the change"] + kept)
 
 
 def _two_fake_observations():

@@ -26,7 +26,7 @@ from annotator.app import start
 from annotator.frame_view import FrameGeometry, pixel_from_ray
 from annotator.panel import NEW_OBJECT
 from annotator.testing import WsClient, make_recording
-from annotator.text import code_from_option, md, option_for_code
+from annotator.text import code_from_option, md, option_for_code, where_text
 from geoloc.review import ObjectFilter
 
 BROKEN = 7  # a frame whose JPEG is garbage
@@ -527,7 +527,7 @@ def test_a_base_in_a_ditch_gets_its_3d_point_shown_in_the_panel_and_on_the_frame
         f = app.ws.flow.fused[cs.state.selected]
         assert f.n_obs == 5 and f.method == "3d"
         assert f.height_above_road_m == pytest.approx(-1.0, abs=0.05)
-        assert f.where_text().endswith("m below the road (3D)")
+        assert where_text(f).endswith("m below the road (3D)")
         assert f.disagrees and ObjectFilter(disagreeing=True).apply(app.ws.flow.object_rows())[0]["id"] == f.object_id
         assert f.error_m < 0.05 and f.truth_id == "S2"
         cs.panel.refresh_objects()

@@ -138,13 +138,14 @@ def test_a_click_brings_proposals_accepting_them_is_one_undoable_action(flow, st
                    props["v"].to_numpy() - c.loc[props["frame"], "v"].to_numpy())
     assert np.median(err) < 2.0
     n = len(props)
-    ch = flow.accept_proposals("kari", oid)
+    out = flow.accept_proposals("kari", oid)
+    assert out.code == "proposals.accepted" and out.values["accepted"] == n and out.values["n_obs"] == 1 + n
     live = flow.session.observations_of(oid)
     assert len(live) == 1 + n and sorted(o.source for o in live) == ["clicked"] + ["tracked"] * n
     assert {o.score for o in live if o.source == "tracked"} <= set(props["score"])
     assert flow.fused[oid].n_obs == 1 + n
     log = flow.session.audit_log()
-    assert (log["action_id"] == ch.action_id).sum() == n
+    assert (log["action_id"] == out.change.action_id).sum() == n
     assert len(flow.proposals_of(oid)) == 0  # those frames have observations now
     flow.undo_last("kari")  # one undo takes every accepted proposal back, and they are proposals again
     assert [o.source for o in flow.session.observations_of(oid)] == ["clicked"]

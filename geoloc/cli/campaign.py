@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from geoloc.cli.common import POSITIVE, SIGMA, progress, user
+from geoloc.cli.common import POSITIVE, SIGMA, progress, report_line, user
 from geoloc.errors import InputError
 
 
@@ -57,7 +57,6 @@ def _calibrations(items: list[str]) -> dict[str, str]:
 def cmd_report(args) -> int:
     from geoloc import campaign, report
     from geoloc.io import check_output_dir, check_output_file
-    from geoloc.workflow import report_line
 
     c = campaign.read_campaign(args.campaign)
     nvdb_dir = args.nvdb or campaign.default_nvdb_dir(c)

@@ -1,5 +1,5 @@
 """What the `geoloc` commands share: the parser class, the number types of flags, the CSV rounding, the printed
-table, the rig/track/clicks loader, and the progress and user helpers.
+table, the rig/track/clicks loader, the progress and user helpers, and the line that phrases a report's summary.
 
 Every command module imports from here and from the library, never from another command module, so the commands
 form no import circle; `geoloc.cli` (the package) imports them all to build the parser.
@@ -15,7 +15,7 @@ import pandas as pd
 
 __all__ = [
     "LATENCY_MS", "POSITIVE", "ROUND", "SIGMA", "Parser", "load_rig_track_clicks", "number", "print_table",
-    "progress", "rounded", "user",
+    "progress", "report_line", "rounded", "user",
 ]
 
 # decimals written per column: lat/lon 1e-9 deg (0.1 mm), UTM to the millimetre
@@ -91,3 +91,14 @@ def user() -> str:
         return getpass.getuser()
     except (KeyError, OSError):
         return "unknown"
+
+
+def report_line(summary: dict, out_dir) -> str:
+    """One line saying what a report holds."""
+    lo = summary["left_out"]
+    return (f"report: {summary['matched']} matched, {summary['to_correct']} to correct, "
+            f"{summary['corrections_written']} features in nvdb_corrections.geojson "
+            f"({lo['not_confirmed']} left out as not confirmed, {lo['version_unknown']} for unknown version), "
+            f"{summary['missing_in_nvdb']} missing in NVDB, {summary['not_seen']} not seen"
+            + ("" if summary["view_checked"] else " (camera view not checked: give --recording)")
+            + f"; wrote {out_dir}")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from geoloc.cli.common import progress, user
+from geoloc.cli.common import progress, report_line, user
 from geoloc.errors import InputError
 from geoloc.vocab import MATCH_RADIUS_M, MATCH_THRESHOLD_M
 
@@ -179,7 +179,7 @@ def run_report(
         include_unreviewed=include_unreviewed, skriv=skriv, radius_m=radius_m, threshold_m=threshold_m,
         progress=progress)
     if progress:
-        progress(workflow.report_line(summary, out_dir))
+        progress(report_line(summary, out_dir))
     return summary
 
 
@@ -199,9 +199,11 @@ def report_session(args, analyst: str) -> dict:
             flow.nvdb_data = workflow.load_nvdb(args.nvdb)
         for m in flow.messages:
             progress(f"report: note: {m}")
-        return flow.write_report(args.out, analyst, args.session_name, capture_date_iso=args.capture_date,
-                                 include_unreviewed=args.include_unreviewed, skriv=args.skriv, radius_m=args.radius,
-                                 threshold_m=args.threshold, progress=progress)
+        summary = flow.write_report(args.out, analyst, args.session_name, capture_date_iso=args.capture_date,
+                                    include_unreviewed=args.include_unreviewed, skriv=args.skriv,
+                                    radius_m=args.radius, threshold_m=args.threshold, progress=progress)
+        progress(report_line(summary, args.out))
+        return summary
     finally:
         flow.close()
 

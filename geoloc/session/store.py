@@ -132,7 +132,8 @@ class Change:
     object_id: int | None = None
     message: str = ""
     replayed: dict[str, int] = field(default_factory=dict)  # an undo / redo: audit `what` -> rows it replayed
-    kept: list[str] = field(default_factory=list)  # an undo: the objects left in place, and why
+    kept: list[tuple[int, int]] = field(default_factory=list)  # an undo: (object id, its other observations) of
+    # each object left in place because other observations still use it
 
 
 class Session:
@@ -734,7 +735,8 @@ class Session:
                     ch.objects.add(row.id)
                 elif entity == "observation":
                     ch.objects.add(row.object_id)
-            ch.message = "; ".join([", ".join(sorted({w for w, *_ in plan}))] + kept)
+            ch.message = "; ".join([", ".join(sorted({w for w, *_ in plan}))]
+                                   + [f"#{oid} stays: it has {n} other observation(s)" for oid, n in kept])
             for w, *_ in plan:
                 ch.replayed[w] = ch.replayed.get(w, 0) + 1
             ch.kept = list(kept)

@@ -49,9 +49,10 @@ def undo_stacks(db: sqlite3.Connection, analyst: str) -> tuple[list[int], list[i
     return done, undone
 
 
-def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[tuple], list[str]]:
+def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[tuple], list[tuple[int, int]]]:
     """What reverting (forward=False) or repeating (forward=True) action `action_id` changes: (plan, kept), plan
-    a list of (what, entity, row, values before, values after), kept the notes on objects left in place.
+    a list of (what, entity, row, values before, values after), kept the (object id, number of its other
+    observations) of each object an undo leaves in place because other observations still use it.
 
     A row whose entity already has the target values is skipped; one changed since by someone else is a
     conflict (UndoError). Undoing the creation of an object that other observations now use keeps the object
@@ -80,7 +81,7 @@ def plan_replay(session: Session, action_id: int, forward: bool) -> tuple[list[t
         if not forward and what.endswith("object.create"):
             others = [o for o in session.observations_of(row.id) if o.id not in created_obs]
             if others:
-                kept.append(f"#{row.id} stays: it has {len(others)} other observation(s)")
+                kept.append((int(row.id), len(others)))
                 continue
         changed = [k for k, v in want_before.items() if getattr(row, k) != v]
         if changed:

@@ -25,15 +25,18 @@ lives here, in data-path order:
 6. outputs: `estimates_frame` (the fused table every export starts from) and `write_report` (the one NVDB report
    pipeline, `nvdb_report`).
 
-Thread-safe: every change holds `lock`; listeners (`listeners`, called as fn(change, text)) hear of every change.
+Thread-safe: every change holds `lock`; listeners (`listeners`, called as fn(change, notice)) hear of every change.
+No sentences here: a refused click says why as a code (`REFUSALS`), every other command returns an `Outcome` (a code
+of `OUTCOMES` and its values), and the listeners hear `Outcome`s too; the app (`annotator.text`) and the CLI phrase
+them.
 
 The modules, one concept each (`SessionWorkflow` is assembled from their mixins):
 
-- `records`: `ClickResult`, `Fused`, `estimate_record`, `REFUSALS`, the column lists;
+- `records`: `ClickResult`, `Outcome`, `Fused`, `estimate_record`, `REFUSALS`, `OUTCOMES`, the column lists;
 - `fusion`: `locate_observations`, `estimates_key`, `fuse_objects`, `session_estimates` (recompute and fusion);
 - `recording_data`: `load_truth`, `load_nvdb` / `NvdbData`, `capture_date`, `seen_mask`;
 - `matching`: the NVDB matches of the estimates (the one place the NVDB offset is joined), the worklist, marks;
-- `reporting`: `nvdb_report` (the one report pipeline), `report_line`, `SessionWorkflow.write_report`;
+- `reporting`: `nvdb_report` (the one report pipeline), `SessionWorkflow.write_report`;
 - `commands`: the write commands (click, edit, delete, undo, review, comment);
 - `proposals`: proposals (assisted annotation);
 - `workers`: the background threads (3D refiner, GIS publisher, proposals);
@@ -51,23 +54,26 @@ from geoloc.workflow.records import (
     ESTIMATE_REPORT_COLUMNS,
     FUSED_COLUMNS,
     NO_ANALYST,
+    OUTCOMES,
     PLOT_FILES,
     REFUSALS,
     UNREADABLE_FRAME,
     ClickResult,
     Fused,
+    Outcome,
     estimate_record,
 )
-from geoloc.workflow.reporting import nvdb_report, report_line, signs_only
+from geoloc.workflow.reporting import nvdb_report, signs_only
 from geoloc.workflow.session_workflow import DEFAULT_MODE, SessionWorkflow, new_session_settings, open_workflow
 from geoloc.workflow.view import ESTIMATE_COLUMNS, SessionView, build_view, live_object
 from geoloc.workflow.workers import _Proposer, _Publisher, _Refiner, _Worker
 
 __all__ = [
     "DEFAULT_FUSE_METHOD", "DEFAULT_MODE", "ESTIMATE_COLUMNS", "ESTIMATE_REPORT_COLUMNS", "FUSED_COLUMNS",
-    "NO_ANALYST", "PLOT_FILES", "REFUSALS", "UNREADABLE_FRAME", "ClickResult", "Fused", "NvdbData", "SessionView",
+    "NO_ANALYST", "OUTCOMES", "PLOT_FILES", "REFUSALS", "UNREADABLE_FRAME", "ClickResult", "Fused", "NvdbData",
+    "Outcome", "SessionView",
     "SessionWorkflow", "build_view", "capture_date", "estimate_record", "estimates_key", "fuse_objects",
     "live_object", "load_nvdb", "load_truth", "locate_observations", "new_session_settings", "nvdb_report",
-    "open_workflow", "report_line", "seen_mask", "session_estimates", "signs_only",
+    "open_workflow", "seen_mask", "session_estimates", "signs_only",
     "_Proposer", "_Publisher", "_Refiner", "_Worker",
 ]

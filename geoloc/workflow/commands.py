@@ -15,14 +15,13 @@ from geoloc.session import (
     Change,
 )
 from geoloc.vocab import (
-    ACTION_LABELS,
     KINDS,
-    STATUS_LABELS,
 )
 from geoloc.workflow.records import (
     NO_ANALYST,
     UNREADABLE_FRAME,
     ClickResult,
+    Outcome,
     estimate_record,
 )
 from geoloc.workflow.view import live_object
@@ -68,29 +67,27 @@ class WriteCommands:
             self.refresh_fused(change.objects)
         f = self.fused.get(change.object_id)
         seconds = time.perf_counter() - t0
-        self._notify(change, f"{analyst} clicked #{change.object_id}")
+        self._notify(change, Outcome("clicked", {"analyst": analyst, "object_id": change.object_id}))
         self.propose(change.object_id, analyst)  # in the background: the click's answer does not wait for it
         return ClickResult(True, "", change, u, v, seconds, float(est["range_m"]), float(loc.sigma_m[0]),
                            fields is not None, f.n_obs if f else 0, f.sigma_m if f else float("nan"))
 
-    def pixel_info(self, camera: str, frame: int, u: float, v: float) -> dict:
-        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: the horizontal ground
-        distance from the camera (`range_m`, what a click's label shows), from the GNSS antenna (`distance_m`, what
-        the estimates CSV's `distance_m` holds in precise mode: the lever arm apart) and the 1-sigma uncertainty
-        (`sigma_m`; NaN where the pixel meets no ground), `status` (a `geoloc.status` code) and `text`, one line for
-        the analyst."""
+    def pixel_info(self, camera: str, frame: int, u: float, v: float) -> Outcome:
+        """What is under DriveWorks pixel (u, v) of `camera`'s frame `frame`, stored nowhere: `pixel.ground` with
+        the horizontal ground distance from the camera (`range_m`, what a click's label shows), from the GNSS
+        antenna (`distance_m`, what the estimates CSV's `distance_m` holds in precise mode: the lever arm apart) and
+        the 1-sigma uncertainty (`sigma_m`), or `pixel.off_ground` with the `geoloc.status` name of why not."""
         out = {"u": float(u), "v": float(v), "range_m": float("nan"), "distance_m": float("nan"),
                "sigma_m": float("nan")}
         if not self.rig.camera(camera).model.in_image(np.array([u, v], float)):
-            return {**out, "status": st.OUTSIDE_IMAGE, "text": f"({u:.1f}, {v:.1f}) px: outside the image"}
+            return Outcome("pixel.off_ground", {**out, "status": st.NAMES[st.OUTSIDE_IMAGE]})
         loc = locate_arrays(self.rig, self.track, camera, np.array([self.frame_t_us(camera, frame)]),
                             np.array([[u, v]]), self.mode, self.latency_ms)
         code = int(loc.status[0])
         if code != st.OK:
-            return {**out, "status": code, "text": f"({u:.1f}, {v:.1f}) px: {st.NAMES[code].replace('_', ' ')}"}
-        r, d, s = float(loc.range_m[0]), float(loc.distance_m[0]), float(loc.sigma_m[0])
-        return {**out, "status": code, "range_m": r, "distance_m": d, "sigma_m": s,
-                "text": f"({u:.1f}, {v:.1f}) px: ground {r:.1f} m from the camera, ±{s:.2f} m"}
+            return Outcome("pixel.off_ground", {**out, "status": st.NAMES[code]})
+        return Outcome("pixel.ground", {**out, "status": st.NAMES[code], "range_m": float(loc.range_m[0]),
+                                        "distance_m": float(loc.distance_m[0]), "sigma_m": float(loc.sigma_m[0])})
 
     @staticmethod
     def check_object_fields(fields: dict) -> dict:
@@ -106,21 +103,21 @@ class WriteCommands:
             ch = self.session.update_object(analyst, object_id, **fields)
         if not ch.audit_ids:
             return None
-        self._after(ch, f"{analyst} edited #{object_id}")
+        self._after(ch, Outcome("edited", {"analyst": analyst, "object_id": object_id}))
         return ch
 
     def remove_observation(self, analyst: str, observation_id: int) -> Change:
         self._need_analyst(analyst)
         with self.writing():
             ch = self.session.delete_observation(analyst, observation_id)
-        self._after(ch, f"{analyst} deleted an observation")
+        self._after(ch, Outcome("observation_deleted", {"analyst": analyst, "observation_id": observation_id}))
         return ch
 
     def remove_object(self, analyst: str, object_id: int) -> Change:
         self._need_analyst(analyst)
         with self.writing():
             ch = self.session.delete_object(analyst, object_id)
-        self._after(ch, f"{analyst} deleted #{object_id}")
+        self._after(ch, Outcome("object_deleted", {"analyst": analyst, "object_id": object_id}))
         return ch
 
     def undo_last(self, analyst: str, redo: bool = False, force: bool = False) -> Change:
@@ -134,23 +131,26 @@ class WriteCommands:
         with self.writing():
             ch = (self.session.redo(analyst, force=force) if redo
                   else self.session.undo(analyst, force=force))
-        self._after(ch, f"{analyst} {'redid' if redo else 'undid'} a change")
+        self._after(ch, Outcome("replayed", {"analyst": analyst, "redo": bool(redo)}))
         return ch
 
 
-    def review_object(self, analyst: str, object_id: int, action: str, reason: str = "", comment: str = "") -> str:
-        """A review action (`geoloc.review`: submit, confirm, reject, send_back, reopen) on an object, saved."""
+    def review_object(self, analyst: str, object_id: int, action: str, reason: str = "",
+                      comment: str = "") -> Outcome:
+        """A review action (`geoloc.review`: submit, confirm, reject, send_back, reopen) on an object, saved:
+        `review.saved` with the object's status after it."""
         self._need_analyst(analyst)
         with self.writing():
             ch = self.session.review(analyst, object_id, action, reason=reason, comment=comment)
             self.refresh_fused(ch.objects)
-        self._notify(ch, f"{analyst}: {action} #{object_id}")
+        self._notify(ch, Outcome("reviewed", {"analyst": analyst, "object_id": object_id, "action": action}))
         o = self.session.objects[int(object_id)]
-        return f"Saved: #{object_id} {ACTION_LABELS[action]} → {STATUS_LABELS[o.review_status]}."
+        return Outcome("review.saved", {"object_id": object_id, "action": action, "status": o.review_status}, ch)
 
-    def add_comment(self, analyst: str, object_id: int, text: str) -> str:
+    def add_comment(self, analyst: str, object_id: int, text: str) -> Outcome:
+        """A comment on an object, saved: `comment.saved`."""
         self._need_analyst(analyst)
         with self.writing():
             ch = self.session.add_comment(analyst, object_id, text)
-        self._notify(ch, f"{analyst} commented on #{object_id}")
-        return f"Saved: comment on #{object_id}."
+        self._notify(ch, Outcome("commented", {"analyst": analyst, "object_id": object_id}))
+        return Outcome("comment.saved", {"object_id": object_id}, ch)

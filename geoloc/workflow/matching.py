@@ -18,6 +18,7 @@ from geoloc.vocab import (
 from geoloc.workflow.recording_data import seen_mask as _seen_mask
 from geoloc.workflow.records import (
     ClickResult,
+    Outcome,
 )
 
 
@@ -108,7 +109,7 @@ class NvdbCommands:
         self.worklist_item(nvdb_id)
         with self.writing():
             ch = self.session.set_nvdb_mark(analyst, nvdb_id, mark, note)
-        self._notify(ch, f"{analyst} marked NVDB {nvdb_id} {mark or 'unmarked'}")
+        self._notify(ch, Outcome("nvdb_marked", {"analyst": analyst, "nvdb_id": str(nvdb_id), "mark": mark}))
         return ch
 
     # -- the NVDB report --------------------------------------------------------------------------------------

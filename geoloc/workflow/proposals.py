@@ -15,10 +15,10 @@ from geoloc import status as st
 from geoloc.errors import InputError
 from geoloc.locate import locate_arrays
 from geoloc.session import (
-    Change,
     StoreError,
 )
 from geoloc.workflow.records import (
+    Outcome,
     estimate_record,
 )
 from geoloc.workflow.view import live_object
@@ -65,7 +65,7 @@ class ProposalCommands:
             self._proposal_runs[object_id] = {**summary, "run": self._runs, "analyst": analyst,
                                               "clicks": [(b.camera, b.frame, b.range_m) for b in clicks]}
         n = len(self.proposals_of(object_id))
-        self._notify(None, f"{n} proposals for #{object_id}", data=False)
+        self._notify(None, Outcome("proposals_found", {"object_id": object_id, "n": n}), data=False)
         if self.auto_accept and n and analyst:
             try:
                 self.accept_proposals(analyst, object_id)
@@ -126,10 +126,11 @@ class ProposalCommands:
         """Block until no proposal run is queued or running (tests, scripts); False on time-out."""
         return self._proposer.wait_idle(timeout_s)
 
-    def accept_proposals(self, analyst: str, object_id: int, frames=None) -> Change:
+    def accept_proposals(self, analyst: str, object_id: int, frames=None) -> Outcome:
         """Store the kept proposals of `object_id` (`frames`: None for all, else (camera, frame) pairs) as
         observations with `source = "tracked"` and their score, each located like a click, in ONE action (one undo
-        takes them back); a proposal whose pixel does not locate is left out. Raises InputError when none is left."""
+        takes them back; its `Change` is the outcome's `change`); a proposal whose pixel does not locate is left
+        out: `proposals.accepted`. Raises InputError when none is left."""
         self._need_analyst(analyst)
         df = self.proposals_of(object_id)
         if frames is not None:
@@ -151,10 +152,10 @@ class ProposalCommands:
             self._reopen_changed(ch, analyst)
             self.refresh_fused(ch.objects)
         f = self.fused.get(int(object_id))
-        ch.message = (f"Saved: {len(rows)} proposal(s) accepted as observations of #{object_id}"
-                      + (f"; #{object_id} now {f.n_obs} obs, ±{f.sigma_m:.2f} m" if f else "") + ".")
-        self._notify(ch, f"{analyst} accepted {len(rows)} proposals of #{object_id}")
-        return ch
+        self._notify(ch, Outcome("proposals_taken", {"analyst": analyst, "object_id": object_id, "n": len(rows)}))
+        return Outcome("proposals.accepted", {"object_id": object_id, "accepted": len(rows),
+                                              "n_obs": f.n_obs if f else 0,
+                                              "sigma_m": f.sigma_m if f else float("nan")}, ch)
 
     def reject_proposal(self, object_id: int, camera: str, frame: int, analyst: str = "") -> int:
         """Drop the proposal of `object_id` at (camera, frame) (it does not come back in later runs); nothing is
@@ -169,17 +170,18 @@ class ProposalCommands:
         if analyst:
             self.log_export(analyst, "proposal.reject", {"object_id": int(object_id), "camera": key[0],
                                                          "frame": key[1]})
-        self._notify(None, f"a proposal of #{object_id} rejected", data=False)
+        self._notify(None, Outcome("proposal_rejected", {"object_id": object_id}), data=False)
         return n
 
-    def set_auto_accept(self, analyst: str, on: bool) -> str:
-        """The option that accepts proposals as soon as they are found (for everyone; in the audit log)."""
+    def set_auto_accept(self, analyst: str, on: bool) -> Outcome:
+        """The option that accepts proposals as soon as they are found (for everyone; in the audit log):
+        `auto_accept.set`, or `auto_accept.unchanged` when it was so already."""
         self._need_analyst(analyst)
         on = bool(on)
         if on == self.auto_accept:
-            return ""
+            return Outcome("auto_accept.unchanged", {"on": on})
         self.auto_accept = on
         with self.lock:
             self.session.log_settings(analyst, {"auto_accept": not on}, {"auto_accept": on})
-        self._notify(None, f"{analyst} turned automatic accepting of proposals {'on' if on else 'off'}", data=False)
-        return f"Proposals are {'now accepted automatically' if on else 'no longer accepted automatically'}."
+        self._notify(None, Outcome("auto_accept_changed", {"analyst": analyst, "on": on}), data=False)
+        return Outcome("auto_accept.set", {"on": on})

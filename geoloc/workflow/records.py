@@ -1,12 +1,12 @@
-"""What the workflow hands out and stores: a click's result, an object's fused estimate, an observation's
+"""What the workflow hands out and stores: a click's result, a command's outcome and a listener's notice (codes
+and values, never sentences: the app and the CLI phrase them), an object's fused estimate, an observation's
 estimate record, and the column lists of the tables it writes."""
 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 from geoloc import status as st
 from geoloc.locate import FUSE_COLUMNS
@@ -27,6 +27,58 @@ PLOT_FILES = ("error_vs_distance.png", "error_vs_speed.png")  # what a report ca
 FUSED_COLUMNS = FUSE_COLUMNS  # a `fuse_objects` table: `geoloc.locate.fuse`'s schema, defined there once
 ESTIMATE_REPORT_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
                            "review_status", "analyst", "reviewed_by"]
+
+# What a command did (`Outcome.code`, returned by the command) and what the listeners hear (`Outcome.code` handed
+# to `listeners` as fn(change, notice)): code -> the values it carries. The app (`annotator.text.outcome_text`)
+# and the CLI phrase them; a command that cannot do what it is asked raises `geoloc.errors.InputError` instead.
+OUTCOMES = {
+    # returned by the commands
+    "review.saved": "object_id, action (`geoloc.vocab.ACTIONS`), status (the object's review status after it)",
+    "comment.saved": "object_id",
+    "proposals.accepted": "object_id, accepted (observations stored), n_obs and sigma_m (the object's fused "
+                          "estimate after it; n_obs 0: none)",
+    "auto_accept.set": "on (proposals are accepted as soon as they are found: True, no longer: False)",
+    "auto_accept.unchanged": "on (it was so already)",
+    "settings.saved": "mode, latency_ms, recomputed (estimates recomputed from the stored pixels), seconds",
+    "settings.unchanged": "mode, latency_ms",
+    "pixel.ground": "u, v, range_m (from the camera), distance_m (from the GNSS antenna), sigma_m, status ('ok')",
+    "pixel.off_ground": "u, v, status (the `geoloc.status` name: outside_image, above_horizon, ...), range_m, "
+                        "distance_m and sigma_m (NaN)",
+    # heard by the listeners
+    "clicked": "analyst, object_id",
+    "edited": "analyst, object_id",
+    "observation_deleted": "analyst, observation_id",
+    "object_deleted": "analyst, object_id",
+    "replayed": "analyst, redo (False: an undo)",
+    "reviewed": "analyst, object_id, action",
+    "commented": "analyst, object_id",
+    "nvdb_marked": "analyst, nvdb_id, mark ('' : cleared)",
+    "proposals_found": "object_id, n",
+    "proposals_taken": "analyst, object_id, n",
+    "proposal_rejected": "object_id",
+    "auto_accept_changed": "analyst, on",
+    "settings_changed": "analyst",
+    "latency_estimated": "",
+    "estimates_3d": "(the 3D step of some objects' fusion is done)",
+    "changed_elsewhere": "(another process changed the shared store, or its connection was lost or is back)",
+    "reloaded": "(the session reloaded its mirror from the store)",
+    "not_saved": "problem (the store's `StoreError`, as text)",
+    "note": "text (a notice from a command that still hands over a sentence: the calibration commands)",
+}
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a command did, or what the listeners hear: a `code` (one of `OUTCOMES`) and the `values` its sentence
+    needs; `change`: the store's `Change` when the command wrote one. No sentence: the app and the CLI phrase it."""
+
+    code: str
+    values: Mapping[str, object] = field(default_factory=dict)
+    change: Change | None = None
+
+    def __post_init__(self):
+        if self.code not in OUTCOMES:
+            raise ValueError(f"unknown outcome code {self.code!r} (add it to OUTCOMES)")
 
 
 
@@ -67,15 +119,6 @@ class Fused:
     parallax_deg: float = float("nan")
     disagrees: bool = False  # ground-plane and 3D estimates more than 3 sigma apart (geoloc.triangulate)
     sigma_calibration_m: float = float("nan")  # the drive calibration's part of sigma_m (with a calibration)
-
-    def where_text(self) -> str:
-        """"base 0.80 m below the road (3D)" for a 3D estimate, "" for a ground-plane one."""
-        dz = self.height_above_road_m
-        if self.method != "3d" or not np.isfinite(dz):
-            return ""
-        if abs(dz) < 0.05:
-            return "base at road level (3D)"
-        return f"base {abs(dz):.2f} m {'below' if dz < 0 else 'above'} the road (3D)"
 
 
 def estimate_record(loc, k: int = 0) -> dict:

@@ -60,17 +60,6 @@ def nvdb_report(estimates: pd.DataFrame, nvdb: NvdbData, out_dir, session_name: 
 
 
 
-def report_line(summary: dict, out_dir) -> str:
-    """One line saying what a report holds."""
-    lo = summary["left_out"]
-    return (f"report: {summary['matched']} matched, {summary['to_correct']} to correct, "
-            f"{summary['corrections_written']} features in nvdb_corrections.geojson "
-            f"({lo['not_confirmed']} left out as not confirmed, {lo['version_unknown']} for unknown version), "
-            f"{summary['missing_in_nvdb']} missing in NVDB, {summary['not_seen']} not seen"
-            + ("" if summary["view_checked"] else " (camera view not checked: give --recording)")
-            + f"; wrote {out_dir}")
-
-
 class ReportCommands:
     """`SessionWorkflow`'s report (a mixin: the state is `SessionWorkflow`'s)."""
 
@@ -94,6 +83,4 @@ class ReportCommands:
         self.log_export(analyst, "export.report", {
             k: summary.get(k) for k in ("matched", "to_correct", "corrections_written", "missing_in_nvdb",
                                         "not_seen", "plots")})
-        if progress:
-            progress(report_line(summary, out_dir))
         return summary

@@ -45,6 +45,7 @@ from geoloc.workflow.recording_data import load_nvdb, load_truth
 from geoloc.workflow.records import (
     DEFAULT_FUSE_METHOD,
     Fused,
+    Outcome,
 )
 from geoloc.workflow.reporting import ReportCommands
 from geoloc.workflow.view import live_object
@@ -112,7 +113,8 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         if object_ids:
             self.refresh_fused(object_ids)
         problem = self.write_problem
-        self._notify(None, f"NOT SAVED: {problem}" if problem else "changed in another annotator")
+        self._notify(None, Outcome("not_saved", {"problem": str(problem)}) if problem
+                     else Outcome("changed_elsewhere"))
 
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
@@ -193,9 +195,10 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
             return False
         return self.session.recompute(analyst, fn, self._key(), reason) is not None
 
-    def apply_settings(self, analyst: str, mode: str, latency_ms: float, latency_source: str = "analyst") -> str:
+    def apply_settings(self, analyst: str, mode: str, latency_ms: float, latency_source: str = "analyst") -> Outcome:
         """Store the mode and the latency (`latency_source`: where that latency comes from, `geoloc.latency.
-        LATENCY_SOURCES`; kept as it was when the latency does not change) and recompute every estimate."""
+        LATENCY_SOURCES`; kept as it was when the latency does not change) and recompute every estimate:
+        `settings.saved`, or `settings.unchanged` when mode and latency are what they were."""
         from geoloc.latency import LATENCY_SOURCES
 
         if mode not in MODES:
@@ -213,7 +216,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                    "latency_source": self.latency_source if same else latency_source,
                    **{k: old[k] for k in ("calibration", "latency_before_calibration") if old.get(k)}}
             if {k: old.get(k) for k in ("mode", "latency_ms")} == {"mode": mode, "latency_ms": latency_ms}:
-                return "Settings unchanged."
+                return Outcome("settings.unchanged", {"mode": mode, "latency_ms": latency_ms})
             write_config(self.session_dir, self.recording.path, new)
             self.settings = new
             try:
@@ -229,10 +232,10 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                 raise
             self.refresh_fused()
             dt = time.perf_counter() - t0
-        msg = (f"Settings saved ({mode}, latency {latency_ms:g} ms); {len(self.session.observations)} estimates "
-               f"recomputed from the stored pixels in {dt * 1000:.0f} ms.")
-        self._notify(None, f"{analyst} changed the settings: estimates recomputed")
-        return msg
+        out = Outcome("settings.saved", {"mode": mode, "latency_ms": latency_ms,
+                                         "recomputed": len(self.session.observations), "seconds": dt})
+        self._notify(None, Outcome("settings_changed", {"analyst": analyst}))
+        return out
 
     # -- fused estimates ----------------------------------------------------------------------------------------
     def refresh_fused(self, object_ids=None, wait_3d: bool = False) -> None:
@@ -259,7 +262,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                 self._refiner.queue(ids)
                 return
             self._put_fused(df, ids)
-        self._notify(None, "3D estimates updated")
+        self._notify(None, Outcome("estimates_3d"))
 
     def _put_fused(self, df: pd.DataFrame, ids) -> None:
         """Replace the fused entries of `ids` (None: all) with the rows of `df` (a `fuse_objects` table)."""
@@ -314,7 +317,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
     def resync(self, problem: StoreError | None = None) -> None:
         with self.lock:
             self.refresh_fused()
-        self._notify(None, f"NOT SAVED: {problem}" if problem else "reloaded from the store")
+        self._notify(None, Outcome("not_saved", {"problem": str(problem)}) if problem else Outcome("reloaded"))
 
     @property
     def write_problem(self) -> StoreError | None:
@@ -322,9 +325,13 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         return getattr(self.session, "write_problem", None)
 
     # -- notifications ----------------------------------------------------------------------------------------
-    def _notify(self, change: Change | None, text: str, data: bool = True) -> None:
-        """Tell the listeners; `version` counts every notice (the app redraws), `data_version` those that may change
-        estimates, matches or the map (`state_key`): new proposals are not such a change."""
+    def _notify(self, change: Change | None, notice: Outcome | str, data: bool = True) -> None:
+        """Tell the listeners, as fn(change, notice), `notice` an `Outcome` (one of `OUTCOMES`' notices; a sentence
+        handed over by a command that still makes one is passed on as a `note`); `version` counts every notice (the
+        app redraws), `data_version` those that may change estimates, matches or the map (`state_key`): new
+        proposals are not such a change."""
+        if isinstance(notice, str):
+            notice = Outcome("note", {"text": notice})
         self.version += 1
         if data:
             self.data_version += 1
@@ -332,16 +339,16 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                 self._publisher.queue(None)
         for fn in list(self.listeners):
             try:
-                fn(change, text)
+                fn(change, notice)
             except Exception as exc:  # a broken listener must not break the write path
                 log.exception("a listener failed: %s", exc)
 
-    def _after(self, change: Change, text: str) -> None:
+    def _after(self, change: Change, notice: Outcome) -> None:
         if change.objects:
             with self.writing():
                 self._reopen_changed(change)
                 self.refresh_fused(change.objects)
-        self._notify(change, text)
+        self._notify(change, notice)
 
     def _reopen_changed(self, change: Change, analyst: str | None = None) -> None:
         """A confirmed object whose observations or fields changed goes back to "needs review" (a review action of
