@@ -4,7 +4,8 @@ Clicks go into an annotator session, a reviewer confirms, NVDB corrections come 
 
 Simulates the `demo` drive at one frame a second (a few seconds), opens a new session on it through
 `geoloc.workflow` (the same workflow the app runs), stores two clicks of every sign from the simulator's own base
-pixels, confirms the signs and writes the NVDB correction report: what the app's report download holds.
+pixels, confirms the signs (each review says what it did as a code and values, which the app puts in words) and
+writes the NVDB correction report: what the app's report download holds.
 """
 
 import sys
@@ -33,7 +34,8 @@ def main():
         for r in rows.iloc[[0, -1]].itertuples():  # the nearest and the farthest click within 6-15 m
             res = flow.add_click("Ada", r.camera, int(r.frame), float(r.u), float(r.v), object_id, {"kind": "sign"})
             object_id = res.change.object_id
-        flow.review_object("Rita", object_id, "confirm")
+        out = flow.review_object("Rita", object_id, "confirm")
+        print(out.code, dict(out.values))  # a code and its values (`geoloc.workflow.OUTCOMES`): the app words them
     summary = flow.write_report(tmp / "report", analyst="Rita", progress=print)
     flow.close()
     print(f"{summary['corrections_written']} corrections for Datafangst in {tmp / 'report'}")
