@@ -29,9 +29,15 @@ def test_every_code_has_its_sentence_in_the_shell_and_no_sentence_lacks_a_code()
     assert set(REFUSAL_TEXT) == set(REFUSALS)
 
 
-def test_an_outcome_with_an_unknown_code_is_refused():
+def test_an_outcome_with_an_unknown_code_is_refused_and_a_known_one_is_read_only():
     with pytest.raises(ValueError, match="OUTCOMES"):
         Outcome("Saved: comment on #3.")
+    values = {"object_id": 3}
+    o = Outcome("comment.saved", values)
+    values["object_id"] = 4
+    assert o.values["object_id"] == 3 and outcome_text(o) == "Saved: comment on #3."
+    with pytest.raises(TypeError):
+        o.values["object_id"] = 5
 
 
 def _sentences(tree: ast.AST):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 from geoloc import status as st
 from geoloc.locate import FUSE_COLUMNS
@@ -79,6 +80,7 @@ class Outcome:
     def __post_init__(self):
         if self.code not in OUTCOMES:
             raise ValueError(f"unknown outcome code {self.code!r} (add it to OUTCOMES)")
+        object.__setattr__(self, "values", MappingProxyType(dict(self.values)))  # read-only, as the record is
 
 
 
