@@ -59,12 +59,13 @@ OUTCOMES = {
     "proposal_rejected": "object_id",
     "auto_accept_changed": "analyst, on",
     "settings_changed": "analyst",
-    "latency_estimated": "",
+    "latency_estimated": "(`estimate_latency` has a new estimate of the drive's GNSS latency)",
     "estimates_3d": "(the 3D step of some objects' fusion is done)",
     "changed_elsewhere": "(another process changed the shared store, or its connection was lost or is back)",
     "reloaded": "(the session reloaded its mirror from the store)",
     "not_saved": "problem (the store's `StoreError`, as text)",
-    "note": "text (a notice from a command that still hands over a sentence: the calibration commands)",
+    "note": "text (a notice from a command that still hands over a sentence: the calibration commands and "
+            "`estimate_latency`, until they speak in the codes above)",
 }
 
 
@@ -80,7 +81,7 @@ class Outcome:
     def __post_init__(self):
         if self.code not in OUTCOMES:
             raise ValueError(f"unknown outcome code {self.code!r} (add it to OUTCOMES)")
-        object.__setattr__(self, "values", MappingProxyType(dict(self.values)))  # read-only, as the record is
+        object.__setattr__(self, "values", MappingProxyType(dict(self.values)))  # read-only, as the record
 
 
 
