@@ -408,31 +408,32 @@ def test_two_clients_have_their_own_frame_and_see_each_others_objects(running, r
         c2.close()
 
 
-STORM = """
-import signal, sys, time
-from annotator.app import StopRequest
-
-stop = StopRequest()
-signal.signal(signal.SIGALRM, stop)
-signal.setitimer(signal.ITIMER_REAL, 1e-5, 1e-5)  # a signal every 10 us: many land inside the previous handler
-end = time.monotonic() + 1.0
-while time.monotonic() < end:
-    pass
-signal.setitimer(signal.ITIMER_REAL, 0)
-print("handled", len(stop.signals), bool(stop))
-"""
-
-
-def test_the_stop_signal_handler_survives_signals_landing_inside_it():
+def test_the_stop_signal_handler_takes_no_lock():
     """`make run` stopped by SIGTERM to its process group gives the app two SIGTERMs (the group's and the one make
     forwards); one landing while the first handler ran re-entered it. The handler set a threading.Event, and the
     re-entered `set()` waited for the lock its own thread held: the app never stopped (a browser test saw "did not
-    stop within 90 s" under load). The handler must take no lock: a storm of signals (SIGALRM every 10 us, which
-    deadlocks or overflows the stack with an Event-setting handler) is survived."""
-    r = subprocess.run([sys.executable, "-c", STORM], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    n = int(r.stdout.split()[1])
-    assert n > 10 and r.stdout.split()[2] == "True", r.stdout
+    stop within 90 s" under load). So the handler must take no lock: every C function it calls is recorded, and
+    none may be a lock's (`threading.Event.set` calls `lock.__enter__` and `lock.acquire`)."""
+    import signal
+
+    from annotator.app import StopRequest
+
+    calls = []
+
+    def profile(frame, event, arg):
+        if event == "c_call":
+            calls.append((type(getattr(arg, "__self__", None)).__name__, arg.__name__))
+
+    stop = StopRequest()
+    assert not stop
+    sys.setprofile(profile)
+    try:
+        stop(signal.SIGTERM, None)
+        stop(signal.SIGTERM, None)  # the second, as make's
+    finally:
+        sys.setprofile(None)
+    assert stop and stop.signals == [signal.SIGTERM, signal.SIGTERM]
+    assert calls and not [c for c in calls if c[0] in ("lock", "RLock")], calls
 
 
 def test_cli_errors_are_one_line_with_status_2(tmp_path, recording):
