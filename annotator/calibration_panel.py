@@ -2,9 +2,10 @@
 clicks and its control markers, look at the result, apply it to the session or revert it.
 
 Thin: the fit's inputs, the background run, its read model (control residuals, camera table, lines, statement,
-unobservable parameters, the residual plot's PNG) are `geoloc.session_calibration`; Apply / Revert are
-`SessionWorkflow.apply_calibration` / `revert_calibration` (session.json, the audit log, every estimate recomputed
-from its stored pixel; the analyst's undo takes them back). The fit runs on a thread of its own: the tab stays
+unobservable parameters, the residual plot's PNG) and whether it is out of date are `geoloc.session_calibration`;
+Apply / Revert are `SessionWorkflow.apply_calibration` / `revert_calibration` (the settings in the store, the audit
+log, every estimate recomputed from its stored pixel; the analyst's undo takes them back), which return codes and
+values that this module words (`action_text`, `stale_text`). The fit runs on a thread of its own: the tab stays
 responsive, and a second Run while one runs is refused (it would fit the same clicks).
 """
 
@@ -18,6 +19,47 @@ from annotator.text import md
 
 PARAMETER_WORDS = {"roll_deg": "roll", "pitch_deg": "pitch", "yaw_deg": "yaw", "height_m": "height"}
 MAX_POINTS = 20
+# a calibration command refused (`geoloc.session_calibration.REFUSALS`), in the analyst's words
+REFUSAL_TEXT = {
+    "no_fit": "Not applied: there is no finished fit to apply; Run the calibration fit first.",
+    "fit_running": "Not applied: the fit is still running; Apply when its result is shown.",
+    "stale_fit": "Not applied: {stale}. Run the calibration fit again, then Apply.",
+    "other_rig": "Not applied: that calibration is of another rig ({detail}).",
+    "not_calibrated": "Nothing to revert: the session has no calibration of its own.",
+}
+# a fit that gave no calibration (`FitOutcome.problem_code`)
+FIT_PROBLEM_TEXT = {"no_clicks": "no usable click in the session yet: click objects seen from several frames first"}
+
+
+def _count(k: int, word: str) -> str:
+    return f"{k} {word}{'s' if k != 1 else ''}"
+
+
+def stale_text(stale) -> str:
+    """What changed since a fit (`geoloc.session_calibration.Staleness`): "the fit is from before 3 changes
+    (2 clicks added, 1 control point moved)"."""
+    parts = []
+    for k, word, verb in ((stale.clicks_added, "click", "added"), (stale.clicks_removed, "click", "deleted"),
+                          (stale.control_added, "control point", "added"),
+                          (stale.control_removed, "control point", "dropped"),
+                          (stale.control_moved, "control point", "matched to another truth")):
+        if k:
+            parts.append(f"{_count(k, word)} {verb}")
+    if stale.latency_changed:
+        parts.append("the latency changed")
+    if stale.calibration_changed:
+        parts.append("the session's calibration changed")
+    return f"the fit is from before {_count(stale.n_changes, 'change')} ({', '.join(parts)})"
+
+
+def action_text(r) -> str:
+    """What the panel says of Apply / Revert (`geoloc.session_calibration.ActionResult`)."""
+    if not r.ok:
+        text = REFUSAL_TEXT.get(r.refusal, f"Not done: {r.refusal}.")
+        return text.format(stale=stale_text(r.stale) if r.stale is not None else "", detail=md(r.detail, 300))
+    done = "calibration applied" if r.action == "apply" else "calibration reverted to the rig as given"
+    return (f"Saved: {done}; {r.n_estimates} estimates recomputed from the stored pixels in "
+            f"{r.seconds * 1000:.0f} ms (undo takes it back).")
 
 
 def status_word(flow) -> str:
@@ -81,6 +123,7 @@ class CalibrationPanel:
         self.enlarge_btn = gui.add_button("Enlarge the panel to read the fit", color="gray")
         self.enlarged = False
         self.result_md = gui.add_markdown("")
+        self.stale_md = gui.add_markdown("")
         self.apply_btn = gui.add_button("Apply the calibration to the session", disabled=True)
         self.revert_btn = gui.add_button("Revert to the rig as given", color="gray", disabled=True)
         self.run_btn.on_click(from_client(self.run))
@@ -103,24 +146,23 @@ class CalibrationPanel:
         self.refresh()
 
     def apply(self) -> None:
-        cs = self.cs
-
-        def do() -> str:
-            ch = self.ws.flow.apply_calibration(cs.state.analyst)
-            return f"Saved: calibration applied; {ch.message} from the stored pixels (undo takes it back)."
-
-        if cs._write(do) is not None:
-            cs.refresh()
-        self.refresh()
+        self._command(lambda analyst: self.ws.flow.apply_calibration(analyst))
 
     def revert(self) -> None:
+        self._command(lambda analyst: self.ws.flow.revert_calibration(analyst))
+
+    def _command(self, fn) -> None:
         cs = self.cs
+        out = {}
 
         def do() -> str:
-            ch = self.ws.flow.revert_calibration(cs.state.analyst)
-            return f"Saved: calibration reverted to the rig as given; {ch.message} (undo takes it back)."
+            out["r"] = r = fn(cs.state.analyst)
+            return action_text(r)
 
         if cs._write(do) is not None:
+            r = out["r"]
+            if not r.ok:
+                cs.panel.set_message(action_text(r), "refused")
             cs.refresh()
         self.refresh()
 
@@ -163,6 +205,9 @@ class CalibrationPanel:
         self.run_btn.disabled = running
         self.run_btn.label = "Fitting…" if running else "Run the calibration fit"
         self.apply_btn.disabled = not (fit is not None and fit.done)
+        stale = flow.calibration_fit_staleness()
+        self._set(self.stale_md, f"**⚠ Out of date**: {stale_text(stale)}. Run the fit again before applying it."
+                  if stale is not None and stale.stale else "")
         if fit is None or (fit.run, fit.state) == self._shown_run:
             return
         self._shown_run = (fit.run, fit.state)
@@ -175,7 +220,8 @@ class CalibrationPanel:
             return
         if fit.state != "done":
             word = "Not calibrated" if fit.state == "refused" else "The fit failed"
-            self._set(self.fit_md, f"**{word}**: {md(fit.problem, 600)}")
+            why = FIT_PROBLEM_TEXT.get(fit.problem_code) or md(fit.problem, 600)
+            self._set(self.fit_md, f"**{word}**: {why}")
             self.image.visible = False
             self._set(self.result_md, "")
             return

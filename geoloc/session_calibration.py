@@ -2,7 +2,8 @@
 
     inputs = fit_inputs(flow)                         # the session's ok clicks, its markers with truth as control
     outcome = run_fit(inputs, flow.recording.rig, flow.track)     # geoloc.calibrate.calibrate, never raising
-    state = applied_state(flow.settings, outcome.calibration)     # what session.json holds once applied
+    stale = fit_staleness(outcome.inputs, fit_inputs(flow))         # what changed since the fit (Apply refuses)
+    state = applied_state(flow.settings, source, outcome.calibration)  # the calibration state once applied
 
 What lives here (codes and values; the app words them):
 - the control points of a session (`control_points`): its objects of kind "marker" whose fused estimate found a
@@ -16,10 +17,17 @@ What lives here (codes and values; the app words them):
   lines, statement and unobservable parameters, a residual plot as PNG bytes by
   `geoloc.plots.control_residuals_png`), and the background runner (`FitRunner`: one fit at a time; a second
   start while one runs is refused);
-- the calibration state stored in session.json (`SETTINGS_KEYS`): `calibration` (`Calibration.to_dict()`) and
-  `latency_before_calibration` (the latency and its source to go back to), with `latency_ms` the calibration's
-  and `latency_source` "calibration" while it is applied; `applied_state`, `reverted_state`, `settings_with`.
-  The workflow audits each change of this state (`calibration.apply`, `calibration.revert`) and undoes it.
+- whether a fit is out of date (`fit_staleness` -> `Staleness`): the clicks, control points, latency or
+  calibration it was fitted from against the session's now; the workflow refuses to Apply a stale fit
+  (`REFUSALS`: "stale_fit", with the counts) and the app asks for a new fit;
+- the calibration state kept with the session's settings (in the store, `geoloc.session.STORE_SETTINGS`, so every
+  process of a team session locates with it; session.json keeps a copy) (`SETTINGS_KEYS`): `calibration`
+  (`Calibration.to_dict()`) and `latency_before_calibration` (the latency and its source to go back to), with
+  `latency_ms` the calibration's and `latency_source` "calibration" while it is applied; `applied_state`,
+  `reverted_state`, `settings_with`. The workflow audits each change of this state (`calibration.apply`,
+  `calibration.revert`) and undoes it;
+- what a calibration command did (`ActionResult`: a refusal code of `REFUSALS`, or the estimates recomputed and
+  how long that took), which the app words.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import json
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -43,6 +52,16 @@ CONTROL_KIND = "marker"  # the session objects that can be control points (CPOS 
 SETTINGS_KEYS = ("latency_ms", "latency_source", "calibration", "latency_before_calibration")
 ACTIONS = ("calibration.apply", "calibration.revert")  # the audit log's names of a change of the state
 CONTROL_COLUMNS = ["object_id", "truth_id", "n_clicks", "error_m", "lat", "lon", "h"]
+# why a calibration command did nothing (`ActionResult.refusal`):
+REFUSALS = (
+    "no_fit",  # Apply without a finished fit (none yet, or the last one was refused or failed)
+    "fit_running",  # Apply while the fit runs
+    "stale_fit",  # Apply of a fit whose inputs changed since (`ActionResult.stale` says how)
+    "other_rig",  # a calibration fitted on another rig.json (`ActionResult.detail`: the library's problem)
+    "not_calibrated",  # Revert with no calibration in the session
+)
+# why a fit gave no calibration (`FitOutcome.problem_code`; `problem` is the library's own words, if any)
+FIT_PROBLEMS = ("no_clicks", "input", "error")
 
 
 # ------------------------------------------------------------------------------------------------ the inputs
@@ -86,10 +105,12 @@ class FitInputs:
     latency_source: str
     noise: object  # geoloc.locate.Noise: the assumed uncertainty
     session_version: int  # the store's version the clicks were read at
+    state: dict = field(default_factory=dict)  # the session's calibration state then (`state_of`)
 
 
 def fit_inputs(flow) -> FitInputs:
-    """The fit's inputs from an open workflow (see the module docstring); call with `flow.lock` held."""
+    """The fit's inputs from an open workflow (see the module docstring); call with `flow.lock` held for one
+    consistent state (the fit does; a staleness check need not)."""
     from geoloc.calibrate import check_control
     from geoloc.locate import Noise
 
@@ -110,7 +131,82 @@ def fit_inputs(flow) -> FitInputs:
     noise = Noise.for_rig(rig)
     if source == "unset":  # nobody set it: the 0 ms start is uncertain by what receivers are late
         noise = replace(noise, latency_ms=UNSET_LATENCY_SIGMA_MS)
-    return FitInputs(clicks, control, points, float(latency_ms), source, noise, int(flow.session.version))
+    return FitInputs(clicks, control, points, float(latency_ms), source, noise, int(flow.session.version),
+                     state_of(flow.settings))
+
+
+@dataclass(frozen=True)
+class Staleness:
+    """What changed between a fit's inputs and the session's now (`fit_staleness`): clicks (a click is its object,
+    camera, time and pixel) added and removed, control points added, removed and moved (another truth), and
+    whether the latency the fit started from or the session's calibration changed."""
+
+    clicks_added: int = 0
+    clicks_removed: int = 0
+    control_added: int = 0
+    control_removed: int = 0
+    control_moved: int = 0
+    latency_changed: bool = False
+    calibration_changed: bool = False
+
+    @property
+    def n_changes(self) -> int:
+        return (self.clicks_added + self.clicks_removed + self.control_added + self.control_removed
+                + self.control_moved + int(self.latency_changed) + int(self.calibration_changed))
+
+    @property
+    def stale(self) -> bool:
+        return self.n_changes > 0
+
+
+def fit_staleness(then: FitInputs, now: FitInputs) -> Staleness:
+    """How the fit inputs `now` (`fit_inputs` of the session as it is) differ from `then` (those a fit used).
+
+    A fit is out of date when anything it rests on changed: a click added or deleted (or no longer `ok` in the
+    mode it is located with), a control point added, dropped or matched to another truth, the latency it started
+    from, or the calibration (someone applied or reverted one since: applying this fit would silently replace
+    theirs). Edits that do not enter the fit (notes, sign codes, reviews) do not count."""
+    def clicks(inp):
+        c = inp.clicks
+        return Counter(zip(c["object_id"].astype(str), c["camera"].astype(str), c["t_us"].astype(np.int64).tolist(),
+                           c["u"].astype(float).tolist(), c["v"].astype(float).tolist(), strict=True))
+
+    def control(inp):
+        p = inp.points
+        return {str(o): (str(t), float(la), float(lo)) for o, t, la, lo in
+                zip(p["object_id"], p["truth_id"], p["lat"], p["lon"], strict=True)} if len(p) else {}
+
+    a, b = clicks(then), clicks(now)
+    ca, cb = control(then), control(now)
+    return Staleness(
+        clicks_added=sum((b - a).values()), clicks_removed=sum((a - b).values()),
+        control_added=len(cb.keys() - ca.keys()), control_removed=len(ca.keys() - cb.keys()),
+        control_moved=sum(1 for k in ca.keys() & cb.keys() if ca[k] != cb[k]),
+        latency_changed=(then.latency_ms, then.latency_source, then.state.get("latency_ms"),
+                         then.state.get("latency_source")) != (now.latency_ms, now.latency_source,
+                                                               now.state.get("latency_ms"),
+                                                               now.state.get("latency_source")),
+        calibration_changed=not same_state({"calibration": then.state.get("calibration")},
+                                           {"calibration": now.state.get("calibration")}))
+
+
+@dataclass(frozen=True)
+class ActionResult:
+    """What a calibration command did (`SessionWorkflow.apply_calibration`, `revert_calibration`): `refusal`
+    (one of `REFUSALS`; "" when done) with `stale` / `detail` saying why, or the `Change` written, how many
+    estimates were recomputed and in how many seconds."""
+
+    action: str  # "apply", "revert", "undo" or "redo"
+    refusal: str = ""
+    stale: Staleness | None = None
+    detail: str = ""  # the library's own problem (a calibration of another rig)
+    change: object = None  # geoloc.session.Change
+    n_estimates: int = 0
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.refusal
 
 
 # ------------------------------------------------------------------------------------------------ the result
@@ -124,7 +220,9 @@ class FitOutcome:
     run: int
     state: str
     started_by: str = ""
-    problem: str = ""
+    problem_code: str = ""  # FIT_PROBLEMS, when refused or failed
+    problem: str = ""  # the library's words for it (calibrate's InputError, the exception), "" for no_clicks
+    inputs: FitInputs | None = None  # what it was fitted from (`fit_staleness`)
     calibration: Calibration | None = None
     control: pd.DataFrame = field(default_factory=pd.DataFrame)  # CalibrationResult.control, plus truth_id
     cameras: dict = field(default_factory=dict)  # Calibration.camera_table()
@@ -159,24 +257,26 @@ def run_fit(inputs: FitInputs, rig, track, run: int = 0, analyst: str = "") -> F
     out = FitOutcome(run, "running", analyst, n_clicks=len(inputs.clicks),
                      n_objects=int(inputs.clicks["object_id"].nunique()), n_control=len(inputs.control),
                      start_latency_ms=inputs.latency_ms, start_latency_source=inputs.latency_source,
-                     session_version=inputs.session_version)
+                     session_version=inputs.session_version, inputs=inputs)
     t0 = time.perf_counter()
     control = inputs.control
     out.control_needed = control_needed()
     if 0 < len(control) < out.control_needed:  # too few to fit everything against: the clicks' consistency only
         out.control_unused, out.n_control, control = len(control), 0, control.iloc[0:0]
+    if not len(inputs.clicks):
+        out.state, out.problem_code = "refused", "no_clicks"
+        out.seconds = time.perf_counter() - t0
+        return out
     try:
-        if not len(inputs.clicks):
-            raise InputError("no usable click in the session yet")
         res = calibrate(rig, track, inputs.clicks, control if len(control) else None,
                         latency_ms=inputs.latency_ms, noise=inputs.noise,
                         source={"clicks": "the session's clicks", "control": "the session's control markers"})
     except InputError as exc:
-        out.state, out.problem = "refused", exc.problem
+        out.state, out.problem_code, out.problem = "refused", "input", exc.problem
         out.seconds = time.perf_counter() - t0
         return out
     except Exception as exc:  # noqa: BLE001 - a failed fit is shown in the tab, never breaks the app
-        out.state, out.problem = "failed", f"{type(exc).__name__}: {exc}"
+        out.state, out.problem_code, out.problem = "failed", "error", f"{type(exc).__name__}: {exc}"
         out.seconds = time.perf_counter() - t0
         return out
     cal = replace(res.calibration, source="the session's clicks")
@@ -233,7 +333,7 @@ class FitRunner:
             run = self._runs
             self.outcome = FitOutcome(run, "running", analyst, n_clicks=len(inputs.clicks),
                                       n_control=len(inputs.control), start_latency_ms=inputs.latency_ms,
-                                      start_latency_source=inputs.latency_source)
+                                      start_latency_source=inputs.latency_source, inputs=inputs)
 
             def work():
                 out = run_fit(inputs, rig, track, run, analyst)

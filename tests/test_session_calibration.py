@@ -1,7 +1,9 @@
 """geoloc.session_calibration and the workflow's calibration (the app's Calibration tab without a browser): on an
 exact synthetic drive whose camera and latency are off by a known amount, the session's own clicks and control
-markers give back the injected correction; Apply recomputes every estimate with it (audited, in session.json),
-Revert and undo restore them bit for bit; the reports record the calibration used."""
+markers give back the injected correction; Apply recomputes every estimate with it (audited, kept in the store
+with a copy in session.json), Revert and undo restore them bit for bit; the reports record the calibration used.
+A fit whose inputs changed since is refused, said how; on one PostgreSQL store, an Apply, Revert, undo or redo in
+one process reaches the other's estimates."""
 
 from __future__ import annotations
 
@@ -12,7 +14,6 @@ import pandas as pd
 import pytest
 
 from geoloc import simulate as sim
-from geoloc.errors import InputError
 from geoloc.locate import locate_arrays
 from geoloc.plots import control_residuals_png
 from geoloc.recording import open_recording
@@ -36,13 +37,13 @@ def drive(tmp_path_factory):
     return s
 
 
-def _session(drive, tmp_path, settings=None) -> SessionWorkflow:
+def _session(drive, tmp_path, settings=None, db=None) -> SessionWorkflow:
     """A session of the drive with every frame's (5 fps) exact click on every object (markers as markers), stored
-    as an analyst's observations, opened as the app and the CLI open it."""
+    as an analyst's observations, opened as the app and the CLI open it (`db`: in this PostgreSQL store)."""
     rec = open_recording(drive.out_dir)
     folder = tmp_path / "session"
-    folder.mkdir()
-    store = Session(folder / "session.sqlite")
+    folder.mkdir(parents=True)
+    store = Session(db or folder / "session.sqlite")
     clicks = drive.clicks_truth
     kinds = drive.truth.set_index("object_id")["kind"]
     for name, g in clicks.groupby("object_id"):
@@ -143,6 +144,12 @@ def test_a_reopened_session_keeps_its_calibration_and_the_cli_reads_it(drive, tm
         label = flow.calibration.label()
     finally:
         flow.close()
+    # the store holds the settings; session.json is a copy, so a stale copy does not undo the calibration
+    saved = json.loads((tmp_path / "session" / "session.json").read_text())
+    assert saved["settings"]["calibration"]["rig_sha256"] == fit.calibration.rig_out
+    from geoloc.session import write_config
+
+    write_config(tmp_path / "session", drive.out_dir, dict(DEFAULT_SETTINGS))
     again = open_workflow(tmp_path / "session", readonly=True)
     try:
         assert again.calibration.kind == "fitted" and again.calibration.label() == label
@@ -165,8 +172,8 @@ def test_undo_of_an_apply_after_other_work_goes_back_in_order(drive, tmp_path):
         assert flow.session.objects[oid].note != "edited after calibrating" and flow.calibration.kind == "fitted"
         flow.undo_last("kari")  # then the calibration
         assert flow.calibration.kind == "prior"
-        with pytest.raises(InputError, match="no calibration"):
-            flow.revert_calibration("kari")
+        r = flow.revert_calibration("kari")
+        assert not r.ok and r.refusal == "not_calibrated" and r.change is None
         # someone else changed the calibration since: the redo is refused, nothing changes
         flow.apply_calibration("ola")
         with pytest.raises(UndoError, match="changed since"):
@@ -211,7 +218,7 @@ def test_a_second_run_while_one_runs_is_refused_and_bad_input_is_a_refusal(drive
         empty = type(inputs)(inputs.clicks.iloc[0:0], inputs.control.iloc[0:0], inputs.points.iloc[0:0], 0.0, "unset",
                              inputs.noise, 0)
         out = run_fit(empty, flow.recording.rig, flow.track)
-        assert out.state == "refused" and "no usable click" in out.problem
+        assert out.state == "refused" and out.problem_code == "no_clicks" and not out.done
     finally:
         flow.close()
 
@@ -264,3 +271,118 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
     finally:
         client.close()
         app.stop()
+
+
+def test_apply_refuses_a_fit_whose_inputs_changed_and_says_how(drive, tmp_path):
+    """A fit read the clicks, control points, latency and calibration of its moment; Apply of it after any of
+    those changed is refused (`stale_fit`, with what changed) and changes nothing; an edit that does not enter the
+    fit (a note) does not count; a new fit applies."""
+    flow = _session(drive, tmp_path)
+    try:
+        fit = _fit(flow)
+        assert fit.done and not flow.calibration_fit_staleness().stale
+        oid = next(iter(flow.session.objects))
+        flow.update_object("kari", oid, note="a note does not enter the fit")
+        assert not flow.calibration_fit_staleness().stale
+        before = _positions(flow)
+        obs = flow.session.observations_of(oid)[0]
+        flow.remove_observation("kari", obs.id)
+        r = flow.apply_calibration("kari")
+        assert not r.ok and r.refusal == "stale_fit" and r.change is None
+        assert (r.stale.clicks_removed, r.stale.clicks_added, r.stale.n_changes) == (1, 0, 1)
+        assert flow.calibration.kind == "prior" and "calibration" not in flow.settings
+        assert "calibration.apply" not in set(flow.session.audit_log()["what"])
+        flow.undo_last("kari")  # the click is back: the fit is current again
+        assert not flow.calibration_fit_staleness().stale and _positions(flow) == before
+        flow.apply_settings("kari", "precise", 25.0)  # a latency typed since
+        st = flow.calibration_fit_staleness()
+        assert st.latency_changed and st.n_changes == 1 and not flow.apply_calibration("kari").ok
+        fit = _fit(flow)
+        r = flow.apply_calibration("kari")
+        assert r.ok and r.action == "apply" and r.n_estimates == len(flow.session.observations) and r.seconds > 0
+        # applied: the calibration the fit saw is no longer the session's, so the same fit is not applied again
+        assert flow.calibration_fit_staleness().calibration_changed
+        assert flow.apply_calibration("kari").refusal == "stale_fit"
+        flow.remove_observation("kari", flow.session.observations_of(oid)[0].id)
+        flow.remove_object("kari", [i for i in flow.calibration_controls()["object_id"]][0])
+        st = flow.calibration_fit_staleness()
+        assert st.control_removed == 1 and st.clicks_removed > 1
+    finally:
+        flow.close()
+
+
+@pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection")
+def test_a_calibration_applied_in_one_process_reaches_the_other_on_postgresql(drive, tmp_path, pg_url):
+    """Two workflows (two processes of a team session: a folder each) on one PostgreSQL store: an Apply in one
+    recomputes the store's estimates, and the other hears it (NOTIFY), takes the calibration and fuses with it,
+    without reopening; Revert, undo and redo of either follow the same way, and an undo after the other process
+    changed the calibration is refused."""
+    from waiting import wait_until
+
+    a = _session(drive, tmp_path / "a", db=pg_url)
+    (tmp_path / "b").mkdir()
+    b = open_workflow_at(drive, tmp_path / "b", pg_url)
+    try:
+        before = _positions(a)
+        assert _positions(b) == before and b.calibration.kind == "prior"
+
+        def same(got, want):  # positions bit for bit; the sigmas to rounding (the calibration went through JSON)
+            return got[0] == want[0] and got[1].keys() == want[1].keys() and all(
+                got[1][k][:2] == want[1][k][:2] and got[1][k][2] == pytest.approx(want[1][k][2], rel=1e-12)
+                for k in got[1])
+
+        def follows(flow, want, kind):
+            wait_until(lambda: flow.calibration.kind == kind and flow.wait_3d(60) and same(_positions(flow), want),
+                       f"the other process's estimates {kind}", timeout_s=120)
+
+        fit = _fit(a)
+        assert a.apply_calibration("kari").ok
+        applied = _positions(a)
+        assert not same(applied, before)
+        follows(b, applied, "fitted")
+        assert b.calibration.label() == a.calibration.label()
+        assert b.latency_ms == pytest.approx(fit.calibration.latency_ms)
+        assert b.rig.cameras[CAM].R_cam2rig.tolist() == a.rig.cameras[CAM].R_cam2rig.tolist()
+        # its folder's session.json follows too
+        saved = json.loads((tmp_path / "b" / "session" / "session.json").read_text())["settings"]
+        assert saved["calibration"]["rig_sha256"] == fit.calibration.rig_out
+
+        a.undo_last("kari")  # undo of Apply on PostgreSQL: both back to the rig as given
+        assert same(_positions(a), before)
+        follows(b, before, "prior")
+        a.undo_last("kari", redo=True)
+        assert same(_positions(a), applied)
+        follows(b, applied, "fitted")
+
+        r = b.revert_calibration("ola")  # Revert in the other process
+        assert r.ok and r.action == "revert"
+        follows(a, before, "prior")
+        b.undo_last("ola")  # and its undo
+        follows(a, applied, "fitted")
+        b.undo_last("ola", redo=True)
+        follows(a, before, "prior")
+        # kari's last change (the redo of the apply) was changed since by ola: kari's undo is refused
+        with pytest.raises(UndoError, match="changed since"):
+            a.undo_last("kari")
+        assert a.calibration.kind == "prior" and same(_positions(a), before)
+        log = a.session.audit_log()
+        whats = [(w, x) for w, x in zip(log["analyst"], log["what"], strict=True) if "calibration" in x]
+        assert whats == [("kari", "calibration.apply"), ("kari", "undo:calibration.apply"),
+                         ("kari", "redo:calibration.apply"), ("ola", "calibration.revert"),
+                         ("ola", "undo:calibration.revert"), ("ola", "redo:calibration.revert")]
+        # one transaction each: the settings change and its recompute share an action id
+        acts = log.groupby("action_id")["what"].apply(set)
+        assert all({"estimates.recompute"} < w for w in acts if any("calibration" in x for x in w))
+    finally:
+        a.close()
+        b.close()
+
+
+def open_workflow_at(drive, root, db) -> SessionWorkflow:
+    """Another process's workflow on the store `db`: a folder of its own with a new session's settings."""
+    from geoloc.session import write_config
+
+    folder = root / "session"
+    folder.mkdir()
+    write_config(folder, drive.out_dir, dict(DEFAULT_SETTINGS))
+    return SessionWorkflow(folder, open_recording(drive.out_dir), Session(db), dict(DEFAULT_SETTINGS))

@@ -42,7 +42,8 @@ Pure data: stdlib sqlite3 (psycopg for PostgreSQL) plus numpy/pandas for the est
 
 Where each part lives (every name is re-exported here, so `from geoloc.session import X` is the way in):
 
-    config.py   session.json: read_config, write_config, recording_path, sqlite_path, DEFAULT_SETTINGS
+    config.py   session.json: read_config, write_config, recording_path, sqlite_path, DEFAULT_SETTINGS;
+                the settings kept in the store: STORE_SETTINGS, store_part, merged_settings
     lock.py     session.lock: SessionLock, SessionBusy
     schema.py   the tables: SCHEMA_VERSION, MIGRATIONS, the row types (ObjectRow, ObservationRow, CommentRow,
                 NvdbMarkRow)
@@ -59,9 +60,12 @@ Where each part lives (every name is re-exported here, so `from geoloc.session i
 from geoloc.session.config import (
     DEFAULT_SETTINGS,
     SESSION_FORMAT,
+    STORE_SETTINGS,
+    merged_settings,
     read_config,
     recording_path,
     sqlite_path,
+    store_part,
     write_config,
 )
 from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error, store_problem
@@ -93,6 +97,7 @@ __all__ = [
     "OBJECT_FIELDS",
     "SCHEMA_VERSION",
     "SESSION_FORMAT",
+    "STORE_SETTINGS",
     "Change",
     "CommentRow",
     "NvdbMarkRow",
@@ -109,6 +114,7 @@ __all__ = [
     "check_db_url",
     "check_store",
     "is_db_url",
+    "merged_settings",
     "redact",
     "now_iso",
     "open_session",
@@ -117,6 +123,7 @@ __all__ = [
     "recording_path",
     "sqlite_path",
     "store_error",
+    "store_part",
     "store_problem",
     "write_config",
 ]

@@ -1,6 +1,10 @@
 """session.json: where the session's recording lives and its settings (mode, latency_ms); written atomically.
 
-Also where the store lives in a session folder (`sqlite_path`).
+Also where the store lives in a session folder (`sqlite_path`), and which settings live in the store itself
+(`STORE_SETTINGS`, `merged_settings`): those the stored estimates are computed with (mode, latency, the drive's
+calibration) belong with the estimates, so every process of a team session (one PostgreSQL store, a folder
+each) locates with the same ones; the folder's session.json keeps a copy of them, read only while the store
+holds none (a store from before they moved there, until its first settings change).
 """
 
 from __future__ import annotations
@@ -15,6 +19,24 @@ from geoloc.vocab import DEFAULT_MODE, MODES
 
 SESSION_FORMAT = "geoloc-annotator-session"
 DEFAULT_SETTINGS = {"mode": DEFAULT_MODE, "latency_ms": 0.0}
+# the settings the stored estimates are computed with (`geoloc.workflow.estimates_key`): kept in the store
+STORE_SETTINGS = ("mode", "latency_ms", "latency_source", "calibration", "latency_before_calibration")
+
+
+def store_part(settings: dict) -> dict:
+    """The `STORE_SETTINGS` of `settings` (absent or None ones left out): what the store keeps."""
+    return {k: settings[k] for k in STORE_SETTINGS if settings.get(k) is not None}
+
+
+def merged_settings(file_settings: dict, stored: dict | None) -> dict:
+    """The session's settings: session.json's, with the store's `STORE_SETTINGS` in place of its own when the
+    store holds them (`Session.stored_settings`)."""
+    if not stored:
+        return dict(file_settings)
+    out = {k: v for k, v in file_settings.items() if k not in STORE_SETTINGS}
+    out.update(DEFAULT_SETTINGS)
+    out.update(stored)
+    return out
 
 
 def sqlite_path(session_dir) -> Path:

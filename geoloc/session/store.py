@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from geoloc.errors import InputError
-from geoloc.session.config import sqlite_path
+from geoloc.session.config import STORE_SETTINGS, sqlite_path
 from geoloc.session.errors import ReviewedUndo, StoreError, UndoError, store_error
 from geoloc.session.schema import (
     ESTIMATE_FIELDS,
@@ -55,6 +55,9 @@ from geoloc.vocab import KINDS, REVIEW_STATUSES
 
 log = logging.getLogger(__name__)
 
+SETTINGS_META = "settings"  # the meta key of the settings kept in the store (`STORE_SETTINGS`, JSON)
+# the audit `what`s (after any "undo:" / "redo:") of a change of those settings: another process re-reads them
+SETTINGS_WHATS = ("settings.update", "calibration.apply", "calibration.revert")
 _FRAME_ORDER = ("observation_id", "object_id", "camera", "frame", "t_us", "u", "v", "analyst", "status", "source",
                 "score", *ESTIMATE_FIELDS[1:])  # the columns of `Session.observations_frame`, in order
 
@@ -168,6 +171,10 @@ class Session:
         # called with the ids of the objects another process changed (PostgreSQL; never for SQLite)
         self.external_listeners: list[Callable[[set[int]], None]] = []
         self.connection_state = ""  # PostgreSQL: "connected" or "reconnecting"; SQLite: ""
+        # the settings the stored estimates are computed with (`STORE_SETTINGS`), as the store holds them (None:
+        # it holds none yet); `settings_version` counts their changes, another process's included (PostgreSQL)
+        self.stored_settings: dict | None = None
+        self.settings_version = 0
         self.gis_problem = ""  # PostgreSQL: why the PostGIS views could not be made ('' when they were)
         self._tx_open = False  # a write transaction is open before `_run` (PostgreSQL, see _writer)
         self._errors: tuple = (OSError,)  # the exceptions of a failing store (the dialect adds its driver's)
@@ -283,6 +290,26 @@ class Session:
         self.nvdb_marks: dict[int, NvdbMarkRow] = {}
         for r in self._db.execute(f"SELECT {', '.join(NVDB_MARK_COLUMNS)} FROM nvdb_marks"):
             self.nvdb_marks[int(r[0])] = NvdbMarkRow(*r)
+        self._load_settings()
+
+    def _load_settings(self) -> bool:
+        """Read the stored settings into `stored_settings`; True (and `settings_version` bumped) when they changed."""
+        raw = self.meta(SETTINGS_META)
+        got = None
+        if raw:
+            try:
+                got = json.loads(raw)
+            except ValueError:
+                got = None
+            if not isinstance(got, dict) or not isinstance(got.get("mode"), str):
+                raise InputError("the settings kept in the store are not readable JSON settings", str(self.path),
+                                 f"meta.{SETTINGS_META}")
+            got = {k: got[k] for k in STORE_SETTINGS if got.get(k) is not None}
+        if got == self.stored_settings:
+            return False
+        self.stored_settings = got
+        self.settings_version += 1
+        return True
 
     def close(self) -> None:
         with self._lock:
@@ -769,39 +796,77 @@ class Session:
         camera, frame, t_us, u, v -> dict of ESTIMATE_FIELDS arrays) and remember `key` (what the estimates were
         computed with). Pixels are never touched. Returns None when `key` is already current."""
         with self._lock:
-            old_key = self.meta("estimates_key")
-            if old_key == key:
+            if self.meta("estimates_key") == key:
                 return None
-            obs = list(self.observations.values())
-            df = pd.DataFrame({
-                "id": [o.id for o in obs], "camera": [o.camera for o in obs],
-                "frame": np.array([o.frame for o in obs], dtype=np.int64),
-                "t_us": np.array([o.t_us for o in obs], dtype=np.int64),
-                "u": np.array([o.u for o in obs], dtype=float), "v": np.array([o.v for o in obs], dtype=float)})
-            est = locate_fn(df) if len(df) else {k: [] for k in ESTIMATE_FIELDS}
+            redo = self._recomputed(locate_fn)
+            return self._run(lambda ch, at: self._write_recomputed(ch, at, analyst, redo, key, reason))
 
-            def clean(x):
-                if isinstance(x, (float, np.floating)):
-                    return None if not np.isfinite(x) else float(x)
-                return x
+    def _recomputed(self, locate_fn: Callable[[pd.DataFrame], dict]) -> tuple[list, list]:
+        """(observations, rows to UPDATE) of every observation located again by `locate_fn` (see `recompute`)."""
+        obs = list(self.observations.values())
+        df = pd.DataFrame({
+            "id": [o.id for o in obs], "camera": [o.camera for o in obs],
+            "frame": np.array([o.frame for o in obs], dtype=np.int64),
+            "t_us": np.array([o.t_us for o in obs], dtype=np.int64),
+            "u": np.array([o.u for o in obs], dtype=float), "v": np.array([o.v for o in obs], dtype=float)})
+        est = locate_fn(df) if len(df) else {k: [] for k in ESTIMATE_FIELDS}
 
-            rows = [tuple(clean(est[k][i]) for k in ESTIMATE_FIELDS) + (o.id,) for i, o in enumerate(obs)]
+        def clean(x):
+            if isinstance(x, (float, np.floating)):
+                return None if not np.isfinite(x) else float(x)
+            return x
+
+        return obs, [tuple(clean(est[k][i]) for k in ESTIMATE_FIELDS) + (o.id,) for i, o in enumerate(obs)]
+
+    def _write_recomputed(self, ch: Change, at: str, analyst: str, redo: tuple[list, list], key: str,
+                          reason: str) -> None:
+        """Inside a write: store `_recomputed`'s estimates and `key`, audited as estimates.recompute."""
+        obs, rows = redo
+        old_key = self.meta("estimates_key")
+        self._db.executemany(
+            f"UPDATE observations SET {', '.join(f'{k} = ?' for k in ESTIMATE_FIELDS)} WHERE id = ?", rows)
+        self._put_meta("estimates_key", key)
+        self._audit(ch, at, analyst or "system", "estimates.recompute", "session", None,
+                    {"key": old_key}, {"key": key, "reason": reason, "n_observations": len(rows)})
+        nan = float("nan")
+        for r, o in zip(rows, obs, strict=True):
+            for k, x in zip(ESTIMATE_FIELDS, r[:-1], strict=True):
+                setattr(o, k, nan if x is None else x)
+        with self._columns_lock:
+            self._columns = {}
+        ch.objects.update(o.object_id for o in obs)
+
+    @_writer
+    def change_settings(self, analyst: str, what: str, old: dict, new: dict, settings: dict,
+                        locate_fn: Callable[[pd.DataFrame], dict], key: str, reason: str = "",
+                        undo_of: int | None = None, redo_of: int | None = None,
+                        check: Callable[[dict | None], None] | None = None) -> Change:
+        """Change the settings the stored estimates are computed with, in one transaction (all of it or
+        nothing): the audit row `what` (old -> new; an "undo:" / "redo:" one names the action it reverts or
+        repeats), `settings` (their `STORE_SETTINGS`) kept in the store, and every estimate recomputed from its
+        stored pixel with `locate_fn` for `key` (as `recompute`; skipped when `key` is current). `check(stored)`
+        sees the stored settings as they are just before the write (another process may have changed them: on
+        PostgreSQL this runs under the session's lock, the mirror brought up to date) and raises to refuse."""
+        analyst = self._analyst(analyst)
+        keep = {k: settings[k] for k in STORE_SETTINGS if settings.get(k) is not None}
+        with self._lock:
+            if check is not None:
+                check(self.stored_settings)
+            redo = None if self.meta("estimates_key") == key else self._recomputed(locate_fn)
 
             def fn(ch, at):
-                self._db.executemany(
-                    f"UPDATE observations SET {', '.join(f'{k} = ?' for k in ESTIMATE_FIELDS)} WHERE id = ?", rows)
-                self._put_meta("estimates_key", key)
-                self._audit(ch, at, analyst or "system", "estimates.recompute", "session", None,
-                            {"key": old_key}, {"key": key, "reason": reason, "n_observations": len(rows)})
-                nan = float("nan")
-                for r, o in zip(rows, obs, strict=True):
-                    for k, x in zip(ESTIMATE_FIELDS, r[:-1], strict=True):
-                        setattr(o, k, nan if x is None else x)
-                with self._columns_lock:
-                    self._columns = {}
-                ch.objects.update(o.object_id for o in obs)
+                self._audit(ch, at, analyst, what, "session", None, old, new, undo_of=undo_of, redo_of=redo_of)
+                self._put_meta(SETTINGS_META, _json(keep))
+                if redo is not None:
+                    self._write_recomputed(ch, at, analyst, redo, key, reason)
+                if undo_of is not None or redo_of is not None:
+                    ch.replayed[what.split(":")[-1]] = 1
 
-            return self._run(fn)
+            ch = self._run(fn)
+            if keep != self.stored_settings:
+                self.stored_settings = keep
+                self.settings_version += 1
+            return ch
 
     def log_event(self, analyst: str, what: str, detail: dict | None = None) -> Change:
         """Record something that changes nothing in the store (an export, ...) in the audit log."""

@@ -28,7 +28,7 @@ from geoloc.session.schema import (
     ObservationRow,
     now_iso,
 )
-from geoloc.session.store import Change, Session
+from geoloc.session.store import SETTINGS_WHATS, Change, Session
 from geoloc.session.url import is_db_url
 
 __all__ = ["PgSession"]
@@ -49,6 +49,7 @@ class PgSession(Session):
         self._pgmod = pg
         self._errors = (pg.psycopg.Error, OSError)
         self._untold: set[int] = set()  # objects others changed, not yet told to external_listeners
+        self._told_settings = 0  # the `settings_version` the external listeners last heard of
         self.url = str(db_path)
         self.path = pg.redact(self.url)
         try:
@@ -273,10 +274,12 @@ class PgSession(Session):
         if not rows:
             return set()
         if any(r[1] == "estimates.recompute" for r in rows):
-            self._load()
+            self._load()  # the settings too
             self.version += 1
             self._untold |= set(self.objects)
             return set(self.objects)
+        if any(entity == "session" and what.split(":")[-1] in SETTINGS_WHATS for _id, what, entity, _e in rows):
+            self._load_settings()  # told by `_on_notice` when they changed (settings_version)
         ids: dict[str, set[int]] = {"object": set(), "observation": set(), "comment": set(), "nvdb_mark": set()}
         for _id, _what, entity, eid in rows:
             if entity in ids and eid is not None:
@@ -333,7 +336,9 @@ class PgSession(Session):
                 except self._pgmod.psycopg.Error:
                     pass
             told, self._untold = self._untold, set()
-        if told:
+            settings = self.settings_version != self._told_settings
+            self._told_settings = self.settings_version
+        if told or settings:
             self._tell(told)
 
     def _on_lost(self) -> None:

@@ -1,25 +1,28 @@
 """The drive's calibration in a session (the app's Calibration tab): the fit in the background, Apply / Revert of
-its result, and their undo / redo. The fit's inputs, its read model and the calibration state kept in
-session.json are `geoloc.session_calibration`; here is what the workflow does with them: the rig every click is
-located with (`_calibrated_rig`, set by `SessionWorkflow.__init__`), session.json written, the change audited
-(`geoloc.session.undo.log_session_change`) and every estimate recomputed from its stored pixel."""
+its result, and their undo / redo. The fit's inputs, its read model, its staleness and the calibration state are
+`geoloc.session_calibration`; here is what the workflow does with them: the rig every click is located with
+(`_calibrated_rig`, set by `SessionWorkflow.__init__`), and each change of the state made through
+`SessionWorkflow._change_settings` (the settings kept in the store, audited, every estimate recomputed from its
+stored pixel, in one transaction: every process of a team session follows it)."""
 
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 
 import pandas as pd
 
 from geoloc.errors import InputError
-from geoloc.session import Change, StoreError, UndoError, write_config
-from geoloc.session.undo import log_session_change, next_session_replay
+from geoloc.session import Change, UndoError
+from geoloc.session.undo import next_session_replay
 from geoloc.session_calibration import (
+    ActionResult,
     FitRunner,
+    Staleness,
     applied_state,
     control_points,
     fit_inputs,
+    fit_staleness,
     reverted_state,
     same_state,
     settings_with,
@@ -32,19 +35,25 @@ class CalibrationCommands:
     """`SessionWorkflow`'s calibration commands (a mixin: the state is `SessionWorkflow`'s)."""
 
     _calibration_runner: FitRunner | None = None  # made on the first fit
+    _staleness: tuple | None = None  # (key, Staleness) of the last `calibration_fit_staleness`
 
-    def _stored_calibration(self):
-        """session.json's calibration, its latency the session's (an analyst may have typed another since)."""
-        cal = stored_calibration(self.settings)
-        return cal if cal.latency_ms == self.latency_ms else replace(cal, latency_ms=self.latency_ms)
+    def _stored_calibration(self, settings: dict | None = None):
+        """The settings' calibration (default: the session's), its latency theirs (an analyst may have typed
+        another since it was applied)."""
+        settings = self.settings if settings is None else settings
+        cal = stored_calibration(settings)
+        latency_ms = float(settings["latency_ms"])
+        return cal if cal.latency_ms == latency_ms else replace(cal, latency_ms=latency_ms)
 
-    def _calibrated_rig(self):
-        """The rig every click is located with: the recording's, corrected by the session's calibration (a
-        calibration fitted on another rig.json is not used, and the session says so)."""
-        if not self.settings.get("calibration"):
+    def _calibrated_rig(self, settings: dict | None = None):
+        """The rig every click is located with under `settings` (default: the session's): the recording's,
+        corrected by their calibration (a calibration fitted on another rig.json is not used, and the session says
+        so)."""
+        settings = self.settings if settings is None else settings
+        if not settings.get("calibration"):
             return self.recording.rig
         try:
-            return self._stored_calibration().apply(self.recording.rig)
+            return self._stored_calibration(settings).apply(self.recording.rig)
         except InputError as exc:
             self.messages.append(f"the session's calibration is not used: {exc}")
             return self.recording.rig
@@ -58,6 +67,19 @@ class CalibrationCommands:
     def calibration_fit(self):
         """The last calibration fit of this session (`geoloc.session_calibration.FitOutcome`), or None."""
         return None if self._calibration_runner is None else self._calibration_runner.outcome
+
+    def calibration_fit_staleness(self) -> Staleness | None:
+        """What changed in the session since the last finished fit read its inputs (`fit_staleness`); None
+        without one. Remembered until the store, the estimates or the settings change. Without the workflow's
+        lock (the tab asks on every redraw): a click committed meanwhile is counted by the next ask."""
+        fit = self.calibration_fit
+        if fit is None or not fit.done or fit.inputs is None:
+            return None
+        key = (fit.run, self.session.version, self.data_version, self.session.settings_version, id(self.settings))
+        memo = self._staleness
+        if memo is None or memo[0] != key:
+            memo = self._staleness = (key, fit_staleness(fit.inputs, fit_inputs(self)))
+        return memo[1]
 
     def calibration_controls(self) -> pd.DataFrame:
         """The control points seen in the session (`geoloc.session_calibration.control_points`, from `view()`)."""
@@ -78,30 +100,42 @@ class CalibrationCommands:
     def wait_calibration_fit(self, timeout_s: float = 120.0) -> bool:
         return self._calibration_runner is None or self._calibration_runner.wait(timeout_s)
 
-    def apply_calibration(self, analyst: str, calibration=None) -> Change:
-        """Store `calibration` (default: the last fit's) with the session, in session.json, audited
-        (`calibration.apply`, undoable), and recompute every estimate from its stored pixel with it."""
+    def apply_calibration(self, analyst: str, calibration=None) -> ActionResult:
+        """Store `calibration` (default: the last fit's) with the session's settings (in the store: every process
+        of a team session follows), audited (`calibration.apply`, undoable), and recompute every estimate from its
+        stored pixel with it. Refused (`ActionResult.refusal`, nothing changed) without a finished fit, while one
+        runs, for a fit that is out of date (`stale_fit`: its clicks, control points, latency or calibration
+        changed since; a new fit takes seconds and applying an old one would record a calibration the session's
+        evidence no longer gives), or for a calibration of another rig."""
         self._need_analyst(analyst)
         if calibration is None:
             fit = self.calibration_fit
+            if fit is not None and fit.state == "running":
+                return ActionResult("apply", "fit_running")
             if fit is None or not fit.done:
-                raise InputError("no calibration to apply: run the fit first")
+                return ActionResult("apply", "no_fit")
+            stale = self.calibration_fit_staleness()
+            if stale is not None and stale.stale:
+                return ActionResult("apply", "stale_fit", stale=stale)
             calibration = fit.calibration
-        calibration.apply(self.recording.rig)  # InputError now for a calibration of another rig
+        try:
+            calibration.apply(self.recording.rig)
+        except InputError as exc:
+            return ActionResult("apply", "other_rig", detail=exc.problem)
         with self.lock:
             state = applied_state(self.settings, self.latency_source, calibration)
-        return self._set_calibration_state(analyst, state, "calibration.apply",
+        return self._set_calibration_state("apply", analyst, state, "calibration.apply",
                                            f"{analyst} applied a calibration: estimates recomputed")
 
-    def revert_calibration(self, analyst: str) -> Change:
+    def revert_calibration(self, analyst: str) -> ActionResult:
         """Drop the session's calibration (audited, `calibration.revert`, undoable): the recording's rig and the
-        latency from before it again, every estimate recomputed."""
+        latency from before it again, every estimate recomputed. Refused ("not_calibrated") without one."""
         self._need_analyst(analyst)
         with self.lock:
             if not self.settings.get("calibration"):
-                raise InputError("the session has no calibration to revert")
+                return ActionResult("revert", "not_calibrated")
             state = reverted_state(self.settings, self.latency_source)
-        return self._set_calibration_state(analyst, state, "calibration.revert",
+        return self._set_calibration_state("revert", analyst, state, "calibration.revert",
                                            f"{analyst} reverted the calibration: estimates recomputed")
 
     def _replay_calibration(self, analyst: str, redo: bool) -> Change | None:
@@ -114,34 +148,27 @@ class CalibrationCommands:
             if not same_state(state_of(self.settings), old if redo else new):
                 raise UndoError(f"cannot {'redo' if redo else 'undo'}: the calibration was changed since")
         tag = "redo" if redo else "undo"
-        return self._set_calibration_state(analyst, new if redo else old, f"{tag}:{what}",
-                                           f"{analyst} {tag}did a calibration change: estimates recomputed",
-                                           **{f"{tag}_of": action_id})
+        r = self._set_calibration_state(tag, analyst, new if redo else old, f"{tag}:{what}",
+                                        f"{analyst} {tag}did a calibration change: estimates recomputed",
+                                        **{f"{tag}_of": action_id})
+        return r.change
 
-    def _set_calibration_state(self, analyst: str, state: dict, what: str, text: str, undo_of=None,
-                               redo_of=None) -> Change:
-        """Write the calibration state to session.json, audit it, locate with it, recompute every estimate."""
-        with self.writing():
+    def _set_calibration_state(self, action: str, analyst: str, state: dict, what: str, text: str, undo_of=None,
+                               redo_of=None) -> ActionResult:
+        """Make `state` the session's calibration state (`SessionWorkflow._change_settings`); an undo / redo is
+        refused (UndoError) when another process changed the calibration since."""
+        replaying = undo_of is not None or redo_of is not None
+        with self.lock:
             old = dict(self.settings)
-            new = settings_with(old, state)
-            write_config(self.session_dir, self.recording.path, new)
-            self.settings, old_rig = new, self.rig
-            try:
-                ch = log_session_change(self.session, analyst, what, state_of(old), state_of(new), undo_of,
-                                        redo_of)
-                self.rig = self._calibrated_rig()
-                self._worklist_plan, self._seen, self._suggested = None, None, {}
-                t0 = time.perf_counter()
-                self.ensure_estimates(analyst, reason=f"calibration changed by {analyst}")
-            except StoreError:  # back to what the estimates in the store were computed with
-                self.settings, self.rig = old, old_rig
-                try:
-                    write_config(self.session_dir, self.recording.path, old)
-                except StoreError:
-                    pass
-                raise
-            self.refresh_fused()
-            ch.message = f"{len(self.session.observations)} estimates recomputed in " \
-                         f"{(time.perf_counter() - t0) * 1000:.0f} ms"
+            before = state_of(old)
+
+            def check(stored):  # the store's settings just before the write: another process may have moved them
+                if replaying and stored is not None and not same_state(state_of(stored), before):
+                    raise UndoError(f"cannot {action}: the calibration was changed since")
+
+            ch, dt = self._change_settings(analyst, settings_with(old, state), what, before,
+                                           state_of(settings_with(old, state)),
+                                           f"calibration changed by {analyst}", undo_of, redo_of, check)
+            n = len(self.session.observations)
         self._notify(ch, text)
-        return ch
+        return ActionResult(action, change=ch, n_estimates=n, seconds=dt)

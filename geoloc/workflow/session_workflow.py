@@ -23,9 +23,11 @@ from geoloc.session import (
     Session,
     StoreError,
     check_db_url,
+    merged_settings,
     read_config,
     recording_path,
     sqlite_path,
+    store_part,
     write_config,
 )
 from geoloc.vocab import (
@@ -65,7 +67,10 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         self.session_dir = Path(session_dir)
         self.recording = recording
         self.session = session
-        self.settings = dict(settings)
+        # the store's settings (mode, latency, calibration: every process of a team session shares them) over
+        # session.json's copy; `_settings_version`: the store's `settings_version` these are
+        self.settings = merged_settings(settings, session.stored_settings)
+        self._settings_version = session.settings_version
         self.default_analyst = default_analyst
         self.rig = recording.rig
         self.track = recording.track
@@ -108,8 +113,11 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
 
     def _changed_elsewhere(self, object_ids: set[int]) -> None:
         """Another process changed these objects in the shared store (or the connection was lost or is back,
-        with no or all ids): re-fuse them and tell everyone, so every client shows it."""
-        if object_ids:
+        with no or all ids), or the settings (a calibration applied, a latency typed): take those, re-fuse, and
+        tell everyone, so every client shows it."""
+        if self._adopt_stored_settings():
+            self.refresh_fused()
+        elif object_ids:
             self.refresh_fused(object_ids)
         problem = self.write_problem
         self._notify(None, f"NOT SAVED: {problem}" if problem else "changed in another annotator")
@@ -177,9 +185,13 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         return self._calibration[1]
 
     def _key(self) -> str:
+        return self._key_for(self.settings, self.rig)
+
+    def _key_for(self, settings: dict, rig) -> str:
+        """What the stored estimates are computed with, for `settings` located with `rig`."""
         p = Path(self.recording.path)
-        return estimates_key(p / "rig.json", p / "track.csv", self.mode, self.latency_ms,
-                             self.settings.get("calibration") if self.rig is not self.recording.rig else None)
+        return estimates_key(p / "rig.json", p / "track.csv", settings["mode"], float(settings["latency_ms"]),
+                             settings.get("calibration") if rig is not self.recording.rig else None)
 
     def ensure_estimates(self, analyst: str, reason: str = "calibration, track or settings changed") -> bool:
         """Recompute every stored click's estimate when what they depend on changed (pixels stay as stored)."""
@@ -206,7 +218,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         if not np.isfinite(latency_ms) or abs(latency_ms) > MAX_LATENCY_MS:
             raise InputError(f"latency must be a number of milliseconds between -{MAX_LATENCY_MS:g} and "
                              f"{MAX_LATENCY_MS:g}")
-        with self.writing():
+        with self.lock:
             old = dict(self.settings)
             same = latency_ms == float(old.get("latency_ms", 0.0))
             new = {"mode": mode, "latency_ms": latency_ms,
@@ -214,25 +226,65 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
                    **{k: old[k] for k in ("calibration", "latency_before_calibration") if old.get(k)}}
             if {k: old.get(k) for k in ("mode", "latency_ms")} == {"mode": mode, "latency_ms": latency_ms}:
                 return "Settings unchanged."
-            write_config(self.session_dir, self.recording.path, new)
-            self.settings = new
-            try:
-                self.session.log_settings(analyst, old, new)
-                t0 = time.perf_counter()
-                self.ensure_estimates(analyst, reason=f"settings changed by {analyst}")
-            except StoreError:  # back to what the estimates in the store were computed with
-                self.settings = old
-                try:
-                    write_config(self.session_dir, self.recording.path, old)
-                except StoreError:
-                    pass
-                raise
-            self.refresh_fused()
-            dt = time.perf_counter() - t0
+            _ch, dt = self._change_settings(analyst, new, "settings.update", old, new,
+                                            f"settings changed by {analyst}")
         msg = (f"Settings saved ({mode}, latency {latency_ms:g} ms); {len(self.session.observations)} estimates "
                f"recomputed from the stored pixels in {dt * 1000:.0f} ms.")
         self._notify(None, f"{analyst} changed the settings: estimates recomputed")
         return msg
+
+    def _change_settings(self, analyst: str, new: dict, what: str, old_logged: dict, new_logged: dict,
+                         reason: str, undo_of: int | None = None, redo_of: int | None = None,
+                         check=None) -> tuple[Change, float]:
+        """Make `new` the session's settings: in the store, in one transaction, the audit row `what` (old_logged
+        -> new_logged), the settings kept there and every estimate recomputed from its stored pixel with them
+        (all or nothing: on a StoreError nothing changed, here or in the store); then locate and fuse with them,
+        and write session.json's copy. `check`: see `Session.change_settings`. Returns (the Change, seconds the
+        recompute took)."""
+        with self.writing():
+            rig = self._calibrated_rig(new)
+            mode, latency_ms = new["mode"], float(new["latency_ms"])
+
+            def locate(df):
+                return locate_observations(rig, self.track, df, mode, latency_ms)
+
+            t0 = time.perf_counter()
+            ch = self.session.change_settings(analyst, what, old_logged, new_logged, store_part(new), locate,
+                                              self._key_for(new, rig), reason, undo_of, redo_of, check)
+            self._use_settings(new, rig)
+            dt = time.perf_counter() - t0
+            self.refresh_fused()
+        self._copy_settings()
+        return ch, dt
+
+    def _use_settings(self, settings: dict, rig) -> None:
+        """Locate with `settings` and `rig` from now on (what depends on them is made again when next asked)."""
+        self.settings, self.rig = dict(settings), rig
+        self._settings_version = self.session.settings_version
+        self._worklist_plan, self._seen, self._suggested = None, None, {}
+
+    def _copy_settings(self) -> None:
+        """session.json's copy of the settings (the store holds them): for a person reading the folder and for
+        tools of before; a failure to write it loses nothing (the store has them) and is logged."""
+        try:
+            write_config(self.session_dir, self.recording.path, self.settings)
+        except StoreError as exc:
+            log.warning("session.json not updated (the store holds the settings): %s", exc)
+
+    def _adopt_stored_settings(self) -> bool:
+        """Another process changed the settings in the shared store: take them (their estimates were recomputed
+        in the same transaction). True when they differ from this workflow's."""
+        with self.lock:
+            if self.session.settings_version == self._settings_version:
+                return False
+            new = merged_settings(self.settings, self.session.stored_settings)
+            if new == self.settings:
+                self._settings_version = self.session.settings_version
+                return False
+            self._use_settings(new, self._calibrated_rig(new))
+        if not self.session.readonly:
+            self._copy_settings()
+        return True
 
     # -- fused estimates ----------------------------------------------------------------------------------------
     def refresh_fused(self, object_ids=None, wait_3d: bool = False) -> None:
