@@ -153,7 +153,7 @@ def load_drive(session, name: str | None = None, method: str = "ground", calibra
     all its clicks (`geoloc.calibration`): `calibration` (a `Calibration`, e.g. `read_calibration(...)` of
     `geoloc calibrate`; its corrected rig and latency relocate the stored pixels), or the prior of the rig and the
     session's latency. `Drive.calibration` is what was used (None without a recording)."""
-    from geoloc.session import open_session, read_config, recording_path
+    from geoloc.session import merged_settings, open_session, read_config, recording_path
     from geoloc.vocab import FUSE_METHODS
     from geoloc.workflow import session_estimates
 
@@ -173,13 +173,15 @@ def load_drive(session, name: str | None = None, method: str = "ground", calibra
             recording = str(recording_path(folder, cfg).resolve())
             settings = dict(cfg["settings"])
         name = name or (folder.resolve().name or text)
-    fusion = {}
-    if settings.get("mode") != "paper":
-        need = method != "ground" or calibration is not None
-        if need or (recording and all((Path(recording) / f).is_file() for f in ("rig.json", "track.csv"))):
-            fusion = _fusion_inputs(text, recording, settings, method, calibration)
     s = open_session(session, readonly=True) if own else session
     try:
+        if recording:  # the settings the estimates were computed with are the store's (session.json a copy)
+            settings = merged_settings(settings, s.stored_settings)
+        fusion = {}
+        if settings.get("mode") != "paper":
+            need = method != "ground" or calibration is not None
+            if need or (recording and all((Path(recording) / f).is_file() for f in ("rig.json", "track.csv"))):
+                fusion = _fusion_inputs(text, recording, settings, method, calibration)
         est = session_estimates(s, **fusion)
         live = s.live_observations()
         analysts = sorted({o.created_by for o in s.live_objects()} | {o.analyst for o in live} - {""})

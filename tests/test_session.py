@@ -228,6 +228,50 @@ def test_recompute_changes_estimates_never_pixels(store):
     assert last[0] == "estimates.recompute" and json.loads(last[1])["n_observations"] == 5
 
 
+def test_settings_change_with_their_recompute_in_one_transaction_and_reopen(store):
+    """`change_settings` keeps the estimates' settings in the store with the estimates they give: one action
+    (audit row, settings, recompute), read back on reopen; a refusing `check` or a failing locate writes nothing."""
+    for i in range(3):
+        store.add_observation("a", None if i == 0 else 1, "C3", i, 1000 + i, 10.0 + i, 20.0, est())
+    assert store.stored_settings is None  # a store before any settings change: session.json's are used
+
+    def fn(df):
+        n = len(df)
+        return {"status": np.array(["ok"] * n, dtype=object), "lat": np.full(n, 61.0), "lon": df["u"].to_numpy(),
+                "distance_m": np.ones(n), "range_m": np.ones(n), "cov_ee": np.full(n, 0.01),
+                "cov_en": np.zeros(n), "cov_nn": np.full(n, 0.01)}
+
+    new = {"mode": "precise", "latency_ms": 80.0, "latency_source": "analyst", "calibration": None,
+           "auto_accept": True}
+    v = store.settings_version
+    ch = store.change_settings("lead", "settings.update", {"latency_ms": 0.0}, {"latency_ms": 80.0}, new, fn, "k80")
+    assert store.stored_settings == {"mode": "precise", "latency_ms": 80.0, "latency_source": "analyst"}
+    assert store.settings_version == v + 1 and store.meta("estimates_key") == "k80"
+    log = store.audit_log()
+    assert list(log[log["action_id"] == ch.action_id]["what"]) == ["settings.update", "estimates.recompute"]
+    assert {o.lat for o in store.observations.values()} == {61.0}
+
+    def refuse(stored):
+        assert stored["latency_ms"] == 80.0
+        raise UndoError("changed since")
+
+    n = len(store.audit_log())
+    with pytest.raises(UndoError):
+        store.change_settings("lead", "settings.update", {}, {}, {**new, "latency_ms": 5.0}, fn, "k5", check=refuse)
+
+    def broken(df):
+        raise RuntimeError("locate failed")
+
+    with pytest.raises(RuntimeError):
+        store.change_settings("lead", "settings.update", {}, {}, {**new, "latency_ms": 5.0}, broken, "k5")
+    assert len(store.audit_log()) == n and store.stored_settings["latency_ms"] == 80.0
+    again = Session(store.location, readonly=True)
+    try:
+        assert again.stored_settings == store.stored_settings and again.meta("estimates_key") == "k80"
+    finally:
+        again.close()
+
+
 def test_session_estimates_for_the_report(tmp_path):
     s = Session(tmp_path / "session.sqlite")
     s.add_observation("ana", None, "C3", 1, 1, 1.0, 1.0, est(63.43, 10.39), {"kind": "sign", "sign_code": "302"})

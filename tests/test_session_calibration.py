@@ -268,6 +268,17 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
         wait_until(lambda: app.ws.flow.calibration.kind == "prior", "the calibration undone")
         assert {o.id: (o.lat, o.lon) for o in app.ws.flow.session.live_observations()} == before
         client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("uncalibrated"), 60)
+        # a click deleted since the fit: the tab says the fit is out of date, and Apply refuses it
+        flow = app.ws.flow
+        obs = flow.session.live_observations()[0]
+        flow.remove_observation("kari", obs.id)
+        client.wait_for(lambda: client.markdown("Out of date"), 60)
+        assert "1 click deleted" in client.markdown("Out of date")
+        n_audit = len(flow.session.audit_log())
+        client.press("Apply the calibration to the session")
+        client.wait_for(lambda: client.markdown("Not applied: the fit is from before 1 change (1 click deleted)"),
+                        60)
+        assert flow.calibration.kind == "prior" and len(flow.session.audit_log()) == n_audit
     finally:
         client.close()
         app.stop()

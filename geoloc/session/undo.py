@@ -18,8 +18,8 @@ from geoloc.session.errors import UndoError
 if TYPE_CHECKING:
     from geoloc.session.store import Session
 
-# changes of session.json (the drive's calibration) are undone by the session workflow, which rewrites the file
-# and recomputes the estimates: `next_session_replay` finds them, `log_session_change` records them
+# changes of the session's settings (the drive's calibration) are undone by the session workflow, which writes
+# them and recomputes the estimates (`Session.change_settings`): `next_session_replay` finds them
 SESSION_UNDOABLE = ("calibration.apply", "calibration.revert")
 UNDOABLE = ("object.create", "object.update", "object.delete", "observation.create", "observation.delete",
             "nvdb_mark.update") + SESSION_UNDOABLE
@@ -115,7 +115,8 @@ def reviewed_in_plan(session: Session, plan: list[tuple]) -> list[tuple[int, str
 
 def next_session_replay(session: Session, analyst: str, forward: bool) -> tuple[int, str, dict, dict] | None:
     """(action id, what, old, new) of the action `analyst` would undo (or, `forward`, redo) next when it is a
-    change of session.json (`SESSION_UNDOABLE`); None when that action is of the store's rows (or there is none)."""
+    change of the session's settings (`SESSION_UNDOABLE`); None when that action is of the store's rows (or there
+    is none)."""
     done, undone = undo_stacks(session._db, analyst)
     stack = undone if forward else done
     if not stack:
@@ -125,19 +126,3 @@ def next_session_replay(session: Session, analyst: str, forward: bool) -> tuple[
     if row is None or row[0] not in SESSION_UNDOABLE:
         return None
     return stack[-1], row[0], json.loads(row[1]) if row[1] else {}, json.loads(row[2]) if row[2] else {}
-
-
-def log_session_change(session: Session, analyst: str, what: str, old: dict, new: dict, undo_of: int | None = None,
-                       redo_of: int | None = None):
-    """Record a change of session.json (`SESSION_UNDOABLE`, or its undo / redo, "undo:" / "redo:" + what, naming
-    the action it reverts or repeats) as one action of the audit log; returns its `Change`."""
-    analyst = session._analyst(analyst)
-
-    def fn(ch, at):
-        session._audit(ch, at, analyst, what, "session", None, old, new, undo_of=undo_of, redo_of=redo_of)
-        base = what.split(":")[-1]
-        if undo_of is not None or redo_of is not None:
-            ch.replayed[base] = 1
-        ch.message = base
-
-    return session._run(fn)

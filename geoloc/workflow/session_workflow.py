@@ -105,6 +105,8 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         self._proposer = _Proposer(self._propose_now)
         self.auto_accept = bool(self.settings.pop("auto_accept", False))  # accept proposals as soon as they come
         self.ensure_estimates("system")
+        if not session.readonly and session.stored_settings and store_part(settings) != session.stored_settings:
+            self._copy_settings()  # the folder's copy follows the store (another process changed them meanwhile)
         self.refresh_fused(wait_3d=True)
         # a PostgreSQL store shared with other annotators tells what they changed (never called for SQLite)
         session.external_listeners.append(self._changed_elsewhere)
