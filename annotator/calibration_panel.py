@@ -24,6 +24,7 @@ REFUSAL_TEXT = {
     "no_fit": "Not applied: there is no finished fit to apply; Run the calibration fit first.",
     "fit_running": "Not applied: the fit is still running; Apply when its result is shown.",
     "stale_fit": "Not applied: {stale}. Run the calibration fit again, then Apply.",
+    "already_applied": "Not applied again: this fit is the session's calibration already.",
     "other_rig": "Not applied: that calibration is of another rig ({detail}).",
     "not_calibrated": "Nothing to revert: the session has no calibration of its own.",
 }
@@ -205,9 +206,13 @@ class CalibrationPanel:
         self.run_btn.disabled = running
         self.run_btn.label = "Fitting…" if running else "Run the calibration fit"
         self.apply_btn.disabled = not (fit is not None and fit.done)
-        stale = flow.calibration_fit_staleness()
-        self._set(self.stale_md, f"**⚠ Out of date**: {stale_text(stale)}. Run the fit again before applying it."
-                  if stale is not None and stale.stale else "")
+        if flow.calibration_fit_applied:
+            now_fit = "**Applied**: this fit is the session's calibration (Revert or undo takes it back)."
+        else:
+            stale = flow.calibration_fit_staleness()
+            now_fit = (f"**⚠ Out of date**: {stale_text(stale)}. Run the fit again before applying it."
+                       if stale is not None and stale.stale else "")
+        self._set(self.stale_md, now_fit)
         if fit is None or (fit.run, fit.state) == self._shown_run:
             return
         self._shown_run = (fit.run, fit.state)

@@ -57,6 +57,7 @@ REFUSALS = (
     "no_fit",  # Apply without a finished fit (none yet, or the last one was refused or failed)
     "fit_running",  # Apply while the fit runs
     "stale_fit",  # Apply of a fit whose inputs changed since (`ActionResult.stale` says how)
+    "already_applied",  # Apply of the fit whose calibration the session holds already
     "other_rig",  # a calibration fitted on another rig.json (`ActionResult.detail`: the library's problem)
     "not_calibrated",  # Revert with no calibration in the session
 )
@@ -357,6 +358,13 @@ class FitRunner:
 
 
 # ------------------------------------------------------------------------------------------------ the state
+
+
+def holds(settings: dict, cal: Calibration) -> bool:
+    """Whether `settings` hold the calibration `cal` (as `applied_state` stores it)."""
+    have = settings.get("calibration")
+    return bool(have) and same_state({"c": have}, {"c": json.loads(json.dumps(json_safe(cal.to_dict()),
+                                                                            allow_nan=False))})
 
 
 def state_of(settings: dict) -> dict:

@@ -260,6 +260,7 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
         client.wait_for(lambda: not client.gui[client.uuid("Apply the calibration to the session")]["disabled"], 30)
         client.press("Apply the calibration to the session")
         client.wait_for(lambda: client.markdown("calibration applied"), 120)
+        client.wait_for(lambda: client.markdown("**Applied**: this fit is the session's calibration"), 60)
         client.wait_for(lambda: (client.markdown("All changes saved") or "").endswith("calibrated"), 60)
         after = {o.id: (o.lat, o.lon) for o in app.ws.flow.session.live_observations()}
         assert all(after[k] != before[k] for k in before) and app.ws.flow.calibration.kind == "fitted"
@@ -272,8 +273,8 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
         flow = app.ws.flow
         obs = flow.session.live_observations()[0]
         flow.remove_observation("kari", obs.id)
-        client.wait_for(lambda: client.markdown("Out of date"), 60)
-        assert "1 click deleted" in client.markdown("Out of date")
+        client.wait_for(lambda: client.markdown("Out of date**: the fit is from before 1 change (1 click deleted)"),
+                        60)
         n_audit = len(flow.session.audit_log())
         client.press("Apply the calibration to the session")
         client.wait_for(lambda: client.markdown("Not applied: the fit is from before 1 change (1 click deleted)"),
@@ -312,8 +313,11 @@ def test_apply_refuses_a_fit_whose_inputs_changed_and_says_how(drive, tmp_path):
         r = flow.apply_calibration("kari")
         assert r.ok and r.action == "apply" and r.n_estimates == len(flow.session.observations) and r.seconds > 0
         # applied: the calibration the fit saw is no longer the session's, so the same fit is not applied again
-        assert flow.calibration_fit_staleness().calibration_changed
-        assert flow.apply_calibration("kari").refusal == "stale_fit"
+        assert flow.calibration_fit_applied and flow.calibration_fit_staleness().calibration_changed
+        assert flow.apply_calibration("kari").refusal == "already_applied"
+        assert flow.revert_calibration("kari").ok and not flow.calibration_fit_applied
+        assert not flow.calibration_fit_staleness().stale  # back to what it was fitted on: it applies again
+        assert flow.apply_calibration("kari").ok
         flow.remove_observation("kari", flow.session.observations_of(oid)[0].id)
         flow.remove_object("kari", [i for i in flow.calibration_controls()["object_id"]][0])
         st = flow.calibration_fit_staleness()
@@ -337,10 +341,11 @@ def test_a_calibration_applied_in_one_process_reaches_the_other_on_postgresql(dr
         before = _positions(a)
         assert _positions(b) == before and b.calibration.kind == "prior"
 
-        def same(got, want):  # positions bit for bit; the sigmas to rounding (the calibration went through JSON)
+        def same(got, want):  # the clicks' positions bit for bit; the fused ones to rounding (0.1 mm; the 3D
+            # least squares and the calibration's covariance, read back from JSON, sum in their own order)
             return got[0] == want[0] and got[1].keys() == want[1].keys() and all(
-                got[1][k][:2] == want[1][k][:2] and got[1][k][2] == pytest.approx(want[1][k][2], rel=1e-12)
-                for k in got[1])
+                np.allclose(got[1][k][:2], want[1][k][:2], rtol=0, atol=1e-9)
+                and got[1][k][2] == pytest.approx(want[1][k][2], rel=1e-9) for k in got[1])
 
         def follows(flow, want, kind):
             wait_until(lambda: flow.calibration.kind == kind and flow.wait_3d(60) and same(_positions(flow), want),

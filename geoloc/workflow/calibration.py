@@ -23,6 +23,7 @@ from geoloc.session_calibration import (
     control_points,
     fit_inputs,
     fit_staleness,
+    holds,
     reverted_state,
     same_state,
     settings_with,
@@ -81,6 +82,12 @@ class CalibrationCommands:
             memo = self._staleness = (key, fit_staleness(fit.inputs, fit_inputs(self)))
         return memo[1]
 
+    @property
+    def calibration_fit_applied(self) -> bool:
+        """Whether the session's calibration is the last fit's (applied, not reverted or replaced since)."""
+        fit = self.calibration_fit
+        return fit is not None and fit.done and holds(self.settings, fit.calibration)
+
     def calibration_controls(self) -> pd.DataFrame:
         """The control points seen in the session (`geoloc.session_calibration.control_points`, from `view()`)."""
         return control_points(self)
@@ -114,6 +121,8 @@ class CalibrationCommands:
                 return ActionResult("apply", "fit_running")
             if fit is None or not fit.done:
                 return ActionResult("apply", "no_fit")
+            if self.calibration_fit_applied:
+                return ActionResult("apply", "already_applied")
             stale = self.calibration_fit_staleness()
             if stale is not None and stale.stale:
                 return ActionResult("apply", "stale_fit", stale=stale)

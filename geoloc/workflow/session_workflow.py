@@ -71,6 +71,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         # session.json's copy; `_settings_version`: the store's `settings_version` these are
         self.settings = merged_settings(settings, session.stored_settings)
         self._settings_version = session.settings_version
+        self._settings_gen = 0  # counts the settings this workflow located with (`_use_settings`)
         self.default_analyst = default_analyst
         self.rig = recording.rig
         self.track = recording.track
@@ -172,7 +173,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
 
         source = self.latency_source
         stored = self.settings.get("calibration")
-        key = (id(self.rig), self.latency_ms, source, id(stored))
+        key = (self._settings_gen, self.latency_ms, source)
         if getattr(self, "_calibration", (None, None))[0] != key and stored and self.rig is not self.recording.rig:
             self._calibration = (key, self._stored_calibration())
         if getattr(self, "_calibration", (None, None))[0] != key:
@@ -262,6 +263,7 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
     def _use_settings(self, settings: dict, rig) -> None:
         """Locate with `settings` and `rig` from now on (what depends on them is made again when next asked)."""
         self.settings, self.rig = dict(settings), rig
+        self._settings_gen += 1
         self._settings_version = self.session.settings_version
         self._worklist_plan, self._seen, self._suggested = None, None, {}
 
@@ -306,10 +308,11 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
     def _refine_3d(self, ids) -> None:
         """The 3D step of `refresh_fused` for `ids` (None: all): computed from the store as it is now."""
         with self.lock:
-            obs_version = self.session.version
-        df = fuse_objects(self.session, ids, **self.fusion)
+            obs_version, gen, fusion = self.session.version, self._settings_gen, self.fusion
+        df = fuse_objects(self.session, ids, **fusion)
         with self.lock:
-            if self.session.version != obs_version:  # the store moved on meanwhile: fit these again from it
+            if self.session.version != obs_version or self._settings_gen != gen:  # the store or the settings
+                # moved on meanwhile: fit these again from them
                 self._refiner.queue(ids)
                 return
             self._put_fused(df, ids)
