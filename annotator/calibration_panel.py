@@ -57,7 +57,7 @@ def action_text(r) -> str:
     """What the panel says of Apply / Revert (`geoloc.session_calibration.ActionResult`)."""
     if not r.ok:
         text = REFUSAL_TEXT.get(r.refusal, f"Not done: {r.refusal}.")
-        return text.format(stale=stale_text(r.stale) if r.stale is not None else "", detail=md(r.detail, 300))
+        return text.format(stale=stale_text(r.stale) if r.stale is not None else "", detail=r.detail)
     done = "calibration applied" if r.action == "apply" else "calibration reverted to the rig as given"
     return (f"Saved: {done}; {r.n_estimates} estimates recomputed from the stored pixels in "
             f"{r.seconds * 1000:.0f} ms (undo takes it back).")

@@ -277,8 +277,8 @@ def test_the_calibration_tab_over_a_real_websocket(drive, tmp_path):
                         60)
         n_audit = len(flow.session.audit_log())
         client.press("Apply the calibration to the session")
-        client.wait_for(lambda: client.markdown("Not applied: the fit is from before 1 change (1 click deleted)"),
-                        60)
+        said = client.wait_for(lambda: client.markdown("Not applied: the fit is from before 1 change"), 60)
+        assert "1 click deleted" in said and "Run the calibration fit again" in said  # (escaped markdown)
         assert flow.calibration.kind == "prior" and len(flow.session.audit_log()) == n_audit
     finally:
         client.close()
