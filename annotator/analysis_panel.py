@@ -1,7 +1,8 @@
 """The Analysis tab of one browser tab: error plots against CPOS truth, the spread of repeated observations, and
 the GNSS latency estimated from the clicks with a button to apply it to the session.
 
-Thin: the numbers and images come from the workflow (`SessionWorkflow.error_analysis`, `estimate_latency`); the
+Thin: the numbers and images come from the session's read model (`geoloc.analysis.error_analysis` of
+`SessionWorkflow.view()`) and the workflow (`estimate_latency`); the
 latency is applied through `ClientSession.apply_settings`, which stores it in the session (session.json and the
 audit log) and recomputes every estimate from the stored pixels (the pixels never change). Plots are computed
 on demand ("Refresh"), not on every click.
@@ -17,6 +18,7 @@ import numpy as np
 
 from annotator.events import from_client
 from annotator.text import md
+from geoloc.analysis import error_analysis
 
 PLOTS = {"error vs distance": "error_vs_distance.png", "error vs speed": "error_vs_speed.png",
          "spread of repeated observations": "spread.png"}
@@ -69,7 +71,7 @@ class AnalysisPanel:
     def refresh_plots(self) -> None:
         ws = self.ws
         t0 = time.perf_counter()
-        result = ws.flow.error_analysis()
+        result = error_analysis(ws.flow.view(), ws.flow.truth, ws.flow.track)
         self.pngs = result["pngs"]
         lines = []
         if result["errors"] is not None:

@@ -604,7 +604,7 @@ class ClientSession:
         if self.state.selected is None:
             self.panel.set_message("Select an object first.", "refused")
             return
-        best = self.ws.flow.best_frame(self.state.selected)
+        best = self.ws.flow.view().best_frame(self.state.selected)
         if best is None:
             self.panel.set_message(f"#{self.state.selected} has no usable observation yet.", "info")
             self.redraw_overlays()

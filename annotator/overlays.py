@@ -120,7 +120,7 @@ def compute(flow, state: ClientState) -> list[Layer]:
     here = None
     other_sl = fused_sl = ell_sl = None
     if sel is not None and on.get("observations"):
-        obs = flow.observation_columns(sel)  # numpy columns: no loop over the object's observations
+        obs = view.observations_of(sel)  # numpy columns: no loop over the object's observations
         at = (obs["camera"] == cam) & (obs["frame"] == frame)
         here_i = np.flatnonzero(at)[-MAX_HERE_MARKERS:]  # the newest: hundreds of clicks on one base look alike
         here = {k: obs[k][here_i] for k in ("u", "v", "status", "range_m", "cov_ee", "cov_nn")}

@@ -322,9 +322,9 @@ class Panel:
                      f"N **{f.n_utm33:.2f}**") if f else ""
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
-            obs = ws.flow.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
-            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.range_m, 1)} m ±{fmt_m(o.sigma_m)}"
-                        f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
+            obs = view.latest_observations(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
+            obs_opts = [f"#{o['id']} {o['camera'][:3]} frame {o['frame']}: {fmt_m(o['range_m'], 1)} m "
+                        f"±{fmt_m(o['sigma_m'])} ({plain(o['analyst'], 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):
             self.kind.value = kind_label(kind)
         opt = option_for_code(code)

@@ -32,6 +32,7 @@ from geoloc.review import (
     actions_from,
     next_for_review,
     queue_position,
+    review_items,
     status_counts,
 )
 
@@ -192,7 +193,7 @@ class ReviewPanel:
 
     # -- reviewer mode ----------------------------------------------------------------------------------------
     def items(self) -> list[ReviewItem]:
-        return self.ws.flow.review_items()
+        return review_items(self.ws.flow.view())
 
     def start_reviewing(self) -> None:
         self.reviewing = True

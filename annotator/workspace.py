@@ -140,20 +140,20 @@ class Workspace:
         return f"Saved: #{target} " + ", ".join(f"{k} = {plain(v, 40)!r}" for k, v in fields.items()) + "."
 
     def delete_observation(self, state: ClientState, observation_id: int | None = None) -> str:
-        self.flow._need_analyst(state.analyst)
+        self.flow.check_analyst(state.analyst)
         oid = observation_id if observation_id is not None else state.selected_obs
         if oid is None:
-            obs = self.flow.observations_of(state.selected) if state.selected is not None else []
-            if not obs:
+            ids = self.flow.view().observations_of(state.selected)["id"]
+            if not len(ids):
                 raise InputError("no observation selected to delete")
-            oid = obs[-1].id
+            oid = int(ids[-1])
         self.flow.remove_observation(state.analyst, oid)
         with state.lock:
             state.selected_obs = None
         return f"Saved: observation {oid} deleted (undo brings it back)."
 
     def delete_object(self, state: ClientState) -> str:
-        self.flow._need_analyst(state.analyst)
+        self.flow.check_analyst(state.analyst)
         if state.selected is None:
             raise InputError("no object selected")
         oid = state.selected
@@ -285,7 +285,7 @@ class Workspace:
         return self.flow.accept_proposals(state.analyst, state.selected, frames=[(state.camera, state.frame)]).message
 
     def reject_here(self, state: ClientState) -> str:
-        self.flow._need_analyst(state.analyst)
+        self.flow.check_analyst(state.analyst)
         n = 0 if state.selected is None else self.flow.reject_proposal(state.selected, state.camera, state.frame,
                                                                   analyst=state.analyst)
         if not n:

@@ -9,6 +9,8 @@
   spread of its observations around their mean (`geoloc.plots.observation_spread`, in UTM33 metres).
 * `analysis_pngs(...)`: the PNGs for a session: error vs distance and vs speed when there is truth, and the spread.
 * `session_latency(rig, track, observations)`: `geoloc.latency.estimate_latency` on the stored clicks.
+* `error_analysis(view, truth, track)` and `view_pngs(view, truth, track)`: the above of a session's read model
+  (`geoloc.workflow.SessionView`), what the app's Analysis tab and the report read.
 
 `observations` is `geoloc.session.Session.observations_frame()` (object_id, camera, t_us, u, v, status, lat, lon,
 range_m, ...); `fused` has object_id and `truth_id` (the CPOS truth object it was matched to, "" for none) or
@@ -149,6 +151,34 @@ def analysis_pngs(observations: pd.DataFrame, fused: pd.DataFrame, truth: pd.Dat
     e, n = _utm(obs)
     out["spread.png"] = spread_plot_png(obs["object_id"].astype(str).to_numpy() if len(obs) else [], e, n)
     return out
+
+
+def _fused_of(view) -> pd.DataFrame:
+    """`object_id, error_m, truth_id` of every fused object of a `SessionView` (what the analysis needs of them)."""
+    e = view.estimates
+    return e.loc[e["n_obs"] > 0, ["object_id", "error_m", "truth_id"]].reset_index(drop=True)
+
+
+def view_pngs(view, truth: pd.DataFrame | None, track=None) -> dict[str, bytes]:
+    """`analysis_pngs` of a session's read model (`geoloc.workflow.SessionView`: its observations, its fused
+    objects, the latency its estimates were made with): what the Analysis tab shows and the report carries."""
+    return analysis_pngs(view.observations_frame(), _fused_of(view), truth, track, view.latency_ms)
+
+
+def error_analysis(view, truth: pd.DataFrame | None, track=None) -> dict:
+    """The error analysis of a session's read model (`geoloc.workflow.SessionView`; `truth` and `track`: its
+    recording's, as the workflow has them): `pngs` (as `view_pngs`), `errors` ({"per observation": summary,
+    "fused objects": summary} of `error_summary`, None without truth) and `spread` (`spread_table`: objects
+    observed twice or more) with `spread_summary` (its `spread_summary`)."""
+    obs, fused = view.observations_frame(), _fused_of(view)
+    errors = None
+    if truth is not None:
+        per_obs, per_obj = error_tables(obs, fused, truth, track, view.latency_ms)
+        errors = {"per observation": error_summary(per_obs["error_m"]),
+                  "fused objects": error_summary(per_obj["error_m"])}
+    spread = spread_table(obs)
+    return {"pngs": analysis_pngs(obs, fused, truth, track, view.latency_ms), "errors": errors,
+            "spread": spread, "spread_summary": spread_summary(spread)}
 
 
 def session_latency(rig, track, observations: pd.DataFrame, **kw):

@@ -205,6 +205,7 @@ def write_report(
     read_time: str | None = None,
     nvdb_marks: dict[str, str] | None = None,
     calibration: str | None = None,
+    points: pd.DataFrame | None = None,
 ) -> dict:
     """Match and write the report files into `out_dir` (see the module docstring); returns a summary dict.
 
@@ -216,7 +217,9 @@ def write_report(
     booleans per NVDB row, True where a camera had the sign in view (see `geoloc.matching`).
     `capture_date`: the drive's date (default today). `read_time`: when the NVDB data was read (query.json).
     `nvdb_marks`: NVDB id -> the worklist's mark (`not_present` / `skipped`) of signs no estimate is linked to;
-    an estimate's `nvdb_link` column pairs it with that NVDB sign first (`geoloc.matching`).
+    an estimate's `nvdb_link` column pairs it with that NVDB sign first (`geoloc.matching`). `points`: the sign
+    points of `nvdb_signs` when the caller has them (`geoloc.matching.sign_points(nvdb_signs)`, as a session's
+    workflow joins them once when it reads the NVDB cache); None joins them here.
 
     The steps: the arguments (`_report_args`), the matching (`_match_for_report`), a status and note per row with
     the corrections (`_classify`), the tables of the other files (`_review_table`, `_missing_features`,
@@ -225,7 +228,8 @@ def write_report(
     out_dir = Path(out_dir)
     ctx = _report_args(session_name, analyst, capture_date, include_unreviewed, radius_m, data_catalog_version,
                        measurement_method, read_time)
-    est, rejected, signs, points, m = _match_for_report(estimates, nvdb_signs, seen_mask, radius_m, threshold_m)
+    est, rejected, signs, points, m = _match_for_report(estimates, nvdb_signs, seen_mask, radius_m, threshold_m,
+                                                        points)
     marks = {str(k): str(v) for k, v in (nvdb_marks or {}).items() if v}
     m["worklist_mark"] = ["" if pd.isna(i) else marks.get(str(int(i)), "") for i in m["nvdb_id"]]
     m.loc[m["outcome"] == "matched", "worklist_mark"] = ""  # measured after all: the mark no longer holds
@@ -293,15 +297,17 @@ def _report_args(session_name, analyst, capture_date, include_unreviewed, radius
 
 
 def _match_for_report(estimates: pd.DataFrame, nvdb_signs: pd.DataFrame, seen_mask, radius_m: float,
-                      threshold_m: float):
+                      threshold_m: float, points: pd.DataFrame | None = None):
     """(estimates with review_status, rejected mask, NVDB rows, sign points, the matching): rejected estimates
-    are left out of the matching; `seen_mask` per NVDB row becomes one per sign point."""
+    are left out of the matching; `seen_mask` per NVDB row becomes one per sign point. `points`: the sign points
+    of `nvdb_signs` already joined (`sign_points`; its `members` are row positions, as here), else joined here."""
     est = estimates.reset_index(drop=True).copy()
     est["review_status"] = review_status(est).to_numpy()
     rejected = est["review_status"] == "rejected"
     use = est[~rejected].reset_index(drop=True)
     signs = nvdb_signs.reset_index(drop=True)
-    points = sign_points(signs)
+    if points is None:
+        points = sign_points(signs)
     mask = None
     if seen_mask is not None:
         mask = (

@@ -2,7 +2,7 @@
 
 No SQL and no UI: the session store (`geoloc.session.Session.review`) asks `transition()` and then writes the new
 status, the comment and the audit rows in one transaction; the app (`annotator.review_panel`) asks
-`next_for_review()` and `ObjectFilter.apply()`.
+`review_items(view)` (of the session's read model), `next_for_review()` and `ObjectFilter.apply()`.
 
 Statuses (`STATUSES`) and the actions between them (`ACTIONS`):
 
@@ -102,6 +102,20 @@ class ReviewItem:
     n_obs: int = 0
     t_us: int | None = None
     returned: bool = False
+
+
+def review_items(view) -> list[ReviewItem]:
+    """Every live object of a `geoloc.workflow.SessionView` as the queue sees it, in id order: its `t_us` is the
+    time of its most precise observation (`SessionView.best_observation`: the frame the app jumps to), so the
+    queue runs along the drive; `returned`: a draft a reviewer sent back."""
+    items = []
+    for oid, o in view.objects.items():
+        f = view.fused.get(oid)
+        k = view.best_observation(oid)
+        t_us = None if k is None else int(view.observations_of(oid)["t_us"][k])
+        items.append(ReviewItem(oid, o.review_status, f.n_obs if f is not None else 0, t_us,
+                                returned=o.review_status == "draft" and bool(o.reviewed_by)))
+    return items
 
 
 def _group(item: ReviewItem, include_drafts: bool) -> int | None:

@@ -144,6 +144,13 @@ def worklist_status(plan: pd.DataFrame, links: dict[str, int], marks: dict[str, 
     return out
 
 
+def worklist_of(view, plan: pd.DataFrame) -> pd.DataFrame:
+    """`worklist_status` of `plan` (`plan_worklist`) in the state of a `geoloc.workflow.SessionView`: its live
+    objects' NVDB links (the newest object when several are linked to one sign) and its marks."""
+    links = {o.nvdb_id: o.id for o in view.objects.values() if o.nvdb_id}  # in id order: the newest wins
+    return worklist_status(plan, links, dict(view.nvdb_marks))
+
+
 def next_item(items: pd.DataFrame, after_t_us: int | None = None, include_skipped: bool = False) -> int | None:
     """Row position of the next sign to do after time `after_t_us` along the drive, wrapping around; `todo` signs
     first, then (with `include_skipped`, or when no todo is left) the skipped ones. None when nothing is left."""

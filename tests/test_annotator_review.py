@@ -130,7 +130,7 @@ def test_reviewer_mode_by_keyboard_commands(running, recording):
         cs.state.overlays[k] = False
     client.wait_for(lambda: "Next object needing review" in client.commands)
     client.command("Next object needing review")
-    best = app.ws.flow.best_frame(ids[1])
+    best = app.ws.flow.view().best_frame(ids[1])
     until(lambda: cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == best)  # its best frame
     until(lambda: all(cs.state.overlays.values()))  # every overlay on for the reviewer
     focus = until(lambda: app.features.server._focus_for(str(cs.state.client_id)))
@@ -194,7 +194,7 @@ def test_map_click_over_http_selects_in_that_tab_and_jumps(running, recording):
     req = urllib.request.Request(srv.url + "/api/select", data=json.dumps(
         {"client": tok, "object_id": s1}).encode(), headers={"Content-Type": "application/json"})
     assert json.loads(urllib.request.urlopen(req, timeout=5).read()) == {"ok": True}
-    until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(s1))
+    until(lambda: cs.state.selected == s1 and (cs.state.camera, cs.state.frame) == app.ws.flow.view().best_frame(s1))
     # the map page of this tab is in the side panel, and the exports carry the tab's token
     cid = tok
     # on the server's other loopback name (a browser process of its own, MapServer.frame_host)

@@ -31,7 +31,9 @@ Every change is one transaction (BEGIN IMMEDIATE ... COMMIT) and is on disk when
 
 Concurrency: one process writes (the annotator server; a second one is refused by `SessionLock`); inside it all
 writes are serialised by a lock, and readers (the CLI) may read at any time thanks to WAL.
-`Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL.
+`Session` keeps an in-memory mirror of objects and observations so the app can answer without SQL; its object
+records are frozen (a change replaces one) and each object's observations are also kept as read-only numpy
+columns (`ObservationColumns`, grown as clicks come), so a read model can hold both without copying them.
 
 PostgreSQL (`Session("postgresql://...")`, `annotator --db`, `pg.py`): the same tables, rules (plpgsql triggers)
 and migration steps, for a team: several processes write one session (no session.lock); action ids come from a
@@ -78,7 +80,7 @@ from geoloc.session.schema import (
     ObservationRow,
     now_iso,
 )
-from geoloc.session.store import Change, Session, open_session
+from geoloc.session.store import Change, ObservationColumns, Session, observations_table, open_session
 from geoloc.session.store_pg import PgSession
 from geoloc.session.store_sqlite import SqliteSession, check_store, readonly_uri
 from geoloc.session.url import check_db_url, is_db_url, redact
@@ -97,6 +99,7 @@ __all__ = [
     "CommentRow",
     "NvdbMarkRow",
     "ObjectRow",
+    "ObservationColumns",
     "ObservationRow",
     "PgSession",
     "ReviewedUndo",
@@ -111,6 +114,7 @@ __all__ = [
     "is_db_url",
     "redact",
     "now_iso",
+    "observations_table",
     "open_session",
     "read_config",
     "readonly_uri",

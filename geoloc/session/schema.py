@@ -119,8 +119,11 @@ NVDB_MARKS = ("not_present", "skipped")  # what the worklist can say of an NVDB 
 # ------------------------------------------------------------------------------------------ rows in memory
 
 
-@dataclass
+@dataclass(frozen=True)
 class ObjectRow:
+    """One object as the store's mirror holds it; frozen: a change replaces the record (`dataclasses.replace`), so
+    what a reader was given never changes under it."""
+
     id: int
     kind: str
     sign_code: str

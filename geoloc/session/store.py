@@ -24,9 +24,10 @@ import functools
 import json
 import logging
 import threading
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pandas as pd
@@ -92,6 +93,7 @@ class ObservationColumns:
     def __init__(self, rows: Iterable[ObservationRow]):
         rows = list(rows)
         self.n = len(rows)
+        self._snapshot: Mapping[str, np.ndarray] | None = None  # `columns()` while `n` stays
         cap = max(16, 2 * self.n)
         self._a: dict[str, np.ndarray] = {}
         for f in self.FIELDS:
@@ -113,12 +115,36 @@ class ObservationColumns:
         for f, a in self._a.items():
             a[self.n] = self._value(o, f)
         self.n += 1
+        self._snapshot = None
 
-    def columns(self) -> dict[str, np.ndarray]:
-        """{field: array} of the live observations (views: valid until the next append, which never writes
-        inside them)."""
-        n = self.n
-        return {f: a[:n] for f, a in self._a.items()}
+    def columns(self) -> Mapping[str, np.ndarray]:
+        """{field: array} of the live observations, read-only: views of the buffers that an append never writes
+        inside (it writes past them, or into new buffers), so they hold what they held, after any later click:
+        an immutable snapshot shared by every reader (`geoloc.workflow.view.SessionView.observations`) at no
+        copy. Made once per size."""
+        snap = self._snapshot
+        if snap is None:
+            n = self.n
+            cols = {}
+            for f, a in self._a.items():
+                v = a[:n]
+                v.flags.writeable = False
+                cols[f] = v
+            snap = self._snapshot = MappingProxyType(cols)
+        return snap
+
+
+def observations_table(parts: Iterable[Mapping[str, np.ndarray]]) -> pd.DataFrame:
+    """`ObservationColumns` of some objects as one `Session.observations_frame` table (their rows in the order
+    given, plus `sigma_m`)."""
+    parts = list(parts)
+    if not parts:
+        parts = [ObservationColumns([]).columns()]
+    cols = {"observation_id" if f == "id" else f: np.concatenate([p[f] for p in parts])
+            for f in ObservationColumns.FIELDS}
+    df = pd.DataFrame({k: cols[k] for k in _FRAME_ORDER})
+    df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
+    return df
 
 
 @dataclass
@@ -441,10 +467,12 @@ class Session:
             return self._run(fn)
 
     def _set_object(self, obj: ObjectRow, values: dict) -> None:
+        """Write `values` into object `obj.id`; the mirror gets a new record (`ObjectRow` is frozen: a read model
+        holding the old one keeps what it saw), made from the mirror's current one (an undo may set one object
+        twice from the records it planned with)."""
         cols = ", ".join(f"{k} = ?" for k in values)
         self._db.execute(f"UPDATE objects SET {cols} WHERE id = ?", (*values.values(), obj.id))
-        for k, v in values.items():
-            setattr(obj, k, v)
+        self.objects[obj.id] = replace(self.objects[obj.id], **values)
 
     @_writer
     def delete_object(self, analyst: str, object_id: int) -> Change:
@@ -822,16 +850,25 @@ class Session:
         out = [self.observations[i] for i in self._by_object.get(int(object_id), [])]
         return out if include_deleted else [o for o in out if not o.deleted]
 
-    def observation_columns(self, object_id: int) -> dict[str, np.ndarray]:
-        """The live observations of object `object_id` as numpy columns (`ObservationColumns.FIELDS`, id order),
-        kept up to date as clicks are added: the per-click reads of fusion and drawing cost no loop over the
-        object's observations."""
-        oid = int(object_id)
+    def observation_columns(self, object_id: int) -> Mapping[str, np.ndarray]:
+        """The live observations of object `object_id` as read-only numpy columns (`ObservationColumns.FIELDS`,
+        id order), kept up to date as clicks are added: the per-click reads of fusion and drawing cost no loop over
+        the object's observations."""
+        return self.observation_columns_of((object_id,))[int(object_id)]
+
+    def observation_columns_of(self, object_ids: Iterable[int]) -> dict[int, Mapping[str, np.ndarray]]:
+        """`observation_columns` of each of `object_ids`, in one hold of the columns' lock (a read model takes
+        those of every live object at once: each costs a dict look-up once it is made, so a click costs the same
+        however many objects the session has)."""
+        out = {}
         with self._columns_lock:  # not the store's lock: a slow commit must not hold up drawing
-            cols = self._columns.get(oid)
-            if cols is None:
-                cols = self._columns[oid] = ObservationColumns(self.observations_of(oid))
-            return cols.columns()
+            for oid in object_ids:
+                oid = int(oid)
+                cols = self._columns.get(oid)
+                if cols is None:
+                    cols = self._columns[oid] = ObservationColumns(self.observations_of(oid))
+                out[oid] = cols.columns()
+        return out
 
     def _drop_columns(self, object_id: int) -> None:
         with self._columns_lock:
@@ -857,13 +894,7 @@ class Session:
         if object_ids is not None:
             ids = [oid for oid in object_ids if oid in self.objects and not self.objects[oid].deleted]
             if ids and len(ids) <= 8:  # a click's object or a few: their kept columns, no loop over their rows
-                parts = [self.observation_columns(oid) for oid in ids]
-                cols = {"observation_id" if f == "id" else f: np.concatenate([p[f] for p in parts])
-                        for f in ObservationColumns.FIELDS}
-                cols = {k: cols[k] for k in _FRAME_ORDER}
-                df = pd.DataFrame(cols)
-                df["sigma_m"] = np.sqrt(df["cov_ee"] + df["cov_nn"])
-                return df
+                return observations_table(self.observation_columns_of(ids).values())
             obs = [o for oid in ids for o in self.observations_of(oid)]
         else:
             obs = self.live_observations()

@@ -286,12 +286,9 @@ class PgSession(Session):
             for r in self._db.execute(f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE id = ANY(?)",
                                       (sorted(ids["object"]),)):
                 row = ObjectRow(*r)
-                have = self.objects.get(row.id)
-                if have is None:
-                    self.objects[row.id] = row
+                if row.id not in self.objects:
                     self._by_object.setdefault(row.id, [])
-                else:
-                    have.__dict__.update(row.__dict__)
+                self.objects[row.id] = row  # a new record (frozen): a reader keeps the one it was given
                 changed.add(row.id)
         if ids["observation"]:
             nan = float("nan")

@@ -57,21 +57,19 @@ class NvdbCommands:
     def worklist(self) -> pd.DataFrame:
         """The NVDB sign points seen along the drive in driving order with the frame where each is best seen
         (`geoloc.worklist.plan_worklist`, computed once per latency setting), and each one's `status` and linked
-        `object_id` from the session (`worklist_status`). Empty without NVDB data."""
-        from geoloc.worklist import WORKLIST_COLUMNS, plan_worklist, worklist_status
+        `object_id` in the state of `view()` (`geoloc.worklist.worklist_of`). Empty without NVDB data."""
+        from geoloc.worklist import WORKLIST_COLUMNS, plan_worklist, worklist_of
 
+        view = self.view()
         if not self.nvdb_data.available:
-            return worklist_status(pd.DataFrame(columns=WORKLIST_COLUMNS), {}, {})
+            return worklist_of(view, pd.DataFrame(columns=WORKLIST_COLUMNS))
         with self._seen_lock:
-            lat_ms = self.latency_ms
+            lat_ms = view.latency_ms
             if self._worklist_plan is None or self._worklist_plan[0] != lat_ms:
                 self._worklist_plan = (lat_ms, plan_worklist(self.rig, self.track, self.cameras,
                                                              self.nvdb_data.points, lat_ms))
             plan = self._worklist_plan[1]
-        links = {o.nvdb_id: o.id for o in self.view().objects.values() if o.nvdb_id}  # in id order
-        with self.lock:
-            marks = self.session.nvdb_mark_map()
-        return worklist_status(plan, links, marks)
+        return worklist_of(view, plan)
 
     def worklist_position(self, nvdb_id: str) -> tuple[float, float, str] | None:
         """(lat, lon, code) of a worklist sign, for the overlay (None when it is not on the worklist)."""

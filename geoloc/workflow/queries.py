@@ -3,43 +3,15 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pandas as pd
 
 from geoloc.workflow.view import LIVE_COLUMNS, SESSION_ESTIMATE_COLUMNS, SessionView, build_view, live_object
 
 
 class Queries:
-    """`SessionWorkflow`'s read side (a mixin: the state is `SessionWorkflow`'s)."""
-
-    def _best(self, observations):
-        """The most precise (smallest sigma) usable observation of those given, or None."""
-        obs = [o for o in observations if not o.deleted and o.status == "ok" and o.camera in self.cameras]
-        return min(obs, key=lambda o: (o.sigma_m if np.isfinite(o.sigma_m) else 1e9)) if obs else None
-
-    def best_frame(self, object_id: int) -> tuple[str, int] | None:
-        """(camera, frame) of the object's most precise observation (smallest sigma), if any."""
-        best = self._best(self.session.observations_of(object_id))
-        return None if best is None else (best.camera, best.frame)
-
-    def review_items(self) -> list:
-        """Every live object as the review queue sees it (`geoloc.review.ReviewItem`): its `t_us` is the time of its
-        most precise observation (the frame `best_frame` jumps to), so the queue runs along the drive; `returned`:
-        a draft a reviewer sent back."""
-        from geoloc.review import ReviewItem
-
-        with self.lock:  # a consistent snapshot
-            objs = self.session.live_objects()
-            n_obs = {oid: f.n_obs for oid, f in self.fused.items()}
-            by_object: dict[int, list] = {}
-            for o in self.session.observations.values():
-                by_object.setdefault(o.object_id, []).append(o)
-        items = []
-        for o in objs:
-            best = self._best(by_object.get(o.id, []))
-            items.append(ReviewItem(o.id, o.review_status, n_obs.get(o.id, 0), None if best is None else best.t_us,
-                                    returned=o.review_status == "draft" and bool(o.reviewed_by)))
-        return items
+    """`SessionWorkflow`'s read side (a mixin: the state is `SessionWorkflow`'s). What a screen or a file shows
+    of the session comes from `view()`; Review (`geoloc.review.review_items`), the error analysis
+    (`geoloc.analysis.error_analysis`) and the worklist (`geoloc.worklist.worklist_of`) are functions of it."""
 
     # -- the read model (`geoloc.workflow.view`) ---------------------------------------------------------------
     def view(self) -> SessionView:
@@ -51,8 +23,11 @@ class Queries:
             if v is not None and v.key == key:
                 return v
             objects, fused, proposals = dict(self.session.objects), self.fused, dict(self._proposals)  # fused: never
-            # changed in place (`_put_fused` replaces it)
-        v = build_view(key, objects, fused, self._match, proposals)
+            # changed in place (`_put_fused` replaces it); records and observation columns: never changed either
+            observations = self.session.observation_columns_of(o.id for o in objects.values() if not o.deleted)
+            marks, mode, latency_ms = self.session.nvdb_mark_map(), self.mode, self.latency_ms
+        v = build_view(key, objects, fused, self._match, proposals, observations=observations, nvdb_marks=marks,
+                       cameras=self.cameras, mode=mode, latency_ms=latency_ms)
         with self.lock:
             if v.key == self._key_now():
                 self._view = v
@@ -83,19 +58,6 @@ class Queries:
         """Whether the store is a PostgreSQL database shared with other annotators."""
         return bool(getattr(self.session, "shared", False))
 
-    def observations_of(self, object_id: int) -> list:
-        with self.lock:
-            return self.session.observations_of(int(object_id))
-
-    def latest_observations_of(self, object_id: int, n: int) -> list:
-        with self.lock:
-            return self.session.latest_observations_of(int(object_id), n)
-
-    def observation_columns(self, object_id: int) -> dict[str, np.ndarray]:
-        """The object's observations as numpy columns (`Session.observation_columns`: grown with each click)."""
-        with self.lock:
-            return self.session.observation_columns(int(object_id))
-
     def comments_of(self, object_id: int) -> list:
         with self.lock:
             return self.session.comments_of(int(object_id))
@@ -112,46 +74,12 @@ class Queries:
                     e["truth_id"], e["analyst"], e["review_status"], e["disagrees"], e["nvdb_offset_m"],
                     strict=True)]
 
-    def fused_frame(self) -> pd.DataFrame:
-        """`object_id, error_m, truth_id` of every fused object (what the error analysis needs of them)."""
-        e = self.view().estimates
-        return e.loc[e["n_obs"] > 0, ["object_id", "error_m", "truth_id"]].reset_index(drop=True)
-
-    def analysis_pngs(self) -> dict[str, bytes]:
-        """The error-analysis PNGs of the session as it is now (also what the report carries)."""
-        from geoloc.analysis import analysis_pngs
-
-        with self.lock:
-            obs = self.session.observations_frame()
-        return analysis_pngs(obs, self.fused_frame(), self.truth, self.track, self.latency_ms)
-
-    def error_analysis(self) -> dict:
-        """The session's error analysis as it is now: `pngs` (as `analysis_pngs`), `errors` ({"per observation":
-        summary, "fused objects": summary} of `geoloc.analysis.error_summary`, None without truth) and `spread`
-        (`geoloc.analysis.spread_table`: objects observed twice or more) with `spread_summary` (its
-        `geoloc.analysis.spread_summary`)."""
-        from geoloc.analysis import analysis_pngs, error_summary, error_tables, spread_summary, spread_table
-
-        with self.lock:
-            obs = self.session.observations_frame()
-        fused = self.fused_frame()
-        errors = None
-        if self.truth is not None:
-            per_obs, per_obj = error_tables(obs, fused, self.truth, self.track, self.latency_ms)
-            errors = {"per observation": error_summary(per_obs["error_m"]),
-                      "fused objects": error_summary(per_obj["error_m"])}
-        spread = spread_table(obs)
-        return {"pngs": analysis_pngs(obs, fused, self.truth, self.track, self.latency_ms), "errors": errors,
-                "spread": spread, "spread_summary": spread_summary(spread)}
-
     def estimate_latency(self):
-        """The GNSS latency estimated from the stored clicks (`geoloc.analysis.session_latency`); kept for
+        """The GNSS latency estimated from the view's clicks (`geoloc.analysis.session_latency`); kept for
         `latency_status` (whether the drive can tell it)."""
         from geoloc.analysis import session_latency
 
-        with self.lock:
-            obs = self.session.observations_frame()
-        est = session_latency(self.rig, self.track, obs)
+        est = session_latency(self.rig, self.track, self.view().observations_frame())
         self._latency_estimate = est
         self._notify(None, "latency estimated", data=False)
         return est

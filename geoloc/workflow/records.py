@@ -48,8 +48,10 @@ class ClickResult:
     fused_sigma_m: float = float("nan")
 
 
-@dataclass
+@dataclass(frozen=True)
 class Fused:
+    """One object's fused estimate (a read model holds it: frozen; a new fusion makes a new one)."""
+
     object_id: int
     lat: float
     lon: float

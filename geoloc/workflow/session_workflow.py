@@ -114,6 +114,11 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         problem = self.write_problem
         self._notify(None, f"NOT SAVED: {problem}" if problem else "changed in another annotator")
 
+    def check_analyst(self, analyst: str) -> None:
+        """Raise the `InputError` that every write of the workflow raises without an analyst name: for a caller
+        that must know before it acts (the app, before it picks what a delete or a rejection applies to)."""
+        self._need_analyst(analyst)
+
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
     def mode(self) -> str:

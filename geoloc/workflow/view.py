@@ -21,16 +21,31 @@ screen shows and what a file holds are one table. The workflow publishes a new v
 | disagrees | ground-plane and 3D estimates more than 3 sigma apart |
 | error_m, truth_id | metres to the nearest CPOS truth object of its kind within `TRUTH_MATCH_M` |
 | nvdb_offset_m | metres to its matched NVDB sign (`SessionWorkflow.nvdb_matches`; NaN when unmatched) |
+
+`SessionView.observations`: each live object's live observations as read-only numpy columns
+(`geoloc.session.ObservationColumns.FIELDS`: id, object_id, camera, frame, t_us, u, v, analyst, status, source,
+score and the estimate fields, in id order). They are the store's own per-object buffers, which a click only grows
+past the end the view was given (no copy; building a view after a click costs a look-up per object, however many
+observations the session has). `observations_of`, `latest_observations`, `best_frame` and `observations_frame`
+read them; Review (`geoloc.review.review_items`), the error analysis (`geoloc.analysis.error_analysis`) and the
+worklist (`geoloc.worklist.worklist_of`) are functions of a view.
+
+Immutable all through: the view is frozen, its mappings are read-only proxies, its object records
+(`geoloc.session.ObjectRow`) and fused records (`Fused`) are frozen dataclasses, its observation columns are
+read-only arrays. (Its tables are pandas DataFrames: treat them as read-only, a reader that wants to change one
+copies it.)
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 
 import numpy as np
 import pandas as pd
+
+from geoloc.session import ObservationColumns, observations_table
 
 ESTIMATE_COLUMNS = ["object_id", "kind", "sign_code", "e_utm33", "n_utm33", "lat", "lon", "sigma_m", "n_obs",
                     "review_status", "analyst", "reviewed_by", "note", "review_reason", "reviewed_at", "fuse_status",
@@ -55,23 +70,84 @@ def live_object(objects: Mapping, object_id):
     return None if o is None or o.deleted else o
 
 
+_NO_OBSERVATIONS = ObservationColumns([]).columns()
+
+
 @dataclass(frozen=True)
 class SessionView:
     """One state of a session (see the module docstring). `key` is the workflow's `state_key` it was built at;
     `objects` the live objects by id; `estimates` the one estimates table; `proposals` the kept proposals per
-    object (`camera, frame, t_us, u, v, score`). Treat every part as read-only: parts that did not change are
-    shared with the previous view."""
+    object (`camera, frame, t_us, u, v, score`); `observations` each live object's observations (columns);
+    `nvdb_marks` NVDB id -> the worklist's mark; `cameras` the cameras with frames (where a best frame can be);
+    `mode` and `latency_ms` the settings the estimates were made with. Parts that did not change are shared with
+    the previous view."""
 
     key: tuple
     objects: Mapping[int, object]
     estimates: pd.DataFrame
-    fused: Mapping[int, object] = field(default_factory=dict)  # object id -> `Fused`, the typed row of a placed one
+    fused: Mapping[int, object] = field(default_factory=lambda: MappingProxyType({}))  # object id -> `Fused`
     matches: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["outcome", "object_id", "offset_m"]))
-    proposals: Mapping[int, pd.DataFrame] = field(default_factory=dict)
+    proposals: Mapping[int, pd.DataFrame] = field(default_factory=lambda: MappingProxyType({}))
+    observations: Mapping[int, Mapping[str, np.ndarray]] = field(default_factory=lambda: MappingProxyType({}))
+    nvdb_marks: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
+    cameras: frozenset[str] = frozenset()
+    mode: str = "precise"
+    latency_ms: float = 0.0
 
     def object(self, object_id):
         """The live object `object_id`, or None."""
         return live_object(self.objects, object_id)
+
+    def observations_of(self, object_id) -> Mapping[str, np.ndarray]:
+        """The live observations of `object_id` as read-only columns (id order; none for an object that is not
+        live)."""
+        if object_id is None:
+            return _NO_OBSERVATIONS
+        return self.observations.get(int(object_id), _NO_OBSERVATIONS)
+
+    def latest_observations(self, object_id, n: int) -> list[dict]:
+        """The `n` newest live observations of `object_id`, newest first, one dict each (the columns' fields and
+        `sigma_m`): what a list of them shows, at a cost that does not grow with the object."""
+        cols = self.observations_of(object_id)
+        idx = range(len(cols["id"]) - 1, max(len(cols["id"]) - int(n), 0) - 1, -1)
+        out = []
+        for k in idx:
+            row = {f: a[k].item() if hasattr(a[k], "item") else a[k] for f, a in cols.items()}
+            row["sigma_m"] = float(np.sqrt(row["cov_ee"] + row["cov_nn"]))
+            out.append(row)
+        return out
+
+    def best_observation(self, object_id) -> int | None:
+        """The index (in `observations_of`) of the object's most precise usable observation: status `ok`, of a
+        camera with frames, the smallest sigma (the first of equals); None when it has none."""
+        cols = self.observations_of(object_id)
+        if not len(cols["id"]):
+            return None
+        ok = (cols["status"] == "ok") & np.isin(cols["camera"], list(self.cameras))
+        if not ok.any():
+            return None
+        sigma = np.sqrt(cols["cov_ee"] + cols["cov_nn"])
+        rank = np.where(ok, np.where(np.isfinite(sigma), sigma, 1e9), np.inf)  # usable, sigma unknown: after those
+        return int(np.argmin(rank))
+
+    def best_frame(self, object_id) -> tuple[str, int] | None:
+        """(camera, frame) of the object's most precise usable observation (`best_observation`), if any: where
+        the app jumps to show it."""
+        k = self.best_observation(object_id)
+        if k is None:
+            return None
+        cols = self.observations_of(object_id)
+        return str(cols["camera"][k]), int(cols["frame"][k])
+
+    def observations_frame(self) -> pd.DataFrame:
+        """Every live observation of the view as one table (`geoloc.session.Session.observations_frame`'s columns,
+        id order): what the error analysis and the latency estimate read. Made once per view; read-only."""
+        df = self.__dict__.get("_obs_frame")
+        if df is None:
+            df = observations_table(self.observations.values())
+            df = df.sort_values("observation_id", kind="stable").reset_index(drop=True)
+            object.__setattr__(self, "_obs_frame", df)
+        return df
 
     def estimate(self, object_id) -> dict | None:
         """The estimates row of `object_id` as a dict, or None when it is not a live object."""
@@ -94,11 +170,16 @@ class SessionView:
 
 
 def build_view(key: tuple, objects: Mapping, fused: Mapping, match=None,
-               proposals: Mapping[int, pd.DataFrame] | None = None) -> SessionView:
+               proposals: Mapping[int, pd.DataFrame] | None = None, *,
+               observations: Mapping[int, Mapping[str, np.ndarray]] | None = None,
+               nvdb_marks: Mapping[str, str] | None = None, cameras=(), mode: str = "precise",
+               latency_ms: float = 0.0) -> SessionView:
     """THE function that builds a `SessionView`: `objects` the store's id -> object mirror (deleted ones left
     out), `fused` object id -> `geoloc.workflow.Fused` (objects without one get NaN positions, n_obs 0 and
     fuse_status `no_observations`), `match` fn(placed estimates) -> the NVDB matches (`outcome, object_id,
-    offset_m`, as `SessionWorkflow.nvdb_matches`): the one place the NVDB offset is joined onto the estimates."""
+    offset_m`, as `SessionWorkflow.nvdb_matches`): the one place the NVDB offset is joined onto the estimates.
+    `observations`: object id -> its observation columns (`geoloc.session.Session.observation_columns_of`; those
+    of objects that are not live are left out); `nvdb_marks`, `cameras`, `mode`, `latency_ms`: as the view's."""
     live = {oid: o for oid, o in sorted(objects.items()) if not o.deleted}
     nan = float("nan")
     rows = []
@@ -115,11 +196,15 @@ def build_view(key: tuple, objects: Mapping, fused: Mapping, match=None,
     est = pd.DataFrame.from_records(rows, columns=ESTIMATE_COLUMNS)
     est["n_obs"] = est["n_obs"].astype(int)
     fused = MappingProxyType({oid: f for oid, f in fused.items() if oid in live})
-    view = SessionView(key, MappingProxyType(live), est, fused, proposals=MappingProxyType(dict(proposals or {})))
+    obs = observations or {}
+    view = SessionView(key, MappingProxyType(live), est, fused, proposals=MappingProxyType(dict(proposals or {})),
+                       observations=MappingProxyType({oid: obs[oid] for oid in live if oid in obs}),
+                       nvdb_marks=MappingProxyType(dict(nvdb_marks or {})), cameras=frozenset(cameras), mode=mode,
+                       latency_ms=float(latency_ms))
     if match is None:
         return view
     matches = match(view.placed())
     m = matches[matches["outcome"] == "matched"]
     offsets = dict(zip(m["object_id"].astype(int), m["offset_m"].astype(float), strict=True))
     est["nvdb_offset_m"] = [offsets.get(int(o), nan) for o in est["object_id"]]
-    return SessionView(key, view.objects, est, fused, matches, view.proposals)
+    return replace(view, estimates=est, matches=matches)

@@ -120,7 +120,7 @@ def test_map_in_the_app_follows_a_click_within_1s_and_keeps_its_view(tab_factory
         annotate(tab.cs, demo_recording, e2e, k)
     fr.wait_for_function("() => geolocLiveMap.count('estimates') === 3", timeout=30000)
     tab.cs.select(1, jump=True)
-    best = app.ws.flow.best_frame(1)
+    best = app.ws.flow.view().best_frame(1)
     wait_until(lambda: (tab.cs.state.camera, tab.cs.state.frame) == best, f"the jump to #1's best frame {best}")
     assert tab.cs.pump.wait_idle(30)
     veh = fr.evaluate(f"() => {props_js('vehicle')}.length")
@@ -154,9 +154,9 @@ def test_map_click_selects_and_reviewer_confirms_with_the_keyboard(tab_factory, 
     x, y = estimate_screen_xy(tab, fr, ids[1])
     tab.page.mouse.click(x, y)
     tab.text(f"Editing #{ids[1]}")
-    wait_until(lambda: (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(ids[1]),
+    wait_until(lambda: (cs.state.camera, cs.state.frame) == app.ws.flow.view().best_frame(ids[1]),
                "the jump to its best frame")
-    assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.flow.best_frame(ids[1])
+    assert cs.state.selected == ids[1] and (cs.state.camera, cs.state.frame) == app.ws.flow.view().best_frame(ids[1])
 
     # reviewer mode: V shows the next object needing review, C confirms it and moves on
     app.ws.review(cs.state, ids[2], "submit")  # S03 was sent for review: it comes first

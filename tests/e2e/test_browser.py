@@ -93,7 +93,7 @@ def test_two_browsers_share_objects_not_frames(tab_factory, app, demo_recording,
     bo.page.get_by_role("option", name=re.compile(r"^#1 sign")).click()
     # selecting jumps to the object's best frame: let that land before typing another frame (else the jump can
     # arrive after the typed frame and win)
-    bo.text(f"Frame {app.ws.flow.best_frame(1)[1]} /")
+    bo.text(f"Frame {app.ws.flow.view().best_frame(1)[1]} /")
     row2 = _pick(e2e, demo_recording, "S01", near_m=14.0)
     bo.goto_frame(int(row2["frame"]))
     bo.wait_fitted()
