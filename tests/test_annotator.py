@@ -220,14 +220,17 @@ def test_object_fields_undo_redo_and_delete(running, recording):
     goto(cs, frame)
     cs.view.handle_click(click_event(cs, u, v))
     oid = cs.state.selected
-    obj = app.ws.flow.session.objects[oid]
-    assert (obj.kind, obj.sign_code) == ("marker", "FREE-1")
+
+    def obj():  # the store's record as it is now (records are frozen: a change replaces the record)
+        return app.ws.flow.session.objects[oid]
+
+    assert (obj().kind, obj().sign_code) == ("marker", "FREE-1")
     fire(cs, p.code, option_for_code("302"))
-    assert obj.sign_code == "302" and p.code_text.value == "302"
+    assert obj().sign_code == "302" and p.code_text.value == "302"
     fire(cs, p.note, "<script>alert(1)</scr")  # typing: saved once the analyst stops
     fire(cs, p.note, "<script>alert(1)</script>")
-    assert obj.note == "" and "Not saved yet" in p.status.content
-    wait_until(lambda: obj.note == "<script>alert(1)</script>" and "All changes saved" in p.status.content
+    assert obj().note == "" and "Not saved yet" in p.status.content
+    wait_until(lambda: obj().note == "<script>alert(1)</script>" and "All changes saved" in p.status.content
                and "Note: &lt;script&gt;" in p.editing.content,  # the panel is refreshed just after the status
                f"the note saved once typing settled ({cs.TYPING_SETTLE_S} s), and shown")
     assert (app.ws.flow.session.audit_log()["what"] == "object.update").sum() == 2  # code + note, not per key
@@ -236,9 +239,9 @@ def test_object_fields_undo_redo_and_delete(running, recording):
         assert "<script>" not in h.content
     assert "&lt;script&gt;" in p.editing.content
     fire(cs, p.undo_redo, "Undo (Ctrl+Z)")
-    assert obj.note == ""
+    assert obj().note == ""
     fire(cs, p.undo_redo, "Redo (Ctrl+Y)")
-    assert obj.note == "<script>alert(1)</script>"
+    assert obj().note == "<script>alert(1)</script>"
     # delete the observation, then undo it
     fire(cs, p.del_obs)
     assert app.ws.flow.session.counts()["observations"] == 0
