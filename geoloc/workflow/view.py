@@ -141,7 +141,8 @@ class SessionView:
 
     def observations_frame(self) -> pd.DataFrame:
         """Every live observation of the view as one table (`geoloc.session.Session.observations_frame`'s columns,
-        id order): what the error analysis and the latency estimate read. Made once per view; read-only."""
+        id order): what the error analysis and the latency estimate read. Made once per view and shared: treat it
+        as read-only."""
         df = self.__dict__.get("_obs_frame")
         if df is None:
             df = observations_table(self.observations.values())
