@@ -109,13 +109,11 @@ class SessionView:
         """The `n` newest live observations of `object_id`, newest first, one dict each (the columns' fields and
         `sigma_m`): what a list of them shows, at a cost that does not grow with the object."""
         cols = self.observations_of(object_id)
-        idx = range(len(cols["id"]) - 1, max(len(cols["id"]) - int(n), 0) - 1, -1)
-        out = []
-        for k in idx:
-            row = {f: a[k].item() if hasattr(a[k], "item") else a[k] for f, a in cols.items()}
-            row["sigma_m"] = float(np.sqrt(row["cov_ee"] + row["cov_nn"]))
-            out.append(row)
-        return out
+        lo = max(len(cols["id"]) - int(n), 0)
+        names = (*cols, "sigma_m")
+        values = [a[lo:][::-1].tolist() for a in cols.values()]  # whole columns at once: no per-value calls
+        values.append(np.sqrt(cols["cov_ee"][lo:] + cols["cov_nn"][lo:])[::-1].tolist())
+        return [dict(zip(names, row, strict=True)) for row in zip(*values, strict=True)]
 
     def best_observation(self, object_id) -> int | None:
         """The index (in `observations_of`) of the object's most precise usable observation: status `ok`, of a
