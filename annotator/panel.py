@@ -263,7 +263,9 @@ class Panel:
         """Object list, selection dropdown, the selected object's fields and its observations."""
         cs = self.cs
         ws = cs.ws
-        rows = ws.flow.object_rows()
+        side = cs.side  # the Review tab's filter (annotator.review_panel): it may ask for NVDB offsets
+        filtered = side is not None and side.review.filter.active
+        rows = ws.flow.object_rows(nvdb_offsets=filtered)  # the list shows no offset: no NVDB match per click
         sel = cs.state.selected
         opts = [NEW_OBJECT] + [f"#{r['id']} {r['kind']} {plain(r['code'], 12)}".rstrip() for r in rows]
         if list(self.select.options) != opts:
@@ -278,8 +280,7 @@ class Panel:
         numeric = {"#", "obs", "σ m", "err m"}
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
                  + ")", ""]
-        side = cs.side  # the Review tab's filter (annotator.review_panel)
-        if side is not None and side.review.filter.active:
+        if filtered:
             every = len(rows)
             rows = side.filter_rows(rows)
             lines[0] = (f"**{len(rows)} of {every} objects** (filter: {md(side.review.filter.describe(), 200)}; "

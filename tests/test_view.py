@@ -153,3 +153,29 @@ def test_check_analyst_is_the_input_error_of_every_write(flow):
     with pytest.raises(InputError):
         flow.check_analyst("")
     flow.check_analyst("Ada")
+
+
+def test_the_nvdb_join_is_made_once_per_view_and_only_when_read(flow):
+    """A click's redraw reads the objects, their fused rows and the object list, none of which shows an NVDB
+    offset: building a view must not match every estimate with NVDB (it cost more than the rest of a click);
+    reading the estimates or the matches does, once per view however many read them."""
+    from geoloc.workflow import build_view
+
+    oid = _clicks(flow, 3)
+    calls = []
+
+    def match(placed):
+        calls.append(len(placed))
+        return flow.nvdb_matches(placed)
+
+    base = flow.view()
+    v = build_view(("test",), dict(base.objects), dict(base.fused), match)
+    rows = v.estimates_without_nvdb()
+    assert not calls and rows["object_id"].tolist() == [oid] and np.isnan(rows["nvdb_offset_m"]).all()
+    assert oid in v.fused and v.object(oid) is not None
+    assert not calls
+    e, m = v.estimates, v.matches
+    assert calls == [1] and v.estimates is e and v.matches is m
+    assert np.isfinite(e["nvdb_offset_m"]).all() and (m["outcome"] == "matched").sum() == 1
+    assert np.isnan(rows["nvdb_offset_m"]).all()  # the join did not write into the table handed out before
+    assert flow.object_rows(nvdb_offsets=False)[0]["id"] == oid

@@ -62,10 +62,13 @@ class Queries:
         with self.lock:
             return self.session.comments_of(int(object_id))
 
-    def object_rows(self) -> list[dict]:
+    def object_rows(self, nvdb_offsets: bool = True) -> list[dict]:
         """One dict per live object, newest first (the object list): id, kind, code, note, n_obs, sigma, error vs
-        truth, by, review, disagrees, nvdb_offset_m; a projection of `view().estimates`."""
-        e = self.view().estimates.iloc[::-1]
+        truth, by, review, disagrees, nvdb_offset_m; a projection of `view().estimates`. `nvdb_offsets=False`:
+        without the NVDB join (`nvdb_offset_m` NaN; `SessionView.estimates_without_nvdb`), for a list that does
+        not show it."""
+        v = self.view()
+        e = (v.estimates if nvdb_offsets else v.estimates_without_nvdb()).iloc[::-1]
         return [{"id": int(i), "kind": k, "code": c, "note": no, "n_obs": int(n), "sigma_m": float(s),
                  "error_m": float(er), "truth_id": ti, "by": by, "review": rv, "disagrees": bool(d),
                  "nvdb_offset_m": float(off)}

@@ -38,8 +38,9 @@ copies it.)
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
@@ -84,15 +85,48 @@ class SessionView:
 
     key: tuple
     objects: Mapping[int, object]
-    estimates: pd.DataFrame
     fused: Mapping[int, object] = field(default_factory=lambda: MappingProxyType({}))  # object id -> `Fused`
-    matches: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["outcome", "object_id", "offset_m"]))
     proposals: Mapping[int, pd.DataFrame] = field(default_factory=lambda: MappingProxyType({}))
     observations: Mapping[int, Mapping[str, np.ndarray]] = field(default_factory=lambda: MappingProxyType({}))
     nvdb_marks: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
     cameras: frozenset[str] = frozenset()
     mode: str = "precise"
     latency_ms: float = 0.0
+    match: Callable[[pd.DataFrame], pd.DataFrame] | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_tables_lock", threading.RLock())  # _tables reads the base table under it
+
+    # The estimates table and the NVDB matches are made on first read, once per view: a click's redraw reads only
+    # `objects` and `fused`, and building the table and matching every estimate with NVDB on each click cost more
+    # than the rest of the click (benchmarks.annotator --object-sizes-only).
+    @property
+    def estimates(self) -> pd.DataFrame:
+        """The one estimates table (the module docstring), NVDB offsets joined."""
+        return self._tables()[0]
+
+    @property
+    def matches(self) -> pd.DataFrame:
+        """The NVDB matches of the placed estimates (`outcome, object_id, offset_m`; none without NVDB data)."""
+        return self._tables()[1]
+
+    def estimates_without_nvdb(self) -> pd.DataFrame:
+        """`estimates` before the NVDB join (`nvdb_offset_m` all NaN), made without matching: for a reader that
+        shows no NVDB offset (the app's object list, redrawn on every click)."""
+        return self._lazy("_base_made", lambda: _estimates_table(self.objects, self.fused))
+
+    def _tables(self) -> tuple[pd.DataFrame, pd.DataFrame]:
+        return self._lazy("_tables_made", lambda: _join_nvdb(self.estimates_without_nvdb(), self.match))
+
+    def _lazy(self, name: str, make):
+        t = self.__dict__.get(name)
+        if t is None:
+            with self.__dict__["_tables_lock"]:
+                t = self.__dict__.get(name)
+                if t is None:
+                    t = make()
+                    object.__setattr__(self, name, t)
+        return t
 
     def object(self, object_id):
         """The live object `object_id`, or None."""
@@ -157,8 +191,7 @@ class SessionView:
 
     def placed(self) -> pd.DataFrame:
         """The rows with a fused position (what a map or an overlay can draw)."""
-        e = self.estimates
-        return e[np.isfinite(e["lat"].to_numpy(float)) & np.isfinite(e["lon"].to_numpy(float))]
+        return _placed(self.estimates)
 
     def _index(self) -> dict[int, int]:
         idx = self.__dict__.get("_idx")
@@ -180,6 +213,23 @@ def build_view(key: tuple, objects: Mapping, fused: Mapping, match=None,
     `observations`: object id -> its observation columns (`geoloc.session.Session.observation_columns_of`; those
     of objects that are not live are left out); `nvdb_marks`, `cameras`, `mode`, `latency_ms`: as the view's."""
     live = {oid: o for oid, o in sorted(objects.items()) if not o.deleted}
+    fused = MappingProxyType({oid: f for oid, f in fused.items() if oid in live})
+    obs = observations or {}
+    return SessionView(key, MappingProxyType(live), fused, proposals=MappingProxyType(dict(proposals or {})),
+                       observations=MappingProxyType({oid: obs[oid] for oid in live if oid in obs}),
+                       nvdb_marks=MappingProxyType(dict(nvdb_marks or {})), cameras=frozenset(cameras), mode=mode,
+                       latency_ms=float(latency_ms), match=match)
+
+
+NO_MATCHES_COLUMNS = ["outcome", "object_id", "offset_m"]
+
+
+def _placed(e: pd.DataFrame) -> pd.DataFrame:
+    return e[np.isfinite(e["lat"].to_numpy(float)) & np.isfinite(e["lon"].to_numpy(float))]
+
+
+def _estimates_table(live: Mapping, fused: Mapping) -> pd.DataFrame:
+    """The estimates table of the live objects `live` with their `fused` rows (`nvdb_offset_m` NaN)."""
     nan = float("nan")
     rows = []
     for oid, o in live.items():
@@ -194,16 +244,18 @@ def build_view(key: tuple, objects: Mapping, fused: Mapping, match=None,
                      f.truth_id if f else "", nan))
     est = pd.DataFrame.from_records(rows, columns=ESTIMATE_COLUMNS)
     est["n_obs"] = est["n_obs"].astype(int)
-    fused = MappingProxyType({oid: f for oid, f in fused.items() if oid in live})
-    obs = observations or {}
-    view = SessionView(key, MappingProxyType(live), est, fused, proposals=MappingProxyType(dict(proposals or {})),
-                       observations=MappingProxyType({oid: obs[oid] for oid in live if oid in obs}),
-                       nvdb_marks=MappingProxyType(dict(nvdb_marks or {})), cameras=frozenset(cameras), mode=mode,
-                       latency_ms=float(latency_ms))
+    return est
+
+
+def _join_nvdb(base: pd.DataFrame, match) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """`base` with `match`'s NVDB matches of its placed rows joined as `nvdb_offset_m` (the one place the NVDB
+    offset is joined onto the estimates), and the matches."""
     if match is None:
-        return view
-    matches = match(view.placed())
+        return base, pd.DataFrame(columns=NO_MATCHES_COLUMNS)
+    nan = float("nan")
+    est = base.copy()
+    matches = match(_placed(est))
     m = matches[matches["outcome"] == "matched"]
     offsets = dict(zip(m["object_id"].astype(int), m["offset_m"].astype(float), strict=True))
     est["nvdb_offset_m"] = [offsets.get(int(o), nan) for o in est["object_id"]]
-    return replace(view, estimates=est, matches=matches)
+    return est, matches
