@@ -263,7 +263,9 @@ class Panel:
         """Object list, selection dropdown, the selected object's fields and its observations."""
         cs = self.cs
         ws = cs.ws
-        rows = ws.flow.object_rows()
+        side = cs.side  # the Review tab's filter (annotator.review_panel): it may ask for NVDB offsets
+        filtered = side is not None and side.review.filter.active
+        rows = ws.flow.object_rows(nvdb_offsets=filtered)  # the list shows no offset: no NVDB match per click
         sel = cs.state.selected
         opts = [NEW_OBJECT] + [f"#{r['id']} {r['kind']} {plain(r['code'], 12)}".rstrip() for r in rows]
         if list(self.select.options) != opts:
@@ -278,8 +280,7 @@ class Panel:
         numeric = {"#", "obs", "σ m", "err m"}
         lines = [f"**{len(rows)} objects** (newest first" + ("; err = distance to CPOS truth" if has_truth else "")
                  + ")", ""]
-        side = cs.side  # the Review tab's filter (annotator.review_panel)
-        if side is not None and side.review.filter.active:
+        if filtered:
             every = len(rows)
             rows = side.filter_rows(rows)
             lines[0] = (f"**{len(rows)} of {every} objects** (filter: {md(side.review.filter.describe(), 200)}; "
@@ -323,9 +324,9 @@ class Panel:
                      f"N **{f.n_utm33:.2f}**") if f else ""
             self.editing.content = (f"Editing **#{obj.id}** ({fused}); created by {md(obj.created_by)}. "
                                     f"Note: {md(obj.note) or '—'}{where}")
-            obs = ws.flow.latest_observations_of(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
-            obs_opts = [f"#{o.id} {o.camera[:3]} frame {o.frame}: {fmt_m(o.range_m, 1)} m ±{fmt_m(o.sigma_m)}"
-                        f" ({plain(o.analyst, 16)})" for o in obs] or [NO_OBS]
+            obs = view.latest_observations(obj.id, MAX_OBS_OPTIONS)  # not all: a click costs the same
+            obs_opts = [f"#{o['id']} {o['camera'][:3]} frame {o['frame']}: {fmt_m(o['range_m'], 1)} m "
+                        f"±{fmt_m(o['sigma_m'])} ({plain(o['analyst'], 16)})" for o in obs] or [NO_OBS]
         if self.kind.value != kind_label(kind):
             self.kind.value = kind_label(kind)
         opt = option_for_code(code)

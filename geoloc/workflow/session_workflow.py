@@ -127,6 +127,11 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         self._notify(None, Outcome("not_saved", {"problem": str(problem)}) if problem
                      else Outcome("changed_elsewhere"))
 
+    def check_analyst(self, analyst: str) -> None:
+        """Raise the `InputError` that every write of the workflow raises without an analyst name: for a caller
+        that must know before it acts (the app, before it picks what a delete or a rejection applies to)."""
+        self._need_analyst(analyst)
+
     # -- settings and estimates -----------------------------------------------------------------------------
     @property
     def mode(self) -> str:
