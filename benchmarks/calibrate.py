@@ -61,16 +61,29 @@ PRIOR = Noise(cam_pitch_deg=0.2, cam_yaw_deg=0.2, cam_roll_deg=0.05, cam_height_
 ORACLE = replace(PRIOR, cam_pitch_deg=0.0, cam_yaw_deg=0.0, cam_roll_deg=0.0, cam_height_m=0.0, latency_ms=0.0)
 CHI2_2DOF_95 = 5.991
 CAMERA = "C3_tricam120"
+COVERAGE_SEED0 = 1000  # the coverage drives' seeds start here (apart from the issue's drives 0, 1, ...)
 N_LANDMARKS = 12  # the peer comparison's landmarks in one frame
 PARAMS = ("roll_deg", "pitch_deg", "yaw_deg", "height_m", LATENCY)
 
 
 def draw_errors(rng) -> tuple[sim.Knobs, float]:
-    """The injected calibration (true camera = rig.json's turned by these) and the session's latency."""
+    """The issue's injected calibration (true camera = rig.json's turned by these) and the session's latency:
+    magnitudes never small (pitch, yaw |U(0.1, 0.3)|, roll and height always their full 0.05 deg and 2 cm, the
+    latency 30-100 ms off), random signs."""
     s = rng.choice([-1.0, 1.0], 5)
     knobs = sim.Knobs(calib_pitch_deg=s[0] * rng.uniform(0.1, 0.3), calib_yaw_deg=s[1] * rng.uniform(0.1, 0.3),
                       calib_roll_deg=s[2] * 0.05, cam_height_m=s[3] * 0.02, gnss_latency_ms=TRUE_LATENCY_MS)
     return knobs, TRUE_LATENCY_MS + s[4] * rng.uniform(30.0, 100.0)
+
+
+def draw_stated(rng) -> tuple[sim.Knobs, float]:
+    """Errors drawn from the stated assumption PRIOR itself (normal, its sigmas): the world in which a stated 95 %
+    region must hold the truth 95 % of the time (the coverage drives)."""
+    z = rng.standard_normal(5)
+    knobs = sim.Knobs(calib_pitch_deg=z[0] * PRIOR.cam_pitch_deg, calib_yaw_deg=z[1] * PRIOR.cam_yaw_deg,
+                      calib_roll_deg=z[2] * PRIOR.cam_roll_deg, cam_height_m=z[3] * PRIOR.cam_height_m,
+                      gnss_latency_ms=TRUE_LATENCY_MS)
+    return knobs, TRUE_LATENCY_MS + z[4] * PRIOR.latency_ms
 
 
 def pick_clicks(ct: pd.DataFrame) -> pd.DataFrame:
@@ -144,10 +157,11 @@ def fused_positions(rig, track, clicks, latency_ms, noise, calibration=None) -> 
     return fuse_3d(rig, track, est, method="auto", latency_ms=latency_ms, noise=noise, calibration=calibration)
 
 
-def run_drive(scenario: str, seed: int, work: Path) -> list[dict]:
+def run_drive(scenario: str, seed: int, work: Path, draw=draw_errors, click_sigmas=CLICK_SIGMAS_PX,
+              loo: bool = True) -> list[dict]:
     """One simulated drive: every (click noise, control count) case; rows of figures."""
     rng = np.random.default_rng([seed, SCENARIOS.index(scenario)])
-    knobs, session_latency = draw_errors(rng)
+    knobs, session_latency = draw(rng)
     s = sim.simulate(scenario, work / f"{scenario}{seed}", seed=seed, knobs=knobs, render=False)
     rig = load_rig(s.out_dir / "rig.json")
     rig_true = sim.true_rig(rig, knobs)
@@ -161,7 +175,7 @@ def run_drive(scenario: str, seed: int, work: Path) -> list[dict]:
     injected = {"roll_deg": inj[0], "pitch_deg": inj[1], "yaw_deg": inj[2], "height_m": knobs.cam_height_m,
                 LATENCY: TRUE_LATENCY_MS, "yaw_effective_deg": inj[2] + h_bar}
     rows = []
-    for sigma_px in CLICK_SIGMAS_PX:
+    for sigma_px in click_sigmas:
         clicks = sim.add_click_noise(base, sigma_px, seed=seed)
         noise = replace(PRIOR, pixel_px=max(sigma_px, 1.0))
         unc = scored(fused_positions(rig, s.track, clicks, session_latency, noise), truth, score_ids)
@@ -171,7 +185,7 @@ def run_drive(scenario: str, seed: int, work: Path) -> list[dict]:
             ctrl = check_control(truth[truth["object_id"].isin(order[:n_ctrl])]) if n_ctrl else None
             t0 = time.perf_counter()
             res = calibrate(rig, s.track, clicks, ctrl, fit=("roll", "pitch", "yaw", "height", "latency"),
-                            latency_ms=session_latency, noise=noise, loo=n_ctrl > 0)
+                            latency_ms=session_latency, noise=noise, loo=loo and n_ctrl > 0)
             dt = time.perf_counter() - t0
             cal = res.calibration
             rig_c = cal.apply(rig)
@@ -221,6 +235,40 @@ def _p95(frames) -> float:
 def _cover(frames) -> float:
     d2 = np.concatenate([f["d2"].to_numpy(float) for f in frames])
     return float(np.mean(d2 <= CHI2_2DOF_95))
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (95 %) of a binomial share k / n."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(c - h), float(c + h)
+
+
+def coverage_stats(frames, n_boot: int = 2000, seed: int = 0) -> dict:
+    """Coverage of a case over its drives (`frames`: one scored table per drive): k of n objects inside the
+    stated 95 % ellipse, the Wilson interval (as if the objects were independent), the interval by resampling
+    whole drives (the objects of one drive share its calibration error, so they are in or out together: this one
+    is honest), and `scale` = sqrt(median d2 / 1.386), the factor by which the stated sigmas are too large (> 1)
+    or too small (< 1) (1.386: the median of chi-square with 2 dof)."""
+    per = [(int(np.sum(f["d2"].to_numpy(float) <= CHI2_2DOF_95)), int(len(f))) for f in frames]
+    k, n = sum(a for a, _ in per), sum(b for _, b in per)
+    rng = np.random.default_rng(seed)
+    kk, nn = np.array([a for a, _ in per], float), np.array([b for _, b in per], float)
+    pick = rng.integers(0, len(per), (n_boot, len(per)))
+    boot = kk[pick].sum(axis=1) / np.maximum(nn[pick].sum(axis=1), 1)
+    d2 = np.concatenate([f["d2"].to_numpy(float) for f in frames])
+    return {"k": k, "n": n, "drives": len(per), "cover": k / n if n else float("nan"), "wilson": wilson(k, n),
+            "by_drive": (float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))),
+            "scale": float(np.sqrt(np.nanmedian(d2) / 1.386))}
+
+
+def _cover_cell(st: dict) -> str:
+    return (f"{100 * st['cover']:.0f} % ({st['k']}/{st['n']}; {100 * st['wilson'][0]:.0f}-"
+            f"{100 * st['wilson'][1]:.0f}; by drive {100 * st['by_drive'][0]:.0f}-{100 * st['by_drive'][1]:.0f}); "
+            f"x{st['scale']:.2f}")
 
 
 # ------------------------------------------------------------------------------------------------ the peer
@@ -310,6 +358,38 @@ def peer_single_frame(seed: int = 0) -> list[str]:
 # ------------------------------------------------------------------------------------------------ output
 
 
+def coverage_section(rows, stated, n_stated: int, checks: list) -> list[str]:
+    """The coverage per case (1 px clicks): of the issue's drives, and of the coverage drives when there are
+    any (which also give the per-case targets)."""
+    out = []
+    for name, rr, what in (("the drives above (the issue's errors)", rows, None),
+                           (f"{n_stated} coverage drives per scenario (errors drawn from the stated assumption)",
+                            stated, "stated")):
+        rr = [r for r in rr if r["click_px"] == 1.0]
+        if not rr:
+            continue
+        body = []
+        for (scen, nc), grp in pd.DataFrame(rr).groupby(["scenario", "n_control"], sort=False):
+            st = {k: coverage_stats(list(grp[k])) for k in ("uncal", "cal", "oracle")}
+            body.append([scen, nc] + [_cover_cell(st[k]) for k in ("uncal", "cal", "oracle")])
+            if what:
+                for k, label in (("uncal", "uncalibrated"), ("cal", "calibrated")):
+                    if k == "uncal" and nc != CONTROLS[0]:
+                        continue  # the same uncalibrated figure in every control row
+                    s = st[k]
+                    checks.append((f"{scen}, {nc} control, {label}: coverage in 90-98 % ({s['drives']} drives)",
+                                   f"{100 * s['cover']:.1f} % ({s['k']}/{s['n']}, by drive "
+                                   f"{100 * s['by_drive'][0]:.0f}-{100 * s['by_drive'][1]:.0f} %)",
+                                   0.90 <= s["cover"] <= 0.98))
+        out += [f"## Coverage, 1 px clicks: {name}", "",
+                "Each cell: the share of objects inside the stated 95 % ellipse (inside / scored; the Wilson "
+                "95 % interval as if objects were independent; the 95 % interval resampling whole drives, honest "
+                "when the objects of a drive are in or out together); xS: sqrt(median d2 / 1.386), the factor "
+                "by which the stated sigmas are too large (> 1) or too small (< 1).", "",
+                _md_table(["scenario", "control", "uncalibrated", "calibrated", "oracle"], body), ""]
+    return out
+
+
 def plot(table: pd.DataFrame, path: Path) -> None:
     scenarios = [x for x in SCENARIOS if x in set(table["scenario"])]
     fig = Figure(figsize=(4.3 * len(scenarios) + 0.5, 4.6))
@@ -352,6 +432,9 @@ def plot(table: pd.DataFrame, path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3, help="drives per scenario (default 3)")
+    ap.add_argument("--coverage-drives", type=int, default=0, metavar="N",
+                    help="N more drives per scenario for coverage alone, their errors drawn from the stated "
+                         "assumption (1 px clicks, no leave-one-out; default 0)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated (default: all four)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
@@ -362,12 +445,15 @@ def main(argv=None) -> int:
         ap.error(f"--scenarios: a comma-separated subset of {','.join(SCENARIOS)}")
 
     t_all = time.perf_counter()
-    rows, exact = [], []
+    rows, exact, stated = [], [], []
     with tempfile.TemporaryDirectory(prefix="bench_calibrate_") as tmp:
         for scen in scenarios:
             for seed in range(args.seeds):
                 rows += run_drive(scen, seed, Path(tmp))
                 exact += run_exact_world(scen, seed, Path(tmp))
+            for k in range(args.coverage_drives):
+                stated += run_drive(scen, COVERAGE_SEED0 + k, Path(tmp), draw=draw_stated, click_sigmas=(1.0,),
+                                    loo=False)
     summary = []
     for (scen, px, nc), grp in pd.DataFrame(rows).groupby(["scenario", "click_px", "n_control"], sort=False):
         summary.append({"scenario": scen, "click_px": px, "n_control": nc,
@@ -398,8 +484,9 @@ def main(argv=None) -> int:
                            f"{_p95(grp['cal']):.3f} m", _p95(grp["cal"]) < 0.05))
     cover_all = {k: _cover(pd.DataFrame(rows)[k]) for k in ("uncal", "cal")}
     for k, name in (("uncal", "uncalibrated"), ("cal", "calibrated")):
-        checks.append((f"coverage of the stated 95 % ({name}, every case pooled) in 90-98 %",
+        checks.append((f"coverage of the stated 95 % ({name}, every case pooled, the issue's errors) in 90-98 %",
                        f"{100 * cover_all[k]:.1f} %", 0.90 <= cover_all[k] <= 0.98))
+    cov_lines = coverage_section(rows, stated, args.coverage_drives, checks)
     lines = [f"# Calibration benchmark ({args.seeds} drives per scenario)", "",
              f"Injected per drive: pitch, yaw +-U(0.1, 0.3) deg, roll +-0.05 deg, height +-2 cm, session latency "
              f"off by +-U(30, 100) ms (true {TRUE_LATENCY_MS:g} ms); RTK 2 cm and heading 0.1 deg wandering over "
@@ -440,6 +527,7 @@ def main(argv=None) -> int:
               f"cases: median {loo['loo_error_m'].median():.3f} m, p95 {loo['loo_error_m'].quantile(0.95):.3f} m "
               f"(after the fit with it: median {loo['residual_after_m'].median():.3f} m; before: "
               f"{loo['residual_before_m'].median():.3f} m).", "", "## Targets", "",
+              *cov_lines,
               _md_table(["target", "measured", ""], [[a, b, "PASS" if c else "FAIL"] for a, b, c in checks]),
               "", "## cameratransform, one frame", ""]
     lines += peer_single_frame()

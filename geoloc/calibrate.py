@@ -451,6 +451,7 @@ class _Fit:
     scale2: float
     rms_px: float
     white: np.ndarray = None  # the covariance from the click noise alone (the geometry's information)
+    chi2_pose: float = 0.0  # the chi-square the modelled pose errors are expected to leave in the residuals
 
 
 def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
@@ -466,13 +467,10 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
     n_res = int(np.count_nonzero(r))
     dof = max(n_res - len(x), 1)
     chi2 = float(r @ r)
-    scale2 = max(1.0, chi2 / dof)
     with np.errstate(invalid="ignore", divide="ignore"):
         jtj = jac.T @ jac
         d = np.sqrt(np.maximum(np.diag(jtj), 1e-300))  # equilibrated: a latency (px/ms) beside points (px/m)
         jtj_inv = np.linalg.pinv(jtj / np.outer(d, d), rcond=1e-12) / np.outer(d, d)
-        cov = jtj_inv * scale2
-        white = cov.copy()
         # the pose errors (GNSS, heading) are not white but wander over seconds: their part by propagation,
         # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time; the heading's
         # mean over the drive taken out: it is part of the fitted yaw (a heading bias and a camera yaw are the
@@ -482,11 +480,23 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
         infl = -np.einsum("kl,nrl,nrc->nkc", jtj_inv, ji, resp)
         t_s = problem.d.t_us * 1e-6
         zeros = np.zeros(len(resp), dtype=np.intp)
-        cov = cov + correlated_cov(zeros, 1, infl[:, :, :3], t_s)[0]
+        pose_gnss = correlated_cov(zeros, 1, infl[:, :, :3], t_s)[0]
+        pose_heading = correlated_cov(zeros, 1, infl[:, :, 3:], t_s)[0]
+        # the chi-square those pose errors leave in the residuals (they move an object's clicks differently
+        # from pass to pass, which the fit cannot take in): E|(I - H) G e|^2 = tr(S) - tr(J^T J C), S their
+        # covariance on the residuals (trace: each click's own), C = the propagated covariance above. Only a
+        # chi-square beyond the click noise's and theirs scales the click noise's part: scaling it by all of it
+        # would count the pose errors twice (they are added by propagation below)
+        chi2_pose = max(float(np.sum(resp**2)) - float(np.trace(jtj @ (pose_gnss + pose_heading))), 0.0)
+        scale2 = max(1.0, chi2 / (dof + chi2_pose))
+        cov = jtj_inv * scale2
+        white = cov.copy()
+        cov = cov + pose_gnss
         cov = cov + correlated_cov(zeros, 1, infl[:, :, 3:], t_s, demean=True)[0]
     rc = problem.click_residuals(x).ravel()
     rc = rc[rc != 0]
-    return _Fit(x, cov, chi2, dof, scale2, float(np.sqrt(np.mean(rc**2))) if rc.size else float("nan"), white)
+    return _Fit(x, cov, chi2, dof, scale2, float(np.sqrt(np.mean(rc**2))) if rc.size else float("nan"), white,
+                chi2_pose)
 
 
 def _robust_sigma(r) -> float:

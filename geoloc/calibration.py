@@ -29,6 +29,9 @@ through the estimator, never independent noise (`geoloc.locate.fuse` with `share
   the clicks of one object, a few seconds apart, share most of them): the GNSS antenna's east, north (the track's
   `sigma_m`) and up (GNSS_HEIGHT_FACTOR x that) and the vehicle heading (`Noise.heading_deg`);
 - per click, independent: the click's pixel noise (`Noise.pixel_px`), nothing else.
+A fitted camera yaw is the camera's yaw relative to the track's heading: it holds the drive's mean heading error,
+so after such a fit only the heading's wander about its mean over the drive's clicks is an error
+(`absorbed_pose_sources`; counting the whole heading error again would state the calibrated sigmas too large).
 `shared_errors` gives, per click, d(east, north)/d(parameter) by central differences of `geoloc.locate.locate_arrays`
 over +-1 sigma of each parameter (clipped to STEP_CAP: a secant over the range that matters), the parameters'
 covariance, and each click's independent covariance.
@@ -353,6 +356,16 @@ def click_jacobians(rig, track, cams, t_us, uv, latency_ms: float, cal: Calibrat
     return jac
 
 
+def absorbed_pose_sources(cal: Calibration | None, cameras) -> tuple:
+    """The pose error sources whose mean over the drive `cal` took in: the heading, when it fitted the yaw of every
+    camera of `cameras` (a fitted yaw is the camera's yaw relative to the track's heading, so it holds the drive's
+    mean heading error, `geoloc.calibrate`); nothing for a prior (uncalibrated, or the true calibration)."""
+    if cal is None or cal.kind == "prior":
+        return ()
+    cams = list(dict.fromkeys(str(c) for c in cameras))
+    return ("heading_deg",) if cams and all(f"{c}.yaw_deg" in cal.fitted for c in cams) else ()
+
+
 def shared_errors(rig, track, estimates: pd.DataFrame, cal: Calibration | None = None, noise: Noise | None = None,
                   latency_ms: float | None = None) -> SharedErrors:
     """The errors shared by the clicks of `estimates` (`geoloc.locate.locate` rows, precise mode, located with
@@ -382,4 +395,7 @@ def shared_errors(rig, track, estimates: pd.DataFrame, cal: Calibration | None =
     pose_jac[:, 1, 3] = -h * east
     pose_jac[~ok] = 0.0
     indep = np.nan_to_num(np.column_stack([pix.cov_ee, pix.cov_en, pix.cov_nn]))
-    return SharedErrors(jac_cal, cal.cov, indep, tuple(cal.names), pose_jac, t_us * 1e-6, POSE_SOURCES)
+    # a fitted yaw took in the drive's mean heading error: of the heading, only its wander about that mean remains
+    absorbed = absorbed_pose_sources(cal, cams[ok])
+    return SharedErrors(jac_cal, cal.cov, indep, tuple(cal.names), pose_jac, t_us * 1e-6, POSE_SOURCES,
+                        absorbed=absorbed, reference_t_s=t_us[ok] * 1e-6)

@@ -117,7 +117,10 @@ class SharedErrors:
       calibration, the latency) and `cov` (K, K) their covariance;
     - `pose_jac` (N, 2, C) the response to each pose error source `pose_names` (GNSS east, north, up, heading; one
       sigma each), correlated between clicks by exp(-|t_i - t_j| / `correlation_s`), `t_s` (N,) the click times;
-    - `indep` (N, 3) each row's independent covariance (ee, en, nn: the click noise)."""
+    - `indep` (N, 3) each row's independent covariance (ee, en, nn: the click noise);
+    - `absorbed`: the pose sources whose mean over the drive's clicks a fitted calibration took in (a fitted camera
+      yaw holds the drive's mean heading error): of those only the wander about that mean is an error, over the
+      times `reference_t_s` (the drive's clicks; default `t_s`)."""
 
     jac: np.ndarray
     cov: np.ndarray
@@ -127,21 +130,47 @@ class SharedErrors:
     t_s: np.ndarray | None = None
     pose_names: tuple = ()
     correlation_s: float = GNSS_CORRELATION_S
+    absorbed: tuple = ()
+    reference_t_s: np.ndarray | None = None
 
     def rows(self, keep) -> SharedErrors:
-        """The same for a subset of the rows (a boolean mask or indices)."""
+        """The same for a subset of the rows (a boolean mask or indices); the drive's times stay those of all."""
         pj = None if self.pose_jac is None else np.asarray(self.pose_jac)[keep]
         ts = None if self.t_s is None else np.asarray(self.t_s)[keep]
         return SharedErrors(np.asarray(self.jac)[keep], self.cov, np.asarray(self.indep)[keep], self.names, pj, ts,
-                            self.pose_names, self.correlation_s)
+                            self.pose_names, self.correlation_s, self.absorbed, self.drive_t_s)
+
+    @property
+    def drive_t_s(self):
+        return self.t_s if self.reference_t_s is None else self.reference_t_s
+
+    def pose_cov(self, codes, m: int, infl) -> np.ndarray:
+        """(m, d, d) of the pose influences `infl` (N, d, C) over `pose_names`: correlated in time, the `absorbed`
+        sources about their mean over the drive."""
+        return pose_covariance(codes, m, infl, self.t_s, self.pose_names, self.absorbed, self.drive_t_s,
+                               self.correlation_s)
+
+
+def pose_covariance(codes, m: int, infl, t_s, names, absorbed=(), drive_t_s=None,
+                    correlation_s: float = GNSS_CORRELATION_S) -> np.ndarray:
+    """`correlated_cov` of pose influences (N, d, C) over the sources `names`, the `absorbed` ones as the process
+    minus its mean over `drive_t_s` (what a calibration fitted to the drive took in)."""
+    infl = np.asarray(infl, dtype=np.float64)
+    gone = np.array([n in absorbed for n in names] + [False] * (infl.shape[2] - len(names)), dtype=bool)
+    if not gone.any() or drive_t_s is None:
+        return correlated_cov(codes, m, infl, t_s, correlation_s)
+    return (correlated_cov(codes, m, infl[:, :, ~gone], t_s, correlation_s)
+            + correlated_cov(codes, m, infl[:, :, gone], t_s, correlation_s, reference_t_s=drive_t_s))
 
 
 def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELATION_S,
-                   demean: bool = False) -> np.ndarray:
+                   demean: bool = False, reference_t_s=None) -> np.ndarray:
     """sum_ij rho_ij a_i a_j^T per object (codes 0..m-1) over each source c, for influences infl (N, d, C) of
     unit-variance sources correlated in time, rho_ij = exp(-|t_i - t_j| / correlation_s): (m, d, d). Clicks within
     correlation_s / 50 of each other are summed first (rho > 0.98 there), so an object's cost stays bounded.
-    `demean`: of the process minus its mean over each object's clicks (the part a fitted constant absorbs)."""
+    `demean`: of the process minus its mean over each object's clicks (the part a fitted constant absorbs).
+    `reference_t_s`: of the process minus its mean over those times (a drive's clicks: the part a constant fitted
+    to the whole drive absorbed, e.g. the mean heading error in a fitted camera yaw)."""
     infl = np.asarray(infl, dtype=np.float64)
     n, d, c = infl.shape
     out = np.zeros((m, d, d))
@@ -162,18 +191,46 @@ def correlated_cov(codes, m: int, infl, t_s, correlation_s: float = GNSS_CORRELA
     count = np.bincount(inv, minlength=len(key)).astype(float)
     tc = np.bincount(inv, weights=t_s, minlength=len(key)) / count
     starts = np.searchsorted(key[:, 0], np.arange(m + 1))
+    ref = None if reference_t_s is None else _reference_means(tc, reference_t_s, correlation_s)
     for o in range(m):
         a, b = starts[o], starts[o + 1]
         if a < b:
-            out[o] = _pair_sum(tc[a:b], summed[a:b], correlation_s, count[a:b] if demean else None)
+            out[o] = _pair_sum(tc[a:b], summed[a:b], correlation_s, count[a:b] if demean else None,
+                               ref=None if ref is None else (ref[0][a:b], ref[1]))
     return out
 
 
-def _pair_sum(tc, s, correlation_s: float, count=None, block: int = 1024) -> np.ndarray:
+def _reference_means(tc, reference_t_s, correlation_s: float):
+    """For bins at times tc: rbar_k, the mean correlation of bin k with the reference times, and rr, the mean
+    correlation between the reference times (binned like the clicks, pairs within 8 correlation times)."""
+    tr = np.asarray(reference_t_s, dtype=np.float64)
+    tr = np.sort(tr[np.isfinite(tr)])
+    if tr.size == 0:
+        return np.zeros(len(tc)), 0.0
+    step = correlation_s / 50.0
+    _, inv, cnt = np.unique(np.floor((tr - tr[0]) / step).astype(np.int64), return_inverse=True,
+                            return_counts=True)
+    tref = np.bincount(inv.reshape(-1), weights=tr) / cnt  # each bin at its clicks' mean time, as the clicks
+    w = cnt / cnt.sum()
+
+    def mean_rho(t):
+        out = np.zeros(len(t))
+        for a in range(0, len(t), 1024):
+            tt = t[a:a + 1024]
+            lo = int(np.searchsorted(tref, tt.min() - 8 * correlation_s))
+            hi = int(np.searchsorted(tref, tt.max() + 8 * correlation_s, side="right"))
+            out[a:a + 1024] = np.exp(-np.abs(tt[:, None] - tref[None, lo:hi]) / correlation_s) @ w[lo:hi]
+        return out
+
+    return mean_rho(np.asarray(tc, dtype=np.float64)), float(mean_rho(tref) @ w)
+
+
+def _pair_sum(tc, s, correlation_s: float, count=None, block: int = 1024, ref=None) -> np.ndarray:
     """sum_kl rho_kl s_k s_l^T (over the sources) for bins at times tc (sorted) with sums s (k, d, C); in blocks of
     `block` bins against the bins within 8 correlation times (rho < 3.4e-4 beyond), so a long drive stays cheap.
     With `count` (clicks per bin): for rho' = rho - rbar_k - rbar_l + rbarbar, the covariance of the process minus
-    its mean over the clicks (rbar_k = sum_l count_l rho_kl / N)."""
+    its mean over the clicks (rbar_k = sum_l count_l rho_kl / N); with `ref` (rbar (k,), rr): over the reference
+    times instead (`_reference_means`)."""
     n = len(tc)
     d = s.shape[1]
     out = np.zeros((d, d))
@@ -186,10 +243,13 @@ def _pair_sum(tc, s, correlation_s: float, count=None, block: int = 1024) -> np.
         out += np.einsum("kic,kl,ljc->ij", s[a:b], rho, s[lo:hi])
         if count is not None:
             rbar[a:b] = rho @ count[lo:hi] / count.sum()
-    if count is not None:
+    if count is not None or ref is not None:
+        if ref is not None:
+            rbar, rr = ref
+        else:
+            rr = float(rbar @ count / count.sum())
         tot = s.sum(axis=0)  # (d, C)
         wb = np.einsum("k,kic->ic", rbar, s)
-        rr = float(rbar @ count / count.sum())
         out += -np.einsum("ic,jc->ij", tot, wb) - np.einsum("ic,jc->ij", wb, tot) + rr * np.einsum(
             "ic,jc->ij", tot, tot)
     return out
@@ -735,7 +795,7 @@ def _shared_cov(codes, m: int, use, cov, w, shared: SharedErrors):
     infl = None
     if shared.pose_jac is not None:
         infl = np.einsum("nij,njc->nic", a, shared.pose_jac)
-        tot += correlated_cov(codes, m, infl, shared.t_s, shared.correlation_s)
+        tot += shared.pose_cov(codes, m, infl)
     return (tot[:, 0, 0], tot[:, 0, 1], tot[:, 1, 1]), drive, jbar, infl
 
 

@@ -518,8 +518,8 @@ def _shared_covariance(rig, track, obs: ObservationSet, x, problem, good, latenc
       the GNSS height of the fix the road prior was taken from, which moves the prior's surface.
     Returns (cov, jac (M, 3, K), cov of the click noise, cov of the calibration alone, pose influences (N, 3, C),
     their times (s))."""
-    from geoloc.calibration import POSE_SOURCES, difference_step
-    from geoloc.locate import correlated_cov
+    from geoloc.calibration import POSE_SOURCES, absorbed_pose_sources, difference_step
+    from geoloc.locate import pose_covariance
 
     m, code = obs.m, obs.code
     cams = sorted({cam.name for cam, _ in obs.groups})
@@ -586,7 +586,8 @@ def _shared_covariance(rig, track, obs: ObservationSet, x, problem, good, latenc
     infl = np.concatenate([pose, prior])
     t_all = np.concatenate([t_s, t_fix])
     codes_all = np.concatenate([code, np.arange(m)])
-    corr = correlated_cov(codes_all, m, infl, t_all)
+    # a fitted yaw took in the drive's mean heading error (geoloc.calibration.absorbed_pose_sources)
+    corr = pose_covariance(codes_all, m, infl, t_all, POSE_SOURCES, absorbed_pose_sources(cal, cams), t_s)
     cal_cov = np.einsum("mik,kl,mjl->mij", jac, cal.cov, jac)
     cov = indep + cal_cov + corr
     return cov, jac, indep, cal_cov, (codes_all, infl, t_all)
@@ -670,7 +671,7 @@ def _difference_cov(tri: Triangulated, fused: pd.DataFrame, shared, row_pos, cod
     estimate's click noise, the shared calibration (a pitch error moves a ground-plane base along the ray, a 3D
     point less) and the pose errors of each click (`row_pos`: the estimates rows given to `triangulate`, `code`
     their objects)."""
-    from geoloc.locate import correlated_cov
+    from geoloc.locate import pose_covariance
 
     m = len(tri.lat_deg)
     jg = np.zeros((m, 2, tri.shared_jac.shape[2]))
@@ -683,7 +684,8 @@ def _difference_cov(tri: Triangulated, fused: pd.DataFrame, shared, row_pos, cod
     if pg is not None and tri.pose_influence is not None:
         n = len(row_pos)
         diff = np.concatenate([pg[row_pos] - tri.pose_influence[:n, :2], -tri.pose_influence[n:, :2]])
-        c += correlated_cov(np.concatenate([code, np.arange(m)]), m, diff, tri.pose_t_s, shared.correlation_s)
+        c += pose_covariance(np.concatenate([code, np.arange(m)]), m, diff, tri.pose_t_s, shared.pose_names,
+                             shared.absorbed, shared.drive_t_s, shared.correlation_s)
     return c
 
 

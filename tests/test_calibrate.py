@@ -4,6 +4,7 @@ cannot see, writes a rig that reproduces it; the CLI refuses bad input in one li
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -295,3 +296,56 @@ def test_demo_auto_does_not_lose_to_the_ground_plane(tmp_path):
             assert (d2 < 5.991 * 2).all()
     assert np.median(err["auto"]) <= np.median(err["ground"]) + 1e-3
     assert np.percentile(err["auto"], 95) <= np.percentile(err["ground"], 95) + 1e-3
+
+
+def test_a_drive_mean_taken_in_leaves_only_the_wander(tmp_path):
+    """`correlated_cov(reference_t_s=...)` is the covariance of a Gauss-Markov error minus its mean over the
+    drive's clicks (what a fitted yaw leaves of the heading error): exact against the full covariance matrix,
+    and against a Monte Carlo of the process itself; on a 20 s drive it is far below the whole error."""
+    from geoloc.locate import GNSS_CORRELATION_S, correlated_cov
+
+    tau = GNSS_CORRELATION_S
+    t_drive = np.arange(0.0, 20.0, 0.5)  # the drive's clicks, one per bin
+    obj = np.arange(12, 18)  # one object's clicks among them
+    a = 0.5 + np.abs(np.random.default_rng(3).normal(size=(len(obj), 2, 1)))  # influences, one direction
+    rho = np.exp(-np.abs(t_drive[:, None] - t_drive[None, :]) / tau)
+    m = np.eye(len(t_drive)) - 1.0 / len(t_drive)  # e - mean(e)
+    c_dm = (m @ rho @ m.T)[np.ix_(obj, obj)]
+    exact = np.einsum("ia,ij,jb->ab", a[:, :, 0], c_dm, a[:, :, 0])
+    got = correlated_cov(np.zeros(len(obj), dtype=np.intp), 1, a, t_drive[obj], tau, reference_t_s=t_drive)[0]
+    np.testing.assert_allclose(got, exact, rtol=1e-9, atol=1e-12)
+    whole = correlated_cov(np.zeros(len(obj), dtype=np.intp), 1, a, t_drive[obj], tau)[0]
+    assert np.trace(got) < 0.5 * np.trace(whole)
+    # Monte Carlo: the process at 5 Hz (the simulator's), its drive mean removed, through the influences
+    rng = np.random.default_rng(4)
+    phi = np.exp(-0.5 / tau)
+    e = np.empty((20000, len(t_drive)))
+    e[:, 0] = rng.standard_normal(20000)
+    for i in range(1, len(t_drive)):
+        e[:, i] = phi * e[:, i - 1] + np.sqrt(1 - phi**2) * rng.standard_normal(20000)
+    d = e - e.mean(axis=1, keepdims=True)
+    x = np.einsum("ia,ni->na", a[:, :, 0], d[:, obj])
+    np.testing.assert_allclose(np.cov(x.T), got, rtol=0.05, atol=0.02 * np.trace(got))
+
+
+def test_a_fitted_yaw_takes_in_the_mean_heading_error(tmp_path):
+    """After a fit with the yaw, the fused sigma counts the heading's wander only (the fitted yaw holds the
+    drive's mean heading error); uncalibrated, or without the yaw fitted, the whole heading error."""
+    from geoloc.calibration import absorbed_pose_sources
+
+    s, rig, clicks, _ = _exact_demo(tmp_path)
+    prior = Calibration.prior(rig, 100.0)
+    assert absorbed_pose_sources(prior, [CAM]) == ()
+    cov = np.diag(np.full(len(prior.names), 1e-8))
+    fitted = replace(prior, kind="fitted", fitted=(f"{CAM}.pitch_deg", f"{CAM}.yaw_deg"), cov=cov)
+    no_yaw = replace(fitted, fitted=(f"{CAM}.pitch_deg",))
+    assert absorbed_pose_sources(fitted, [CAM]) == ("heading_deg",)
+    assert absorbed_pose_sources(no_yaw, [CAM]) == ()
+    noise = Noise(gnss_m=0.0, pixel_px=0.01)
+    est = locate(rig, s.track, clicks, latency_ms=100.0, noise=noise)
+    sig = {name: fuse_3d(rig, s.track, est, method="ground", latency_ms=100.0, noise=noise, calibration=c)
+           .set_index("object_id")["sigma_m"] for name, c in (("yaw", fitted), ("no_yaw", no_yaw))}
+    # the demo's 20 s: most of the heading error is its drive mean, which the fitted yaw took in
+    ratio = sig["yaw"] / sig["no_yaw"]
+    assert (ratio < 0.9).all() and ratio.median() < 0.75  # least at the ends of the drive, farthest from its mean
+    assert (sig["yaw"] > 0.05 * sig["no_yaw"]).all()  # its wander over the drive stays
