@@ -1,6 +1,7 @@
 """Calibration benchmark: injected mounting and latency errors, fitted back from the drive's own clicks.
 
-    python -m benchmarks.calibrate [--seeds 3] [--scenarios demo,urban,terrain,highway] [--out benchmarks/out]
+    python -m benchmarks.calibrate [--seeds 3] [--coverage-drives 0] [--scenarios demo,urban,terrain,highway]
+                                   [--out benchmarks/out]
 
 For each of `demo`, `urban`, `terrain` and `highway` and each seed, one drive is simulated without frames
 (`geoloc.simulate.simulate(..., render=False)`) with the simulator's realistic GNSS (RTK 2 cm, 5 Hz, heading 0.1 deg,
@@ -17,7 +18,15 @@ truth:
   rig, the fitted latency and the calibration's covariance;
 - oracle: the true rig and the true latency (the track's own noise stays).
 Figures: p95 of the horizontal error, and coverage = the share of objects whose truth lies inside the stated 95 %
-ellipse (chi-square 2 dof); the fitted parameters against the injected ones (in the correction convention of
+ellipse (chi-square 2 dof), per case with its count k/n, the Wilson interval (as if the objects were independent)
+and the interval resampling whole drives (the objects of one drive share its calibration error and are in or out
+together, so a case's coverage moves in steps of one drive: 3 drives cannot measure 90-98 %), and
+sqrt(median d2 / 1.386) (over- or understatement, from every object). The issue's injected errors are never small
+(|U(0.1, 0.3)|, roll and height always at full size): coverage under them says how a bounded, bimodal error
+meets a normal model, not whether the model is honest. `--coverage-drives N` adds N drives per scenario whose
+errors are drawn from the stated assumption PRIOR itself (normal), scored for coverage alone (1 px clicks, no
+leave-one-out): those give the per-case coverage targets; the fitted parameters against the injected ones (in the
+correction convention of
 `geoloc.calibration`; a drive's mean heading error is part of its yaw, so yaw is compared with the injected yaw plus
 the mean heading error while the objects were seen) with their stated sigmas; and, when cameratransform (the
 benchmark-only extra) is installed, its single-frame landmark fit of a pinhole camera beside ours on the same pixels.
@@ -526,8 +535,7 @@ def main(argv=None) -> int:
     lines += ["", f"Leave-one-out error of the control points (fit without it, its own fused position), all "
               f"cases: median {loo['loo_error_m'].median():.3f} m, p95 {loo['loo_error_m'].quantile(0.95):.3f} m "
               f"(after the fit with it: median {loo['residual_after_m'].median():.3f} m; before: "
-              f"{loo['residual_before_m'].median():.3f} m).", "", "## Targets", "",
-              *cov_lines,
+              f"{loo['residual_before_m'].median():.3f} m).", "", *cov_lines, "## Targets", "",
               _md_table(["target", "measured", ""], [[a, b, "PASS" if c else "FAIL"] for a, b, c in checks]),
               "", "## cameratransform, one frame", ""]
     lines += peer_single_frame()
