@@ -62,6 +62,10 @@ def _off_ground(v) -> str:
     return f"({v['u']:.1f}, {v['v']:.1f}) px: {why}"
 
 
+CALIBRATION_CHANGE = {"apply": "applied a calibration", "revert": "reverted the calibration",
+                      "undo": "undid a calibration change", "redo": "redid a calibration change"}
+
+
 # what a command did and what the listeners hear (`geoloc.workflow.Outcome`, its code one of `OUTCOMES`), from its
 # values; "" where the panel says nothing (the option was so already)
 OUTCOME_TEXT = {
@@ -97,7 +101,8 @@ OUTCOME_TEXT = {
     "changed_elsewhere": lambda v: "changed in another annotator",
     "reloaded": lambda v: "reloaded from the store",
     "not_saved": lambda v: f"NOT SAVED: {v['problem']}",
-    "note": lambda v: str(v["text"]),
+    "calibration_fitted": lambda v: "calibration fitted",
+    "calibration_changed": lambda v: f"{v['analyst']} {CALIBRATION_CHANGE[v['action']]}: estimates recomputed",
 }
 
 

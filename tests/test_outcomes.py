@@ -19,9 +19,6 @@ from geoloc.workflow import OUTCOMES, REFUSALS, Outcome, SessionWorkflow
 
 CAM = "C3_tricam120"
 WORKFLOW = Path(__file__).resolve().parents[1] / "geoloc" / "workflow"
-# modules of the workflow that other work is changing now; their notices still reach the listeners as sentences
-# (passed on as the `note` code) until they speak in codes too
-NOT_YET = {"calibration.py", "queries.py"}
 
 
 def test_every_code_has_its_sentence_in_the_shell_and_no_sentence_lacks_a_code():
@@ -65,11 +62,9 @@ def _sentences(tree: ast.AST):
 def test_the_workflow_package_returns_no_sentences_and_tells_its_listeners_none():
     checked, found = 0, []
     for p in sorted(WORKFLOW.glob("*.py")):
-        if p.name in NOT_YET:
-            continue
         checked += 1
         found += [f"{p.name}:{line}: {src}" for line, src in _sentences(ast.parse(p.read_text()))]
-    assert checked >= 10 and not found, "\n".join(found)
+    assert checked >= 12 and not found, "\n".join(found)
 
 
 def test_the_scan_finds_a_sentence():  # the test above could not fail if the scan found nothing

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from annotator.text import outcome_text
 from geoloc import simulate as sim
 from geoloc.locate import locate_arrays
 from geoloc.plots import control_residuals_png
@@ -76,6 +77,8 @@ def _positions(flow):
 
 def test_the_tab_fit_recovers_the_injected_correction_and_apply_revert_undo_restore(drive, tmp_path):
     flow = _session(drive, tmp_path)
+    heard = []
+    flow.listeners.append(lambda change, notice: heard.append(notice))
     try:
         pts = flow.calibration_controls()
         assert sorted(pts["truth_id"]) == ["M01", "M02", "M03"] and (pts["n_clicks"] > 10).all()
@@ -129,6 +132,14 @@ def test_the_tab_fit_recovers_the_injected_correction_and_apply_revert_undo_rest
         assert (log["what"] == "estimates.recompute").sum() >= 6
         row = log[log["what"] == "calibration.apply"].iloc[0]
         assert row["analyst"] == "kari"
+        # the listeners heard codes, which the shell phrases
+        assert "calibration fitted" in [outcome_text(n) for n in heard if n.code == "calibration_fitted"]
+        said = [outcome_text(n) for n in heard if n.code == "calibration_changed"]
+        assert said == ["kari applied a calibration: estimates recomputed",
+                        "kari reverted the calibration: estimates recomputed",
+                        "kari undid a calibration change: estimates recomputed",
+                        "kari undid a calibration change: estimates recomputed",
+                        "kari redid a calibration change: estimates recomputed"], said
     finally:
         flow.close()
 

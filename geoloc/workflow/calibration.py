@@ -30,6 +30,7 @@ from geoloc.session_calibration import (
     state_of,
     stored_calibration,
 )
+from geoloc.workflow.records import Outcome
 
 
 class CalibrationCommands:
@@ -98,7 +99,8 @@ class CalibrationCommands:
         runs (a second one is refused, not queued: it would fit the same clicks)."""
         with self.lock:
             if self._calibration_runner is None:
-                self._calibration_runner = FitRunner(lambda out: self._notify(None, "calibration fitted", False))
+                self._calibration_runner = FitRunner(
+                    lambda out: self._notify(None, Outcome("calibration_fitted"), False))
             if self._calibration_runner.running:
                 return False
             inputs = fit_inputs(self)
@@ -133,8 +135,7 @@ class CalibrationCommands:
             return ActionResult("apply", "other_rig", detail=exc.problem)
         with self.lock:
             state = applied_state(self.settings, self.latency_source, calibration)
-        return self._set_calibration_state("apply", analyst, state, "calibration.apply",
-                                           f"{analyst} applied a calibration: estimates recomputed")
+        return self._set_calibration_state("apply", analyst, state, "calibration.apply")
 
     def revert_calibration(self, analyst: str) -> ActionResult:
         """Drop the session's calibration (audited, `calibration.revert`, undoable): the recording's rig and the
@@ -144,8 +145,7 @@ class CalibrationCommands:
             if not self.settings.get("calibration"):
                 return ActionResult("revert", "not_calibrated")
             state = reverted_state(self.settings, self.latency_source)
-        return self._set_calibration_state("revert", analyst, state, "calibration.revert",
-                                           f"{analyst} reverted the calibration: estimates recomputed")
+        return self._set_calibration_state("revert", analyst, state, "calibration.revert")
 
     def _replay_calibration(self, analyst: str, redo: bool) -> Change | None:
         """Undo (redo) the analyst's last change when it was a calibration change; None when it was not."""
@@ -158,11 +158,10 @@ class CalibrationCommands:
                 raise UndoError(f"cannot {'redo' if redo else 'undo'}: the calibration was changed since")
         tag = "redo" if redo else "undo"
         r = self._set_calibration_state(tag, analyst, new if redo else old, f"{tag}:{what}",
-                                        f"{analyst} {tag}did a calibration change: estimates recomputed",
                                         **{f"{tag}_of": action_id})
         return r.change
 
-    def _set_calibration_state(self, action: str, analyst: str, state: dict, what: str, text: str, undo_of=None,
+    def _set_calibration_state(self, action: str, analyst: str, state: dict, what: str, undo_of=None,
                                redo_of=None) -> ActionResult:
         """Make `state` the session's calibration state (`SessionWorkflow._change_settings`); an undo / redo is
         refused (UndoError) when another process changed the calibration since."""
@@ -179,5 +178,5 @@ class CalibrationCommands:
                                            state_of(settings_with(old, state)),
                                            f"calibration changed by {analyst}", undo_of, redo_of, check)
             n = len(self.session.observations)
-        self._notify(ch, text)
+        self._notify(ch, Outcome("calibration_changed", {"analyst": analyst, "action": action}))
         return ActionResult(action, change=ch, n_estimates=n, seconds=dt)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pandas as pd
 
+from geoloc.workflow.records import Outcome
 from geoloc.workflow.view import LIVE_COLUMNS, SESSION_ESTIMATE_COLUMNS, SessionView, build_view, live_object
 
 
@@ -84,7 +85,7 @@ class Queries:
 
         est = session_latency(self.rig, self.track, self.view().observations_frame())
         self._latency_estimate = est
-        self._notify(None, "latency estimated", data=False)
+        self._notify(None, Outcome("latency_estimated"), data=False)
         return est
 
     def live_estimates(self) -> pd.DataFrame:

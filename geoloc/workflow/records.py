@@ -64,8 +64,8 @@ OUTCOMES = {
     "changed_elsewhere": "(another process changed the shared store, or its connection was lost or is back)",
     "reloaded": "(the session reloaded its mirror from the store)",
     "not_saved": "problem (the store's `StoreError`, as text)",
-    "note": "text (a notice from a command that still hands over a sentence: the calibration commands and "
-            "`estimate_latency`, until they speak in the codes above)",
+    "calibration_fitted": "(the background calibration fit ended: `calibration_fit` says how)",
+    "calibration_changed": "analyst, action ('apply', 'revert', 'undo', 'redo': estimates recomputed)",
 }
 
 

@@ -387,13 +387,10 @@ class SessionWorkflow(WriteCommands, ProposalCommands, NvdbCommands, Queries, Re
         return getattr(self.session, "write_problem", None)
 
     # -- notifications ----------------------------------------------------------------------------------------
-    def _notify(self, change: Change | None, notice: Outcome | str, data: bool = True) -> None:
-        """Tell the listeners, as fn(change, notice), `notice` an `Outcome` (one of `OUTCOMES`' notices; a sentence
-        handed over by a command that still makes one is passed on as a `note`); `version` counts every notice (the
-        app redraws), `data_version` those that may change estimates, matches or the map (`state_key`): new
-        proposals are not such a change."""
-        if isinstance(notice, str):
-            notice = Outcome("note", {"text": notice})
+    def _notify(self, change: Change | None, notice: Outcome, data: bool = True) -> None:
+        """Tell the listeners, as fn(change, notice), `notice` an `Outcome` (one of `OUTCOMES`' notices);
+        `version` counts every notice (the app redraws), `data_version` those that may change estimates, matches
+        or the map (`state_key`): new proposals are not such a change."""
         self.version += 1
         if data:
             self.data_version += 1
