@@ -1,7 +1,8 @@
 """Shared fixtures. Helpers and paths live in `synth.py` (importable by name from any test).
 
 Tests that read the reference data in ../shared (`synth.SHARED`, or $GEOLOC_SHARED) carry the marker `shared`, set
-by hand (`pytest.mark.shared`) or here for every test that uses the `rig8`, `recording` or `demo_recording` fixtures,
+by hand (`pytest.mark.shared`) or here for every test that uses the `rig8`, `recording`, `demo_recording` or `sim_rec`
+fixtures,
 lives in a module holding a path inside ../shared, or builds recordings with `annotator.testing.make_recording`.
 Without ../shared they FAIL in set-up saying so: a skipped test would pass vacuously, and CI always has it.
 """
@@ -13,7 +14,7 @@ from pathlib import Path
 import pytest
 from synth import RIG_8CAM, SHARED
 
-SHARED_FIXTURES = {"rig8", "recording", "demo_recording"}
+SHARED_FIXTURES = {"rig8", "recording", "demo_recording", "sim_rec"}
 
 
 def pytest_configure(config):
@@ -51,6 +52,29 @@ def rig8():
     from geoloc.rig import load_rig
 
     return load_rig(RIG_8CAM)
+
+
+@pytest.fixture(scope="module")
+def sim_rec(tmp_path_factory):
+    """A 40-frame simulated recording (`annotator.testing.make_recording`: signs S1.., CPOS truth), one per module."""
+    from annotator.testing import make_recording
+    from geoloc.recording import open_recording
+
+    r = open_recording(make_recording(tmp_path_factory.mktemp("sim") / "rec", n_frames=40))
+    yield r
+    r.close()
+
+
+@pytest.fixture
+def sim_flow(sim_rec, tmp_path):
+    """A new SQLite session's workflow on `sim_rec`, default settings, in the test's own folder."""
+    from geoloc.session import DEFAULT_SETTINGS, Session
+    from geoloc.workflow import SessionWorkflow
+
+    f = SessionWorkflow(tmp_path / "session", sim_rec, Session(tmp_path / "session" / "session.sqlite"),
+                        dict(DEFAULT_SETTINGS))
+    yield f
+    f.close()
 
 
 # -- the PostgreSQL store: one throwaway cluster for the run (tests/pgcluster.py), a fresh database per test ----

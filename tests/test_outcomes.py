@@ -11,11 +11,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from annotator.testing import make_recording
 from annotator.text import OUTCOME_TEXT, REFUSAL_TEXT, outcome_text
-from geoloc.recording import open_recording
-from geoloc.session import DEFAULT_SETTINGS, Session
-from geoloc.workflow import OUTCOMES, REFUSALS, Outcome, SessionWorkflow
+from geoloc.workflow import OUTCOMES, REFUSALS, Outcome
 
 CAM = "C3_tricam120"
 WORKFLOW = Path(__file__).resolve().parents[1] / "geoloc" / "workflow"
@@ -75,33 +72,18 @@ def test_the_scan_finds_a_sentence():  # the test above could not fail if the sc
                                          '    return ""\n')))
 
 
-@pytest.fixture(scope="module")
-def rec(tmp_path_factory):
-    r = open_recording(make_recording(tmp_path_factory.mktemp("outcomes") / "rec", n_frames=40))
-    yield r
-    r.close()
-
-
-@pytest.fixture
-def flow(rec, tmp_path):
-    f = SessionWorkflow(tmp_path / "session", rec, Session(tmp_path / "session" / "session.sqlite"),
-                        dict(DEFAULT_SETTINGS))
-    yield f
-    f.close()
-
-
-def _truth(rec, object_id="S1"):
-    c = pd.read_csv(Path(rec.path) / "clicks_truth.csv")
+def _truth(sim_rec, object_id="S1"):
+    c = pd.read_csv(Path(sim_rec.path) / "clicks_truth.csv")
     return c[(c["object_id"] == object_id) & (c["camera"] == CAM) & (c["distance_m"] > 6)].sort_values("frame")
 
 
-def test_commands_return_outcomes_the_shell_phrases_as_before(rec, flow):
+def test_commands_return_outcomes_the_shell_phrases_as_before(sim_rec, sim_flow):
     heard = []
-    flow.listeners.append(lambda change, notice: heard.append(notice))
-    c = _truth(rec)
+    sim_flow.listeners.append(lambda change, notice: heard.append(notice))
+    c = _truth(sim_rec)
     r0 = c.iloc[0]
     frame, u, v = int(r0["frame"]), float(r0["u"]), float(r0["v"])
-    click = flow.add_click("kari", CAM, frame, u, v)
+    click = sim_flow.add_click("kari", CAM, frame, u, v)
     assert click.ok
     oid = click.change.object_id
 
@@ -112,39 +94,39 @@ def test_commands_return_outcomes_the_shell_phrases_as_before(rec, flow):
         got[name] = out
         return outcome_text(out)
 
-    ground = run("probe", flow.pixel_info(CAM, frame, u, v))
+    ground = run("probe", sim_flow.pixel_info(CAM, frame, u, v))
     assert ground == (f"({u:.1f}, {v:.1f}) px: ground {got['probe'].values['range_m']:.1f} m from the camera, "
                       f"±{got['probe'].values['sigma_m']:.2f} m")
     assert got["probe"].values["range_m"] == pytest.approx(click.range_m)
-    assert run("outside", flow.pixel_info(CAM, frame, -50.0, 10.0)) == "(-50.0, 10.0) px: outside the image"
-    sky = run("sky", flow.pixel_info(CAM, frame, u, 5.0))
+    assert run("outside", sim_flow.pixel_info(CAM, frame, -50.0, 10.0)) == "(-50.0, 10.0) px: outside the image"
+    sky = run("sky", sim_flow.pixel_info(CAM, frame, u, 5.0))
     assert got["sky"].code == "pixel.off_ground" and math.isnan(got["sky"].values["range_m"])
     assert sky == f"({u:.1f}, 5.0) px: {got['sky'].values['status'].replace('_', ' ')}"
 
-    assert run("submit", flow.review_object("kari", oid, "submit")) == \
+    assert run("submit", sim_flow.review_object("kari", oid, "submit")) == \
         f"Saved: #{oid} send for review → needs review."
     assert got["submit"].values["status"] == "needs_review" and got["submit"].change is not None
-    assert run("comment", flow.add_comment("rita", oid, "base hidden by snow?")) == f"Saved: comment on #{oid}."
+    assert run("comment", sim_flow.add_comment("rita", oid, "base hidden by snow?")) == f"Saved: comment on #{oid}."
 
-    assert run("auto on", flow.set_auto_accept("kari", True)) == "Proposals are now accepted automatically."
-    assert run("auto again", flow.set_auto_accept("kari", True)) == ""  # the panel says nothing: it was so
+    assert run("auto on", sim_flow.set_auto_accept("kari", True)) == "Proposals are now accepted automatically."
+    assert run("auto again", sim_flow.set_auto_accept("kari", True)) == ""  # the panel says nothing: it was so
     assert got["auto again"].code == "auto_accept.unchanged"
-    assert run("auto off", flow.set_auto_accept("kari", False)) == "Proposals are no longer accepted automatically."
+    assert run("auto off", sim_flow.set_auto_accept("kari", False)) == "Proposals are no longer accepted automatically."
 
-    saved = run("settings", flow.apply_settings("kari", "precise", 40.0))
+    saved = run("settings", sim_flow.apply_settings("kari", "precise", 40.0))
     assert saved.startswith("Settings saved (precise, latency 40 ms); 1 estimates recomputed from the stored "
                             "pixels in ") and saved.endswith(" ms.")
-    assert run("same", flow.apply_settings("kari", "precise", 40.0)) == "Settings unchanged."
+    assert run("same", sim_flow.apply_settings("kari", "precise", 40.0)) == "Settings unchanged."
 
     # proposals: two frames of the same sign, where the truth puts its base, accepted as the worker's would be
     more = c.iloc[[2, 4]]
-    with flow.lock:
-        flow._proposals[oid] = pd.DataFrame({"camera": CAM, "frame": more["frame"].astype(int).to_numpy(),
-                                             "t_us": [flow.frame_t_us(CAM, int(f)) for f in more["frame"]],
-                                             "u": more["u"].to_numpy(float), "v": more["v"].to_numpy(float),
-                                             "score": 0.9})
-    accepted = run("accept", flow.accept_proposals("kari", oid))
-    f = flow.fused[oid]
+    with sim_flow.lock:
+        sim_flow._proposals[oid] = pd.DataFrame({"camera": CAM, "frame": more["frame"].astype(int).to_numpy(),
+                                                 "t_us": [sim_flow.frame_t_us(CAM, int(f)) for f in more["frame"]],
+                                                 "u": more["u"].to_numpy(float), "v": more["v"].to_numpy(float),
+                                                 "score": 0.9})
+    accepted = run("accept", sim_flow.accept_proposals("kari", oid))
+    f = sim_flow.fused[oid]
     assert accepted == (f"Saved: 2 proposal(s) accepted as observations of #{oid}; #{oid} now 3 obs, "
                         f"±{f.sigma_m:.2f} m.")
     assert got["accept"].change.action_id and f.n_obs == 3
@@ -158,13 +140,13 @@ def test_commands_return_outcomes_the_shell_phrases_as_before(rec, flow):
     assert outcome_text(next(n for n in heard if n.code == "clicked")) == f"kari clicked #{oid}"
 
 
-def test_an_undo_that_keeps_an_object_says_so_from_codes(rec, flow):
+def test_an_undo_that_keeps_an_object_says_so_from_codes(sim_rec, sim_flow):
     from annotator.workspace import replay_text
 
-    c = _truth(rec)
-    a = flow.add_click("ana", CAM, int(c.iloc[0]["frame"]), float(c.iloc[0]["u"]), float(c.iloc[0]["v"]))
-    flow.add_click("bo", CAM, int(c.iloc[3]["frame"]), float(c.iloc[3]["u"]), float(c.iloc[3]["v"]),
-                   a.change.object_id)
-    ch = flow.undo_last("ana")
+    c = _truth(sim_rec)
+    a = sim_flow.add_click("ana", CAM, int(c.iloc[0]["frame"]), float(c.iloc[0]["u"]), float(c.iloc[0]["v"]))
+    sim_flow.add_click("bo", CAM, int(c.iloc[3]["frame"]), float(c.iloc[3]["u"]), float(c.iloc[3]["v"]),
+                       a.change.object_id)
+    ch = sim_flow.undo_last("ana")
     assert ch.kept == [(a.change.object_id, 1)]
     assert replay_text(ch).endswith(f"#{a.change.object_id} stays: it has 1 other observation(s)")

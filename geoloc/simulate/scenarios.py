@@ -347,7 +347,7 @@ def terrain(camera: str = DEFAULT_CAMERA) -> Scenario:
         "terrain", "A hilly two-lane country road (7 m, gravel shoulders) driven at 60 km/h: an 8 % climb, a crest "
         "and a sag (vertical curves of ~1000 m radius), 2 % crossfall banked to 3 % towards the inside of the two "
         "bends; 18 signs on the shoulder, in ditches 0.5-1.2 m deep and on embankments 0.4-1.0 m high.",
-        "nothing in the paper (which assumes a flat road): issue 11's terrain drive",
+        "nothing in the paper (which assumes a flat road): bases off the road plane",
         world, car, prof, [camera], lead_s=0.6, tail_s=0.6,
         runs=[Run("terrain 60 km/h", 0.6, prof.duration_s - 0.6, "one pass", [], "60")],
         nvdb={"displaced": 3, "centreline": 2, "missing": 1, "extra": 1}, frame_step=6, terrain=ground,
