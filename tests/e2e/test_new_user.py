@@ -158,11 +158,17 @@ def test_the_map_opens_on_the_drive_and_a_reload_keeps_its_view(tab_factory):
     frame = _live_map(tab)
     v = _map_view(frame)
     assert v["zoom"] >= 14 and v["track_inside"] and min(v["size"]) > 100, v
-    frame.evaluate("() => geolocLiveMap.map.setZoom(geolocLiveMap.map.getZoom() + 2, {animate: false})")
-    want = _map_view(frame)
+    zoom = v["zoom"] + 2
+    frame.evaluate(f"() => geolocLiveMap.map.setZoom({zoom}, {{animate: false}})")
     stored = """() => { const k = Object.keys(localStorage).find(k => k.endsWith("geoloc-annotator-place"));
       const p = k ? JSON.parse(localStorage.getItem(k)) : null; return p && p.map_view; }"""
-    wait_until(lambda: (mv := tab.page.evaluate(stored)) and mv[2] == want["zoom"], "the view kept in the browser")
+
+    def kept():  # the browser holds the view the map shows now (a zoom can move the centre again by a pixel's part)
+        mv, now = tab.page.evaluate(stored), _map_view(frame)
+        return (mv and now["zoom"] == zoom and mv[2] == zoom and abs(mv[0] - now["lat"]) < 1e-7
+                and abs(mv[1] - now["lon"]) < 1e-7 and now)
+
+    want = wait_until(kept, "the view the map shows kept in the browser")
     tab.load(lambda: tab.page.reload())
     tab.text("Analyst: kari")
     got = _map_view(_live_map(tab))
