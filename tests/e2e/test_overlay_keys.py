@@ -82,7 +82,10 @@ def test_labels_beside_the_base_and_h_hides_every_overlay(tab_factory, app, demo
     tab.page.keyboard.press("H")
     tab.text("Overlays shown")
     wait_until(lambda: len(cs.view._nodes) == n_before, "the overlays back")
-    back = tab.wait_canvas_changed(hidden, "the overlays drawn again")
+    tab.wait_canvas_changed(hidden, "the overlays drawn again")
     changed = _changed_px(shown, hidden)
     assert changed > 500, f"hiding the overlays changed only {changed} px"
-    assert _changed_px(shown, back) < changed / 4  # drawn as before (node order may differ by a few pixels)
+    # drawn as before, node order aside (a few pixels); a loaded page may hold still for two screenshots while the
+    # rest of the nodes are on their way, so this waits for the picture, not for a pause
+    wait_until(lambda: _changed_px(shown, tab.canvas_png()) < changed / 4, "the overlays drawn again as before",
+               interval_s=0.1)
