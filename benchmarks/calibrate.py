@@ -12,8 +12,9 @@ exact, or with 1 px of click noise per axis). Control points (0, 3 or 5: CPOS ma
 surface, spread along the drive) come from truth.csv; the objects that are control points in any case are never
 scored. Per case, the fused position (`fuse_3d(method="auto")`, the app's default) of every other object against
 truth:
-- uncalibrated: the nominal rig and the session's latency, with the assumed uncertainty PRIOR (the injected
-  distribution's RMS: pitch, yaw 0.2 deg, roll 0.05 deg, height 2 cm, latency 70 ms);
+- uncalibrated: the nominal rig and the session's latency, with the assumed uncertainty PRIOR (pitch, yaw 0.2 deg,
+  roll 0.05 deg, height 2 cm, latency 70 ms: what a user states for such a rig, through rig.json `geoloc.noise` and
+  `--latency-sigma-ms`; twice `Noise`'s defaults for a DriveWorks-calibrated rig in angle and height);
 - calibrated: `geoloc.calibrate.calibrate` with those control points (none: self-calibration), then the corrected
   rig, the fitted latency and the calibration's covariance;
 - oracle: the true rig and the true latency (the track's own noise stays).
