@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from synth import RIG_8CAM, SHARED
+from synth import RIG_8CAM, SHARED, new_workflow
 
 SHARED_FIXTURES = {"rig8", "recording", "demo_recording", "sim_rec"}
 
@@ -68,11 +68,7 @@ def sim_rec(tmp_path_factory):
 @pytest.fixture
 def sim_flow(sim_rec, tmp_path):
     """A new SQLite session's workflow on `sim_rec`, default settings, in the test's own folder."""
-    from geoloc.session import DEFAULT_SETTINGS, Session
-    from geoloc.workflow import SessionWorkflow
-
-    f = SessionWorkflow(tmp_path / "session", sim_rec, Session(tmp_path / "session" / "session.sqlite"),
-                        dict(DEFAULT_SETTINGS))
+    f = new_workflow(sim_rec, tmp_path)
     yield f
     f.close()
 

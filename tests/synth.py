@@ -97,3 +97,12 @@ def one_line_error(code, err, *needles):
     for n in needles:
         assert n in lines[0], lines[0]
     return lines[0]
+
+
+def new_workflow(recording, tmp_path: Path):
+    """A new SQLite session's workflow on `recording`, default settings, in `tmp_path / "session"` (close it)."""
+    from geoloc.session import DEFAULT_SETTINGS, Session
+    from geoloc.workflow import SessionWorkflow
+
+    folder = tmp_path / "session"
+    return SessionWorkflow(folder, recording, Session(folder / "session.sqlite"), dict(DEFAULT_SETTINGS))

@@ -7,6 +7,7 @@ import sqlite3
 
 import numpy as np
 import pytest
+from synth import new_workflow
 
 from geoloc.errors import InputError
 from geoloc.session import MIGRATIONS, SCHEMA_VERSION, Session
@@ -109,11 +110,7 @@ def stretch(tmp_path_factory):
 
 @pytest.fixture
 def flow(stretch, tmp_path):
-    from geoloc.session import DEFAULT_SETTINGS
-    from geoloc.workflow import SessionWorkflow
-
-    f = SessionWorkflow(tmp_path / "session", stretch, Session(tmp_path / "session" / "session.sqlite"),
-                        dict(DEFAULT_SETTINGS))
+    f = new_workflow(stretch, tmp_path)
     yield f
     f.close()
 
