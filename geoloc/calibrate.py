@@ -74,7 +74,7 @@ from geoloc.calibration import (
 )
 from geoloc.errors import InputError
 from geoloc.io import json_safe
-from geoloc.locate import Noise, correlated_cov, locate, locate_arrays
+from geoloc.locate import GNSS_CORRELATION_S, Noise, correlated_cov, locate, locate_arrays
 from geoloc.rig import S_RDF_TO_FLU, rotation_rpy_deg
 
 DEFAULT_FIT = ("roll", "pitch", "yaw", "height", "latency")
@@ -88,6 +88,8 @@ UNOBSERVABLE_FRACTION = 0.5
 MIN_CLICKS = 2  # an object without control needs this many usable clicks to say anything
 _FD_STEP = {"deg": 1e-3, "m": 1e-4, "ms": 0.1}  # forward-difference steps of the parameters
 _FD_POINT_M = 1e-4
+HEADING_KNOT_S = GNSS_CORRELATION_S / 5.0  # spacing of the heading wander's knots (linear between them): the
+# wander of a first-order Gauss-Markov process between knots this far apart keeps s / (3 tau) of its variance
 
 
 def _unit(name: str) -> str:
@@ -201,7 +203,7 @@ class _Problem:
     """theta (and the 3D points) -> whitened residuals, with the ground points eliminated."""
 
     def __init__(self, rig, track, data: _Data, params: list[str], theta0: dict, latency0: float, noise: Noise,
-                 keep: np.ndarray, drop_control: int | None = None):
+                 keep: np.ndarray, drop_control: int | None = None, wander: bool = True):
         self.rig, self.track, self.d, self.params, self.noise = rig, track, data, params, noise
         self.theta0, self.latency0 = theta0, latency0
         self.bases = {c: _basis(rig, c) for c in rig.cameras}
@@ -239,6 +241,66 @@ class _Problem:
                 self.point_prior_sigma[j] = [s_h, s_h, s_v]
         if self.rows3d.any():
             self._init_3d()
+        self.nh = 0
+        if wander:
+            self._init_heading(loc)
+
+    # -- the heading's wander -----------------------------------------------------------------------------
+    def _init_heading(self, loc):
+        """The GNSS heading's wander as nuisance parameters (the track's heading error, first-order Gauss-Markov
+        of `noise.heading_deg` over GNSS_CORRELATION_S, as `geoloc.locate` models it): knots every HEADING_KNOT_S
+        over the clicks' times, linear between them, with that process as their prior. In the bends a heading
+        error reads as latency (a yaw rate of 10 deg/s turns 0.1 deg into 10 ms), and an object's clicks from
+        several ranges see it (it moves a far click sideways more than a near one), so a fit that sets it to zero
+        puts it into the latency and the yaw. When every clicked camera's yaw is fitted, the knots are held to a
+        zero mean over the clicks: a heading bias is a yaw to every click, and the yaw holds it.
+        Linear in the knots at the start (their effect is a fraction of a degree): a ground click moves by
+        d p / d heading (the rotation of its offset from the antenna), a 3D click's pixel by its derivative."""
+        sd = float(self.noise.heading_deg or 0.0)
+        n = len(self.d.cams)
+        self.nh = 0
+        if not sd > 0 or n == 0:
+            return
+        t_s = self.d.t_us * 1e-6
+        t0, t1 = float(t_s.min()), float(t_s.max())
+        kn = max(int(np.ceil((t1 - t0) / HEADING_KNOT_S)) + 1, 2)
+        step = max((t1 - t0) / (kn - 1), 1e-6)
+        tk = t0 + step * np.arange(kn)
+        f = np.clip((t_s - t0) / step, 0.0, kn - 1.0)
+        i0 = np.minimum(np.floor(f).astype(np.intp), kn - 2)
+        w = np.zeros((n, kn))
+        w[np.arange(n), i0] = 1.0 - (f - i0)
+        w[np.arange(n), i0 + 1] = f - i0
+        yaw_cams = {name.split(".", 1)[0] for name in self.params if name.endswith(".yaw_deg")}
+        if set(self.d.cams) <= yaw_cams:
+            c = w.sum(axis=0)
+            q, _ = np.linalg.qr(np.column_stack([c / np.linalg.norm(c), np.eye(kn)]))
+            basis = q[:, 1:kn]  # the knot vectors whose mean over the clicks is zero
+        else:
+            basis = np.eye(kn)
+        prior = sd**2 * np.exp(-np.abs(tk[:, None] - tk[None, :]) / GNSS_CORRELATION_S)
+        from scipy.linalg import solve_triangular
+
+        chol = np.linalg.cholesky(prior + 1e-12 * sd**2 * np.eye(kn))
+        self.h_prior = solve_triangular(chol, basis, lower=True)  # whitened prior rows per nuisance parameter
+        self.h_click = w @ basis  # each click's heading error (deg) per nuisance parameter
+        self.h_ground = np.radians(1.0) * np.column_stack([np.nan_to_num(loc.north_m),
+                                                           -np.nan_to_num(loc.east_m)])  # m per deg
+        self.h_pixel = np.zeros((n, 2))
+        if self._obs3d is not None:
+            from geoloc.triangulate import param_pixel_jacobian
+
+            obs = self._obs3d
+            zero = np.zeros(len(self._sel3d))
+            kp = param_pixel_jacobian(self.rig, self.track, obs, np.nan_to_num(self.d.x3d0[self.idx3d])[self._code3d],
+                                      self.latency0, "heading_deg", 0.01, zero, zero)
+            self.h_pixel[self._sel3d] = kp / max(self.noise.pixel_px, 1e-3)  # whitened px per deg
+        self.nh = basis.shape[1]
+        self.h_residual_fraction = step / (3.0 * GNSS_CORRELATION_S)
+
+    def heading_of_clicks(self, z) -> np.ndarray:
+        """Each click's heading error (deg) for the nuisance parameters z."""
+        return self.h_click @ z if self.nh else np.zeros(len(self.d.cams))
 
     # -- parameters ---------------------------------------------------------------------------------------
     def _theta_dict(self, theta):
@@ -263,13 +325,16 @@ class _Problem:
                              noise=Noise.zero() if noise is None else noise, uncertainty=noise is not None)
 
     # -- ground points ------------------------------------------------------------------------------------
-    def ground_points(self, theta_d, with_control: bool = True):
-        """Each click's ground-plane position (N, 2) in the drive's plane, each ground object's weighted mean
-        (M, 2) (with its control prior when `with_control`), and the click's status."""
+    def ground_points(self, theta_d, with_control: bool = True, dh_deg=None):
+        """Each click's ground-plane position (N, 2) in the drive's plane (with the heading errors `dh_deg` per
+        click), each ground object's weighted mean (M, 2) (with its control prior when `with_control`), and the
+        click's status."""
         loc = self._locate(theta_d)
         with np.errstate(invalid="ignore"):
             e, n = geodesy.enu_from_latlon(self.d.lat0, self.d.lon0, loc.lat, loc.lon)
         p = np.column_stack([e, n])
+        if dh_deg is not None and self.nh:
+            p = p + dh_deg[:, None] * self.h_ground
         ok = self.ground_rows & np.isfinite(p).all(axis=1)
         code, m = self.d.code, self.m
         w = np.where(ok[:, None], self.w, 0.0)
@@ -325,12 +390,20 @@ class _Problem:
 
     # -- residuals --------------------------------------------------------------------------------------------
     def split(self, x):
-        return x[:self.k], x[self.k:].reshape(-1, 3)
+        """theta, the 3D points (M3, 3), the heading's nuisance parameters."""
+        n3 = 3 * len(self.idx3d)
+        return x[:self.k], x[self.k:self.k + n3].reshape(-1, 3), x[self.k + n3:]
+
+    def start(self) -> np.ndarray:
+        """The starting x: the input calibration, the 3D points where their rays cross, no heading error."""
+        return np.concatenate([np.zeros(self.k), np.nan_to_num(self.d.x3d0[self.idx3d]).ravel(),
+                               np.zeros(self.nh)])
 
     def residuals(self, x):
-        theta, x3d = self.split(x)
+        theta, x3d, z = self.split(x)
         td = self._theta_dict(theta)
-        p, xm, ok = self.ground_points(td)
+        dh = self.heading_of_clicks(z)
+        p, xm, ok = self.ground_points(td, dh_deg=dh)
         dx = p - xm[self.d.code]
         a, b, c = self.lt
         rg = np.column_stack([a * dx[:, 0] + b * dx[:, 1], c * dx[:, 1]])
@@ -342,11 +415,63 @@ class _Problem:
         if self._obs3d is not None:
             uv = self.pixels_3d(td, x3d)
             r3 = (uv - self._obs3d.uv_px) / max(self.noise.pixel_px, 1e-3)
+            if self.nh:
+                r3 = r3 + dh[self._sel3d, None] * self.h_pixel[self._sel3d]
             r3[~np.isfinite(r3)] = 0.0
             parts.append(r3.ravel())
             parts.append(((x3d - self.point_prior_mean) / self.point_prior_sigma).ravel())
         parts.append(theta / self.prior_sigma)
+        if self.nh:
+            parts.append(self.h_prior @ z)
         return np.concatenate(parts)
+
+    def _heading_jacobian(self, x, n_rows: int) -> np.ndarray:
+        """The residuals' derivatives by the heading's nuisance parameters (n_rows, nh), exact (the residuals are
+        linear in them): a ground click moves by its d p / d heading, its object's weighted mean by the mean of
+        those moves; a 3D click's pixel by its derivative; and the prior rows."""
+        theta, _, _ = self.split(x)
+        td = self._theta_dict(theta)
+        n, m, code = len(self.d.cams), self.m, self.d.code
+        jac = np.zeros((n_rows, self.nh))
+        p, _, ok = self.ground_points(td)
+        w = np.where(ok[:, None], self.w, 0.0)
+        mv = self.h_ground[:, :, None] * self.h_click[:, None, :]  # (N, 2, nh): each click's move per parameter
+        mv_w = np.stack([w[:, 0, None] * mv[:, 0] + w[:, 1, None] * mv[:, 1],
+                         w[:, 1, None] * mv[:, 0] + w[:, 2, None] * mv[:, 1]], axis=1)
+        flat = mv_w.reshape(n, -1)
+        b = np.stack([np.bincount(code, weights=flat[:, q], minlength=m) for q in range(flat.shape[1])],
+                     axis=1).reshape(m, 2, self.nh)
+
+        def s(v):
+            return np.bincount(code, weights=v, minlength=m)
+
+        see, sen, snn = s(w[:, 0]), s(w[:, 1]), s(w[:, 2])
+        ctrl = [o for o in self.d.control if o != self.drop_control]
+        for o in ctrl:
+            sig = self.d.control[o][2]
+            see[o] += 1.0 / sig**2
+            snn[o] += 1.0 / sig**2
+        det = see * snn - sen**2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dxe = (snn[:, None] * b[:, 0] - sen[:, None] * b[:, 1]) / det[:, None]
+            dxn = (see[:, None] * b[:, 1] - sen[:, None] * b[:, 0]) / det[:, None]
+        dxm = np.nan_to_num(np.stack([dxe, dxn], axis=1))  # (M, 2, nh)
+        dd = mv - dxm[code]
+        a, bb, c = self.lt
+        rg = np.stack([a[:, None] * dd[:, 0] + bb[:, None] * dd[:, 1], c[:, None] * dd[:, 1]], axis=1)
+        rg[~ok] = 0.0
+        jac[:2 * n] = rg.reshape(2 * n, self.nh)
+        row = 2 * n
+        for o in ctrl:
+            jac[row:row + 2] = dxm[o] / self.d.control[o][2]
+            row += 2
+        if self._obs3d is not None:
+            sel = self._sel3d
+            start = self._start3d()
+            jac[start:start + 2 * len(sel)] = (self.h_pixel[sel, :, None] * self.h_click[sel, None, :]).reshape(
+                2 * len(sel), self.nh)
+        jac[n_rows - self.h_prior.shape[0]:] = self.h_prior
+        return jac
 
     def jacobian(self, x):
         """Forward differences: one evaluation per parameter, three for all 3D points at once (each click's
@@ -364,16 +489,18 @@ class _Problem:
             j3 = np.zeros((len(r0), 3 * n3))
             for axis in range(3):
                 xp = x.copy()
-                xp[self.k + axis::3] += _FD_POINT_M
+                xp[self.k + axis:self.k + 3 * n3:3] += _FD_POINT_M
                 dr = (self.residuals(xp) - r0) / _FD_POINT_M
                 # rows of the 3D clicks and of the point priors depend on one point each: put them in its column
-                start = len(r0) - self.k - 3 * n3 - 2 * len(self._sel3d)
+                start = self._start3d()
                 rows_px = start + np.arange(2 * len(self._sel3d))
                 pt = np.repeat(self._code3d, 2)
                 j3[rows_px, 3 * pt + axis] = dr[rows_px]
                 rows_pr = start + 2 * len(self._sel3d) + np.arange(3 * n3)
                 j3[rows_pr, 3 * np.repeat(np.arange(n3), 3) + axis] = dr[rows_pr]
             jac = np.column_stack([jac, j3])
+        if self.nh:
+            jac = np.column_stack([jac, self._heading_jacobian(x, len(r0))])
         return jac
 
     def pose_response(self, x):
@@ -383,7 +510,7 @@ class _Problem:
         from geoloc.calibration import POSE_SOURCES
         from geoloc.triangulate import param_pixel_jacobian
 
-        theta, x3d = self.split(x)
+        theta, x3d, _ = self.split(x)
         td = self._theta_dict(theta)
         n = len(self.d.cams)
         resp = np.zeros((n, 2, len(POSE_SOURCES)))
@@ -445,12 +572,12 @@ class _Problem:
 @dataclass
 class _Fit:
     x: np.ndarray
-    cov: np.ndarray  # over x
+    cov: np.ndarray  # over theta (the first k of x)
     chi2: float
     dof: int
     scale2: float
     rms_px: float
-    white: np.ndarray = None  # the covariance from the click noise alone (the geometry's information)
+    white: np.ndarray = None  # over theta, from the click noise alone (the geometry's information)
     chi2_pose: float = 0.0  # the chi-square the modelled pose errors are expected to leave in the residuals
 
 
@@ -476,23 +603,40 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
         # mean over the drive taken out: it is part of the fitted yaw (a heading bias and a camera yaw are the
         # same thing to every click), only its wander about that mean is an error
         resp, rows = problem.pose_response(x)
+        if problem.nh:
+            # the heading's wander is in the fit (its nuisance parameters, marginalised in jtj_inv): what the
+            # knots cannot follow between them is left, a fraction of its variance wandering over a knot spacing
+            resp = np.concatenate([resp[:, :, :3], np.sqrt(problem.h_residual_fraction) * resp[:, :, 3:]], axis=2)
+            heading_s = HEADING_KNOT_S
+        else:
+            heading_s = GNSS_CORRELATION_S
         ji = jac[rows]  # (N, 2, K)
-        infl = -np.einsum("kl,nrl,nrc->nkc", jtj_inv, ji, resp)
+        infl = -np.einsum("kl,nrl,nrc->nkc", jtj_inv, ji, resp, optimize=True)  # (N, K, C): d x per source
         t_s = problem.d.t_us * 1e-6
         zeros = np.zeros(len(resp), dtype=np.intp)
-        pose_gnss = correlated_cov(zeros, 1, infl[:, :, :3], t_s)[0]
-        pose_heading = correlated_cov(zeros, 1, infl[:, :, 3:], t_s)[0]
+        k = problem.k
+        pose_gnss = correlated_cov(zeros, 1, infl[:, :k, :3], t_s)[0]
         # the chi-square those pose errors leave in the residuals (they move an object's clicks differently
         # from pass to pass, which the fit cannot take in): E|(I - H) G e|^2 = tr(S) - tr(J^T J C), S their
-        # covariance on the residuals (trace: each click's own), C = the propagated covariance above. Only a
-        # chi-square beyond the click noise's and theirs scales the click noise's part: scaling it by all of it
-        # would count the pose errors twice (they are added by propagation below)
-        chi2_pose = max(float(np.sum(resp**2)) - float(np.trace(jtj @ (pose_gnss + pose_heading))), 0.0)
+        # covariance on the residuals (trace: each click's own), C = their propagated covariance over all of x.
+        # tr(J^T J C) = sum_ij rho_ij <R a_i, R a_j> for J^T J = R^T R: one source per (row of R a_i, source),
+        # so its cost grows with x, not with its square. Only a chi-square beyond the click noise's and theirs
+        # scales the click noise's part: scaling it by all of it would count the pose errors twice (they are
+        # added by propagation below)
+        lam, vec = np.linalg.eigh(jtj)
+        ra = np.einsum("ij,njc->nic", np.sqrt(np.maximum(lam, 0.0))[:, None] * vec.T, infl, optimize=True)
+        n = len(resp)
+        tr_gnss = correlated_cov(zeros, 1, ra[:, :, :3].reshape(n, 1, -1), t_s)[0][0, 0]
+        tr_heading = correlated_cov(zeros, 1, ra[:, :, 3:].reshape(n, 1, -1), t_s, correlation_s=heading_s)[0][0, 0]
+        chi2_pose = max(float(np.sum(resp**2)) - float(tr_gnss + tr_heading), 0.0)
         scale2 = max(1.0, chi2 / (dof + chi2_pose))
-        cov = jtj_inv * scale2
+        cov = jtj_inv[:k, :k] * scale2
         white = cov.copy()
         cov = cov + pose_gnss
-        cov = cov + correlated_cov(zeros, 1, infl[:, :, 3:], t_s, demean=True)[0]
+        # the heading: without its nuisance parameters, its wander about its mean over the drive (the mean is
+        # part of the fitted yaw: a heading bias and a camera yaw are the same thing to every click)
+        cov = cov + correlated_cov(zeros, 1, infl[:, :k, 3:], t_s, correlation_s=heading_s,
+                                   demean=not problem.nh)[0]
     rc = problem.click_residuals(x).ravel()
     rc = rc[rc != 0]
     return _Fit(x, cov, chi2, dof, scale2, float(np.sqrt(np.mean(rc**2))) if rc.size else float("nan"), white,
@@ -648,13 +792,16 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
         params.append(LATENCY)
     keep = np.ones(len(code), dtype=bool)
 
-    def run(params_, keep_, drop=None, x_start=None):
-        pb = _Problem(rig, track, data, params_, theta0, latency_ms, noise, keep_, drop)
-        x0 = np.concatenate([np.zeros(len(params_)), np.nan_to_num(x3d0[is3d]).ravel()]) if x_start is None \
-            else x_start
+    def run(params_, keep_, drop=None, x_start=None, wander=True):
+        pb = _Problem(rig, track, data, params_, theta0, latency_ms, noise, keep_, drop, wander)
+        x0 = pb.start()
+        if x_start is not None:
+            x0[:len(x_start)] = x_start[:len(x0)]
         return pb, _solve(pb, x0, 3.0 * max(_robust_sigma(pb.click_residuals(x0).ravel()), 1.0))
 
-    pb, f1 = run(params, keep)
+    # the first, robust fit without the heading's wander: free to follow every click, its knots would bend
+    # towards an outlier and make its neighbours look like outliers too
+    pb, f1 = run(params, keep, wander=False)
     # outliers: clicks far beyond the robust scale of the first fit
     r = pb.click_residuals(f1.x)
     s = _robust_sigma(r.ravel())

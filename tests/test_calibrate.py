@@ -349,3 +349,26 @@ def test_a_fitted_yaw_takes_in_the_mean_heading_error(tmp_path):
     ratio = sig["yaw"] / sig["no_yaw"]
     assert (ratio < 0.9).all() and ratio.median() < 0.75  # least at the ends of the drive, farthest from its mean
     assert (sig["yaw"] > 0.05 * sig["no_yaw"]).all()  # its wander over the drive stays
+
+
+def test_the_heading_wander_in_the_bends_does_not_become_latency(tmp_path):
+    """On the highway oval the yaw rate reaches 10 deg/s in the bends, where 0.1 deg of GNSS heading error reads
+    as 10 ms of latency. The fit estimates the heading's wander (nuisance parameters with its Gauss-Markov prior)
+    instead of setting it to zero: with exact GNSS positions and clicks, only the heading noise, the latency
+    comes out within 1.5 ms (a fit that ignores the wander is 6 ms off on this drive), and the stated sigma of
+    the latency is no longer the wander's full size."""
+    k = sim.Knobs(**{**sim.Knobs.zero().to_dict(), **{**INJECTED, "gnss_latency_ms": 100.0},
+                     "heading_sigma_deg": 0.1, "gnss_corr_s": 10.0})
+    s = sim.simulate("highway", tmp_path / "highway", seed=1, knobs=k, render=False)
+    rig = load_rig(s.out_dir / "rig.json")
+    ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 4 == 0)]
+    ct = ct.reset_index(drop=True)
+    signs = s.truth[s.truth["object_id"].isin(ct["object_id"])]
+    ctrl = check_control(signs.iloc[np.linspace(0, len(signs) - 1, 3).round().astype(int)])
+    res = calibrate(rig, s.track, ct, ctrl, latency_ms=60.0, noise=Noise(gnss_m=0.0, heading_deg=0.1, pixel_px=0.1),
+                    loo=False)
+    cal = res.calibration
+    assert abs(cal.latency_ms - 100.0) < 1.5, cal.latency_ms
+    assert cal.latency_sigma_ms < 1.0
+    want = _true_correction(rig, k)
+    np.testing.assert_allclose(_fitted(cal)[:2], want[:2], atol=0.01)  # roll, pitch (deg)
