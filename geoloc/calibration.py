@@ -290,6 +290,19 @@ def calibration_beside(rig_path) -> Calibration | None:
     return cal if cal.rig_out and cal.rig_out == rig_fingerprint(load_rig(rig_path)) else None
 
 
+def correction_line(cal: Calibration, camera: str) -> str:
+    """`CAMERA: roll=+0.0123+-0.0329deg ... height=+0.44+-0.45cm`: the fitted corrections of one camera with their
+    sigmas, as the calibration commands print them ("" when none of its parameters was fitted)."""
+    txt = []
+    for p in CAMERA_PARAMETERS:
+        if f"{camera}.{p}" not in cal.fitted:
+            continue
+        v, s = cal.value(f"{camera}.{p}"), cal.sigma(f"{camera}.{p}")
+        word = p.split("_")[0]
+        txt.append(f"{word}={v * 100:+.2f}+-{s * 100:.2f}cm" if p == "height_m" else f"{word}={v:+.4f}+-{s:.4f}deg")
+    return f"{camera}: " + " ".join(txt) if txt else ""
+
+
 def corrected_rig_dict(raw: dict, cal: Calibration) -> dict:
     """The rig.json dict with the corrections of `cal` added to its cameras' `correction_sensor_R_FLU` and
     `correction_rig_T` (created where absent); nothing else changes."""

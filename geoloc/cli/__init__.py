@@ -12,6 +12,7 @@
     geoloc track    --recording R --clicks CLICKS --out PROPOSALS                            (track.py)
     geoloc campaign merge / campaign report                                                  (campaign.py)
     geoloc calibrate --rig RIG --track TRACK --clicks CLICKS [--control CONTROL.csv] --out DIR (calibrate.py)
+    geoloc calibrate-geometry --rig RIG --geometry GEOMETRY.csv [--camera NAME] --out DIR     (geometry.py)
 
 Each command module has `add_commands(subparsers)` and its `cmd_*` handlers and imports only `geoloc.cli.common`
 (the shared parser, flag types, table printing) and the library, so there is no import circle. Bad input exits with
@@ -29,6 +30,7 @@ from geoloc.cli import (
     campaign,
     evaluate,
     export,
+    geometry,
     latency,
     locate,
     nvdb,
@@ -43,7 +45,7 @@ from geoloc.errors import InputError
 __all__ = ["build_parser", "main"]
 
 # the order of `geoloc --help`
-COMMANDS = (locate, evaluate, latency, rig, recording, simulate, nvdb, export, track, campaign, calibrate)
+COMMANDS = (locate, evaluate, latency, rig, recording, simulate, nvdb, export, track, campaign, calibrate, geometry)
 
 
 def build_parser() -> argparse.ArgumentParser:
