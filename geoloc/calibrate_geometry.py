@@ -126,10 +126,11 @@ def read_geometry(path) -> pd.DataFrame:
     return check_geometry(df, str(path))
 
 
-def check_geometry(df: pd.DataFrame, source: str = "geometry", pixel_px: float = 1.0) -> pd.DataFrame:
+def check_geometry(df: pd.DataFrame, source: str = "geometry", pixel_px: float | None = None) -> pd.DataFrame:
     """The measurements, checked: one row per measurement with `kind`, `row` (the spreadsheet row, header = 1),
     `label`, the eight pixel columns (NaN where not used), `length_m`, `sigma_m` (default DEFAULT_LENGTH_SIGMA_M
-    for lengths), `sigma_px` (default `pixel_px`) and `segments` (a vanishing point given as two segments).
+    for lengths), `sigma_px` (default `pixel_px`; None leaves it empty, for `calibrate_geometry` to fill
+    from its click noise) and `segments` (a vanishing point given as two segments).
     InputError naming the row and column for an unknown kind, a missing or extra coordinate, a length or sigma
     that is not positive, two pixels that are one point, segments that are parallel or meet below themselves."""
     if df is None or len(df) == 0:
@@ -177,7 +178,7 @@ def check_geometry(df: pd.DataFrame, source: str = "geometry", pixel_px: float =
             raise InputError(f"column {miss[0]} is empty", source, where)
         if np.isfinite(r["sigma_px"]) and not r["sigma_px"] > 0:
             raise InputError(f"sigma_px is {r['sigma_px']:g}: it must be positive", source, where)
-        if not np.isfinite(r["sigma_px"]):
+        if not np.isfinite(r["sigma_px"]) and pixel_px is not None:
             df.loc[i, "sigma_px"] = float(pixel_px)
         if df.loc[i, "segments"]:
             p = np.array([r[c] for c in PIXEL_COLUMNS], float).reshape(1, 4, 2)
@@ -198,7 +199,7 @@ def _intersections(p: np.ndarray) -> np.ndarray:
     h = np.concatenate([p, np.ones(p.shape[:2] + (1,))], axis=2)
     x = np.cross(np.cross(h[:, 0], h[:, 1]), np.cross(h[:, 2], h[:, 3]))
     d1, d2 = p[:, 1] - p[:, 0], p[:, 3] - p[:, 2]
-    sin = np.abs(np.cross(d1, d2)) / (np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1))
+    sin = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / (np.linalg.norm(d1, axis=1) * np.linalg.norm(d2, axis=1))
     with np.errstate(divide="ignore", invalid="ignore"):
         out = x[:, :2] / x[:, 2:3]
     out[~(sin > PARALLEL_TOLERANCE)] = np.nan
@@ -251,18 +252,23 @@ class _Camera:
                        rpy_deg=Rotation.from_matrix(Rn).as_euler("xyz", degrees=True))
 
 
-def _predict(camera: _Camera, d: np.ndarray, geo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+def _pixels(geo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4) the rows' (u1, v1, u2, v2) and (N,) which rows are lengths: what `_predict` reads."""
+    return geo[["u1", "v1", "u2", "v2"]].to_numpy(float), (geo["kind"] == "length").to_numpy()
+
+
+def _predict(camera: _Camera, d: np.ndarray, pix: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """What the camera with corrections d reads: (the vanishing point of the road direction (2,), the ground
-    distance of each row's two pixels (N,), NaN for vanishing rows and for pixels off the ground)."""
+    distance of each row's two pixels (N,), NaN for vanishing rows and for pixels off the ground); `pix` is
+    `_pixels(rows)`."""
     from geoloc.ground import ground_point
 
+    uv, is_len = pix
     cam = camera.corrected(d)
     ray_cam = cam.R_cam2rig.T @ ROAD_DIRECTION_RIG
     vp, status = cam.model.project(ray_cam[None, :])
     vp = np.where(status[:, None] == 0, vp, np.nan)[0]
-    uv = geo[["u1", "v1", "u2", "v2"]].to_numpy(float)
-    lengths = np.full(len(geo), np.nan)
-    is_len = (geo["kind"] == "length").to_numpy()
+    lengths = np.full(len(uv), np.nan)
     if is_len.any():
         pts, _ = ground_point(cam, uv[is_len].reshape(-1, 2), check_car_mask=False)
         pts = pts.reshape(-1, 2, 3)
@@ -270,16 +276,15 @@ def _predict(camera: _Camera, d: np.ndarray, geo: pd.DataFrame) -> tuple[np.ndar
     return vp, lengths
 
 
-def _length_pixel_gradient(camera: _Camera, d: np.ndarray, geo: pd.DataFrame) -> np.ndarray:
+def _length_pixel_gradient(camera: _Camera, d: np.ndarray, pix) -> np.ndarray:
     """(N, 4) d length / d (u1, v1, u2, v2) per row (zero for vanishing rows), central differences of 0.01 px."""
-    grad = np.zeros((len(geo), 4))
-    cols = ["u1", "v1", "u2", "v2"]
+    uv, is_len = pix
+    grad = np.zeros((len(uv), 4))
     h = 0.01
-    for k, c in enumerate(cols):
-        plus, minus = geo.copy(), geo.copy()
-        plus[c] = plus[c] + h
-        minus[c] = minus[c] - h
-        grad[:, k] = (_predict(camera, d, plus)[1] - _predict(camera, d, minus)[1]) / (2 * h)
+    for k in range(4):
+        e = np.zeros(4)
+        e[k] = h
+        grad[:, k] = (_predict(camera, d, (uv + e, is_len))[1] - _predict(camera, d, (uv - e, is_len))[1]) / (2 * h)
     return np.nan_to_num(grad)
 
 
@@ -290,6 +295,7 @@ class _Problem:
                  rows: np.ndarray | None = None):
         self.camera = camera
         self.geo = geo if rows is None else geo.iloc[rows].reset_index(drop=True)
+        self.pix = _pixels(self.geo)
         self.params = params
         self.index = [CAMERA_PARAMETERS.index(p) for p in params]
         self.prior_sigma = prior_sigma
@@ -305,13 +311,13 @@ class _Problem:
         return d
 
     def set_length_sigmas(self, theta: np.ndarray) -> None:
-        g = _length_pixel_gradient(self.camera, self.d_of(theta), self.geo)
+        g = _length_pixel_gradient(self.camera, self.d_of(theta), self.pix)
         s_px = self.geo["sigma_px"].to_numpy(float)
         s_m = np.nan_to_num(self.geo["sigma_m"].to_numpy(float))
         self.len_sigma = np.sqrt(s_m ** 2 + (s_px * np.linalg.norm(g, axis=1)) ** 2)
 
     def measurement_residuals(self, theta: np.ndarray) -> np.ndarray:
-        vp, lengths = _predict(self.camera, self.d_of(theta), self.geo)
+        vp, lengths = _predict(self.camera, self.d_of(theta), self.pix)
         r_vp = np.einsum("kij,kj->ki", self.vp_white, self.vp_obs - vp[None, :]).ravel()
         is_len = ~self.is_vp
         r_len = (lengths[is_len] - self.geo["length_m"].to_numpy(float)[is_len]) / self.len_sigma[is_len]
@@ -448,8 +454,9 @@ def _reason(name: str, counts: dict, sigma: float, assumed: float) -> str:
 def _table(problem: _Problem, geo, theta, cov, direction, loo_fits) -> pd.DataFrame:
     camera = problem.camera
     d0, d1 = np.zeros(4), problem.d_of(theta)
-    vp0, len0 = _predict(camera, d0, geo)
-    vp1, len1 = _predict(camera, d1, geo)
+    pix = _pixels(geo)
+    vp0, len0 = _predict(camera, d0, pix)
+    vp1, len1 = _predict(camera, d1, pix)
     vp_obs, vp_cov = _given_vanishing_points(geo)
     rows, k_vp = [], 0
     for i, r in geo.reset_index(drop=True).iterrows():
@@ -461,7 +468,7 @@ def _table(problem: _Problem, geo, theta, cov, direction, loo_fits) -> pd.DataFr
                        given=np.nan, before=float(np.linalg.norm(vp0 - g)), after=float(np.linalg.norm(vp1 - g)))
             if loo_theta is not None:
                 th, c = loo_theta
-                vp_l, _ = _predict(camera, problem.d_of(th), geo)
+                vp_l, _ = _predict(camera, problem.d_of(th), pix)
                 jac = _vp_jacobian(problem, th)
                 cc = vp_cov[k_vp] + jac @ c @ jac.T
                 dv = vp_l - g
@@ -473,8 +480,9 @@ def _table(problem: _Problem, geo, theta, cov, direction, loo_fits) -> pd.DataFr
                        after=float(len1[i]))
             if loo_theta is not None:
                 th, c = loo_theta
-                g = _length_jacobian(problem, th, geo.iloc[[i]])
-                pred = float(_predict(camera, problem.d_of(th), geo.iloc[[i]])[1][0])
+                one = _pixels(geo.iloc[[i]])
+                g = _length_jacobian(problem, th, one)
+                pred = float(_predict(camera, problem.d_of(th), one)[1][0])
                 rec.update(loo=pred, loo_sigmas=float((pred - r["length_m"]) / np.sqrt(s ** 2 + g @ c @ g)))
         rows.append(rec)
     cols = ["row", "kind", "label", "direction", "u", "v", "given", "sigma", "unit", "before", "after", "loo",
@@ -487,13 +495,14 @@ def _vp_jacobian(problem: _Problem, theta) -> np.ndarray:
     for k, name in enumerate(problem.params):
         e = np.zeros(len(theta))
         e[k] = _STEP[_unit(name)]
-        a = _predict(problem.camera, problem.d_of(theta + e), problem.geo.iloc[:0])[0]
-        b = _predict(problem.camera, problem.d_of(theta - e), problem.geo.iloc[:0])[0]
+        none = (np.zeros((0, 4)), np.zeros(0, dtype=bool))
+        a = _predict(problem.camera, problem.d_of(theta + e), none)[0]
+        b = _predict(problem.camera, problem.d_of(theta - e), none)[0]
         cols.append((a - b) / (2 * e[k]))
     return np.column_stack(cols)
 
 
-def _length_jacobian(problem: _Problem, theta, rows: pd.DataFrame) -> np.ndarray:
+def _length_jacobian(problem: _Problem, theta, rows) -> np.ndarray:
     out = []
     for k, name in enumerate(problem.params):
         e = np.zeros(len(theta))
@@ -522,7 +531,10 @@ def calibrate_geometry(rig, geometry: pd.DataFrame, camera: str | None = None, f
         camera = next(iter(rig.cameras))
     name = rig.camera(camera).name
     words = parse_fit(",".join(fit) if not isinstance(fit, str) else fit)
-    geo = check_geometry(geometry.drop(columns=["row", "segments"], errors="ignore"), src, noise.pixel_px)
+    given = geometry.drop(columns=["segments"], errors="ignore")
+    geo = check_geometry(given.drop(columns=["row"], errors="ignore"), src, noise.pixel_px)
+    if "row" in given.columns:  # checked already (read_geometry): keep its spreadsheet rows for the messages
+        geo["row"] = given["row"].to_numpy()
     cam = _Camera.of(rig, name)
     _check_on_ground(cam, geo, src)
     params = [p for p in CAMERA_PARAMETERS if p in {FIT_WORDS[w] for w in words}]
