@@ -232,6 +232,19 @@ def test_bad_input_exits_2_with_one_line(tmp_path, capsys, csv, args, needles):
     assert not (tmp_path / "cal").exists()
 
 
+def test_out_in_the_rigs_own_folder_is_refused_and_the_rig_kept(tmp_path, capsys):
+    """--out the folder of the input rig.json would overwrite it with the corrected rig: refused, nothing written."""
+    from geoloc.cli import main
+
+    write_rig(tmp_path / "rig.json", rig_dict())
+    (tmp_path / "geometry.csv").write_text(GOOD)
+    before = (tmp_path / "rig.json").read_bytes()
+    code = main(["calibrate-geometry", "--rig", str(tmp_path / "rig.json"), "--geometry",
+                 str(tmp_path / "geometry.csv"), "--out", str(tmp_path)])
+    one_line_error(code, capsys.readouterr().err, "--out", "refusing to overwrite an input")
+    assert (tmp_path / "rig.json").read_bytes() == before and not (tmp_path / "calibration.json").exists()
+
+
 def test_a_rig_of_several_cameras_needs_the_camera_named():
     rig = rig_from_dict(rig_dict())
     two = rig_dict()
@@ -322,7 +335,7 @@ def test_the_real_image_from_its_vanishing_point_and_one_dash(fv286_rig, tmp_pat
 def test_the_real_image_disagrees_with_a_flat_pinhole_road_beyond_the_near_dash(fv286_rig):
     """What the fit cannot make right, pinned: with every measurement (the next dash ~25 m ahead, the gap before
     the near dash at the image's corner, both lane widths), a flat road seen through a distortion-free pinhole
-    does not fit them all: the far dash still reads ~10.5 m and the corner gap ~2.5 m, chi-square is ~8 per
+    does not fit them all: the far dash still reads ~10.5 m and the corner gap ~2.5 m, chi-square is ~7 per
     degree of freedom, and the fit says so by scaling its covariance (the sigmas grow; pitch stays ~0.7 deg)."""
     rig = load_rig(fv286_rig)
     geo = pd.DataFrame([dict(kind="vanishing", label="vp", u1=VP_BY_HAND[0], v1=VP_BY_HAND[1]),

@@ -26,7 +26,7 @@ from geoloc.cli.common import LATENCY_MS, POSITIVE
 
 
 def _measurement_line(r) -> str:
-    name = f"row {r.row} {r.kind}" + (f" ({r.label})" if r.label else "") + (
+    name = f"row {r.row} {r.kind}" + (f" \"{r.label}\"" if r.label else "") + (
         f", {r.direction}" if r.direction != "-" else "")
     loo = "" if r.loo != r.loo else f"; leave-one-out {r.loo:.3f}{' px off' if r.unit == 'px' else ' m'} " \
                                      f"({r.loo_sigmas:+.1f} sigma)"
