@@ -102,13 +102,15 @@ def _unit(name: str) -> str:
 
 
 def parse_fit(text) -> tuple[str, ...]:
-    """`--fit roll,pitch,yaw,height` -> the words (InputError for an unknown one)."""
+    """`--fit roll,pitch,yaw,height` -> the words (InputError for an unknown one, and for latency: one image says
+    nothing about timing)."""
+    from geoloc.calibrate import parse_fit as parse_words
+
     if text is None:
         return DEFAULT_FIT
-    words = tuple(dict.fromkeys(w.strip().lower() for w in str(text).split(",") if w.strip()))
-    bad = [w for w in words if w not in FIT_WORDS]
-    if bad or not words:
-        raise InputError(f"unknown parameter(s) {', '.join(bad) or '(none)'}: give a comma-separated subset of "
+    words = parse_words(text)
+    if "latency" in words:
+        raise InputError(f"latency is not fitted from one image: give a comma-separated subset of "
                          f"{','.join(DEFAULT_FIT)}", where="--fit")
     return words
 

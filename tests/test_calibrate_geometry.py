@@ -197,7 +197,7 @@ def test_cli_writes_the_rig_and_prints_the_camera_line(tmp_path):
     assert code == 0, err
     line = [ln for ln in out.splitlines() if ln.startswith(f"{CAM}: ")]
     assert len(line) == 1 and "pitch=+0.70" in line[0] and "yaw=-0.60" in line[0], out
-    assert "leave-one-out" in out and "row 3 length (dash), along" in out
+    assert "leave-one-out" in out and 'row 3 length "dash", along' in out
     cal = read_calibration(tmp_path / "cal" / "calibration.json")
     assert cal.meta["measurements"][1]["given"] == 9.0
     d = json.loads((tmp_path / "cal" / "rig.json").read_text())
@@ -219,7 +219,8 @@ GOOD = "kind,u1,v1,u2,v2,length_m\nvanishing,959,383,,,\nlength,500,800,600,700,
     ("kind,u1,v1,u2,v2,u3,v3\nvanishing,0,900,100,800,900,900\n", (), ["row 2", "u4 is empty"]),
     ("kind,v1\nvanishing,900\n", (), ["geometry.csv", "u1"]),
     (GOOD, ("--camera", "nosuch"), ["no camera named 'nosuch'"]),
-    (GOOD, ("--fit", "latency"), ["--fit", "unknown parameter(s) latency"]),
+    (GOOD, ("--fit", "latency"), ["--fit", "latency is not fitted from one image"]),
+    (GOOD, ("--fit", "pitch,tilt"), ["--fit", "unknown parameter(s) tilt"]),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, capsys, csv, args, needles):
     from geoloc.cli import main
