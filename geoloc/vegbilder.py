@@ -22,9 +22,11 @@ parallel (within 1.5 deg; their inner edges 3.9 and 3.7 m apart at ~10.8 and ~6.
 for this road) and the centre line's dashes 10.6 m + 2.9 m gap (the
 Norwegian warning line is 9 + 3 m: the calibration's horizon makes distances ~12 % long in this image). So the
 calibration is good to about 0.7 deg in pitch and yaw: that is the camera uncertainty the recording declares
-(rig.json `geoloc.noise`, used by `geoloc.locate`). `Tilt` (-0.0315) is kept but not used: a roll of 1.8 deg is
-one reading, not checked. The JPEG (2692x1032) is two camera images side by side (a seam at column 1346 with a
-~10 px jump in the lane line); one pinhole over both is an approximation of a few pixels near the seam.
+(rig.json `geoloc.noise`, used by `geoloc.locate`); `geoloc calibrate-geometry` fits the correction from such a
+vanishing point and known lengths in the image (geoloc.calibrate_geometry). `Tilt` (-0.0315) is kept but not
+used: a roll of 1.8 deg is one reading, not checked. The JPEG (2692x1032) is two camera images side by side (a
+seam at column 1346 with a ~10 px jump in the lane line); one pinhole over both is an approximation of a few pixels
+near the seam.
 
 Positions
 ---------

@@ -63,8 +63,9 @@ def cmd_calibrate_geometry(args) -> int:
         print(_measurement_line(r))
     for line in result.lines:
         print(line)
-    print(f"wrote {p_rig} and {p_cal}; use it as the recording's rig.json, or: geoloc locate --rig {p_rig}",
-          file=sys.stderr)
+    print(f"wrote {p_rig} and {p_cal}; use: geoloc locate --rig {p_rig} (with the fitted sigmas of the "
+          "calibration.json beside it; as a recording's rig.json it corrects the camera but keeps the rig's "
+          "declared sigmas)", file=sys.stderr)
     return 0
 
 
