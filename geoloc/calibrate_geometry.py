@@ -8,8 +8,8 @@
 Where a recording has no control points (the road authority's road images, Vegbilder, are single images with a
 ground calibration of their own, geoloc.vegbilder), the road itself is the control: lane lines run parallel to the
 road, a lane is about 3.5 m wide, the Norwegian warning line's dashes are 9 m with 3 m gaps. This is the
-single-camera, single-image calibration from vanishing points and known lengths of photogrammetry (and of
-cameratransform's horizon / landmark fit), written for the rig conventions of `geoloc.calibration`.
+single-camera, single-image calibration from vanishing points and known lengths of photogrammetry (and of the
+closest peer's horizon / landmark fit of a static camera), written for the rig conventions of `geoloc.calibration`.
 
 Conventions (those of `geoloc.calibration`)
 -------------------------------------------
@@ -28,7 +28,9 @@ angle to its lane reads that angle as camera yaw, and a change of grade or cross
 reads as pitch or roll. The measurements (GEOMETRY.csv rows, `check_geometry`):
 - `vanishing`: the vanishing point of lines parallel to the road (lane lines, edge lines): given directly as
   (u1, v1), or as two image segments (u1, v1)-(u2, v2) and (u3, v3)-(u4, v4) along two such lines, whose
-  intersection it is. Predicted: the projection of the rig's x direction through the corrected camera. Residual:
+  intersection it is (through the camera model's rays, so a fisheye's curved image of a straight line is no
+  error). Predicted: the projection of the rig's x direction (behind, for a camera looking back) through the
+  corrected camera. Residual:
   the 2-vector given - predicted, whitened by the given point's covariance (click noise sigma_px on u1, v1; for
   two segments the intersection's covariance, first-order from sigma_px on each of the 8 coordinates: segments
   that are short or far from the vanishing point extrapolate far and weigh little). It fixes pitch and yaw; roll
@@ -141,7 +143,7 @@ def check_geometry(df: pd.DataFrame, source: str = "geometry", pixel_px: float |
     for c in NUMERIC_COLUMNS:
         df[c] = pd.to_numeric(df[c], errors="coerce") if c in df.columns else np.nan
     df["kind"] = df["kind"].astype(str).str.strip().str.lower()
-    df["label"] = df["label"].astype(str).str.strip() if "label" in df.columns else ""
+    df["label"] = df["label"].fillna("").astype(str).str.strip() if "label" in df.columns else ""
     df["row"] = np.arange(len(df)) + 2
     df["segments"] = False
     for i, r in df.iterrows():
@@ -208,19 +210,38 @@ def _intersections(p: np.ndarray) -> np.ndarray:
     return out
 
 
-def vanishing_point(segments_px, sigma_px) -> tuple[np.ndarray, np.ndarray]:
-    """The intersection of two image segments per row ((N, 4, 2): two pixels of each) and its (N, 2, 2)
+def _ray_intersections(p: np.ndarray, model) -> np.ndarray:
+    """(N, 2) the vanishing points of the lines through p[:, 0], p[:, 1] and p[:, 2], p[:, 3] ((N, 4, 2) pixels)
+    in a camera `model`: a straight line in the world is a plane of rays through the camera centre (normal
+    r1 x r2), whatever the lens does to its image; two parallel lines' planes meet in their direction, whose
+    image (in front of the camera) is the vanishing point."""
+    rays, _ = model.unproject(p.reshape(-1, 2))
+    r = rays.reshape(-1, 4, 3)
+    d = np.cross(np.cross(r[:, 0], r[:, 1]), np.cross(r[:, 2], r[:, 3]))
+    d = d * np.where(d[:, 2:3] < 0, -1.0, 1.0)
+    uv, status = model.project(d / np.linalg.norm(d, axis=1, keepdims=True))
+    return np.where(status[:, None] == 0, uv, np.nan)
+
+
+def vanishing_point(segments_px, sigma_px, model=None) -> tuple[np.ndarray, np.ndarray]:
+    """The vanishing point of two lines per row, each given by two of its pixels ((N, 4, 2)), and its (N, 2, 2)
     covariance from `sigma_px` (scalar or (N,)) of click noise on each of the 8 coordinates (first order, by
-    central differences; the points are small against any image, so 1e-3 px steps are exact enough)."""
+    central differences; 1e-3 px steps). Without `model` the intersection of the two image segments (a pinhole:
+    straight lines stay straight); with a camera model, through its rays (`_ray_intersections`: exact for a
+    fisheye too, where the image of a straight line is curved)."""
     p = np.asarray(segments_px, float).reshape(-1, 4, 2)
     n = len(p)
-    vp = _intersections(p)
+
+    def f(q):
+        return _intersections(q) if model is None else _ray_intersections(q, model)
+
+    vp = f(p)
     jac = np.zeros((n, 2, 8))
     h = 1e-3
     for k in range(8):
         dp = np.zeros((4, 2))
         dp.flat[k] = h
-        jac[:, :, k] = (_intersections(p + dp) - _intersections(p - dp)) / (2 * h)
+        jac[:, :, k] = (f(p + dp) - f(p - dp)) / (2 * h)
     s2 = np.broadcast_to(np.asarray(sigma_px, float) ** 2, (n,))
     return vp, s2[:, None, None] * (jac @ jac.transpose(0, 2, 1))
 
@@ -267,7 +288,9 @@ def _predict(camera: _Camera, d: np.ndarray, pix: tuple[np.ndarray, np.ndarray])
 
     uv, is_len = pix
     cam = camera.corrected(d)
-    ray_cam = cam.R_cam2rig.T @ ROAD_DIRECTION_RIG
+    # lines along the road meet at the image of the road's direction ahead, or behind for a camera looking back
+    ahead = 1.0 if camera.cam.axis_rig[0] >= 0 else -1.0
+    ray_cam = cam.R_cam2rig.T @ (ahead * ROAD_DIRECTION_RIG)
     vp, status = cam.model.project(ray_cam[None, :])
     vp = np.where(status[:, None] == 0, vp, np.nan)[0]
     lengths = np.full(len(uv), np.nan)
@@ -302,7 +325,7 @@ class _Problem:
         self.index = [CAMERA_PARAMETERS.index(p) for p in params]
         self.prior_sigma = prior_sigma
         self.is_vp = (self.geo["kind"] == "vanishing").to_numpy()
-        self.vp_obs, self.vp_cov = _given_vanishing_points(self.geo)
+        self.vp_obs, self.vp_cov = _given_vanishing_points(self.geo, camera.cam.model)
         self.vp_white = np.array([np.linalg.inv(np.linalg.cholesky(c)) for c in self.vp_cov]).reshape(-1, 2, 2)
         self.len_sigma = np.ones(len(self.geo))
         self.set_length_sigmas(np.zeros(len(params)))
@@ -360,7 +383,7 @@ class _Problem:
         return cov, chi2, dof
 
 
-def _given_vanishing_points(geo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+def _given_vanishing_points(geo: pd.DataFrame, model) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) the given vanishing points of the `vanishing` rows, (K, 2, 2) their covariance."""
     vps = geo[geo["kind"] == "vanishing"]
     if len(vps) == 0:
@@ -371,7 +394,7 @@ def _given_vanishing_points(geo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     obs = p[:, 0].copy()
     cov = (s ** 2)[:, None, None] * np.eye(2)[None]
     if seg.any():
-        obs[seg], cov[seg] = vanishing_point(p[seg], s[seg])
+        obs[seg], cov[seg] = vanishing_point(p[seg], s[seg], model)
     return obs, cov
 
 
@@ -459,7 +482,7 @@ def _table(problem: _Problem, geo, theta, cov, direction, loo_fits) -> pd.DataFr
     pix = _pixels(geo)
     vp0, len0 = _predict(camera, d0, pix)
     vp1, len1 = _predict(camera, d1, pix)
-    vp_obs, vp_cov = _given_vanishing_points(geo)
+    vp_obs, vp_cov = _given_vanishing_points(geo, camera.cam.model)
     rows, k_vp = [], 0
     for i, r in geo.reset_index(drop=True).iterrows():
         rec = {"row": int(r["row"]), "kind": r["kind"], "label": r["label"], "direction": direction[i]}

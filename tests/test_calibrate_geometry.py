@@ -175,6 +175,43 @@ def test_leave_one_out_finds_the_wrong_length():
     assert "the covariance is scaled by" in res.statement
 
 
+@pytest.mark.shared
+@pytest.mark.parametrize("camera, ahead", [("C3_tricam120", 1.0), ("C4_rearCam", -1.0)])
+def test_an_ftheta_camera_of_the_naplab_rig_looking_ahead_or_back(camera, ahead):
+    """The NAPLab rig's f-theta cameras, the front one and the rear one (lines along the road meet behind the
+    car there): injected pitch, yaw and height come back from a vanishing point, a dash and two lane widths."""
+    from synth import RIG_8CAM
+
+    raw = json.loads(RIG_8CAM.read_text())
+    rig = rig_from_dict(raw, str(RIG_8CAM))
+    true = json.loads(json.dumps(raw))
+    s = next(x for x in true["rig"]["sensors"] if x["name"] == camera)
+    old = (s.get("correction_sensor_R_FLU") or {}).get("roll-pitch-yaw", [0.0, 0.0, 0.0])
+    s["correction_sensor_R_FLU"] = {"roll-pitch-yaw": [old[0], old[1] + 0.3, old[2] - 0.2]}
+    t = s.get("correction_rig_T") or [0.0, 0.0, 0.0]
+    s["correction_rig_T"] = [t[0], t[1], t[2] + 0.03]
+    cam = rig_from_dict(true, "true").cameras[camera]
+    x0 = cam.t_rig_m[0]
+
+    def uv(points):
+        p = np.column_stack([np.asarray(points, float), np.zeros(len(points))])
+        out, status = rig_to_pixel(cam, p)
+        assert (status == 0).all()
+        return out
+
+    lines = uv([[x0 + ahead * 8, 1.75], [x0 + ahead * 20, 1.75], [x0 + ahead * 8, -1.75], [x0 + ahead * 20, -1.75]])
+    rows = [dict(kind="vanishing", **dict(zip(["u1", "v1", "u2", "v2", "u3", "v3", "u4", "v4"], lines.ravel(),
+                                                strict=True)))]
+    for (a, b), length in (([[8, 1.75], [17, 1.75]], 9.0), ([[10, 1.75], [10, -1.75]], 3.5),
+                           ([[20, 1.75], [20, -1.75]], 3.5)):
+        e = uv([[x0 + ahead * a[0], a[1]], [x0 + ahead * b[0], b[1]]])
+        rows.append(dict(kind="length", u1=e[0, 0], v1=e[0, 1], u2=e[1, 0], v2=e[1, 1], length_m=length,
+                         sigma_m=TINY_M))
+    res = calibrate_geometry(rig, pd.DataFrame(rows), camera=camera, fit=("pitch", "yaw", "height"), noise=EXACT)
+    got = fitted(res.calibration, camera)
+    assert abs(got[1] - 0.3) < 0.01 and abs(got[2] + 0.2) < 0.01 and abs(got[3] - 0.03) < 0.002, got
+
+
 # ------------------------------------------------------------------------------------------- the command line
 
 
