@@ -32,12 +32,17 @@ assumed uncertainty (`Noise`: roll, pitch, yaw, height, latency; FIT_PRIOR where
 cannot see stays at about its assumption and the others' covariance includes it; a weak prior on each 3D point
 (POINT_PRIOR_M).
 
+The heading's wander: the track's heading error (`Noise.heading_deg`, Gauss-Markov over GNSS_CORRELATION_S) as
+nuisance parameters, knots every HEADING_KNOT_S with that process as their prior, zero-mean over the clicks when
+every clicked camera's yaw is fitted (a heading bias and a camera yaw are the same thing to every click, so the
+yaw holds the mean); `_Problem._init_heading` says why (in a bend it reads as latency).
+
 Solver: `scipy.optimize.least_squares` (trust region reflective) with the `soft_l1` loss, three rounds: robust fit
-at the robust scale of the start; clicks whose residual exceeds OUTLIER_SIGMAS robust sigmas are dropped; the final
-fit. The covariance is (J^T J)^-1 at the solution, scaled by the reduced chi-square when that exceeds 1, plus the
-GNSS and heading errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`;
-the heading's mean over the drive taken out, since it is part of the fitted yaw: a heading bias and a camera yaw
-are the same thing to every click). The observability test: a parameter whose
+at the robust scale of the start, without the heading's wander; clicks whose residual exceeds OUTLIER_SIGMAS robust
+sigmas are dropped; the final fit, with it. The covariance is (J^T J)^-1 at the solution (the heading's knots
+marginalised in it), scaled by the reduced chi-square beyond what the modelled pose errors leave, plus the GNSS
+errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`) and the part of
+the heading's wander the knots cannot follow. The observability test: a parameter whose
 1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
 observable from this drive: the fit leaves it at about its assumption (near the input value, sigma near the
 assumed), and says so. Typical cases: latency at constant speed on a straight road without control points (it
