@@ -597,7 +597,9 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
     r = problem.residuals(x)
     jac = problem.jacobian(x)
     n_res = int(np.count_nonzero(r))
-    dof = max(n_res - len(x), 1)
+    # the ground points are unknowns too, eliminated (two each): they take two degrees of freedom per object
+    ground_objects = np.unique(problem.d.code[problem.ground_rows])
+    dof = max(n_res - len(x) - 2 * len(ground_objects), 1)
     chi2 = float(r @ r)
     with np.errstate(invalid="ignore", divide="ignore"):
         jtj = jac.T @ jac
