@@ -853,6 +853,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
             "fit_asked": list(fit), "cameras_fitted": list(cameras),
             "unobservable": unobs, "n_clicks": int(len(clicks)), "n_clicks_used": int(keep.sum()),
             "n_outliers": int(len(outliers)), "outliers": outliers.to_dict("records"),
+            "latency_sigma_understated": _latency_sigma_too_small(fitted, unobs, data, ctrl is not None),
             "n_objects": len(ids), "n_free_3d_points": int(is3d.sum()), "n_control": len(control_pts),
             "rms_click_residual_sigmas": f2.rms_px, "residual_scale": float(np.sqrt(f2.scale2)),
             "control": ctab.to_dict("records")}
@@ -939,6 +940,13 @@ def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth, loo: boo
     return pd.DataFrame(rows, columns=cols)
 
 
+def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> bool:
+    """The case where `benchmarks.calibrate_mc` found the fitted latency's stated sigma several times too small:
+    a latency fitted (and observable) without control points, every object a free 3D point."""
+    return (LATENCY in fitted and not has_control and bool(data.is3d.all())
+            and all(u["parameter"] != LATENCY for u in unobs))
+
+
 def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit) -> str:
     how = (f"{len(data.control) + len(data.control_3d)} control point(s) and the multi-view consistency of "
            f"{len(data.ids)} object(s)"
@@ -950,6 +958,11 @@ def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, 
                                                                   for u in unobs) + ".")
     if n_out:
         parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
+    if _latency_sigma_too_small(fitted, unobs, data, has_control):
+        parts.append("Caution: without control points, on a drive where every object is a free 3D point, the "
+                     "fitted latency's sigma is several times too small (the GNSS and heading errors move it "
+                     "more than the fit states; docs/calibration.md): give control points, or fit without the "
+                     "latency.")
     parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "
                  f"by {np.sqrt(fit.scale2):.2f}.")
     return " ".join(parts)

@@ -15,7 +15,7 @@ from synth import synthetic_track
 from geoloc import geodesy
 from geoloc import simulate as sim
 from geoloc.calibrate import calibrate, check_control, write_calibration
-from geoloc.calibration import Calibration, calibration_beside, read_calibration, rig_fingerprint
+from geoloc.calibration import LATENCY, Calibration, calibration_beside, read_calibration, rig_fingerprint
 from geoloc.cli import main
 from geoloc.errors import InputError
 from geoloc.locate import Noise, locate, locate_arrays
@@ -372,3 +372,22 @@ def test_the_heading_wander_in_the_bends_does_not_become_latency(tmp_path):
     assert cal.latency_sigma_ms < 1.0
     want = _true_correction(rig, k)
     np.testing.assert_allclose(_fitted(cal)[:2], want[:2], atol=0.01)  # roll, pitch (deg)
+
+
+def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path):
+    """Without control points on a drive where every object is a free 3D point (the terrain drive: a track with
+    pitch and roll), the fitted latency's stated sigma is known to be several times too small
+    (`benchmarks.calibrate_mc`): the statement says so, and calibration.json flags it; with control points not."""
+    s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
+    rig = load_rig(s.out_dir / "rig.json")
+    ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
+    ct = ct.reset_index(drop=True)
+    noise = Noise(pixel_px=1.0, latency_ms=70.0)  # a latency assumed known to 70 ms: the bends observe it better
+    alone = calibrate(rig, s.track, ct, None, latency_ms=100.0, noise=noise, loo=False)
+    assert alone.calibration.meta["n_free_3d_points"] == alone.calibration.meta["n_objects"]
+    assert LATENCY not in {u["parameter"] for u in alone.unobservable}
+    assert "Caution" in alone.statement and alone.calibration.meta["latency_sigma_understated"]
+    signs = s.truth[s.truth["object_id"].isin(ct["object_id"])]
+    ctrl = check_control(signs.iloc[np.linspace(0, len(signs) - 1, 3).round().astype(int)])
+    held = calibrate(rig, s.track, ct, ctrl, latency_ms=100.0, noise=noise, loo=False)
+    assert "Caution" not in held.statement and not held.calibration.meta["latency_sigma_understated"]
