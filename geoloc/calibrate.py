@@ -32,12 +32,17 @@ assumed uncertainty (`Noise`: roll, pitch, yaw, height, latency; FIT_PRIOR where
 cannot see stays at about its assumption and the others' covariance includes it; a weak prior on each 3D point
 (POINT_PRIOR_M).
 
+The heading's wander: the track's heading error (`Noise.heading_deg`, Gauss-Markov over GNSS_CORRELATION_S) as
+nuisance parameters, knots every HEADING_KNOT_S with that process as their prior, zero-mean over the clicks when
+every clicked camera's yaw is fitted (a heading bias and a camera yaw are the same thing to every click, so the
+yaw holds the mean); `_Problem._init_heading` says why (in a bend it reads as latency).
+
 Solver: `scipy.optimize.least_squares` (trust region reflective) with the `soft_l1` loss, three rounds: robust fit
-at the robust scale of the start; clicks whose residual exceeds OUTLIER_SIGMAS robust sigmas are dropped; the final
-fit. The covariance is (J^T J)^-1 at the solution, scaled by the reduced chi-square when that exceeds 1, plus the
-GNSS and heading errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`;
-the heading's mean over the drive taken out, since it is part of the fitted yaw: a heading bias and a camera yaw
-are the same thing to every click). The observability test: a parameter whose
+at the robust scale of the start, without the heading's wander; clicks whose residual exceeds OUTLIER_SIGMAS robust
+sigmas are dropped; the final fit, with it. The covariance is (J^T J)^-1 at the solution (the heading's knots
+marginalised in it), scaled by the reduced chi-square beyond what the modelled pose errors leave, plus the GNSS
+errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`) and the part of
+the heading's wander the knots cannot follow. The observability test: a parameter whose
 1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
 observable from this drive: the fit leaves it at about its assumption (near the input value, sigma near the
 assumed), and says so. Typical cases: latency at constant speed on a straight road without control points (it
@@ -592,7 +597,9 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
     r = problem.residuals(x)
     jac = problem.jacobian(x)
     n_res = int(np.count_nonzero(r))
-    dof = max(n_res - len(x), 1)
+    # the ground points are unknowns too, eliminated (two each): they take two degrees of freedom per object
+    ground_objects = np.unique(problem.d.code[problem.ground_rows])
+    dof = max(n_res - len(x) - 2 * len(ground_objects), 1)
     chi2 = float(r @ r)
     with np.errstate(invalid="ignore", divide="ignore"):
         jtj = jac.T @ jac
@@ -846,6 +853,7 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
             "fit_asked": list(fit), "cameras_fitted": list(cameras),
             "unobservable": unobs, "n_clicks": int(len(clicks)), "n_clicks_used": int(keep.sum()),
             "n_outliers": int(len(outliers)), "outliers": outliers.to_dict("records"),
+            "latency_sigma_understated": _latency_sigma_too_small(fitted, unobs, data, ctrl is not None),
             "n_objects": len(ids), "n_free_3d_points": int(is3d.sum()), "n_control": len(control_pts),
             "rms_click_residual_sigmas": f2.rms_px, "residual_scale": float(np.sqrt(f2.scale2)),
             "control": ctab.to_dict("records")}
@@ -932,6 +940,13 @@ def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth, loo: boo
     return pd.DataFrame(rows, columns=cols)
 
 
+def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> bool:
+    """The case where `benchmarks.calibrate_mc` found the fitted latency's stated sigma several times too small:
+    a latency fitted (and observable) without control points, every object a free 3D point."""
+    return (LATENCY in fitted and not has_control and bool(data.is3d.all())
+            and all(u["parameter"] != LATENCY for u in unobs))
+
+
 def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit) -> str:
     how = (f"{len(data.control) + len(data.control_3d)} control point(s) and the multi-view consistency of "
            f"{len(data.ids)} object(s)"
@@ -943,6 +958,11 @@ def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, 
                                                                   for u in unobs) + ".")
     if n_out:
         parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
+    if _latency_sigma_too_small(fitted, unobs, data, has_control):
+        parts.append("Caution: without control points, on a drive where every object is a free 3D point, the "
+                     "fitted latency's sigma is several times too small (the GNSS and heading errors move it "
+                     "more than the fit states; docs/calibration.md): give control points, or fit without the "
+                     "latency.")
     parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "
                  f"by {np.sqrt(fit.scale2):.2f}.")
     return " ".join(parts)
