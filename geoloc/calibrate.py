@@ -73,6 +73,7 @@ from geoloc.calibration import (
     LATENCY,
     Calibration,
     corrected_rig_dict,
+    correction_line,
     prior_sigmas,
     rig_fingerprint,
     with_cameras,
@@ -671,17 +672,7 @@ class CalibrationResult:
         cal = self.calibration
         out = [f"latency_ms={cal.latency_ms:.1f}" + (f" sigma_ms={cal.latency_sigma_ms:.1f}"
                                                     if LATENCY in cal.fitted else " (not fitted)")]
-        for c in cal.cameras:
-            fit = [p for p in CAMERA_PARAMETERS if f"{c}.{p}" in cal.fitted]
-            if not fit:
-                continue
-            txt = []
-            for p in fit:
-                v, s = cal.value(f"{c}.{p}"), cal.sigma(f"{c}.{p}")
-                word = p.split("_")[0]
-                txt.append(f"{word}={v * 100:+.2f}+-{s * 100:.2f}cm" if p == "height_m"
-                           else f"{word}={v:+.4f}+-{s:.4f}deg")
-            out.append(f"{c}: " + " ".join(txt))
+        out += [line for line in (correction_line(cal, c) for c in cal.cameras) if line]
         return out
 
 
