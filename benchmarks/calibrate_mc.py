@@ -15,6 +15,11 @@ The fit always assumes 1 px clicks and the stated GNSS and heading noise (the tr
 the simulator's GNSS is exact), so its stated sigma is about the same in every case: compare each source's
 spread with it and with the `clicks` case's spread. Reports the fitted latency's mean and standard deviation over
 the runs against the mean stated sigma. A run takes 1-3 s on demo and 5-30 s on terrain.
+
+`--scale-gnss A1,A2,...` instead draws one GNSS error (simulator seed 0, exact clicks, no heading noise) at each
+amplitude A (m, 1-sigma per horizontal axis) and gives the fitted latency's change against A = 0, beside the
+change the smallest amplitude predicts if the response were linear (its change times A / A1): where the two part,
+the latency's minimum has moved to another basin.
 """
 
 from __future__ import annotations
@@ -57,6 +62,22 @@ def run_source(scenario: str, drive: int, runs: int, source: str, work: Path) ->
             "stated_ms": float(np.mean(sig)), "runs": runs}
 
 
+def scale_gnss(scenario: str, drive: int, amplitudes, work: Path) -> list[tuple[float, float]]:
+    """(amplitude m, fitted latency minus the fit at amplitude 0, ms) for one GNSS error drawn at seed 0."""
+    rng = np.random.default_rng([drive, bench.SCENARIOS.index(scenario)])
+    knobs, session_latency = (bench.draw_stated if drive >= bench.COVERAGE_SEED0 else bench.draw_errors)(rng)
+    noise = replace(bench.PRIOR, pixel_px=1.0, gnss_m=bench.sim.Knobs().gnss_sigma_m)  # the same model in each
+
+    def fit(a):
+        s = sim.simulate(scenario, work / f"scale{a}", seed=0, knobs=replace(knobs, gnss_sigma_m=a,
+                                                                           heading_sigma_deg=0.0), render=False)
+        return calibrate(load_rig(s.out_dir / "rig.json"), s.track, bench.pick_clicks(s.clicks_truth), None,
+                         latency_ms=session_latency, noise=noise, loo=False).calibration.latency_ms
+
+    zero = fit(0.0)
+    return [(a, fit(a) - zero) for a in amplitudes]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="terrain", choices=bench.SCENARIOS)
@@ -64,12 +85,23 @@ def main(argv=None) -> int:
                     help="the benchmark drive whose errors are held (default: coverage drive 1004)")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--sources", default=",".join(SOURCES))
+    ap.add_argument("--scale-gnss", default=None, metavar="A1,A2,...",
+                    help="amplitudes (m) of one drawn GNSS error, smallest first: the latency's response to each")
     args = ap.parse_args(argv)
     sources = [x for x in args.sources.split(",") if x]
     if not sources or any(x not in SOURCES for x in sources) or args.runs < 2:
         ap.error(f"--sources: a comma-separated subset of {','.join(SOURCES)}; --runs: at least 2")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     t0 = time.perf_counter()
+    if args.scale_gnss:
+        amps = sorted(float(a) for a in args.scale_gnss.split(",") if a)
+        with tempfile.TemporaryDirectory(prefix="bench_calibrate_mc_") as tmp:
+            got = scale_gnss(args.scenario, args.drive, amps, Path(tmp))
+        for a, dl in got:
+            log.info("%s drive %d, GNSS error x %.4f m: latency %+.2f ms (linear from the smallest: %+.2f ms)",
+                     args.scenario, args.drive, a, dl, got[0][1] * a / got[0][0])
+        log.info("Total %.0f s", time.perf_counter() - t0)
+        return 0
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_calibrate_mc_") as tmp:
         for src in sources:
