@@ -342,15 +342,26 @@ class _Problem:
         if dh_deg is not None and self.nh:
             p = p + dh_deg[:, None] * self.h_ground
         ok = self.ground_rows & np.isfinite(p).all(axis=1)
+        xe, xn = self._object_means(ok, np.nan_to_num(p[:, 0]), np.nan_to_num(p[:, 1]), with_control)
+        return p, np.column_stack([xe, xn]), ok
+
+    def _object_means(self, ok, pe, pn, with_control: bool = True, control_truth: bool = True):
+        """Each ground object's weighted mean (east (M, ...), north (M, ...)) of its usable clicks' (`ok`) values
+        pe, pn ((N,) positions, or (N, q) moves of them), with the clicks' weights `self.w`, and with its control
+        prior's weight where `with_control`, pulling towards its truth where `control_truth` (a move of the clicks
+        does not move the truth: its derivative has the weight without the pull)."""
         code, m = self.d.code, self.m
+        n, extra = len(code), pe.shape[1:]
         w = np.where(ok[:, None], self.w, 0.0)
-        pe, pn = np.nan_to_num(p[:, 0]), np.nan_to_num(p[:, 1])
 
         def s(x):
-            return np.bincount(code, weights=x, minlength=m)
+            flat = x.reshape(n, -1)
+            return np.stack([np.bincount(code, weights=flat[:, q], minlength=m) for q in range(flat.shape[1])],
+                            axis=1).reshape((m,) + extra)
 
-        see, sen, snn = s(w[:, 0]), s(w[:, 1]), s(w[:, 2])
-        be, bn = s(w[:, 0] * pe + w[:, 1] * pn), s(w[:, 1] * pe + w[:, 2] * pn)
+        col = (slice(None),) + (None,) * len(extra)  # a click's weight against its values' extra axes
+        see, sen, snn = (np.bincount(code, weights=w[:, j], minlength=m) for j in range(3))
+        be, bn = s(w[col + (0,)] * pe + w[col + (1,)] * pn), s(w[col + (1,)] * pe + w[col + (2,)] * pn)
         if with_control:
             for o, (ce, cn, sig) in self.d.control.items():
                 if o == self.drop_control:
@@ -358,13 +369,13 @@ class _Problem:
                 wc = 1.0 / sig**2
                 see[o] += wc
                 snn[o] += wc
-                be[o] += wc * ce
-                bn[o] += wc * cn
+                if control_truth:
+                    be[o] += wc * ce
+                    bn[o] += wc * cn
+        see, sen, snn = see[col], sen[col], snn[col]
         det = see * snn - sen**2
         with np.errstate(invalid="ignore", divide="ignore"):
-            xe = (snn * be - sen * bn) / det
-            xn = (see * bn - sen * be) / det
-        return p, np.column_stack([xe, xn]), ok
+            return (snn * be - sen * bn) / det, (see * bn - sen * be) / det
 
     # -- 3D points ------------------------------------------------------------------------------------------
     def _init_3d(self):
@@ -437,31 +448,13 @@ class _Problem:
         those moves; a 3D click's pixel by its derivative; and the prior rows."""
         theta, _, _ = self.split(x)
         td = self._theta_dict(theta)
-        n, m, code = len(self.d.cams), self.m, self.d.code
+        n, code = len(self.d.cams), self.d.code
         jac = np.zeros((n_rows, self.nh))
-        p, _, ok = self.ground_points(td)
-        w = np.where(ok[:, None], self.w, 0.0)
+        _, _, ok = self.ground_points(td)
         mv = self.h_ground[:, :, None] * self.h_click[:, None, :]  # (N, 2, nh): each click's move per parameter
-        mv_w = np.stack([w[:, 0, None] * mv[:, 0] + w[:, 1, None] * mv[:, 1],
-                         w[:, 1, None] * mv[:, 0] + w[:, 2, None] * mv[:, 1]], axis=1)
-        flat = mv_w.reshape(n, -1)
-        b = np.stack([np.bincount(code, weights=flat[:, q], minlength=m) for q in range(flat.shape[1])],
-                     axis=1).reshape(m, 2, self.nh)
-
-        def s(v):
-            return np.bincount(code, weights=v, minlength=m)
-
-        see, sen, snn = s(w[:, 0]), s(w[:, 1]), s(w[:, 2])
-        ctrl = [o for o in self.d.control if o != self.drop_control]
-        for o in ctrl:
-            sig = self.d.control[o][2]
-            see[o] += 1.0 / sig**2
-            snn[o] += 1.0 / sig**2
-        det = see * snn - sen**2
-        with np.errstate(invalid="ignore", divide="ignore"):
-            dxe = (snn[:, None] * b[:, 0] - sen[:, None] * b[:, 1]) / det[:, None]
-            dxn = (see[:, None] * b[:, 1] - sen[:, None] * b[:, 0]) / det[:, None]
+        dxe, dxn = self._object_means(ok, mv[:, 0], mv[:, 1], control_truth=False)
         dxm = np.nan_to_num(np.stack([dxe, dxn], axis=1))  # (M, 2, nh)
+        ctrl = [o for o in self.d.control if o != self.drop_control]
         dd = mv - dxm[code]
         a, bb, c = self.lt
         rg = np.stack([a[:, None] * dd[:, 0] + bb[:, None] * dd[:, 1], c[:, None] * dd[:, 1]], axis=1)
@@ -607,9 +600,8 @@ def _solve(problem: _Problem, x0, f_scale: float) -> _Fit:
         d = np.sqrt(np.maximum(np.diag(jtj), 1e-300))  # equilibrated: a latency (px/ms) beside points (px/m)
         jtj_inv = np.linalg.pinv(jtj / np.outer(d, d), rcond=1e-12) / np.outer(d, d)
         # the pose errors (GNSS, heading) are not white but wander over seconds: their part by propagation,
-        # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time; the heading's
-        # mean over the drive taken out: it is part of the fitted yaw (a heading bias and a camera yaw are the
-        # same thing to every click), only its wander about that mean is an error
+        # d theta = -(J^T J)^-1 J_i^T G_i e_i for click i's pose errors e_i, correlated in time (the heading's
+        # below, as far as the fit does not estimate it)
         resp, rows = problem.pose_response(x)
         if problem.nh:
             # the heading's wander is in the fit (its nuisance parameters, marginalised in jtj_inv): what the
