@@ -151,7 +151,7 @@ def check_control(df: pd.DataFrame, source: str = "control") -> pd.DataFrame:
 
 
 @dataclass(frozen=True)
-class _Basis:
+class CameraBasis:
     """One camera's rig.json extrinsics: R(nominal), the correction it already has, the corrected centre."""
 
     R_nominal: np.ndarray
@@ -159,7 +159,8 @@ class _Basis:
     t_in: np.ndarray
 
 
-def _basis(rig, name: str) -> _Basis:
+def camera_basis(rig, name: str) -> CameraBasis:
+    """The rig.json extrinsics of camera `name` that a correction applies to (`corrected_camera`)."""
     cam = rig.cameras[name]
     sensor = next((s for s in (getattr(rig, "raw", None) or {}).get("rig", {}).get("sensors", [])
                    if isinstance(s, dict) and s.get("name") == name), None)
@@ -167,22 +168,22 @@ def _basis(rig, name: str) -> _Basis:
     if sensor is not None and isinstance(sensor.get("correction_sensor_R_FLU"), dict):
         rpy_in = np.asarray(sensor["correction_sensor_R_FLU"].get("roll-pitch-yaw", [0, 0, 0]), dtype=float)
     R_nominal = cam.R_cam2rig @ S_RDF_TO_FLU.T @ rotation_rpy_deg(rpy_in).T
-    return _Basis(R_nominal, rpy_in, np.asarray(cam.t_rig_m, dtype=float))
+    return CameraBasis(R_nominal, rpy_in, np.asarray(cam.t_rig_m, dtype=float))
 
 
-def _corrected(rig, bases: dict, d: dict):
-    """The rig with corrections d {camera: (d_roll, d_pitch, d_yaw, d_height)} on top of its own, exactly as
+def corrected_camera(cam, b: CameraBasis, dd):
+    """Camera `cam` with corrections dd = (d_roll, d_pitch, d_yaw deg, d_height m) on top of its own, exactly as
     rig.json will hold them: R = R(nominal) R(correction_in + d) S, t = t + (0, 0, d_height)."""
     from scipy.spatial.transform import Rotation
 
-    cams = {}
-    for name, dd in d.items():
-        b = bases[name]
-        Rn = b.R_nominal @ rotation_rpy_deg(b.rpy_in + dd[:3])
-        cams[name] = replace(rig.cameras[name], R_cam2rig=Rn @ S_RDF_TO_FLU,
-                             t_rig_m=b.t_in + np.array([0.0, 0.0, dd[3]]),
-                             rpy_deg=Rotation.from_matrix(Rn).as_euler("xyz", degrees=True))
-    return with_cameras(rig, cams)
+    Rn = b.R_nominal @ rotation_rpy_deg(b.rpy_in + np.asarray(dd[:3], dtype=float))
+    return replace(cam, R_cam2rig=Rn @ S_RDF_TO_FLU, t_rig_m=b.t_in + np.array([0.0, 0.0, dd[3]]),
+                   rpy_deg=Rotation.from_matrix(Rn).as_euler("xyz", degrees=True))
+
+
+def _corrected(rig, bases: dict, d: dict):
+    """The rig with corrections d {camera: (d_roll, d_pitch, d_yaw, d_height)} (`corrected_camera`)."""
+    return with_cameras(rig, {name: corrected_camera(rig.cameras[name], bases[name], dd) for name, dd in d.items()})
 
 
 # ------------------------------------------------------------------------------------------------ the problem
@@ -212,7 +213,7 @@ class _Problem:
                  keep: np.ndarray, drop_control: int | None = None, wander: bool = True):
         self.rig, self.track, self.d, self.params, self.noise = rig, track, data, params, noise
         self.theta0, self.latency0 = theta0, latency0
-        self.bases = {c: _basis(rig, c) for c in rig.cameras}
+        self.bases = {c: camera_basis(rig, c) for c in rig.cameras}
         self.keep = keep  # clicks in use (not outliers)
         self.drop_control = drop_control
         self.m = len(data.ids)

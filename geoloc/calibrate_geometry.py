@@ -67,7 +67,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from geoloc.calibration import (
     CAMERA_PARAMETERS,
@@ -79,7 +78,6 @@ from geoloc.calibration import (
 )
 from geoloc.errors import InputError
 from geoloc.locate import Noise
-from geoloc.rig import S_RDF_TO_FLU, rotation_rpy_deg
 
 __all__ = ["DEFAULT_FIT", "DEFAULT_LENGTH_SIGMA_M", "GeometryResult", "calibrate_geometry", "check_geometry",
            "read_geometry", "vanishing_point"]
@@ -251,28 +249,22 @@ def vanishing_point(segments_px, sigma_px, model=None) -> tuple[np.ndarray, np.n
 
 @dataclass(frozen=True)
 class _Camera:
-    """One camera of the input rig and the correction rig.json already holds for it."""
+    """One camera of the input rig and the rig.json extrinsics its correction applies to."""
 
     cam: object
-    R_nominal: np.ndarray
-    rpy_in: np.ndarray
+    basis: object  # geoloc.calibrate.CameraBasis
 
     @classmethod
     def of(cls, rig, name: str) -> _Camera:
-        cam = rig.cameras[name]
-        sensor = next((s for s in (getattr(rig, "raw", None) or {}).get("rig", {}).get("sensors", [])
-                       if isinstance(s, dict) and s.get("name") == name), None)
-        corr = sensor.get("correction_sensor_R_FLU") if sensor is not None else None
-        rpy_in = np.asarray(corr.get("roll-pitch-yaw", [0.0, 0.0, 0.0]) if isinstance(corr, dict) else [0.0] * 3,
-                            dtype=float)
-        return cls(cam, cam.R_cam2rig @ S_RDF_TO_FLU.T @ rotation_rpy_deg(rpy_in).T, rpy_in)
+        from geoloc.calibrate import camera_basis
+
+        return cls(rig.cameras[name], camera_basis(rig, name))
 
     def corrected(self, d: np.ndarray):
         """The camera with corrections d = (roll, pitch, yaw, height) on top of its own, as rig.json will hold it."""
-        Rn = self.R_nominal @ rotation_rpy_deg(self.rpy_in + d[:3])
-        return replace(self.cam, R_cam2rig=Rn @ S_RDF_TO_FLU,
-                       t_rig_m=np.asarray(self.cam.t_rig_m, float) + np.array([0.0, 0.0, d[3]]),
-                       rpy_deg=Rotation.from_matrix(Rn).as_euler("xyz", degrees=True))
+        from geoloc.calibrate import corrected_camera
+
+        return corrected_camera(self.cam, self.basis, d)
 
 
 def _pixels(geo: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
