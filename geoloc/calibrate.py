@@ -90,6 +90,10 @@ FIT_PRIOR = {"deg": 2.0, "m": 0.2, "ms": 500.0}  # 1-sigma of the prior on a par
 POINT_PRIOR_M = 50.0  # 1-sigma of the weak prior on a 3D point (around its start): keeps a point seen over too
 # little parallax from running along its ray
 OUTLIER_SIGMAS = 5.0
+UNPLACED_SIGMAS = 100.0  # the whitened residual of a click in use that the parameters cannot place (its ray misses
+# the ground, its 3D point leaves the camera's view): a residual of 0 there would reward the fit for moving a point
+# out of view, and it did (terrain, no control: two signs' points left for 15-35 m away, their clicks silent, and
+# the latency of that false minimum was 3-14 ms off the true one); this one makes such a step a bad one
 UNOBSERVABLE_FRACTION = 0.5
 MIN_CLICKS = 2  # an object without control needs this many usable clicks to say anything
 _FD_STEP = {"deg": 1e-3, "m": 1e-4, "ms": 0.1}  # forward-difference steps of the parameters
@@ -426,6 +430,7 @@ class _Problem:
         a, b, c = self.lt
         rg = np.column_stack([a * dx[:, 0] + b * dx[:, 1], c * dx[:, 1]])
         rg[~ok] = 0.0
+        rg[self.ground_rows & ~ok] = UNPLACED_SIGMAS  # its ray misses the ground at these parameters
         parts = [rg.ravel()]
         for o, (ce, cn, sig) in self.d.control.items():
             if o != self.drop_control:
@@ -435,7 +440,7 @@ class _Problem:
             r3 = (uv - self._obs3d.uv_px) / max(self.noise.pixel_px, 1e-3)
             if self.nh:
                 r3 = r3 + dh[self._sel3d, None] * self.h_pixel[self._sel3d]
-            r3[~np.isfinite(r3)] = 0.0
+            r3[~np.isfinite(r3)] = UNPLACED_SIGMAS  # the point is out of this camera's view (or the pose gone)
             parts.append(r3.ravel())
             parts.append(((x3d - self.point_prior_mean) / self.point_prior_sigma).ravel())
         parts.append(theta / self.prior_sigma)

@@ -391,3 +391,30 @@ def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path)
     ctrl = check_control(signs.iloc[np.linspace(0, len(signs) - 1, 3).round().astype(int)])
     held = calibrate(rig, s.track, ct, ctrl, latency_ms=100.0, noise=noise, loo=False)
     assert "Caution" not in held.statement and not held.calibration.meta["latency_sigma_understated"]
+
+
+def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_path, monkeypatch):
+    """A click the parameters cannot place (its 3D point has left the camera's view) must cost the fit, not drop
+    out of it: with a residual of 0 there, moving an object's point out of view silenced its clicks and made a
+    false minimum the solver stayed in (terrain without control: two signs' points 15-35 m away and the latency
+    3-14 ms off). Moved behind the camera, the point's clicks get UNPLACED_SIGMAS and the cost grows."""
+    import geoloc.calibrate as cal_mod
+
+    seen = []
+    solve = cal_mod._solve
+    monkeypatch.setattr(cal_mod, "_solve", lambda pb, x0, fs: seen.append(pb) or solve(pb, x0, fs))
+    s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
+    rig = load_rig(s.out_dir / "rig.json")
+    ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
+    calibrate(rig, s.track, ct.reset_index(drop=True), None, latency_ms=100.0, noise=Noise(pixel_px=1.0), loo=False)
+    pb = seen[-1]
+    x = pb.start()
+    r0 = pb.residuals(x)
+    k0 = pb.k  # the first 3D point's east, north, up follow theta in x
+    pose = s.track.pose_at(pb.d.t_us[pb._sel3d[pb._code3d == 0]], 100.0)
+    ahead = np.array([np.sin(np.radians(pose.heading_deg[0])), np.cos(np.radians(pose.heading_deg[0]))])
+    x[k0:k0 + 2] -= 200.0 * ahead  # 200 m behind the car: no click of it projects
+    r1 = pb.residuals(x)
+    rows = pb.click_residuals(x)[pb._sel3d[pb._code3d == 0]]
+    assert np.all(rows == cal_mod.UNPLACED_SIGMAS)
+    assert r1 @ r1 > r0 @ r0 + 100.0
