@@ -42,7 +42,10 @@ at the robust scale of the start, without the heading's wander; clicks whose res
 sigmas are dropped; the final fit, with it. The covariance is (J^T J)^-1 at the solution (the heading's knots
 marginalised in it), scaled by the reduced chi-square beyond what the modelled pose errors leave, plus the GNSS
 errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`) and the part of
-the heading's wander the knots cannot follow. The observability test: a parameter whose
+the heading's wander the knots cannot follow. Without control points on a drive of free 3D points only, that
+sigma of the latency is known to be too small (`benchmarks.calibrate_mc`: the pose errors move it by more than
+their linear propagation says); there the stated one is the larger of it and a block jackknife over the drive's
+objects (`_block_jackknife`). The observability test: a parameter whose
 1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
 observable from this drive: the fit leaves it at about its assumption (near the input value, sigma near the
 assumed), and says so. Typical cases: latency at constant speed on a straight road without control points (it
@@ -95,6 +98,7 @@ UNPLACED_SIGMAS = 100.0  # the whitened residual of a click in use that the para
 # out of view, and it did (terrain, no control: two signs' points left for 15-35 m away, their clicks silent, and
 # the latency of that false minimum was 3-14 ms off the true one); this one makes such a step a bad one
 UNOBSERVABLE_FRACTION = 0.5
+JACKKNIFE_BLOCKS = 6  # blocks of objects along the drive for the latency's jackknife (`_block_jackknife`)
 MIN_CLICKS = 2  # an object without control needs this many usable clicks to say anything
 _FD_STEP = {"deg": 1e-3, "m": 1e-4, "ms": 0.1}  # forward-difference steps of the parameters
 _FD_POINT_M = 1e-4
@@ -795,15 +799,19 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
             x0[:len(x_start)] = x_start[:len(x0)]
         return pb, _solve(pb, x0, 3.0 * max(_robust_sigma(pb.click_residuals(x0).ravel()), 1.0))
 
-    # the first, robust fit without the heading's wander: free to follow every click, its knots would bend
-    # towards an outlier and make its neighbours look like outliers too
-    pb, f1 = run(params, keep, wander=False)
-    # outliers: clicks far beyond the robust scale of the first fit
-    r = pb.click_residuals(f1.x)
-    s = _robust_sigma(r.ravel())
-    bad = np.abs(r).max(axis=1) > max(OUTLIER_SIGMAS * s, 3.0)
-    keep = ~bad
-    pb, f2 = run(params, keep, x_start=f1.x)
+    def rounds(use):
+        """The whole fit of the clicks `use`: (problem, final fit, the clicks kept)."""
+        # the first, robust fit without the heading's wander: free to follow every click, its knots would bend
+        # towards an outlier and make its neighbours look like outliers too
+        pb, f1 = run(params, use, wander=False)
+        # outliers: clicks far beyond the robust scale of the first fit
+        r = pb.click_residuals(f1.x)
+        s = _robust_sigma(r.ravel())
+        kept = use & ~(np.abs(r).max(axis=1) > max(OUTLIER_SIGMAS * s, 3.0))
+        pb, f2 = run(params, kept, x_start=f1.x)
+        return pb, f2, kept
+
+    pb, f2, keep = rounds(keep)
     # observability: what the drive's geometry determines clearly better than the assumed uncertainty
     unobs = []
     sig = np.sqrt(np.maximum(np.diag(f2.white)[:len(params)], 0.0))
@@ -831,18 +839,30 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
     fi = [names.index(p) for p in fitted]
     cov[fi, :] = 0.0
     cov[:, fi] = 0.0
-    cov[np.ix_(fi, fi)] = f2.cov[:len(fitted), :len(fitted)]
+    fcov = f2.cov[:len(fitted), :len(fitted)].copy()
+    jk = None
+    if _latency_sigma_too_small(fitted, unobs, data, ctrl is not None):
+        # the model's sigma is known to be too small here: the larger of it and a block jackknife's
+        jk = _block_jackknife(data, fitted, keep, rounds)
+        if jk is not None:
+            k = fitted.index(LATENCY)
+            ratio = max(1.0, jk["sigma"] / max(float(np.sqrt(fcov[k, k])), 1e-12))
+            fcov[k, :] *= ratio
+            fcov[:, k] *= ratio
+            jk["model_sigma"] = float(np.sqrt(f2.cov[k, k]))
+    cov[np.ix_(fi, fi)] = fcov
     cal = replace(cal, values=vals, cov=cov, latency_ms=float(td[1]), kind="fitted", fitted=tuple(fitted),
                   rig_in=rig_fingerprint(rig), rig_out=rig_fingerprint(_written_rig(rig, vals, cal)))
     # control residuals before and after, and leave-one-out
     ctab = _control_table(pb, data, f2, fitted, truth, loo, keep, run)
     outliers = est_ok.loc[~keep, ["object_id", "camera", "t_us", "u", "v"]].reset_index(drop=True)
-    statement = _statement(cal, fitted, unobs, data, ctrl is not None, len(outliers), f2)
+    statement = _statement(cal, fitted, unobs, data, ctrl is not None, len(outliers), f2, jk)
     meta = {"created": _now(), "inputs": source, "statement": statement,
             "fit_asked": list(fit), "cameras_fitted": list(cameras),
             "unobservable": unobs, "n_clicks": int(len(clicks)), "n_clicks_used": int(keep.sum()),
             "n_outliers": int(len(outliers)), "outliers": outliers.to_dict("records"),
             "latency_sigma_understated": _latency_sigma_too_small(fitted, unobs, data, ctrl is not None),
+            "latency_jackknife": jk,
             "n_objects": len(ids), "n_free_3d_points": int(is3d.sum()), "n_control": len(control_pts),
             "rms_click_residual_sigmas": f2.rms_px, "residual_scale": float(np.sqrt(f2.scale2)),
             "control": ctab.to_dict("records")}
@@ -929,6 +949,30 @@ def _control_table(pb: _Problem, data: _Data, fit: _Fit, fitted, truth, loo: boo
     return pd.DataFrame(rows, columns=cols)
 
 
+def _block_jackknife(data: _Data, fitted, keep, rounds) -> dict | None:
+    """The fitted latency's sigma by a delete-one-block jackknife (Efron & Tibshirani 1993, ch. 11; blocks for
+    errors correlated in time, Kunsch 1989): the objects in order of their clicks' median time, split into
+    JACKKNIFE_BLOCKS contiguous blocks (fewer with few objects, None below 3), the whole fit (`rounds`: from the
+    start, outliers and all) repeated without each block's clicks, sigma^2 = (g - 1) / g * sum (L_b - mean L)^2.
+    It takes in what the model's linear propagation misses (the GNSS and heading errors wandering along the
+    drive, a model not quite the world's, a fit that can end in another minimum), at the price of g more fits and
+    a noisy sigma (g - 1 degrees of freedom)."""
+    k = fitted.index(LATENCY)
+    objs = np.unique(data.code[keep])
+    t_med = np.array([np.median(data.t_us[keep & (data.code == o)]) for o in objs])
+    order = objs[np.argsort(t_med, kind="stable")]
+    g = min(JACKKNIFE_BLOCKS, len(order) // 2)
+    if g < 3:
+        return None
+    lat = []
+    for block in np.array_split(order, g):
+        pl, fb, _ = rounds(np.ones(len(data.code), dtype=bool) & ~np.isin(data.code, block))
+        lat.append(float(pl.latency0 + fb.x[k]))
+    lat = np.array(lat)
+    return {"sigma": float(np.sqrt((g - 1) / g * np.sum((lat - lat.mean()) ** 2))), "blocks": int(g),
+            "latency_ms_without_block": [round(float(v), 3) for v in lat]}
+
+
 def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> bool:
     """The case where `benchmarks.calibrate_mc` found the fitted latency's stated sigma several times too small:
     a latency fitted (and observable) without control points, every object a free 3D point."""
@@ -936,7 +980,8 @@ def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> b
             and all(u["parameter"] != LATENCY for u in unobs))
 
 
-def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit) -> str:
+def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit,
+               jk: dict | None = None) -> str:
     how = (f"{len(data.control) + len(data.control_3d)} control point(s) and the multi-view consistency of "
            f"{len(data.ids)} object(s)"
            if has_control else f"the multi-view consistency of {len(data.ids)} object(s) (no control points)")
@@ -948,10 +993,17 @@ def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, 
     if n_out:
         parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
     if _latency_sigma_too_small(fitted, unobs, data, has_control):
-        parts.append("Caution: without control points, on a drive where every object is a free 3D point, the "
-                     "fitted latency's sigma is several times too small (the GNSS and heading errors move it "
-                     "more than the fit states; docs/calibration.md): give control points, or fit without the "
-                     "latency.")
+        said = ("Caution: without control points, on a drive where every object is a free 3D point, the fit's "
+                "own latency sigma is too small (the GNSS and heading errors move the latency more than their "
+                "linear propagation says; docs/calibration.md)")
+        if jk is None:
+            parts.append(said + ", and too few objects for a jackknife to say by how much: give control points, "
+                         "or fit without the latency.")
+        else:
+            parts.append(said + f": {jk['model_sigma']:.1f} ms. The stated sigma, "
+                         f"{max(jk['sigma'], jk['model_sigma']):.1f} ms, is the larger of it and a jackknife "
+                         f"over {jk['blocks']} blocks of objects along the drive ({jk['sigma']:.1f} ms). Control "
+                         "points make it several times tighter.")
     parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "
                  f"by {np.sqrt(fit.scale2):.2f}.")
     return " ".join(parts)

@@ -376,8 +376,9 @@ def test_the_heading_wander_in_the_bends_does_not_become_latency(tmp_path):
 
 def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path):
     """Without control points on a drive where every object is a free 3D point (the terrain drive: a track with
-    pitch and roll), the fitted latency's stated sigma is known to be several times too small
-    (`benchmarks.calibrate_mc`): the statement says so, and calibration.json flags it; with control points not."""
+    pitch and roll), the model's sigma of the fitted latency is known to be too small (`benchmarks.calibrate_mc`):
+    the stated sigma is the larger of it and a block jackknife (calibration.json says both), the statement says
+    so, and calibration.json flags it; with control points none of that."""
     s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
     rig = load_rig(s.out_dir / "rig.json")
     ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
@@ -387,10 +388,17 @@ def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path)
     assert alone.calibration.meta["n_free_3d_points"] == alone.calibration.meta["n_objects"]
     assert LATENCY not in {u["parameter"] for u in alone.unobservable}
     assert "Caution" in alone.statement and alone.calibration.meta["latency_sigma_understated"]
+    jk = alone.calibration.meta["latency_jackknife"]
+    assert jk["blocks"] == 6 and len(jk["latency_ms_without_block"]) == 6
+    spread = np.std(jk["latency_ms_without_block"]) * np.sqrt(jk["blocks"] - 1)  # (g-1)/g sum d^2
+    assert jk["sigma"] == pytest.approx(spread, abs=0.01)  # the latencies are stored to 1 us
+    assert alone.calibration.latency_sigma_ms == pytest.approx(max(jk["sigma"], jk["model_sigma"]), rel=1e-6)
+    assert f"jackknife over {jk['blocks']} blocks" in alone.statement
     signs = s.truth[s.truth["object_id"].isin(ct["object_id"])]
     ctrl = check_control(signs.iloc[np.linspace(0, len(signs) - 1, 3).round().astype(int)])
     held = calibrate(rig, s.track, ct, ctrl, latency_ms=100.0, noise=noise, loo=False)
     assert "Caution" not in held.statement and not held.calibration.meta["latency_sigma_understated"]
+    assert held.calibration.meta["latency_jackknife"] is None
 
 
 def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_path, monkeypatch):
