@@ -19,6 +19,7 @@ from annotator.text import md
 
 PARAMETER_WORDS = {"roll_deg": "roll", "pitch_deg": "pitch", "yaw_deg": "yaw", "height_m": "height"}
 MAX_POINTS = 20
+STARTED = "Calibration fit started: it runs in the background, keep annotating."
 # a calibration command refused (`geoloc.session_calibration.REFUSALS`), in the analyst's words
 REFUSAL_TEXT = {
     "no_fit": "Not applied: there is no finished fit to apply; Run the calibration fit first.",
@@ -140,7 +141,7 @@ class CalibrationPanel:
             cs.panel.set_message("Enter your name first.", "refused")
             return
         if self.ws.flow.start_calibration_fit(cs.state.analyst):
-            cs.panel.set_message("Calibration fit started: it runs in the background, keep annotating.", "info")
+            cs.panel.set_message(STARTED, "info")
         else:
             cs.panel.set_message("A calibration fit is running already: its result comes here when it ends "
                                  "(a second Run is refused).", "refused")
@@ -219,6 +220,11 @@ class CalibrationPanel:
         self._show_fit(fit)
 
     def _show_fit(self, fit) -> None:
+        if fit.state != "running":  # the message line said it started: say it ended, unless it says more since
+            self.cs.panel.replace_message(STARTED, f"Calibration fit finished in {fit.seconds:.1f} s: the "
+                                          "Calibration tab shows it; Apply uses it." if fit.state == "done" else
+                                          "Calibration fit ended without a calibration: the Calibration tab "
+                                          "says why.", "ok" if fit.state == "done" else "refused")
         if fit.state == "running":
             self._set(self.fit_md, f"**Fitting…** {fit.n_clicks} clicks, {fit.n_control} control point(s), "
                                    f"from latency {fit.start_latency_ms:g} ms. The app stays usable meanwhile.")

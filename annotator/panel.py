@@ -229,8 +229,14 @@ class Panel:
 
     def set_message(self, text: str, kind: str = "info") -> None:
         icon = {"ok": "✔", "refused": "✖", "error": "✖"}.get(kind, "•")
+        self._msg_text = text
         self._msg_line = f"**{icon}** {md(text, 400)}"
         self.msg.content = self._msg_line
+
+    def replace_message(self, was: str, text: str, kind: str = "info") -> None:
+        """Say `text` if the message line still says `was` (a message about a later action stays)."""
+        if getattr(self, "_msg_text", None) == was:
+            self.set_message(text, kind)
 
     def add_notice(self, text: str) -> None:
         """A second line under the message (a background result about the last action, e.g. no proposals found):

@@ -50,6 +50,7 @@ def test_calibration_tab_run_apply_recompute_undo(tab_factory, app, demo_recordi
     tab.page.get_by_role("button", name="Run the calibration fit").click()
     tab.text("Fitted", timeout=300)
     tab.text("leave-one-out")
+    tab.text("Calibration fit finished in")  # the message line no longer says it started
     assert _positions(flow) == before and flow.calibration.kind == "prior"  # nothing changes before Apply
     fit = flow.calibration_fit
     # the demo's camera is 0.1 deg off in pitch and yaw, its GNSS noisy: the markers come closer on the whole
