@@ -966,7 +966,7 @@ def _block_jackknife(data: _Data, fitted, keep, rounds) -> dict | None:
         return None
     lat = []
     for block in np.array_split(order, g):
-        pl, fb, _ = rounds(np.ones(len(data.code), dtype=bool) & ~np.isin(data.code, block))
+        pl, fb, _ = rounds(~np.isin(data.code, block))
         lat.append(float(pl.latency0 + fb.x[k]))
     lat = np.array(lat)
     return {"sigma": float(np.sqrt((g - 1) / g * np.sum((lat - lat.mean()) ** 2))), "blocks": int(g),
@@ -974,8 +974,9 @@ def _block_jackknife(data: _Data, fitted, keep, rounds) -> dict | None:
 
 
 def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> bool:
-    """The case where `benchmarks.calibrate_mc` found the fitted latency's stated sigma several times too small:
-    a latency fitted (and observable) without control points, every object a free 3D point."""
+    """The case where `benchmarks.calibrate_mc` found the model's sigma of the fitted latency too small (the
+    latency spreads 1.3-1.8 times it on terrain, per noise source): a latency fitted (and observable) without
+    control points, every object a free 3D point."""
     return (LATENCY in fitted and not has_control and bool(data.is3d.all())
             and all(u["parameter"] != LATENCY for u in unobs))
 
