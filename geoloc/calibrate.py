@@ -42,8 +42,8 @@ at the robust scale of the start, without the heading's wander; clicks whose res
 sigmas are dropped; the final fit, with it. The covariance is (J^T J)^-1 at the solution (the heading's knots
 marginalised in it), scaled by the reduced chi-square beyond what the modelled pose errors leave, plus the GNSS
 errors propagated to the parameters as errors correlated in time (`geoloc.locate.correlated_cov`) and the part of
-the heading's wander the knots cannot follow. Without control points on a drive of free 3D points only, that
-sigma of the latency is known to be too small (`benchmarks.calibrate_mc`: the pose errors move it by more than
+the heading's wander the knots cannot follow. Without control points that sigma of the latency was found too
+small on simulated drives (`benchmarks.calibrate`, `benchmarks.calibrate_mc`: the pose errors move it by more than
 their linear propagation says); there the stated one is the larger of it and a block jackknife over the drive's
 objects (`_block_jackknife`). The observability test: a parameter whose
 1-sigma from the clicks' geometry (and the prior) exceeds UNOBSERVABLE_FRACTION of the assumed uncertainty is not
@@ -841,8 +841,8 @@ def calibrate(rig, track, clicks: pd.DataFrame, control: pd.DataFrame | None = N
     cov[:, fi] = 0.0
     fcov = f2.cov[:len(fitted), :len(fitted)].copy()
     jk = None
-    if _latency_sigma_too_small(fitted, unobs, data, ctrl is not None):
-        # the model's sigma is known to be too small here: the larger of it and a block jackknife's
+    if _latency_self_calibrated(fitted, unobs, ctrl is not None):
+        # the model's sigma has been measured too small here: the larger of it and a block jackknife's
         jk = _block_jackknife(data, fitted, keep, rounds)
         if jk is not None:
             k = fitted.index(LATENCY)
@@ -973,12 +973,18 @@ def _block_jackknife(data: _Data, fitted, keep, rounds) -> dict | None:
             "latency_ms_without_block": [round(float(v), 3) for v in lat]}
 
 
+def _latency_self_calibrated(fitted, unobs, has_control: bool) -> bool:
+    """A latency fitted (and observable) without control points: from the drive's own consistency alone, where
+    the model's sigma was found too small on simulated drives (docs/calibration.md: 2 of 6 demo drives 2.7 sigmas
+    off, the terrain latency spreading 1.4 times it), and the stated one is the larger of it and a jackknife."""
+    return LATENCY in fitted and not has_control and all(u["parameter"] != LATENCY for u in unobs)
+
+
 def _latency_sigma_too_small(fitted, unobs, data: _Data, has_control: bool) -> bool:
     """The case where `benchmarks.calibrate_mc` found the model's sigma of the fitted latency too small (the
     latency spreads 1.3-1.8 times it on terrain, per noise source): a latency fitted (and observable) without
     control points, every object a free 3D point."""
-    return (LATENCY in fitted and not has_control and bool(data.is3d.all())
-            and all(u["parameter"] != LATENCY for u in unobs))
+    return _latency_self_calibrated(fitted, unobs, has_control) and bool(data.is3d.all())
 
 
 def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, n_out: int, fit: _Fit,
@@ -993,18 +999,17 @@ def _statement(cal: Calibration, fitted, unobs, data: _Data, has_control: bool, 
                                                                   for u in unobs) + ".")
     if n_out:
         parts.append(f"{n_out} click(s) left out as outliers (beyond {OUTLIER_SIGMAS:g} robust sigmas).")
+    if jk is not None:
+        parts.append("Without control points the latency rests on the drive's own consistency: its stated sigma, "
+                     f"{max(jk['sigma'], jk['model_sigma']):.1f} ms, is the larger of the model's "
+                     f"({jk['model_sigma']:.1f} ms) and a jackknife over {jk['blocks']} blocks of objects along the "
+                     f"drive ({jk['sigma']:.1f} ms), as the model's alone was found too small on simulated drives "
+                     "(docs/calibration.md). Control points make it several times tighter.")
     if _latency_sigma_too_small(fitted, unobs, data, has_control):
-        said = ("Caution: without control points, on a drive where every object is a free 3D point, the fit's "
-                "own latency sigma is too small (the GNSS and heading errors move the latency more than their "
-                "linear propagation says; docs/calibration.md)")
-        if jk is None:
-            parts.append(said + ", and too few objects for a jackknife to say by how much: give control points, "
-                         "or fit without the latency.")
-        else:
-            parts.append(said + f": {jk['model_sigma']:.1f} ms. The stated sigma, "
-                         f"{max(jk['sigma'], jk['model_sigma']):.1f} ms, is the larger of it and a jackknife "
-                         f"over {jk['blocks']} blocks of objects along the drive ({jk['sigma']:.1f} ms). Control "
-                         "points make it several times tighter.")
+        parts.append("Caution: on a drive where every object is a free 3D point the latency is weakly held (the "
+                     "GNSS and heading errors move it more than their linear propagation says)"
+                     + ("" if jk is not None else ", and too few objects for a jackknife to say by how much")
+                     + ": give control points, or fit without the latency.")
     parts.append(f"Click residuals after the fit: RMS {fit.rms_px:.2f} sigmas of 1 px; the covariance is scaled "
                  f"by {np.sqrt(fit.scale2):.2f}.")
     return " ".join(parts)

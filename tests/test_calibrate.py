@@ -67,10 +67,16 @@ def test_exact_drive_recovers_the_injected_corrections(tmp_path, with_control):
     assert abs(cal.latency_ms - k.gnss_latency_ms) < 2.0
     assert cal.kind == "fitted" and not res.unobservable
     assert res.lines[0].startswith("latency_ms=")
+    jk = cal.meta["latency_jackknife"]
     if with_control:  # each control point: far off before, on it after, and on it without its own truth
         assert (res.control["residual_before_m"] > 0.2).all()
         assert (res.control["residual_after_m"] < 0.01).all()
         assert (res.control["loo_error_m"] < 0.01).all()
+        assert jk is None  # the control points hold the latency: no jackknife
+    else:  # the drive's own consistency alone: the latency's sigma the larger of the model's and a jackknife's
+        assert jk["blocks"] == 4 and all(abs(v - k.gnss_latency_ms) < 2.0 for v in jk["latency_ms_without_block"])
+        assert cal.latency_sigma_ms == pytest.approx(max(jk["sigma"], jk["model_sigma"]), rel=1e-6)
+        assert "jackknife over 4 blocks" in res.statement and "Caution" not in res.statement
 
 
 def test_an_outlier_click_does_not_move_the_fit(tmp_path):
@@ -376,9 +382,9 @@ def test_the_heading_wander_in_the_bends_does_not_become_latency(tmp_path):
 
 def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path):
     """Without control points on a drive where every object is a free 3D point (the terrain drive: a track with
-    pitch and roll), the model's sigma of the fitted latency is known to be too small (`benchmarks.calibrate_mc`):
-    the stated sigma is the larger of it and a block jackknife (calibration.json says both), the statement says
-    so, and calibration.json flags it; with control points none of that."""
+    pitch and roll), the fitted latency is weakly held and the model's sigma of it too small
+    (`benchmarks.calibrate_mc`): the stated sigma is the larger of it and a block jackknife (calibration.json says
+    both), the statement cautions, and calibration.json flags it; with control points none of that."""
     s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
     rig = load_rig(s.out_dir / "rig.json")
     ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
