@@ -254,6 +254,8 @@ class _Problem:
                 ce, cn, h, s_h, s_v = data.control_3d[o]
                 self.point_prior_mean[j] = [ce, cn, h]
                 self.point_prior_sigma[j] = [s_h, s_h, s_v]
+        self._sel3d = np.zeros(0, dtype=np.intp)  # the 3D clicks in use, and their point's index in idx3d
+        self._code3d = np.zeros(0, dtype=np.intp)
         if self.rows3d.any():
             self._init_3d()
         self.nh = 0
@@ -446,6 +448,7 @@ class _Problem:
                 r3 = r3 + dh[self._sel3d, None] * self.h_pixel[self._sel3d]
             r3[~np.isfinite(r3)] = UNPLACED_SIGMAS  # the point is out of this camera's view (or the pose gone)
             parts.append(r3.ravel())
+        if len(self.idx3d):  # also for a point without clicks in use (all left out): its prior holds it
             parts.append(((x3d - self.point_prior_mean) / self.point_prior_sigma).ravel())
         parts.append(theta / self.prior_sigma)
         if self.nh:

@@ -432,3 +432,29 @@ def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_p
     rows = pb.click_residuals(x)[pb._sel3d[pb._code3d == 0]]
     assert np.all(rows == cal_mod.UNPLACED_SIGMAS)
     assert r1 @ r1 > r0 @ r0 + 100.0
+
+
+def test_a_problem_whose_3d_points_have_no_click_in_use_still_evaluates(tmp_path, monkeypatch):
+    """The jackknife refits without a block of objects, and a block can take every click of the drive's 3D points
+    (or the outlier test every click of one): their points then have only their prior, and the residuals and the
+    Jacobian must still agree in shape (they did not: the Jacobian looked for pixel rows that were not built)."""
+    import geoloc.calibrate as cal_mod
+
+    seen = []
+    solve = cal_mod._solve
+    monkeypatch.setattr(cal_mod, "_solve", lambda pb, x0, fs: seen.append(pb) or solve(pb, x0, fs))
+    s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
+    rig = load_rig(s.out_dir / "rig.json")
+    ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
+    calibrate(rig, s.track, ct.reset_index(drop=True), None, latency_ms=100.0, noise=Noise(pixel_px=1.0), loo=False)
+    pb = seen[-1]
+    for gone in (pb.d.code == pb.idx3d[0], pb.d.is3d[pb.d.code]):  # one point's clicks, every 3D point's clicks
+        p = cal_mod._Problem(pb.rig, pb.track, pb.d, pb.params, pb.theta0, pb.latency0, pb.noise, pb.keep & ~gone,
+                             None, True)
+        x = p.start()
+        r, jac = p.residuals(x), p.jacobian(x)
+        assert jac.shape == (len(r), len(x))
+        # the first point's columns: its prior rows only (1 / POINT_PRIOR_M on the diagonal), no click of it
+        cols = slice(p.k, p.k + 3)
+        assert np.count_nonzero(np.abs(jac[:, cols]) > 1e-9) == 3
+        assert np.allclose(np.abs(jac[:, cols]).max(axis=0), 1.0 / cal_mod.POINT_PRIOR_M)
