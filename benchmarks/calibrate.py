@@ -261,8 +261,8 @@ def coverage_stats(frames, n_boot: int = 2000, seed: int = 0) -> dict:
     """Coverage of a case over its drives (`frames`: one scored table per drive): k of n objects inside the
     stated 95 % ellipse, the Wilson interval (as if the objects were independent), the interval by resampling
     whole drives (the objects of one drive share its calibration error, so they are in or out together: this one
-    is honest), and `scale` = sqrt(median d2 / 1.386), the factor by which the stated sigmas are too large (> 1)
-    or too small (< 1) (1.386: the median of chi-square with 2 dof)."""
+    is honest), and `scale` = sqrt(median d2 / 1.386), the factor by which the errors exceed the stated sigmas
+    (> 1: the sigmas are too small; < 1: too large; 1.386: the median of chi-square with 2 dof)."""
     per = [(int(np.sum(f["d2"].to_numpy(float) <= CHI2_2DOF_95)), int(len(f))) for f in frames]
     k, n = sum(a for a, _ in per), sum(b for _, b in per)
     rng = np.random.default_rng(seed)
@@ -395,7 +395,7 @@ def coverage_section(rows, stated, n_stated: int, checks: list) -> list[str]:
                 "Each cell: the share of objects inside the stated 95 % ellipse (inside / scored; the Wilson "
                 "95 % interval as if objects were independent; the 95 % interval resampling whole drives, honest "
                 "when the objects of a drive are in or out together); xS: sqrt(median d2 / 1.386), the factor "
-                "by which the stated sigmas are too large (> 1) or too small (< 1).", "",
+                "by which the errors exceed the stated sigmas (> 1: the sigmas are too small; < 1: too large).", "",
                 _md_table(["scenario", "control", "uncalibrated", "calibrated", "oracle"], body), ""]
     return out
 
