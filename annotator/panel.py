@@ -101,6 +101,7 @@ class Panel:
         self.who = gui.add_markdown("Analyst: *(not set)*")
         self.msg = gui.add_markdown(md(f"Recording: {ws.flow.recording.name}"))
         self._msg_line = ""  # the message line without the notice under it (`add_notice`)
+        self._msg_text = ""  # what the message line says, unformatted (`replace_message`)
 
         with gui.add_folder("Navigate"):
             cams = list(ws.flow.cameras)
@@ -235,7 +236,7 @@ class Panel:
 
     def replace_message(self, was: str, text: str, kind: str = "info") -> None:
         """Say `text` if the message line still says `was` (a message about a later action stays)."""
-        if getattr(self, "_msg_text", None) == was:
+        if self._msg_text == was:
             self.set_message(text, kind)
 
     def add_notice(self, text: str) -> None:
