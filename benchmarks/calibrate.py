@@ -51,6 +51,7 @@ from matplotlib.figure import Figure
 from scipy.spatial.transform import Rotation
 
 from benchmarks.paper import _md_table
+from geoloc import geodesy
 from geoloc import simulate as sim
 from geoloc.calibrate import calibrate, check_control
 from geoloc.calibration import LATENCY
@@ -149,11 +150,17 @@ def mean_heading_error_deg(scenario, rig, track, clicks) -> float:
 
 
 def scored(fused: pd.DataFrame, truth: pd.DataFrame, ids) -> pd.DataFrame:
-    """Horizontal error and the 2-D Mahalanobis distance of the truth for the objects `ids`."""
+    """Horizontal error and the 2-D Mahalanobis distance of the truth for the objects `ids`.
+
+    The error is taken in the local east/north frame at the truth, the frame `cov_ee, cov_en, cov_nn` are stated
+    in (true north), not as a difference of UTM33 coordinates: UTM33's grid north is turned from true north by the
+    meridian convergence, about 4.1 deg at 63.4 N 10.4 E (the scenarios' site, 4.6 deg west of the zone's central
+    meridian), and a thin ellipse (an along-track latency sigma of 1.2 m against 0.1 m across) turned by 4 deg
+    misses a 2.5 m along-track error by 0.18 m across: d2 7.5 (out) instead of 4.3 (in)."""
     f = fused.set_index("object_id").loc[list(ids)]
     t = truth.set_index("object_id").loc[list(ids)]
-    de = f["e_utm33"].to_numpy(float) - t["e_utm33"].to_numpy(float)
-    dn = f["n_utm33"].to_numpy(float) - t["n_utm33"].to_numpy(float)
+    t_lat, t_lon = geodesy.latlon_from_utm33(t["e_utm33"].to_numpy(float), t["n_utm33"].to_numpy(float))
+    de, dn = geodesy.enu_from_latlon(t_lat, t_lon, f["lat"].to_numpy(float), f["lon"].to_numpy(float))
     c = np.stack([f["cov_ee"], f["cov_en"], f["cov_en"], f["cov_nn"]], axis=1).astype(float).reshape(-1, 2, 2)
     d = np.stack([de, dn], axis=1)
     with np.errstate(invalid="ignore"):
