@@ -264,17 +264,21 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return float(c - h), float(c + h)
 
 
-def coverage_stats(frames, n_boot: int = 2000, seed: int = 0) -> dict:
+def coverage_stats(frames, n_boot: int = 2000, seed: int = 0, strata=None) -> dict:
     """Coverage of a case over its drives (`frames`: one scored table per drive): k of n objects inside the
     stated 95 % ellipse, the Wilson interval (as if the objects were independent), the interval by resampling
     whole drives (the objects of one drive share its calibration error, so they are in or out together: this one
-    is honest), and `scale` = sqrt(median d2 / 1.386), the factor by which the errors exceed the stated sigmas
-    (> 1: the sigmas are too small; < 1: too large; 1.386: the median of chi-square with 2 dof)."""
+    is honest; with `strata`, one label per drive, drives are resampled within their stratum, so a pooled figure
+    keeps each scenario's share of drives), and `scale` = sqrt(median d2 / 1.386), the factor by which the errors
+    exceed the stated sigmas (> 1: the sigmas are too small; < 1: too large; 1.386: the median of chi-square with
+    2 dof)."""
     per = [(int(np.sum(f["d2"].to_numpy(float) <= CHI2_2DOF_95)), int(len(f))) for f in frames]
     k, n = sum(a for a, _ in per), sum(b for _, b in per)
     rng = np.random.default_rng(seed)
     kk, nn = np.array([a for a, _ in per], float), np.array([b for _, b in per], float)
-    pick = rng.integers(0, len(per), (n_boot, len(per)))
+    labels = np.asarray(strata if strata is not None else [0] * len(per))
+    pick = np.concatenate([rng.choice(np.flatnonzero(labels == g), (n_boot, int(np.sum(labels == g))))
+                           for g in dict.fromkeys(labels.tolist())], axis=1)
     boot = kk[pick].sum(axis=1) / np.maximum(nn[pick].sum(axis=1), 1)
     d2 = np.concatenate([f["d2"].to_numpy(float) for f in frames])
     return {"k": k, "n": n, "drives": len(per), "cover": k / n if n else float("nan"), "wilson": wilson(k, n),
@@ -404,7 +408,31 @@ def coverage_section(rows, stated, n_stated: int, checks: list) -> list[str]:
                 "when the objects of a drive are in or out together); xS: sqrt(median d2 / 1.386), the factor "
                 "by which the errors exceed the stated sigmas (> 1: the sigmas are too small; < 1: too large).", "",
                 _md_table(["scenario", "control", "uncalibrated", "calibrated", "oracle"], body), ""]
+        if what:
+            out += pooled_coverage(rr, checks)
     return out
+
+
+def pooled_coverage(rr, checks: list) -> list[str]:
+    """The coverage drives of every scenario pooled, per number of control points: the figure that can measure
+    90-98 %. One case has a few drives whose objects are in or out together, so its coverage moves in steps of a
+    drive, and all of 6 drives inside (100 %) is what a true 95 % gives most often; pooled over the scenarios the
+    drives are 4 times as many. Drives are resampled within their scenario."""
+    df = pd.DataFrame(rr)
+    body = []
+    for nc, grp in df.groupby("n_control", sort=False):
+        st = {k: coverage_stats(list(grp[k]), strata=list(grp["scenario"])) for k in ("uncal", "cal", "oracle")}
+        body.append([nc] + [_cover_cell(st[k]) for k in ("uncal", "cal", "oracle")])
+        for k, label in (("uncal", "uncalibrated"), ("cal", "calibrated"), ("oracle", "oracle")):
+            if k != "cal" and nc != CONTROLS[0]:
+                continue  # the same uncalibrated and oracle figures in every control row
+            s = st[k]
+            checks.append((f"every scenario pooled, {nc} control, {label}: coverage in 90-98 % ({s['drives']} "
+                           "drives)", f"{100 * s['cover']:.1f} % ({s['k']}/{s['n']}, by drive "
+                           f"{100 * s['by_drive'][0]:.0f}-{100 * s['by_drive'][1]:.0f} %)",
+                           0.90 <= s["cover"] <= 0.98))
+    return ["Every scenario's coverage drives pooled (drives resampled within their scenario):", "",
+            _md_table(["control", "uncalibrated", "calibrated", "oracle"], body), ""]
 
 
 def plot(table: pd.DataFrame, path: Path) -> None:

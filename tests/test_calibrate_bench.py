@@ -28,3 +28,35 @@ def test_coverage_scores_the_error_in_true_east_north_not_in_the_utm_grid():
     got = scored(fused, truth, ["A"]).iloc[0]
     assert abs(got["d2"] - (2.5 / 1.2) ** 2) < 1e-3 < CHI2_2DOF_95 - got["d2"]
     assert abs(got["error_m"] - 2.5) < 1e-6
+
+
+def _drive(inside: int, outside: int) -> pd.DataFrame:
+    return pd.DataFrame({"d2": [1.0] * inside + [50.0] * outside})
+
+
+def test_pooled_coverage_resamples_drives_within_their_scenario():
+    """Scenario a's drives are all inside, scenario b's all out: resampled within the scenarios, every resample
+    has a's and b's drives in their shares, so the pooled interval is the observed 50 % exactly; resampled across
+    them it is not."""
+    from benchmarks.calibrate import coverage_stats
+
+    frames = [_drive(3, 0), _drive(3, 0), _drive(0, 3), _drive(0, 3)]
+    strat = coverage_stats(frames, strata=["a", "a", "b", "b"])
+    assert strat["cover"] == 0.5 and strat["by_drive"] == (0.5, 0.5)
+    mixed = coverage_stats(frames)
+    assert mixed["by_drive"][0] < 0.5 < mixed["by_drive"][1]
+
+
+def test_pooled_coverage_checks_each_column_once_and_each_calibrated_row():
+    from benchmarks.calibrate import pooled_coverage
+
+    rr = [{"scenario": s, "n_control": nc, "uncal": _drive(3, 0), "cal": _drive(19, 1), "oracle": _drive(2, 1)}
+          for s in ("demo", "urban") for nc in (0, 3, 5) for _ in range(2)]
+    checks: list = []
+    lines = pooled_coverage(rr, checks)
+    verdict = {name: ok for name, _, ok in checks}
+    assert len(checks) == 5  # uncalibrated and oracle once, calibrated per control row
+    assert verdict["every scenario pooled, 0 control, calibrated: coverage in 90-98 % (4 drives)"]
+    assert not verdict["every scenario pooled, 0 control, uncalibrated: coverage in 90-98 % (4 drives)"]  # 100 %
+    assert not verdict["every scenario pooled, 0 control, oracle: coverage in 90-98 % (4 drives)"]  # 67 %
+    assert any("95 % (76/80" in line for line in lines)
