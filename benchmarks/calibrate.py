@@ -397,11 +397,7 @@ def coverage_section(rows, stated, n_stated: int, checks: list) -> list[str]:
                 for k, label in (("uncal", "uncalibrated"), ("cal", "calibrated")):
                     if k == "uncal" and nc != CONTROLS[0]:
                         continue  # the same uncalibrated figure in every control row
-                    s = st[k]
-                    checks.append((f"{scen}, {nc} control, {label}: coverage in 90-98 % ({s['drives']} drives)",
-                                   f"{100 * s['cover']:.1f} % ({s['k']}/{s['n']}, by drive "
-                                   f"{100 * s['by_drive'][0]:.0f}-{100 * s['by_drive'][1]:.0f} %)",
-                                   0.90 <= s["cover"] <= 0.98))
+                    checks.append(_cover_check(f"{scen}, {nc} control, {label}", st[k]))
         out += [f"## Coverage, 1 px clicks: {name}", "",
                 "Each cell: the share of objects inside the stated 95 % ellipse (inside / scored; the Wilson "
                 "95 % interval as if objects were independent; the 95 % interval resampling whole drives, honest "
@@ -411,6 +407,13 @@ def coverage_section(rows, stated, n_stated: int, checks: list) -> list[str]:
         if what:
             out += pooled_coverage(rr, checks)
     return out
+
+
+def _cover_check(case: str, st: dict) -> tuple[str, str, bool]:
+    """The target row of one case's coverage (`st` from coverage_stats)."""
+    return (f"{case}: coverage in 90-98 % ({st['drives']} drives)",
+            f"{100 * st['cover']:.1f} % ({st['k']}/{st['n']}, by drive "
+            f"{100 * st['by_drive'][0]:.0f}-{100 * st['by_drive'][1]:.0f} %)", 0.90 <= st["cover"] <= 0.98)
 
 
 def pooled_coverage(rr, checks: list) -> list[str]:
@@ -426,11 +429,7 @@ def pooled_coverage(rr, checks: list) -> list[str]:
         for k, label in (("uncal", "uncalibrated"), ("cal", "calibrated"), ("oracle", "oracle")):
             if k != "cal" and nc != CONTROLS[0]:
                 continue  # the same uncalibrated and oracle figures in every control row
-            s = st[k]
-            checks.append((f"every scenario pooled, {nc} control, {label}: coverage in 90-98 % ({s['drives']} "
-                           "drives)", f"{100 * s['cover']:.1f} % ({s['k']}/{s['n']}, by drive "
-                           f"{100 * s['by_drive'][0]:.0f}-{100 * s['by_drive'][1]:.0f} %)",
-                           0.90 <= s["cover"] <= 0.98))
+            checks.append(_cover_check(f"every scenario pooled, {nc} control, {label}", st[k]))
     return ["Every scenario's coverage drives pooled (drives resampled within their scenario):", "",
             _md_table(["control", "uncalibrated", "calibrated", "oracle"], body), ""]
 
