@@ -407,11 +407,9 @@ def test_a_self_calibrated_latency_on_free_3d_points_carries_a_caution(tmp_path)
     assert held.calibration.meta["latency_jackknife"] is None
 
 
-def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_path, monkeypatch):
-    """A click the parameters cannot place (its 3D point has left the camera's view) must cost the fit, not drop
-    out of it: with a residual of 0 there, moving an object's point out of view silenced its clicks and made a
-    false minimum the solver stayed in (terrain without control: two signs' points 15-35 m away and the latency
-    3-14 ms off). Moved behind the camera, the point's clicks get UNPLACED_SIGMAS and the cost grows."""
+def _last_terrain_problem(tmp_path, monkeypatch):
+    """The simulated terrain drive (no calibration error) and the last `_Problem` its fit without control points
+    solved (every object a free 3D point)."""
     import geoloc.calibrate as cal_mod
 
     seen = []
@@ -421,7 +419,17 @@ def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_p
     rig = load_rig(s.out_dir / "rig.json")
     ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
     calibrate(rig, s.track, ct.reset_index(drop=True), None, latency_ms=100.0, noise=Noise(pixel_px=1.0), loo=False)
-    pb = seen[-1]
+    return s, seen[-1]
+
+
+def test_a_point_out_of_view_costs_the_fit_instead_of_silencing_its_clicks(tmp_path, monkeypatch):
+    """A click the parameters cannot place (its 3D point has left the camera's view) must cost the fit, not drop
+    out of it: with a residual of 0 there, moving an object's point out of view silenced its clicks and made a
+    false minimum the solver stayed in (terrain without control: two signs' points 15-35 m away and the latency
+    3-14 ms off). Moved behind the camera, the point's clicks get UNPLACED_SIGMAS and the cost grows."""
+    import geoloc.calibrate as cal_mod
+
+    s, pb = _last_terrain_problem(tmp_path, monkeypatch)
     x = pb.start()
     r0 = pb.residuals(x)
     k0 = pb.k  # the first 3D point's east, north, up follow theta in x
@@ -440,14 +448,7 @@ def test_a_problem_whose_3d_points_have_no_click_in_use_still_evaluates(tmp_path
     Jacobian must still agree in shape (they did not: the Jacobian looked for pixel rows that were not built)."""
     import geoloc.calibrate as cal_mod
 
-    seen = []
-    solve = cal_mod._solve
-    monkeypatch.setattr(cal_mod, "_solve", lambda pb, x0, fs: seen.append(pb) or solve(pb, x0, fs))
-    s = sim.simulate("terrain", tmp_path / "terrain", seed=1, knobs=sim.Knobs.zero(), render=False)
-    rig = load_rig(s.out_dir / "rig.json")
-    ct = s.clicks_truth[(s.clicks_truth["distance_m"] <= 30.0) & (s.clicks_truth["frame"] % 6 == 0)]
-    calibrate(rig, s.track, ct.reset_index(drop=True), None, latency_ms=100.0, noise=Noise(pixel_px=1.0), loo=False)
-    pb = seen[-1]
+    s, pb = _last_terrain_problem(tmp_path, monkeypatch)
     for gone in (pb.d.code == pb.idx3d[0], pb.d.is3d[pb.d.code]):  # one point's clicks, every 3D point's clicks
         p = cal_mod._Problem(pb.rig, pb.track, pb.d, pb.params, pb.theta0, pb.latency0, pb.noise, pb.keep & ~gone,
                              None, True)
